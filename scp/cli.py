@@ -1,0 +1,98 @@
+"""The ``scp`` command line: a thin layer that parses, calls the core, and writes.
+
+Sub-commands live in ``scp/commands/<name>.py`` and are imported only when run, so
+``scp --help`` and ``scp solve`` never import scipy, pandas, control or matplotlib.
+Errors are one line on stderr: exit 1 for a run-time fault, 2 for bad usage or input,
+3 for an unreachable target under ``--strict``. ``--debug`` (or SCP_DEBUG=1) shows the
+traceback.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import sys
+
+import click
+
+from scp import __version__
+from scp.errors import ScpError
+
+#: command name -> (module, one-line help shown by ``scp --help``)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "calibrate": ("scp.commands.calibrate", "Record the zero reference of a vented rig."),
+    "sweep": ("scp.commands.sweep", "Acquire quasi-static equilibria over a pressure plan."),
+    "identify": ("scp.commands.identify", "Fit the pressure-to-position model to a dataset."),
+    "solve": ("scp.commands.solve", "Solve for the pressures that put the tip at targets."),
+    "validate": ("scp.commands.validate", "Command solved pressures and measure the error."),
+    "import-csv": ("scp.commands.import_csv", "Convert a CSV of equilibria to an scp dataset."),
+    "serve": ("scp.commands.serve", "Serve the simulated rig over the UDP protocol."),
+    "describe": ("scp.commands.describe", "Describe any scp artefact."),
+}
+
+
+class LazyGroup(click.Group):
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return [name for name, (mod, _) in COMMANDS.items() if _module_exists(mod)]
+
+    def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
+        if name not in COMMANDS or not _module_exists(COMMANDS[name][0]):
+            return None
+        return importlib.import_module(COMMANDS[name][0]).command
+
+    def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
+        rows = [(n, COMMANDS[n][1]) for n in self.list_commands(ctx)]
+        if rows:
+            with formatter.section("Commands"):
+                formatter.write_dl(rows)
+
+
+def _module_exists(module: str) -> bool:
+    rel = module.split(".", 1)[1].replace(".", os.sep) + ".py"
+    return os.path.exists(os.path.join(os.path.dirname(__file__), rel))
+
+
+@click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="scp")
+@click.option("--debug", is_flag=True, envvar="SCP_DEBUG", help="Show tracebacks on errors.")
+@click.pass_context
+def cli(ctx: click.Context, debug: bool) -> None:
+    """scp: quasi-static inverse control of pneumatic soft continuum manipulators.
+
+    calibrate -> sweep -> identify -> solve -> validate, each reading and writing
+    artefacts by path. Exit status: 0 ok, 1 run-time fault, 2 bad usage or input,
+    3 unreachable target under --strict.
+    """
+    ctx.obj = {"debug": debug}
+
+
+def _debug_requested(argv: list[str]) -> bool:
+    return "--debug" in argv or os.environ.get("SCP_DEBUG", "") not in ("", "0")
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = _debug_requested(argv)
+    try:
+        rc = cli.main(args=argv, prog_name="scp", standalone_mode=False)
+    except ScpError as exc:
+        if debug:
+            raise
+        click.echo(f"scp: error: {exc}", err=True)
+        sys.exit(exc.exit_code)
+    except click.exceptions.Abort:
+        click.echo("scp: interrupted", err=True)
+        sys.exit(130)
+    except KeyboardInterrupt:
+        click.echo("scp: interrupted", err=True)
+        sys.exit(130)
+    except click.ClickException as exc:
+        exc.show()
+        sys.exit(exc.exit_code)
+    except click.exceptions.Exit as exc:
+        sys.exit(exc.exit_code)
+    sys.exit(rc if isinstance(rc, int) else 0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

@@ -1,0 +1,179 @@
+"""The model artefact (``scp.model/1``): the quasi-static map from inputs to outputs.
+
+The affine kind is the paper's Eq. 5, x_i = sum_j K_ij p_j + c_i, for any number of
+inputs and outputs. It can be written by hand::
+
+    schema: scp.model/1
+    kind: affine
+    inputs:  [{name: p1, unit: kPa, min: 0, max: 500}, ...]
+    outputs: [{name: x, unit: mm}, ...]
+    gain:   [[...], ...]     # rows = outputs, columns = inputs
+    offset: [...]
+
+``scp identify`` adds ``metrics``, ``transfer_functions`` and ``data`` sections; they are
+kept verbatim in :attr:`AffineModel.extra` and written back unchanged.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from scp.artefacts import as_float, read_yaml, write_yaml
+from scp.errors import InputError
+
+_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+
+
+@dataclass(frozen=True)
+class Channel:
+    """One model input (an actuator) or output (a pose coordinate)."""
+
+    name: str
+    unit: str = ""
+    min: float = -math.inf
+    max: float = math.inf
+
+    @property
+    def column(self) -> str:
+        """The column name scp uses for this channel, unit included: ``p1_kpa``, ``x_mm``."""
+        return f"{self.name}_{self.unit.lower()}" if self.unit else self.name
+
+    def to_doc(self, bounds: bool) -> dict[str, Any]:
+        doc: dict[str, Any] = {"name": self.name, "unit": self.unit}
+        if bounds:
+            doc["min"] = self.min
+            doc["max"] = self.max
+        return doc
+
+
+@dataclass
+class AffineModel:
+    """x = K p + c (Eq. 5), with per-input bounds p_min <= p <= p_max (Eq. 8)."""
+
+    inputs: list[Channel]
+    outputs: list[Channel]
+    gain: np.ndarray
+    offset: np.ndarray
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.gain = np.asarray(self.gain, dtype=float).reshape(len(self.outputs), len(self.inputs))
+        self.offset = np.asarray(self.offset, dtype=float).reshape(len(self.outputs))
+
+    @property
+    def p_min(self) -> np.ndarray:
+        return np.array([c.min for c in self.inputs])
+
+    @property
+    def p_max(self) -> np.ndarray:
+        return np.array([c.max for c in self.inputs])
+
+    @property
+    def input_names(self) -> list[str]:
+        return [c.name for c in self.inputs]
+
+    @property
+    def output_names(self) -> list[str]:
+        return [c.name for c in self.outputs]
+
+    def predict(self, pressures: np.ndarray) -> np.ndarray:
+        """Eq. 5 for a (n_inputs,) vector or an (N, n_inputs) batch."""
+        p = np.asarray(pressures, dtype=float)
+        return p @ self.gain.T + self.offset
+
+    def to_doc(self) -> dict[str, Any]:
+        doc: dict[str, Any] = {
+            "kind": "affine",
+            "inputs": [c.to_doc(True) for c in self.inputs],
+            "outputs": [c.to_doc(False) for c in self.outputs],
+            "gain": self.gain.tolist(),
+            "offset": self.offset.tolist(),
+        }
+        doc.update(self.extra)
+        return doc
+
+
+_CORE_KEYS = {"schema", "scp_version", "created", "made_from", "inputs", "outputs", "gain",
+              "offset", "kind"}
+
+
+def _channels(doc: Any, path: Path, key: str, bounds: bool) -> list[Channel]:
+    items = doc.get(key)
+    if not isinstance(items, list) or not items:
+        raise InputError(f"{path}: field '{key}' must be a non-empty list")
+    out: list[Channel] = []
+    for i, item in enumerate(items):
+        where = f"{key}[{i}]"
+        if not isinstance(item, dict):
+            raise InputError(f"{path}: field '{where}' must be a mapping with 'name'")
+        name = item.get("name")
+        if not isinstance(name, str) or not _NAME.match(name):
+            raise InputError(f"{path}: field '{where}.name' must be an identifier, got {name!r}")
+        unit = item.get("unit", "")
+        if not isinstance(unit, str):
+            raise InputError(f"{path}: field '{where}.unit' must be a string")
+        lo, hi = -math.inf, math.inf
+        if bounds:
+            for b in ("min", "max"):
+                if b not in item:
+                    raise InputError(f"{path}: field '{where}.{b}' is missing")
+            lo = as_float(item["min"], path, f"{where}.min")
+            hi = as_float(item["max"], path, f"{where}.max")
+            if lo > hi:
+                raise InputError(f"{path}: field '{where}': min {lo:g} is above max {hi:g}")
+        out.append(Channel(name, unit, lo, hi))
+    names = [c.name for c in out]
+    if len(set(names)) != len(names):
+        raise InputError(f"{path}: field '{key}' has duplicate names")
+    return out
+
+
+def _matrix(value: Any, shape: tuple[int, ...], path: Path, key: str) -> np.ndarray:
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(f"{path}: field '{key}' must be numbers") from None
+    if arr.shape != shape:
+        raise InputError(f"{path}: field '{key}' has shape {list(arr.shape)}, "
+                         f"expected {list(shape)} (outputs x inputs)" if len(shape) == 2 else
+                         f"{path}: field '{key}' has {arr.size} values, expected {shape[0]}")
+    if not np.all(np.isfinite(arr)):
+        raise InputError(f"{path}: field '{key}' has a value that is not finite")
+    return arr
+
+
+def model_from_doc(doc: dict[str, Any], path: str | os.PathLike = "<model>") -> AffineModel:
+    path = Path(path)
+    kind = doc.get("kind", "affine")
+    if kind != "affine":
+        raise InputError(f"{path}: field 'kind' is {kind!r}; this scp reads 'affine' models")
+    inputs = _channels(doc, path, "inputs", True)
+    outputs = _channels(doc, path, "outputs", False)
+    gain = _matrix(doc.get("gain"), (len(outputs), len(inputs)), path, "gain")
+    offset = _matrix(doc.get("offset"), (len(outputs),), path, "offset")
+    extra = {k: v for k, v in doc.items() if k not in _CORE_KEYS}
+    return AffineModel(inputs, outputs, gain, offset, extra)
+
+
+def load_model(path: str | os.PathLike) -> AffineModel:
+    """Read and validate a model artefact; errors are one line naming the file and field."""
+    doc = read_yaml(path, "model")
+    model = model_from_doc(doc, path)
+    return model
+
+
+def save_model(path: str | os.PathLike, model: AffineModel,
+               inputs: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Write a model artefact atomically. ``inputs`` maps role -> path of the artefacts it
+    was made from (recorded with their SHA-256 under ``made_from``)."""
+    body = model.to_doc()
+    body.pop("_provenance", None)
+    body.pop("made_from", None)
+    return write_yaml(path, "model", body, inputs=inputs)

@@ -1,0 +1,1 @@
+"""Rigs: the simulated manipulator and the real one over UDP, behind one interface."""

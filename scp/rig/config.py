@@ -1,0 +1,123 @@
+"""Rig configuration (configs/rigs/*.yaml) and the one way to open a rig.
+
+    schema: scp.rig/1
+    name: sim-default            # identity recorded in every artefact made on this rig
+    kind: sim                    # sim | udp
+    actuators:
+      names: [p1, p2, p3, p4, p5, p6]
+      min_kpa: 0                 # a number, or one per actuator
+      max_kpa: 500               # the configured cap
+      hardware_max_kpa: 600      # the regulators' full scale; max_kpa may never exceed it
+    sensors: [tip1, tip2]        # tracker sensors; the last is the manipulator tip
+    sim: {...}                   # kind-specific section (see scp.rig.sim / scp.rig.udp)
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from scp.artefacts import as_float, read_yaml, sha256_file
+from scp.errors import InputError
+from scp.rig.guard import GuardedRig
+
+#: rig kind -> "module:factory"; the factory takes (RigConfig) and returns a Rig
+RIG_KINDS = {
+    "sim": "scp.rig.sim:SimRig.from_config",
+    "udp": "scp.rig.udp:UdpRig.from_config",
+}
+
+
+@dataclass
+class RigConfig:
+    path: Path
+    name: str
+    kind: str
+    actuators: list[str]
+    p_min: np.ndarray
+    p_max: np.ndarray
+    hardware_max: np.ndarray
+    sensors: list[str]
+    section: dict[str, Any] = field(default_factory=dict)  # the kind-specific section
+    sha256: str = ""
+    doc: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def identity(self) -> dict[str, Any]:
+        return {"name": self.name, "kind": self.kind, "actuators": list(self.actuators),
+                "sensors": list(self.sensors)}
+
+
+def _per_actuator(value: Any, n: int, path: Path, name: str) -> np.ndarray:
+    if isinstance(value, list):
+        if len(value) != n:
+            raise InputError(f"{path}: field '{name}' has {len(value)} values, need {n}")
+        return np.array([as_float(v, path, f"{name}[{i}]") for i, v in enumerate(value)])
+    return np.full(n, as_float(value, path, name))
+
+
+def load_rig_config(path: str | os.PathLike) -> RigConfig:
+    path = Path(path)
+    doc = read_yaml(path, "rig")
+    name = doc.get("name")
+    if not isinstance(name, str) or not name:
+        raise InputError(f"{path}: field 'name' must be a non-empty string")
+    kind = doc.get("kind", "sim")
+    if kind not in RIG_KINDS:
+        raise InputError(f"{path}: field 'kind' is {kind!r}; known kinds: {', '.join(RIG_KINDS)}")
+    act = doc.get("actuators")
+    if not isinstance(act, dict):
+        raise InputError(f"{path}: field 'actuators' must be a mapping with 'names'")
+    names = act.get("names")
+    if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
+        raise InputError(f"{path}: field 'actuators.names' must be a list of names")
+    if len(set(names)) != len(names):
+        raise InputError(f"{path}: field 'actuators.names' has duplicates")
+    n = len(names)
+    p_min = _per_actuator(act.get("min_kpa", 0.0), n, path, "actuators.min_kpa")
+    hw = _per_actuator(act.get("hardware_max_kpa", 600.0), n, path, "actuators.hardware_max_kpa")
+    p_max = _per_actuator(act.get("max_kpa", 500.0), n, path, "actuators.max_kpa")
+    if np.any(p_min < 0):
+        raise InputError(f"{path}: field 'actuators.min_kpa' must not be negative")
+    if np.any(p_max <= p_min):
+        raise InputError(f"{path}: field 'actuators.max_kpa' must be above 'min_kpa'")
+    if np.any(p_max > hw):
+        raise InputError(f"{path}: field 'actuators.max_kpa' ({p_max.max():g}) is above "
+                         f"'hardware_max_kpa' ({hw.min():g})")
+    sensors = doc.get("sensors", ["tip1", "tip2"])
+    if not isinstance(sensors, list) or not sensors or not all(isinstance(s, str) for s in sensors):
+        raise InputError(f"{path}: field 'sensors' must be a list of names")
+    section = doc.get(kind) or {}
+    if not isinstance(section, dict):
+        raise InputError(f"{path}: field '{kind}' must be a mapping")
+    return RigConfig(path=path, name=name, kind=kind, actuators=list(names), p_min=p_min,
+                     p_max=p_max, hardware_max=hw, sensors=list(sensors), section=section,
+                     sha256=sha256_file(path), doc=doc)
+
+
+def _factory(kind: str) -> Any:
+    module, _, attr = RIG_KINDS[kind].partition(":")
+    obj: Any = importlib.import_module(module)
+    for part in attr.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def open_rig(config: str | os.PathLike | RigConfig, **overrides: Any) -> GuardedRig:
+    """Open the rig a config describes, wrapped in the safety guard.
+
+    Use as a context manager so the rig is vented on every exit path::
+
+        with open_rig("configs/rigs/sim.yaml") as rig:
+            rig.command([100, 0, 0, 0, 0, 0])
+    """
+    cfg = config if isinstance(config, RigConfig) else load_rig_config(config)
+    rig = _factory(cfg.kind)(cfg, **overrides)
+    guarded = GuardedRig(rig, cfg.p_min, cfg.p_max, cfg.hardware_max)
+    guarded.config = cfg  # type: ignore[attr-defined]
+    return guarded
