@@ -1,0 +1,189 @@
+"""``scp identify dataset.parquet -o model.yaml``: fit the quasi-static model.
+
+Fits the static affine model of the paper's Eq. 5 (one MISO model per output, least squares
+with an intercept) to an ``scp.dataset/1`` artefact and writes the ``scp.model/1`` artefact
+``scp solve`` inverts, with per-output metrics (MATLAB-compare fit percent, RMSE, max error,
+R^2, k-fold cross-validated RMSE, standard errors of the gains), the condition of the
+regression, the data it came from and any identifiability warnings. With ``--transients``
+it also fits the continuous-time transfer functions of Eq. 4/6 and reports their DC gains
+beside the static gains.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import click
+
+
+def _parse_outputs(value: str | None) -> list[str] | None:
+    if value is None:
+        return None
+    names = [v.strip() for v in value.split(",") if v.strip()]
+    if not names:
+        from scp.errors import InputError
+
+        raise InputError("option '--outputs': give output names separated by commas, "
+                         "e.g. x,y,z")
+    return names
+
+
+def _finite_or_none(v: float) -> float | None:
+    import math
+
+    return float(v) if math.isfinite(v) else None
+
+
+def identify_dataset(dataset_path: str, outputs: list[str] | None = None, folds: int = 5,
+                     seed: int = 0) -> tuple[Any, Any, Any]:
+    """Load a dataset and fit Eq. 5: (IdentificationData, AffineFit, AffineModel)."""
+    import numpy as np
+
+    from scp.identify.affine import fit_affine, position_error_summary
+    from scp.identify.dataset import load_dataset
+    from scp.model import AffineModel
+
+    data = load_dataset(dataset_path, outputs)
+    fit = fit_affine(data.P, data.Y, folds=folds, seed=seed,
+                     input_names=[c.name for c in data.inputs])
+    metrics = {ch.name: fit.metrics[i].to_doc(ch.unit) for i, ch in enumerate(data.outputs)}
+    names = [ch.name for ch in data.outputs]
+    extra: dict[str, Any] = {
+        "identification": {
+            "method": "ordinary least squares with an intercept (Eq. 5)",
+            "condition": _finite_or_none(fit.condition),
+            "condition_scaled": _finite_or_none(fit.condition_scaled),
+            "residual_dof": int(data.n_configurations - len(data.inputs) - 1),
+            "folds": fit.folds,
+            "seed": seed,
+        },
+        "metrics": metrics,
+    }
+    pos_idx = [names.index(n) for n in ("x", "y", "z") if n in names]
+    if len(pos_idx) == 3 and len({data.outputs[i].unit for i in pos_idx}) == 1:
+        unit = data.outputs[pos_idx[0]].unit
+        resid = fit.predictions[:, pos_idx] - data.Y[:, pos_idx]
+        pe: dict[str, Any] = {"unit": unit,
+                              "fit": position_error_summary(np.linalg.norm(resid, axis=1))}
+        if fit.cv_predictions is not None:
+            cv_resid = fit.cv_predictions[:, pos_idx] - data.Y[:, pos_idx]
+            pe["cross_validated"] = position_error_summary(np.linalg.norm(cv_resid, axis=1))
+        extra["position_error"] = pe
+    extra["data"] = {
+        "dataset": {"path": str(data.path), "sha256": data.sha256},
+        "n_configurations": data.n_configurations,
+        "distinct_configurations": int(np.unique(data.P, axis=0).shape[0]),
+        "inputs": data.input_ranges(),
+    }
+    extra["warnings"] = list(fit.warnings)
+    model = AffineModel(data.inputs, data.outputs, fit.gain, fit.offset, extra)
+    return data, fit, model
+
+
+def transfer_function_section(transients_path: str, model: Any) -> dict[str, Any]:
+    """Fit Eq. 4/6 transfer functions to recorded transients (see scp.identify.tfest)."""
+    from scp.errors import InputError
+
+    try:
+        from scp.identify import tfest  # noqa: F401
+    except ImportError:
+        raise InputError(f"{transients_path}: transfer-function estimation "
+                         f"(scp.identify.tfest) is not available in this build") from None
+    raise InputError(f"{transients_path}: transfer-function estimation is not wired in yet")
+
+
+def _summary_tables(data: Any, fit: Any, model: Any) -> None:
+    from rich.table import Table
+
+    from scp import console
+
+    con = console.console()
+    t = Table(title=f"Eq. 5 least squares: {data.n_configurations} configurations, "
+                    f"{len(data.inputs)} inputs", title_justify="left")
+    for col in ("output", "unit", "fit %", "RMSE", "max |err|", "R²", "CV RMSE", "CV fit %"):
+        t.add_column(col, justify="left" if col in ("output", "unit") else "right")
+
+    def f(v: float | None, fmt: str = ".3g") -> str:
+        return "-" if v is None else format(v, fmt)
+
+    for ch in data.outputs:
+        m = model.extra["metrics"][ch.name]
+        t.add_row(ch.name, ch.unit, f(m["fit_percent"], ".1f"), f(m["rmse"]),
+                  f(m["max_abs_error"]), f(m["r_squared"], ".3f"), f(m["cv_rmse"]),
+                  f(m["cv_fit_percent"], ".1f"))
+    con.print(t)
+    g = Table(title="gains ± standard error (output unit per input unit)", title_justify="left")
+    g.add_column("output")
+    for ch in data.inputs:
+        g.add_column(ch.name, justify="right", no_wrap=True)
+    g.add_column("offset", justify="right", no_wrap=True)
+    for i, ch in enumerate(data.outputs):
+        se = fit.metrics[i].gain_stderr
+        cells = [f"{fit.gain[i, j]:.3g}±{f(se[j], '.2g')}" for j in range(len(data.inputs))]
+        cells.append(f"{fit.offset[i]:.4g}±{f(fit.metrics[i].offset_stderr, '.2g')}")
+        g.add_row(ch.name, *cells)
+    con.print(g)
+    ident = model.extra["identification"]
+    line = (f"condition of [P, 1]: {f(ident['condition'])} "
+            f"(columns scaled: {f(ident['condition_scaled'])})")
+    pe = model.extra.get("position_error")
+    if pe:
+        line += f"; median 3-D error {pe['fit']['median']:.3g} {pe['unit']}"
+        if "cross_validated" in pe:
+            line += (f", {fit.folds}-fold cross-validated "
+                     f"{pe['cross_validated']['median']:.3g} {pe['unit']}")
+    con.print(line)
+    tfs = model.extra.get("transfer_functions")
+    if tfs:
+        tt = Table(title="transfer functions (Eq. 4/6): DC gain vs static gain",
+                   title_justify="left")
+        for col in ("output", "input", "order", "DC gain", "static gain", "difference",
+                    "held-out fit %"):
+            tt.add_column(col, justify="left" if col in ("output", "input") else "right")
+        for out_name, sec in tfs.get("outputs", {}).items():
+            for in_name, g_ in sec.get("inputs", {}).items():
+                tt.add_row(out_name, in_name, str(sec.get("order", "")),
+                           f(g_.get("dc_gain"), ".4g"), f(g_.get("static_gain"), ".4g"),
+                           f(g_.get("difference"), ".3g"), f(sec.get("validation_fit_percent"),
+                                                             ".1f"))
+        con.print(tt)
+
+
+@click.command("identify")
+@click.argument("dataset", type=click.Path(dir_okay=False, path_type=str))
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=str),
+              help="Model to write (scp.model/1 YAML).")
+@click.option("--outputs", "outputs", default=None, metavar="x,y,z",
+              help="Outputs to model, comma-separated (default x,y,z; e.g. "
+                   "x,y,z,roll,pitch,yaw).")
+@click.option("--folds", default=5, show_default=True, type=int,
+              help="Folds of the cross-validated RMSE.")
+@click.option("--seed", default=0, show_default=True, type=int,
+              help="Seed of the cross-validation shuffle.")
+@click.option("--transients", default=None, type=click.Path(dir_okay=False, path_type=str),
+              help="Transients (scp.transients/1) to fit the transfer functions of Eq. 4/6.")
+@click.option("--json", "as_json", is_flag=True, help="Print the fit as JSON on stdout.")
+def command(dataset: str, output: str, outputs: str | None, folds: int, seed: int,
+            transients: str | None, as_json: bool) -> None:
+    """Fit the quasi-static model (Eq. 5) to DATASET and write it to --output."""
+    from scp import console
+    from scp.errors import InputError
+    from scp.model import save_model
+
+    if folds < 2:
+        raise InputError(f"option '--folds': must be at least 2, got {folds}")
+    data, fit, model = identify_dataset(dataset, _parse_outputs(outputs), folds, seed)
+    made_from: dict[str, Any] = {"dataset": dataset}
+    if transients is not None:
+        model.extra["transfer_functions"] = transfer_function_section(transients, model)
+        model.extra["warnings"].extend(model.extra["transfer_functions"].pop("warnings", []))
+        made_from["transients"] = transients
+    doc = save_model(output, model, inputs=made_from)
+    for w in model.extra["warnings"]:
+        console.warn(w)
+    _summary_tables(data, fit, model)
+    console.info(f"wrote {output}")
+    if as_json:
+        keys = ("schema", "made_from", "inputs", "outputs", "gain", "offset", "identification",
+                "metrics", "position_error", "data", "transfer_functions", "warnings")
+        console.emit_json({"model": output, **{k: doc[k] for k in keys if k in doc}})

@@ -1,0 +1,165 @@
+"""Read and check an ``scp.dataset/1`` Parquet artefact for identification.
+
+A dataset (docs/ARCHITECTURE.md) has one row per quasi-static configuration, input columns
+``<name>_<unit>`` listed in the metadata ``inputs: [{name, unit, min, max}]`` and output
+columns (``x_mm`` ... ``yaw_deg``) listed in ``outputs: [{name, unit}]``. This module turns
+it into the arrays the fit needs and says, in one line naming the file and the column or
+row, what is wrong when it cannot.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from scp.artefacts import as_float, read_parquet, sha256_file
+from scp.errors import InputError
+from scp.identify.affine import min_configurations
+from scp.model import Channel
+
+#: Outputs identified when none are asked for (the paper's Eq. 2: position only).
+DEFAULT_OUTPUTS = ("x", "y", "z")
+
+
+@dataclass
+class IdentificationData:
+    """The arrays of one dataset, ready for :func:`scp.identify.affine.fit_affine`."""
+
+    path: Path
+    sha256: str
+    frame: Any                    # the full pandas DataFrame
+    meta: dict[str, Any]
+    inputs: list[Channel]         # with min/max from the metadata
+    outputs: list[Channel]        # the outputs selected for identification
+    P: np.ndarray                 # (N, n)
+    Y: np.ndarray                 # (N, m)
+    available_outputs: list[Channel] = field(default_factory=list)
+
+    @property
+    def n_configurations(self) -> int:
+        return int(self.P.shape[0])
+
+    def input_ranges(self) -> list[dict[str, Any]]:
+        """Per input: the limits declared in the metadata and the range the data covers."""
+        out = []
+        for j, ch in enumerate(self.inputs):
+            col = self.P[:, j]
+            out.append({"name": ch.name, "unit": ch.unit, "min": ch.min, "max": ch.max,
+                        "data_min": float(col.min()), "data_max": float(col.max()),
+                        "distinct_values": int(np.unique(col).size)})
+        return out
+
+
+def _channels_from_meta(meta: dict[str, Any], path: Path, key: str,
+                        bounds: bool) -> list[Channel]:
+    items = meta.get(key)
+    if items is None:
+        raise InputError(f"{path}: metadata field '{key}' is missing")
+    if not isinstance(items, list) or not items:
+        raise InputError(f"{path}: metadata field '{key}' must be a non-empty list")
+    out: list[Channel] = []
+    for i, item in enumerate(items):
+        where = f"{key}[{i}]"
+        if not isinstance(item, dict) or not isinstance(item.get("name"), str):
+            raise InputError(f"{path}: metadata field '{where}' must be a mapping with 'name'")
+        unit = item.get("unit", "")
+        if not isinstance(unit, str):
+            raise InputError(f"{path}: metadata field '{where}.unit' must be a string")
+        lo, hi = -math.inf, math.inf
+        if bounds:
+            for b in ("min", "max"):
+                if item.get(b) is None:
+                    raise InputError(f"{path}: metadata field '{where}.{b}' is missing")
+            lo = as_float(item["min"], path, f"{where}.min")
+            hi = as_float(item["max"], path, f"{where}.max")
+            if lo > hi:
+                raise InputError(f"{path}: metadata field '{where}': min {lo:g} is above "
+                                 f"max {hi:g}")
+        out.append(Channel(item["name"], unit, lo, hi))
+    names = [c.name for c in out]
+    dup = {n for n in names if names.count(n) > 1}
+    if dup:
+        raise InputError(f"{path}: metadata field '{key}' names '{sorted(dup)[0]}' twice")
+    return out
+
+
+def select_outputs(available: list[Channel], names: list[str] | None,
+                   path: str | os.PathLike) -> list[Channel]:
+    """The outputs to identify: ``names`` in order (default x, y, z)."""
+    by_name = {c.name: c for c in available}
+    wanted = list(names) if names else list(DEFAULT_OUTPUTS)
+    if len(set(wanted)) != len(wanted):
+        raise InputError(f"option '--outputs': names an output twice ({','.join(wanted)})")
+    missing = [n for n in wanted if n not in by_name]
+    if missing:
+        raise InputError(f"{path}: output '{missing[0]}' is not in the dataset (it has "
+                         f"{', '.join(by_name) or 'none'})")
+    return [by_name[n] for n in wanted]
+
+
+def _numeric_matrix(frame: Any, columns: list[str], path: Path) -> np.ndarray:
+    import pandas as pd
+
+    for col in columns:
+        if not (pd.api.types.is_numeric_dtype(frame[col])
+                and not pd.api.types.is_bool_dtype(frame[col])):
+            raise InputError(f"{path}: column '{col}' is not numeric "
+                             f"(dtype {frame[col].dtype})")
+    arr = frame[columns].to_numpy(dtype=float)
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        r, j = map(int, np.argwhere(bad)[0])
+        what = "NaN" if np.isnan(arr[r, j]) else "not finite"
+        ident = ""
+        if "config_id" in frame.columns:
+            ident = f" (config_id {frame['config_id'].iloc[r]})"
+        n_bad = int(bad[:, j].sum())
+        more = f"; {n_bad} rows in all" if n_bad > 1 else ""
+        raise InputError(f"{path}: column '{columns[j]}' is {what} at row {r}{ident}{more}")
+    return arr
+
+
+def frame_arrays(frame: Any, meta: dict[str, Any], path: str | os.PathLike,
+                 outputs: list[str] | None = None) -> tuple[list[Channel], list[Channel],
+                                                            list[Channel], np.ndarray,
+                                                            np.ndarray]:
+    """Check a dataset frame and its metadata; return (inputs, selected outputs, available
+    outputs, P, Y). Every problem is one line naming ``path`` and the column or row."""
+    path = Path(path)
+    inputs = _channels_from_meta(meta, path, "inputs", True)
+    available = _channels_from_meta(meta, path, "outputs", False)
+    selected = select_outputs(available, outputs, path)
+    cols_in = [c.column for c in inputs]
+    cols_out = [c.column for c in selected]
+    for col in cols_in + cols_out:
+        if col not in frame.columns:
+            raise InputError(f"{path}: column '{col}' is missing")
+    n = len(inputs)
+    N = len(frame)
+    need = min_configurations(n)
+    if N < need:
+        raise InputError(f"{path}: too few configurations: {N} rows for {n} inputs; "
+                         f"need at least {need}")
+    P = _numeric_matrix(frame, cols_in, path)
+    Y = _numeric_matrix(frame, cols_out, path)
+    distinct = np.unique(P, axis=0).shape[0]
+    if distinct < need:
+        raise InputError(f"{path}: too few configurations: {distinct} distinct input "
+                         f"configurations for {n} inputs; need at least {need}")
+    return inputs, selected, available, P, Y
+
+
+def load_dataset(path: str | os.PathLike, outputs: list[str] | None = None
+                 ) -> IdentificationData:
+    """Read an ``scp.dataset/1`` Parquet file and check it for identification."""
+    path = Path(path)
+    frame, meta = read_parquet(path, "dataset")
+    inputs, selected, available, P, Y = frame_arrays(frame, meta, path, outputs)
+    return IdentificationData(path=path, sha256=sha256_file(path), frame=frame, meta=meta,
+                              inputs=inputs, outputs=selected, P=P, Y=Y,
+                              available_outputs=available)
