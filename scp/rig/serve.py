@@ -1,0 +1,326 @@
+"""Serve a rig (normally the simulator) behind the UDP protocol of docs/wire-format.md.
+
+The server stands for both the tracker relay and the pressure gateway of a real lab: it
+streams the rig's tracker frames as pose lines to the controller, and accepts pressure
+command lines, refusing (``nak``) any the rig's own limits forbid, exactly as a gateway
+must. Time runs ``speed`` times faster than the wall clock (the simulator's virtual clock is
+advanced in small ticks), so a lab can rehearse an experiment in real time and tests can
+run the UDP path quickly; pose lines carry the rig time, so the controller reads the
+simulator on its own clock (``clock: source`` in the udp rig config).
+
+Faults can be injected for tests: lost, reordered and garbage datagrams, a stall of the pose
+stream, poses sent from another port, and intruder frames from another port.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import math
+import random
+import select
+import socket
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from scp.errors import InputError, SafetyError
+from scp.rig.wire import CommandFormat, CommandStats, PoseFormat, split_lines
+
+#: with ``speed="fast"`` the server picks the speed that streams about this many lines/s
+FAST_LINES_PER_S = 8000.0
+
+_GARBAGE = [
+    b"tip1,1.0,2.0",                                  # too few fields
+    b"tip1,abc,0,0,0,0,0,0",                          # not a number
+    b"\xff\xfe\x00garbage\x80",                       # not ASCII
+    b"nosuchsensor,1.0,0,0,0,0,0,0",                  # unknown sensor id
+    b"tip1,1.0,99999999,0,0,0,0,0",                   # out of range
+    b"tip1,1.0,0,0,0,0,0,0,0,0,0",                    # too many fields
+    b"tip1,nan,0,0,0,0,0,0",                          # not a plain number
+    b"\x00" * 40,
+]
+
+
+@dataclass(frozen=True)
+class Faults:
+    """Fault injection. Fractions are per pose datagram (one tracker frame each)."""
+
+    loss: float = 0.0             # drop this fraction of pose datagrams
+    reorder: float = 0.0          # hold back this fraction, sending each after the next one
+    garbage: float = 0.0          # after a datagram, also send a garbage datagram this often
+    stall_after_s: float | None = None   # stop streaming poses after this much rig time
+    other_port: bool = False      # send every pose from a second socket (another port)
+    intruder: float = 0.0         # also send this fraction of frames, shifted, from another port
+    intruder_offset_mm: float = 100.0
+
+    def __post_init__(self) -> None:
+        for name in ("loss", "reorder", "garbage", "intruder"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
+                raise InputError(f"serve: --{name} must be a fraction in [0, 1], got {v!r}")
+        if self.stall_after_s is not None and not self.stall_after_s >= 0:
+            raise InputError(f"serve: --stall-after must be >= 0, got {self.stall_after_s!r}")
+
+
+def parse_speed(value: Any) -> float:
+    """``1.0``, ``10`` or ``'fast'`` (returned as ``math.inf``: pick by line rate)."""
+    if isinstance(value, str) and value.strip().lower() == "fast":
+        return math.inf
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise InputError(f"serve: --speed must be a number or 'fast', got {value!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise InputError(f"serve: --speed must be positive, got {value!r}")
+    return v
+
+
+class RigServer:
+    """Serve ``rig`` (a :class:`~scp.rig.guard.GuardedRig`) over UDP.
+
+    listen: (host, port) for commands in, and the source of the pose stream; port 0 picks
+    a free port (see :attr:`address`). send_to: where poses go; ``None`` sends them to the
+    sender of the latest valid command (so a client only needs to know the server).
+    """
+
+    def __init__(self, rig: Any, *, listen: tuple[str, int] = ("127.0.0.1", 0),
+                 send_to: tuple[str, int] | None = None, speed: float = 1.0,
+                 pose_format: PoseFormat | None = None,
+                 command_format: CommandFormat | None = None,
+                 faults: Faults | None = None, seed: int | None = None,
+                 tick_s: float = 0.004, duration_s: float | None = None):
+        self.rig = rig
+        self.pose_format = pose_format or PoseFormat(sensors=tuple(rig.sensors))
+        self.command_format = command_format or CommandFormat(n=len(rig.actuators))
+        self.faults = faults or Faults()
+        self.speed = float(speed)
+        self.tick_s = float(tick_s)
+        self.duration_s = duration_s
+        self.send_to = send_to
+        self.counters: collections.Counter[str] = collections.Counter()
+        self.command_stats = CommandStats()
+        self.last_applied: np.ndarray = np.zeros(len(rig.actuators))
+        self._rng = random.Random(seed)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._last_seq: int | None = None
+        self._last_reply = b""
+        self._held: bytes | None = None
+        self.error: BaseException | None = None
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self._sock.bind(listen)
+            self._other.bind((self._sock.getsockname()[0], 0))
+        except OSError as exc:
+            self._sock.close()
+            self._other.close()
+            raise InputError(f"serve: cannot listen on {listen[0]}:{listen[1]}: "
+                             f"{exc.strerror or exc}") from None
+        self._sock.setblocking(False)
+        self.v0 = float(rig.now())
+        self.ready = threading.Event()
+
+    @property
+    def address(self) -> tuple[str, int]:
+        return self._sock.getsockname()
+
+    @property
+    def other_address(self) -> tuple[str, int]:
+        """The second socket: source of ``other_port`` poses and intruder frames."""
+        return self._other.getsockname()
+
+    @property
+    def rig_time(self) -> float:
+        """Rig seconds served so far."""
+        return float(self.rig.now()) - self.v0
+
+    # ------------------------------------------------------------ lifetime
+    def start(self) -> RigServer:
+        self._thread = threading.Thread(target=self._run_catching, name="scp-serve",
+                                        daemon=True)
+        self._thread.start()
+        return self
+
+    def _run_catching(self) -> None:
+        try:
+            self.serve_forever()
+        except BaseException as exc:  # surfaced to the test / CLI through .error
+            self.error = exc
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=5.0)
+
+    def close(self) -> None:
+        self.stop()
+        self._sock.close()
+        self._other.close()
+
+    def __enter__(self) -> RigServer:
+        return self.start()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    # ------------------------------------------------------------ the loop
+    def serve_forever(self) -> None:
+        """Run until :meth:`stop` or ``duration_s`` of rig time; vents the rig on leaving."""
+        try:
+            self._loop()
+        finally:
+            with contextlib.suppress(Exception):
+                self.rig.vent()
+                self.last_applied = np.zeros(len(self.rig.actuators))
+
+    def _loop(self) -> None:
+        speed = self.speed
+        wall0 = time.monotonic()
+        virt0 = float(self.rig.now())
+        next_tick = wall0
+        self.ready.set()
+        while not self._stop.is_set():
+            timeout = max(0.0, next_tick - time.monotonic())
+            readable, _, _ = select.select([self._sock], [], [], timeout)
+            if readable:
+                self._drain_commands()
+            now = time.monotonic()
+            if now < next_tick:
+                continue
+            next_tick = max(next_tick + self.tick_s, now)
+            if math.isinf(speed):  # 'fast': first measure the line rate with one step
+                speed = self._fast_speed()
+                wall0, virt0 = time.monotonic(), float(self.rig.now())
+                continue
+            target = virt0 + (now - wall0) * speed
+            step = target - float(self.rig.now())
+            max_step = max(0.05, 4 * self.tick_s * speed)  # keep command latency bounded
+            if step > max_step:  # the simulator cannot keep up: slip, do not jump
+                step = max_step
+                wall0 = now - (float(self.rig.now()) + step - virt0) / speed
+            if step <= 0:
+                continue
+            if self.duration_s is not None:
+                step = min(step, self.v0 + self.duration_s - float(self.rig.now()))
+            block = self.rig.read(step) if step > 0 else None
+            if block is not None:
+                self._stream(block)
+            if self.duration_s is not None and self.rig_time >= self.duration_s - 1e-9:
+                break
+
+    def _fast_speed(self) -> float:
+        block = self.rig.read(0.1)
+        self._stream(block)
+        lines_per_rig_s = max(len(block), 1) * len(self.rig.sensors) / 0.1
+        self.speed = FAST_LINES_PER_S / lines_per_rig_s
+        return self.speed
+
+    # ------------------------------------------------------------ commands in
+    def _drain_commands(self) -> None:
+        while True:
+            try:
+                data, addr = self._sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:  # ICMP port unreachable from an earlier send
+                continue
+            for line in split_lines(data):
+                self._on_command(line, addr)
+
+    def _reply(self, data: bytes, addr: tuple[str, int]) -> None:
+        with contextlib.suppress(OSError):
+            self._sock.sendto(data, addr)
+
+    def _on_command(self, line: bytes, addr: tuple[str, int]) -> None:
+        c = self.counters
+        c["command_lines"] += 1
+        parsed = self.command_format.parse(line, self.command_stats)
+        if parsed is None:
+            c["malformed_commands"] += 1
+            return
+        seq, values = parsed
+        if self.send_to is None:
+            self._dest = addr
+        if seq == self._last_seq:  # a retry: the ack was lost; answer again, do not re-apply
+            c["duplicate_commands"] += 1
+            self._reply(self._last_reply, addr)
+            return
+        try:
+            self.rig.command(np.array(values))
+        except SafetyError as exc:  # the guard has vented the rig
+            c["refused"] += 1
+            self.last_applied = np.zeros(len(values))
+            reply = self.command_format.format_nak(seq, str(exc))
+        else:
+            c["applied"] += 1
+            self.last_applied = np.array(values)
+            if not any(values):
+                c["vents"] += 1
+            reply = self.command_format.format_ack(seq, float(self.rig.now()))
+        self._last_seq, self._last_reply = seq, reply
+        self._reply(reply, addr)
+
+    # ------------------------------------------------------------ poses out
+    @property
+    def destination(self) -> tuple[str, int] | None:
+        return self.send_to if self.send_to is not None else getattr(self, "_dest", None)
+
+    def _stream(self, block: Any) -> None:
+        dest = self.destination
+        c = self.counters
+        f = self.faults
+        if dest is None or len(block) == 0:
+            c["frames_unsent"] += len(block)
+            return
+        fmt = self.pose_format
+        sensors = list(self.rig.sensors)
+        for i in range(len(block)):
+            t = float(block.t[i])
+            if f.stall_after_s is not None and t - self.v0 > f.stall_after_s:
+                c["frames_stalled"] += 1
+                continue
+            pose = block.pose[i]
+            data = ("\n".join(fmt.format(s, t, pose[j]) for j, s in enumerate(sensors))
+                    + "\n").encode("ascii")
+            c["frames"] += 1
+            if f.intruder and self._rng.random() < f.intruder:
+                shifted = np.array(pose, dtype=float)
+                shifted[:, 0] += f.intruder_offset_mm
+                fake = ("\n".join(fmt.format(s, t, shifted[j]) for j, s in enumerate(sensors))
+                        + "\n").encode("ascii")
+                self._send(self._other, fake, dest)
+                c["intruder_frames"] += 1
+            if f.loss and self._rng.random() < f.loss:
+                c["lost"] += 1
+                continue
+            sock = self._other if f.other_port else self._sock
+            if f.reorder and self._held is None and self._rng.random() < f.reorder:
+                self._held = data
+                c["reordered"] += 1
+            else:
+                self._send(sock, data, dest)
+                if self._held is not None:
+                    self._send(sock, self._held, dest)
+                    self._held = None
+            if f.garbage and self._rng.random() < f.garbage:
+                self._send(sock, self._rng.choice(_GARBAGE) + b"\n", dest)
+                c["garbage"] += 1
+
+    def _send(self, sock: socket.socket, data: bytes, dest: tuple[str, int]) -> None:
+        try:
+            sock.sendto(data, dest)
+            self.counters["datagrams"] += 1
+        except OSError:
+            self.counters["send_errors"] += 1
+
+    def summary(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"listen": f"{self.address[0]}:{self.address[1]}",
+                               "speed": self.speed, "rig_time_s": round(self.rig_time, 6)}
+        out.update({k: int(v) for k, v in sorted(self.counters.items())})
+        out["last_applied_kpa"] = [float(v) for v in self.last_applied]
+        return out

@@ -1,0 +1,558 @@
+"""The real rig over UDP: pose lines in from the tracker relay, pressure lines out to a gateway.
+
+Rig config (``kind: udp``)::
+
+    udp:
+      listen: 127.0.0.1:9871          # where scp receives poses and acks (loopback by default)
+      gateway: 127.0.0.1:9870         # where pressure commands go; replies must come from here
+      tracker_source: 127.0.0.1:9870  # the only accepted pose sender (default: the gateway);
+                                      # a bare host accepts any port of that host
+      clock: source                   # source: the pose lines' own times are the rig clock
+                                      # local: arrival time x time_scale (lines without 't')
+      time_scale: 1.0                 # local clock only: rig seconds per wall second
+      watchdog_s: 1.0                 # wall seconds without a valid pose -> RigFault, vent
+      connect_timeout_s: 5.0          # wall seconds to wait for the first pose at open
+      max_age_s: 0.5                  # frames buffered longer than this (wall) are stale
+      command_latency_s: 0.0          # rig seconds until a command acts, when not acked
+      ack: true                       # wait for 'ack <seq>' after every command
+      ack_carries_rig_time: true      # the ack's time is on the tracker clock (served sim)
+      ack_timeout_s: 0.25             # wall seconds per try
+      retries: 3                      # re-sends of an unacknowledged command
+      vent_repeats: 5                 # tries (or blind repeats, without acks) of a vent
+      pose: {fields: [...], separator: ',', sensor_ids: {...}, position_unit: mm, ...}
+      command: {separator: ' ', decimals: 2, pressure_unit: kpa}
+
+The wire format is documented in docs/wire-format.md and implemented in :mod:`scp.rig.wire`.
+
+Timing. ``read(d)`` returns the tracker frames (one pose per sensor at one time) in the
+next ``d`` seconds of rig time, waiting in real time for them. With ``clock: source`` the
+rig clock is the time carried in the pose lines, so a served simulator running faster than
+real time (``scp serve --speed``) is read on its own virtual clock; the watchdog and ack
+timeouts are always wall-clock. Stale frames are never returned: frames older than the
+moment the last command took effect (the ack's time, or the send time plus
+``command_latency_s``), frames that arrive after their time has already been delivered
+(reordered), and frames that sat in the buffer longer than ``max_age_s`` before a read.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import ipaddress
+import math
+import socket
+import threading
+import time
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+import numpy as np
+
+from scp.errors import InputError, RigFault
+from scp.rig.base import Samples
+from scp.rig.wire import (
+    CommandFormat,
+    PoseFormat,
+    Reply,
+    WireStats,
+    is_reply,
+    split_lines,
+)
+
+Address = tuple[str, int]
+
+
+def parse_address(value: Any, where: str, *, port_optional: bool = False) -> tuple[str, Any]:
+    """``"host:port"``, ``[host, port]`` or ``{host, port}`` -> (ip, port). Only IP literals
+    (and ``localhost``) are accepted: scp never resolves names for the rig."""
+    host: Any
+    port: Any = None
+    if isinstance(value, str):
+        host, sep, port_s = value.rpartition(":")
+        if not sep:
+            host, port_s = value, ""
+        port = port_s or None
+    elif isinstance(value, (list, tuple)) and len(value) == 2:
+        host, port = value
+    elif isinstance(value, dict) and "host" in value:
+        host, port = value.get("host"), value.get("port")
+    else:
+        raise InputError(f"{where}: expected 'host:port', got {value!r}")
+    host = str(host).strip("[]")
+    if host == "localhost":
+        host = "127.0.0.1"
+    try:
+        ip = ipaddress.ip_address(host)
+    except ValueError:
+        raise InputError(f"{where}: {host!r} is not an IP address") from None
+    if ip.version != 4:
+        raise InputError(f"{where}: only IPv4 addresses are supported, got {host}")
+    if port is None:
+        if port_optional:
+            return str(ip), None
+        raise InputError(f"{where}: {value!r} has no port")
+    try:
+        port = int(port)
+    except (TypeError, ValueError):
+        raise InputError(f"{where}: port {port!r} is not a number") from None
+    if not 0 <= port <= 65535:
+        raise InputError(f"{where}: port {port} is out of range")
+    return str(ip), port
+
+
+def format_address(addr: tuple[str, Any]) -> str:
+    return f"{addr[0]}:{addr[1]}" if addr[1] is not None else f"{addr[0]}:*"
+
+
+@dataclass(frozen=True)
+class UdpSettings:
+    """The ``udp:`` section of a rig config, checked."""
+
+    pose: PoseFormat
+    command: CommandFormat
+    listen: Address = ("127.0.0.1", 9871)
+    gateway: Address = ("127.0.0.1", 9870)
+    tracker_source: tuple[str, int | None] | None = None   # None: the gateway address
+    clock: str = "source"
+    time_scale: float = 1.0
+    watchdog_s: float = 1.0
+    connect_timeout_s: float = 5.0
+    max_age_s: float = 0.5
+    command_latency_s: float = 0.0
+    ack: bool = True
+    ack_carries_rig_time: bool = True
+    ack_timeout_s: float = 0.25
+    retries: int = 3
+    vent_repeats: int = 5
+    recv_buffer_bytes: int = 4 << 20
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def source(self) -> tuple[str, int | None]:
+        return self.tracker_source if self.tracker_source is not None else self.gateway
+
+    @classmethod
+    def from_section(cls, sec: dict[str, Any], sensors: list[str], n_actuators: int,
+                     path: Any = "rig") -> UdpSettings:
+        w = f"{path}: field 'udp"
+        known = {f.name for f in fields(cls)} - {"extra"}
+        unknown = sorted(set(sec) - known)
+        if unknown:
+            raise InputError(f"{w}.{unknown[0]}' is not a known setting")
+        try:
+            pose = PoseFormat.from_section(sec.get("pose"), sensors)
+            command = CommandFormat.from_section(sec.get("command"), n_actuators)
+        except InputError as exc:
+            raise InputError(f"{path}: field {exc}") from None
+        kw: dict[str, Any] = {"pose": pose, "command": command}
+        for key in ("listen", "gateway"):
+            if key in sec:
+                kw[key] = parse_address(sec[key], f"{w}.{key}'")
+        if sec.get("tracker_source") is not None:
+            kw["tracker_source"] = parse_address(sec["tracker_source"], f"{w}.tracker_source'",
+                                                 port_optional=True)
+        if "clock" in sec:
+            if sec["clock"] not in ("source", "local"):
+                raise InputError(f"{w}.clock' is {sec['clock']!r}; use 'source' or 'local'")
+            kw["clock"] = sec["clock"]
+        for key in ("time_scale", "watchdog_s", "connect_timeout_s", "max_age_s",
+                    "ack_timeout_s", "command_latency_s"):
+            if key in sec:
+                v = sec[key]
+                if isinstance(v, bool) or not isinstance(v, (int, float)) \
+                        or not math.isfinite(v) or v < 0 or (v == 0 and key != "command_latency_s"):
+                    raise InputError(f"{w}.{key}' must be a positive number, got {v!r}")
+                kw[key] = float(v)
+        for key in ("ack", "ack_carries_rig_time"):
+            if key in sec:
+                if not isinstance(sec[key], bool):
+                    raise InputError(f"{w}.{key}' must be true or false, got {sec[key]!r}")
+                kw[key] = sec[key]
+        for key in ("retries", "vent_repeats", "recv_buffer_bytes"):
+            if key in sec:
+                v = sec[key]
+                if isinstance(v, bool) or not isinstance(v, int) or v < 0 \
+                        or (v == 0 and key != "retries"):
+                    raise InputError(f"{w}.{key}' must be a whole number, got {v!r}")
+                kw[key] = v
+        out = cls(**kw)
+        if out.clock == "source" and not pose.has_time:
+            raise InputError(f"{w}.clock' is 'source' but udp.pose.fields has no 't'; "
+                             "use clock: local")
+        return out
+
+
+class UdpRig:
+    """A rig reached over UDP (see the module docstring). Open with
+    :func:`scp.rig.config.open_rig` so the guard checks commands and vents on exit."""
+
+    def __init__(self, cfg: Any, settings: UdpSettings):
+        self.actuators = list(cfg.actuators)
+        self.sensors = list(cfg.sensors)
+        self.identity = dict(cfg.identity)
+        self.settings = settings
+        self._p_min = np.asarray(cfg.p_min, dtype=float)
+        self._p_max = np.asarray(cfg.p_max, dtype=float)
+        self._name = getattr(cfg, "path", "rig")
+        self._sensor_index = {s: i for i, s in enumerate(self.sensors)}
+        self.wire = WireStats()
+        self.counters: collections.Counter[str] = collections.Counter()
+        self._lock = threading.Lock()
+        self._cv = threading.Condition(self._lock)
+        self._cmd_lock = threading.Lock()
+        self._sock: socket.socket | None = None
+        self._thread: threading.Thread | None = None
+        self._closed = threading.Event()
+        self._wall0 = time.monotonic()
+        self._frames: collections.deque[tuple[float, float, np.ndarray]] = collections.deque()
+        self._partial: dict[float, tuple[float, dict[str, tuple[float, ...]]]] = {}
+        self._replies: dict[int, Reply] = {}
+        self._heard_t = -math.inf       # latest time on any valid pose line
+        self._complete_t = -math.inf    # latest time of a complete frame
+        self._cursor = -math.inf        # rig time delivered by read() so far
+        self._fresh_after = -math.inf   # the last command took effect at this rig time
+        self._last_pose_wall = -math.inf
+        self._seq = 0
+        self.last_sent: list[float] = [0.0] * len(self.actuators)
+
+    # ------------------------------------------------------------ opening
+    @classmethod
+    def from_config(cls, cfg: Any, **overrides: Any) -> UdpRig:
+        """Open the rig described by ``cfg`` (a RigConfig). ``overrides`` replace settings
+        of the ``udp`` section, e.g. ``listen=("127.0.0.1", 0)``, ``gateway="127.0.0.1:9"``."""
+        sec = dict(cfg.section or {})
+        settings = UdpSettings.from_section(sec, list(cfg.sensors), len(cfg.actuators),
+                                            getattr(cfg, "path", "rig"))
+        if overrides:
+            kw: dict[str, Any] = {}
+            names = {f.name for f in fields(UdpSettings)}
+            for key, value in overrides.items():
+                if key not in names:
+                    raise InputError(f"udp rig: unknown setting {key!r}")
+                if key in ("listen", "gateway"):
+                    value = parse_address(value, f"udp rig: {key}")
+                elif key == "tracker_source" and value is not None:
+                    value = parse_address(value, "udp rig: tracker_source", port_optional=True)
+                kw[key] = value
+            settings = replace(settings, **kw)
+        rig = cls(cfg, settings)
+        rig.open()
+        return rig
+
+    def open(self) -> None:
+        s = self.settings
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, s.recv_buffer_bytes)
+            try:
+                sock.bind(s.listen)
+            except OSError as exc:
+                raise RigFault(f"udp rig: cannot listen on {format_address(s.listen)}: "
+                               f"{exc.strerror or exc}") from None
+            sock.settimeout(0.05)
+        except BaseException:
+            sock.close()
+            raise
+        self._sock = sock
+        self._wall0 = time.monotonic()
+        self._thread = threading.Thread(target=self._receive_loop, name="scp-udp-rx",
+                                        daemon=True)
+        self._thread.start()
+        try:
+            self.vent()  # start from a known, safe state (and tell the gateway who we are)
+            deadline = time.monotonic() + s.connect_timeout_s
+            with self._cv:
+                while self._complete_t == -math.inf:
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        break
+                    self._cv.wait(min(left, 0.05))
+                got = self._complete_t != -math.inf
+                if got:
+                    self._cursor = self._complete_t
+            if not got:
+                raise RigFault(
+                    f"udp rig: no pose from tracker {format_address(s.source)} on "
+                    f"{format_address(self.address)} within {s.connect_timeout_s:g} s "
+                    f"({self._ignored_summary()})")
+        except BaseException:
+            self.close()
+            raise
+
+    @property
+    def address(self) -> Address:
+        """The (host, port) scp listens on (the real port when configured as 0)."""
+        if self._sock is None:
+            return self.settings.listen
+        return self._sock.getsockname()
+
+    # ------------------------------------------------------------ receiving
+    def _receive_loop(self) -> None:
+        sock = self._sock
+        assert sock is not None
+        while not self._closed.is_set():
+            try:
+                data, addr = sock.recvfrom(65535)
+            except TimeoutError:
+                continue
+            except OSError:  # ICMP port unreachable from an earlier send, or closed
+                if self._closed.is_set():
+                    return
+                continue
+            wall = time.monotonic()
+            with self._cv:
+                self._on_datagram(data, addr, wall)
+                self._cv.notify_all()
+
+    def _from(self, addr: tuple[str, int], want: tuple[str, Any]) -> bool:
+        return addr[0] == want[0] and (want[1] is None or addr[1] == want[1])
+
+    def _on_datagram(self, data: bytes, addr: tuple[str, int], wall: float) -> None:
+        c = self.counters
+        c["datagrams"] += 1
+        s = self.settings
+        from_gateway = self._from(addr, s.gateway)
+        from_tracker = self._from(addr, s.source)
+        if not (from_gateway or from_tracker):
+            c["foreign_datagrams"] += 1
+            return
+        local_frame: dict[str, tuple[float, ...]] = {}
+        for line in split_lines(data):
+            if from_gateway and is_reply(line):
+                reply = CommandFormat.parse_reply(line)
+                if reply is None:
+                    c["bad_replies"] += 1
+                else:
+                    self._replies[reply.seq] = reply
+                    if len(self._replies) > 256:
+                        for k in sorted(self._replies)[:128]:
+                            del self._replies[k]
+                continue
+            if not from_tracker:
+                c["unexpected_lines"] += 1
+                continue
+            got = s.pose.parse(line, self.wire)
+            if got is None:
+                continue
+            self._last_pose_wall = wall
+            if s.clock == "local":
+                local_frame[got.sensor] = got.pose
+                continue
+            t = float(got.t)  # type: ignore[arg-type]
+            if t > self._heard_t:
+                self._heard_t = t
+            if t <= self._cursor:
+                c["stale"] += 1  # its time has already been delivered (reordered/late)
+                continue
+            entry = self._partial.get(t)
+            if entry is None:
+                entry = (wall, {})
+                self._partial[t] = entry
+            if got.sensor in entry[1]:
+                c["duplicates"] += 1
+                continue
+            entry[1][got.sensor] = got.pose
+            if len(entry[1]) == len(self.sensors):
+                del self._partial[t]
+                self._push_frame(t, wall, entry[1])
+        if local_frame:
+            t = (wall - self._wall0) * s.time_scale
+            self._heard_t = max(self._heard_t, t)
+            if len(local_frame) == len(self.sensors):
+                self._push_frame(t, wall, local_frame)
+            else:
+                c["incomplete"] += 1
+        if len(self._partial) > 64:  # frames that will never complete (a line was lost)
+            horizon = sorted(self._partial)[-32]
+            for t in [t for t in self._partial if t < horizon]:
+                del self._partial[t]
+                c["incomplete"] += 1
+
+    def _push_frame(self, t: float, wall: float, by_sensor: dict[str, tuple[float, ...]]) -> None:
+        pose = np.empty((len(self.sensors), 6))
+        for name, p in by_sensor.items():
+            pose[self._sensor_index[name]] = p
+        self._frames.append((t, wall, pose))
+        self.counters["frames"] += 1
+        if t > self._complete_t:
+            self._complete_t = t
+        if len(self._frames) > 200_000:  # nobody is reading; keep memory bounded
+            self._frames.popleft()
+            self.counters["stale"] += 1
+
+    # ------------------------------------------------------------ the Rig interface
+    def now(self) -> float:
+        if self.settings.clock == "local":
+            return (time.monotonic() - self._wall0) * self.settings.time_scale
+        with self._lock:
+            return max(self._heard_t, self._cursor, self._fresh_after)
+
+    def _silence(self) -> float:
+        return time.monotonic() - self._last_pose_wall
+
+    def _watchdog_message(self, silent: float) -> str:
+        s = self.settings
+        return (f"tracker watchdog: no valid pose from {format_address(s.source)} for "
+                f"{silent:.2f} s (limit {s.watchdog_s:g} s); the rig was vented "
+                f"({self._ignored_summary()})")
+
+    def _ignored_summary(self) -> str:
+        c, w = self.counters, self.wire
+        return (f"{w.valid} valid pose lines, {w.rejected} rejected, "
+                f"{c['foreign_datagrams']} datagrams from other senders ignored")
+
+    def read(self, duration_s: float) -> Samples:
+        duration_s = float(duration_s)
+        if not math.isfinite(duration_s) or duration_s < 0:
+            raise ValueError(f"read duration must be a finite non-negative number of seconds, "
+                             f"got {duration_s}")
+        s = self.settings
+        n = len(self.sensors)
+        call_wall = time.monotonic()
+        fault = None
+        with self._cv:
+            start = max(self._cursor, self._fresh_after)
+            # frames that waited too long in the buffer: the caller fell behind
+            for t, wall, _ in self._frames:
+                if wall < call_wall - s.max_age_s and t > start:
+                    start = t
+            end = start + duration_s
+            while True:
+                if s.clock == "local":
+                    if self.now() >= end:
+                        break
+                elif self._complete_t >= end or self._heard_t > end:
+                    break
+                silent = self._silence()
+                if silent > s.watchdog_s:
+                    fault = self._watchdog_message(silent)
+                    self.counters["watchdog_faults"] += 1
+                    break
+                self._cv.wait(0.01)
+            keep: collections.deque[tuple[float, float, np.ndarray]] = collections.deque()
+            out: dict[float, np.ndarray] = {}
+            for frame in self._frames:
+                t = frame[0]
+                if t > end:
+                    keep.append(frame)
+                elif t <= start or t in out:
+                    self.counters["stale"] += 1
+                else:
+                    out[t] = frame[2]
+            self._frames = keep
+            self._cursor = max(self._cursor, end)
+            for t in [t for t in self._partial if t <= self._cursor]:
+                del self._partial[t]
+                self.counters["incomplete"] += 1
+        if fault is not None:
+            self.vent()
+            raise RigFault(fault)
+        if not out:
+            return Samples.empty(n)
+        ts = np.array(sorted(out))
+        return Samples(ts, np.stack([out[t] for t in ts]))
+
+    def command(self, pressures_kpa: np.ndarray) -> None:
+        vals = np.clip(self.settings.command.quantise(np.asarray(pressures_kpa, dtype=float)),
+                       self._p_min, self._p_max)
+        self._send(list(vals), vent=False)
+
+    def vent(self) -> None:
+        """Send zeros; with acks, retry until acknowledged (at most ``vent_repeats`` tries);
+        without, send them ``vent_repeats`` times. Never raises."""
+        self.counters["vents"] += 1
+        try:
+            self._send([0.0] * len(self.actuators), vent=True)
+        except Exception:  # vent must be safe to call at any time
+            self.counters["vent_unconfirmed"] += 1
+
+    def _send(self, vals: list[float], *, vent: bool) -> None:
+        s = self.settings
+        sock = self._sock
+        if sock is None:
+            raise RigFault("udp rig: not open")
+        with self._cmd_lock:
+            self._seq += 1
+            seq = self._seq
+            line = s.command.format(seq, vals)
+            tries = s.vent_repeats if vent else 1 + s.retries
+            sent_at = self.now()
+            reply = None
+            for attempt in range(tries if (s.ack or vent) else 1):
+                if attempt:
+                    self.counters["retries"] += 1
+                try:
+                    sock.sendto(line, s.gateway)
+                    self.counters["commands_sent"] += 1
+                except OSError:
+                    self.counters["send_errors"] += 1
+                if not s.ack:
+                    continue
+                reply = self._wait_reply(seq, s.ack_timeout_s)
+                if reply is not None:
+                    break
+            self.last_sent = list(vals)
+            if not s.ack:
+                self._took_effect(sent_at + s.command_latency_s)
+                return
+            if reply is None:
+                self.counters["ack_timeouts"] += 1
+                if vent:
+                    self.counters["vent_unconfirmed"] += 1
+                    return
+                msg = (f"pressure gateway {format_address(s.gateway)} did not acknowledge "
+                       f"command {seq} after {tries} tries of {s.ack_timeout_s:g} s")
+            elif reply.kind == "nak":
+                self.counters["naks"] += 1
+                msg = f"pressure gateway {format_address(s.gateway)} refused command {seq}: " \
+                      f"{reply.reason}"
+            else:
+                self.counters["acks"] += 1
+                if s.ack_carries_rig_time and s.clock == "source" and reply.t is not None:
+                    self._took_effect(reply.t)
+                else:
+                    self._took_effect(sent_at + s.command_latency_s)
+                return
+        if vent:
+            return
+        self.vent()
+        raise RigFault(msg)
+
+    def _took_effect(self, t: float) -> None:
+        with self._lock:
+            if t > self._fresh_after:
+                self._fresh_after = t
+
+    def _wait_reply(self, seq: int, timeout: float) -> Reply | None:
+        deadline = time.monotonic() + timeout
+        with self._cv:
+            while seq not in self._replies:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self._cv.wait(left)
+            return self._replies.pop(seq)
+
+    def stats(self) -> dict[str, int]:
+        """All counters: wire (lines, valid, malformed, out_of_range, unknown_sensor) and
+        rig (datagrams, foreign_datagrams, frames, stale, incomplete, duplicates,
+        commands_sent, acks, naks, retries, ack_timeouts, vents, vent_unconfirmed,
+        watchdog_faults, send_errors...)."""
+        with self._lock:
+            out = dict(self.counters)
+            out.update(self.wire.as_dict())
+        return out
+
+    def close(self) -> None:
+        if self._closed.is_set():
+            return
+        self._closed.set()
+        if self._thread is not None:
+            self._thread.join(timeout=1.0)
+        if self._sock is not None:
+            self._sock.close()
+
+    def __del__(self) -> None:  # pragma: no cover - best effort
+        with contextlib.suppress(Exception):
+            self.close()
