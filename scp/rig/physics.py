@@ -1,0 +1,430 @@
+"""The simulated manipulator's numerical core: kinematics, muscle forces, quasi-static equilibrium.
+
+Pure functions on numpy arrays, vectorised over a batch of configurations; no files, no
+clock, no noise (those live in :mod:`scp.rig.sim`).
+
+Model (DESIGN.md section 5):
+
+* Piecewise constant curvature kinematics (Webster & Jones 2010). A segment's configuration
+  is ``q = (l, ux, uy)``: the backbone arc length ``l`` (mm) and the curvature vector
+  ``u = kappa (cos phi, sin phi)`` (1/mm). Its tip transform is ``Rz(phi) Ry(kappa l)
+  Rz(-phi)`` with the arc translation ``((1-cos kl)/k cos phi, (1-cos kl)/k sin phi,
+  sin(kl)/k)``, written here through the even functions ``sin(t)/t`` and ``(1-cos t)/t^2``
+  of the bend angle ``t = kappa l`` so that it is smooth through ``kappa = 0`` (series used
+  for small ``t``). A muscle at radius ``d`` and angle ``theta_i`` has length
+  ``l_i = l (1 - d kappa cos(theta_i - phi))``; the inverse map (:func:`pcc_from_lengths`)
+  is DESIGN.md's ``phi = atan2(-Ss, -Sc)``, ``kappa = 2 sqrt(Sc^2+Ss^2) / (3 l d)``.
+  Segments chain by matrix product; segment 2's muscles mount on segment 1's tip plate.
+* Muscle force: the measured DMSP-10 force map of Martens & Boblan (2017, Actuators 6(4):33),
+  force (N) against contraction at five pressures, interpolated (see :class:`ForceMap`).
+  No force below the threshold pressure (about 55 kPa); a muscle shorter than its free
+  contraction is slack and pulls nothing; a muscle cannot push.
+* Quasi-static pose: the minimum of the total potential energy over the six generalised
+  coordinates of the two segments,
+  ``U = sum_seg [ 1/2 k_a (l - L0)^2 + 1/2 EI L0 |u|^2 + sum_i V_i(l_i) ] - sum_plates m g.x``
+  with ``dV_i/dl_i = F_i`` (a tension does work when the muscle shortens). Its stationarity
+  is the balance of muscle forces against backbone axial and bending stiffness and gravity
+  on the distal masses. Solved by a batched Newton iteration with the analytic Hessian of
+  the elastic and muscle terms and the gravity gradient by central differences (gravity's
+  small Hessian is left out, so the iteration converges linearly at a rate of order
+  ``m g L / (EI / L)``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+# ---------------------------------------------------------------- DMSP-10 force map
+#: Martens & Boblan 2017 (Actuators 6(4):33), DMSP-10: force (N) at contraction
+#: 0 / 6.4 / 12.4 / 18.4 / 20.8 % for the pressures below (DESIGN.md section 5).
+DMSP10_PRESSURES_KPA = (260.0, 360.0, 441.0, 529.0, 650.0)
+DMSP10_CONTRACTION_PCT = (0.0, 6.4, 12.4, 18.4, 20.8)
+DMSP10_FORCE_N = (
+    (196.0, 0.0, 0.0, 0.0, 0.0),
+    (284.0, 71.0, 0.0, 0.0, 0.0),
+    (359.0, 132.0, 46.0, 0.0, 0.0),
+    (434.0, 194.0, 92.0, 0.0, 0.0),
+    (542.0, 283.0, 159.0, 46.0, 0.0),
+)
+#: free contraction (force reaches zero), %, at the same pressures (same source: about 5 % at
+#: 260 kPa, 10 % at 360, 16 % at 441, 18 % at 530; 20.8 % at 650 where the table ends)
+DMSP10_FREE_CONTRACTION_PCT = (5.0, 10.0, 16.0, 18.0, 20.8)
+#: no force below this pressure (about 50-65 kPa in the source)
+DMSP10_THRESHOLD_KPA = 55.0
+
+
+@dataclass(frozen=True)
+class ForceMap:
+    """Muscle tension F(p, c) >= 0 (N) for pressure p (kPa) and contraction c (fraction).
+
+    Each measured pressure row is a piecewise-linear curve through the table's points up to
+    its free contraction ``c_free(p)`` (force 0 there and beyond: slack). Rows are blended
+    linearly in pressure on the normalised contraction ``s = c / c_free(p)``, with
+    ``c_free(p)`` itself interpolated, so the free contraction moves smoothly with pressure.
+    Between the threshold pressure (a row of zeros, ``c_free = 0``) and the first measured
+    row the force grows linearly in pressure. Stretching beyond the nominal length (c < 0)
+    extends each row's initial slope, and every muscle, pressurised or not, adds a passive
+    stretch stiffness.
+    """
+
+    pressures_kpa: tuple[float, ...] = DMSP10_PRESSURES_KPA
+    contraction_pct: tuple[float, ...] = DMSP10_CONTRACTION_PCT
+    force_n: tuple[tuple[float, ...], ...] = DMSP10_FORCE_N
+    free_contraction_pct: tuple[float, ...] = DMSP10_FREE_CONTRACTION_PCT
+    threshold_kpa: float = DMSP10_THRESHOLD_KPA
+    passive_stretch_n_per_mm: float = 10.0
+    rest_length_mm: float = 400.0
+    n_grid: int = 41
+
+    def __post_init__(self) -> None:
+        p = np.asarray(self.pressures_kpa, float)
+        c = np.asarray(self.contraction_pct, float) / 100.0
+        f = np.asarray(self.force_n, float)
+        cf = np.asarray(self.free_contraction_pct, float) / 100.0
+        if f.shape != (p.size, c.size) or cf.shape != p.shape:
+            raise ValueError("force map: table shape does not match pressures/contractions")
+        if np.any(np.diff(p) <= 0) or p[0] <= self.threshold_kpa:
+            raise ValueError("force map: pressures must increase and exceed the threshold")
+        s = np.linspace(0.0, 1.0, self.n_grid)
+        rows = [np.zeros(self.n_grid)]
+        for j in range(p.size):
+            # the measured points of this row below its free contraction, then (c_free, 0)
+            keep = c < cf[j]
+            cj = np.concatenate([c[keep], [cf[j]]])
+            fj = np.concatenate([f[j, keep], [0.0]])
+            rows.append(np.interp(s * cf[j], cj, fj))
+        object.__setattr__(self, "_p", np.concatenate([[self.threshold_kpa], p]))
+        object.__setattr__(self, "_cf", np.concatenate([[0.0], cf]))
+        object.__setattr__(self, "_table", np.array(rows))
+
+    def __call__(self, p_kpa: np.ndarray, contraction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Return (F, dF/dc): tension (N) and its derivative with respect to contraction."""
+        p = np.asarray(p_kpa, float)
+        c = np.asarray(contraction, float)
+        P, CF, T = self._p, self._cf, self._table  # type: ignore[attr-defined]
+        m = self.n_grid - 1
+        pc = np.clip(p, P[0], P[-1])
+        j = np.clip(np.searchsorted(P, pc, side="right") - 1, 0, P.size - 2)
+        w = (pc - P[j]) / (P[j + 1] - P[j])
+        cfree = (1.0 - w) * CF[j] + w * CF[j + 1]
+        cfree_safe = np.maximum(cfree, 1e-6)
+        s = c / cfree_safe
+        x = s * m
+        k = np.clip(np.floor(x).astype(np.intp), 0, m - 1)
+        t = x - k  # t < 0 for a stretched muscle: extends the first cell's slope
+        f0 = (1.0 - w) * T[j, k] + w * T[j + 1, k]
+        f1 = (1.0 - w) * T[j, k + 1] + w * T[j + 1, k + 1]
+        force = f0 + t * (f1 - f0)
+        dforce = (f1 - f0) * m / cfree_safe
+        active = (p > P[0]) & (s < 1.0)
+        force = np.where(active, force, 0.0)
+        dforce = np.where(active, dforce, 0.0)
+        # passive stretch of the braided sleeve (pressurised or not), never a push
+        stretched = c < 0.0
+        kp = self.passive_stretch_n_per_mm * self.rest_length_mm
+        force = force + np.where(stretched, -kp * c, 0.0)
+        dforce = dforce + np.where(stretched, -kp, 0.0)
+        neg = force < 0.0
+        force = np.where(neg, 0.0, force)
+        dforce = np.where(neg, 0.0, dforce)
+        return force, dforce
+
+    def free_contraction(self, p_kpa: np.ndarray) -> np.ndarray:
+        """Contraction (fraction) at which the tension of an unloaded muscle reaches zero."""
+        P, CF = self._p, self._cf  # type: ignore[attr-defined]
+        return np.where(np.asarray(p_kpa) > P[0], np.interp(p_kpa, P, CF), 0.0)
+
+
+# ---------------------------------------------------------------- arm parameters
+@dataclass(frozen=True)
+class ArmParams:
+    """Geometry, stiffness and mass of the two-segment arm (defaults: the paper's hardware).
+
+    Two 400 mm segments, three DMSP-10-400N muscles each at ``muscle_radius_mm`` and 120
+    degrees apart; segment 2's muscles are rotated by ``segment2_twist_deg`` about the axis.
+    ``mounting`` 'hanging' means the arm hangs from its base (gravity along the arm, tracker z
+    up); 'upright' means it stands on its base. ``base_mm`` is the base in the tracker frame.
+    """
+
+    segment_length_mm: float = 400.0
+    muscle_radius_mm: float = 25.0
+    muscle_angles_deg: tuple[float, float, float] = (0.0, 120.0, 240.0)
+    segment2_twist_deg: float = 60.0
+    muscle_rest_length_mm: float = 400.0
+    bending_stiffness_nmm2: float = 2.5e6
+    axial_stiffness_n_per_mm: float = 20.0
+    plate_mass_kg: tuple[float, float] = (0.25, 0.25)
+    gravity_m_s2: float = 9.81
+    mounting: str = "hanging"
+    base_mm: tuple[float, float, float] = (120.0, 0.0, 950.0)
+    force_map: ForceMap = field(default_factory=ForceMap)
+
+    def muscle_unit_vectors(self) -> np.ndarray:
+        """(2, 3, 2): the in-plane unit vectors e_i of each segment's three muscles."""
+        th = np.deg2rad(np.asarray(self.muscle_angles_deg, float))
+        out = np.empty((2, 3, 2))
+        for s, off in enumerate((0.0, np.deg2rad(self.segment2_twist_deg))):
+            out[s, :, 0] = np.cos(th + off)
+            out[s, :, 1] = np.sin(th + off)
+        return out
+
+    def base_rotation(self) -> np.ndarray:
+        """Rotation from the arm's base frame (z along the unbent arm) to the tracker frame."""
+        if self.mounting == "hanging":
+            return np.diag([1.0, -1.0, -1.0])  # Rx(180 deg): the arm points down
+        return np.eye(3)
+
+    def gravity_in_base(self) -> np.ndarray:
+        """Gravitational acceleration (m/s^2) in the base frame; tracker z is up."""
+        return self.base_rotation().T @ np.array([0.0, 0.0, -self.gravity_m_s2])
+
+    @classmethod
+    def field_names(cls) -> list[str]:
+        return [f.name for f in fields(cls)]
+
+
+# ---------------------------------------------------------------- kinematics
+_SMALL = 1e-4
+
+
+def _f1(t2: np.ndarray) -> np.ndarray:
+    """sin(t)/t as a function of t^2 (series for small t)."""
+    t = np.sqrt(t2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        exact = np.sin(t) / t
+    series = 1.0 - t2 / 6.0 + t2 * t2 / 120.0
+    return np.where(t < _SMALL, series, exact)
+
+
+def _f2(t2: np.ndarray) -> np.ndarray:
+    """(1-cos t)/t^2 as a function of t^2 (series for small t)."""
+    t = np.sqrt(t2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        exact = 2.0 * np.sin(0.5 * t) ** 2 / t2
+    series = 0.5 - t2 / 24.0 + t2 * t2 / 720.0
+    return np.where(t < _SMALL, series, exact)
+
+
+def segment_transform(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """PCC tip transform of one segment (DESIGN.md section 5, Webster & Jones 2010).
+
+    q: (..., 3) = (l, ux, uy). Returns (R, p): (..., 3, 3) rotation Rz(phi) Ry(kappa l)
+    Rz(-phi) and (..., 3) translation ((1-cos kl)/k cos phi, (1-cos kl)/k sin phi, sin(kl)/k).
+    The rotation is the one by angle t = kappa l about (-sin phi, cos phi, 0), i.e. by the
+    rotation vector w = l (-uy, ux, 0) (Rodrigues' formula).
+    """
+    q = np.asarray(q, float)
+    l, ux, uy = q[..., 0], q[..., 1], q[..., 2]
+    t2 = (l * l) * (ux * ux + uy * uy)
+    f1 = _f1(t2)
+    f2 = _f2(t2)
+    wx, wy = -l * uy, l * ux
+    p = np.stack([l * l * f2 * ux, l * l * f2 * uy, l * f1], axis=-1)
+    # R = I + f1 [w]x + f2 [w]x^2 with w = (wx, wy, 0)
+    R = np.empty(q.shape[:-1] + (3, 3))
+    R[..., 0, 0] = 1.0 - f2 * wy * wy
+    R[..., 0, 1] = f2 * wx * wy
+    R[..., 0, 2] = f1 * wy
+    R[..., 1, 0] = f2 * wx * wy
+    R[..., 1, 1] = 1.0 - f2 * wx * wx
+    R[..., 1, 2] = -f1 * wx
+    R[..., 2, 0] = -f1 * wy
+    R[..., 2, 1] = f1 * wx
+    R[..., 2, 2] = 1.0 - f2 * (wx * wx + wy * wy)
+    return R, p
+
+
+def pcc_from_lengths(lengths: np.ndarray, d: float, angles_deg=(0.0, 120.0, 240.0)) -> np.ndarray:
+    """Segment configuration from three muscle lengths (DESIGN.md section 5).
+
+    l = (l1+l2+l3)/3, Sc = sum l_i cos theta_i, Ss = sum l_i sin theta_i,
+    phi = atan2(-Ss, -Sc), kappa = 2 sqrt(Sc^2+Ss^2) / (3 l d). Returns (..., 3) = (l, ux, uy).
+    """
+    lengths = np.asarray(lengths, float)
+    th = np.deg2rad(np.asarray(angles_deg, float))
+    l = lengths.mean(axis=-1)
+    sc = (lengths * np.cos(th)).sum(axis=-1)
+    ss = (lengths * np.sin(th)).sum(axis=-1)
+    phi = np.arctan2(-ss, -sc)
+    kappa = 2.0 * np.hypot(sc, ss) / (3.0 * l * d)
+    return np.stack([l, kappa * np.cos(phi), kappa * np.sin(phi)], axis=-1)
+
+
+def muscle_lengths(q: np.ndarray, d: float, e: np.ndarray) -> np.ndarray:
+    """l_i = l (1 - d u.e_i) for q (..., 3) and unit vectors e (3, 2): returns (..., 3)."""
+    q = np.asarray(q, float)
+    ue = q[..., 1:2] * e[:, 0] + q[..., 2:3] * e[:, 1]
+    return q[..., 0:1] * (1.0 - d * ue)
+
+
+def euler_zyx_deg(R: np.ndarray) -> np.ndarray:
+    """(roll, pitch, yaw) in degrees with R = Rz(yaw) Ry(pitch) Rx(roll) (the tracker's
+    azimuth/elevation/roll convention)."""
+    pitch = -np.arcsin(np.clip(R[..., 2, 0], -1.0, 1.0))
+    yaw = np.arctan2(R[..., 1, 0], R[..., 0, 0])
+    roll = np.arctan2(R[..., 2, 1], R[..., 2, 2])
+    return np.rad2deg(np.stack([roll, pitch, yaw], axis=-1))
+
+
+def chain_poses(q: np.ndarray, params: ArmParams) -> tuple[np.ndarray, np.ndarray]:
+    """Tip frames of both segments in the tracker frame for q (..., 2, 3).
+
+    Returns (R, x): (..., 2, 3, 3) rotations and (..., 2, 3) positions (mm). A sensor is
+    mounted so that it reads zero angles on the unbent arm: its rotation is the tip's
+    rotation conjugated into the tracker frame.
+    """
+    q = np.asarray(q, float)
+    R1, p1 = segment_transform(q[..., 0, :])
+    R2, p2 = segment_transform(q[..., 1, :])
+    Rb = params.base_rotation()
+    base = np.asarray(params.base_mm, float)
+    R12 = R1 @ R2
+    x1 = p1
+    x2 = p1 + np.einsum("...ij,...j->...i", R1, p2)
+    x = np.stack([x1, x2], axis=-2) @ Rb.T + base
+    R = np.stack([R1, R12], axis=-3)
+    R = Rb @ R @ Rb.T
+    return R, x
+
+
+def poses_from_configs(q: np.ndarray, params: ArmParams) -> np.ndarray:
+    """(..., 2, 6) poses x, y, z (mm), roll, pitch, yaw (deg) of both tips for q (..., 2, 3)."""
+    R, x = chain_poses(q, params)
+    return np.concatenate([x, euler_zyx_deg(R)], axis=-1)
+
+
+def rest_configs(n: int, params: ArmParams) -> np.ndarray:
+    """(n, 2, 3): straight segments at their nominal length."""
+    q = np.zeros((n, 2, 3))
+    q[..., 0] = params.segment_length_mm
+    return q
+
+
+# ---------------------------------------------------------------- equilibrium
+@dataclass
+class EquilibriumInfo:
+    iterations: int
+    max_step: float
+    converged: bool
+
+
+def _gravity_gradient(q: np.ndarray, params: ArmParams) -> np.ndarray:
+    """dU_g/dq (N, 2, 3) in N mm per coordinate, by central differences.
+
+    U_g = -g.[(m1 + m2) p1 + m2 R1 p2] (kg * m/s^2 * mm = N mm) in the base frame: plate 1
+    carries its own mass and segment 2's; plate 2's position moves with segment 1's pose.
+    """
+    g = params.gravity_in_base()
+    m1, m2 = params.plate_mass_kg
+    n = q.shape[0]
+    grad = np.empty((n, 2, 3))
+    steps = (1e-4, 1e-8, 1e-8)
+    R1, _ = segment_transform(q[:, 0, :])
+    _, p2 = segment_transform(q[:, 1, :])
+    g1 = np.einsum("nji,j->ni", R1, g)  # gravity seen in segment 1's tip frame
+    for k in range(3):
+        dq = np.zeros(3)
+        dq[k] = steps[k]
+        Rp, pp = segment_transform(q[:, 0, :] + dq)
+        Rm, pm = segment_transform(q[:, 0, :] - dq)
+        up = -(m1 + m2) * (pp @ g) - m2 * (np.einsum("nij,nj->ni", Rp, p2) @ g)
+        um = -(m1 + m2) * (pm @ g) - m2 * (np.einsum("nij,nj->ni", Rm, p2) @ g)
+        grad[:, 0, k] = (up - um) / (2.0 * steps[k])
+        _, pp2 = segment_transform(q[:, 1, :] + dq)
+        _, pm2 = segment_transform(q[:, 1, :] - dq)
+        grad[:, 1, k] = -m2 * np.einsum("ni,ni->n", pp2 - pm2, g1) / (2.0 * steps[k])
+    return grad
+
+
+def _local_terms(q: np.ndarray, P: np.ndarray, params: ArmParams, e: np.ndarray):
+    """Gradient (N,2,3) and Hessian (N,2,3,3) of the elastic + muscle energy."""
+    fm = params.force_map
+    d = params.muscle_radius_mm
+    L0 = params.segment_length_mm
+    Lm = params.muscle_rest_length_mm
+    ka = params.axial_stiffness_n_per_mm
+    kb = params.bending_stiffness_nmm2 * L0
+    l = q[..., 0:1]  # (N,2,1)
+    ue = q[..., 1:2] * e[..., 0] + q[..., 2:3] * e[..., 1]  # (N,2,3)
+    dl_dl = 1.0 - d * ue  # (N,2,3) dl_i/dl
+    li = l * dl_dl
+    c = 1.0 - li / Lm
+    F, dFdc = fm(P.reshape(q.shape[0], 2, 3), c)
+    dFdl = -dFdc / Lm  # >= 0: tension grows as the muscle lengthens
+    # dl_i/du = -l d e_i  -> (N,2,3,2)
+    dl_du = -(l * d)[..., None] * e
+    grad = np.empty(q.shape)
+    grad[..., 0] = ka * (q[..., 0] - L0) + (F * dl_dl).sum(-1)
+    grad[..., 1:] = kb * q[..., 1:] + (F[..., None] * dl_du).sum(-2)
+    H = np.zeros(q.shape + (3,))
+    H[..., 0, 0] = ka + (dFdl * dl_dl * dl_dl).sum(-1)
+    cross = (dFdl[..., None] * dl_dl[..., None] * dl_du).sum(-2) - d * (F[..., None] * e).sum(-2)
+    H[..., 0, 1:] = cross
+    H[..., 1:, 0] = cross
+    H[..., 1:, 1:] = kb * np.eye(2) + np.einsum("nsi,nsia,nsib->nsab", dFdl, dl_du, dl_du)
+    return grad, H
+
+
+def equilibrium_configs(
+    P: np.ndarray,
+    params: ArmParams | None = None,
+    q0: np.ndarray | None = None,
+    tol: float = 1e-7,
+    max_iter: int = 60,
+) -> tuple[np.ndarray, EquilibriumInfo]:
+    """Quasi-static configurations (N, 2, 3) for muscle pressures P (N, 6) in kPa.
+
+    Minimises the potential energy of the module docstring by Newton's method, batched over
+    N: the step solves the analytic 3x3 Hessian of each segment's elastic + muscle energy
+    against the full gradient (gravity by central differences). Steps are limited to
+    keep the iteration inside the region where the force map's linear pieces hold.
+    ``q0`` warm-starts the iteration (defaults to the straight arm). ``tol`` is on the
+    largest step, in mm of arc length and mm of muscle-length change (``l d |du|``).
+    """
+    params = params or DEFAULT_ARM
+    P = np.atleast_2d(np.asarray(P, float))
+    if P.shape[-1] != 6:
+        raise ValueError(f"need 6 pressures per configuration, got shape {P.shape}")
+    n = P.shape[0]
+    e = params.muscle_unit_vectors()
+    q = rest_configs(n, params) if q0 is None else np.array(q0, float).reshape(n, 2, 3)
+    scale = np.array([1.0, params.segment_length_mm * params.muscle_radius_mm,
+                      params.segment_length_mm * params.muscle_radius_mm])
+    max_step_mm = 10.0
+    it = 0
+    step_max = np.inf
+    active = np.ones(n, bool)
+    for it in range(1, max_iter + 1):  # noqa: B007
+        qa = q[active]
+        grad, H = _local_terms(qa, P[active], params, e)
+        grad = grad + _gravity_gradient(qa, params)
+        dq = -np.linalg.solve(H, grad[..., None])[..., 0]
+        size = np.abs(dq) * scale  # mm of arc / muscle length
+        big = size.max(axis=(-1, -2))
+        shrink = np.minimum(1.0, max_step_mm / np.maximum(big, 1e-300))
+        dq *= shrink[:, None, None]
+        q[active] = qa + dq
+        done = big < tol
+        step_max = float(big.max()) if big.size else 0.0
+        idx = np.flatnonzero(active)
+        active[idx[done]] = False
+        if not active.any():
+            break
+    return q, EquilibriumInfo(iterations=it, max_step=step_max, converged=not active.any())
+
+
+def equilibrium_poses(
+    P: np.ndarray, params: ArmParams | None = None, q0: np.ndarray | None = None
+) -> np.ndarray:
+    """Noise-free quasi-static poses (N, 2, 6) of both segment tips for pressures P (N, 6).
+
+    Columns x, y, z (mm) in the tracker frame and roll, pitch, yaw (deg), absolute.
+    """
+    params = params or DEFAULT_ARM
+    q, _ = equilibrium_configs(P, params, q0)
+    return poses_from_configs(q, params)
+
+
+DEFAULT_ARM = ArmParams()
