@@ -474,3 +474,85 @@ def test_asl_trunk_affine_cross_validated_median_error(tmp_path, capsys):
     assert 33.0 < med < 34.6
     assert doc["data"]["n_configurations"] == 3489
     assert [c["unit"] for c in doc["inputs"]] == ["pct"] * 6
+
+
+# ------------------------------------------------------------------ transfer functions
+def _first_order_transients(K: np.ndarray, T: np.ndarray, c: np.ndarray, n_steps: int = 8,
+                            seed: int = 0) -> pd.DataFrame:
+    """Step transients of x(t) = c + sum_j K_j u_j through first-order lags T_j (Eq. 6 with
+    G_j = K_j / (T_j s + 1)), exact, plus tracker noise: the scp.transients/1 long format."""
+    rng = np.random.default_rng(seed)
+    n = K.shape[1]
+    t = np.arange(0.0, 3.0, 0.02)
+    u_prev = np.zeros(n)
+    parts = []
+    for step in range(n_steps):
+        u = u_prev + rng.uniform(10, 60, n) * (rng.random(n) < 0.7)
+        u[step % n] += 40.0
+        y = (K @ u_prev + c)[:, None] + sum(
+            K[:, [j]] * (u[j] - u_prev[j]) * (1 - np.exp(-t / T[:, [j]])) for j in range(n))
+        y = y + rng.normal(0, 0.01, y.shape)
+        part = {"trial_id": step, "config_id": step, "pass_id": 0, "step": step, "t_s": t}
+        for j in range(n):
+            part[f"p{j + 1}_kpa"] = np.full(t.size, u[j])
+            part[f"p{j + 1}_kpa_prev"] = np.full(t.size, u_prev[j])
+        for i, name in enumerate(("x_mm", "y_mm", "z_mm")[:K.shape[0]]):
+            part[name] = y[i]
+        parts.append(pd.DataFrame(part))
+        u_prev = u
+    return pd.concat(parts, ignore_index=True)
+
+
+def test_identify_with_transients_reports_dc_gains_beside_static_gains(tmp_path, capsys):
+    pytest.importorskip("scp.identify.tfest")
+    K = np.array([[0.08, -0.03], [0.02, 0.05]])
+    c = np.array([1.0, -2.0])
+    T = np.array([[0.4, 0.7], [0.5, 0.3]])
+    tr = tmp_path / "transients.parquet"
+    write_parquet(tr, "transients", _first_order_transients(K, T, c))
+    rng = np.random.default_rng(1)
+    P = rng.uniform(0, 500, (30, 2))
+    Y = np.column_stack([P @ K.T + c, np.zeros(30)])
+    ds = make_dataset(tmp_path / "d.parquet", P, Y)
+    out = tmp_path / "m.yaml"
+    rc, stdout, err = run_cli(["identify", str(ds), "-o", str(out), "--outputs", "x,y",
+                               "--transients", str(tr), "--json"], capsys)
+    assert rc == 0, err
+    doc = yaml.safe_load(out.read_text())
+    assert doc["made_from"]["transients"]["sha256"] == sha256_file(tr)
+    tfs = doc["transfer_functions"]
+    assert tfs["transients"]["sha256"] == sha256_file(tr)
+    for i, name in enumerate(("x", "y")):
+        sec = tfs["outputs"][name]
+        assert sec["validation_fit_percent"] > 90
+        assert sec["n_train_segments"] == 4 and sec["n_validation_segments"] == 4
+        assert set(sec["order_fits"]) == {"1", "2", "3"}
+        for j, inp in enumerate(("p1", "p2")):
+            g = sec["inputs"][inp]
+            assert g["static_gain"] == pytest.approx(K[i, j], abs=1e-9)
+            assert g["dc_gain"] == pytest.approx(K[i, j], rel=0.03)
+            assert g["difference"] == pytest.approx(g["dc_gain"] - g["static_gain"])
+            # the stored G_xj is a real transfer function with that DC gain
+            assert g["numerator"][-1] / g["denominator"][-1] == pytest.approx(g["dc_gain"])
+            if sec["order"] == 1:
+                assert 1 / g["denominator"][-1] == pytest.approx(T[i, j], rel=0.1)
+    assert json.loads(stdout)["transfer_functions"]["outputs"]["x"]["order"] >= 1
+    assert "DC gain" in err
+    # the model stays the affine kind solve inverts
+    assert load_model(out).gain.shape == (2, 2)
+
+
+def test_identify_with_a_bad_transients_file_exits_2(tmp_path, capsys):
+    pytest.importorskip("scp.identify.tfest")
+    P, Y, _, _ = synthetic(N=20, n=2, m=3)
+    ds = make_dataset(tmp_path / "d.parquet", P, Y)
+    rc, _, err = run_cli(["identify", str(ds), "-o", str(tmp_path / "m.yaml"), "--transients",
+                          str(ds)], capsys)
+    assert rc == 2 and "is a 'scp.dataset/1' artefact, expected 'scp.transients/1'" in err
+    tr = tmp_path / "t.parquet"
+    write_parquet(tr, "transients", pd.DataFrame({"trial_id": [0, 0], "t_s": [0.0, 0.1],
+                                                  "p1_kpa": [1.0, 1.0]}))
+    rc, _, err = run_cli(["identify", str(ds), "-o", str(tmp_path / "m.yaml"), "--transients",
+                          str(tr)], capsys)
+    assert rc == 2 and "missing column" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "m.yaml").exists()

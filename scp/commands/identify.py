@@ -85,11 +85,95 @@ def transfer_function_section(transients_path: str, model: Any) -> dict[str, Any
     from scp.errors import InputError
 
     try:
-        from scp.identify import tfest  # noqa: F401
+        import scp.identify.tfest  # noqa: F401
     except ImportError:
         raise InputError(f"{transients_path}: transfer-function estimation "
                          f"(scp.identify.tfest) is not available in this build") from None
-    raise InputError(f"{transients_path}: transfer-function estimation is not wired in yet")
+    return _transfer_functions(transients_path, model)
+
+
+def _transfer_functions(path: str, model: Any) -> dict[str, Any]:
+    """Per output, the MISO transfer functions of Eq. 6, X(s) = sum_j G_xj(s) P_j(s), fitted
+    by output-error minimisation (scp.identify.tfest) on alternate step transients and scored
+    on the others; order 1..3 chosen by held-out fit. Each G_xj's DC gain G_xj(0) is set
+    beside the static gain K_xj of Eq. 5 and their difference."""
+    from scp import console
+    from scp.artefacts import read_parquet, sha256_file
+    from scp.identify import tfest
+
+    frame, _meta = read_parquet(path, "transients")
+    notes: list[str] = []
+    outputs: dict[str, Any] = {}
+    bar = console.progress(transient=True)
+    with bar:
+        task = bar.add_task("transfer functions", total=len(model.outputs), status="")
+        for i, ch in enumerate(model.outputs):
+            bar.update(task, status=ch.name)
+            outputs[ch.name] = _output_transfer_functions(tfest, frame, path, model, i, notes)
+            bar.advance(task)
+    return {
+        "method": "continuous-time MISO transfer functions (Eq. 4, 6) by output-error "
+                  "prediction-error minimisation; order 1-3 chosen by held-out fit",
+        "split": "step transients alternate: even positions fit, odd positions validate "
+                 "(the validation fit also chooses the order)",
+        "transients": {"path": str(path), "sha256": sha256_file(path)},
+        "outputs": outputs,
+        "warnings": notes,
+    }
+
+
+def _output_transfer_functions(tfest: Any, frame: Any, path: str, model: Any, i: int,
+                               notes: list[str]) -> dict[str, Any]:
+    """One output's section: order, held-out fit, and per input G_xj with its DC gain."""
+    import math
+    import warnings
+
+    from scp.errors import InputError
+
+    ch = model.outputs[i]
+    in_cols = [c.column for c in model.inputs]
+    names = [c.name for c in model.inputs]
+    segs = tfest.segments_from_transients(frame, ch.column, in_cols, where=str(path))
+    if len(segs) < 2:
+        raise InputError(f"{path}: {len(segs)} step transient for output '{ch.name}'; "
+                         f"need at least 2 (one to fit, one to validate)")
+    train, val = tfest.split_alternate(segs)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", tfest.TfestWarning)
+        tf, fits = tfest.select_order(train, val, input_names=names, output_name=ch.name)
+    for w in caught:
+        if issubclass(w.category, tfest.TfestWarning):
+            msg = f"transfer function {ch.name}: {w.message}"
+            if msg not in notes:
+                notes.append(msg)
+    dc = tf.dc_gains
+    per_input: dict[str, Any] = {}
+    for j, name in enumerate(names):
+        static = float(model.gain[i, j])
+        entry: dict[str, Any] = {
+            "numerator": [float(v) for v in tf.numerators[j]],
+            "denominator": [float(v) for v in tf.denominators[j]],
+            "dc_gain": _finite_or_none(float(dc[j])),
+            "static_gain": static,
+            "difference": _finite_or_none(float(dc[j]) - static),
+            "identified": bool(tf.identified[j]),
+        }
+        if static != 0.0 and math.isfinite(float(dc[j])):
+            entry["relative_difference"] = (float(dc[j]) - static) / abs(static)
+        per_input[name] = entry
+    return {
+        "order": int(tf.order),
+        "n_zeros": int(tf.n_zeros),
+        "delay_s": float(tf.delay),
+        "shared_denominator": bool(tf.shared_denominator),
+        "validation_fit_percent": _finite_or_none(float(fits[tf.order])),
+        "order_fits": {str(o): _finite_or_none(float(f)) for o, f in sorted(fits.items())},
+        "train_fit_percent": _finite_or_none(float(tf.fit_percent)),
+        "n_train_segments": len(train),
+        "n_validation_segments": len(val),
+        "inputs": per_input,
+        "notes": list(tf.notes),
+    }
 
 
 def _summary_tables(data: Any, fit: Any, model: Any) -> None:
