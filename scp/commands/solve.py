@@ -1,0 +1,182 @@
+"""``scp solve``: the pressures that put the tip at a target (Eq. 7-16).
+
+One target from the command line, or many from a file. Imports only NumPy, PyYAML and
+click on the one-target path (pyarrow only for Parquet files).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+import numpy as np
+
+from scp.errors import InputError, Unreachable
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.3f}"
+
+
+def _print_one(model, rec: dict, target: np.ndarray) -> None:
+    from rich.table import Table
+
+    from scp.console import console
+
+    con = console()
+    unit_in = model.inputs[0].unit
+    t = Table(title=f"pressures ({rec['mode']})", title_justify="left")
+    t.add_column("input")
+    t.add_column(f"pressure [{unit_in}]" if unit_in else "value", justify="right")
+    t.add_column("bound")
+    for ch in model.inputs:
+        state = rec["active"][ch.name]
+        t.add_row(ch.name, _fmt(rec["pressures"][ch.name]), "" if state == "free" else state)
+    con.print(t)
+    t2 = Table(title="position", title_justify="left")
+    t2.add_column("output")
+    t2.add_column("target", justify="right")
+    t2.add_column("predicted", justify="right")
+    t2.add_column("error", justify="right")
+    for ch, tv in zip(model.outputs, target, strict=True):
+        pv = rec["predicted"][ch.name]
+        t2.add_row(f"{ch.name} [{ch.unit}]" if ch.unit else ch.name, _fmt(tv), _fmt(pv),
+                   _fmt(pv - tv))
+    con.print(t2)
+    kkt = rec["kkt"]
+    con.print(f"residual {rec['residual_mm']:.6g} mm; KKT stationarity {kkt['stationarity']:.2e}, "
+              f"complementarity {kkt['complementarity']:.2e}; "
+              f"{rec['energised']} of {len(model.inputs)} inputs energised")
+    if not rec["reachable"]:
+        closest = ", ".join(f"{k}={v:.3f}" for k, v in rec["predicted"].items())
+        con.print(f"[bold red]unreachable:[/bold red] the closest reachable point is "
+                  f"({closest}), {rec['residual_mm']:.3f} mm from the target")
+
+
+def _frame_of(model, sol, targets: np.ndarray, names: list[str]):
+    import pandas as pd
+
+    cols: dict[str, object] = {"name": names}
+    for j, ch in enumerate(model.outputs):
+        cols[f"target_{ch.column}"] = targets[:, j]
+    for j, ch in enumerate(model.inputs):
+        cols[ch.column] = sol.pressures[:, j]
+    for j, ch in enumerate(model.outputs):
+        cols[f"predicted_{ch.column}"] = sol.predicted[:, j]
+    cols["residual_mm"] = sol.residual
+    cols["reachable"] = sol.reachable
+    for j, ch in enumerate(model.inputs):
+        cols[f"active_{ch.name}"] = [("free", "lower", "upper")[a] for a in sol.active[:, j]]
+    cols["kkt_stationarity"] = sol.stationarity
+    cols["kkt_complementarity"] = sol.complementarity
+    return pd.DataFrame(cols)
+
+
+@click.command("solve")
+@click.option("--model", "model_path", required=True, type=click.Path(dir_okay=False),
+              help="Model artefact (scp.model/1 YAML).")
+@click.option("--target", help="One target, one value per model output: x,y,z.")
+@click.option("--targets", "targets_path", type=click.Path(dir_okay=False),
+              help="Many targets: YAML, CSV or Parquet.")
+@click.option("-o", "--output", type=click.Path(dir_okay=False),
+              help="Write solutions: .yaml for one target, .parquet for many.")
+@click.option("--mode", type=click.Choice(["least-norm", "sparse"]), default="least-norm",
+              show_default=True,
+              help="Which minimiser when several exist: least pressure norm, or fewest "
+                   "energised actuators.")
+@click.option("--min", "min_spec", help="Tighten lower bounds: 50 or p1=50,p2=80.")
+@click.option("--max", "max_spec", help="Tighten upper bounds: 400 or p3=300.")
+@click.option("--weights", help="Per-output weights: x=1,y=1,z=0.5.")
+@click.option("--tol", type=float, default=1e-6, show_default=True,
+              help="Residual (output units) under which a target counts as reachable.")
+@click.option("--strict", is_flag=True, help="Exit with status 3 if any target is unreachable.")
+@click.option("--json", "as_json", is_flag=True, help="Print JSON on stdout.")
+def command(model_path, target, targets_path, output, mode, min_spec, max_spec, weights, tol,
+            strict, as_json):
+    """Solve min ||K p + c - x*||^2 subject to the input bounds (Eq. 7-16)."""
+    from scp.model import load_model
+    from scp.solve import parse_channel_values, solution_record, solver_for
+
+    if (target is None) == (targets_path is None):
+        raise InputError("give exactly one of --target x,y,z or --targets FILE")
+    if not tol >= 0:
+        raise InputError(f"--tol {tol}: must be a non-negative number")
+    model = load_model(model_path)
+    names_in = model.input_names
+    solver = solver_for(
+        model,
+        parse_channel_values(min_spec, names_in, "--min"),
+        parse_channel_values(max_spec, names_in, "--max"),
+        parse_channel_values(weights, model.output_names, "--weights"),
+        reach_tol=tol,
+    )
+    if output is not None:
+        suffix = Path(output).suffix.lower()
+        want = (".yaml", ".yml") if target is not None else (".parquet",)
+        if suffix not in want:
+            raise InputError(f"-o {output}: use a {' or '.join(want)} file for "
+                             f"{'one target' if target is not None else 'many targets'}")
+    inputs = {"model": model_path}
+
+    if target is not None:
+        from scp.targets import parse_target
+
+        t = parse_target(target, model.outputs)
+        sol = solver.solve(t[None, :], mode)
+        rec = solution_record(model, sol, 0, t)
+        if output is not None:
+            from scp.artefacts import write_yaml
+
+            write_yaml(output, "solution", rec, inputs=inputs)
+        if as_json:
+            from scp.console import emit_json
+
+            emit_json(rec)
+        else:
+            _print_one(model, rec, t)
+        if strict and not rec["reachable"]:
+            raise Unreachable(f"target {target} is unreachable: closest reachable point is "
+                              f"{rec['residual_mm']:.3f} mm away")
+        return
+
+    from scp.targets import load_targets
+
+    T, names = load_targets(targets_path, model.outputs)
+    inputs["targets"] = targets_path
+    sol = solver.solve(T, mode)
+    n_unreach = int(np.sum(~sol.reachable))
+    if output is not None:
+        from scp.artefacts import write_parquet
+
+        write_parquet(output, "solutions", _frame_of(model, sol, T, names), inputs=inputs,
+                      meta={"mode": mode, "reach_tol": tol,
+                            "inputs": [ch.to_doc(True) for ch in model.inputs],
+                            "outputs": [ch.to_doc(False) for ch in model.outputs]})
+    summary = {
+        "targets": len(T),
+        "reachable": len(T) - n_unreach,
+        "unreachable": n_unreach,
+        "max_residual_mm": float(sol.residual.max()),
+        "max_kkt_stationarity": float(sol.stationarity.max()),
+        "mode": mode,
+        "output": output,
+    }
+    if as_json:
+        from scp.console import emit_json
+
+        emit_json(summary | {"solutions": [solution_record(model, sol, i, T[i])
+                                           for i in range(min(len(T), 1000))]}
+                  if output is None else summary)
+    else:
+        from scp.console import console
+
+        con = console()
+        con.print(f"solved {len(T)} targets ({mode}): {len(T) - n_unreach} reachable, "
+                  f"{n_unreach} unreachable (max residual {summary['max_residual_mm']:.3g} mm)"
+                  + (f"; wrote {output}" if output else ""))
+        if output is None and len(T) <= 50:
+            for i in range(len(T)):
+                ps = " ".join(f"{v:8.2f}" for v in sol.pressures[i])
+                con.print(f"{names[i]:>8}: {ps}  residual {sol.residual[i]:.3g}")
+    if strict and n_unreach:
+        raise Unreachable(f"{n_unreach} of {len(T)} targets are unreachable")

@@ -1,0 +1,109 @@
+"""Inverse solve: the pressures that put the tip at a target (Eq. 7-16).
+
+``boxlsq`` is the production solver (exact, batched); ``reference`` follows the paper's
+KKT procedure literally and is what the tests hold it to. This package imports NumPy
+only, so ``scp solve`` starts fast.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from scp.errors import InputError
+from scp.model import AffineModel
+from scp.solve.boxlsq import ACTIVE_NAMES, MODES, BoxLSQ, Solutions
+
+__all__ = ["BoxLSQ", "Solutions", "MODES", "solver_for", "parse_channel_values",
+           "solution_record", "tightened_bounds"]
+
+
+def parse_channel_values(spec: str | None, names: list[str], option: str) -> dict[str, float]:
+    """Parse ``400`` (every channel) or ``p1=300,p4=250`` into {name: value}."""
+    if spec is None or spec.strip() == "":
+        return {}
+    spec = spec.strip()
+    out: dict[str, float] = {}
+    if "=" not in spec:
+        try:
+            v = float(spec)
+        except ValueError:
+            raise InputError(f"{option} {spec!r}: not a number") from None
+        if not math.isfinite(v):
+            raise InputError(f"{option} {spec!r}: not finite")
+        return {n: v for n in names}
+    for part in spec.split(","):
+        key, sep, val = part.partition("=")
+        key = key.strip()
+        if not sep or key not in names:
+            raise InputError(f"{option} {part.strip()!r}: expected NAME=VALUE with NAME one of "
+                             f"{', '.join(names)}")
+        try:
+            v = float(val)
+        except ValueError:
+            raise InputError(f"{option} {part.strip()!r}: {val.strip()!r} is not a number") from None
+        if not math.isfinite(v):
+            raise InputError(f"{option} {part.strip()!r}: not finite")
+        out[key] = v
+    return out
+
+
+def tightened_bounds(model: AffineModel, p_min: dict[str, float] | None = None,
+                     p_max: dict[str, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The model's bounds, tightened by the user; loosening past the model is refused."""
+    lo, hi = model.p_min.copy(), model.p_max.copy()
+    for i, ch in enumerate(model.inputs):
+        if p_min and ch.name in p_min:
+            v = p_min[ch.name]
+            if v < ch.min:
+                raise InputError(f"--min {ch.name}={v:g} would loosen the model's limit "
+                                 f"{ch.min:g} {ch.unit}; bounds can only be tightened")
+            lo[i] = v
+        if p_max and ch.name in p_max:
+            v = p_max[ch.name]
+            if v > ch.max:
+                raise InputError(f"--max {ch.name}={v:g} would loosen the model's limit "
+                                 f"{ch.max:g} {ch.unit}; bounds can only be tightened")
+            hi[i] = v
+        if lo[i] > hi[i]:
+            raise InputError(f"bounds for {ch.name}: min {lo[i]:g} is above max {hi[i]:g}")
+    return lo, hi
+
+
+def solver_for(model: AffineModel, p_min: dict[str, float] | None = None,
+               p_max: dict[str, float] | None = None,
+               weights: dict[str, float] | None = None, reach_tol: float = 1e-6) -> BoxLSQ:
+    """Build the solver for a model, with optional tightened bounds and output weights."""
+    lo, hi = tightened_bounds(model, p_min, p_max)
+    w = np.ones(len(model.outputs))
+    for j, ch in enumerate(model.outputs):
+        if weights and ch.name in weights:
+            if not weights[ch.name] > 0:
+                raise InputError(f"--weights {ch.name}={weights[ch.name]:g}: weights must be "
+                                 "positive")
+            w[j] = weights[ch.name]
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        raise InputError("model inputs need finite min and max bounds to be solved")
+    return BoxLSQ(model.gain, model.offset, lo, hi, w, reach_tol)
+
+
+def solution_record(model: AffineModel, sol: Solutions, i: int,
+                    target: np.ndarray) -> dict[str, Any]:
+    """One solution as a plain dict (the --json output and the YAML solution body)."""
+    return {
+        "target": {c.name: float(v) for c, v in zip(model.outputs, target, strict=True)},
+        "pressures": {c.name: float(v) for c, v in zip(model.inputs, sol.pressures[i],
+                                                       strict=True)},
+        "predicted": {c.name: float(v) for c, v in zip(model.outputs, sol.predicted[i],
+                                                       strict=True)},
+        "residual_mm": float(sol.residual[i]),
+        "reachable": bool(sol.reachable[i]),
+        "active": {c.name: ACTIVE_NAMES[int(a)] for c, a in zip(model.inputs, sol.active[i],
+                                                                 strict=True)},
+        "kkt": {"stationarity": float(sol.stationarity[i]),
+                "complementarity": float(sol.complementarity[i])},
+        "mode": sol.mode,
+        "energised": int(np.sum(sol.active[i] != 1)),
+    }

@@ -1,0 +1,174 @@
+"""Targets: points the tip should reach, from the command line or a file.
+
+Accepted forms, for a model whose outputs are e.g. x, y, z in mm:
+
+- command line: ``--target 10,-5,790`` (one value per output, in the model's units);
+- YAML: ``targets: [[10, -5, 790], ...]`` or ``targets: [{x: 10, y: -5, z: 790}, ...]``,
+  optionally with ``schema: scp.targets/1`` and ``unit: mm``;
+- CSV or Parquet: one column per output, named ``x`` or with its unit ``x_mm``; an
+  optional ``name`` column labels the targets.
+
+A column or unit that does not match the model is refused (``x_cm`` for a model in mm),
+never silently converted.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from scp.artefacts import check_schema, load_yaml_file
+from scp.errors import InputError
+from scp.model import Channel
+
+
+def parse_target(text: str, outputs: list[Channel]) -> np.ndarray:
+    """Parse ``x,y,z`` (one number per output) from the command line."""
+    parts = [s.strip() for s in text.replace(";", ",").split(",")]
+    names = ",".join(c.name for c in outputs)
+    if len(parts) != len(outputs):
+        raise InputError(f"--target {text!r}: expected {len(outputs)} values ({names}), "
+                         f"got {len(parts)}")
+    values = []
+    for c, s in zip(outputs, parts, strict=True):
+        try:
+            v = float(s)
+        except ValueError:
+            raise InputError(f"--target {text!r}: {c.name} = {s!r} is not a number") from None
+        if not math.isfinite(v):
+            raise InputError(f"--target {text!r}: {c.name} = {s!r} is not finite")
+        values.append(v)
+    return np.array(values)
+
+
+def _column_for(columns: list[str], ch: Channel, path: Path) -> str:
+    wanted = [ch.name, ch.column]
+    for col in columns:
+        if col in wanted or col.lower() in [w.lower() for w in wanted]:
+            return col
+    for col in columns:  # the right name with another unit: refuse clearly
+        if col.lower().startswith(ch.name.lower() + "_"):
+            raise InputError(f"{path}: column '{col}' is in the wrong unit: the model's output "
+                             f"'{ch.name}' is in {ch.unit or 'no unit'} (expected '{ch.column}')")
+    raise InputError(f"{path}: column '{ch.column}' (or '{ch.name}') is missing")
+
+
+def _finite_matrix(rows: list[list[Any]], path: Path, outputs: list[Channel],
+                   label: str = "row") -> np.ndarray:
+    out = np.empty((len(rows), len(outputs)))
+    for i, row in enumerate(rows):
+        for j, (ch, v) in enumerate(zip(outputs, row, strict=True)):
+            if isinstance(v, bool):
+                v = None
+            try:
+                f = float(v)
+            except (TypeError, ValueError):
+                raise InputError(f"{path}: {label} {i + 1}, field '{ch.name}': {v!r} is not a "
+                                 "number") from None
+            if not math.isfinite(f):
+                raise InputError(f"{path}: {label} {i + 1}, field '{ch.name}': {v!r} is not "
+                                 "finite")
+            out[i, j] = f
+    return out
+
+
+def _from_yaml(path: Path, outputs: list[Channel]) -> tuple[np.ndarray, list[str]]:
+    doc = load_yaml_file(path)
+    if isinstance(doc, dict):
+        if "schema" in doc:
+            check_schema(path, doc["schema"], "targets")
+        unit = doc.get("unit")
+        if unit is not None:
+            wrong = [c for c in outputs if c.unit and c.unit != unit]
+            if wrong:
+                raise InputError(f"{path}: field 'unit' is {unit!r} but the model's output "
+                                 f"'{wrong[0].name}' is in {wrong[0].unit}")
+        items = doc.get("targets")
+    else:
+        items = doc
+    if not isinstance(items, list) or not items:
+        raise InputError(f"{path}: field 'targets' must be a non-empty list")
+    rows, names = [], []
+    for i, item in enumerate(items):
+        if isinstance(item, dict):
+            extra = [k for k in item if k not in ("name", *[c.name for c in outputs])]
+            for k in extra:
+                if any(k.startswith(c.name + "_") for c in outputs):
+                    raise InputError(f"{path}: targets[{i}] field '{k}' is in the wrong unit "
+                                     "(give plain output names in the model's units)")
+            missing = [c.name for c in outputs if c.name not in item]
+            if missing:
+                raise InputError(f"{path}: targets[{i}] field '{missing[0]}' is missing")
+            rows.append([item[c.name] for c in outputs])
+            names.append(str(item.get("name", f"t{i + 1}")))
+        elif isinstance(item, list):
+            if len(item) != len(outputs):
+                raise InputError(f"{path}: targets[{i}] has {len(item)} values, expected "
+                                 f"{len(outputs)} ({','.join(c.name for c in outputs)})")
+            rows.append(item)
+            names.append(f"t{i + 1}")
+        else:
+            raise InputError(f"{path}: targets[{i}] must be a list or a mapping")
+    return _finite_matrix(rows, path, outputs, "target"), names
+
+
+def _from_csv(path: Path, outputs: list[Channel]) -> tuple[np.ndarray, list[str]]:
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            reader = csv.reader(fh)
+            header = next(reader, None)
+            body = [r for r in reader if any(s.strip() for s in r)]
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise InputError(f"{path}: cannot read CSV: {exc}") from None
+    if not header:
+        raise InputError(f"{path}: empty CSV (a header row with {outputs[0].column}, ... is "
+                         "needed)")
+    header = [h.strip() for h in header]
+    cols = [header.index(_column_for(header, ch, path)) for ch in outputs]
+    name_col = header.index("name") if "name" in header else None
+    rows, names = [], []
+    for i, r in enumerate(body):
+        if len(r) != len(header):
+            raise InputError(f"{path}: line {i + 2} has {len(r)} fields, header has "
+                             f"{len(header)}")
+        rows.append([r[c].strip() for c in cols])
+        names.append(r[name_col].strip() if name_col is not None else f"t{i + 1}")
+    if not rows:
+        raise InputError(f"{path}: no targets (only a header)")
+    return _finite_matrix(rows, path, outputs, "line"), names
+
+
+def _from_parquet(path: Path, outputs: list[Channel]) -> tuple[np.ndarray, list[str]]:
+    import pyarrow.parquet as pq
+
+    try:
+        frame = pq.read_table(path).to_pandas()
+    except Exception as exc:
+        raise InputError(f"{path}: not a readable Parquet file ({type(exc).__name__})") from None
+    cols = [_column_for(list(frame.columns), ch, path) for ch in outputs]
+    if len(frame) == 0:
+        raise InputError(f"{path}: no targets (empty table)")
+    names = ([str(v) for v in frame["name"]] if "name" in frame.columns
+             else [f"t{i + 1}" for i in range(len(frame))])
+    return _finite_matrix(frame[cols].to_numpy(dtype=object).tolist(), path, outputs,
+                          "row"), names
+
+
+def load_targets(path: str | os.PathLike, outputs: list[Channel]) -> tuple[np.ndarray, list[str]]:
+    """Read targets for a model with these outputs: (N, m) array and N names."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: no such file")
+    suffix = path.suffix.lower()
+    if suffix in (".yaml", ".yml"):
+        return _from_yaml(path, outputs)
+    if suffix == ".csv":
+        return _from_csv(path, outputs)
+    if suffix == ".parquet":
+        return _from_parquet(path, outputs)
+    raise InputError(f"{path}: unknown targets format {suffix!r} (use .yaml, .csv or .parquet)")
