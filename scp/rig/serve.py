@@ -56,12 +56,14 @@ class Faults:
     other_port: bool = False      # send every pose from a second socket (another port)
     intruder: float = 0.0         # also send this fraction of frames, shifted, from another port
     intruder_offset_mm: float = 100.0
+    ack_loss: float = 0.0         # drop this fraction of the gateway's replies (ack/nak)
 
     def __post_init__(self) -> None:
-        for name in ("loss", "reorder", "garbage", "intruder"):
+        for name in ("loss", "reorder", "garbage", "intruder", "ack_loss"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
-                raise InputError(f"serve: --{name} must be a fraction in [0, 1], got {v!r}")
+                flag = name.replace("_", "-")
+                raise InputError(f"serve: --{flag} must be a fraction in [0, 1], got {v!r}")
         if self.stall_after_s is not None and not self.stall_after_s >= 0:
             raise InputError(f"serve: --stall-after must be >= 0, got {self.stall_after_s!r}")
 
@@ -122,17 +124,19 @@ class RigServer:
             raise InputError(f"serve: cannot listen on {listen[0]}:{listen[1]}: "
                              f"{exc.strerror or exc}") from None
         self._sock.setblocking(False)
+        self._address = self._sock.getsockname()
+        self._other_address = self._other.getsockname()
         self.v0 = float(rig.now())
         self.ready = threading.Event()
 
     @property
     def address(self) -> tuple[str, int]:
-        return self._sock.getsockname()
+        return self._address
 
     @property
     def other_address(self) -> tuple[str, int]:
         """The second socket: source of ``other_port`` poses and intruder frames."""
-        return self._other.getsockname()
+        return self._other_address
 
     @property
     def rig_time(self) -> float:
@@ -233,6 +237,9 @@ class RigServer:
                 self._on_command(line, addr)
 
     def _reply(self, data: bytes, addr: tuple[str, int]) -> None:
+        if self.faults.ack_loss and self._rng.random() < self.faults.ack_loss:
+            self.counters["replies_dropped"] += 1
+            return
         with contextlib.suppress(OSError):
             self._sock.sendto(data, addr)
 

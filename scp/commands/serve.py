@@ -1,0 +1,113 @@
+"""``scp serve``: serve the simulated rig behind the UDP protocol (docs/wire-format.md).
+
+Stands for a lab's tracker relay and pressure gateway: streams the simulator's tracker
+frames as pose lines and accepts pressure command lines (acknowledging each, refusing any
+outside the served rig's limits), in real time or faster. Point a ``kind: udp`` rig config
+(configs/rigs/udp-loopback.yaml) at it and every command runs over real sockets.
+
+    scp serve --rig configs/rigs/sim.yaml --listen 127.0.0.1:9870 --send-to 127.0.0.1:9871
+
+Without ``--send-to`` poses go to whoever sent the latest valid command (scp's udp rig vents
+on opening, which is such a command). Fault-injection options exist for tests.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from scp import console
+from scp.errors import InputError, RigFault
+from scp.rig.config import load_rig_config, open_rig
+from scp.rig.guard import Terminated
+from scp.rig.serve import Faults, RigServer, parse_speed
+from scp.rig.udp import UdpSettings, format_address, parse_address
+
+
+@click.command("serve")
+@click.option("--rig", "rig_path", default="configs/rigs/sim.yaml", show_default=True,
+              type=click.Path(dir_okay=False, path_type=Path), help="Rig config to serve.")
+@click.option("--listen", default="127.0.0.1:9870", show_default=True,
+              help="host:port for commands in (and the source of poses); port 0 = any free.")
+@click.option("--send-to", default=None,
+              help="host:port to stream poses to [default: the latest command's sender].")
+@click.option("--speed", default="1.0", show_default=True,
+              help="Rig seconds per wall second, or 'fast' (about "
+                   "8000 pose lines/s, or as fast as the simulator computes).")
+@click.option("--duration", default=None, type=float,
+              help="Stop after this many rig seconds [default: run until interrupted].")
+@click.option("--seed", default=None, type=int, help="Seed of the simulated rig.")
+@click.option("--wire", "wire_path", default=None,
+              type=click.Path(dir_okay=False, path_type=Path),
+              help="A udp rig config whose pose/command formats to speak "
+                   "[default: the formats of configs/rigs/udp-loopback.yaml].")
+@click.option("--loss", default=0.0, show_default=True, type=float,
+              help="Fault: fraction of pose datagrams dropped.")
+@click.option("--reorder", default=0.0, show_default=True, type=float,
+              help="Fault: fraction of pose datagrams sent late (after the next).")
+@click.option("--garbage", default=0.0, show_default=True, type=float,
+              help="Fault: garbage datagrams per pose datagram.")
+@click.option("--stall-after", default=None, type=float,
+              help="Fault: stop streaming poses after this many rig seconds.")
+@click.option("--other-port", is_flag=True,
+              help="Fault: send poses from a different port than --listen.")
+@click.option("--intruder", default=0.0, show_default=True, type=float,
+              help="Fault: fraction of frames also sent, shifted, from another port.")
+@click.option("--ack-loss", default=0.0, show_default=True, type=float,
+              help="Fault: fraction of acknowledgements dropped.")
+@click.option("--json", "as_json", is_flag=True, help="Print a summary as JSON on stdout.")
+def command(rig_path: Path, listen: str, send_to: str | None, speed: str,
+            duration: float | None, seed: int | None, wire_path: Path | None, loss: float,
+            reorder: float, garbage: float, stall_after: float | None, other_port: bool,
+            intruder: float, ack_loss: float, as_json: bool) -> None:
+    """Serve the simulated rig over the UDP protocol."""
+    listen_addr = parse_address(listen, "--listen")
+    dest = parse_address(send_to, "--send-to") if send_to else None
+    if dest is not None and dest[1] == 0:
+        raise InputError("--send-to: port 0 is not a destination")
+    speed_v = parse_speed(speed)
+    if duration is not None and not duration > 0:
+        raise InputError(f"--duration must be positive, got {duration:g}")
+    faults = Faults(loss=loss, reorder=reorder, garbage=garbage, stall_after_s=stall_after,
+                    other_port=other_port, intruder=intruder, ack_loss=ack_loss)
+    cfg = load_rig_config(rig_path)
+    if cfg.kind == "udp":
+        raise InputError(f"{rig_path}: field 'kind' is 'udp'; scp serve serves a simulated rig")
+    pose_fmt = command_fmt = None
+    if wire_path is not None:
+        wcfg = load_rig_config(wire_path)
+        if wcfg.kind != "udp":
+            raise InputError(f"{wire_path}: field 'kind' must be 'udp' for --wire")
+        if list(wcfg.sensors) != list(cfg.sensors) or len(wcfg.actuators) != len(cfg.actuators):
+            raise InputError(f"{wire_path}: sensors/actuators differ from {rig_path}")
+        settings = UdpSettings.from_section(wcfg.section, list(wcfg.sensors),
+                                            len(wcfg.actuators), wire_path)
+        if not settings.pose.has_time:
+            raise InputError(f"{wire_path}: field 'udp.pose.fields' needs 't' to be served")
+        pose_fmt, command_fmt = settings.pose, settings.command
+    overrides = {"seed": seed} if seed is not None else {}
+    with open_rig(cfg, **overrides) as rig:
+        server = RigServer(rig, listen=listen_addr, send_to=dest, speed=speed_v,
+                           pose_format=pose_fmt, command_format=command_fmt, faults=faults,
+                           seed=seed, duration_s=duration)
+        try:
+            where = format_address(dest) if dest else "the latest command's sender"
+            shown = "fast" if speed_v == float("inf") else f"{speed_v:g}x"
+            # plain echo (not rich): scripts wait for this exact line to learn the port
+            click.echo(f"scp serve: {cfg.name} listening on {format_address(server.address)}, "
+                       f"poses to {where}, speed {shown}", err=True)
+            try:
+                server.serve_forever()
+            except (KeyboardInterrupt, Terminated):
+                console.info("scp serve: stopped; the rig was vented")
+        finally:
+            server.close()
+    summary = server.summary()
+    console.info(f"scp serve: {summary['rig_time_s']:.1f} rig s, {summary.get('frames', 0)} "
+                 f"frames, {summary.get('applied', 0)} commands applied, "
+                 f"{summary.get('refused', 0)} refused")
+    if as_json:
+        console.emit_json(summary)
+    if server.error is not None:  # pragma: no cover - serve_forever raises directly
+        raise RigFault(f"scp serve: {server.error}")
