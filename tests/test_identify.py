@@ -20,6 +20,7 @@ from scp.artefacts import sha256_file, write_parquet, write_yaml
 from scp.cli import main as cli_main
 from scp.errors import InputError
 from scp.identify.affine import (
+    error_summary,
     fit_affine,
     fit_percent,
     gain_standard_errors,
@@ -277,6 +278,11 @@ def test_predict_dataset_and_point_errors_by_hand():
     np.testing.assert_allclose(err.loc[10].to_numpy(), [0, 0, 0, 0], atol=1e-12)
     np.testing.assert_allclose(err.loc[11, ["x_mm_err", "y_mm_err", "z_mm_err"]], [-3, 0, 0])
     assert err.loc[11, "position_err"] == pytest.approx(3.0)
+    summ = error_summary(err)
+    assert summ["x_mm_err"] == pytest.approx({"rmse": math.sqrt(9 / 2), "mean": -1.5,
+                                              "max_abs": 3.0})
+    assert summ["position_err"]["median"] == pytest.approx(1.5)
+    assert summ["position_err"]["max"] == pytest.approx(3.0)
     # only the outputs the data measure are compared; no 3-D error without x, y and z
     err2 = point_errors(_model(), frame.drop(columns=["z_mm"]))
     assert "z_mm_err" not in err2 and "position_err" not in err2
@@ -391,6 +397,35 @@ def test_identify_command_writes_a_model_solve_can_load(tmp_path, capsys):
     e = point_errors(model, frame)
     assert np.sqrt(np.mean(e["x_mm_err"] ** 2)) == pytest.approx(doc["metrics"]["x"]["rmse"])
     assert np.median(e["position_err"]) == pytest.approx(doc["position_error"]["fit"]["median"])
+
+
+def test_configurations_without_kept_trials_are_left_out(tmp_path, capsys):
+    P, Y, K, c = synthetic(N=30, n=3, m=3)
+    Y[[4, 9], :] = np.nan
+    path = make_dataset(tmp_path / "d.parquet", P, Y)
+    from scp.artefacts import read_parquet
+    frame, meta = read_parquet(path, "dataset")
+    frame["n_kept"] = 20
+    frame.loc[[4, 9], "n_kept"] = 0
+    write_parquet(path, "dataset", frame, meta={k: meta[k] for k in ("inputs", "outputs")})
+    d = load_dataset(path)
+    assert d.n_configurations == 28 and d.excluded == 2
+    assert "2 of 30 configurations have no kept trial" in d.warnings[0]
+    out = tmp_path / "m.yaml"
+    rc, _, err = run_cli(["identify", str(path), "-o", str(out)], capsys)
+    assert rc == 0 and "no kept trial" in err
+    doc = yaml.safe_load(out.read_text())
+    assert doc["data"]["excluded_configurations"] == 2
+    np.testing.assert_allclose(doc["gain"], K, atol=1e-9)
+    # a NaN in a row that claims kept trials is still an error, named by its original row
+    frame.loc[12, "z_mm"] = np.nan
+    write_parquet(path, "dataset", frame, meta={k: meta[k] for k in ("inputs", "outputs")})
+    with pytest.raises(InputError, match="column 'z_mm' is NaN at row 12"):
+        load_dataset(path)
+    frame["n_kept"] = 0
+    write_parquet(path, "dataset", frame, meta={k: meta[k] for k in ("inputs", "outputs")})
+    with pytest.raises(InputError, match=r"too few configurations: 0 rows .*30 more had no kept"):
+        load_dataset(path)
 
 
 def test_identify_orientation_outputs_and_any_inputs(tmp_path, capsys):

@@ -72,10 +72,11 @@ def identify_dataset(dataset_path: str, outputs: list[str] | None = None, folds:
     extra["data"] = {
         "dataset": {"path": str(data.path), "sha256": data.sha256},
         "n_configurations": data.n_configurations,
+        "excluded_configurations": data.excluded,
         "distinct_configurations": int(np.unique(data.P, axis=0).shape[0]),
         "inputs": data.input_ranges(),
     }
-    extra["warnings"] = list(fit.warnings)
+    extra["warnings"] = list(data.warnings) + list(fit.warnings)
     model = AffineModel(data.inputs, data.outputs, fit.gain, fit.offset, extra)
     return data, fit, model
 

@@ -396,3 +396,17 @@ def point_errors(model: Any, frame: Any, source: str = "<dataset>") -> Any:
         e = np.stack([out[f"{ch.column}_err"].to_numpy() for ch in pos], axis=1)
         out["position_err"] = np.linalg.norm(e, axis=1)
     return out
+
+
+def error_summary(errors: Any) -> dict[str, dict[str, float]]:
+    """Summaries of a :func:`point_errors` frame: per ``*_err`` column the RMSE, mean (bias)
+    and max |error|; for ``position_err`` the :func:`position_error_summary`."""
+    out: dict[str, dict[str, float]] = {}
+    for col in errors.columns:
+        e = errors[col].to_numpy(dtype=float)
+        if col == "position_err":
+            out[col] = position_error_summary(e)
+        else:
+            out[col] = {"rmse": float(np.sqrt(np.mean(e * e))), "mean": float(np.mean(e)),
+                        "max_abs": float(np.max(np.abs(e)))}
+    return out

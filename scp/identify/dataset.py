@@ -39,6 +39,8 @@ class IdentificationData:
     P: np.ndarray                 # (N, n)
     Y: np.ndarray                 # (N, m)
     available_outputs: list[Channel] = field(default_factory=list)
+    excluded: int = 0             # configurations left out (no kept trial)
+    warnings: list[str] = field(default_factory=list)
 
     @property
     def n_configurations(self) -> int:
@@ -120,14 +122,16 @@ def _numeric_matrix(frame: Any, columns: list[str], path: Path) -> np.ndarray:
             ident = f" (config_id {frame['config_id'].iloc[r]})"
         n_bad = int(bad[:, j].sum())
         more = f"; {n_bad} rows in all" if n_bad > 1 else ""
-        raise InputError(f"{path}: column '{columns[j]}' is {what} at row {r}{ident}{more}")
+        row = frame.index[r]
+        raise InputError(f"{path}: column '{columns[j]}' is {what} at row {row}{ident}{more}")
     return arr
 
 
+_Arrays = tuple[list[Channel], list[Channel], list[Channel], np.ndarray, np.ndarray]
+
+
 def frame_arrays(frame: Any, meta: dict[str, Any], path: str | os.PathLike,
-                 outputs: list[str] | None = None) -> tuple[list[Channel], list[Channel],
-                                                            list[Channel], np.ndarray,
-                                                            np.ndarray]:
+                 outputs: list[str] | None = None, excluded: int = 0) -> _Arrays:
     """Check a dataset frame and its metadata; return (inputs, selected outputs, available
     outputs, P, Y). Every problem is one line naming ``path`` and the column or row."""
     path = Path(path)
@@ -143,8 +147,9 @@ def frame_arrays(frame: Any, meta: dict[str, Any], path: str | os.PathLike,
     N = len(frame)
     need = min_configurations(n)
     if N < need:
+        left_out = f" ({excluded} more had no kept trial)" if excluded else ""
         raise InputError(f"{path}: too few configurations: {N} rows for {n} inputs; "
-                         f"need at least {need}")
+                         f"need at least {need}{left_out}")
     P = _numeric_matrix(frame, cols_in, path)
     Y = _numeric_matrix(frame, cols_out, path)
     distinct = np.unique(P, axis=0).shape[0]
@@ -156,10 +161,25 @@ def frame_arrays(frame: Any, meta: dict[str, Any], path: str | os.PathLike,
 
 def load_dataset(path: str | os.PathLike, outputs: list[str] | None = None
                  ) -> IdentificationData:
-    """Read an ``scp.dataset/1`` Parquet file and check it for identification."""
+    """Read an ``scp.dataset/1`` Parquet file and check it for identification.
+
+    Configurations with ``n_kept == 0`` (every trial dropped by the sweep) are left out with
+    a warning; any other NaN in a used column is an error naming the column and row."""
     path = Path(path)
     frame, meta = read_parquet(path, "dataset")
-    inputs, selected, available, P, Y = frame_arrays(frame, meta, path, outputs)
+    notes: list[str] = []
+    excluded = 0
+    if "n_kept" in frame.columns:
+        # scp sweep writes a row for every planned configuration; one whose trials were all
+        # dropped (n_kept = 0) has no measurement, and is left out rather than fitted.
+        kept = frame["n_kept"].to_numpy()
+        empty = np.asarray(kept == 0, dtype=bool)
+        excluded = int(empty.sum())
+        if excluded:
+            notes.append(f"{excluded} of {len(frame)} configurations have no kept trial "
+                         f"(n_kept = 0) and are left out of the fit")
+            frame = frame.loc[~empty]
+    inputs, selected, available, P, Y = frame_arrays(frame, meta, path, outputs, excluded)
     return IdentificationData(path=path, sha256=sha256_file(path), frame=frame, meta=meta,
                               inputs=inputs, outputs=selected, P=P, Y=Y,
-                              available_outputs=available)
+                              available_outputs=available, excluded=excluded, warnings=notes)
