@@ -308,6 +308,11 @@ def test_load_dataset_selects_outputs(tmp_path):
     assert d.sha256 == sha256_file(path)
     with pytest.raises(InputError, match="output 'psi' is not in the dataset"):
         load_dataset(path, ["x", "psi"])
+    # a planar dataset (x, y only): the default takes the position outputs it has
+    flat = make_dataset(tmp_path / "xy.parquet", P, Y[:, :2])
+    assert [c.name for c in load_dataset(flat).outputs] == ["x", "y"]
+    with pytest.raises(InputError, match="output 'z' is not in the dataset"):
+        load_dataset(flat, ["x", "y", "z"])
 
 
 @pytest.mark.parametrize("case, message", [
@@ -387,6 +392,7 @@ def test_identify_command_writes_a_model_solve_can_load(tmp_path, capsys):
     assert doc["identification"]["folds"] == 5
     assert doc["position_error"]["cross_validated"]["median"] < 0.2
     assert doc["warnings"] == []
+    assert doc["data"]["excluded_configurations"] == 0
     js = json.loads(stdout)
     assert js["metrics"]["x"]["rmse"] == pytest.approx(doc["metrics"]["x"]["rmse"])
     assert js["gain"] == doc["gain"]

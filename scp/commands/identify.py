@@ -76,6 +76,9 @@ def identify_dataset(dataset_path: str, outputs: list[str] | None = None, folds:
         "distinct_configurations": int(np.unique(data.P, axis=0).shape[0]),
         "inputs": data.input_ranges(),
     }
+    for key in ("rig", "tip_sensor"):
+        if data.meta.get(key) is not None:
+            extra["data"][key] = data.meta[key]
     extra["warnings"] = list(data.warnings) + list(fit.warnings)
     model = AffineModel(data.inputs, data.outputs, fit.gain, fit.offset, extra)
     return data, fit, model

@@ -92,9 +92,13 @@ def _channels_from_meta(meta: dict[str, Any], path: Path, key: str,
 
 def select_outputs(available: list[Channel], names: list[str] | None,
                    path: str | os.PathLike) -> list[Channel]:
-    """The outputs to identify: ``names`` in order (default x, y, z)."""
+    """The outputs to identify: ``names`` in order. By default x, y, z (the paper's Eq. 2),
+    those of them the dataset has; a dataset with none of them gets all its outputs."""
     by_name = {c.name: c for c in available}
-    wanted = list(names) if names else list(DEFAULT_OUTPUTS)
+    if names:
+        wanted = list(names)
+    else:
+        wanted = [n for n in DEFAULT_OUTPUTS if n in by_name] or list(by_name)
     if len(set(wanted)) != len(wanted):
         raise InputError(f"option '--outputs': names an output twice ({','.join(wanted)})")
     missing = [n for n in wanted if n not in by_name]
