@@ -1,0 +1,276 @@
+"""Continuous-time transfer-function estimation (scp.identify.tfest, Eq. 4 and 6).
+
+Step transients of known systems are simulated with python-control, noise is added, and the
+estimator must recover poles and DC gains within 2 %.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import control
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+
+from scp.errors import InputError
+from scp.identify.tfest import (
+    MisoTF,
+    Segment,
+    TfestWarning,
+    fit_miso,
+    fit_percent,
+    segments_from_transients,
+    select_order,
+    split_alternate,
+)
+
+DT = 0.01
+
+
+def _unit_steps(systems, n_samples, delay=0.0):
+    """Unit-step responses of each G on the grid k*DT, delayed, by control.forced_response."""
+    t = np.arange(n_samples) * DT
+    out = []
+    for g in systems:
+        resp = np.zeros(n_samples)
+        on = t >= delay - 1e-12
+        tt = t[on] - t[on][0]
+        resp[on] = np.asarray(control.forced_response(g, tt, np.ones(tt.size)).outputs).ravel()
+        out.append(resp)
+    return t, np.array(out)
+
+
+def _sweep(systems, n_seg=40, n_samples=200, noise=0.002, delay=0.0, seed=0, amplitudes=None,
+           jitter=0.0):
+    """Step segments: each changes a random subset of inputs by a random amount."""
+    rng = np.random.default_rng(seed)
+    n_in = len(systems)
+    t, steps = _unit_steps(systems, n_samples, delay)
+    segs = []
+    u_prev = np.full(n_in, 100.0)
+    for s in range(n_seg):
+        if amplitudes is not None:
+            du = np.asarray(amplitudes(s, rng), float)
+        else:
+            du = rng.uniform(-40, 40, n_in) * (rng.random(n_in) < 0.6)
+            if not np.any(du):
+                du[s % n_in] = 30.0
+        u_new = u_prev + du
+        y0 = 10.0 + rng.normal()
+        y = y0 + du @ steps + noise * rng.standard_normal(n_samples)
+        tt = t.copy()
+        if jitter:
+            tt = t + rng.uniform(-jitter, jitter, n_samples) * DT
+            tt[0] = 0.0
+            y = y0 + sum(du[j] * _step_at(systems[j], tt - delay, t[-1] + DT) for j in range(n_in))
+            y = y + noise * rng.standard_normal(n_samples)
+        segs.append(Segment(t=tt, u=np.tile(u_new, (n_samples, 1)), y=y, u0=u_prev, y0=y0,
+                            name=f"seg{s}"))
+        u_prev = u_new
+    return segs
+
+
+_FINE: dict[tuple[int, float], tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _step_at(g, times, span):
+    """Unit-step response at arbitrary times (zero before 0), interpolated on a fine grid."""
+    key = (id(g), span)
+    if key not in _FINE:
+        grid = np.linspace(0, span, 40001)
+        resp = np.asarray(control.forced_response(g, grid, np.ones(grid.size)).outputs).ravel()
+        _FINE[key] = (grid, resp)
+    grid, resp = _FINE[key]
+    return np.where(times >= 0, np.interp(times, grid, resp), 0.0)
+
+
+def _close(actual, expected, rel=0.02):
+    actual = np.sort_complex(np.asarray(actual, complex))
+    expected = np.sort_complex(np.asarray(expected, complex))
+    assert actual.shape == expected.shape
+    err = np.abs(actual - expected) / np.abs(expected)
+    assert np.all(err < rel), f"{actual} vs {expected} (rel err {err})"
+
+
+# units per kPa: a 40 kPa step moves the output by tens of mm
+G1 = control.tf([0.5], [0.3, 1.0])  # pole -3.33
+G2 = control.tf([0.4 * 4.0], [1.0, 2.4, 4.0])  # -1.2 +/- 1.6j
+G3 = control.tf([0.3 * 8.0], [1.0, 1.0]) * control.tf([1.0], [1.0, 4.0, 8.0])  # -1, -2 +/- 2j
+
+
+def test_fit_percent_matches_hand_computation():
+    y = [1.0, 2.0, 3.0, 4.0]
+    yhat = [1.0, 2.0, 3.0, 5.0]
+    # ||y - yhat|| = 1; ||y - mean|| = sqrt(1.5^2 + 0.5^2 + 0.5^2 + 1.5^2) = sqrt(5)
+    assert fit_percent(y, yhat) == pytest.approx(100 * (1 - 1 / math.sqrt(5)), abs=1e-12)
+    assert fit_percent(y, y) == 100.0
+    assert fit_percent(y, [2.5] * 4) == pytest.approx(0.0, abs=1e-12)
+
+
+@pytest.mark.parametrize("g, order", [(G1, 1), (G2, 2), (G3, 3)], ids=["first", "second", "third"])
+def test_siso_poles_and_dc_gain_recovered(g, order):
+    segs = _sweep([g], n_seg=30, seed=order)
+    model = fit_miso(segs, order, delay=0.0)
+    _close(model.poles()[0], control.poles(g))
+    assert model.dc_gains[0] == pytest.approx(control.dcgain(g), rel=0.02)
+    assert model.fit_percent > 98
+    assert model.order == order and model.n_zeros == order - 1
+
+
+def test_miso_three_inputs_with_different_dynamics():
+    ga = control.tf([0.4 * 4.0], [1.0, 2.4, 4.0])  # underdamped, -1.2 +/- 1.6j
+    gb = control.tf([-0.6 * 30.0], [1.0, 11.0, 30.0])  # -5, -6
+    gc = control.tf([0.2], [1.0, 1.0]) * control.tf([1.0], [0.05, 1.0])  # -1, -20
+    systems = [ga, gb, gc]
+    segs = _sweep(systems, n_seg=60, seed=7)
+    model = fit_miso(segs, 2, delay=0.0, input_names=["p1", "p2", "p3"], output_name="x")
+    assert not model.shared_denominator
+    for j, g in enumerate(systems):
+        _close(model.poles()[j], control.poles(g), rel=0.05 if j == 2 else 0.02)
+        assert model.dc_gains[j] == pytest.approx(control.dcgain(g), rel=0.02)
+    assert model.fit_percent > 98
+    assert model.input_names == ["p1", "p2", "p3"] and model.output_name == "x"
+
+
+def test_exact_simulation_agrees_with_control():
+    segs = _sweep([G1, G3], n_seg=6, seed=3, delay=0.05)
+    model = fit_miso(segs, 3, delay=0.05)
+    for seg in segs[:3]:
+        exact = model.simulate(seg)
+        via_control = model.simulate(seg, method="control")
+        assert np.max(np.abs(exact - via_control)) < 1e-3 * np.ptp(seg.y)
+    # the model's G_j are python-control objects with the reported DC gains
+    gains = [control.dcgain(g) for g in model.to_control()]
+    np.testing.assert_allclose(gains, model.dc_gains, rtol=1e-9)
+
+
+def test_input_delay_is_estimated():
+    segs = _sweep([G2], n_seg=30, seed=11, delay=0.05)
+    model = fit_miso(segs, 2, delay="estimate")
+    assert model.delay == pytest.approx(0.05, abs=0.004)
+    _close(model.poles()[0], control.poles(G2))
+    assert model.dc_gains[0] == pytest.approx(control.dcgain(G2), rel=0.02)
+    no_delay = fit_miso(segs, 2, delay=0.0)
+    assert model.fit_percent > no_delay.fit_percent
+
+
+@pytest.mark.parametrize("g, true_order", [(G2, 2), (G3, 3)], ids=["second", "third"])
+def test_select_order_picks_true_order_on_held_out_segments(g, true_order):
+    segs = _sweep([g], n_seg=40, seed=20 + true_order)
+    train, val = split_alternate(segs)
+    assert len(train) == 20 and len(val) == 20
+    model, scores = select_order(train, val, delay=0.0)
+    assert set(scores) == {1, 2, 3}
+    assert model.order == true_order, scores
+    assert scores[true_order] > scores[1] + 1
+
+
+def test_jittered_sampling_uses_exact_off_grid_path():
+    segs = _sweep([G2], n_seg=20, seed=5, jitter=0.2)
+    model = fit_miso(segs, 2, delay=0.0)
+    _close(model.poles()[0], control.poles(G2))
+    assert model.dc_gains[0] == pytest.approx(control.dcgain(G2), rel=0.02)
+
+
+def test_fixed_dc_gains_are_respected():
+    segs = _sweep([G1, G2], n_seg=30, seed=9)
+    model = fit_miso(segs, 2, delay=0.0, dc_gains=[0.45, 0.44])
+    np.testing.assert_allclose(model.dc_gains, [0.45, 0.44], rtol=1e-9)
+
+
+def test_collinear_steps_fall_back_to_shared_denominator_with_warning():
+    # every step moves inputs 1 and 2 together in proportion 2:1; input 3 never moves
+    def prop(s, rng):
+        a = rng.uniform(10, 40) * (1 if s % 2 else -1)
+        return [a, a / 2, 0.0]
+
+    segs = _sweep([G1, G1, G2], n_seg=20, seed=2, amplitudes=prop)
+    with pytest.warns(TfestWarning) as caught:
+        model = fit_miso(segs, 1, delay=0.0)
+    messages = [str(w.message) for w in caught]
+    assert any("collinear" in m for m in messages) and any("u3 never" in m for m in messages)
+    assert model.shared_denominator
+    assert model.identified == [True, True, False]
+    assert model.dc_gains[2] == 0.0
+    # the identifiable combination 2 K1 + K2 (per unit of input 2) is still right
+    k = model.dc_gains
+    assert 2 * k[0] + k[1] == pytest.approx(3 * control.dcgain(G1), rel=0.02)
+    assert any("never changes" in n for n in model.notes)
+
+
+def test_doc_round_trip_through_yaml():
+    segs = _sweep([G1, G2], n_seg=20, seed=4)
+    model = fit_miso(segs, 2, delay=0.0, input_names=["p1", "p2"], output_name="z")
+    doc = yaml.safe_load(yaml.safe_dump(model.to_doc()))
+    again = MisoTF.from_doc(doc)
+    np.testing.assert_allclose(again.dc_gains, model.dc_gains)
+    for a, b in zip(again.denominators, model.denominators, strict=True):
+        np.testing.assert_allclose(a, b)
+    np.testing.assert_allclose(again.simulate(segs[0]), model.simulate(segs[0]))
+    assert doc["inputs"] == ["p1", "p2"] and doc["output"] == "z"
+    with pytest.raises(InputError, match="numerators"):
+        MisoTF.from_doc({"denominators": [[1.0, 1.0]]}, where="model.yaml: transfer_functions.x")
+
+
+def test_segments_from_transients_table():
+    t, steps = _unit_steps([G1, G2], 120)
+    rows = []
+    prev = np.array([0.0, 0.0])
+    for trial, new in enumerate([[50.0, 0.0], [50.0, 80.0], [120.0, 80.0], [0.0, 0.0]]):
+        new = np.array(new)
+        x = 3.0 + (new - prev) @ steps + prev @ [control.dcgain(G1), control.dcgain(G2)]
+        for k in range(t.size):
+            rows.append({"trial_id": trial, "config_id": trial, "pass_id": 0, "step": trial,
+                         "t_s": t[k], "p1_kpa": new[0], "p2_kpa": new[1],
+                         "p1_kpa_prev": prev[0], "p2_kpa_prev": prev[1], "x_mm": x[k]})
+        prev = new
+    frame = pd.DataFrame(rows).sample(frac=1.0, random_state=0)  # order must not matter
+    segs = segments_from_transients(frame, "x_mm", ["p1_kpa", "p2_kpa"])
+    assert len(segs) == 4
+    assert np.all(np.diff(segs[1].t) > 0)
+    np.testing.assert_allclose(segs[1].u0, [50.0, 0.0])
+    np.testing.assert_allclose(segs[1].u[0], [50.0, 80.0])
+    model = fit_miso(segs, 2, delay=0.0)
+    assert model.fit_percent > 99.9
+    with pytest.raises(InputError, match="p3_kpa"):
+        segments_from_transients(frame, "x_mm", ["p1_kpa", "p3_kpa"])
+    with pytest.raises(InputError, match="y_mm"):
+        segments_from_transients(frame, "y_mm", ["p1_kpa"])
+
+
+def test_bad_input_raises_input_error():
+    t = np.arange(10) * DT
+    u = np.ones((10, 2))
+    y = np.zeros(10)
+    with pytest.raises(InputError, match="'y'.*non-finite"):
+        Segment(t=t, u=u, y=np.where(t > 0.05, np.nan, 0.0))
+    with pytest.raises(InputError, match="mismatched"):
+        Segment(t=t, u=u[:9], y=y)
+    with pytest.raises(InputError, match="empty"):
+        Segment(t=[], u=np.zeros((0, 2)), y=[])
+    with pytest.raises(InputError, match="increasing"):
+        Segment(t=t[::-1], u=u, y=y)
+    with pytest.raises(InputError, match="no segments"):
+        fit_miso([], 1)
+    seg = Segment(t=t, u=u, y=y, u0=[0.0, 0.0])
+    with pytest.raises(InputError, match="order"):
+        fit_miso([seg], 4)
+    with pytest.raises(InputError, match="input columns"):
+        fit_miso([seg, Segment(t=t, u=np.ones((10, 3)), y=y)], 1)
+    with pytest.raises(InputError, match="no input changes"):
+        fit_miso([Segment(t=t, u=u, y=y)], 1)
+    with pytest.raises(InputError, match="delay"):
+        fit_miso([seg], 1, delay=-1.0)
+    with pytest.raises(InputError, match="yhat"):
+        fit_percent([1.0, 2.0], [1.0])
+
+
+def test_no_warning_for_well_excited_data():
+    segs = _sweep([G1, G2], n_seg=20, seed=8)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", TfestWarning)
+        model = fit_miso(segs, 1, delay=0.0)
+    assert model.notes == []
