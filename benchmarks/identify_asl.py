@@ -27,6 +27,7 @@ from scp.identify.affine import (  # noqa: E402
     cross_validated_predictions,
     fit_affine,
     kfold_indices,
+    least_squares_affine,
     regression_matrix,
 )
 from scp.identify.dataset import load_dataset  # noqa: E402
@@ -102,6 +103,17 @@ def main() -> None:
         f"{c.name} {m.fit_percent:.1f} ({m.cv_fit_percent:.1f})"
         for c, m in zip(data.outputs, fit.metrics, strict=True)))
     print(f"  fit + {args.folds}-fold CV + standard errors: {t_fit * 1e3:.1f} ms")
+    if "source_set" in data.frame.columns:
+        # Honest for path-dependent data: whole collection runs held out together.
+        sets = data.frame["source_set"].to_numpy()
+        names = np.random.default_rng(0).permutation(np.unique(sets))
+        pred = np.empty_like(Y)
+        for part in np.array_split(names, args.folds):
+            test = np.isin(sets, part)
+            K, c = least_squares_affine(P[~test], Y[~test])
+            pred[test] = P[test] @ K.T + c
+        print(f"  {args.folds}-fold CV holding out whole collection runs ({names.size} runs): "
+              f"median {np.median(np.linalg.norm(pred - Y, axis=1)):.2f} {unit}")
     for name, weights in (("Huber M-estimate (per output)", huber_weights),
                           ("3-D least absolute deviation", euclidean_lad_weights)):
         meds = [cv_median(P, Y, lambda a, b, w=weights: _irls(a, b, w), args.folds, s)
