@@ -7,6 +7,26 @@ R^2, k-fold cross-validated RMSE, standard errors of the gains), the condition o
 regression, the data it came from and any identifiability warnings. With ``--transients``
 it also fits the continuous-time transfer functions of Eq. 4/6 and reports their DC gains
 beside the static gains.
+
+Sections the model gets besides the affine core (kept verbatim by :mod:`scp.model`)::
+
+    identification: {method, condition, condition_scaled, residual_dof, folds, seed}
+    metrics:                      # per output, in the output's unit
+      x: {unit, fit_percent, rmse, max_abs_error, r_squared, cv_rmse, cv_fit_percent,
+          gain_stderr: [per input], offset_stderr}
+    position_error:               # 3-D tip error, when x, y, z share a unit
+      {unit, fit: {median, mean, rms, p95, max}, cross_validated: {...}}
+    data: {dataset: {path, sha256}, n_configurations, excluded_configurations,
+           distinct_configurations, inputs: [{name, unit, min, max, data_min, data_max,
+           distinct_values}], rig, tip_sensor}
+    warnings: [...]
+    transfer_functions:           # with --transients
+      {method, split, transients: {path, sha256},
+       outputs: {x: {order, n_zeros, delay_s, shared_denominator, validation_fit_percent,
+                     order_fits: {"1": .., "2": .., "3": ..}, train_fit_percent,
+                     n_train_segments, n_validation_segments, notes,
+                     inputs: {p1: {numerator, denominator, dc_gain, static_gain,
+                                   difference, relative_difference, identified}}}}}
 """
 
 from __future__ import annotations
