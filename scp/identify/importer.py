@@ -12,7 +12,7 @@ optionally which rows to average together::
       - {column: x3, name: x, unit: mm, scale: 1000}      # metres -> millimetres
     sensors:                              # optional: other sensors, <sensor>_<name>_<unit>
       disk1: [{column: x1, name: x, unit: mm, scale: 1000}]
-    keep: {set: source_set}               # optional: CSV columns copied as they are
+    keep: {set: source_set}               # optional: CSV columns copied (grouped: first row)
     group: {decimals: 6}                  # optional: average rows sharing an input vector
     on_missing: error                     # or 'drop': rows with an empty used cell
     tip_sensor: disk3                     # optional, recorded in the metadata
