@@ -1,11 +1,16 @@
 schema: scp.plan/1
 name: demo
 description: >
-  The default demo plan: a 3-level full factorial of all six regulators over 0-500 kPa
-  (729 configurations, every input at 0, 250 and 500 kPa against every combination of the
-  others), 3 repeats each, so outlier rejection has a majority to work with.
+  The default demo plan. Every regulator at 0, 250 and 500 kPa in the regular one-third
+  fraction of the 3^6 grid (243 configurations, defining relation: level indices sum to
+  0 mod 3, resolution VI, so every input's linear and quadratic effects and every
+  two-input interaction are estimable), 3 repeats each so outlier rejection has a
+  majority to work with, and the transients of every step for the transfer functions.
+  About 1.2 hours of rig time; well under a minute on the simulator. For the full grid,
+  drop `fraction` (729 configurations); for the paper's scale use full4.yaml.
 seed: 0
 design:
   kind: factorial
   levels: [0, 250, 500]
+  fraction: true
 repeats: 3

@@ -13,6 +13,7 @@ A plan is user-written YAML (configs/sweeps/*.yaml)::
         # groups:                                          per segment
         #   - {actuators: [p1, p2, p3], levels: [0, 250, 500]}
         #   - {actuators: [p4, p5, p6], levels: [0, 200, 400]}
+        fraction: false          # true: the regular 1/L fraction of an L-level grid (below)
       - kind: list               # explicit pressure vectors, one value per actuator
         configs: [[0, 0, 0, 100, 100, 100]]
       - kind: lhs                # Latin hypercube within the limits (scipy.stats.qmc, seeded)
@@ -27,10 +28,12 @@ A plan is user-written YAML (configs/sweeps/*.yaml)::
       rate_deg_s: 0.05           # rotational speed threshold
       hold_s: 0.2                # held continuously this long
       window_s: 0.5              # then averaged over this window
-      timeout_s: 10.0            # a trial not settled by then is recorded as unsettled
-      derivative_window_s: 0.5   # regression window of the speed estimate
+      timeout_s: 15.0            # a trial not settled by then is recorded as unsettled
+      derivative_window_s: auto  # regression window of the speed estimate (s), or auto:
+                                 # from the calibration's noise (settle.auto_derivative_window)
+      jump_mm: 2.0               # tracker jumps larger than this are removed from the speed
       sensors: all               # all | tip: which sensors must be still
-      chunk_s: 0.1               # tracker read size
+      chunk_s: 0.25              # tracker read size after the first read
       vent_timeout_s: 10.0       # after a vent, wait at most this long for the rig to be still
     outliers:                    # trial rejection (scp.acquire.outliers)
       k_mad: 4.0                 # reject beyond k robust standard deviations (1.4826 MAD)
@@ -42,8 +45,8 @@ A plan is user-written YAML (configs/sweeps/*.yaml)::
     transients:
       repeats: null              # record transients in the first N repeats (null: all)
     estimate:                    # for --dry-run before any measured figure exists
-      settle_s: 1.5              # typical time from a step to equilibrium
-      vent_s: 2.0                # typical time for a vent
+      settle_s: 6.0              # typical time from a step to the end of the hold
+      vent_s: 5.0                # typical time for a vent
 
 Ordering (:func:`order_passes`). Within a pass no pressure ever decreases (paper section 2.2:
 "depressurization sequences were intentionally omitted"): a pass is a chain in the
@@ -85,10 +88,11 @@ class SettleSpec:
     rate_deg_s: float = 0.05
     hold_s: float = 0.2
     window_s: float = 0.5
-    timeout_s: float = 10.0
-    derivative_window_s: float = 0.5
+    timeout_s: float = 15.0
+    derivative_window_s: float | None = None   # None: auto from the calibration noise
+    jump_mm: float = 2.0
     sensors: str = "all"
-    chunk_s: float = 0.1
+    chunk_s: float = 0.25
     vent_timeout_s: float = 10.0
 
 
@@ -113,8 +117,8 @@ class Plan:
     order_method: str = "auto"
     shuffle: bool = True
     transient_repeats: int | None = None
-    est_settle_s: float = 1.5
-    est_vent_s: float = 2.0
+    est_settle_s: float = 6.0
+    est_vent_s: float = 5.0
     sha256: str = ""
 
     # ------------------------------------------------------------ configurations
@@ -146,7 +150,22 @@ def _design_configs(d: dict[str, Any], actuators: list[str], p_min: np.ndarray,
     if kind == "factorial":
         levels = _factorial_levels(d, actuators, p_min, path, where)
         grids = np.meshgrid(*levels, indexing="ij")
-        return np.stack([g.ravel() for g in grids], axis=1)
+        out = np.stack([g.ravel() for g in grids], axis=1)
+        frac = d.get("fraction", False)
+        if not isinstance(frac, bool):
+            raise InputError(f"{path}: field '{where}.fraction' must be true or false")
+        if frac:
+            # regular L^(n-1) fraction, defining relation: level indices sum to 0 mod L
+            # (for 3^(6-1) resolution VI: main effects and two-factor interactions clear)
+            sizes = {len(lv) for lv in levels if len(lv) > 1}
+            if len(sizes) != 1:
+                raise InputError(f"{path}: field '{where}.fraction' needs the same number of "
+                                 "levels (at least 2) for every varied actuator")
+            big = sizes.pop()
+            idx = np.stack([g.ravel() for g in np.meshgrid(
+                *[np.arange(len(lv)) for lv in levels], indexing="ij")], axis=1)
+            out = out[idx.sum(axis=1) % big == 0]
+        return out
     if kind == "list":
         rows = d.get("configs")
         if not isinstance(rows, list) or not rows:
@@ -308,8 +327,9 @@ def load_plan(path: str | os.PathLike) -> Plan:
         hold_s=_positive(s, "hold_s", d.hold_s, path, "settle", allow_zero=True),
         window_s=_positive(s, "window_s", d.window_s, path, "settle"),
         timeout_s=_positive(s, "timeout_s", d.timeout_s, path, "settle"),
-        derivative_window_s=_positive(s, "derivative_window_s", d.derivative_window_s, path,
-                                      "settle"),
+        derivative_window_s=(None if s.get("derivative_window_s", "auto") in ("auto", None)
+                             else _positive(s, "derivative_window_s", 1.0, path, "settle")),
+        jump_mm=_positive(s, "jump_mm", d.jump_mm, path, "settle", allow_zero=True),
         sensors=sensors,
         chunk_s=_positive(s, "chunk_s", d.chunk_s, path, "settle"),
         vent_timeout_s=_positive(s, "vent_timeout_s", d.vent_timeout_s, path, "settle",
@@ -339,8 +359,8 @@ def load_plan(path: str | os.PathLike) -> Plan:
     est = _section(doc, "estimate", path)
     return Plan(path=path, name=name, designs=design, repeats=repeats, seed=seed, settle=settle,
                 outliers=outliers, order_method=method, shuffle=shuffle, transient_repeats=trep,
-                est_settle_s=_positive(est, "settle_s", 1.5, path, "estimate", True),
-                est_vent_s=_positive(est, "vent_s", 2.0, path, "estimate", True),
+                est_settle_s=_positive(est, "settle_s", 6.0, path, "estimate", True),
+                est_vent_s=_positive(est, "vent_s", 5.0, path, "estimate", True),
                 sha256=sha256_file(path))
 
 
@@ -507,7 +527,7 @@ def schedule(passes: list[list[int]], repeats: int, seed: int, shuffle: bool = T
 def estimate_rig_time(n_trials: int, n_passes: int, plan: Plan) -> float:
     """Rig seconds a sweep needs: per trial the settle time, hold and window; per pass a vent."""
     s = plan.settle
-    per_trial = plan.est_settle_s + s.hold_s + s.window_s + 0.5 * s.chunk_s
+    per_trial = plan.est_settle_s + s.window_s + 0.5 * s.chunk_s
     return n_trials * per_trial + n_passes * plan.est_vent_s
 
 

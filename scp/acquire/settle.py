@@ -1,0 +1,319 @@
+"""Equilibrium detection on tracker samples (paper section 2.2).
+
+"A configuration was considered stable when translational and rotational velocity norms
+remained below 0.1 mm/s and 0.05 deg/s, respectively, for a continuous 200 ms interval.
+Once these conditions were satisfied, a 500 ms time-averaging window was applied."
+
+Velocities are not raw differences of samples: with a few tenths of a millimetre of
+tracker noise at 100 Hz, a first difference has a noise of tens of mm/s, hundreds of
+times the threshold. Each velocity component is instead the slope of a least-squares
+line through the samples of the last ``derivative_window_s`` seconds (a causal,
+first-order Savitzky-Golay derivative). For white noise of standard deviation sigma, n
+samples spread evenly over a window W give a slope with standard deviation
+
+    sigma_v = sigma * sqrt(12 / (n * W**2))          (see speed_noise_floor)
+
+so the window is what makes the 0.1 mm/s criterion meaningful: e.g. sigma = 0.03 mm,
+100 Hz, W = 0.5 s gives sigma_v = 0.029 mm/s. A sample counts as still when, for every
+sensor considered, the norm of (vx, vy, vz) is below ``speed_mm_s`` and the norm of
+(droll, dpitch, dyaw)/dt is below ``rate_deg_s``; until a full derivative window of
+samples exists, a sample is never still. The trial has settled at the first sample
+that ends an unbroken run of still samples at least ``hold_s`` long.
+
+The window is best chosen from the tracker's measured noise (the calibration records it):
+:func:`auto_derivative_window` returns the shortest window whose noise floor is a quarter
+of each threshold, e.g. 2.0 s for 0.2 mm and 0.05 deg of noise at 100 Hz.
+
+Tracker jumps. Near the field's symmetry axis an electromagnetic tracker's position
+readings jump by millimetres for a fraction of a second (paper section 4). A jump is an
+isolated sample-to-sample change larger than ``jump_mm`` (default 2 mm, ten times the
+difference noise of a 0.2 mm tracker) whose neighbouring changes are small; a two-sample
+spike (out and straight back) counts too. For the speed estimate the jumps are removed
+(their steps subtracted from the rest of the record), so a still arm in the jump zone can
+still be seen to be still; real motion that fast is never isolated (its neighbouring
+changes are large too) and is left alone. The averaged window itself is not corrected:
+:func:`jump_flags` lets the runner count jumps in it, and such trials are set aside in
+aggregation (scp.acquire.outliers).
+
+Angles are unwrapped in time before the fit, so a reading crossing +-180 deg is not
+taken for motion. Everything is vectorised over samples with cumulative sums (O(k));
+:class:`SettleDetector` runs the same computation incrementally on chunks as they are
+read from the rig, so a trial costs a few numpy calls per chunk, not Python per sample.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def speed_noise_floor(sigma: float, rate_hz: float, window_s: float) -> float:
+    """Standard deviation of a regression slope over ``window_s`` of white noise ``sigma``."""
+    n = max(int(round(rate_hz * window_s)), 2)
+    return float(sigma * np.sqrt(12.0 / (n * window_s ** 2)))
+
+
+def auto_derivative_window(noise_mm: float, noise_deg: float, rate_hz: float,
+                           speed_mm_s: float = 0.1, rate_deg_s: float = 0.05,
+                           margin: float = 4.0, lo: float = 0.2, hi: float = 5.0) -> float:
+    """The shortest regression window (s) whose slope noise is ``1/margin`` of each threshold.
+
+    sigma_v = sigma sqrt(12 / (rate W^3))  =>  W = (margin sigma sqrt(12 / rate) / thr)^(2/3),
+    clipped to [lo, hi] and rounded up to 0.05 s.
+    """
+    need = 0.0
+    for sigma, thr in ((noise_mm, speed_mm_s), (noise_deg, rate_deg_s)):
+        if sigma > 0 and thr > 0 and rate_hz > 0:
+            need = max(need, (margin * sigma * np.sqrt(12.0 / rate_hz) / thr) ** (2.0 / 3.0))
+    return float(np.clip(np.ceil(need / 0.05 - 1e-9) * 0.05, lo, hi))
+
+
+def jump_flags(pos: np.ndarray, jump_mm: float) -> np.ndarray:
+    """(k, ...) bool: True at sample i when the step from i-1 to i is a tracker jump.
+
+    pos: (k, ..., 3) positions (mm). A jump is a step longer than ``jump_mm`` whose
+    neighbouring steps are shorter than half of it, or one of a two-sample spike (two long
+    steps that nearly cancel, with short steps around them).
+    """
+    pos = np.asarray(pos, dtype=float)
+    k = len(pos)
+    out = np.zeros(pos.shape[:-1], bool)
+    if k < 2 or not np.isfinite(jump_mm) or jump_mm <= 0:
+        return out
+    d = np.diff(pos, axis=0)
+    mag = np.linalg.norm(d, axis=-1)                       # (k-1, ...)
+    big = mag > jump_mm
+    small = mag < 0.5 * jump_mm
+    pad = np.ones((1,) + mag.shape[1:], bool)
+    prev_small = np.concatenate([pad, small[:-1]])
+    next_small = np.concatenate([small[1:], pad])
+    step = big & prev_small & next_small
+    # spike: big at i and i+1, cancelling, small at i-1 and i+2
+    if len(mag) >= 2:
+        pair = big[:-1] & big[1:] & (np.linalg.norm(d[:-1] + d[1:], axis=-1) < 0.5 * jump_mm)
+        before = np.concatenate([pad, small[:-2]]) if len(mag) > 2 else pad
+        after = np.concatenate([small[2:], pad]) if len(mag) > 2 else pad
+        pair &= before & after
+        spike = np.zeros_like(step)
+        spike[:-1] |= pair
+        spike[1:] |= pair
+        step |= spike
+    out[1:] = step
+    return out
+
+
+def remove_jumps(pos: np.ndarray, jump_mm: float) -> np.ndarray:
+    """Positions with the jump steps (:func:`jump_flags`) subtracted from the rest."""
+    pos = np.asarray(pos, dtype=float)
+    flags = jump_flags(pos, jump_mm)
+    if not flags.any():
+        return pos
+    d = np.zeros_like(pos)
+    d[1:] = np.diff(pos, axis=0)
+    return pos - np.cumsum(np.where(flags[..., None], d, 0.0), axis=0)
+
+
+def regression_slopes(t: np.ndarray, y: np.ndarray, window_s: float) -> np.ndarray:
+    """Causal least-squares slopes: out[k] = slope of y over samples with t in
+    (t[k] - window_s, t[k]]; NaN where fewer than a full window of samples precede k.
+
+    t: (k,) increasing; y: (k, ...) any trailing shape. Returns an array like y.
+    """
+    t = np.asarray(t, dtype=float)
+    y = np.asarray(y, dtype=float)
+    k = len(t)
+    out = np.full(y.shape, np.nan)
+    if k < 3:
+        return out
+    tt = t - t[0]
+    yy = y - y[0]
+    flat = yy.reshape(k, -1)
+    start = np.searchsorted(tt, tt - window_s, side="right")
+    # a full window needs samples reaching back window_s (within one sample interval)
+    dt = float(np.median(np.diff(tt))) if k > 1 else 0.0
+    full = tt - tt[start] >= window_s - 1.5 * dt
+    z = np.zeros(1)
+    c0 = np.concatenate([z, np.arange(1, k + 1, dtype=float)])
+    c1 = np.concatenate([z, np.cumsum(tt)])
+    c2 = np.concatenate([z, np.cumsum(tt * tt)])
+    cy = np.concatenate([np.zeros((1, flat.shape[1])), np.cumsum(flat, axis=0)])
+    cty = np.concatenate([np.zeros((1, flat.shape[1])), np.cumsum(tt[:, None] * flat, axis=0)])
+    end = np.arange(1, k + 1)
+    n = c0[end] - c0[start]
+    st = c1[end] - c1[start]
+    stt = c2[end] - c2[start]
+    sy = cy[end] - cy[start]
+    sty = cty[end] - cty[start]
+    den = n * stt - st * st
+    ok = full & (n >= 3) & (den > 0)
+    slope = np.full(flat.shape, np.nan)
+    slope[ok] = (n[ok, None] * sty[ok] - st[ok, None] * sy[ok]) / den[ok, None]
+    out = slope.reshape(y.shape)
+    return out
+
+
+def unwrap_angles(pose: np.ndarray) -> np.ndarray:
+    """Unwrap the three angle columns (deg) of a (k, ..., 6) pose array along time."""
+    out = np.array(pose, dtype=float, copy=True)
+    if len(out) > 1:
+        out[..., 3:6] = np.unwrap(out[..., 3:6], period=360.0, axis=0)
+    return out
+
+
+def still_mask(t: np.ndarray, pose: np.ndarray, speed_mm_s: float, rate_deg_s: float,
+               derivative_window_s: float, sensors: np.ndarray | None = None,
+               jump_mm: float | None = 2.0) -> np.ndarray:
+    """(k,) bool: is the rig still at each sample (all chosen sensors below both thresholds).
+
+    pose: (k, n_sensors, 6) or (k, 6); sensors: indices of the sensors to consider (all);
+    jump_mm: tracker jumps larger than this are removed first (None: no removal).
+    """
+    p = np.asarray(pose, dtype=float)
+    if p.ndim == 2:
+        p = p[:, None, :]
+    if sensors is not None:
+        p = p[:, sensors, :]
+    p = unwrap_angles(p)
+    if jump_mm:
+        p[..., 0:3] = remove_jumps(p[..., 0:3], jump_mm)
+    v = regression_slopes(t, p, derivative_window_s)
+    trans = np.sqrt(np.sum(v[..., 0:3] ** 2, axis=-1))    # (k, s)
+    rot = np.sqrt(np.sum(v[..., 3:6] ** 2, axis=-1))
+    with np.errstate(invalid="ignore"):
+        still = (trans < speed_mm_s) & (rot < rate_deg_s)
+    return np.all(still, axis=1)
+
+
+def first_hold(t: np.ndarray, still: np.ndarray, hold_s: float,
+               run_start: float | None = None) -> tuple[int | None, float | None]:
+    """First index ending a still run of at least ``hold_s``; and the run start carried out.
+
+    run_start: the start time of a still run that was in progress before t[0] (or None).
+    Returns (index or None, run start time at the last sample or None).
+    """
+    k = len(t)
+    if k == 0:
+        return None, run_start
+    idx = np.arange(k)
+    last_false = np.maximum.accumulate(np.where(~still, idx, -1))
+    first_t = run_start if run_start is not None else t[0]
+    safe = np.clip(last_false + 1, 0, k - 1)
+    start_t = np.where(last_false >= 0, t[safe], first_t)
+    held = still & (t - start_t >= hold_s - 1e-9)
+    hit = int(np.argmax(held)) if held.any() else None
+    carry = float(start_t[-1]) if still[-1] else None
+    return hit, carry
+
+
+@dataclass
+class SettleResult:
+    index: int | None          # sample index at which the hold completed (None: never)
+    time_s: float | None       # time of that sample since t_command
+
+
+class SettleDetector:
+    """Incremental settling detector: feed chunks of samples, get the settle index once.
+
+    The whole trial record is kept (it is the transient); each feed recomputes speeds only
+    for the new samples, using a look-back of one derivative window.
+    """
+
+    def __init__(self, speed_mm_s: float, rate_deg_s: float, hold_s: float,
+                 derivative_window_s: float, sensors: np.ndarray | None = None,
+                 jump_mm: float | None = 2.0):
+        self.jump_mm = jump_mm
+        self.speed_mm_s = speed_mm_s
+        self.rate_deg_s = rate_deg_s
+        self.hold_s = hold_s
+        self.window = derivative_window_s
+        self.sensors = sensors
+        self._t: list[np.ndarray] = []
+        self._p: list[np.ndarray] = []
+        self._n = 0
+        self._tail_t = np.zeros(0)
+        self._tail_p: np.ndarray | None = None
+        self._run_start: float | None = None
+        self.index: int | None = None
+
+    @property
+    def n_samples(self) -> int:
+        return self._n
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """All samples fed so far: (t, pose)."""
+        if not self._t:
+            return np.zeros(0), np.zeros((0, 0, 6))
+        return np.concatenate(self._t), np.concatenate(self._p, axis=0)
+
+    def feed(self, t: np.ndarray, pose: np.ndarray) -> int | None:
+        """Add samples; return the settle index (into all samples fed) once it is known."""
+        t = np.asarray(t, dtype=float)
+        pose = np.asarray(pose, dtype=float)
+        if pose.ndim == 2:
+            pose = pose[:, None, :]
+        if len(t) == 0:
+            return self.index
+        self._t.append(t)
+        self._p.append(pose)
+        base = self._n
+        self._n += len(t)
+        if self.index is not None:
+            return self.index
+        if self._tail_p is None:
+            tail_t, tail_p = t, pose
+        else:
+            tail_t = np.concatenate([self._tail_t, t])
+            tail_p = np.concatenate([self._tail_p, pose], axis=0)
+        n_old = len(tail_t) - len(t)
+        still = still_mask(tail_t, tail_p, self.speed_mm_s, self.rate_deg_s, self.window,
+                           self.sensors, self.jump_mm)[n_old:]
+        hit, self._run_start = first_hold(t, still, self.hold_s, self._run_start)
+        if hit is not None:
+            self.index = base + hit
+        # keep one derivative window (plus margin) of look-back for the next chunk
+        keep = np.searchsorted(tail_t, tail_t[-1] - 1.5 * self.window - 1e-9)
+        self._tail_t = tail_t[keep:]
+        self._tail_p = tail_p[keep:]
+        return self.index
+
+
+def settle_index(t: np.ndarray, pose: np.ndarray, speed_mm_s: float = 0.1,
+                 rate_deg_s: float = 0.05, hold_s: float = 0.2,
+                 derivative_window_s: float = 0.5, t_command: float | None = None,
+                 timeout_s: float | None = None, sensors: np.ndarray | None = None,
+                 jump_mm: float | None = 2.0) -> SettleResult:
+    """The settle point of a whole record (pure function of the sample arrays).
+
+    Returns the first sample at which translational and rotational speeds have stayed
+    below their thresholds continuously for ``hold_s`` (paper section 2.2), or None
+    (index and time) when that never happens, or only after ``timeout_s`` past
+    ``t_command`` (default: the first sample time).
+    """
+    t = np.asarray(t, dtype=float)
+    if len(t) == 0:
+        return SettleResult(None, None)
+    t0 = float(t[0]) if t_command is None else float(t_command)
+    still = still_mask(t, pose, speed_mm_s, rate_deg_s, derivative_window_s, sensors, jump_mm)
+    hit, _ = first_hold(t, still, hold_s)
+    if hit is None or (timeout_s is not None and t[hit] - t0 > timeout_s):
+        return SettleResult(None, None)
+    return SettleResult(hit, float(t[hit] - t0))
+
+
+def window_mean(t: np.ndarray, pose: np.ndarray, start: int, window_s: float
+                ) -> tuple[np.ndarray, np.ndarray, int]:
+    """Mean and std of the samples in (t[start], t[start] + window_s] (paper: the 500 ms
+    averaging window after the hold). Angles are averaged unwrapped, then wrapped to
+    [-180, 180). Returns (mean (..., 6), std (..., 6), number of samples)."""
+    t = np.asarray(t, dtype=float)
+    lo = start + 1
+    hi = int(np.searchsorted(t, t[start] + window_s + 1e-9, side="right"))
+    seg = unwrap_angles(np.asarray(pose, dtype=float)[lo:hi])
+    if len(seg) == 0:
+        shape = np.asarray(pose).shape[1:]
+        return np.full(shape, np.nan), np.full(shape, np.nan), 0
+    mean = seg.mean(axis=0)
+    std = seg.std(axis=0, ddof=1) if len(seg) > 1 else np.zeros_like(mean)
+    mean[..., 3:6] = (mean[..., 3:6] + 180.0) % 360.0 - 180.0
+    return mean, std, len(seg)

@@ -1,0 +1,137 @@
+"""The settling detector on synthetic signals: settles, never settles, noisy, chunked."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from scp.acquire.settle import (
+    SettleDetector,
+    regression_slopes,
+    settle_index,
+    speed_noise_floor,
+    still_mask,
+    window_mean,
+)
+
+RATE = 100.0
+
+
+def step_response(duration=6.0, tau=0.5, amp=20.0, noise=0.0, ang_noise=0.0, seed=0,
+                  sensors=2):
+    """A first-order step of every coordinate: x(t) = amp (1 - exp(-t/tau))."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(0, duration, 1 / RATE)
+    base = amp * (1 - np.exp(-t / tau))
+    pose = np.repeat(base[:, None, None], sensors, axis=1).repeat(6, axis=2) * 1.0
+    pose[..., 3:] *= 0.1                       # degrees: smaller amplitude
+    pose[..., :3] += rng.normal(0, noise, pose[..., :3].shape) if noise else 0
+    pose[..., 3:] += rng.normal(0, ang_noise, pose[..., 3:].shape) if ang_noise else 0
+    return t, pose
+
+
+def analytic_settle(tau, amp_mm, amp_deg, thr_mm, thr_deg):
+    """Time at which |v| of the exponential drops under both thresholds (3 components)."""
+    t_mm = tau * np.log(np.sqrt(3) * amp_mm / (tau * thr_mm))
+    t_deg = tau * np.log(np.sqrt(3) * amp_deg / (tau * thr_deg))
+    return max(t_mm, t_deg)
+
+
+def test_regression_slope_of_a_line_is_exact():
+    t = np.arange(0, 2, 0.01)
+    y = np.stack([3.0 * t + 1, -0.5 * t], axis=1)
+    s = regression_slopes(t, y, 0.25)
+    assert np.all(np.isnan(s[:20]))            # no full window yet
+    assert np.allclose(s[30:], [3.0, -0.5])
+
+
+def test_noise_free_step_settles_when_the_analytic_speed_drops_plus_hold():
+    t, pose = step_response()
+    res = settle_index(t, pose, 0.1, 0.05, hold_s=0.2, derivative_window_s=0.1)
+    assert res.index is not None
+    expect = analytic_settle(0.5, 20.0, 2.0, 0.1, 0.05)
+    # the causal regression lags by about half its window; then the 200 ms hold
+    assert expect + 0.2 <= res.time_s <= expect + 0.2 + 0.1 + 0.03
+
+
+def test_never_settles_when_it_keeps_moving():
+    t = np.arange(0, 5, 1 / RATE)
+    pose = np.zeros((len(t), 2, 6))
+    pose[:, 1, 0] = 2.0 * np.sin(2 * np.pi * 0.5 * t)       # 0.5 Hz sway of the tip
+    assert settle_index(t, pose).index is None
+    # and creep slower than a still rig but above threshold (0.15 mm/s) never settles
+    pose = np.zeros((len(t), 2, 6))
+    pose[:, 0, 2] = 0.15 * t
+    assert settle_index(t, pose).index is None
+    pose[:, 0, 2] = 0.05 * t                                 # below threshold: settles
+    assert settle_index(t, pose).index is not None
+
+
+def test_timeout_turns_a_late_settle_into_none():
+    t, pose = step_response(tau=0.8)
+    res = settle_index(t, pose, derivative_window_s=0.1)
+    assert res.index is not None
+    assert settle_index(t, pose, derivative_window_s=0.1, timeout_s=res.time_s - 0.05).index \
+        is None
+
+
+def test_noisy_tracker_settles_with_the_regression_window_and_not_with_differences():
+    noise, ang = 0.03, 0.01
+    t, pose = step_response(noise=noise, ang_noise=ang, seed=1, duration=8.0)
+    # a raw first difference has a noise of sqrt(2) * 0.03 * 100 = 4 mm/s: never still
+    raw = np.diff(pose[:, :, :3], axis=0) * RATE
+    assert np.median(np.linalg.norm(raw, axis=2)) > 1.0
+    res = settle_index(t, pose, derivative_window_s=0.5)
+    assert res.index is not None
+    expect = analytic_settle(0.5, 20.0, 2.0, 0.1, 0.05)
+    assert expect < res.time_s < expect + 1.5
+    # the documented noise floor is what makes it work
+    assert 3 * speed_noise_floor(noise, RATE, 0.5) < 0.1
+
+
+def test_a_jump_in_the_readings_restarts_the_hold():
+    t, pose = step_response(duration=6.0)
+    base = settle_index(t, pose, derivative_window_s=0.2)
+    k = base.index - 5
+    pose2 = pose.copy()
+    pose2[k:, 1, 0] += 5.0                       # the reading jumps by 5 mm and stays
+    res = settle_index(t, pose2, derivative_window_s=0.2)
+    assert res.index is not None and res.time_s >= t[k] + 0.2 + 0.2 - 1e-9
+
+
+def test_angle_wrap_is_not_motion():
+    t = np.arange(0, 3, 1 / RATE)
+    pose = np.zeros((len(t), 1, 6))
+    pose[:, 0, 5] = 179.99 + np.where(np.arange(len(t)) % 2 == 0, 0.0, 0.02)
+    pose[:, 0, 5] = (pose[:, 0, 5] + 180) % 360 - 180         # flips between +179.99, -179.99
+    assert still_mask(t, pose, 0.1, 0.05, 0.5)[60:].all()
+    mean, std, n = window_mean(t, pose, 100, 0.5)
+    assert n == 50 and abs(abs(mean[0, 5]) - 180.0) < 0.02 and std[0, 5] < 0.02
+
+
+@pytest.mark.parametrize("chunk", [1, 7, 10, 55, 1000])
+def test_incremental_detector_matches_the_whole_record(chunk):
+    t, pose = step_response(noise=0.03, ang_noise=0.005, seed=2)
+    whole = settle_index(t, pose, derivative_window_s=0.3).index
+    det = SettleDetector(0.1, 0.05, 0.2, 0.3)
+    for a in range(0, len(t), chunk):
+        det.feed(t[a:a + chunk], pose[a:a + chunk])
+    assert det.index == whole
+    tt, pp = det.arrays()
+    assert np.array_equal(tt, t) and np.array_equal(pp, pose)
+
+
+def test_sensor_selection():
+    t = np.arange(0, 4, 1 / RATE)
+    pose = np.zeros((len(t), 2, 6))
+    pose[:, 0, 0] = np.sin(t * 5)               # the first sensor sways, the tip is still
+    assert settle_index(t, pose).index is None
+    assert settle_index(t, pose, sensors=np.array([1])).index is not None
+
+
+def test_window_mean_averages_the_samples_after_the_settle_point():
+    t = np.arange(0, 2, 0.01)
+    pose = np.zeros((len(t), 1, 6))
+    pose[:, 0, 0] = np.where(t > 1.0 + 1e-9, 2.0, 0.0)
+    mean, std, n = window_mean(t, pose, 100, 0.5)              # window (1.0, 1.5]
+    assert n == 50 and mean[0, 0] == pytest.approx(2.0) and std[0, 0] == pytest.approx(0.0)
