@@ -527,9 +527,11 @@ def _first_order_transients(K: np.ndarray, T: np.ndarray, c: np.ndarray, n_steps
     t = np.arange(0.0, 3.0, 0.02)
     u_prev = np.zeros(n)
     parts = []
-    for step in range(n_steps):
+    for step in range(-1, n_steps):
         u = u_prev + rng.uniform(10, 60, n) * (rng.random(n) < 0.7)
         u[step % n] += 40.0
+        if step < 0:
+            u = u_prev.copy()        # a zero vector commanded from vented: no step at all
         y = (K @ u_prev + c)[:, None] + sum(
             K[:, [j]] * (u[j] - u_prev[j]) * (1 - np.exp(-t / T[:, [j]])) for j in range(n))
         y = y + rng.normal(0, 0.01, y.shape)
@@ -577,6 +579,7 @@ def test_identify_with_transients_reports_dc_gains_beside_static_gains(tmp_path,
             assert g["numerator"][-1] / g["denominator"][-1] == pytest.approx(g["dc_gain"])
             if sec["order"] == 1:
                 assert 1 / g["denominator"][-1] == pytest.approx(T[i, j], rel=0.1)
+    assert any("1 of 9 transients have no input step" in w for w in doc["warnings"])
     assert json.loads(stdout)["transfer_functions"]["outputs"]["x"]["order"] >= 1
     assert "DC gain" in err
     # the model stays the affine kind solve inverts

@@ -158,6 +158,13 @@ def _output_transfer_functions(tfest: Any, frame: Any, path: str, model: Any, i:
     in_cols = [c.column for c in model.inputs]
     names = [c.name for c in model.inputs]
     segs = tfest.segments_from_transients(frame, ch.column, in_cols, where=str(path))
+    # A transient whose set-point did not change (e.g. a zero vector commanded from vented)
+    # has no step to identify a G_xj from; it is left out of both fit and validation.
+    stepped = [sg for sg in segs if sg.increments()[0].size]
+    if len(stepped) < len(segs) and i == 0:
+        notes.append(f"transfer functions: {len(segs) - len(stepped)} of {len(segs)} "
+                     f"transients have no input step and are left out")
+    segs = stepped
     if len(segs) < 2:
         raise InputError(f"{path}: {len(segs)} step transient for output '{ch.name}'; "
                          f"need at least 2 (one to fit, one to validate)")
@@ -221,15 +228,16 @@ def _summary_tables(data: Any, fit: Any, model: Any) -> None:
                   f(m["cv_fit_percent"], ".1f"))
     con.print(t)
     g = Table(title="gains ± standard error (output unit per input unit)", title_justify="left")
-    g.add_column("output")
-    for ch in data.inputs:
-        g.add_column(ch.name, justify="right", no_wrap=True)
-    g.add_column("offset", justify="right", no_wrap=True)
-    for i, ch in enumerate(data.outputs):
-        se = fit.metrics[i].gain_stderr
-        cells = [f"{fit.gain[i, j]:.3g}±{f(se[j], '.2g')}" for j in range(len(data.inputs))]
-        cells.append(f"{fit.offset[i]:.4g}±{f(fit.metrics[i].offset_stderr, '.2g')}")
-        g.add_row(ch.name, *cells)
+    g.add_column("input", no_wrap=True)
+    for ch in data.outputs:
+        g.add_column(f"{ch.name} ({ch.unit})" if ch.unit else ch.name, justify="right",
+                     no_wrap=True)
+    for j, inp in enumerate(data.inputs):
+        g.add_row(f"{inp.name} ({inp.unit})" if inp.unit else inp.name,
+                  *[f"{fit.gain[i, j]:.4g} ± {f(fit.metrics[i].gain_stderr[j], '.2g')}"
+                    for i in range(len(data.outputs))])
+    g.add_row("offset", *[f"{fit.offset[i]:.4g} ± {f(fit.metrics[i].offset_stderr, '.2g')}"
+                          for i in range(len(data.outputs))])
     con.print(g)
     ident = model.extra["identification"]
     line = (f"condition of [P, 1]: {f(ident['condition'])} "
@@ -274,6 +282,8 @@ def _summary_tables(data: Any, fit: Any, model: Any) -> None:
 def command(dataset: str, output: str, outputs: str | None, folds: int, seed: int,
             transients: str | None, as_json: bool) -> None:
     """Fit the quasi-static model (Eq. 5) to DATASET and write it to --output."""
+    from rich.markup import escape
+
     from scp import console
     from scp.errors import InputError
     from scp.model import save_model
@@ -288,7 +298,7 @@ def command(dataset: str, output: str, outputs: str | None, folds: int, seed: in
         made_from["transients"] = transients
     doc = save_model(output, model, inputs=made_from)
     for w in model.extra["warnings"]:
-        console.warn(w)
+        console.warn(escape(w))
     _summary_tables(data, fit, model)
     console.info(f"wrote {output}")
     if as_json:

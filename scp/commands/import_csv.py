@@ -19,12 +19,14 @@ import click
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary on stdout.")
 def command(csv_file: str, map_file: str, output: str, as_json: bool) -> None:
     """Convert CSV_FILE to an scp dataset with the column mapping given by --map."""
+    from rich.markup import escape
+
     from scp import console
     from scp.identify.importer import convert_csv
 
     result = convert_csv(csv_file, map_file, output)
     for w in result.warnings:
-        console.warn(w)
+        console.warn(escape(w))
     meta = result.meta
     summary = {
         "dataset": output,
