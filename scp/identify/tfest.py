@@ -274,18 +274,21 @@ class MisoTF:
         """
         self._check_segment(segment)
         if method == "exact":
-            design = _Design([segment], self.n_inputs, time_unit=1.0)
-            dev = np.zeros(design.n_rows)
-            for j in range(self.n_inputs):
-                if not any(self.numerators[j]):
-                    continue
-                b, a = np.asarray(self.numerators[j]), np.asarray(self.denominators[j])
-                cols = design.input_block(j, a, b.size - 1, self.delay)
-                dev += cols @ b[::-1]
-            return segment.y0 + dev
+            return segment.y0 + self._deviations([segment])
         if method == "control":
             return segment.y0 + self._simulate_control(segment)
         raise InputError(f"simulate: field 'method' must be 'exact' or 'control', got {method!r}")
+
+    def _deviations(self, segments: Sequence[Segment]) -> np.ndarray:
+        """Simulated deviations from y0 of all segments, stacked (one exact superposition)."""
+        design = _Design(segments, self.n_inputs, time_unit=1.0)
+        dev = np.zeros(design.n_rows)
+        for j in range(self.n_inputs):
+            if not any(self.numerators[j]):
+                continue
+            b, a = np.asarray(self.numerators[j]), np.asarray(self.denominators[j])
+            dev += design.input_block(j, a, b.size - 1, self.delay) @ b[::-1]
+        return dev
 
     def _simulate_control(self, seg: Segment) -> np.ndarray:
         import control
@@ -314,9 +317,11 @@ class MisoTF:
     def evaluate(self, segments: Sequence[Segment]) -> float:
         """Pooled fit percent of the model on ``segments`` (deviation signals concatenated)."""
         segs = _check_segments(segments, "evaluate")
+        for s in segs:
+            self._check_segment(s)
         y = np.concatenate([s.y - s.y0 for s in segs])
-        yhat = np.concatenate([self.simulate(s) - s.y0 for s in segs])
-        return fit_percent(y, yhat)
+        with _single_thread_blas():
+            return fit_percent(y, self._deviations(segs))
 
     def segment_fits(self, segments: Sequence[Segment]) -> np.ndarray:
         """MATLAB compare's fit percent of each segment on its own."""
@@ -609,6 +614,71 @@ class _Design:
         # columns are s'^i/A'(s') in normalised time; convert to s^i/A(s): factor T^(i-n)
         n = a_n.size - 1
         return cols * self.time_unit ** (n - np.arange(nz + 1))[None, :]
+
+
+class _CompressedDesign:
+    """The same least-squares problem as :class:`_Design`, with sweep segments compressed.
+
+    For segments on one uniform grid whose input steps once, at t = 0 (what ``scp sweep``
+    records), the model at lag k is ``du_s . c[k]`` with ``c_j[k] = S_j[k] b_j``, so
+
+        sum_s (y_sk - du_s . c[k])^2 = ||L_k' c[k] - L_k^+ r_k||^2 + const,
+
+    with ``Q_k = sum_s du_s du_s' = L_k L_k'`` and ``r_k = sum_s du_s y_sk`` over the segments
+    still running at lag k. The residual then has n_inputs rows per lag instead of one per sample
+    (hundreds of times fewer) and the same minimiser. Other segments keep their raw rows.
+    """
+
+    def __init__(self, segments: Sequence[Segment], n_inputs: int, time_unit: float) -> None:
+        self.n_inputs = n_inputs
+        groups: dict[float, list[Segment]] = {}
+        rest = []
+        for seg in segments:
+            idx, _ = seg.increments()
+            dts = np.diff(seg.t)
+            dt = float(np.median(dts))
+            if idx.tolist() == [0] and np.max(np.abs(dts - dt)) <= 1e-6 * dt:
+                groups.setdefault(float(f"{dt / time_unit:.9g}"), []).append(seg)
+            else:
+                rest.append(seg)
+        self.groups = []
+        targets = []
+        for dt, segs in groups.items():
+            kmax = max(sg.t.size for sg in segs)
+            du = np.array([sg.u[0] - sg.u0 for sg in segs])  # (n_s, n_in)
+            yv = np.zeros((len(segs), kmax))
+            mask = np.zeros((len(segs), kmax))
+            for i, sg in enumerate(segs):
+                yv[i, : sg.t.size] = sg.y - sg.y0
+                mask[i, : sg.t.size] = 1.0
+            q = np.einsum("sk,si,sj->kij", mask, du, du)
+            r = np.einsum("sk,si->ki", yv, du)
+            lam, vec = np.linalg.eigh(q)  # (k, n), (k, n, n)
+            keep = lam > 1e-12 * np.max(lam, axis=1, keepdims=True)
+            root = np.where(keep, np.sqrt(np.where(keep, lam, 1.0)), 0.0)
+            w = root[:, :, None] * np.swapaxes(vec, 1, 2)  # Lambda^1/2 V'
+            z = np.where(keep, np.einsum("kji,kj->ki", vec, r) / np.where(keep, root, 1.0), 0.0)
+            self.groups.append((dt, kmax, w))
+            targets.append(z.ravel())
+        self.raw = _Design(rest, n_inputs, time_unit) if rest else None
+        if self.raw is not None:
+            targets.append(self.raw.y)
+        self.y = np.concatenate(targets)
+        self.n_rows = self.y.size
+
+    def responses(self, a: np.ndarray, nz: int, tau: float) -> list[Any]:
+        out: list[Any] = [_grid_states(a, nz, g[0], g[1], tau) for g in self.groups]
+        if self.raw is not None:
+            out.append(self.raw.responses(a, nz, tau))
+        return out
+
+    def apply(self, j: int, resp: list[Any]) -> np.ndarray:
+        parts = []
+        for (_, _kmax, w), st in zip(self.groups, resp, strict=False):
+            parts.append((w[:, :, j, None] * st[:, None, :]).reshape(-1, st.shape[1]))
+        if self.raw is not None:
+            parts.append(self.raw.apply(j, resp[-1]))
+        return np.vstack(parts) if len(parts) > 1 else parts[0]
 
 
 def _scale_den(a: np.ndarray, unit: float) -> np.ndarray:
@@ -1002,7 +1072,8 @@ def _fit_miso(segments, order, n_zeros, delay, max_delay, denominator, dc_gains,
     tau_n = None if tau_fixed is None else tau_fixed / unit
 
     # 1. common-denominator initialisation: scan rates (and delays), SRIVC, OE refinement
-    common = _Problem(design, order, nz, active, True, tau_n, tau_b, dc)
+    packed = _CompressedDesign(segs, n_in, unit)  # same minimiser, far fewer residual rows
+    common = _Problem(packed, order, nz, active, True, tau_n, tau_b, dc)
     delays = [tau_n] if tau_n is not None else list(np.linspace(0.0, tau_b[1], 5))
     best_p, best_c = None, math.inf
     for d0 in delays:
@@ -1028,7 +1099,7 @@ def _fit_miso(segments, order, n_zeros, delay, max_delay, denominator, dc_gains,
 
     # 2. MATLAB's MISO structure: a denominator per input, started from the common one
     if not shared:
-        sep = _Problem(design, order, nz, active, False, tau_n, tau_b, dc)
+        sep = _Problem(packed, order, nz, active, False, tau_n, tau_b, dc)
         p_sep0 = np.tile(p_common[:order], len(active))
         if tau_n is None:
             p_sep0 = np.append(p_sep0, p_common[-1])
@@ -1036,7 +1107,8 @@ def _fit_miso(segments, order, n_zeros, delay, max_delay, denominator, dc_gains,
         if sep.cost(p_sep) <= common.cost(p_common):
             final, p_final = sep, p_sep
 
-    sol = final.solve(p_final)
+    # the numerators and the residual on the raw samples (same least-squares solution)
+    sol = _Problem(design, order, nz, active, final.shared, tau_n, tau_b, dc).solve(p_final)
     dens_n, tau = sol["dens"], sol["tau"]
     nums: list[list[float]] = []
     dens: list[list[float]] = []
