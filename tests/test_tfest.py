@@ -268,6 +268,16 @@ def test_bad_input_raises_input_error():
         fit_percent([1.0, 2.0], [1.0])
 
 
+def test_segments_without_a_step_are_harmless():
+    segs = _sweep([G1], n_seg=10, seed=12)
+    t = np.arange(50) * DT
+    rest = Segment(t=t, u=np.full((50, 1), 70.0), y=4.0 + 0.001 * np.sin(t), u0=[70.0])
+    model = fit_miso([*segs, rest], 1, delay=0.0)
+    _close(model.poles()[0], control.poles(G1))
+    np.testing.assert_allclose(model.simulate(rest), 4.0)
+    assert model.evaluate(segs) > 98
+
+
 def test_no_warning_for_well_excited_data():
     segs = _sweep([G1, G2], n_seg=20, seed=8)
     with warnings.catch_warnings():

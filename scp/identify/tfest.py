@@ -593,18 +593,22 @@ class _Design:
             yield rows, np.full(kmax - 1, key)
 
     def responses(self, a: np.ndarray, nz: int, tau: float) -> list[tuple[Any, np.ndarray]]:
-        """Per lag grid: the basis step responses of 1/A (shared by every input)."""
-        out = [(g, _grid_states(a, nz, g[0], g[1], tau)) for g in self.grids]
+        """Per lag grid: the basis step responses of 1/A (shared by every input).
+
+        The first entry is ``(None, zeros(0, nz+1))``: it carries the width when the segments
+        have no input step at all (their simulated deviation is zero).
+        """
+        out: list[tuple[Any, np.ndarray]] = [(None, np.zeros((0, nz + 1)))]
+        out += [(g, _grid_states(a, nz, g[0], g[1], tau)) for g in self.grids]
         if self.odd is not None:
-            out.append((None, _states_at(a, nz, self.odd[0] - tau)))
+            out.append(("odd", _states_at(a, nz, self.odd[0] - tau)))
         return out
 
     def apply(self, j: int, resp: list[tuple[Any, np.ndarray]]) -> np.ndarray:
-        block = None
-        for g, s in resp:
-            mat = self.odd[1][j] if g is None else g[2][j]
-            part = mat @ s
-            block = part if block is None else block + part
+        block = np.zeros((self.n_rows, resp[0][1].shape[1]))
+        for g, s in resp[1:]:
+            mat = self.odd[1][j] if isinstance(g, str) else g[2][j]
+            block += mat @ s
         return block
 
     def input_block(self, j: int, a: np.ndarray, nz: int, delay_s: float) -> np.ndarray:
