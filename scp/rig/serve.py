@@ -126,6 +126,9 @@ class RigServer:
         self._sock.setblocking(False)
         self._address = self._sock.getsockname()
         self._other_address = self._other.getsockname()
+        # the first read may import or precompute (the simulator loads scipy.signal): do it
+        # now, so the first commands are answered promptly
+        rig.read(0.02)
         self.v0 = float(rig.now())
         self.ready = threading.Event()
 
@@ -328,6 +331,9 @@ class RigServer:
     def summary(self) -> dict[str, Any]:
         out: dict[str, Any] = {"listen": f"{self.address[0]}:{self.address[1]}",
                                "speed": self.speed, "rig_time_s": round(self.rig_time, 6)}
-        out.update({k: int(v) for k, v in sorted(self.counters.items())})
+        counts = dict.fromkeys(("frames", "datagrams", "applied", "refused", "vents",
+                                "malformed_commands", "duplicate_commands"), 0)
+        counts.update(self.counters)
+        out.update({k: int(v) for k, v in sorted(counts.items())})
         out["last_applied_kpa"] = [float(v) for v in self.last_applied]
         return out

@@ -1,0 +1,385 @@
+"""The udp rig against the simulator served over loopback, with real sockets and faults.
+
+Every test uses ephemeral ports on 127.0.0.1, so runs in parallel never collide.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from udp_helpers import (
+    LOOPBACK_YAML,
+    ROOT,
+    SIM_YAML,
+    check_against_truth,
+    open_udp,
+    served,
+    udp_config,
+    wait_for,
+)
+
+from scp.errors import InputError, RigFault, SafetyError
+from scp.rig.serve import Faults, RigServer, parse_speed
+from scp.rig.udp import UdpRig, UdpSettings, parse_address
+from scp.rig.wire import CommandFormat, PoseFormat
+
+P = np.array([250.0, 0.0, 0.0, 150.0, 0.0, 0.0])
+SCP = [sys.executable, "-m", "scp.cli"]
+
+
+def ends_vented(server: RigServer, rec) -> None:
+    """The served simulator's last command came from the client and was a vent."""
+    assert wait_for(rec.vented), f"last command {rec.commands[-1:]}"
+    assert not np.any(rec.inner.setpoint)
+    assert server.counters["vents"] >= 1
+
+
+# ---------------------------------------------------------------- the happy path
+def test_stream_and_command_round_trip() -> None:
+    with served() as (server, rec):
+        with open_udp(server) as rig:
+            inner: UdpRig = rig.inner
+            s = rig.read(1.0)
+            assert 95 <= len(s) <= 101          # 100 Hz for 1 s, minus nothing on loopback
+            assert s.pose.shape[1:] == (2, 6)
+            np.testing.assert_allclose(np.diff(s.t), 0.01, atol=1e-6)
+            check_against_truth(s, rec)
+            t_before = rig.now()
+            rig.command(P)
+            assert wait_for(lambda: len(rec.commands) >= 2)
+            t_applied, p_applied = rec.commands[-1]
+            np.testing.assert_allclose(p_applied, P)
+            s = rig.read(3.0)
+            check_against_truth(s, rec)
+            # no frame from before the command took effect is ever returned
+            assert s.t[0] > t_applied >= t_before
+            # the arm moved, and settled near the simulator's own equilibrium
+            tip_end = s.pose[-50:, 1, :3].mean(axis=0)
+            eq = rec.inner.equilibrium(P)[1, :3]
+            assert np.linalg.norm(tip_end - s.pose[0, 1, :3]) > 5.0
+            assert np.linalg.norm(tip_end - eq) < 3.0
+            st = inner.stats()
+            assert st["acks"] == 2 and st.get("naks", 0) == 0 and st.get("retries", 0) == 0
+            assert st["malformed"] == 0 and st.get("foreign_datagrams", 0) == 0
+        ends_vented(server, rec)
+        assert server.counters["applied"] == 3       # vent at open, P, vent at exit
+        assert server.counters["refused"] == 0
+
+
+def test_formats_are_configurable_end_to_end() -> None:
+    """cm, whitespace, numeric sensor ids, reordered fields and quaternions on the wire."""
+    section = {"pose": {"fields": ["t", "sensor", "qw", "qx", "qy", "qz", "x", "y", "z"],
+                        "separator": "whitespace", "sensor_ids": {"1": "tip1", "2": "tip2"},
+                        "position_unit": "cm", "angles": "quaternion", "decimals": 4},
+               "command": {"separator": ",", "pressure_unit": "bar", "decimals": 4}}
+    cfg = udp_config(section)
+    settings = UdpSettings.from_section(cfg.section, cfg.sensors, 6, cfg.path)
+    with served(pose_format=settings.pose, command_format=settings.command) as (server, rec):
+        with open_udp(server, cfg=cfg) as rig:
+            rig.command(P)
+            s = rig.read(1.0)
+            check_against_truth(s, rec, atol=2e-3)
+            assert np.allclose(rec.commands[-1][1], P)
+
+
+# ---------------------------------------------------------------- faults
+def test_twenty_percent_packet_loss() -> None:
+    with served(Faults(loss=0.2)) as (server, rec):
+        with open_udp(server) as rig:
+            rig.command(P)
+            s = rig.read(4.0)
+            check_against_truth(s, rec)
+            assert 0.70 * 400 <= len(s) <= 0.90 * 400
+            assert server.counters["lost"] > 50
+            gaps = np.diff(s.t)
+            assert gaps.max() > 0.015          # the losses are visible as gaps, not filled
+        ends_vented(server, rec)
+
+
+def test_reordered_datagrams_are_sorted_or_dropped_never_misplaced() -> None:
+    with served(Faults(reorder=0.3)) as (server, rec):
+        with open_udp(server) as rig:
+            rig.command(P)
+            blocks = [rig.read(0.2) for _ in range(15)]
+            ts = np.concatenate([b.t for b in blocks])
+            assert np.all(np.diff(ts) > 0)     # across reads too: time never goes back
+            for b in blocks:
+                check_against_truth(b, rec)
+            assert len(ts) >= 0.9 * 300
+            assert server.counters["reordered"] > 30
+        ends_vented(server, rec)
+
+
+def test_garbage_lines_are_counted_and_dropped() -> None:
+    with served(Faults(garbage=0.3)) as (server, rec):
+        with open_udp(server) as rig:
+            s = rig.read(2.0)
+            check_against_truth(s, rec)
+            assert len(s) >= 195
+            inner: UdpRig = rig.inner
+            sent = server.counters["garbage"]
+            assert sent > 30
+            # every garbage line is counted once, under its reason; none becomes a sample
+            assert wait_for(lambda: inner.wire.rejected == server.counters["garbage"])
+            st = inner.stats()
+            assert st["malformed"] > 0 and st["unknown_sensor"] > 0 and st["out_of_range"] > 0
+        ends_vented(server, rec)
+
+
+def test_stalled_stream_trips_the_watchdog_and_vents() -> None:
+    with served(Faults(stall_after_s=1.5)) as (server, rec):
+        rig = open_udp(server, watchdog_s=0.3)
+        with pytest.raises(RigFault, match=r"tracker watchdog: no valid pose from 127\.0\.0\.1:"
+                                           r"\d+ for 0\.\d+ s \(limit 0\.3 s\); the rig was "
+                                           r"vented"):
+            with rig:
+                rig.command(P)
+                rig.read(0.5)
+                rig.read(5.0)
+        assert rig.inner.stats()["watchdog_faults"] == 1
+        ends_vented(server, rec)
+        assert server.counters["frames_stalled"] > 0
+
+
+def test_sender_on_another_port_is_ignored() -> None:
+    with served(Faults(intruder=0.5)) as (server, rec):
+        with open_udp(server) as rig:
+            s = rig.read(2.0)
+            check_against_truth(s, rec)          # the shifted intruder frames never got in
+            inner: UdpRig = rig.inner
+            assert server.counters["intruder_frames"] > 50
+            assert wait_for(lambda: inner.stats()["foreign_datagrams"]
+                            == server.counters["intruder_frames"])
+        ends_vented(server, rec)
+
+
+def test_poses_only_from_another_port_fail_to_open_and_vent() -> None:
+    with served(Faults(other_port=True)) as (server, rec):
+        with pytest.raises(RigFault, match=r"no pose from tracker 127\.0\.0\.1:\d+ .* "
+                                           r"within 0\.5 s .*[1-9]\d* datagrams from other "
+                                           r"senders ignored"):
+            open_udp(server, connect_timeout_s=0.5)
+        ends_vented(server, rec)   # the vent sent on opening reached the gateway
+
+
+def test_over_limit_command_is_refused_by_the_guard_before_sending() -> None:
+    with served() as (server, rec):
+        with open_udp(server) as rig:
+            rig.command(P)
+            with pytest.raises(SafetyError, match="p2 = 550 kPa is outside"):
+                rig.command([0, 550, 0, 0, 0, 0])
+            assert wait_for(rec.vented)                       # the guard vented at once
+        ends_vented(server, rec)
+        assert max(float(p.max()) for _, p in rec.commands) == 250.0   # 550 never sent
+        assert server.counters["refused"] == 0
+
+
+def test_over_limit_command_sent_raw_is_refused_by_the_gateway() -> None:
+    with served() as (server, rec):
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind(("127.0.0.1", 0))
+        sock.settimeout(2.0)
+        try:
+            sock.sendto(b"41 100 0 0 0 0 0\n", server.address)
+            assert sock.recvfrom(4096)[0].startswith(b"ack 41 ")
+            assert wait_for(lambda: rec.inner.setpoint[0] == 100)
+            sock.sendto(b"42 100 0 0 600.5 0 0\n", server.address)
+            reply = b""
+            while not reply.startswith(b"nak"):          # poses stream to us meanwhile
+                reply = sock.recvfrom(4096)[0]
+            assert reply.startswith(b"nak 42 ") and b"p4 = 600.5 kPa is outside" in reply
+            assert server.counters["refused"] == 1
+            assert not np.any(rec.inner.setpoint)           # the gateway vented
+            sock.sendto(b"43 1e3 0 0 0 0 0 0\n", server.address)   # wrong arity: malformed
+            assert wait_for(lambda: server.counters["malformed_commands"] == 1)
+        finally:
+            sock.close()
+
+
+def test_gateway_limits_protect_a_misconfigured_rig() -> None:
+    """The rig config allows 600 kPa, the served rig 500: the gateway refuses, scp faults
+    (exit 1 in the CLI) and vents."""
+    cfg = udp_config(p_max=np.full(6, 600.0))
+    with served() as (server, rec):
+        with pytest.raises(RigFault, match=r"gateway 127\.0\.0\.1:\d+ refused command \d+: "
+                                           r"refused pressure command: p1 = 550"):
+            with open_udp(server, cfg=cfg) as rig:
+                rig.command(P)
+                rig.command([550, 0, 0, 0, 0, 0])
+        ends_vented(server, rec)
+        assert server.counters["refused"] == 1
+
+
+def test_lost_acks_are_retried_without_reapplying() -> None:
+    with served(Faults(ack_loss=0.5), seed=3) as (server, rec):
+        with open_udp(server, retries=10, ack_timeout_s=0.05) as rig:
+            inner: UdpRig = rig.inner
+            for k in range(8):
+                rig.command(P * (k + 1) / 8)
+            assert inner.stats()["retries"] > 0
+            assert server.counters["duplicate_commands"] > 0
+            # each distinct command was applied once, in order
+            applied = [p for _, p in rec.commands][1:]
+            assert len(applied) == 8
+            np.testing.assert_allclose(applied[-1], P)
+        ends_vented(server, rec)
+
+
+def test_gateway_that_never_acks_is_a_fault() -> None:
+    with served(Faults(ack_loss=1.0)) as (server, rec):
+        rig = open_udp(server, retries=2, ack_timeout_s=0.05, vent_repeats=3)
+        with pytest.raises(RigFault, match=r"did not acknowledge command \d+ after 3 tries"):
+            with rig:
+                rig.command(P)
+        st = rig.inner.stats()
+        assert st["vent_unconfirmed"] >= 1 and st["ack_timeouts"] >= 2
+        ends_vented(server, rec)      # the zeros were sent (repeatedly) all the same
+
+
+def test_local_clock_without_times_on_the_wire() -> None:
+    section = {"clock": "local", "time_scale": 4.0,
+               "pose": {"fields": ["sensor", "x", "y", "z", "roll", "pitch", "yaw"]}}
+    cfg = udp_config(section)
+    settings = UdpSettings.from_section(cfg.section, cfg.sensors, 6, cfg.path)
+    with served(pose_format=settings.pose, speed=4.0) as (server, rec):
+        with open_udp(server, cfg=cfg) as rig:
+            t0 = time.monotonic()
+            s = rig.read(2.0)                  # 2 rig s = 0.5 wall s at time_scale 4
+            assert 0.4 < time.monotonic() - t0 < 1.5
+            assert 120 <= len(s) <= 280
+            truth = np.array(list(rec.emitted.values()))
+            assert np.abs(s.pose.mean(axis=0) - truth.mean(axis=0))[:, :3].max() < 1.0
+        ends_vented(server, rec)
+
+
+# ---------------------------------------------------------------- configuration
+@pytest.mark.parametrize(("section", "fragment"), [
+    ({"listen": "0.0.0.0"}, "udp.listen' : '0.0.0.0' has no port"),
+    ({"gateway": "gw.example.org:9870"}, "is not an IP address"),
+    ({"gateway": "127.0.0.1:70000"}, "out of range"),
+    ({"watchdog_s": 0}, "udp.watchdog_s' must be a positive number"),
+    ({"ack": "yes"}, "udp.ack' must be true or false"),
+    ({"retries": -1}, "udp.retries' must be a whole number"),
+    ({"clock": "gps"}, "udp.clock'"),
+    ({"colour": "red"}, "udp.colour' is not a known setting"),
+    ({"pose": {"fields": ["sensor", "x", "y", "z", "roll", "pitch", "yaw"]}},
+     "'source' but udp.pose.fields has no 't'"),
+    ({"pose": {"position_unit": "furlong"}}, "udp.pose.position_unit"),
+])
+def test_bad_udp_sections_are_input_errors_naming_file_and_field(section, fragment) -> None:
+    cfg = udp_config(section)
+    with pytest.raises(InputError) as err:
+        UdpSettings.from_section(cfg.section, cfg.sensors, 6, cfg.path)
+    msg = str(err.value)
+    assert "udp-loopback.yaml" in msg
+    assert fragment.replace("' : '", "': '") in msg or fragment in msg
+
+
+def test_addresses_are_ip_literals() -> None:
+    assert parse_address("localhost:5", "x") == ("127.0.0.1", 5)
+    assert parse_address(["127.0.0.1", "9"], "x") == ("127.0.0.1", 9)
+    assert parse_address("10.0.0.2", "x", port_optional=True) == ("10.0.0.2", None)
+    with pytest.raises(InputError, match="IPv4"):
+        parse_address("[::1]:5", "x")
+
+
+def test_listen_defaults_to_loopback() -> None:
+    cfg = udp_config({"listen": None})
+    cfg.section.pop("listen")
+    s = UdpSettings.from_section(cfg.section, cfg.sensors, 6, cfg.path)
+    assert s.listen[0] == "127.0.0.1"
+
+
+def test_speed_parsing() -> None:
+    assert parse_speed("fast") == float("inf") and parse_speed("2.5") == 2.5
+    for bad in ("0", "-1", "nan", "quick"):
+        with pytest.raises(InputError, match="--speed"):
+            parse_speed(bad)
+    with pytest.raises(InputError, match="--loss"):
+        Faults(loss=1.5)
+
+
+# ---------------------------------------------------------------- the command line
+def _serve(*args: str) -> tuple[subprocess.Popen, tuple[str, int]]:
+    proc = subprocess.Popen([*SCP, "serve", "--rig", str(SIM_YAML), "--listen", "127.0.0.1:0",
+                             *args], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    line = proc.stderr.readline()
+    assert "listening on" in line, line + proc.stderr.read()
+    addr = line.split("listening on ")[1].split(",")[0]
+    return proc, parse_address(addr, "serve")
+
+
+def test_cli_serve_streams_acks_and_vents_on_sigterm() -> None:
+    proc, addr = _serve("--speed", "5", "--json", "--seed", "4")
+    try:
+        with open_udp_addr(addr) as rig:
+            s0 = rig.read(0.5)
+            rig.command(P)
+            s1 = rig.read(2.5)
+            assert np.linalg.norm(s1.pose[-1, 1, :3] - s0.pose[-1, 1, :3]) > 5.0
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err
+    summary = json.loads(out)
+    assert summary["applied"] == 3 and summary["vents"] == 2 and summary["refused"] == 0
+    assert summary["last_applied_kpa"] == [0.0] * 6
+    assert "the rig was vented" in err
+
+
+def open_udp_addr(addr):
+    from scp.rig.config import open_rig
+
+    return open_rig(udp_config(), listen=("127.0.0.1", 0), gateway=addr, tracker_source=addr)
+
+
+def test_cli_calibrate_exits_1_when_the_served_stream_stalls(tmp_path: Path) -> None:
+    with served(Faults(stall_after_s=1.0), speed=2.0) as (server, rec):
+        doc = yaml.safe_load(LOOPBACK_YAML.read_text())
+        host, port = server.address
+        doc["udp"].update(listen="127.0.0.1:0", gateway=f"{host}:{port}",
+                          tracker_source=f"{host}:{port}", watchdog_s=0.4)
+        cfg = tmp_path / "udp.yaml"
+        cfg.write_text(yaml.safe_dump(doc))
+        res = subprocess.run([*SCP, "calibrate", "--rig", str(cfg), "-o",
+                              str(tmp_path / "cal.yaml"), "--settle", "0.2"], cwd=ROOT,
+                             capture_output=True, text=True, timeout=60,
+                             env={**os.environ, "PYTHONPATH": str(ROOT)})
+        assert res.returncode == 1, res.stderr
+        assert "tracker watchdog" in res.stderr and "vented" in res.stderr
+        assert "Traceback" not in res.stderr
+        assert not (tmp_path / "cal.yaml").exists()
+        ends_vented(server, rec)
+
+
+def test_cli_serve_bad_usage_is_exit_2(tmp_path: Path) -> None:
+    for args, fragment in ((["--rig", str(LOOPBACK_YAML)], "serves a simulated rig"),
+                           (["--speed", "warp"], "--speed"),
+                           (["--loss", "2"], "--loss"),
+                           (["--listen", "nowhere"], "--listen")):
+        res = subprocess.run([*SCP, "serve", *args], cwd=ROOT, capture_output=True, text=True,
+                             timeout=30, env={**os.environ, "PYTHONPATH": str(ROOT)})
+        assert res.returncode == 2, (args, res.stderr)
+        assert fragment in res.stderr
+
+
+def test_server_format_objects_round_trip() -> None:
+    """The served pose format and the rig's parser agree by construction."""
+    fmt = PoseFormat(sensors=("tip1", "tip2"))
+    line = fmt.format("tip2", 1.25, [1, 2, 3, 4, 5, 6])
+    assert line == "tip2,1.250000,1.000,2.000,3.000,4.000,5.000,6.000"
+    assert CommandFormat(n=6).parse(b"3 1 2 3 4 5 6") == (3, [1, 2, 3, 4, 5, 6])

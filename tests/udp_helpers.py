@@ -1,0 +1,126 @@
+"""Helpers for the UDP tests: serve the simulator in a thread, record what it emitted."""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from scp.rig.base import Samples
+from scp.rig.config import RigConfig, load_rig_config, open_rig
+from scp.rig.guard import GuardedRig
+from scp.rig.serve import Faults, RigServer
+from scp.rig.sim import SimRig
+
+ROOT = Path(__file__).resolve().parents[1]
+SIM_YAML = ROOT / "configs" / "rigs" / "sim.yaml"
+LOOPBACK_YAML = ROOT / "configs" / "rigs" / "udp-loopback.yaml"
+
+
+class Recorder:
+    """Wraps a rig; remembers every sample it emitted and every command it received."""
+
+    def __init__(self, rig: Any):
+        self.inner = rig
+        self.actuators = rig.actuators
+        self.sensors = rig.sensors
+        self.identity = rig.identity
+        self.rate_hz = float(getattr(rig, "rate_hz", 100.0))
+        self.emitted: dict[int, np.ndarray] = {}
+        self.commands: list[tuple[float, np.ndarray]] = []
+
+    def key(self, t: float) -> int:
+        return int(round(t * self.rate_hz))
+
+    def now(self) -> float:
+        return self.inner.now()
+
+    def command(self, p: np.ndarray) -> None:
+        self.inner.command(p)
+        self.commands.append((self.inner.now(), np.array(p, dtype=float)))
+
+    def vent(self) -> None:
+        self.command(np.zeros(len(self.actuators)))
+
+    def read(self, duration_s: float) -> Samples:
+        s = self.inner.read(duration_s)
+        for t, pose in zip(s.t, s.pose, strict=True):
+            self.emitted[self.key(t)] = pose.copy()
+        return s
+
+    def close(self) -> None:
+        self.inner.close()
+
+    def vented(self) -> bool:
+        return bool(self.commands) and not np.any(self.commands[-1][1])
+
+
+def sim_config() -> RigConfig:
+    return load_rig_config(SIM_YAML)
+
+
+@contextlib.contextmanager
+def served(faults: Faults | None = None, speed: float = 4.0, seed: int = 1,
+           **kw: Any) -> Iterator[tuple[RigServer, Recorder]]:
+    """The simulator served on an ephemeral loopback port, in a thread."""
+    cfg = sim_config()
+    rec = Recorder(SimRig.from_config(cfg, seed=seed))
+    guarded = GuardedRig(rec, cfg.p_min, cfg.p_max, cfg.hardware_max)
+    server = RigServer(guarded, listen=("127.0.0.1", 0), speed=speed, faults=faults,
+                       seed=seed, **kw)
+    server.start()
+    try:
+        yield server, rec
+    finally:
+        server.close()
+    if server.error is not None:
+        raise server.error
+
+
+def udp_config(section: dict | None = None, **changes: Any) -> RigConfig:
+    """The udp-loopback config, with its ``udp`` section updated by ``section``."""
+    cfg = load_rig_config(LOOPBACK_YAML)
+    sec = dict(cfg.section)
+    for key, value in (section or {}).items():
+        if isinstance(value, dict) and isinstance(sec.get(key), dict):
+            sec[key] = {**sec[key], **value}
+        else:
+            sec[key] = value
+    cfg.section = sec
+    for key, value in changes.items():
+        setattr(cfg, key, value)
+    return cfg
+
+
+def open_udp(server: RigServer, section: dict | None = None, cfg: RigConfig | None = None,
+             **overrides: Any) -> GuardedRig:
+    """A guarded UdpRig on an ephemeral port, talking to ``server``."""
+    cfg = cfg or udp_config(section)
+    overrides.setdefault("listen", ("127.0.0.1", 0))
+    overrides.setdefault("gateway", server.address)
+    overrides.setdefault("tracker_source", server.address)
+    return open_rig(cfg, **overrides)
+
+
+def wait_for(cond: Callable[[], bool], timeout: float = 3.0) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.01)
+    return cond()
+
+
+def check_against_truth(samples: Samples, rec: Recorder, atol: float = 6e-4) -> None:
+    """Every frame received is exactly a frame the simulator emitted (within the wire's
+    3 decimals): nothing foreign, shifted, stale-duplicated or mixed between sensors."""
+    assert len(samples) > 0
+    assert np.all(np.diff(samples.t) > 0), "frames out of order or duplicated"
+    for t, pose in zip(samples.t, samples.pose, strict=True):
+        truth = rec.emitted.get(rec.key(t))
+        assert truth is not None, f"frame at t={t} was never emitted"
+        np.testing.assert_allclose(pose, truth, atol=atol, rtol=0)
