@@ -383,3 +383,25 @@ def test_server_format_objects_round_trip() -> None:
     line = fmt.format("tip2", 1.25, [1, 2, 3, 4, 5, 6])
     assert line == "tip2,1.250000,1.000,2.000,3.000,4.000,5.000,6.000"
     assert CommandFormat(n=6).parse(b"3 1 2 3 4 5 6") == (3, [1, 2, 3, 4, 5, 6])
+
+
+def test_shipped_udp_configs_load_and_their_documented_lines_parse() -> None:
+    from scp.rig.config import load_rig_config
+
+    loop = load_rig_config(LOOPBACK_YAML)
+    s = UdpSettings.from_section(loop.section, loop.sensors, 6, loop.path)
+    assert s.listen == ("127.0.0.1", 9871) and s.clock == "source" and s.ack
+    got = s.pose.parse(b"tip1,12.340000,120.512,-0.204,150.006,0.013,-0.052,0.031")
+    assert got.sensor == "tip1" and got.t == 12.34 and got.pose[0] == 120.512
+    assert s.command.format(42, [120, 0, 0, 250, 0, 0]) == \
+        b"42 120.00 0.00 0.00 250.00 0.00 0.00\n"
+
+    tmpl = load_rig_config(ROOT / "configs" / "rigs" / "udp-polhemus-template.yaml")
+    s = UdpSettings.from_section(tmpl.section, tmpl.sensors, 6, tmpl.path)
+    assert s.source == ("192.168.10.30", None) and not s.ack
+    got = s.pose.parse(b"1,123456.000,12.345,-3.210,40.120,30.10,-1.20,0.50")
+    assert got.sensor == "tip1" and got.t == pytest.approx(123.456)
+    assert got.pose == pytest.approx((123.45, -32.1, 401.2, 0.5, -1.2, 30.1))
+    doc = (ROOT / "docs" / "wire-format.md").read_text()
+    assert "1,123456.000,12.345,-3.210,40.120,30.10,-1.20,0.50" in doc
+    assert "42 120.00 0.00 0.00 250.00 0.00 0.00" in doc
