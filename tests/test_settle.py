@@ -7,6 +7,8 @@ import pytest
 
 from scp.acquire.settle import (
     SettleDetector,
+    auto_derivative_window,
+    jump_flags,
     regression_slopes,
     settle_index,
     speed_noise_floor,
@@ -43,6 +45,19 @@ def test_regression_slope_of_a_line_is_exact():
     s = regression_slopes(t, y, 0.25)
     assert np.all(np.isnan(s[:20]))            # no full window yet
     assert np.allclose(s[30:], [3.0, -0.5])
+
+
+def test_pooled_slope_ignores_offsets_between_segments():
+    t = np.arange(0, 3, 0.01)
+    y = 0.7 * t
+    breaks = np.zeros(len(t), bool)
+    for k, off in ((50, 9.0), (130, -4.0), (131, 2.0), (220, 30.0)):
+        y[k:] += off
+        breaks[k] = True
+    s = regression_slopes(t, y[:, None], 0.8, breaks)[:, 0]
+    assert np.allclose(s[80:], 0.7)
+    plain = regression_slopes(t, y[:, None], 0.8)[:, 0]
+    assert np.nanmax(np.abs(plain - 0.7)) > 1.0
 
 
 def test_noise_free_step_settles_when_the_analytic_speed_drops_plus_hold():
@@ -89,14 +104,48 @@ def test_noisy_tracker_settles_with_the_regression_window_and_not_with_differenc
     assert 3 * speed_noise_floor(noise, RATE, 0.5) < 0.1
 
 
-def test_a_jump_in_the_readings_restarts_the_hold():
+def test_a_jump_restarts_the_hold_unless_jumps_are_removed():
     t, pose = step_response(duration=6.0)
-    base = settle_index(t, pose, derivative_window_s=0.2)
+    base = settle_index(t, pose, derivative_window_s=0.2, jump_mm=None)
     k = base.index - 5
     pose2 = pose.copy()
     pose2[k:, 1, 0] += 5.0                       # the reading jumps by 5 mm and stays
-    res = settle_index(t, pose2, derivative_window_s=0.2)
-    assert res.index is not None and res.time_s >= t[k] + 0.2 + 0.2 - 1e-9
+    raw = settle_index(t, pose2, derivative_window_s=0.2, jump_mm=None)
+    assert raw.index is not None and raw.time_s >= t[k] + 0.2 + 0.2 - 1e-9
+    # with jump removal (the default) the isolated 5 mm step is not motion
+    assert settle_index(t, pose2, derivative_window_s=0.2).index == base.index
+
+
+def test_jump_zone_episodes_on_a_still_noisy_arm():
+    """Jump episodes like the tracker's (several mm for ~0.4 s, every ~2 s) on a still arm:
+    removed, the arm settles; not removed, the episodes keep breaking the hold."""
+    rng = np.random.default_rng(5)
+    t = np.arange(0, 10, 1 / RATE)
+    pose = np.zeros((len(t), 1, 6))
+    pose[:, 0, :3] = rng.normal(0, 0.2, (len(t), 3))
+    pose[:, 0, 3:] = rng.normal(0, 0.05, (len(t), 3))
+    flags = np.zeros(len(t), bool)
+    for start in np.arange(0.5, 10, 1.7):
+        span = (t >= start) & (t < start + 0.4)
+        v = rng.normal(size=3)
+        pose[span, 0, :3] += 6.0 * v / np.linalg.norm(v)
+        flags[np.flatnonzero(span)[[0]]] = True
+        flags[np.flatnonzero(span)[-1] + 1] = True
+    found = jump_flags(pose[:, :, :3], 2.0)[:, 0]
+    assert np.array_equal(found, flags)
+    assert settle_index(t, pose, derivative_window_s=2.0, jump_mm=None).index is None
+    res = settle_index(t, pose, derivative_window_s=2.0)
+    assert res.index is not None and res.time_s < 2.5
+    # fast real motion (a big smooth step) is never mistaken for jumps
+    t2, step = step_response(tau=0.1, amp=200.0)
+    assert not jump_flags(step[:, :, :3], 2.0).any()
+
+
+def test_auto_window_meets_the_noise_floor():
+    w = auto_derivative_window(0.2, 0.05, 100.0, 0.1, 0.05)
+    assert 1.5 < w < 2.5
+    assert speed_noise_floor(0.2, 100.0, w) <= 0.1 / 4 + 1e-3
+    assert auto_derivative_window(0.01, 0.001, 960.0) == 0.2     # clipped to the minimum
 
 
 def test_angle_wrap_is_not_motion():

@@ -28,9 +28,10 @@ Tracker jumps. Near the field's symmetry axis an electromagnetic tracker's posit
 readings jump by millimetres for a fraction of a second (paper section 4). A jump is an
 isolated sample-to-sample change larger than ``jump_mm`` (default 2 mm, ten times the
 difference noise of a 0.2 mm tracker) whose neighbouring changes are small; a two-sample
-spike (out and straight back) counts too. For the speed estimate the jumps are removed
-(their steps subtracted from the rest of the record), so a still arm in the jump zone can
-still be seen to be still; real motion that fast is never isolated (its neighbouring
+spike (out and straight back) counts too. For the speed estimate the record is split at
+the jumps and the slope pooled within the pieces, each with its own intercept
+(:func:`regression_slopes` with ``breaks``), so the offsets of a jump, however large, are
+not taken for motion and a still arm in the jump zone is seen to be still; real motion that fast is never isolated (its neighbouring
 changes are large too) and is left alone. The averaged window itself is not corrected:
 :func:`jump_flags` lets the runner count jumps in it, and such trials are set aside in
 aggregation (scp.acquire.outliers).
@@ -103,22 +104,15 @@ def jump_flags(pos: np.ndarray, jump_mm: float) -> np.ndarray:
     return out
 
 
-def remove_jumps(pos: np.ndarray, jump_mm: float) -> np.ndarray:
-    """Positions with the jump steps (:func:`jump_flags`) subtracted from the rest."""
-    pos = np.asarray(pos, dtype=float)
-    flags = jump_flags(pos, jump_mm)
-    if not flags.any():
-        return pos
-    d = np.zeros_like(pos)
-    d[1:] = np.diff(pos, axis=0)
-    return pos - np.cumsum(np.where(flags[..., None], d, 0.0), axis=0)
-
-
-def regression_slopes(t: np.ndarray, y: np.ndarray, window_s: float) -> np.ndarray:
+def regression_slopes(t: np.ndarray, y: np.ndarray, window_s: float,
+                      breaks: np.ndarray | None = None) -> np.ndarray:
     """Causal least-squares slopes: out[k] = slope of y over samples with t in
     (t[k] - window_s, t[k]]; NaN where fewer than a full window of samples precede k.
 
-    t: (k,) increasing; y: (k, ...) any trailing shape. Returns an array like y.
+    breaks: (k,) bool, True where a new segment starts (a tracker jump). The slope is
+    then the pooled within-segment slope, each segment with its own intercept:
+    sum_s S_ty,s / sum_s S_tt,s with S_ty,s = sum (t - tbar_s)(y - ybar_s), so an offset
+    between segments, however large, does not bias it. t: (k,) increasing; y: (k, ...).
     """
     t = np.asarray(t, dtype=float)
     y = np.asarray(y, dtype=float)
@@ -127,30 +121,58 @@ def regression_slopes(t: np.ndarray, y: np.ndarray, window_s: float) -> np.ndarr
     if k < 3:
         return out
     tt = t - t[0]
-    yy = y - y[0]
-    flat = yy.reshape(k, -1)
+    flat = (y - y[0]).reshape(k, -1)
     start = np.searchsorted(tt, tt - window_s, side="right")
     # a full window needs samples reaching back window_s (within one sample interval)
-    dt = float(np.median(np.diff(tt))) if k > 1 else 0.0
+    dt = float(np.median(np.diff(tt)))
     full = tt - tt[start] >= window_s - 1.5 * dt
     z = np.zeros(1)
+    zc = np.zeros((1, flat.shape[1]))
     c0 = np.concatenate([z, np.arange(1, k + 1, dtype=float)])
     c1 = np.concatenate([z, np.cumsum(tt)])
     c2 = np.concatenate([z, np.cumsum(tt * tt)])
-    cy = np.concatenate([np.zeros((1, flat.shape[1])), np.cumsum(flat, axis=0)])
-    cty = np.concatenate([np.zeros((1, flat.shape[1])), np.cumsum(tt[:, None] * flat, axis=0)])
+    cy = np.concatenate([zc, np.cumsum(flat, axis=0)])
+    cty = np.concatenate([zc, np.cumsum(tt[:, None] * flat, axis=0)])
+
+    def part(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Centred sums over samples [lo, hi): (S_ty per column, S_tt, n)."""
+        n = c0[hi] - c0[lo]
+        st = c1[hi] - c1[lo]
+        inv = np.where(n > 0, 1.0 / np.maximum(n, 1.0), 0.0)
+        stt = (c2[hi] - c2[lo]) - st * st * inv
+        sty = (cty[hi] - cty[lo]) - (st * inv)[:, None] * (cy[hi] - cy[lo])
+        return sty, stt, n
+
     end = np.arange(1, k + 1)
-    n = c0[end] - c0[start]
-    st = c1[end] - c1[start]
-    stt = c2[end] - c2[start]
-    sy = cy[end] - cy[start]
-    sty = cty[end] - cty[start]
-    den = n * stt - st * st
-    ok = full & (n >= 3) & (den > 0)
+    if breaks is None or not np.any(np.asarray(breaks)[1:]):
+        sty, stt, n = part(start, end)
+    else:
+        br = np.asarray(breaks, bool).copy()
+        br[0] = False
+        seg = np.cumsum(br)                                  # segment id of each sample
+        seg_start = np.concatenate([[0], np.flatnonzero(br)])
+        seg_end = np.concatenate([seg_start[1:], [k]])
+        f_sty, f_stt, f_n = part(seg_start, seg_end)          # whole segments
+        p_sty = np.concatenate([zc, np.cumsum(f_sty, axis=0)])
+        p_stt = np.concatenate([z, np.cumsum(f_stt)])
+        p_n = np.concatenate([z, np.cumsum(f_n)])
+        sa, si = seg[start], seg[end - 1]
+        same = sa == si
+        first_hi = np.where(same, end, seg_end[sa])
+        a_sty, a_stt, a_n = part(start, first_hi)
+        last_lo = np.where(same, end, seg_start[si])
+        b_sty, b_stt, b_n = part(last_lo, end)
+        lo_mid = np.where(same, si, sa + 1)          # whole segments sa+1 .. si-1
+        m_sty = p_sty[si] - p_sty[lo_mid]
+        m_stt = p_stt[si] - p_stt[lo_mid]
+        m_n = p_n[si] - p_n[lo_mid]
+        sty = a_sty + b_sty + m_sty
+        stt = a_stt + b_stt + m_stt
+        n = a_n + b_n + m_n
+    ok = full & (n >= 3) & (stt > 1e-12)
     slope = np.full(flat.shape, np.nan)
-    slope[ok] = (n[ok, None] * sty[ok] - st[ok, None] * sy[ok]) / den[ok, None]
-    out = slope.reshape(y.shape)
-    return out
+    slope[ok] = sty[ok] / stt[ok, None]
+    return slope.reshape(y.shape)
 
 
 def unwrap_angles(pose: np.ndarray) -> np.ndarray:
@@ -176,8 +198,12 @@ def still_mask(t: np.ndarray, pose: np.ndarray, speed_mm_s: float, rate_deg_s: f
         p = p[:, sensors, :]
     p = unwrap_angles(p)
     if jump_mm:
-        p[..., 0:3] = remove_jumps(p[..., 0:3], jump_mm)
-    v = regression_slopes(t, p, derivative_window_s)
+        # a jump of any sensor splits the record; each sensor's slope is pooled within the
+        # pieces (regression_slopes), so the jump offsets do not look like motion
+        breaks = np.any(jump_flags(p[..., 0:3], jump_mm), axis=1)
+        v = regression_slopes(t, p, derivative_window_s, breaks)
+    else:
+        v = regression_slopes(t, p, derivative_window_s)
     trans = np.sqrt(np.sum(v[..., 0:3] ** 2, axis=-1))    # (k, s)
     rot = np.sqrt(np.sum(v[..., 3:6] ** 2, axis=-1))
     with np.errstate(invalid="ignore"):

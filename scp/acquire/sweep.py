@@ -90,19 +90,28 @@ class Journal:
     # ------------------------------------------------------------ open / create
     @classmethod
     def create(cls, folder: Path, header: dict[str, Any]) -> Journal:
-        folder.mkdir(parents=False, exist_ok=True)
+        """Create the journal folder atomically: it is built under a temporary name and
+        renamed into place complete, so a kill during creation leaves no half journal."""
+        import shutil
+
+        if folder.exists():
+            raise InputError(f"{folder}: already exists")
+        tmpdir = folder.with_name(f".{folder.name}.tmp")
+        if tmpdir.exists():
+            shutil.rmtree(tmpdir)
+        tmpdir.mkdir()
         doc = {"schema": JOURNAL_SCHEMA, "scp_version": __version__, "created": now_iso()}
         doc.update(header)
-        tmp = folder / ".header.json.tmp"
-        with open(tmp, "w", encoding="utf-8") as fh:
+        with open(tmpdir / "header.json", "w", encoding="utf-8") as fh:
             json.dump(doc, fh)
             fh.flush()
             os.fsync(fh.fileno())
-        os.replace(tmp, folder / "header.json")
         for name in ("trials.jsonl", "transients.bin"):
-            with open(folder / name, "ab"):
-                pass
-        _fsync_dir(folder)
+            with open(tmpdir / name, "ab") as fh:
+                os.fsync(fh.fileno())
+        _fsync_dir(tmpdir)
+        os.rename(tmpdir, folder)
+        _fsync_dir(folder.parent)
         j = cls(folder, doc, [])
         j._open()
         return j

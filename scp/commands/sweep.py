@@ -141,7 +141,7 @@ def run_sweep(rig: str, calibration: str | None, plan: str, output: str,
         journal = Journal.open_existing(jdir)
         _check_header(jdir, journal.header, expect)
     else:
-        if jdir.exists() and any(jdir.iterdir()):
+        if jdir.exists():
             raise InputError(f"{jdir}: exists but is not a sweep journal; remove it")
         header = dict(expect)
         header.update({"plan": str(plan), "rig": str(rig), "calibration": str(calibration),
