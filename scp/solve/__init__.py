@@ -43,7 +43,8 @@ def parse_channel_values(spec: str | None, names: list[str], option: str) -> dic
         try:
             v = float(val)
         except ValueError:
-            raise InputError(f"{option} {part.strip()!r}: {val.strip()!r} is not a number") from None
+            raise InputError(
+                f"{option} {part.strip()!r}: {val.strip()!r} is not a number") from None
         if not math.isfinite(v):
             raise InputError(f"{option} {part.strip()!r}: not finite")
         out[key] = v

@@ -22,7 +22,9 @@ solver returns one documented answer (``mode``):
     minimisers {p in box : W^(1/2) K p = W^(1/2) K p_1} finds it exactly: the bounds whose
     stage-1 multiplier is nonzero are held (every minimiser has them active), and the
     reduced solutions are again pseudo-inverses, with the multiplier test of
-    min 1/2||p||^2 s.t. A p = y (p = A'nu + mu_lower - mu_upper).
+    min 1/2||p||^2 s.t. A p = y (p = A'nu + mu_lower - mu_upper). With an ill-conditioned
+    K, points whose cost differs from the optimum only at rounding level can have visibly
+    different pressures; the answer is then the least-norm one at the solver's tolerance.
 ``sparse``
     the minimiser that energises the fewest actuators (fewest p_i above p_min), the
     behaviour the paper reports; ties broken by least norm. It enumerates supports of
@@ -36,6 +38,7 @@ residuals of the QP of Eq. 9-11.
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -64,6 +67,16 @@ class Solutions:
 
     def __len__(self) -> int:
         return int(self.pressures.shape[0])
+
+
+def _mm(A: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """A (p, q) times X (q, k), summed in a fixed order so every column's result is the same
+    whatever k is (BLAS picks different kernels, hence different rounding, for k = 1 and
+    k large: batch and one-by-one answers must be identical)."""
+    out = A[:, 0, None] * X[0]
+    for j in range(1, A.shape[1]):
+        out += A[:, j, None] * X[j]
+    return out
 
 
 class BoxLSQ:
@@ -97,8 +110,17 @@ class BoxLSQ:
         self._bits = (1 << np.arange(n, dtype=np.int64))
         self._pinv: dict[int, np.ndarray] = {}
         self._regions: list[list] = []
+        # explicit regions only where the least-norm answer is numerically well posed: with
+        # an ill-conditioned gain, minimisers that differ at rounding level have visibly
+        # different pressures, and only the active-set path gives batch-identical answers
+        sv = np.linalg.svd(self.A, compute_uv=False)
+        self._regions_enabled = bool(sv.size and sv.min() > 1e-6 * sv.max())
+        self._lo_list, self._hi_list = lo.tolist(), hi.tolist()
+        # the size of |b| over the model's workspace, for the region tolerances
+        self._b_scale = float(np.abs(self.A).sum(axis=1).max()
+                              * max(1.0, np.abs(np.concatenate([lo, hi])).max()))
         self._stack: tuple | None = None
-        self._dense = np.zeros((1 << n, n, m)) if n <= 14 else None
+        self._dense = np.zeros((n, m, 1 << n)) if n <= 14 else None
         self._dense_ok = np.zeros(1 << n, dtype=bool) if n <= 14 else None
         self.fixed = lo == hi  # actuators with min == max never move
         # scale of the bounds, for feasibility tolerances
@@ -116,98 +138,110 @@ class BoxLSQ:
             self._pinv[mask] = out
         return out
 
-    def _pinv_stack(self, free: np.ndarray) -> np.ndarray:
-        """(k, n, m) reduced pseudo-inverses for k free-set rows."""
-        masks = free.astype(np.int64) @ self._bits
-        if masks.shape[0] == 1:
-            return self._pinv_for(int(masks[0]))[None]
+    def _pinv_columns(self, free: np.ndarray) -> np.ndarray:
+        """(n, m, k) reduced pseudo-inverses for the k free sets given as columns of
+        ``free`` (n, k)."""
+        masks = self._bits @ free
         if self._dense is not None:  # small n: a table indexed by the free-set bitmask
             missing = np.flatnonzero(~self._dense_ok[masks])
             if missing.size:
                 for u in np.unique(masks[missing]):
-                    self._dense[u] = self._pinv_for(int(u))
+                    self._dense[:, :, u] = self._pinv_for(int(u))
                     self._dense_ok[u] = True
-            return self._dense[masks]
+            return self._dense[:, :, masks]
         uniq, inverse = np.unique(masks, return_inverse=True)
-        stack = np.stack([self._pinv_for(int(u)) for u in uniq])
-        return stack[inverse]
+        stack = np.stack([self._pinv_for(int(u)) for u in uniq], axis=-1)
+        return stack[:, :, inverse]
 
     # ---------------------------------------------------------------- active-set core
     def _active_set(self, rhs: np.ndarray, p: np.ndarray, status: np.ndarray,
                     frozen: np.ndarray, rule: str, iters: np.ndarray) -> None:
-        """Run the active-set method in place on (p, status) for all rows.
+        """Run the active-set method in place on (p, status) for all columns.
 
-        rule 'lsq': minimise ||A p - rhs||^2 (stage 1);
+        Arrays are actuator-major: rhs (m, N), p and status (n, N), frozen (n, N).
+        rule 'lsq': minimise ||A p - rhs||^2 (stage 1; any feasible start);
         rule 'norm': minimise ||p||^2 subject to A p = rhs (stage 2; p must satisfy it).
+        Each iteration: solve the reduced system of the free variables (Eq. 13-15); if
+        the solution leaves the box, step to the first bound it crosses and fix that
+        bound (the projection of Eq. 16, made exact); otherwise accept it and free the
+        bound whose KKT multiplier has the wrong sign, or stop when none has.
         """
-        A, lo, hi, eps = self.A, self.lo, self.hi, self._eps_p
-        active = np.arange(p.shape[0])
-        max_iter = 8 * self.n + 40
-        for _ in range(max_iter):
+        A, At = self.A, self.A.T
+        lo, hi = self.lo[:, None], self.hi[:, None]
+        eps = self._eps_p[:, None]
+        absA = np.abs(A)
+        bound_scale = np.maximum(np.abs(lo), np.abs(hi))
+        active = np.arange(p.shape[1])
+        for _ in range(8 * self.n + 40):
             if active.size == 0:
                 return
-            pa, sa = p[active], status[active]
+            whole = active.size == p.shape[1]  # all columns: work on views, no copies
+            pa, sa = (p, status) if whole else (p[:, active], status[:, active])
+            rhs_a = rhs if whole else rhs[:, active]
             free = sa == FREE
-            M = self._pinv_stack(free)
-            r = rhs[active] - np.where(free, 0.0, pa) @ A.T
-            z = np.einsum("kij,kj->ki", M, r)
+            M = self._pinv_columns(free)
+            r = rhs_a - _mm(A, np.where(free, 0.0, pa))
+            z = M[:, 0] * r[0]
+            for jm in range(1, self.m):
+                z += M[:, jm] * r[jm]
             below = free & (z < lo - eps)
             above = free & (z > hi + eps)
             bad = below | above
-            infeasible = bad.any(axis=1)
+            infeasible = bad.any(axis=0)
             iters[active] += 1
 
-            # --- the reduced solution leaves the box: step to the first bound, fix it
-            if infeasible.any():
+            if infeasible.any():  # step to the first bound crossed, fix it
                 k = np.flatnonzero(infeasible)
-                pk, zk, bk = pa[k], z[k], bad[k]
-                bound = np.where(below[k], lo, hi)
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    alpha = np.where(bk, (bound - pk) / (zk - pk), np.inf)
-                alpha = np.clip(np.nan_to_num(alpha, nan=0.0, posinf=np.inf), 0.0, None)
-                j = np.argmin(alpha, axis=1)
-                a = np.minimum(alpha[np.arange(k.size), j], 1.0)[:, None]
-                fk = free[k]
-                pk = np.where(fk, pk + a * (zk - pk), pk)
-                pk = np.clip(pk, lo, hi)
-                rows = np.arange(k.size)
-                hit_low = below[k][rows, j]
-                pk[rows, j] = np.where(hit_low, lo[j], hi[j])
-                sk = sa[k]
-                sk[rows, j] = np.where(hit_low, LOWER, UPPER)
-                pa[k], sa[k] = pk, sk
+                pk, zk, bk, blk = pa[:, k], z[:, k], bad[:, k], below[:, k]
+                bnd = np.where(blk, lo, hi)
+                with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                    alpha = np.where(bk, (bnd - pk) / (zk - pk), np.inf)
+                alpha = np.nan_to_num(alpha, nan=0.0, posinf=np.inf)
+                np.maximum(alpha, 0.0, out=alpha)
+                j = np.argmin(alpha, axis=0)
+                cols = np.arange(k.size)
+                step = np.minimum(alpha[j, cols], 1.0)
+                pk = np.where(free[:, k], pk + step * (zk - pk), pk)
+                np.clip(pk, lo, hi, out=pk)
+                hit_low = blk[j, cols]
+                pk[j, cols] = np.where(hit_low, self.lo[j], self.hi[j])
+                sk = sa[:, k]
+                sk[j, cols] = np.where(hit_low, LOWER, UPPER)
+                pa[:, k], sa[:, k] = pk, sk
 
-            # --- the reduced solution is feasible: accept it, test the multipliers
             ok = ~infeasible
             done = np.zeros(active.size, dtype=bool)
-            if ok.any():
+            if ok.any():  # accept the reduced solution, test the bound multipliers
                 k = np.flatnonzero(ok)
-                fk = free[k]
-                pk = np.where(fk, np.clip(z[k], lo, hi), pa[k])
-                sk = sa[k]
+                fk = free[:, k]
+                pk = np.where(fk, np.clip(z[:, k], lo, hi), pa[:, k])
+                sk = sa[:, k]
                 at_lo, at_hi = sk == LOWER, sk == UPPER
-                movable = ~frozen[active[k]]
-                if rule == "lsq":
-                    resid = rhs[active[k]] - pk @ A.T
-                    g = resid @ A  # minus the gradient, per actuator
-                    scale = (np.abs(rhs[active[k]]) + np.abs(pk) @ np.abs(A).T) @ np.abs(A)
-                    tol = 1e-11 * (scale + 1e-300)
+                movable = ~frozen[:, active[k]]
+                if rule == "lsq":  # g = A'(rhs - A p) = minus half the gradient
+                    rk = rhs_a[:, k]
+                    g = _mm(At, rk - _mm(A, pk))
+                    tol = 1e-11 * (_mm(absA.T, np.abs(rk) + _mm(absA, np.abs(pk))) + 1e-300)
                     want = movable & ((at_lo & (g > tol)) | (at_hi & (g < -tol)))
                     score = np.where(want, np.abs(g), -1.0)
-                else:  # 'norm': p_F = A_F' nu; bound multipliers from v = A' nu
-                    nu = np.einsum("kij,ki->kj", M[k], np.where(fk, pk, 0.0))
-                    v = nu @ A
-                    tol = 1e-11 * (np.abs(nu) @ np.abs(A) + np.maximum(np.abs(lo), np.abs(hi))
-                                   + 1e-300)
+                else:  # p_F = A_F' nu; bound multipliers mu from v = A' nu
+                    pf = np.where(fk, pk, 0.0)
+                    Mk = M[:, :, k]
+                    nu = Mk[0] * pf[0]
+                    for i in range(1, self.n):
+                        nu += Mk[i] * pf[i]
+                    v = _mm(At, nu)
+                    tol = 1e-11 * (_mm(absA.T, np.abs(nu)) + bound_scale + 1e-300)
                     want = movable & ((at_lo & (v > lo + tol)) | (at_hi & (v < hi - tol)))
                     score = np.where(want, np.abs(v - np.where(at_lo, lo, hi)), -1.0)
-                anyw = want.any(axis=1)
-                j = np.argmax(score, axis=1)
-                rows = np.flatnonzero(anyw)
-                sk[rows, j[rows]] = FREE
-                pa[k], sa[k] = pk, sk
+                anyw = want.any(axis=0)
+                j = np.argmax(score, axis=0)
+                cols = np.flatnonzero(anyw)
+                sk[j[cols], cols] = FREE
+                pa[:, k], sa[:, k] = pk, sk
                 done[k[~anyw]] = True
-            p[active], status[active] = pa, sa
+            if not whole:
+                p[:, active], status[:, active] = pa, sa
             active = active[~done]
 
     # ---------------------------------------------------------------- public
@@ -237,29 +271,32 @@ class BoxLSQ:
         if not np.all(np.isfinite(t)):
             raise ValueError("targets must be finite")
         N = t.shape[0]
-        b = (t - self.c) * self.sqrt_w  # weighted right-hand side
+        b = ((t - self.c) * self.sqrt_w).T  # weighted right-hand side, (m, N)
         iters = np.zeros(N, dtype=np.int64)
 
         # stage 1: a minimiser, from the clipped unconstrained least-norm solution
-        p = np.clip(b @ self._pinv_for((1 << self.n) - 1).T, self.lo, self.hi)
-        status = np.full((N, self.n), FREE, dtype=np.int8)
-        status[p <= self.lo] = LOWER
-        status[(p >= self.hi) & (status != LOWER)] = UPPER
-        status[:, self.fixed] = LOWER
-        frozen = np.broadcast_to(self.fixed, (N, self.n))
+        lo, hi = self.lo[:, None], self.hi[:, None]
+        p = np.clip(_mm(self._pinv_for((1 << self.n) - 1), b), lo, hi)
+        status = np.full((self.n, N), FREE, dtype=np.int8)
+        status[p <= lo] = LOWER
+        status[(p >= hi) & (status != LOWER)] = UPPER
+        status[self.fixed] = LOWER
+        frozen = np.broadcast_to(self.fixed[:, None], (self.n, N))
         self._active_set(b, p, status, frozen, "lsq", iters)
 
         # stage 2: among the minimisers, the least-norm one (or the sparsest)
-        y = p @ self.A.T  # the unique optimal weighted prediction
-        g = (b - y) @ self.A
-        gscale = ((np.abs(b) + np.abs(p) @ np.abs(self.A).T) @ np.abs(self.A)) + 1e-300
-        held = (np.abs(g) > 1e-9 * gscale) | self.fixed
+        y = _mm(self.A, p)  # the unique optimal weighted prediction
+        absA = np.abs(self.A)
+        g = _mm(self.A.T, b - y)
+        gscale = _mm(absA.T, np.abs(b) + _mm(absA, np.abs(p))) + 1e-300
+        held = (np.abs(g) > 1e-9 * gscale) | self.fixed[:, None]
         if mode == "least-norm":
             self._active_set(y, p, status, held, "norm", iters)
+            p, status = p.T, status.T
             if N == 1:
-                self._remember_region(status[0], held[0])
+                self._remember_region(status[0], held[:, 0])
         else:
-            p, status = self._sparse(y, p, status, held)
+            p, status = self._sparse(y.T, p.T, status.T, held.T)
         return self._certify(t, p, status, iters, mode, single)
 
     # ---------------------------------------------------------------- explicit regions
@@ -267,7 +304,8 @@ class BoxLSQ:
     # on the region of targets that share a final active set, p = G b + h, and every
     # optimality condition is an interval test on an affine function of b. One-target
     # solves first look the target up among the regions met before (all at once, one
-    # stacked matrix-vector product) and fall back to the active-set method, which then records the region.
+    # stacked matrix-vector product) and fall back to the active-set method, which then
+    # records the region.
     _max_regions = 256
 
     def _remember_region(self, status: np.ndarray, held: np.ndarray) -> None:
@@ -275,6 +313,8 @@ class BoxLSQ:
         if any(r[0] == key for r in self._regions):
             return
         n, m, A, lo, hi = self.n, self.m, self.A, self.lo, self.hi
+        if not self._regions_enabled:
+            return
         free = status == FREE
         at_lo, at_hi = status == LOWER, status == UPPER
         Mf = self._pinv_for(int(free.astype(np.int64) @ self._bits))  # (n, m), zero rows
@@ -313,42 +353,56 @@ class BoxLSQ:
 
     def _stack_regions(self) -> None:
         regs = self._regions
-        self._stack = (np.vstack([r[1] for r in regs]), np.concatenate([r[2] for r in regs]),
-                       np.concatenate([r[3] for r in regs]), np.concatenate([r[4] for r in regs]),
-                       np.concatenate([r[5] for r in regs]), np.concatenate([r[6] for r in regs]),
-                       len(regs[0][2]))
+        C = np.vstack([r[1] for r in regs])
+        d = np.concatenate([r[2] for r in regs])
+        tol = np.concatenate([r[5] for r in regs]) + np.concatenate([r[6] for r in regs]) * (
+            self._b_scale)
+        lo_adj = np.concatenate([r[3] for r in regs]) - tol
+        hi_adj = np.concatenate([r[4] for r in regs]) + tol
+        self._stack = (C, d, lo_adj, hi_adj, len(regs[0][2]), [r[7].tolist() for r in regs])
 
     def _solve_explicit(self, t: np.ndarray) -> Solutions | None:
-        """Look one target up among the known regions; None if it lies in none of them."""
-        if not self._regions or not np.all(np.isfinite(t)):
+        """Look one target up among the known regions; None if it lies in none of them.
+
+        Tolerances are fixed on the model's scale (bounds, gains and the size of its
+        workspace); a target far outside the workspace simply misses and takes the
+        active-set path.
+        """
+        if not self._regions:
             return None
         if self._stack is None:
             self._stack_regions()
-        C, d, lo_row, hi_row, tol_base, tol_b, q = self._stack
+        C, d, lo_adj, hi_adj, q, statuses = self._stack
         b = (t - self.c) * self.sqrt_w
-        x = C @ b + d
-        tol = tol_base + tol_b * float(np.abs(b).max())
-        bad = np.flatnonzero((x - lo_row < -tol) | (hi_row - x < -tol)) // q
-        counts = np.bincount(bad, minlength=len(self._regions))
-        r = int(np.argmin(counts))
-        if counts[r]:
-            return None
+        x = C @ b
+        x += d
+        bad = np.flatnonzero((x < lo_adj) | (x > hi_adj))
+        if bad.size == 0:
+            r = 0
+        else:
+            counts = np.bincount(bad // q, minlength=len(statuses))
+            r = int(counts.argmin())
+            if counts[r]:
+                return None
         n, m = self.n, self.m
-        xs = x[r * q:(r + 1) * q]
-        p = np.clip(xs[:n], self.lo, self.hi)
-        grad = -2.0 * xs[n:2 * n]  # Q p + f = -2 A'(b - A p)
+        xs = x[r * q:(r + 1) * q].tolist()
+        lo, hi = self._lo_list, self._hi_list
+        p = [lo[i] if v < lo[i] else hi[i] if v > hi[i] else v for i, v in enumerate(xs[:n])]
+        # KKT certificate of the QP (Eq. 9-11): gradient Q p + f = -2 A'(b - A p)
+        grad = [-2.0 * v for v in xs[n:2 * n]]
+        stat = max([abs(pi - min(max(pi - gi, lo[i]), hi[i]))
+                    for i, (pi, gi) in enumerate(zip(p, grad, strict=True))], default=0.0)
+        comp = max([gi * (pi - lo[i]) if gi > 0 else -gi * (hi[i] - pi)
+                    for i, (pi, gi) in enumerate(zip(p, grad, strict=True))], default=0.0)
         pred = xs[3 * n:3 * n + m]
-        diff = pred - t
-        lo, hi = self.lo, self.hi
-        stat = float(np.abs(p - np.clip(p - grad, lo, hi)).max(initial=0.0))
-        comp = float(np.maximum(np.maximum(grad, 0.0) * (p - lo),
-                                np.maximum(-grad, 0.0) * (hi - p)).max(initial=0.0))
-        res = float(np.sqrt(diff @ diff))
-        active = np.where(p <= lo, LOWER, np.where(p >= hi, UPPER, FREE)).astype(np.int8)
-        return Solutions(p[None], pred[None], np.array([res]), active[None], np.array([stat]),
-                         np.array([comp]), np.array([res <= self.reach_tol]),
-                         np.zeros(1, dtype=np.int64), "least-norm", self.reach_tol,
-                         {"single": True, "region": r})
+        res = math.dist(pred, t.tolist())
+        vals = np.array(p + pred + [res, stat, comp])
+        active = np.array([[LOWER if pi <= lo[i] else UPPER if pi >= hi[i] else FREE
+                            for i, pi in enumerate(p)]], dtype=np.int8)
+        return Solutions(vals[None, :n], vals[None, n:n + m], vals[n + m:n + m + 1], active,
+                         vals[n + m + 1:n + m + 2], vals[n + m + 2:],
+                         np.array([res <= self.reach_tol]), np.zeros(1, dtype=np.int64),
+                         "least-norm", self.reach_tol, {"single": True})
 
     def _sparse(self, y: np.ndarray, p1: np.ndarray, status1: np.ndarray,
                 held: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -391,7 +445,8 @@ class BoxLSQ:
                         (energised < best_cnt[idx])
                         | ((energised == best_cnt[idx]) & (nrm < best_norm[idx] - 1e-12 * nrm)))
                     sel = idx[better]
-                    best_p[sel], best_cnt[sel], best_norm[sel] = cand[better], energised[better], nrm[better]
+                    best_p[sel] = cand[better]
+                    best_cnt[sel], best_norm[sel] = energised[better], nrm[better]
                     best_s[sel] = np.where(cand[better] <= self.lo, LOWER,
                                            np.where(cand[better] >= self.hi, UPPER, FREE))
             unresolved &= best_cnt > size

@@ -38,7 +38,8 @@ def qp_matrices(K: np.ndarray, c: np.ndarray, target: np.ndarray,
     return Q, f
 
 
-def gaussian_elimination(A: np.ndarray, b: np.ndarray, pivot_tol: float = 1e-12) -> np.ndarray | None:
+def gaussian_elimination(A: np.ndarray, b: np.ndarray,
+                         pivot_tol: float = 1e-12) -> np.ndarray | None:
     """Solve A x = b by Gaussian elimination with partial pivoting (Eq. 14) and back
     substitution (Eq. 15). Returns None when A is singular to ``pivot_tol`` (relative)."""
     n = A.shape[0]
