@@ -76,7 +76,6 @@ class ForceMap:
     threshold_kpa: float = DMSP10_THRESHOLD_KPA
     passive_stretch_n_per_mm: float = 10.0
     rest_length_mm: float = 400.0
-    n_grid: int = 41
 
     def __post_init__(self) -> None:
         p = np.asarray(self.pressures_kpa, float)
@@ -87,8 +86,11 @@ class ForceMap:
             raise ValueError("force map: table shape does not match pressures/contractions")
         if np.any(np.diff(p) <= 0) or p[0] <= self.threshold_kpa:
             raise ValueError("force map: pressures must increase and exceed the threshold")
-        s = np.linspace(0.0, 1.0, self.n_grid)
-        rows = [np.zeros(self.n_grid)]
+        # a common grid of normalised contraction s = c / c_free holding every row's knots,
+        # so resampling the piecewise-linear rows on it is exact
+        knots = [c[c < cf[j]] / cf[j] for j in range(p.size)]
+        s = np.unique(np.concatenate([np.linspace(0.0, 1.0, 5), *knots, [1.0]]))
+        rows = [np.zeros(s.size)]
         for j in range(p.size):
             # the measured points of this row below its free contraction, then (c_free, 0)
             keep = c < cf[j]
@@ -97,27 +99,27 @@ class ForceMap:
             rows.append(np.interp(s * cf[j], cj, fj))
         object.__setattr__(self, "_p", np.concatenate([[self.threshold_kpa], p]))
         object.__setattr__(self, "_cf", np.concatenate([[0.0], cf]))
+        object.__setattr__(self, "_s", s)
         object.__setattr__(self, "_table", np.array(rows))
 
     def __call__(self, p_kpa: np.ndarray, contraction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Return (F, dF/dc): tension (N) and its derivative with respect to contraction."""
         p = np.asarray(p_kpa, float)
         c = np.asarray(contraction, float)
-        P, CF, T = self._p, self._cf, self._table  # type: ignore[attr-defined]
-        m = self.n_grid - 1
+        P, CF, T, S = self._p, self._cf, self._table, self._s  # type: ignore[attr-defined]
         pc = np.clip(p, P[0], P[-1])
         j = np.clip(np.searchsorted(P, pc, side="right") - 1, 0, P.size - 2)
         w = (pc - P[j]) / (P[j + 1] - P[j])
         cfree = (1.0 - w) * CF[j] + w * CF[j + 1]
         cfree_safe = np.maximum(cfree, 1e-6)
         s = c / cfree_safe
-        x = s * m
-        k = np.clip(np.floor(x).astype(np.intp), 0, m - 1)
-        t = x - k  # t < 0 for a stretched muscle: extends the first cell's slope
+        k = np.clip(np.searchsorted(S, s, side="right") - 1, 0, S.size - 2)
+        ds = S[k + 1] - S[k]
+        t = (s - S[k]) / ds  # t < 0 for a stretched muscle: extends the first cell's slope
         f0 = (1.0 - w) * T[j, k] + w * T[j + 1, k]
         f1 = (1.0 - w) * T[j, k + 1] + w * T[j + 1, k + 1]
         force = f0 + t * (f1 - f0)
-        dforce = (f1 - f0) * m / cfree_safe
+        dforce = (f1 - f0) / (ds * cfree_safe)
         active = (p > P[0]) & (s < 1.0)
         force = np.where(active, force, 0.0)
         dforce = np.where(active, dforce, 0.0)

@@ -61,10 +61,10 @@ class RegulatorParams:
 class StructureParams:
     """Structural settling, creep and hysteresis of the arm."""
 
-    tau_fast_s: float = 0.15
+    tau_fast_s: float = 0.17
     tau_creep_s: float = 0.8
-    creep_fraction: float = 0.06
-    hysteresis_width_kpa: float = 20.0
+    creep_fraction: float = 0.04
+    hysteresis_width_kpa: float = 25.0
     equilibrium_tol_kpa: float = 0.5
 
 
@@ -388,8 +388,11 @@ class SimRig:
         bounds = [ev[0] for ev in events] + [t_end]
         targets = [target] + [ev[1] for ev in events]
         start = 0
-        for b, tgt in zip(bounds, targets, strict=True):
-            stop = int(np.searchsorted(times, b, side="right"))
+        last = len(bounds) - 1
+        for n, (b, tgt) in enumerate(zip(bounds, targets, strict=True)):
+            # the last piece takes every remaining sample (a sample time may exceed t_end
+            # by rounding of the accumulated clock)
+            stop = times.size if n == last else int(np.searchsorted(times, b, side="right"))
             tau = np.where(tgt >= p0, reg.tau_inflate_s, reg.tau_deflate_s)
             seg_t = times[start:stop]
             if seg_t.size:
