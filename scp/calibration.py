@@ -37,6 +37,8 @@ MAX_STD_MM = 1.0
 MAX_STD_DEG = 0.5
 MAX_DRIFT_MM_PER_S = 0.05
 MAX_DRIFT_DEG_PER_S = 0.05
+#: below this std (mm or deg) in all six values the reading is taken as frozen
+FROZEN_STD = 1e-6
 
 
 def wrap_deg(a: Any) -> np.ndarray:
@@ -206,11 +208,12 @@ def calibrate_rig(
     max_std_deg: float = MAX_STD_DEG,
     max_drift_mm_per_s: float = MAX_DRIFT_MM_PER_S,
     max_drift_deg_per_s: float = MAX_DRIFT_DEG_PER_S,
-    settle_s: float = 2.0,
+    settle_s: float = 5.0,
     chunk_s: float = 0.25,
     progress: Callable[[float, float], None] | None = None,
 ) -> dict[str, Any]:
-    """Vent the rig, let it come to rest, record the unloaded pose and summarise it.
+    """Vent the rig, let it come to rest (``settle_s``: deflation and creep take seconds),
+    record the unloaded pose for ``duration_s`` and summarise it.
 
     ``rig`` is a GuardedRig (from open_rig). Returns the body of the calibration artefact
     (rig identity, duration, rate, per sensor mean/std/drift/samples). Refuses with RigFault
@@ -249,7 +252,7 @@ def calibrate_rig(
             raise RigFault(f"calibration refused: sensor {name} gave {n} valid samples of "
                            f"{len(samples)} in {duration_s:g} s")
         std = stats["std"][s]
-        if np.all(std == 0.0):
+        if np.all(std < FROZEN_STD):
             raise RigFault(f"calibration refused: sensor {name} reads a constant value "
                            "(zero noise): the tracker looks frozen")
         for i, fld in enumerate(POSE_FIELDS):

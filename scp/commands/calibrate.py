@@ -33,7 +33,7 @@ from scp.rig.config import load_rig_config, open_rig
               type=click.Path(dir_okay=False, path_type=Path), help="Calibration YAML to write.")
 @click.option("--duration", default=5.0, show_default=True, type=float,
               help="Seconds of rest pose to record.")
-@click.option("--settle", default=2.0, show_default=True, type=float,
+@click.option("--settle", default=5.0, show_default=True, type=float,
               help="Seconds to wait after venting before recording.")
 @click.option("--seed", default=None, type=int, help="Seed of the simulated rig.")
 @click.option("--max-std-mm", default=MAX_STD_MM, show_default=True, type=float,
