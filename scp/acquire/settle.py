@@ -31,10 +31,10 @@ difference noise of a 0.2 mm tracker) whose neighbouring changes are small; a tw
 spike (out and straight back) counts too. For the speed estimate the record is split at
 the jumps and the slope pooled within the pieces, each with its own intercept
 (:func:`regression_slopes` with ``breaks``), so the offsets of a jump, however large, are
-not taken for motion and a still arm in the jump zone is seen to be still; real motion that fast is never isolated (its neighbouring
-changes are large too) and is left alone. The averaged window itself is not corrected:
-:func:`jump_flags` lets the runner count jumps in it, and such trials are set aside in
-aggregation (scp.acquire.outliers).
+not taken for motion and a still arm in the jump zone is seen to be still; real motion that
+fast is never isolated (its neighbouring changes are large too) and is left alone. The
+averaged window itself is not corrected: :func:`jump_flags` lets the runner count jumps
+in it, and such trials are set aside in aggregation (scp.acquire.sweep.aggregate_trials).
 
 Angles are unwrapped in time before the fit, so a reading crossing +-180 deg is not
 taken for motion. Everything is vectorised over samples with cumulative sums (O(k));
