@@ -285,3 +285,32 @@ def test_equilibrium_poses_is_fast_and_batched():
     assert poses.shape == (4096, 2, 6)
     assert np.all(np.isfinite(poses))
     assert 4096 / elapsed > 2000  # thousands of equilibria per second
+
+
+@pytest.mark.parametrize("mounting", ["hanging", "upright"])
+def test_gravity_gradient_matches_finite_differences_of_the_potential(mounting):
+    import dataclasses
+
+    arm = dataclasses.replace(DEFAULT_ARM, mounting=mounting)
+    rng = np.random.default_rng(7)
+    q = np.zeros((100, 2, 3))
+    q[..., 0] = rng.uniform(350, 410, (100, 2))
+    q[..., 1:] = rng.uniform(-3e-3, 3e-3, (100, 2, 2))
+    q[:5, :, 1:] = 0.0  # straight
+    q[5:10, :, 1:] *= 1e-4  # nearly straight: the series branch
+
+    def potential(q):
+        g = arm.gravity_in_base()
+        m1, m2 = arm.plate_mass_kg
+        R1, p1 = segment_transform(q[:, 0])
+        _, p2 = segment_transform(q[:, 1])
+        return -(m1 + m2) * (p1 @ g) - m2 * (np.einsum("nij,nj->ni", R1, p2) @ g)
+
+    grad = physics._gravity_gradient(q, arm)
+    for s in range(2):
+        for k, h in enumerate((1e-4, 1e-8, 1e-8)):
+            d = np.zeros((2, 3))
+            d[s, k] = h
+            fd = (potential(q + d) - potential(q - d)) / (2 * h)
+            np.testing.assert_allclose(grad[:, s, k], fd, atol=1e-3, rtol=1e-6)
+    np.testing.assert_array_equal(grad[:5, :, 1:], 0.0)  # no sideways pull on a straight arm

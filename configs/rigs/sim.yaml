@@ -43,9 +43,9 @@ sim:
     tau_inflate_s: 0.05             # first-order lag inflating (VEAB < 20 ms + line volume)
     tau_deflate_s: 0.12             # deflating is slower (exhaust through the regulator)
   structure:
-    tau_fast_s: 0.17                # structural settling + viscoelastic creep (0.5-1 s):
-    tau_creep_s: 0.8                #   a step settles in 0.68 s (5 % band) / 0.94 s (2 %),
-    creep_fraction: 0.04            #   median; DMSP-10 step settling median is 0.67-1.0 s
+    tau_fast_s: 0.185               # structural settling + viscoelastic creep (0.5-1 s):
+    tau_creep_s: 0.7                #   a step settles in 0.70 s (5 % band) / 0.92 s (2 %),
+    creep_fraction: 0.03            #   median; DMSP-10 step settling median is 0.67-1.0 s
     hysteresis_width_kpa: 25        # play operator: unloading lags loading by ~7 % of stroke
     equilibrium_tol_kpa: 0.5        # simulator accuracy: re-solve the equilibrium every 0.5 kPa
   tracker:                          # Polhemus Viper class electromagnetic tracker

@@ -312,32 +312,89 @@ class EquilibriumInfo:
     converged: bool
 
 
+def _shape_functions(t2: np.ndarray):
+    """f1 = sin(t)/t, f2 = (1-cos t)/t^2 and their derivatives with respect to t^2."""
+    t = np.sqrt(t2)
+    small = t < 1e-2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        f1 = np.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, np.sin(t) / t)
+        f2 = np.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, 2.0 * np.sin(0.5 * t) ** 2 / t2)
+        d1 = np.where(small, -1.0 / 6.0 + t2 / 60.0 - t2 * t2 / 1680.0,
+                      (np.cos(t) - f1) / (2.0 * t2))
+        d2 = np.where(small, -1.0 / 24.0 + t2 / 360.0 - t2 * t2 / 13440.0,
+                      (f1 - 2.0 * f2) / (2.0 * t2))
+    return f1, f2, d1, d2
+
+
+def _translation_jacobian(q: np.ndarray) -> np.ndarray:
+    """d p / d q (N, 3, 3) of the PCC arc translation p = (l^2 f2 ux, l^2 f2 uy, l f1)."""
+    l, ux, uy = q[:, 0], q[:, 1], q[:, 2]
+    t2 = l * l * (ux * ux + uy * uy)
+    f1, f2, d1, d2 = _shape_functions(t2)
+    dt = np.stack([2.0 * l * (ux * ux + uy * uy), 2.0 * l * l * ux, 2.0 * l * l * uy], axis=-1)
+    J = np.empty((q.shape[0], 3, 3))
+    for r, u in ((0, ux), (1, uy)):
+        J[:, r, :] = (l * l * u * d2)[:, None] * dt
+        J[:, r, 0] += 2.0 * l * f2 * u
+        J[:, r, 1 + r] += l * l * f2
+    J[:, 2, :] = (l * d1)[:, None] * dt
+    J[:, 2, 0] += f1
+    return J
+
+
 def _gravity_gradient(q: np.ndarray, params: ArmParams) -> np.ndarray:
-    """dU_g/dq (N, 2, 3) in N mm per coordinate, by central differences.
+    """dU_g/dq (N, 2, 3) in N mm per coordinate, analytic.
 
     U_g = -g.[(m1 + m2) p1 + m2 R1 p2] (kg * m/s^2 * mm = N mm) in the base frame: plate 1
     carries its own mass and segment 2's; plate 2's position moves with segment 1's pose.
+    With R1 = I + f1 [w]x + f2 [w]x^2 and w = l1 (-u1y, u1x, 0) (Rodrigues),
+    g.R1 v = g.v + f1 w.(v x g) + f2 ((g.w)(w.v) - (g.v)|w|^2), differentiated through w.
     """
     g = params.gravity_in_base()
     m1, m2 = params.plate_mass_kg
-    n = q.shape[0]
-    grad = np.empty((n, 2, 3))
-    steps = (1e-4, 1e-8, 1e-8)
-    R1, _ = segment_transform(q[:, 0, :])
-    _, p2 = segment_transform(q[:, 1, :])
-    g1 = np.einsum("nji,j->ni", R1, g)  # gravity seen in segment 1's tip frame
-    for k in range(3):
-        dq = np.zeros(3)
-        dq[k] = steps[k]
-        Rp, pp = segment_transform(q[:, 0, :] + dq)
-        Rm, pm = segment_transform(q[:, 0, :] - dq)
-        up = -(m1 + m2) * (pp @ g) - m2 * (np.einsum("nij,nj->ni", Rp, p2) @ g)
-        um = -(m1 + m2) * (pm @ g) - m2 * (np.einsum("nij,nj->ni", Rm, p2) @ g)
-        grad[:, 0, k] = (up - um) / (2.0 * steps[k])
-        _, pp2 = segment_transform(q[:, 1, :] + dq)
-        _, pm2 = segment_transform(q[:, 1, :] - dq)
-        grad[:, 1, k] = -m2 * np.einsum("ni,ni->n", pp2 - pm2, g1) / (2.0 * steps[k])
+    q1, q2 = q[:, 0, :], q[:, 1, :]
+    R1, _ = segment_transform(q1)
+    _, v = segment_transform(q2)
+    grad = np.empty(q.shape)
+    g1 = np.einsum("nji,j->ni", R1, g)  # gravity in segment 1's tip frame
+    grad[:, 1, :] = -m2 * np.einsum("ni,nij->nj", g1, _translation_jacobian(q2))
+    grad[:, 0, :] = -(m1 + m2) * np.einsum("i,nij->nj", g, _translation_jacobian(q1))
+    l, ux, uy = q1[:, 0], q1[:, 1], q1[:, 2]
+    w = np.stack([-l * uy, l * ux, np.zeros_like(l)], axis=-1)
+    t2 = (w * w).sum(-1)
+    f1, f2, d1, d2 = _shape_functions(t2)
+    vxg = np.stack([v[:, 1] * g[2] - v[:, 2] * g[1], v[:, 2] * g[0] - v[:, 0] * g[2],
+                    v[:, 0] * g[1] - v[:, 1] * g[0]], axis=-1)
+    a = (w * vxg).sum(-1)
+    gw, wv, gv = w @ g, (w * v).sum(-1), v @ g
+    b = gw * wv - gv * t2
+    dF = (2.0 * d1 * a + 2.0 * d2 * b)[:, None] * w + f1[:, None] * vxg \
+        + f2[:, None] * (wv[:, None] * g + gw[:, None] * v - 2.0 * gv[:, None] * w)
+    dw = np.zeros((q.shape[0], 3, 3))  # dw/d(l, ux, uy), columns
+    dw[:, 0, 0], dw[:, 1, 0] = -uy, ux
+    dw[:, 1, 1] = l
+    dw[:, 0, 2] = -l
+    grad[:, 0, :] -= m2 * np.einsum("ni,nij->nj", dF, dw)
     return grad
+
+
+def _gravity_hessian_estimate(params: ArmParams) -> np.ndarray:
+    """(6, 6) small-bend estimate of gravity's Hessian in the bending coordinates.
+
+    For bend angles t1 = l u1, t2 = l u2 of a hanging chain, the plates rise by
+    l t1^2/6 (plate 1) and l (2 t1^2/3 + t1.t2/2 + t2^2/6) (plate 2), so
+    d2U/du1^2 = g l^3 (m1 + 4 m2)/3, d2U/du1du2 = g l^3 m2/2, d2U/du2^2 = g l^3 m2/3
+    (negative when the arm stands upright). It only speeds up the Newton iteration: the
+    gradient, hence the equilibrium, is exact.
+    """
+    l = params.segment_length_mm
+    m1, m2 = params.plate_mass_kg
+    g = params.gravity_m_s2 * (1.0 if params.mounting == "hanging" else -1.0)
+    h11, h12, h22 = g * l**3 * (m1 + 4 * m2) / 3, g * l**3 * m2 / 2, g * l**3 * m2 / 3
+    H = np.zeros((6, 6))
+    for c in (1, 2):  # x and y bending components of each segment
+        H[c, c], H[c, c + 3], H[c + 3, c], H[c + 3, c + 3] = h11, h12, h12, h22
+    return H
 
 
 def _local_terms(q: np.ndarray, P: np.ndarray, params: ArmParams, e: np.ndarray):
@@ -379,9 +436,9 @@ def equilibrium_configs(
     """Quasi-static configurations (N, 2, 3) for muscle pressures P (N, 6) in kPa.
 
     Minimises the potential energy of the module docstring by Newton's method, batched over
-    N: the step solves the analytic 3x3 Hessian of each segment's elastic + muscle energy
-    against the full gradient (gravity by central differences). Steps are limited to
-    keep the iteration inside the region where the force map's linear pieces hold.
+    N: the step solves the analytic Hessian of each segment's elastic + muscle energy plus a
+    small-bend estimate of gravity's (coupling the segments) against the full gradient
+    (gravity by finite differences). Steps are limited to 10 mm of arc or muscle length.
     ``q0`` warm-starts the iteration (defaults to the straight arm). ``tol`` is on the
     largest step, in mm of arc length and mm of muscle-length change (``l d |du|``).
     """
@@ -398,11 +455,17 @@ def equilibrium_configs(
     it = 0
     step_max = np.inf
     active = np.ones(n, bool)
+    Hg = _gravity_hessian_estimate(params)
     for it in range(1, max_iter + 1):  # noqa: B007
         qa = q[active]
+        na = qa.shape[0]
         grad, H = _local_terms(qa, P[active], params, e)
-        grad = grad + _gravity_gradient(qa, params)
-        dq = -np.linalg.solve(H, grad[..., None])[..., 0]
+        grad = (grad + _gravity_gradient(qa, params)).reshape(na, 6)
+        H6 = np.zeros((na, 6, 6))
+        H6[:, :3, :3] = H[:, 0]
+        H6[:, 3:, 3:] = H[:, 1]
+        H6 += Hg
+        dq = -np.linalg.solve(H6, grad[..., None])[..., 0].reshape(na, 2, 3)
         size = np.abs(dq) * scale  # mm of arc / muscle length
         big = size.max(axis=(-1, -2))
         shrink = np.minimum(1.0, max_step_mm / np.maximum(big, 1e-300))

@@ -61,9 +61,9 @@ class RegulatorParams:
 class StructureParams:
     """Structural settling, creep and hysteresis of the arm."""
 
-    tau_fast_s: float = 0.17
-    tau_creep_s: float = 0.8
-    creep_fraction: float = 0.04
+    tau_fast_s: float = 0.185
+    tau_creep_s: float = 0.7
+    creep_fraction: float = 0.03
     hysteresis_width_kpa: float = 25.0
     equilibrium_tol_kpa: float = 0.5
 
@@ -230,6 +230,9 @@ def _deep_merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------- the rig
+#: how far ahead (s) the simulator solves the equilibria of a pressure transient at once
+LOOKAHEAD_S = 3.0
+
 class SimRig:
     """A seeded simulated two-segment pneumatic arm on a virtual clock (Rig protocol)."""
 
@@ -300,6 +303,7 @@ class SimRig:
         self._drift = np.zeros((ns, 6))
         self._jump_end = np.full(ns, -np.inf)
         self._jump_offset = np.zeros((ns, 3))
+        self._cache: tuple[int, np.ndarray, np.ndarray] | None = None
 
     # ------------------------------------------------------------ Rig protocol
     def now(self) -> float:
@@ -311,6 +315,8 @@ class SimRig:
         if p.shape != (6,) or not np.all(np.isfinite(p)) or np.any(p < 0):
             raise RigFault(f"sim rig: bad pressure command {p!r}")
         self._setpoint = p.copy()
+        self._sync_anchor(self._k)  # the pressure path changes: drop the look-ahead
+        self._cache = None
         self._pending.append((self._t + self.params.regulator.dead_time_s, p.copy()))
 
     def vent(self) -> None:
@@ -337,7 +343,7 @@ class SimRig:
                 raise RigFault("sim rig: tracker is silent (no samples)")
             return Samples.empty(len(self.sensors))
         y = self._advance_pressure(times, t_end)
-        q = self._structure(y)
+        q = self._structure(ks, y)
         R, x = physics.chain_poses(q, self.params.arm)
         R = R[:, self._sensor_tips]
         x = x[:, self._sensor_tips]
@@ -376,15 +382,29 @@ class SimRig:
 
     # ------------------------------------------------------------ dynamics
     def _advance_pressure(self, times: np.ndarray, t_end: float) -> np.ndarray:
-        """Regulator pressure -> play operator output at ``times`` (k, 6); state to t_end."""
+        """Play-operator output at ``times`` (k, 6); the regulator state moves to t_end."""
+        out, state = self._pressure_path(times, t_end, self._pressure_state())
+        self._t_state, self._p, self._y, self._target, self._pending = state
+        return out
+
+    def _pressure_state(self) -> tuple:
+        return (self._t_state, self._p, self._y, self._target, list(self._pending))
+
+    def _pressure_path(self, times: np.ndarray, t_end: float, state: tuple
+                       ) -> tuple[np.ndarray, tuple]:
+        """Regulator pressure -> play operator output at ``times`` from ``state`` (pure).
+
+        Between set-point events each muscle's pressure relaxes exponentially (inflating or
+        deflating time constant) and, being monotone there, the play operator's output is
+        ``clip(y0, p, p + w)`` in closed form.
+        """
         reg = self.params.regulator
         w = self.params.structure.hysteresis_width_kpa
         out = np.empty((times.size, 6))
-        t0 = self._t_state
-        p0, y0, target = self._p, self._y, self._target
-        pending = sorted(self._pending, key=lambda e: e[0])
+        t0, p0, y0, target, pending = state
+        pending = sorted(pending, key=lambda e: e[0])
         events = [e for e in pending if e[0] <= t_end]
-        self._pending = [e for e in pending if e[0] > t_end]
+        rest = [e for e in pending if e[0] > t_end]
         bounds = [ev[0] for ev in events] + [t_end]
         targets = [target] + [ev[1] for ev in events]
         start = 0
@@ -403,50 +423,79 @@ class SimRig:
             p0, t0 = pb, b
             target = tgt
             start = stop
-        self._p, self._y, self._target, self._t_state = p0, y0, target, t0
-        return out
+        return out, (t0, p0, y0, target, rest)
 
-    def _structure(self, y: np.ndarray) -> np.ndarray:
-        """Configurations (k, 2, 3) at the samples: equilibrium targets for the effective
-        pressures ``y`` (k, 6), then fast settling and slow creep."""
-        from scipy.signal import lfilter
+    def _sync_anchor(self, k: int) -> None:
+        """Make the equilibrium anchor the one at sample ``k`` from the look-ahead cache."""
+        if self._cache is None:
+            return
+        k0, ys, qs = self._cache
+        i = k - k0
+        if 0 <= i < len(ys):
+            self._y_eq = ys[i].copy()
+            self._q_eq = qs[i].copy()
 
-        st = self.params.structure
-        k = y.shape[0]
-        ya = np.vstack([self._y_eq[None], y])
+    def _targets(self, ks: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Quasi-static target configurations (k, 2, 3) for the samples ``ks``.
+
+        Equilibria are solved at the samples where the effective pressure has moved by
+        ``equilibrium_tol_kpa`` since the last solved one and interpolated in between. The
+        pressure path is deterministic until the next command, so the targets are solved
+        for a look-ahead of ``LOOKAHEAD_S`` in one batch and cached; a command drops them.
+        """
+        c = self._cache
+        if c is not None and ks[0] >= c[0] and ks[-1] < c[0] + len(c[1]):
+            return c[2][ks - c[0]]
+        self._sync_anchor(int(ks[0]) - 1)
+        extra = np.arange(ks[-1] + 1, ks[-1] + 1 + int(math.ceil(LOOKAHEAD_S * self.rate_hz)))
+        y_extra, _ = self._pressure_path(extra / self.rate_hz, extra[-1] / self.rate_hz,
+                                         self._pressure_state())
+        y_all = np.vstack([y, y_extra])
+        n = y_all.shape[0]
+        ya = np.vstack([self._y_eq[None], y_all])
         moved = np.abs(np.diff(ya, axis=0)).max(axis=1)
         path = np.concatenate([[0.0], np.cumsum(moved)])
         if path[-1] == 0.0:
-            u = np.broadcast_to(self._q_eq, (k, 2, 3))
+            q_all = np.broadcast_to(self._q_eq, (n, 2, 3)).copy()
         else:
-            bins = np.floor(path / st.equilibrium_tol_kpa)
+            bins = np.floor(path / self.params.structure.equilibrium_tol_kpa)
             sel = np.flatnonzero(np.diff(bins) != 0) + 1
-            last_change = int(np.flatnonzero(moved > 0)[-1]) + 1
-            sel = np.union1d(sel, [last_change])
+            # also anchor the start and the end of every run of motion, so that nothing
+            # moves before the pressure does (dead time) and every run ends exact
+            moving = moved > 0
+            before = np.concatenate([[False], moving[:-1]])
+            after = np.concatenate([moving[1:], [False]])
+            starts = np.flatnonzero(moving & ~before)  # the last still sample, in ya
+            ends = np.flatnonzero(moving & ~after) + 1
+            sel = np.union1d(sel, np.concatenate([starts[starts > 0], ends]))
             q_sel, _ = physics.equilibrium_configs(
                 ya[sel], self.params.arm, q0=np.broadcast_to(self._q_eq, (sel.size, 2, 3)))
             anchors = np.concatenate([[0], sel])
             qa = np.concatenate([self._q_eq[None], q_sel]).reshape(anchors.size, 6)
-            idx = np.arange(1, k + 1)
-            u = np.empty((k, 6))
-            for c in range(6):
-                u[:, c] = np.interp(idx, anchors, qa[:, c])
-            u = u.reshape(k, 2, 3)
-            self._q_eq = q_sel[-1].copy()
-            self._y_eq = ya[sel[-1]].copy()
-        out = np.empty((k, 2, 3))
+            idx = np.arange(1, n + 1)
+            q_all = np.empty((n, 6))
+            for col in range(6):
+                q_all[:, col] = np.interp(idx, anchors, qa[:, col])
+            q_all = q_all.reshape(n, 2, 3)
+        self._cache = (int(ks[0]), y_all, q_all)
+        return q_all[: ks.size]
+
+    def _structure(self, ks: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Configurations (k, 2, 3) at the samples: equilibrium targets for the effective
+        pressures ``y`` (k, 6), then fast settling and slow creep."""
+        st = self.params.structure
+        k = y.shape[0]
+        u = self._targets(ks, y)
         cf = st.creep_fraction
-        parts = ((st.tau_fast_s, "_x_fast", 1.0 - cf), (st.tau_creep_s, "_x_creep", cf))
         flat_u = np.ascontiguousarray(u).reshape(k, 6)
-        out_flat = out.reshape(k, 6)
-        out_flat[:] = 0.0
-        for tau, attr, weight in parts:
-            a = math.exp(-self._dt / tau)
-            x_prev = getattr(self, attr).reshape(6)
-            xs, _ = lfilter([1.0 - a], [1.0, -a], flat_u, axis=0, zi=(a * x_prev)[None, :])
+        out = np.zeros((k, 6))
+        for tau, attr, weight in ((st.tau_fast_s, "_x_fast", 1.0 - cf),
+                                  (st.tau_creep_s, "_x_creep", cf)):
+            xs = first_order_response(flat_u, getattr(self, attr).reshape(6),
+                                      math.exp(-self._dt / tau))
             setattr(self, attr, xs[-1].reshape(2, 3).copy())
-            out_flat += weight * xs
-        return out
+            out += weight * xs
+        return out.reshape(k, 2, 3)
 
     # ------------------------------------------------------------ tracker
     def _tracker(self, times: np.ndarray, x: np.ndarray, ang: np.ndarray) -> np.ndarray:
@@ -496,6 +545,29 @@ class SimRig:
         meas += rng.normal(size=(k, ns, 6)) * sigma
         meas[..., 3:] = (meas[..., 3:] + 180.0) % 360.0 - 180.0
         return meas
+
+
+def first_order_response(u: np.ndarray, x0: np.ndarray, a: float) -> np.ndarray:
+    """x_k = a x_{k-1} + (1 - a) u_k for k = 1..n (u: (n, m), x0: (m,)), vectorised.
+
+    Closed form within chunks short enough that a^-j stays small:
+    x_k = a^k (x0 + (1 - a) sum_{j<=k} a^-j u_j).
+    """
+    n = u.shape[0]
+    out = np.empty_like(u, dtype=float)
+    chunk = max(1, int(20.0 / max(-math.log(a), 1e-12))) if a > 0 else 1
+    x = np.asarray(x0, float)
+    for start in range(0, n, chunk):
+        seg = u[start:start + chunk]
+        j = np.arange(1, seg.shape[0] + 1)[:, None]
+        if a > 0:
+            apow = a ** j
+            xs = apow * (x + (1.0 - a) * np.cumsum(seg / apow, axis=0))
+        else:
+            xs = seg.astype(float)
+        out[start:start + chunk] = xs
+        x = xs[-1]
+    return out
 
 
 def _lag(p0: np.ndarray, target: np.ndarray, dt: np.ndarray, tau: np.ndarray) -> np.ndarray:
