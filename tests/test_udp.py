@@ -76,6 +76,24 @@ def test_stream_and_command_round_trip() -> None:
         assert server.counters["refused"] == 0
 
 
+def test_now_is_where_the_next_read_starts_even_when_the_caller_lags() -> None:
+    """As on the simulator: command, t_cmd = now(), read -> every frame is after t_cmd and
+    after the command took effect, however long the caller dawdled before commanding."""
+    with served(speed=4.0) as (server, rec):
+        with open_udp(server) as rig:
+            for k in range(4):
+                rig.read(0.3)
+                time.sleep(0.1)                # 0.4 rig s of frames pile up unread
+                rig.command(P * (k % 2))
+                t_cmd = rig.now()
+                t_applied = rec.commands[-1][0]
+                assert t_cmd >= t_applied - 1e-6     # the ack carries 6 decimals
+                s = rig.read(0.3)
+                assert s.t[0] > t_cmd and s.t[0] - t_cmd < 0.02
+                check_against_truth(s, rec)
+        ends_vented(server, rec)
+
+
 def test_formats_are_configurable_end_to_end() -> None:
     """cm, whitespace, numeric sensor ids, reordered fields and quaternions on the wire."""
     section = {"pose": {"fields": ["t", "sensor", "qw", "qx", "qy", "qz", "x", "y", "z"],

@@ -383,8 +383,19 @@ class UdpRig:
 
     # ------------------------------------------------------------ the Rig interface
     def now(self) -> float:
+        """The rig time the next ``read`` starts from: the end of the last read, or the
+        moment the last command took effect if that is later (as on the simulator, whose
+        clock stands still between reads)."""
+        with self._lock:
+            return max(self._cursor, self._fresh_after)
+
+    def _local_now(self) -> float:
+        return (time.monotonic() - self._wall0) * self.settings.time_scale
+
+    def _latest(self) -> float:
+        """The latest rig time heard from the tracker (a command sent now acts after it)."""
         if self.settings.clock == "local":
-            return (time.monotonic() - self._wall0) * self.settings.time_scale
+            return self._local_now()
         with self._lock:
             return max(self._heard_t, self._cursor, self._fresh_after)
 
@@ -420,7 +431,7 @@ class UdpRig:
             end = start + duration_s
             while True:
                 if s.clock == "local":
-                    if self.now() >= end:
+                    if self._local_now() >= end:
                         break
                 elif self._complete_t >= end or self._heard_t > end:
                     break
@@ -477,7 +488,7 @@ class UdpRig:
             seq = self._seq
             line = s.command.format(seq, vals)
             tries = s.vent_repeats if vent else 1 + s.retries
-            sent_at = self.now()
+            sent_at = self._latest()
             reply = None
             for attempt in range(tries if (s.ack or vent) else 1):
                 if attempt:
