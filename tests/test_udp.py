@@ -359,6 +359,42 @@ def test_cli_serve_streams_acks_and_vents_on_sigterm() -> None:
     assert "the rig was vented" in err
 
 
+def test_cli_serve_speaks_the_polhemus_template_format_without_acks() -> None:
+    """`scp serve --wire` speaks a config's formats: cm, ms, numeric ids, azimuth first;
+    the rig runs without acks (blind commands, repeated vents)."""
+    from scp.rig.config import load_rig_config, open_rig
+
+    tmpl = ROOT / "configs" / "rigs" / "udp-polhemus-template.yaml"
+    proc, addr = _serve("--speed", "4", "--json", "--wire", str(tmpl))
+    try:
+        cfg = load_rig_config(tmpl)
+        with open_rig(cfg, listen=("127.0.0.1", 0), gateway=addr, tracker_source=addr[0],
+                      watchdog_s=2.0) as rig:
+            s0 = rig.read(0.5)
+            assert len(s0) >= 45
+            # the served sim hangs from z = 950 mm: its tip sits near z = 150 mm
+            assert abs(np.median(s0.pose[:, 1, 2]) - 150) < 10
+            rig.command(P)
+            t_cmd = rig.now()
+            s1 = rig.read(2.5)
+            assert s1.t[0] > t_cmd
+            assert np.linalg.norm(s1.pose[-1, 1, :3] - s0.pose[-1, 1, :3]) > 5.0
+            st = rig.inner.stats()
+            assert st.get("acks", 0) == 0 and st["commands_sent"] == 5 + 1
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err
+    summary = json.loads(out)
+    # each vent was sent 5 times: the gateway applied the first and only re-acked the
+    # repeats (those of the last vent may still be in flight when SIGTERM lands)
+    assert summary["applied"] == 3 and 4 <= summary["duplicate_commands"] <= 8
+    assert summary["last_applied_kpa"] == [0.0] * 6
+
+
 def open_udp_addr(addr):
     from scp.rig.config import open_rig
 

@@ -19,6 +19,7 @@ Rig config (``kind: udp``)::
       ack_timeout_s: 0.25             # wall seconds per try
       retries: 3                      # re-sends of an unacknowledged command
       vent_repeats: 5                 # tries (or blind repeats, without acks) of a vent
+      recv_buffer_bytes: 4194304      # socket receive buffer (a sped-up stream is dense)
       pose: {fields: [...], separator: ',', sensor_ids: {...}, position_unit: mm, ...}
       command: {separator: ' ', decimals: 2, pressure_unit: kpa}
 
@@ -28,7 +29,9 @@ Timing. ``read(d)`` returns the tracker frames (one pose per sensor at one time)
 next ``d`` seconds of rig time, waiting in real time for them. With ``clock: source`` the
 rig clock is the time carried in the pose lines, so a served simulator running faster than
 real time (``scp serve --speed``) is read on its own virtual clock; the watchdog and ack
-timeouts are always wall-clock. Stale frames are never returned: frames older than the
+timeouts are always wall-clock. ``now()`` is where the next read starts (the end of the
+last read, or the moment the last command took effect), as on the simulator, so
+``command(p); t0 = now(); read(d)`` yields frames after ``t0`` only. Stale frames are never returned: frames older than the
 moment the last command took effect (the ack's time, or the send time plus
 ``command_latency_s``), frames that arrive after their time has already been delivered
 (reordered), and frames that sat in the buffer longer than ``max_age_s`` before a read.
