@@ -428,6 +428,15 @@ def test_configurations_without_kept_trials_are_left_out(tmp_path, capsys):
     write_parquet(path, "dataset", frame, meta={k: meta[k] for k in ("inputs", "outputs")})
     with pytest.raises(InputError, match="column 'z_mm' is NaN at row 12"):
         load_dataset(path)
+    # scp sweep's `settled` flag says the same (a reader must skip settled == false rows)
+    frame.loc[12, "z_mm"] = 1.0
+    frame["n_kept"] = 20
+    frame["settled"] = True
+    frame.loc[[4, 9, 21], "settled"] = False
+    frame.loc[21, "x_mm"] = np.nan
+    write_parquet(path, "dataset", frame, meta={k: meta[k] for k in ("inputs", "outputs")})
+    d = load_dataset(path)
+    assert d.n_configurations == 27 and d.excluded == 3
     frame["n_kept"] = 0
     write_parquet(path, "dataset", frame, meta={k: meta[k] for k in ("inputs", "outputs")})
     with pytest.raises(InputError, match=r"too few configurations: 0 rows .*30 more had no kept"):

@@ -167,22 +167,26 @@ def load_dataset(path: str | os.PathLike, outputs: list[str] | None = None
                  ) -> IdentificationData:
     """Read an ``scp.dataset/1`` Parquet file and check it for identification.
 
-    Configurations with ``n_kept == 0`` (every trial dropped by the sweep) are left out with
-    a warning; any other NaN in a used column is an error naming the column and row."""
+    Configurations with ``n_kept == 0`` or ``settled == false`` (every trial dropped by the
+    sweep) are left out with a warning; any other NaN in a used column is an error naming
+    the column and row."""
     path = Path(path)
     frame, meta = read_parquet(path, "dataset")
     notes: list[str] = []
     excluded = 0
+    empty = np.zeros(len(frame), dtype=bool)
+    # scp sweep writes a row for every planned configuration; one whose trials were all
+    # dropped (n_kept = 0, settled = false) has NaN poses, and is left out rather than fitted.
     if "n_kept" in frame.columns:
-        # scp sweep writes a row for every planned configuration; one whose trials were all
-        # dropped (n_kept = 0) has no measurement, and is left out rather than fitted.
-        kept = frame["n_kept"].to_numpy()
-        empty = np.asarray(kept == 0, dtype=bool)
+        empty |= np.asarray(frame["n_kept"].to_numpy() == 0, dtype=bool)
+    if "settled" in frame.columns:
+        settled = frame["settled"].astype("boolean").fillna(False)
+        empty |= ~settled.to_numpy(dtype=bool)
+    if empty.any():
         excluded = int(empty.sum())
-        if excluded:
-            notes.append(f"{excluded} of {len(frame)} configurations have no kept trial "
-                         f"(n_kept = 0) and are left out of the fit")
-            frame = frame.loc[~empty]
+        notes.append(f"{excluded} of {len(frame)} configurations have no kept trial "
+                     f"(n_kept = 0 / settled = false) and are left out of the fit")
+        frame = frame.loc[~empty]
     inputs, selected, available, P, Y = frame_arrays(frame, meta, path, outputs, excluded)
     return IdentificationData(path=path, sha256=sha256_file(path), frame=frame, meta=meta,
                               inputs=inputs, outputs=selected, P=P, Y=Y,
