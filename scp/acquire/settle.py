@@ -176,9 +176,12 @@ def regression_slopes(t: np.ndarray, y: np.ndarray, window_s: float,
 
 
 def unwrap_angles(pose: np.ndarray) -> np.ndarray:
-    """Unwrap the three angle columns (deg) of a (k, ..., 6) pose array along time."""
+    """Unwrap the three angle columns (deg) of a (k, ..., 6) pose array along time.
+
+    Skipped (a copy is returned) when every angle is within +-150 deg: a sampled angle can
+    only have wrapped between two samples if one of them is near +-180 deg."""
     out = np.array(pose, dtype=float, copy=True)
-    if len(out) > 1:
+    if len(out) > 1 and np.max(np.abs(out[..., 3:6])) > 150.0:
         out[..., 3:6] = np.unwrap(out[..., 3:6], period=360.0, axis=0)
     return out
 
@@ -297,8 +300,9 @@ class SettleDetector:
         hit, self._run_start = first_hold(t, still, self.hold_s, self._run_start)
         if hit is not None:
             self.index = base + hit
-        # keep one derivative window (plus margin) of look-back for the next chunk
-        keep = np.searchsorted(tail_t, tail_t[-1] - 1.5 * self.window - 1e-9)
+        # keep one derivative window (plus a few samples for the jump test) of look-back
+        dt = float(tail_t[-1] - tail_t[-2]) if len(tail_t) > 1 else 0.0
+        keep = np.searchsorted(tail_t, tail_t[-1] - self.window - 4 * dt - 1e-9)
         self._tail_t = tail_t[keep:]
         self._tail_p = tail_p[keep:]
         return self.index

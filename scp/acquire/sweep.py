@@ -27,8 +27,10 @@ Journal (``<output>.journal/``, ``scp.journal/1``):
 
 A trial's line is its commit record: it is written with one ``write`` call after the
 transient bytes, so a SIGKILL either leaves the trial complete or absent (a torn last line
-is discarded and the transient file truncated to the last committed trial on resume). Files
-are fsync'd at the end of every pass, at least every few seconds, and on exit. On resume
+is discarded and the transient file truncated to the last committed trial on resume). What
+``write`` has handed to the kernel survives the death of the process (crash, SIGKILL,
+Ctrl-C); against power loss the files are fsync'd every FSYNC_EVERY_S seconds and on exit,
+so at most those last seconds of trials would be redone (never duplicated). On resume
 every trial already in the journal is skipped and the remaining trials of an interrupted
 pass are reached again from a vent (still monotonically), so no trial is lost or done twice.
 """
@@ -403,7 +405,6 @@ class SweepRunner:
                 prev = self.configs[tr.config_id]
                 if self.on_trial is not None:
                     self.on_trial(rec, self.stats)
-            self.journal.sync()
         self.rig.vent()
 
 
