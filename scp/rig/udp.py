@@ -32,9 +32,10 @@ real time (``scp serve --speed``) is read on its own virtual clock; the watchdog
 timeouts are always wall-clock. ``now()`` is where the next read starts (the end of the
 last read, or the moment the last command took effect), as on the simulator, so
 ``command(p); t0 = now(); read(d)`` yields frames after ``t0`` only. Stale frames are
-never returned: frames older than the moment the last command took effect (the ack's time, or the send time plus
-``command_latency_s``), frames that arrive after their time has already been delivered
-(reordered), and frames that sat in the buffer longer than ``max_age_s`` before a read.
+never returned: frames older than the moment the last command took effect (the ack's
+time, or the send time plus ``command_latency_s``), frames that arrive after their time
+has already been delivered (reordered), and frames that sat in the buffer longer than
+``max_age_s`` before a read.
 """
 
 from __future__ import annotations
