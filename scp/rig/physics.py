@@ -188,25 +188,57 @@ class ArmParams:
 
 
 # ---------------------------------------------------------------- kinematics
-_SMALL = 1e-4
-
-
-def _f1(t2: np.ndarray) -> np.ndarray:
-    """sin(t)/t as a function of t^2 (series for small t)."""
+def _shape_functions(t2: np.ndarray):
+    """f1 = sin(t)/t, f2 = (1-cos t)/t^2 of the bend angle t (given t^2) and their
+    derivatives with respect to t^2; Taylor series below t = 1e-2 (exact to ~1e-16)."""
     t = np.sqrt(t2)
+    small = t < 1e-2
     with np.errstate(invalid="ignore", divide="ignore"):
-        exact = np.sin(t) / t
-    series = 1.0 - t2 / 6.0 + t2 * t2 / 120.0
-    return np.where(t < _SMALL, series, exact)
+        sh, ch = np.sin(0.5 * t), np.cos(0.5 * t)
+        f1 = np.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, 2.0 * sh * ch / t)
+        f2 = np.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, 2.0 * sh * sh / t2)
+        d1 = np.where(small, -1.0 / 6.0 + t2 / 60.0 - t2 * t2 / 1680.0,
+                      (1.0 - 2.0 * sh * sh - f1) / (2.0 * t2))
+        d2 = np.where(small, -1.0 / 24.0 + t2 / 360.0 - t2 * t2 / 13440.0,
+                      (f1 - 2.0 * f2) / (2.0 * t2))
+    return f1, f2, d1, d2
 
 
-def _f2(t2: np.ndarray) -> np.ndarray:
-    """(1-cos t)/t^2 as a function of t^2 (series for small t)."""
-    t = np.sqrt(t2)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        exact = 2.0 * np.sin(0.5 * t) ** 2 / t2
-    series = 0.5 - t2 / 24.0 + t2 * t2 / 720.0
-    return np.where(t < _SMALL, series, exact)
+def _segment(q: np.ndarray, jacobian: bool = False):
+    """R, p (and dp/dq, f1, f2, d1, d2 when ``jacobian``) of the PCC segment map."""
+    l, ux, uy = q[..., 0], q[..., 1], q[..., 2]
+    uu = ux * ux + uy * uy
+    t2 = (l * l) * uu
+    f1, f2, d1, d2 = _shape_functions(t2)
+    wx, wy = -l * uy, l * ux
+    ll = l * l
+    p = np.stack([ll * f2 * ux, ll * f2 * uy, l * f1], axis=-1)
+    # R = I + f1 [w]x + f2 [w]x^2 with w = (wx, wy, 0)
+    R = np.empty(q.shape[:-1] + (3, 3))
+    fxy = f2 * wx * wy
+    R[..., 0, 0] = 1.0 - f2 * wy * wy
+    R[..., 0, 1] = fxy
+    R[..., 0, 2] = f1 * wy
+    R[..., 1, 0] = fxy
+    R[..., 1, 1] = 1.0 - f2 * wx * wx
+    R[..., 1, 2] = -f1 * wx
+    R[..., 2, 0] = -f1 * wy
+    R[..., 2, 1] = f1 * wx
+    R[..., 2, 2] = 1.0 - f2 * t2
+    if not jacobian:
+        return R, p
+    # dp/dq for p = (l^2 f2 ux, l^2 f2 uy, l f1), t2 = l^2 |u|^2
+    dt = np.stack([2.0 * l * uu, 2.0 * ll * ux, 2.0 * ll * uy], axis=-1)
+    J = np.empty(q.shape[:-1] + (3, 3))
+    J[..., 0, :] = (ll * ux * d2)[..., None] * dt
+    J[..., 1, :] = (ll * uy * d2)[..., None] * dt
+    J[..., 2, :] = (l * d1)[..., None] * dt
+    J[..., 0, 0] += 2.0 * l * f2 * ux
+    J[..., 1, 0] += 2.0 * l * f2 * uy
+    J[..., 0, 1] += ll * f2
+    J[..., 1, 2] += ll * f2
+    J[..., 2, 0] += f1
+    return R, p, J, (f1, f2, d1, d2)
 
 
 def segment_transform(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -215,27 +247,10 @@ def segment_transform(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     q: (..., 3) = (l, ux, uy). Returns (R, p): (..., 3, 3) rotation Rz(phi) Ry(kappa l)
     Rz(-phi) and (..., 3) translation ((1-cos kl)/k cos phi, (1-cos kl)/k sin phi, sin(kl)/k).
     The rotation is the one by angle t = kappa l about (-sin phi, cos phi, 0), i.e. by the
-    rotation vector w = l (-uy, ux, 0) (Rodrigues' formula).
+    rotation vector w = l (-uy, ux, 0) (Rodrigues' formula); sin(t)/t and (1-cos t)/t^2
+    use their series near kappa = 0.
     """
-    q = np.asarray(q, float)
-    l, ux, uy = q[..., 0], q[..., 1], q[..., 2]
-    t2 = (l * l) * (ux * ux + uy * uy)
-    f1 = _f1(t2)
-    f2 = _f2(t2)
-    wx, wy = -l * uy, l * ux
-    p = np.stack([l * l * f2 * ux, l * l * f2 * uy, l * f1], axis=-1)
-    # R = I + f1 [w]x + f2 [w]x^2 with w = (wx, wy, 0)
-    R = np.empty(q.shape[:-1] + (3, 3))
-    R[..., 0, 0] = 1.0 - f2 * wy * wy
-    R[..., 0, 1] = f2 * wx * wy
-    R[..., 0, 2] = f1 * wy
-    R[..., 1, 0] = f2 * wx * wy
-    R[..., 1, 1] = 1.0 - f2 * wx * wx
-    R[..., 1, 2] = -f1 * wx
-    R[..., 2, 0] = -f1 * wy
-    R[..., 2, 1] = f1 * wx
-    R[..., 2, 2] = 1.0 - f2 * (wx * wx + wy * wy)
-    return R, p
+    return _segment(np.asarray(q, float))
 
 
 def pcc_from_lengths(lengths: np.ndarray, d: float, angles_deg=(0.0, 120.0, 240.0)) -> np.ndarray:
@@ -312,36 +327,6 @@ class EquilibriumInfo:
     converged: bool
 
 
-def _shape_functions(t2: np.ndarray):
-    """f1 = sin(t)/t, f2 = (1-cos t)/t^2 and their derivatives with respect to t^2."""
-    t = np.sqrt(t2)
-    small = t < 1e-2
-    with np.errstate(invalid="ignore", divide="ignore"):
-        f1 = np.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, np.sin(t) / t)
-        f2 = np.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, 2.0 * np.sin(0.5 * t) ** 2 / t2)
-        d1 = np.where(small, -1.0 / 6.0 + t2 / 60.0 - t2 * t2 / 1680.0,
-                      (np.cos(t) - f1) / (2.0 * t2))
-        d2 = np.where(small, -1.0 / 24.0 + t2 / 360.0 - t2 * t2 / 13440.0,
-                      (f1 - 2.0 * f2) / (2.0 * t2))
-    return f1, f2, d1, d2
-
-
-def _translation_jacobian(q: np.ndarray) -> np.ndarray:
-    """d p / d q (N, 3, 3) of the PCC arc translation p = (l^2 f2 ux, l^2 f2 uy, l f1)."""
-    l, ux, uy = q[:, 0], q[:, 1], q[:, 2]
-    t2 = l * l * (ux * ux + uy * uy)
-    f1, f2, d1, d2 = _shape_functions(t2)
-    dt = np.stack([2.0 * l * (ux * ux + uy * uy), 2.0 * l * l * ux, 2.0 * l * l * uy], axis=-1)
-    J = np.empty((q.shape[0], 3, 3))
-    for r, u in ((0, ux), (1, uy)):
-        J[:, r, :] = (l * l * u * d2)[:, None] * dt
-        J[:, r, 0] += 2.0 * l * f2 * u
-        J[:, r, 1 + r] += l * l * f2
-    J[:, 2, :] = (l * d1)[:, None] * dt
-    J[:, 2, 0] += f1
-    return J
-
-
 def _gravity_gradient(q: np.ndarray, params: ArmParams) -> np.ndarray:
     """dU_g/dq (N, 2, 3) in N mm per coordinate, analytic.
 
@@ -353,16 +338,15 @@ def _gravity_gradient(q: np.ndarray, params: ArmParams) -> np.ndarray:
     g = params.gravity_in_base()
     m1, m2 = params.plate_mass_kg
     q1, q2 = q[:, 0, :], q[:, 1, :]
-    R1, _ = segment_transform(q1)
-    _, v = segment_transform(q2)
+    R1, _, J1, (f1, f2, d1, d2) = _segment(q1, jacobian=True)
+    _, v, J2, _ = _segment(q2, jacobian=True)
     grad = np.empty(q.shape)
     g1 = np.einsum("nji,j->ni", R1, g)  # gravity in segment 1's tip frame
-    grad[:, 1, :] = -m2 * np.einsum("ni,nij->nj", g1, _translation_jacobian(q2))
-    grad[:, 0, :] = -(m1 + m2) * np.einsum("i,nij->nj", g, _translation_jacobian(q1))
+    grad[:, 1, :] = -m2 * np.einsum("ni,nij->nj", g1, J2)
+    grad[:, 0, :] = -(m1 + m2) * np.einsum("i,nij->nj", g, J1)
     l, ux, uy = q1[:, 0], q1[:, 1], q1[:, 2]
     w = np.stack([-l * uy, l * ux, np.zeros_like(l)], axis=-1)
     t2 = (w * w).sum(-1)
-    f1, f2, d1, d2 = _shape_functions(t2)
     vxg = np.stack([v[:, 1] * g[2] - v[:, 2] * g[1], v[:, 2] * g[0] - v[:, 0] * g[2],
                     v[:, 0] * g[1] - v[:, 1] * g[0]], axis=-1)
     a = (w * vxg).sum(-1)
@@ -370,11 +354,10 @@ def _gravity_gradient(q: np.ndarray, params: ArmParams) -> np.ndarray:
     b = gw * wv - gv * t2
     dF = (2.0 * d1 * a + 2.0 * d2 * b)[:, None] * w + f1[:, None] * vxg \
         + f2[:, None] * (wv[:, None] * g + gw[:, None] * v - 2.0 * gv[:, None] * w)
-    dw = np.zeros((q.shape[0], 3, 3))  # dw/d(l, ux, uy), columns
-    dw[:, 0, 0], dw[:, 1, 0] = -uy, ux
-    dw[:, 1, 1] = l
-    dw[:, 0, 2] = -l
-    grad[:, 0, :] -= m2 * np.einsum("ni,nij->nj", dF, dw)
+    # chain rule through w = (-l uy, l ux, 0)
+    grad[:, 0, 0] -= m2 * (dF[:, 0] * -uy + dF[:, 1] * ux)
+    grad[:, 0, 1] -= m2 * dF[:, 1] * l
+    grad[:, 0, 2] -= m2 * dF[:, 0] * -l
     return grad
 
 
