@@ -255,6 +255,7 @@ def test_single_sensor_reads_the_arm_tip(tmp_path):
     ({"tracker": {"noise_mm": -1}}, "sim.tracker.noise_mm"),
     ({"arm": {"mounting": "sideways"}}, "sim.arm.mounting"),
     ({"arm": {"base_mm": [1, 2]}}, "sim.arm.base_mm"),
+    ({"arm": {"plate_mass_kg": [0.2, -0.1]}}, "sim.arm.plate_mass_kg"),
     ({"muscle": {"table": {"pressures_kpa": [260, 200, 441, 529, 650]}}}, "sim.muscle.table"),
     ({"structure": {"creep_fraction": 2}}, "sim.structure.creep_fraction"),
     ({"seed": -3}, "sim.seed"),

@@ -32,7 +32,7 @@ Model (DESIGN.md section 5):
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -181,10 +181,6 @@ class ArmParams:
     def gravity_in_base(self) -> np.ndarray:
         """Gravitational acceleration (m/s^2) in the base frame; tracker z is up."""
         return self.base_rotation().T @ np.array([0.0, 0.0, -self.gravity_m_s2])
-
-    @classmethod
-    def field_names(cls) -> list[str]:
-        return [f.name for f in fields(cls)]
 
 
 # ---------------------------------------------------------------- kinematics

@@ -15,8 +15,10 @@ Signal chain (DESIGN.md section 5), per muscle and per sample:
    stays within ``[p, p + w]``, so it equals ``p`` on the loading branch and lags by up to
    ``w`` on unloading;
 3. quasi-static target: the equilibrium configuration for ``y``
-   (:func:`scp.rig.physics.equilibrium_configs`), computed at the samples where ``y`` moved by
-   more than ``equilibrium_tol_kpa`` and interpolated in between;
+   (:func:`scp.rig.physics.equilibrium_configs`), solved at the samples where ``y`` moved by
+   more than ``equilibrium_tol_kpa`` (and where motion starts and ends) and interpolated in
+   between; the pressure path is deterministic until the next command, so a whole transient
+   is solved in one batch (look-ahead), whatever the size of the reads;
 4. structure: the configuration follows that target through a fast first-order settling
    (``tau_fast_s``) plus a slow creep (``creep_fraction`` of the motion, ``tau_creep_s``);
 5. tracker: the pose of each segment tip in the tracker frame, plus a smooth static
@@ -138,6 +140,7 @@ _POSITIVE = {
 }
 _CHOICES = {"mounting": ("hanging", "upright")}
 _FRACTION = {"creep_fraction"}
+_NONNEG_LISTS = {"plate_mass_kg"}
 
 
 def _mapping(value: Any, path: str | Path, where: str) -> dict[str, Any]:
@@ -182,6 +185,8 @@ def _build(cls: Any, doc: dict[str, Any], path: str | Path, where: str,
                 raise InputError(f"{path}: field '{name}' must be a list of {len(default)} "
                                  "numbers")
             kwargs[key] = tuple(as_float(v, path, f"{name}[{i}]") for i, v in enumerate(value))
+            if key in _NONNEG_LISTS and min(kwargs[key]) < 0:
+                raise InputError(f"{path}: field '{name}' must not be negative")
         elif isinstance(default, str):
             if key in _CHOICES and value not in _CHOICES[key]:
                 raise InputError(f"{path}: field '{name}' is {value!r}; one of "
