@@ -190,6 +190,23 @@ def test_poses_only_from_another_port_fail_to_open_and_vent() -> None:
         ends_vented(server, rec)   # the vent sent on opening reached the gateway
 
 
+def test_a_gateway_with_a_fixed_controller_ignores_other_senders() -> None:
+    with served() as (server, rec):
+        with open_udp(server) as rig:
+            server.send_to = rig.inner.address       # as `scp serve --send-to`
+            rig.command(P)
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            try:
+                sock.bind(("127.0.0.1", 0))
+                sock.sendto(b"900 0 0 0 0 0 300\n", server.address)
+                assert wait_for(lambda: server.counters["foreign_commands"] == 1)
+            finally:
+                sock.close()
+            np.testing.assert_allclose(rec.inner.setpoint, P)   # not obeyed
+            check_against_truth(rig.read(0.5), rec)
+        ends_vented(server, rec)
+
+
 def test_over_limit_command_is_refused_by_the_guard_before_sending() -> None:
     with served() as (server, rec):
         with open_udp(server) as rig:
@@ -316,6 +333,10 @@ def test_listen_defaults_to_loopback() -> None:
     cfg.section.pop("listen")
     s = UdpSettings.from_section(cfg.section, cfg.sensors, 6, cfg.path)
     assert s.listen[0] == "127.0.0.1"
+    assert s.replies_from == s.gateway
+    cfg = udp_config({"reply_source": "127.0.0.1"})
+    s = UdpSettings.from_section(cfg.section, cfg.sensors, 6, cfg.path)
+    assert s.replies_from == ("127.0.0.1", None)
 
 
 def test_speed_parsing() -> None:

@@ -24,6 +24,8 @@ udp:
   gateway: 192.168.10.20:9870   # CHANGE: the gateway (Simulink Real-Time target, MCU, DAQ)
   tracker_source: 192.168.10.30 # CHANGE: the relay PC; a bare address accepts any port,
                                 # host:port accepts only that port. Other senders are ignored.
+  reply_source: 192.168.10.20   # where acks come from (default: the gateway host:port); a
+                                # Simulink UDP Send block replies from its own local port
   # --- clock: the relay's timestamps (time field 't') are the rig clock. If your relay
   # sends no time, drop 't' from pose.fields and use `clock: local` (arrival time).
   clock: source

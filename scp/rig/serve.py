@@ -85,8 +85,10 @@ class RigServer:
     """Serve ``rig`` (a :class:`~scp.rig.guard.GuardedRig`) over UDP.
 
     listen: (host, port) for commands in, and the source of the pose stream; port 0 picks
-    a free port (see :attr:`address`). send_to: where poses go; ``None`` sends them to the
-    sender of the latest valid command (so a client only needs to know the server).
+    a free port (see :attr:`address`). send_to: where poses go, and the only address whose
+    commands are obeyed (others are counted as ``foreign_commands`` and ignored); ``None``
+    sends poses to the sender of the latest valid command (so a client only needs to know
+    the server).
     """
 
     def __init__(self, rig: Any, *, listen: tuple[str, int] = ("127.0.0.1", 0),
@@ -256,6 +258,9 @@ class RigServer:
         seq, values = parsed
         if self.send_to is None:
             self._dest = addr
+        elif tuple(addr) != tuple(self.send_to):  # a gateway obeys its controller only
+            c["foreign_commands"] += 1
+            return
         if seq == self._last_seq:  # a retry: the ack was lost; answer again, do not re-apply
             c["duplicate_commands"] += 1
             self._reply(self._last_reply, addr)

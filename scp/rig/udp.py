@@ -4,9 +4,10 @@ Rig config (``kind: udp``)::
 
     udp:
       listen: 127.0.0.1:9871          # where scp receives poses and acks (loopback by default)
-      gateway: 127.0.0.1:9870         # where pressure commands go; replies must come from here
+      gateway: 127.0.0.1:9870         # where pressure commands go
       tracker_source: 127.0.0.1:9870  # the only accepted pose sender (default: the gateway);
                                       # a bare host accepts any port of that host
+      reply_source: 127.0.0.1:9870    # the only accepted ack/nak sender (default: gateway)
       clock: source                   # source: the pose lines' own times are the rig clock
                                       # local: arrival time x time_scale (lines without 't')
       time_scale: 1.0                 # local clock only: rig seconds per wall second
@@ -117,6 +118,7 @@ class UdpSettings:
     listen: Address = ("127.0.0.1", 9871)
     gateway: Address = ("127.0.0.1", 9870)
     tracker_source: tuple[str, int | None] | None = None   # None: the gateway address
+    reply_source: tuple[str, int | None] | None = None     # None: the gateway address
     clock: str = "source"
     time_scale: float = 1.0
     watchdog_s: float = 1.0
@@ -135,6 +137,10 @@ class UdpSettings:
     def source(self) -> tuple[str, int | None]:
         return self.tracker_source if self.tracker_source is not None else self.gateway
 
+    @property
+    def replies_from(self) -> tuple[str, int | None]:
+        return self.reply_source if self.reply_source is not None else self.gateway
+
     @classmethod
     def from_section(cls, sec: dict[str, Any], sensors: list[str], n_actuators: int,
                      path: Any = "rig") -> UdpSettings:
@@ -152,9 +158,9 @@ class UdpSettings:
         for key in ("listen", "gateway"):
             if key in sec:
                 kw[key] = parse_address(sec[key], f"{w}.{key}'")
-        if sec.get("tracker_source") is not None:
-            kw["tracker_source"] = parse_address(sec["tracker_source"], f"{w}.tracker_source'",
-                                                 port_optional=True)
+        for key in ("tracker_source", "reply_source"):
+            if sec.get(key) is not None:
+                kw[key] = parse_address(sec[key], f"{w}.{key}'", port_optional=True)
         if "clock" in sec:
             if sec["clock"] not in ("source", "local"):
                 raise InputError(f"{w}.clock' is {sec['clock']!r}; use 'source' or 'local'")
@@ -235,8 +241,8 @@ class UdpRig:
                     raise InputError(f"udp rig: unknown setting {key!r}")
                 if key in ("listen", "gateway"):
                     value = parse_address(value, f"udp rig: {key}")
-                elif key == "tracker_source" and value is not None:
-                    value = parse_address(value, "udp rig: tracker_source", port_optional=True)
+                elif key in ("tracker_source", "reply_source") and value is not None:
+                    value = parse_address(value, f"udp rig: {key}", port_optional=True)
                 kw[key] = value
             settings = replace(settings, **kw)
         rig = cls(cfg, settings)
@@ -316,7 +322,7 @@ class UdpRig:
         c = self.counters
         c["datagrams"] += 1
         s = self.settings
-        from_gateway = self._from(addr, s.gateway)
+        from_gateway = self._from(addr, s.replies_from)
         from_tracker = self._from(addr, s.source)
         if not (from_gateway or from_tracker):
             c["foreign_datagrams"] += 1
