@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from scp.errors import InputError, RigFault
 from scp.rig.base import Samples
@@ -78,6 +80,20 @@ def test_regulator_dead_time_then_motion():
     rig.read(0.5)
     assert rig.pressures()[0] == pytest.approx(500.0, abs=0.1)
     np.testing.assert_allclose(rig.setpoint, [500.0, 0, 0, 0, 0, 0])
+
+
+def test_a_command_changes_nothing_within_the_dead_time_even_mid_transient():
+    a, b = make(tracker=QUIET), make(tracker=QUIET)
+    for rig in (a, b):
+        rig.command([400.0, 0, 100, 0, 300, 0])
+        rig.read(0.3)
+    a.command([0.0, 250, 0, 500, 0, 0])
+    sa, sb = a.read(0.04), b.read(0.04)
+    # equal up to the simulator's equilibrium interpolation (equilibrium_tol_kpa)
+    np.testing.assert_allclose(sa.pose, sb.pose, atol=0.05)
+    np.testing.assert_allclose(a.true_pose(), b.true_pose(), atol=0.05)
+    sa, sb = a.read(0.1), b.read(0.1)
+    assert np.abs(sa.pose[-1] - sb.pose[-1]).max() > 1.0  # and then it does
 
 
 def test_equilibrium_after_a_step_takes_the_dmsp10_settling_time():
@@ -285,3 +301,34 @@ def test_open_rig_passes_overrides_and_seed():
         assert g.inner.seed == 11
         s = g.read(0.5)
         assert np.ptp(s.pose[:, 1, 0]) < 1e-9
+
+
+@settings(max_examples=25, deadline=None)
+@given(cuts=st.lists(st.floats(0.0, 0.7), min_size=1, max_size=12),
+       at=st.lists(st.integers(0, 12), min_size=1, max_size=3),
+       p=st.lists(st.floats(0, 500), min_size=6, max_size=6))
+def test_how_time_is_read_does_not_change_what_happens(cuts, at, p):
+    """Reading in chunks of any size gives the same samples as one read between commands
+    (noise off): the dead time, the look-ahead equilibria and the filters tile exactly,
+    also when a command interrupts a transient."""
+    a, b = make(tracker=QUIET), make(tracker=QUIET)
+    when = sorted({min(i, len(cuts)) for i in at})
+    commands = [np.array(p) * (0.4 + 0.3 * n) for n in range(len(when))]
+    chunks, whole, pending = [], [], 0.0
+    for i in range(len(cuts) + 1):
+        if i in when:
+            cmd = commands[when.index(i)]
+            whole.append(b.read(pending))
+            pending = 0.0
+            a.command(cmd)
+            b.command(cmd)
+        if i < len(cuts):
+            chunks.append(a.read(cuts[i]))
+            pending += cuts[i]
+    chunks.append(a.read(1.0))
+    whole.append(b.read(pending + 1.0))
+    sa, sb = Samples.concat(chunks, 2), Samples.concat(whole, 2)
+    assert len(sa) == len(sb)
+    np.testing.assert_allclose(sa.t, sb.t, atol=1e-9)
+    np.testing.assert_allclose(sa.pose, sb.pose, atol=1e-6)
+    np.testing.assert_allclose(a.true_pose(), b.true_pose(), atol=1e-6)
