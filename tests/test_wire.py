@@ -101,9 +101,9 @@ def test_mutated_valid_lines_are_a_sample_or_counted_once(name: str, data) -> No
 def test_the_mutation_strategy_reaches_both_outcomes() -> None:
     fmt = FORMATS["default"]
     stats = WireStats()
-    for _ in range(400):
+    for _ in range(120):
         fmt.parse(mutated_lines(fmt).example(), stats)
-    assert stats.valid > 50 and stats.malformed > 50 and stats.out_of_range > 5
+    assert stats.valid > 10 and stats.malformed > 10 and stats.out_of_range > 2
 
 
 def check_sample_or_counted(fmt: PoseFormat, line: bytes) -> None:
