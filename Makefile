@@ -1,0 +1,70 @@
+# scp: make targets mirror the pipeline stages; each one sets up the environment first.
+#   make demo   calibrate -> sweep -> identify -> solve -> validate on the simulated rig
+#   make test   the test suite
+# Variables: OUT (artefact folder), RIG, PLAN, SEED, TARGET, N_TARGETS.
+
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+SCP    := $(BIN)/scp
+OUT    ?= out/demo
+RIG    ?= configs/rigs/sim.yaml
+PLAN   ?= configs/sweeps/demo.yaml
+SEED   ?= 1
+TARGET ?= 60,-40,-30
+N_TARGETS ?= 40
+
+.PHONY: setup demo test test-fast bench lint calibrate sweep identify solve validate clean
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[dev,bench]'
+	touch $@
+
+setup: $(VENV)/.installed
+
+$(OUT):
+	mkdir -p $(OUT)
+
+$(OUT)/calibration.yaml: $(RIG) | setup $(OUT)
+	$(SCP) calibrate --rig $(RIG) --seed $(SEED) -o $@
+
+$(OUT)/dataset.parquet: $(OUT)/calibration.yaml $(PLAN) $(RIG)
+	$(SCP) sweep --rig $(RIG) --calibration $(OUT)/calibration.yaml --plan $(PLAN) \
+		--seed $(SEED) --transients $(OUT)/transients.parquet -o $@
+
+$(OUT)/model.yaml: $(OUT)/dataset.parquet
+	$(SCP) identify $(OUT)/dataset.parquet --transients $(OUT)/transients.parquet -o $@
+
+$(OUT)/solution.yaml: $(OUT)/model.yaml
+	$(SCP) solve --model $(OUT)/model.yaml --target $(TARGET) -o $@
+
+$(OUT)/validation.parquet: $(OUT)/model.yaml $(OUT)/calibration.yaml
+	$(SCP) validate --rig $(RIG) --calibration $(OUT)/calibration.yaml \
+		--model $(OUT)/model.yaml --random $(N_TARGETS) --seed $(SEED) -o $@
+
+calibrate: $(OUT)/calibration.yaml
+sweep: $(OUT)/dataset.parquet
+identify: $(OUT)/model.yaml
+solve: $(OUT)/solution.yaml
+validate: $(OUT)/validation.parquet
+
+demo: setup
+	$(MAKE) --no-print-directory validate solve OUT=$(OUT)
+	@echo "artefacts in $(OUT)/ (validation report: $(OUT)/validation.png)"
+
+test: setup
+	$(BIN)/python -m pytest
+
+test-fast: setup
+	$(BIN)/python -m pytest -m "not slow"
+
+bench: setup
+	for b in benchmarks/*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
+
+lint: setup
+	$(BIN)/ruff check .
+
+clean:
+	rm -rf out
