@@ -43,7 +43,7 @@ def _unit_steps(systems, n_samples, delay=0.0):
     return t, np.array(out)
 
 
-def _sweep(systems, n_seg=40, n_samples=200, noise=0.002, delay=0.0, seed=0, amplitudes=None,
+def _sweep(systems, n_seg=40, n_samples=250, noise=0.002, delay=0.0, seed=0, amplitudes=None,
            jitter=0.0):
     """Step segments: each changes a random subset of inputs by a random amount."""
     rng = np.random.default_rng(seed)
@@ -98,7 +98,7 @@ def _close(actual, expected, rel=0.02):
 # units per kPa: a 40 kPa step moves the output by tens of mm
 G1 = control.tf([0.5], [0.3, 1.0])  # pole -3.33
 G2 = control.tf([0.4 * 4.0], [1.0, 2.4, 4.0])  # -1.2 +/- 1.6j
-G3 = control.tf([0.3 * 8.0], [1.0, 1.0]) * control.tf([1.0], [1.0, 4.0, 8.0])  # -1, -2 +/- 2j
+G3 = control.tf([0.3 * 12.0], [1.0, 1.5]) * control.tf([1.0], [1.0, 4.0, 8.0])  # -1.5, -2 +/- 2j
 
 
 def test_fit_percent_matches_hand_computation():
@@ -123,7 +123,7 @@ def test_siso_poles_and_dc_gain_recovered(g, order):
 def test_miso_three_inputs_with_different_dynamics():
     ga = control.tf([0.4 * 4.0], [1.0, 2.4, 4.0])  # underdamped, -1.2 +/- 1.6j
     gb = control.tf([-0.6 * 30.0], [1.0, 11.0, 30.0])  # -5, -6
-    gc = control.tf([0.2], [1.0, 1.0]) * control.tf([1.0], [0.05, 1.0])  # -1, -20
+    gc = control.tf([0.3], [1.0, 1.5]) * control.tf([1.0], [0.05, 1.0])  # -1.5, -20
     systems = [ga, gb, gc]
     segs = _sweep(systems, n_seg=60, seed=7)
     model = fit_miso(segs, 2, delay=0.0, input_names=["p1", "p2", "p3"], output_name="x")
@@ -177,8 +177,9 @@ def test_jittered_sampling_uses_exact_off_grid_path():
 
 def test_fixed_dc_gains_are_respected():
     segs = _sweep([G1, G2], n_seg=30, seed=9)
-    model = fit_miso(segs, 2, delay=0.0, dc_gains=[0.45, 0.44])
-    np.testing.assert_allclose(model.dc_gains, [0.45, 0.44], rtol=1e-9)
+    model = fit_miso(segs, 2, delay=0.0, dc_gains=[0.5, 0.4])  # G1(0), G2(0)
+    np.testing.assert_allclose(model.dc_gains, [0.5, 0.4], rtol=1e-9)
+    _close(model.poles()[1], control.poles(G2))
 
 
 def test_collinear_steps_fall_back_to_shared_denominator_with_warning():
@@ -216,7 +217,7 @@ def test_doc_round_trip_through_yaml():
 
 
 def test_segments_from_transients_table():
-    t, steps = _unit_steps([G1, G2], 120)
+    t, steps = _unit_steps([G1, G2], 300)
     rows = []
     prev = np.array([0.0, 0.0])
     for trial, new in enumerate([[50.0, 0.0], [50.0, 80.0], [120.0, 80.0], [0.0, 0.0]]):
@@ -235,6 +236,7 @@ def test_segments_from_transients_table():
     np.testing.assert_allclose(segs[1].u[0], [50.0, 80.0])
     model = fit_miso(segs, 2, delay=0.0)
     assert model.fit_percent > 99.9
+    assert model.delay == 0.0 and segs[0].t_step == 0.0
     with pytest.raises(InputError, match="p3_kpa"):
         segments_from_transients(frame, "x_mm", ["p1_kpa", "p3_kpa"])
     with pytest.raises(InputError, match="y_mm"):
@@ -282,5 +284,9 @@ def test_no_warning_for_well_excited_data():
     segs = _sweep([G1, G2], n_seg=20, seed=8)
     with warnings.catch_warnings():
         warnings.simplefilter("error", TfestWarning)
-        model = fit_miso(segs, 1, delay=0.0)
+        model = fit_miso(segs, 2, delay=0.0)
     assert model.notes == []
+    # a first-order model of the second-order G2 is a structural misfit: its compromise time
+    # constant would exceed what the records can settle, and the model says so
+    with pytest.warns(TfestWarning, match="max_time_constant"):
+        fit_miso(segs, 1, delay=0.0)

@@ -92,9 +92,11 @@ class Segment:
     """One step transient: samples ``t`` (k,), commanded input ``u`` (k, n_inputs), output ``y``.
 
     ``u[i]`` is held from ``t[i]`` to ``t[i+1]`` (piecewise constant, zero-order hold). Before
-    ``t[0]`` the input was ``u0`` (default ``u[0]``: no step at ``t[0]``) and the system was at
-    rest with output ``y0`` (default ``y[0]``). The input change ``u[0] - u0`` happens at
-    ``t[0]``. Times in seconds; ``t`` strictly increasing.
+    the first sample the input was ``u0`` (default ``u[0]``: no initial step) and the system
+    was at rest with output ``y0`` (default ``y[0]``). The initial change ``u[0] - u0`` happens
+    at ``t_step`` (default ``t[0]``; it may be earlier, e.g. ``0`` for a transient whose first
+    tracker sample comes one period after the command). Times in seconds; ``t`` strictly
+    increasing.
     """
 
     t: np.ndarray
@@ -103,6 +105,7 @@ class Segment:
     u0: np.ndarray | None = None
     y0: float | None = None
     name: str = "segment"
+    t_step: float | None = None
 
     def __post_init__(self) -> None:
         name = self.name
@@ -132,6 +135,10 @@ class Segment:
         y0 = float(y[0]) if self.y0 is None else float(self.y0)
         if not math.isfinite(y0):
             raise InputError(f"{name}: field 'y0' is not finite: {y0}")
+        t_step = float(t[0]) if self.t_step is None else float(self.t_step)
+        if not math.isfinite(t_step) or t_step > t[0]:
+            raise InputError(f"{name}: field 't_step' must be finite and <= t[0], got {t_step}")
+        object.__setattr__(self, "t_step", t_step)
         object.__setattr__(self, "t", t)
         object.__setattr__(self, "u", u)
         object.__setattr__(self, "y", y)
@@ -143,10 +150,35 @@ class Segment:
         return int(self.u.shape[1])
 
     def increments(self) -> tuple[np.ndarray, np.ndarray]:
-        """Indices of the samples at which the input changes, and the changes (m, n_inputs)."""
+        """Indices of the samples at which the input changes, and the changes (m, n_inputs).
+
+        Index 0 is the initial step ``u[0] - u0`` (at ``t_step``); index i > 0 a change at
+        ``t[i]``.
+        """
         du = np.vstack([self.u[:1] - self.u0[None, :], np.diff(self.u, axis=0)])
         idx = np.flatnonzero(np.any(du != 0.0, axis=1))
         return idx, du[idx]
+
+    def increment_times(self) -> np.ndarray:
+        """The times of :meth:`increments` (``t_step`` for the initial step)."""
+        idx, _ = self.increments()
+        times = self.t[idx].copy()
+        if idx.size and idx[0] == 0:
+            times[0] = self.t_step
+        return times
+
+    def grid(self) -> tuple[float, int] | None:
+        """(dt, lag of t[0] after t_step) if uniformly sampled with t_step on the grid, else None.
+
+        Timing differences up to 1e-3 dt are treated as on-grid (e.g. float32 time stamps).
+        """
+        k = self.t.size
+        dt = float(f"{(self.t[-1] - self.t[0]) / (k - 1):.6g}")
+        if np.max(np.abs(self.t - self.t[0] - dt * np.arange(k))) > 1e-3 * dt:
+            return None
+        lead = (self.t[0] - self.t_step) / dt
+        m0 = int(round(lead))
+        return (dt, m0) if abs(lead - m0) <= 1e-3 else None
 
 
 def _as_array(value: Any, what: str, ndim: int | None) -> np.ndarray:
@@ -294,15 +326,15 @@ class MisoTF:
         import control
 
         idx, du = seg.increments()
-        t_rel = seg.t - seg.t[0]
+        t_inc = seg.increment_times()
         out = np.zeros(seg.t.size)
         for j, g in enumerate(self.to_control()):
             if not any(self.numerators[j]):
                 continue
-            for i, d in zip(idx, du[:, j], strict=True):
+            for i, d, te in zip(idx, du[:, j], t_inc, strict=True):
                 if d == 0.0:
                     continue
-                tau = t_rel - t_rel[i] - self.delay  # time since the delayed step
+                tau = np.where(np.arange(seg.t.size) >= i, seg.t - te - self.delay, -1.0)
                 mask = tau >= 0
                 if not np.any(mask):
                     continue
@@ -531,22 +563,20 @@ class _Design:
             seg_of_row.append(np.full(k, s_i))
             idx, du = seg.increments()
             incr_rows.append(du)
-            dts = np.diff(seg.t)
-            dt = float(np.median(dts))
-            uniform = bool(np.max(np.abs(dts - dt)) <= 1e-6 * dt)
-            key = float(f"{dt / time_unit:.9g}")
-            self.seg_spans.append((offset, k, key if uniform else None))
+            grid = seg.grid()
+            key = None if grid is None else grid[0] / time_unit
+            self.seg_spans.append((offset, k, key))
             times.append(seg.t / time_unit)
-            for i, d in zip(idx, du, strict=True):
+            for i, d, te in zip(idx, du, seg.increment_times(), strict=True):
                 rows = np.arange(i, k)
-                if uniform:
-                    grids.setdefault(key, []).append(
-                        (offset + rows, rows - i, np.broadcast_to(d, (rows.size, n_inputs)))
-                    )
+                w = np.broadcast_to(d, (rows.size, n_inputs))
+                if grid is not None:
+                    lead = grid[1] if i == 0 else 0  # samples between t_step and t[0]
+                    grids.setdefault(key, []).append((offset + rows, rows - i + lead, w))
                 else:
                     odd_rows.append(offset + rows)
-                    odd_times.append((seg.t[rows] - seg.t[i]) / time_unit)
-                    odd_w.append(np.broadcast_to(d, (rows.size, n_inputs)))
+                    odd_times.append((seg.t[rows] - te) / time_unit)
+                    odd_w.append(w)
             offset += k
         self.n_rows = offset
         self.y = np.concatenate(ys)
@@ -639,22 +669,22 @@ class _CompressedDesign:
         rest = []
         for seg in segments:
             idx, _ = seg.increments()
-            dts = np.diff(seg.t)
-            dt = float(np.median(dts))
-            if idx.tolist() == [0] and np.max(np.abs(dts - dt)) <= 1e-6 * dt:
-                groups.setdefault(float(f"{dt / time_unit:.9g}"), []).append(seg)
+            grid = seg.grid()
+            if idx.tolist() == [0] and grid is not None:
+                groups.setdefault(grid[0] / time_unit, []).append((seg, grid[1]))
             else:
                 rest.append(seg)
         self.groups = []
         targets = []
-        for dt, segs in groups.items():
-            kmax = max(sg.t.size for sg in segs)
+        for dt, members in groups.items():
+            segs = [m[0] for m in members]
+            kmax = max(sg.t.size + lead for sg, lead in members)
             du = np.array([sg.u[0] - sg.u0 for sg in segs])  # (n_s, n_in)
             yv = np.zeros((len(segs), kmax))
             mask = np.zeros((len(segs), kmax))
-            for i, sg in enumerate(segs):
-                yv[i, : sg.t.size] = sg.y - sg.y0
-                mask[i, : sg.t.size] = 1.0
+            for i, (sg, lead) in enumerate(members):
+                yv[i, lead: lead + sg.t.size] = sg.y - sg.y0
+                mask[i, lead: lead + sg.t.size] = 1.0
             q = np.einsum("sk,si,sj->kij", mask, du, du)
             r = np.einsum("sk,si->ki", yv, du)
             lam, vec = np.linalg.eigh(q)  # (k, n), (k, n, n)
@@ -694,30 +724,58 @@ def _scale_den(a: np.ndarray, unit: float) -> np.ndarray:
 # ----------------------------------------------------------------------------- parametrisation
 
 
-def _den_from_theta(theta: np.ndarray, n: int) -> np.ndarray:
-    e = np.exp(theta)
+def _quad_from_theta(log_sigma: float, v: float, lo: float) -> tuple[float, float]:
+    """(b1, b0) of s^2 + b1 s + b0 with poles -sigma +/- (sigma - lo) sqrt(v) (v >= 0, real)
+    or -sigma +/- i (sigma - lo) sqrt(-v) (v < 0, complex), written through d = (sigma-lo)^2 v|v|
+    so that it is smooth in v; every pole then decays at least as fast as ``lo``."""
+    sigma = math.exp(log_sigma)
+    d = (sigma - lo) ** 2 * v * abs(v)
+    return 2.0 * sigma, sigma * sigma - d
+
+
+def _den_from_theta(theta: np.ndarray, n: int, lo: float) -> np.ndarray:
+    """A monic stable denominator from its parameters (normalised time).
+
+    n = 1: (s + e^t0); n = 2: the quadratic of :func:`_quad_from_theta` (t0 = log sigma,
+    t1 = v); n = 3: (s + e^t0) times that quadratic (t1, t2). With t0, log sigma in
+    [log lo, log hi] and v in [-hi/lo, 1] this covers every real polynomial of degree <= 3 whose
+    roots have real parts in [-2 hi, -lo], and nothing unstable.
+    """
     if n == 1:
-        return np.array([1.0, e[0]])
+        return np.array([1.0, math.exp(theta[0])])
     if n == 2:
-        return np.array([1.0, e[0], e[1]])
-    return np.array([1.0, e[0] + e[1], e[0] * e[1] + e[2], e[0] * e[2]])  # (s+e0)(s^2+e1 s+e2)
+        b1, b0 = _quad_from_theta(theta[0], theta[1], lo)
+        return np.array([1.0, b1, b0])
+    a = math.exp(theta[0])
+    b1, b0 = _quad_from_theta(theta[1], theta[2], lo)
+    return np.array([1.0, a + b1, a * b1 + b0, a * b0])
 
 
-def _theta_from_den(a: np.ndarray, floor: float = 1e-6) -> np.ndarray:
-    """Inverse of :func:`_den_from_theta`, reflecting any unstable root into the left half."""
+def _theta_from_den(a: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """Inverse of :func:`_den_from_theta`; roots outside [-2 hi, -lo] (unstable ones reflected
+    into the left half plane first) are moved onto the nearest admissible value."""
     a = np.asarray(a, float) / a[0]
     n = a.size - 1
     r = np.roots(a)
-    r = np.where(np.real(r) > -floor, -np.maximum(np.abs(np.real(r)), floor) + 1j * np.imag(r), r)
+    mags = np.clip(np.abs(np.real(r)), lo * (1 + 1e-9), hi)  # decay rates, reflected
+    r = -mags + 1j * np.imag(r)
+
+    def quad(pair: np.ndarray) -> list[float]:
+        if np.all(np.abs(np.imag(pair)) < 1e-12 * np.abs(pair)):
+            m1, m2 = np.sort(-np.real(pair))
+            sigma = 0.5 * (m1 + m2)
+            v = (0.5 * (m2 - m1)) / max(sigma - lo, 1e-300)
+        else:
+            sigma = float(-np.real(pair[0]))
+            v = -abs(float(np.imag(pair[0]))) / max(sigma - lo, 1e-300)
+        return [math.log(sigma), float(np.clip(v, -hi / lo, 1.0))]
+
     if n == 1:
-        return np.log([-np.real(r[0])])
+        return np.array([math.log(mags[0])])
     if n == 2:
-        c = np.real(np.poly(r))
-        return np.log(np.maximum(c[1:], floor))
+        return np.array(quad(r))
     i = int(np.argmin(np.abs(np.imag(r))))
-    real_root = -np.real(r[i])
-    rest = np.real(np.poly(np.delete(r, i)))
-    return np.log(np.maximum([real_root, rest[1], rest[2]], floor))
+    return np.array([math.log(float(-np.real(r[i]))), *quad(np.delete(r, i))])
 
 
 # ----------------------------------------------------------------------------- the fit
@@ -728,8 +786,9 @@ class _Problem:
 
     def __init__(self, design: _Design, order: int, nz: int, active: list[int], shared: bool,
                  tau: float | None, tau_bounds: tuple[float, float],
-                 dc_gains: np.ndarray | None) -> None:
+                 dc_gains: np.ndarray | None, lo: float, hi: float) -> None:
         self.d, self.n, self.nz = design, order, nz
+        self.lo, self.hi = lo, hi  # admissible pole decay rates (normalised time)
         self.active, self.shared = active, shared
         self.tau_fixed = tau
         self.tau_bounds = tau_bounds
@@ -740,7 +799,7 @@ class _Problem:
     # parameter vector: [theta of each denominator ..., tau?]
     def unpack(self, p: np.ndarray) -> tuple[list[np.ndarray], float]:
         n = self.n
-        dens = [_den_from_theta(p[i * n:(i + 1) * n], n) for i in range(self.n_den)]
+        dens = [_den_from_theta(p[i * n:(i + 1) * n], n, self.lo) for i in range(self.n_den)]
         tau = self.tau_fixed if self.tau_fixed is not None else float(p[self.n_den * n])
         return dens, tau
 
@@ -828,15 +887,19 @@ class _Problem:
             total = total + frees[k] @ coef[starts[k]:starts[k + 1]] + fixed[k]
         return total
 
-    def bounds(self, lo: float, hi: float) -> tuple[np.ndarray, np.ndarray]:
-        """Log-parameter bounds from the pole-magnitude range [lo, hi] (normalised time)."""
+    def theta(self, a: np.ndarray) -> np.ndarray:
+        return _theta_from_den(a, self.lo, self.hi)
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Parameter bounds: decay rates in [lo, hi] (see :func:`_den_from_theta`)."""
+        lo, hi = math.log(self.lo), math.log(self.hi)
+        quad = ([lo, -self.hi / self.lo], [hi, 1.0])
         if self.n == 1:
-            one = ([math.log(lo)], [math.log(hi)])
+            one = ([lo], [hi])
         elif self.n == 2:
-            one = ([math.log(lo * 1e-2), 2 * math.log(lo)], [math.log(4 * hi), 2 * math.log(hi)])
+            one = quad
         else:
-            one = ([math.log(lo), math.log(lo * 1e-2), 2 * math.log(lo)],
-                   [math.log(hi), math.log(4 * hi), 2 * math.log(hi)])
+            one = ([lo, *quad[0]], [hi, *quad[1]])
         lb = np.tile(one[0], self.n_den)
         ub = np.tile(one[1], self.n_den)
         if self.tau_fixed is None:
@@ -844,10 +907,10 @@ class _Problem:
             ub = np.append(ub, self.tau_bounds[1])
         return lb, ub
 
-    def refine(self, p0: np.ndarray, lo: float, hi: float, max_nfev: int) -> np.ndarray:
+    def refine(self, p0: np.ndarray, max_nfev: int) -> np.ndarray:
         from scipy.optimize import least_squares
 
-        lb, ub = self.bounds(lo, hi)
+        lb, ub = self.bounds()
         eps = 1e-9 * (ub - lb)
         p0 = np.clip(p0, lb + eps, ub - eps)
         res = least_squares(self.fun, p0, jac=self.jac, bounds=(lb, ub), method="trf",
@@ -906,7 +969,8 @@ def _srivc(design: _Design, problem: _Problem, p0: np.ndarray, tau: float,
         sol_iv = sol_iv / scale
         if not np.all(np.isfinite(sol_iv)):
             return None
-        a_next = _den_from_theta(_theta_from_den(np.concatenate([[1.0], sol_iv[:n][::-1]])), n)
+        a_next = _den_from_theta(problem.theta(np.concatenate([[1.0], sol_iv[:n][::-1]])), n,
+                                 problem.lo)
         b = sol_iv[n:]
         done = np.allclose(a_next, a, rtol=1e-7)
         a = a_next
@@ -950,6 +1014,22 @@ def _filter_output(design: _Design, a: np.ndarray) -> np.ndarray:
     return out
 
 
+def _slow_mode_matters(b: list[float], a: list[float], rate: float) -> bool:
+    """True if G = b/a has a pole at the slowest admissible decay ``rate`` whose mode carries
+    more than 5 % of the step response (a spare, cancelled pole there is harmless)."""
+    from scipy.signal import residue
+
+    poles = np.roots(a)
+    at_bound = np.abs(np.real(poles)) <= rate * (1 + 1e-3)
+    if not np.any(at_bound) or not any(b):
+        return False
+    r, p, _ = residue(b, a)
+    amp = np.abs(r / p)  # step-response mode amplitudes
+    total = float(np.sum(amp))
+    hit = np.abs(np.real(p)) <= rate * (1 + 1e-3)
+    return bool(total > 0 and np.sum(amp[hit]) > 0.05 * total)
+
+
 def _check_segments(segments: Any, what: str) -> list[Segment]:
     if segments is None:
         raise InputError(f"{what}: no segments")
@@ -978,6 +1058,7 @@ def fit_miso(
     denominator: str = "auto",
     dc_gains: Sequence[float] | None = None,
     max_condition: float = 100.0,
+    max_time_constant: float | None = None,
     input_names: Sequence[str] | None = None,
     output_name: str = "",
     max_nfev: int = 60,
@@ -992,15 +1073,20 @@ def fit_miso(
     ``denominator``: ``"separate"`` (each G_j its own, as MATLAB's MISO tfest),
     ``"shared"`` (one per output) or ``"auto"`` (separate unless the input increments are
     collinear or their scaled condition exceeds ``max_condition``). ``dc_gains``: optionally fix
-    each G_j(0) to a given static gain (Eq. 5's K row). Raises InputError on bad input.
+    each G_j(0) to a given static gain (Eq. 5's K row). ``max_time_constant`` (s): the slowest
+    admissible mode (every pole's real part <= -1/max_time_constant); default a third of the
+    median segment duration, since transients are recorded until they settle; it keeps a
+    pole-zero pair near the origin from extrapolating an arbitrary DC gain. Raises InputError
+    on bad input.
     """
     with _single_thread_blas():
         return _fit_miso(segments, order, n_zeros, delay, max_delay, denominator, dc_gains,
-                         max_condition, input_names, output_name, max_nfev, warn)
+                         max_condition, max_time_constant, input_names, output_name, max_nfev,
+                         warn)
 
 
 def _fit_miso(segments, order, n_zeros, delay, max_delay, denominator, dc_gains, max_condition,
-              input_names, output_name, max_nfev, warn) -> MisoTF:
+              max_time_constant, input_names, output_name, max_nfev, warn) -> MisoTF:
     segs = _check_segments(segments, "fit_miso")
     n_in = segs[0].n_inputs
     if order not in ORDERS:
@@ -1015,7 +1101,7 @@ def _fit_miso(segments, order, n_zeros, delay, max_delay, denominator, dc_gains,
     names = [f"u{j + 1}" for j in range(n_in)] if input_names is None else list(input_names)
     if len(names) != n_in:
         raise InputError(f"fit_miso: {len(names)} input names for {n_in} input columns")
-    durations = np.array([s.t[-1] - s.t[0] for s in segs])
+    durations = np.array([s.t[-1] - s.t_step for s in segs])
     dts = np.array([np.median(np.diff(s.t)) for s in segs])
     dt_min, dur_max = float(dts.min()), float(durations.max())
     unit = math.sqrt(dt_min * dur_max)  # internal time unit: keeps coefficients O(1)
@@ -1070,19 +1156,28 @@ def _fit_miso(segments, order, n_zeros, delay, max_delay, denominator, dc_gains,
             if denominator == "auto":
                 shared = True
 
-    lo = unit / dur_max  # slowest pole: time constant = the longest segment (recorded to rest)
-    hi = 10.0 * unit / dt_min  # fastest pole: time constant dt/10
+    try:
+        t_max = float(np.median(durations)) / 3 if max_time_constant is None \
+            else float(max_time_constant)
+    except (TypeError, ValueError):
+        t_max = math.nan
+    if not (math.isfinite(t_max) and t_max > 0):
+        raise InputError(
+            f"fit_miso: field 'max_time_constant' must be > 0 s, got {max_time_constant!r}"
+        )
+    lo = unit / t_max  # slowest admissible decay rate (normalised time)
+    hi = max(10.0 * unit / dt_min, 10 * lo)  # fastest: time constant dt/10
     tau_b = (0.0, tau_max / unit)
     tau_n = None if tau_fixed is None else tau_fixed / unit
 
     # 1. common-denominator initialisation: scan rates (and delays), SRIVC, OE refinement
     packed = _CompressedDesign(segs, n_in, unit)  # same minimiser, far fewer residual rows
-    common = _Problem(packed, order, nz, active, True, tau_n, tau_b, dc)
+    common = _Problem(packed, order, nz, active, True, tau_n, tau_b, dc, lo, hi)
     delays = [tau_n] if tau_n is not None else list(np.linspace(0.0, tau_b[1], 5))
     best_p, best_c = None, math.inf
     for d0 in delays:
         for a0 in _scan_poles(order, lo, hi, 8):
-            p = _theta_from_den(a0)
+            p = common.theta(a0)
             if tau_n is None:
                 p = np.append(p, d0)
             c = common.cost(p)
@@ -1093,26 +1188,27 @@ def _fit_miso(segments, order, n_zeros, delay, max_delay, denominator, dc_gains,
     if dc is None:
         a_iv = _srivc(design, common, best_p, tau0)
         if a_iv is not None:
-            p_iv = _theta_from_den(a_iv)
+            p_iv = common.theta(a_iv)
             if tau_n is None:
                 p_iv = np.append(p_iv, tau0)
             candidates.append(p_iv)
-    refined = [common.refine(p, lo, hi, max_nfev) for p in candidates]
+    refined = [common.refine(p, max_nfev) for p in candidates]
     p_common = min(refined, key=common.cost)
     final, p_final = common, p_common
 
     # 2. MATLAB's MISO structure: a denominator per input, started from the common one
     if not shared:
-        sep = _Problem(packed, order, nz, active, False, tau_n, tau_b, dc)
+        sep = _Problem(packed, order, nz, active, False, tau_n, tau_b, dc, lo, hi)
         p_sep0 = np.tile(p_common[:order], len(active))
         if tau_n is None:
             p_sep0 = np.append(p_sep0, p_common[-1])
-        p_sep = sep.refine(p_sep0, lo, hi, max_nfev * 2)
+        p_sep = sep.refine(p_sep0, max_nfev * 2)
         if sep.cost(p_sep) <= common.cost(p_common):
             final, p_final = sep, p_sep
 
     # the numerators and the residual on the raw samples (same least-squares solution)
-    sol = _Problem(design, order, nz, active, final.shared, tau_n, tau_b, dc).solve(p_final)
+    sol = _Problem(design, order, nz, active, final.shared, tau_n, tau_b, dc, lo, hi
+                   ).solve(p_final)
     dens_n, tau = sol["dens"], sol["tau"]
     nums: list[list[float]] = []
     dens: list[list[float]] = []
@@ -1136,6 +1232,12 @@ def _fit_miso(segments, order, n_zeros, delay, max_delay, denominator, dc_gains,
         b_phys = b_low * unit ** (np.arange(nz + 1) - order)
         nums.append([float(v) for v in b_phys[::-1]])
         dens.append([float(v) for v in a_phys])
+    slow = [j for j in range(n_in) if j in k_of and _slow_mode_matters(nums[j], dens[j],
+                                                                        lo / unit)]
+    if slow:
+        notes.append(f"the slowest pole of G for {', '.join(names[j] for j in slow)} sits at "
+                     f"the bound 1/max_time_constant ({t_max:.3g} s): the records may be too "
+                     "short to settle; pass a larger max_time_constant")
     yhat = design.y - sol["resid"]
     model = MisoTF(
         numerators=nums,
@@ -1182,12 +1284,17 @@ def select_order(
         raise InputError(f"select_order: field 'orders' must be a subset of 1, 2, 3: {orders}")
     models: dict[int, MisoTF] = {}
     scores: dict[int, float] = {}
+    warn = bool(fit_kwargs.pop("warn", True))
     for o in sorted(set(orders)):
-        models[o] = fit_miso(train, o, **fit_kwargs)
+        models[o] = fit_miso(train, o, warn=False, **fit_kwargs)
         scores[o] = models[o].evaluate(val)
     best = max(scores.values())
     chosen = min(o for o, f in scores.items() if f >= best - tolerance)
-    return models[chosen], scores
+    model = models[chosen]
+    if warn:  # only the chosen model's caveats
+        for note in model.notes:
+            warnings.warn(f"{model.output_name or 'output'}: {note}", TfestWarning, stacklevel=2)
+    return model, scores
 
 
 def segments_from_transients(
@@ -1196,13 +1303,21 @@ def segments_from_transients(
     input_columns: Sequence[str],
     *,
     where: str = "transients",
+    baseline_s: float = 0.0,
 ) -> list[Segment]:
     """Build one :class:`Segment` per trial step from a ``scp.transients/1`` table.
 
     Rows are grouped by the step keys present among ``trial_id, pass_id, step`` and sorted by
     ``t_s``; ``u`` is the commanded set-point columns ``input_columns`` (e.g. ``p1_kpa``),
     ``u0`` the previous set-point ``<column>_prev`` of the first row, ``y`` the output column.
+    ``t_s`` is the time since the step's command, so the step happens at ``t_step = 0`` (the
+    first tracker sample normally comes one period later). Samples before the command
+    (``t_s < 0``), if any, are given the previous set-point. The rest output ``y0`` is the
+    first sample, or the mean of the samples with ``t_s <= baseline_s`` (choose it below the
+    dead time to average out tracker noise).
     """
+    if not math.isfinite(baseline_s):
+        raise InputError(f"{where}: field 'baseline_s' must be finite, got {baseline_s}")
     cols = list(frame.columns)
     need = ["t_s", output_column, *input_columns, *[f"{c}_prev" for c in input_columns]]
     for c in need:
@@ -1218,12 +1333,18 @@ def segments_from_transients(
         grp = grp.sort_values("t_s")
         label = ", ".join(f"{k}={v}" for k, v in zip(keys, np.atleast_1d(key), strict=True))
         name = f"{where} ({label})"
-        u = grp[list(input_columns)].to_numpy(dtype=float)
-        u0 = grp[[f"{c}_prev" for c in input_columns]].to_numpy(dtype=float)[0]
         if len(grp) < 2:
             continue
-        segs.append(Segment(t=grp["t_s"].to_numpy(dtype=float), u=u,
-                            y=grp[output_column].to_numpy(dtype=float), u0=u0, name=name))
+        t = grp["t_s"].to_numpy(dtype=float)
+        y = grp[output_column].to_numpy(dtype=float)
+        u = grp[list(input_columns)].to_numpy(dtype=float, copy=True)
+        u0 = grp[[f"{c}_prev" for c in input_columns]].to_numpy(dtype=float)[0]
+        before = t < 0
+        u[before] = u0
+        early = t <= max(baseline_s, t[0])
+        y0 = float(np.mean(y[early])) if np.all(np.isfinite(y[early])) else None
+        segs.append(Segment(t=t, u=u, y=y, u0=u0, y0=y0, name=name,
+                            t_step=0.0 if t[0] >= 0 else None))
     if not segs:
         raise InputError(f"{where}: no step with at least 2 samples")
     return segs
