@@ -432,3 +432,17 @@ def test_cli_full_small_sweep_writes_dataset_with_provenance(tmp_path, cal):
     p = scp(*sweep_args(cal, extra=["--transients", "tr.parquet", "--resume", "--json"]),
             cwd=tmp_path, check=0)
     assert json.loads(p.stdout)["runs"] == 1
+
+
+def test_cli_rig_fault_exits_1_with_the_rig_vented_and_a_resume_hint(tmp_path, cal):
+    rig = cal.parent / "rig.yaml"
+    text = rig.read_text()
+    assert "silent: false" in text
+    bad = tmp_path / "silent.yaml"                      # same rig identity, tracker now silent
+    bad.write_text(text.replace("silent: false", "silent: true"))
+    args = sweep_args(cal)
+    args[args.index("--rig") + 1] = str(bad)
+    p = scp(*args, cwd=tmp_path)
+    assert p.returncode == 1, p.stderr
+    assert "silent" in p.stderr and "--resume" in p.stderr
+    assert read_journal_ids(tmp_path / "ds.parquet.journal") == []

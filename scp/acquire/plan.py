@@ -33,7 +33,9 @@ A plan is user-written YAML (configs/sweeps/*.yaml)::
                                  # from the calibration's noise (settle.auto_derivative_window)
       jump_mm: 2.0               # tracker jumps larger than this are removed from the speed
       sensors: all               # all | tip: which sensors must be still
-      chunk_s: 0.25              # tracker read size after the first read
+      chunk_s: 0.5               # tracker read size after the first read: a trial ends at
+                                 # most this much rig time after it settled (the simulator
+                                 # costs per read, so larger is faster)
       vent_timeout_s: 10.0       # after a vent, wait at most this long for the rig to be still
     outliers:                    # trial rejection (scp.acquire.outliers)
       k_mad: 4.0                 # reject beyond k robust standard deviations (1.4826 MAD)
@@ -92,7 +94,7 @@ class SettleSpec:
     derivative_window_s: float | None = None   # None: auto from the calibration noise
     jump_mm: float = 2.0
     sensors: str = "all"
-    chunk_s: float = 0.25
+    chunk_s: float = 0.5
     vent_timeout_s: float = 10.0
 
 
