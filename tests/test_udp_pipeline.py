@@ -1,4 +1,4 @@
-"""End to end over loopback: calibrate, sweep, identify (and validate) through the udp rig
+"""End to end over loopback: calibrate, sweep, identify and validate through the udp rig
 against `scp serve`, with real sockets, compared with the same pipeline on the direct sim rig.
 
 The served simulator and each command run as separate processes, as a lab would run them.
@@ -32,6 +32,11 @@ def scp(*args: str, timeout: float = 180) -> dict:
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
+#: pressures whose predicted tip positions (by the direct model) are the validation targets
+TARGET_PRESSURES = [[150, 0, 0, 0, 0, 0], [0, 150, 0, 100, 0, 0], [0, 0, 200, 0, 0, 100],
+                    [100, 100, 0, 0, 0, 200]]
+
+
 def pipeline(rig: Path, out: Path) -> dict:
     res = {"calibrate": scp("calibrate", "--rig", str(rig), "-o", str(out / "cal.yaml"))}
     res["sweep"] = scp("sweep", "--rig", str(rig), "--calibration", str(out / "cal.yaml"),
@@ -41,6 +46,12 @@ def pipeline(rig: Path, out: Path) -> dict:
     # the transients themselves are compared below
     res["identify"] = scp("identify", str(out / "ds.parquet"), "-o", str(out / "model.yaml"))
     return res
+
+
+def validate(rig: Path, out: Path, targets: Path) -> dict:
+    return scp("validate", "--rig", str(rig), "--calibration", str(out / "cal.yaml"),
+               "--model", str(out / "model.yaml"), "--targets", str(targets),
+               "-o", str(out / "val.parquet"), "--no-plot")
 
 
 def step_timing(path: Path) -> np.ndarray:
@@ -64,13 +75,21 @@ def step_timing(path: Path) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def direct(tmp_path_factory) -> Path:
+    from scp.model import load_model
+
     out = tmp_path_factory.mktemp("direct")
     pipeline(SIM_YAML, out)
+    model = load_model(out / "model.yaml")
+    targets = [model.gain @ np.array(p, dtype=float) + model.offset for p in TARGET_PRESSURES]
+    (out / "targets.yaml").write_text(yaml.safe_dump(
+        {"schema": "scp.targets/1", "unit": "mm",
+         "targets": [[round(float(v), 3) for v in t] for t in targets]}))
+    validate(SIM_YAML, out, out / "targets.yaml")
     return out
 
 
 @pytest.fixture(scope="module")
-def over_udp(tmp_path_factory):
+def over_udp(tmp_path_factory, direct: Path):
     """`scp serve` in a subprocess on an ephemeral port; a udp rig config pointing at it."""
     out = tmp_path_factory.mktemp("udp")
     proc = subprocess.Popen([sys.executable, "-m", "scp.cli", "serve", "--rig", str(SIM_YAML),
@@ -86,6 +105,7 @@ def over_udp(tmp_path_factory):
         rig = out / "udp-loopback.yaml"
         rig.write_text(yaml.safe_dump(doc, sort_keys=False))
         results = pipeline(rig, out)
+        results["validate"] = validate(rig, out, direct / "targets.yaml")
         proc.send_signal(signal.SIGTERM)
         stdout, stderr = proc.communicate(timeout=20)
         assert proc.returncode == 0, stderr
@@ -142,6 +162,17 @@ def test_pipeline_over_udp_matches_the_direct_sim_rig(direct: Path, over_udp) ->
     assert abs(np.median(rb[:, 0]) - np.median(ra[:, 0])) < 0.03   # server ticks: a few ms
     assert abs(np.median(rb[:, 1]) - np.median(ra[:, 1])) < 0.05
     assert np.all(rb[:, 0] > 0.03)      # nothing moves before the regulators' dead time
+
+    # validation: the same targets, solved with each model, commanded and measured, land
+    # on the same spots, and the errors agree
+    va = pd.read_parquet(direct / "val.parquet")
+    vb = pd.read_parquet(udp / "val.parquet")
+    assert len(va) == len(vb) == len(TARGET_PRESSURES)
+    assert vb["settled"].all() and va["settled"].all()
+    cols = ["measured_x_mm", "measured_y_mm", "measured_z_mm"]
+    np.testing.assert_allclose(vb[cols].to_numpy(), va[cols].to_numpy(), atol=1.0)
+    np.testing.assert_allclose(vb["error_3d_mm"], va["error_3d_mm"], atol=1.0)
+    assert results["validate"]["targets"] == len(TARGET_PRESSURES)
 
     # the gateway applied every command, refused none, and ends vented
     assert served["refused"] == 0 and served["malformed_commands"] == 0
