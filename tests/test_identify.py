@@ -595,6 +595,29 @@ def test_identify_with_transients_reports_dc_gains_beside_static_gains(tmp_path,
     assert load_model(out).gain.shape == (2, 2)
 
 
+def test_identify_max_transients_uses_an_even_subset(tmp_path, capsys):
+    pytest.importorskip("scp.identify.tfest")
+    K = np.array([[0.08, -0.03]])
+    tr = tmp_path / "transients.parquet"
+    write_parquet(tr, "transients", _first_order_transients(K, np.array([[0.4, 0.7]]),
+                                                            np.array([1.0])))
+    P = np.random.default_rng(1).uniform(0, 500, (30, 2))
+    ds = make_dataset(tmp_path / "d.parquet", P, P @ K.T + 1.0)
+    out = tmp_path / "m.yaml"
+    rc, _, err = run_cli(["identify", str(ds), "-o", str(out), "--outputs", "x",
+                          "--transients", str(tr), "--max-transients", "6"], capsys)
+    assert rc == 0, err
+    doc = yaml.safe_load(out.read_text())
+    sec = doc["transfer_functions"]["outputs"]["x"]
+    assert sec["n_transients"] == 8
+    assert sec["n_train_segments"] == 3 and sec["n_validation_segments"] == 3
+    assert any("fitted on 6 of 8 step transients" in w for w in doc["warnings"])
+    assert sec["validation_fit_percent"] > 90
+    rc, _, err = run_cli(["identify", str(ds), "-o", str(out), "--transients", str(tr),
+                          "--max-transients", "1"], capsys)
+    assert rc == 2 and "--max-transients" in err
+
+
 def test_identify_with_a_bad_transients_file_exits_2(tmp_path, capsys):
     pytest.importorskip("scp.identify.tfest")
     P, Y, _, _ = synthetic(N=20, n=2, m=3)

@@ -104,7 +104,8 @@ def identify_dataset(dataset_path: str, outputs: list[str] | None = None, folds:
     return data, fit, model
 
 
-def transfer_function_section(transients_path: str, model: Any) -> dict[str, Any]:
+def transfer_function_section(transients_path: str, model: Any,
+                              max_transients: int | None = None) -> dict[str, Any]:
     """Fit Eq. 4/6 transfer functions to recorded transients (see scp.identify.tfest)."""
     from scp.errors import InputError
 
@@ -113,10 +114,11 @@ def transfer_function_section(transients_path: str, model: Any) -> dict[str, Any
     except ImportError:
         raise InputError(f"{transients_path}: transfer-function estimation "
                          f"(scp.identify.tfest) is not available in this build") from None
-    return _transfer_functions(transients_path, model)
+    return _transfer_functions(transients_path, model, max_transients)
 
 
-def _transfer_functions(path: str, model: Any) -> dict[str, Any]:
+def _transfer_functions(path: str, model: Any, max_transients: int | None = None
+                        ) -> dict[str, Any]:
     """Per output, the MISO transfer functions of Eq. 6, X(s) = sum_j G_xj(s) P_j(s), fitted
     by output-error minimisation (scp.identify.tfest) on alternate step transients and scored
     on the others; order 1..3 chosen by held-out fit. Each G_xj's DC gain G_xj(0) is set
@@ -133,7 +135,8 @@ def _transfer_functions(path: str, model: Any) -> dict[str, Any]:
         task = bar.add_task("transfer functions", total=len(model.outputs), status="")
         for i, ch in enumerate(model.outputs):
             bar.update(task, status=ch.name)
-            outputs[ch.name] = _output_transfer_functions(tfest, frame, path, model, i, notes)
+            outputs[ch.name] = _output_transfer_functions(tfest, frame, path, model, i, notes,
+                                                          max_transients)
             bar.advance(task)
     return {
         "method": "continuous-time MISO transfer functions (Eq. 4, 6) by output-error "
@@ -147,10 +150,13 @@ def _transfer_functions(path: str, model: Any) -> dict[str, Any]:
 
 
 def _output_transfer_functions(tfest: Any, frame: Any, path: str, model: Any, i: int,
-                               notes: list[str]) -> dict[str, Any]:
+                               notes: list[str], max_transients: int | None = None
+                               ) -> dict[str, Any]:
     """One output's section: order, held-out fit, and per input G_xj with its DC gain."""
     import math
     import warnings
+
+    import numpy as np
 
     from scp.errors import InputError
 
@@ -165,6 +171,14 @@ def _output_transfer_functions(tfest: Any, frame: Any, path: str, model: Any, i:
         notes.append(f"transfer functions: {len(segs) - len(stepped)} of {len(segs)} "
                      f"transients have no input step and are left out")
     segs = stepped
+    n_available = len(segs)
+    if max_transients is not None and len(segs) > max_transients:
+        # an evenly spaced, deterministic subset across the whole sweep (all passes)
+        keep = np.unique(np.linspace(0, len(segs) - 1, max_transients).round().astype(int))
+        segs = [segs[k] for k in keep]
+        if i == 0:
+            notes.append(f"transfer functions: fitted on {len(segs)} of {n_available} step "
+                         f"transients (--max-transients)")
     if len(segs) < 2:
         raise InputError(f"{path}: {len(segs)} step transient for output '{ch.name}'; "
                          f"need at least 2 (one to fit, one to validate)")
@@ -200,6 +214,7 @@ def _output_transfer_functions(tfest: Any, frame: Any, path: str, model: Any, i:
         "validation_fit_percent": _finite_or_none(float(fits[tf.order])),
         "order_fits": {str(o): _finite_or_none(float(f)) for o, f in sorted(fits.items())},
         "train_fit_percent": _finite_or_none(float(tf.fit_percent)),
+        "n_transients": n_available,
         "n_train_segments": len(train),
         "n_validation_segments": len(val),
         "inputs": per_input,
@@ -278,9 +293,12 @@ def _summary_tables(data: Any, fit: Any, model: Any) -> None:
               help="Seed of the cross-validation shuffle.")
 @click.option("--transients", default=None, type=click.Path(dir_okay=False, path_type=str),
               help="Transients (scp.transients/1) to fit the transfer functions of Eq. 4/6.")
+@click.option("--max-transients", default=None, type=click.IntRange(min=2), metavar="N",
+              help="Fit the transfer functions on N evenly spaced step transients "
+                   "(default: all).")
 @click.option("--json", "as_json", is_flag=True, help="Print the fit as JSON on stdout.")
 def command(dataset: str, output: str, outputs: str | None, folds: int, seed: int,
-            transients: str | None, as_json: bool) -> None:
+            transients: str | None, max_transients: int | None, as_json: bool) -> None:
     """Fit the quasi-static model (Eq. 5) to DATASET and write it to --output."""
     from rich.markup import escape
 
@@ -293,7 +311,8 @@ def command(dataset: str, output: str, outputs: str | None, folds: int, seed: in
     data, fit, model = identify_dataset(dataset, _parse_outputs(outputs), folds, seed)
     made_from: dict[str, Any] = {"dataset": dataset}
     if transients is not None:
-        model.extra["transfer_functions"] = transfer_function_section(transients, model)
+        model.extra["transfer_functions"] = transfer_function_section(transients, model,
+                                                                      max_transients)
         model.extra["warnings"].extend(model.extra["transfer_functions"].pop("warnings", []))
         made_from["transients"] = transients
     doc = save_model(output, model, inputs=made_from)
