@@ -480,3 +480,72 @@ def test_shipped_udp_configs_load_and_their_documented_lines_parse() -> None:
     doc = (ROOT / "docs" / "wire-format.md").read_text()
     assert "1,123456.000,12.345,-3.210,40.120,30.10,-1.20,0.50" in doc
     assert "42 120.00 0.00 0.00 250.00 0.00 0.00" in doc
+
+
+# ---------------------------------------------------------------- the receiver, fuzzed
+class RawRelay:
+    """A hand-driven tracker relay + gateway on one socket, for byte-level tests."""
+
+    def __init__(self) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(2.0)
+        self.address = self.sock.getsockname()
+        self.fmt = PoseFormat(sensors=("tip1", "tip2"))
+        self.k = 0
+        self.client = None
+
+    def frame(self) -> tuple[float, np.ndarray]:
+        self.k += 1
+        t = self.k / 100
+        pose = np.array([[self.k % 7, 1, 200, 0, 0, 0], [2, self.k % 5, 150, 0, 1, 0]], float)
+        lines = [self.fmt.format(s, t, pose[i]) for i, s in enumerate(("tip1", "tip2"))]
+        self.sock.sendto(("\n".join(lines) + "\n").encode(), self.client)
+        return t, pose
+
+    def accept(self) -> None:
+        """Wait for the rig's opening vent, then send it its first frame."""
+        _, self.client = self.sock.recvfrom(4096)
+        self.frame()
+
+
+@pytest.fixture(scope="module")
+def raw_rig():
+    import threading
+
+    relay = RawRelay()
+    th = threading.Thread(target=relay.accept, daemon=True)
+    th.start()
+    from scp.rig.config import open_rig
+
+    rig = open_rig(udp_config({"ack": False}), listen=("127.0.0.1", 0), gateway=relay.address,
+                   tracker_source=relay.address, watchdog_s=5.0, max_age_s=5.0)
+    th.join()
+    with rig:
+        yield relay, rig
+    relay.sock.close()
+
+
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@settings(max_examples=60, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(junk=st.lists(st.one_of(st.binary(max_size=200),
+                               st.sampled_from([b"ack 1", b"nak 2 x", b"ack", b"tip1,1e9",
+                                                b"tip2,0.0,1,1,1,1,1,1\n", b"\n\n\r"])),
+                     max_size=3))
+def test_any_datagrams_to_the_receiver_are_counted_and_never_break_it(raw_rig, junk) -> None:
+    relay, rig = raw_rig
+    inner: UdpRig = rig.inner
+    for data in junk:
+        relay.sock.sendto(data, relay.client)
+    t, pose = relay.frame()
+    s = rig.read(0.01)
+    assert len(s) == 1 and s.t[0] == pytest.approx(t)
+    np.testing.assert_allclose(s.pose[0], pose)
+    st_ = inner.stats()
+    assert st_["valid"] + st_["malformed"] + st_["out_of_range"] + st_["unknown_sensor"] \
+        == st_["lines"]
+    assert inner._thread.is_alive()

@@ -66,6 +66,9 @@ from scp.rig.wire import (
 
 Address = tuple[str, int]
 
+#: frame times within this of a window edge count as on it (sums of read durations drift)
+_EPS_T = 1e-9
+
 
 def parse_address(value: Any, where: str, *, port_optional: bool = False) -> tuple[str, Any]:
     """``"host:port"``, ``[host, port]`` or ``{host, port}`` -> (ip, port). Only IP literals
@@ -352,7 +355,7 @@ class UdpRig:
             t = float(got.t)  # type: ignore[arg-type]
             if t > self._heard_t:
                 self._heard_t = t
-            if t <= self._cursor:
+            if t <= self._cursor + _EPS_T:
                 c["stale"] += 1  # its time has already been delivered (reordered/late)
                 continue
             entry = self._partial.get(t)
@@ -443,7 +446,7 @@ class UdpRig:
                 if s.clock == "local":
                     if self._local_now() >= end:
                         break
-                elif self._complete_t >= end or self._heard_t > end:
+                elif self._complete_t >= end - _EPS_T or self._heard_t > end + _EPS_T:
                     break
                 silent = self._silence()
                 if silent > s.watchdog_s:
@@ -455,15 +458,15 @@ class UdpRig:
             out: dict[float, np.ndarray] = {}
             for frame in self._frames:
                 t = frame[0]
-                if t > end:
+                if t > end + _EPS_T:
                     keep.append(frame)
-                elif t <= start or t in out:
+                elif t <= start + _EPS_T or t in out:
                     self.counters["stale"] += 1
                 else:
                     out[t] = frame[2]
             self._frames = keep
             self._cursor = max(self._cursor, end)
-            for t in [t for t in self._partial if t <= self._cursor]:
+            for t in [t for t in self._partial if t <= self._cursor + _EPS_T]:
                 del self._partial[t]
                 self.counters["incomplete"] += 1
         if fault is not None:
