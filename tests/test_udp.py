@@ -17,6 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from udp_helpers import (
     LOOPBACK_YAML,
     ROOT,
@@ -524,10 +526,6 @@ def raw_rig():
     with rig:
         yield relay, rig
     relay.sock.close()
-
-
-from hypothesis import HealthCheck, given, settings  # noqa: E402
-from hypothesis import strategies as st  # noqa: E402
 
 
 @settings(max_examples=60, deadline=None,
