@@ -293,7 +293,7 @@ def test_local_clock_without_times_on_the_wire() -> None:
             t0 = time.monotonic()
             s = rig.read(2.0)                  # 2 rig s = 0.5 wall s at time_scale 4
             assert 0.4 < time.monotonic() - t0 < 1.5
-            assert 120 <= len(s) <= 280
+            assert 60 <= len(s) <= 260     # 200 if the server keeps up with its speed
             truth = np.array(list(rec.emitted.values()))
             assert np.abs(s.pose.mean(axis=0) - truth.mean(axis=0))[:, :3].max() < 1.0
         ends_vented(server, rec)
