@@ -75,3 +75,14 @@ def test_kept_mean_std_edge_cases():
     assert np.array_equal(mean[..., :3], v[0][..., :3]) and np.all(np.isnan(std))
     mean, std = kept_mean_std(v, np.zeros(4, bool))
     assert np.all(np.isnan(mean))
+
+
+def test_trusted_trials_centre_the_test_even_when_jumps_are_the_majority():
+    v, truth = trials(n=5)
+    v[[0, 2, 3], 0, :3] += np.array([5.0, -2.0, 1.0])       # three of five jumped
+    assert not np.array_equal(outlier_mask(v), [False, True, False, False, True])
+    trusted = np.array([False, True, False, False, False])   # the runner saw no jump in #1
+    keep = outlier_mask(v, trusted=trusted)
+    assert list(keep) == [False, True, False, False, True]   # #4 agrees with #1: kept too
+    mean, _ = kept_mean_std(v, keep)
+    assert np.allclose(mean, truth, atol=0.2)

@@ -446,3 +446,42 @@ def test_cli_rig_fault_exits_1_with_the_rig_vented_and_a_resume_hint(tmp_path, c
     assert p.returncode == 1, p.stderr
     assert "silent" in p.stderr and "--resume" in p.stderr
     assert read_journal_ids(tmp_path / "ds.parquet.journal") == []
+
+
+def test_sim_jump_zone_readings_are_caught(tmp_path, cal):
+    """Configurations that put segment 1's tip in the tracker's jump zone: some trials are
+    millimetres off, yet every configuration's kept mean is within the static distortion
+    (< 1 mm) of the simulator's noise-free equilibrium."""
+    from scp.calibration import Calibration
+    from scp.commands.sweep import run_sweep
+    from scp.rig.config import open_rig
+
+    plan = tmp_path / "zone.yaml"
+    plan.write_text("""schema: scp.plan/1
+design:
+  kind: list
+  configs:
+    - [0, 500, 500, 0, 0, 500]
+    - [0, 500, 500, 0, 500, 0]
+    - [0, 500, 500, 250, 250, 0]
+    - [0, 500, 500, 500, 250, 500]
+repeats: 5
+""")
+    rig = str(cal.parent / "rig.yaml")
+    out = tmp_path / "z.parquet"
+    run_sweep(rig, str(cal), str(plan), str(out), seed=2, show_progress=False)
+    ds, _ = read_parquet(out, "dataset")
+    trials = Journal.open_existing(tmp_path / "z.parquet.journal").trials()
+    c = Calibration.load(cal)
+    with open_rig(rig) as g:
+        sim = g.inner
+        truth = np.array([c.zero(np.asarray(sim.equilibrium(p))[None])[0]
+                          for p in ds[[f"p{i}_kpa" for i in range(1, 7)]].to_numpy()])
+    worst = max(np.linalg.norm(np.array(r["mean"])[0, :3] - truth[r["config_id"], 0, :3])
+                for r in trials)
+    assert worst > 2.0, "the plan should have hit the jump zone"
+    assert sum(1 for r in trials if r["jumps"]) >= 3
+    kept = ds[["tip1_x_mm", "tip1_y_mm", "tip1_z_mm"]].to_numpy()
+    err = np.linalg.norm(kept - truth[:, 0, :3], axis=1)
+    assert err.max() < 1.0, err
+    assert (ds["n_dropped"] > 0).any()

@@ -14,7 +14,10 @@ test from rejecting good trials when repeats agree far better than the tracker c
 MAD have a breakdown point of 50 %, so jump-zone readings of the tracker (trials displaced
 by millimetres to centimetres, or an angle flipped) are caught as long as they are a
 minority of the repeats. With fewer than three trials there is no majority to trust, so
-nothing is rejected.
+nothing is rejected -- unless some trials are known to be clean (the runner saw no tracker
+jump while the rig was still): then the centre is the median of those trusted trials, and
+every trial, trusted or not, is tested against it, so jumped trials are caught even when
+they are the majority.
 
 Angles are compared on the circle: deviations are wrapped to [-180, 180) before the test.
 """
@@ -51,11 +54,14 @@ def deviations(values: np.ndarray, centre: np.ndarray) -> np.ndarray:
 
 
 def outlier_mask(values: np.ndarray, k_mad: float = 4.0, min_mm: float = 0.5,
-                 min_deg: float = 0.5) -> np.ndarray:
+                 min_deg: float = 0.5, trusted: np.ndarray | None = None) -> np.ndarray:
     """(n_trials,) bool: True for the trials to keep.
 
     values: (n_trials, n_sensors, 6) or (n_trials, 6) window means (mm, deg). Trials with
-    any non-finite coordinate are rejected.
+    any non-finite coordinate are rejected. trusted: (n_trials,) bool, trials known to be
+    clean (no tracker jump seen while the rig was still); when any is given the centre is
+    their median instead of everyone's, so the test works even when jumped trials are the
+    majority, and the trusted trials themselves pass the same test.
     """
     v = np.asarray(values, dtype=float)
     n = len(v)
@@ -64,9 +70,17 @@ def outlier_mask(values: np.ndarray, k_mad: float = 4.0, min_mm: float = 0.5,
     finite = np.all(np.isfinite(v.reshape(n, -1)), axis=1)
     keep = finite.copy()
     good = v[finite]
-    if len(good) < 3:
+    tr = None if trusted is None else np.asarray(trusted, bool)[finite]
+    if tr is not None and tr.any():
+        # centre and spread from the trusted trials only (the spread is the floor alone
+        # when fewer than three are trusted), so a majority of jumped trials cannot widen it
+        med, sigma = robust_deviation(good[tr])
+        if tr.sum() < 3:
+            sigma = np.zeros_like(sigma)
+    elif len(good) < 3:
         return keep
-    med, sigma = robust_deviation(good)
+    else:
+        med, sigma = robust_deviation(good)
     floor = np.zeros(med.shape)
     floor[..., 0:3] = min_mm
     floor[..., 3:6] = min_deg

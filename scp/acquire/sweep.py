@@ -259,7 +259,7 @@ class TrialOutcome:
     wstd: np.ndarray | None
     n_window: int
     transient: np.ndarray            # (k, 7): t since command, tip pose zeroed
-    window_jumps: int = 0            # tracker jumps inside the averaging window
+    window_jumps: int = 0            # tracker jumps in the still phase (see settle_after_command)
 
 
 @dataclass
@@ -352,7 +352,11 @@ class SweepRunner:
         mean, wstd, nwin = window_mean(tt, zz, idx, window_s)
         jumps = 0
         if s.jump_mm:
-            flags = jump_flags(zz[idx:end, :, 0:3], s.jump_mm)
+            # jumps anywhere in the still phase (the derivative window and hold that led to
+            # the settle point, and the averaging window): a jump episode that began before
+            # the window can last through it, with no jump step inside the window itself
+            lo = int(np.searchsorted(tt, tt[idx] - s.derivative_window_s - s.hold_s))
+            flags = jump_flags(zz[lo:end, :, 0:3], s.jump_mm)
             jumps = int(flags[1:].any(axis=1).sum())
         return TrialOutcome(True, float(tt[idx] - t_cmd), duration, mean, wstd, nwin, tr,
                             jumps)
@@ -443,8 +447,9 @@ def aggregate_trials(configs: np.ndarray, trials: list[dict[str, Any]], n_sensor
                      outliers: OutlierSpec) -> Aggregate:
     """One row per configuration: outlier rejection over its settled trials
     (:func:`scp.acquire.outliers.outlier_mask`), mean and std of the kept ones, counts,
-    and the median settle time of the kept trials. Trials with a tracker jump inside their
-    averaging window are set aside first, as long as at least one clean trial remains."""
+    and the median settle time of the kept trials. Trials with no tracker jump in their
+    still phase (the regression window and hold before the settle point, and the averaging
+    window) are the trusted ones: when there are any, the test is centred on them."""
     configs = np.asarray(configs, dtype=float)
     c = len(configs)
     by_cfg: list[list[dict[str, Any]]] = [[] for _ in range(c)]
@@ -461,14 +466,13 @@ def aggregate_trials(configs: np.ndarray, trials: list[dict[str, Any]], n_sensor
         n_trials[k] = len(recs)
         ok = [r for r in recs if r["settled"] and r["mean"] is not None]
         n_unsettled[k] = len(recs) - len(ok)
-        clean = [r for r in ok if not r.get("jumps")]
-        if clean:
-            ok = clean
         if not ok:
             n_dropped[k] = len(recs)
             continue
         vals = np.array([r["mean"] for r in ok], dtype=float).reshape(len(ok), n_sensors, 6)
-        keep = outlier_mask(vals, outliers.k_mad, outliers.min_mm, outliers.min_deg)
+        clean = np.array([not r.get("jumps") for r in ok])
+        keep = outlier_mask(vals, outliers.k_mad, outliers.min_mm, outliers.min_deg,
+                            trusted=clean)
         n_kept[k] = int(keep.sum())
         n_dropped[k] = len(recs) - n_kept[k]
         if n_kept[k]:
