@@ -33,9 +33,9 @@ A plan is user-written YAML (configs/sweeps/*.yaml)::
                                  # from the calibration's noise (settle.auto_derivative_window)
       jump_mm: 2.0               # tracker jumps larger than this are removed from the speed
       sensors: all               # all | tip: which sensors must be still
-      chunk_s: 0.5               # tracker read size after the first read: a trial ends at
-                                 # most this much rig time after it settled (the simulator
-                                 # costs per read, so larger is faster)
+      chunk_s: 0.5               # tracker read size after the first read; samples read past
+                                 # the settle point become the averaging window, so chunks up
+                                 # to window_s cost no rig time (the simulator costs per read)
       vent_timeout_s: 10.0       # after a vent, wait at most this long for the rig to be still
     outliers:                    # trial rejection (scp.acquire.outliers)
       k_mad: 4.0                 # reject beyond k robust standard deviations (1.4826 MAD)
@@ -47,7 +47,7 @@ A plan is user-written YAML (configs/sweeps/*.yaml)::
     transients:
       repeats: null              # record transients in the first N repeats (null: all)
     estimate:                    # for --dry-run before any measured figure exists
-      settle_s: 6.0              # typical time from a step to the end of the hold
+      settle_s: 4.5              # typical time from a step to the end of the hold
       vent_s: 5.0                # typical time for a vent
 
 Ordering (:func:`order_passes`). Within a pass no pressure ever decreases (paper section 2.2:
@@ -119,7 +119,7 @@ class Plan:
     order_method: str = "auto"
     shuffle: bool = True
     transient_repeats: int | None = None
-    est_settle_s: float = 6.0
+    est_settle_s: float = 4.5
     est_vent_s: float = 5.0
     sha256: str = ""
 
@@ -361,7 +361,7 @@ def load_plan(path: str | os.PathLike) -> Plan:
     est = _section(doc, "estimate", path)
     return Plan(path=path, name=name, designs=design, repeats=repeats, seed=seed, settle=settle,
                 outliers=outliers, order_method=method, shuffle=shuffle, transient_repeats=trep,
-                est_settle_s=_positive(est, "settle_s", 6.0, path, "estimate", True),
+                est_settle_s=_positive(est, "settle_s", 4.5, path, "estimate", True),
                 est_vent_s=_positive(est, "vent_s", 5.0, path, "estimate", True),
                 sha256=sha256_file(path))
 
@@ -527,9 +527,11 @@ def schedule(passes: list[list[int]], repeats: int, seed: int, shuffle: bool = T
 
 
 def estimate_rig_time(n_trials: int, n_passes: int, plan: Plan) -> float:
-    """Rig seconds a sweep needs: per trial the settle time, hold and window; per pass a vent."""
+    """Rig seconds a sweep needs: per trial the settle time (to the end of the hold) and the
+    averaging window; per pass a vent (``estimate`` in the plan; defaults measured on the
+    simulated rig)."""
     s = plan.settle
-    per_trial = plan.est_settle_s + s.window_s + 0.5 * s.chunk_s
+    per_trial = plan.est_settle_s + max(s.window_s, s.chunk_s)
     return n_trials * per_trial + n_passes * plan.est_vent_s
 
 
