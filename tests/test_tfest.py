@@ -43,7 +43,7 @@ def _unit_steps(systems, n_samples, delay=0.0):
     return t, np.array(out)
 
 
-def _sweep(systems, n_seg=40, n_samples=250, noise=0.002, delay=0.0, seed=0, amplitudes=None,
+def _sweep(systems, n_seg=40, n_samples=300, noise=0.02, delay=0.0, seed=0, amplitudes=None,
            jitter=0.0):
     """Step segments: each changes a random subset of inputs by a random amount."""
     rng = np.random.default_rng(seed)
@@ -288,5 +288,5 @@ def test_no_warning_for_well_excited_data():
     assert model.notes == []
     # a first-order model of the second-order G2 is a structural misfit: its compromise time
     # constant would exceed what the records can settle, and the model says so
-    with pytest.warns(TfestWarning, match="max_time_constant"):
+    with pytest.warns(TfestWarning, match="slowest admissible rate"):
         fit_miso(segs, 1, delay=0.0)

@@ -1014,20 +1014,18 @@ def _filter_output(design: _Design, a: np.ndarray) -> np.ndarray:
     return out
 
 
-def _slow_mode_matters(b: list[float], a: list[float], rate: float) -> bool:
-    """True if G = b/a has a pole at the slowest admissible decay ``rate`` whose mode carries
-    more than 5 % of the step response (a spare, cancelled pole there is harmless)."""
-    from scipy.signal import residue
-
-    poles = np.roots(a)
-    at_bound = np.abs(np.real(poles)) <= rate * (1 + 1e-3)
-    if not np.any(at_bound) or not any(b):
+def _unsettled(b: list[float], a: list[float], t_end: float) -> bool:
+    """True if G = b/a has a pole at the slowest admissible rate 3/t_end and its unit-step
+    response is still more than 2 % of its peak away from its final value at ``t_end`` (a
+    spare pole cancelled by a zero does not count)."""
+    at_bound = np.abs(np.real(np.roots(a))) <= (3.0 / t_end) * (1 + 1e-3)
+    if not any(b) or not np.any(at_bound):
         return False
-    r, p, _ = residue(b, a)
-    amp = np.abs(r / p)  # step-response mode amplitudes
-    total = float(np.sum(amp))
-    hit = np.abs(np.real(p)) <= rate * (1 + 1e-3)
-    return bool(total > 0 and np.sum(amp[hit]) > 0.05 * total)
+    bb, aa = np.asarray(b, float), np.asarray(a, float)
+    times = np.linspace(0.0, t_end, 201)
+    resp = _states_at(aa, bb.size - 1, times) @ bb[::-1]
+    peak = float(np.max(np.abs(resp)))
+    return bool(peak > 0 and abs(resp[-1] - bb[-1] / aa[-1]) > 0.02 * peak)
 
 
 def _check_segments(segments: Any, what: str) -> list[Segment]:
@@ -1186,7 +1184,13 @@ def _fit_miso(segments, order, n_zeros, delay, max_delay, denominator, dc_gains,
     candidates = [best_p]
     tau0 = tau_n if tau_n is not None else float(best_p[-1])
     if dc is None:
-        a_iv = _srivc(design, common, best_p, tau0)
+        # SRIVC on at most 120 evenly spread segments: an initialisation need not use them all
+        sub = segs if len(segs) <= 120 else [segs[i] for i in
+                                             np.linspace(0, len(segs) - 1, 120).astype(int)]
+        sub_design = design if sub is segs else _Design(sub, n_in, unit)
+        sub_problem = _Problem(_CompressedDesign(sub, n_in, unit), order, nz, active, True,
+                               tau_n, tau_b, dc, lo, hi) if sub is not segs else common
+        a_iv = _srivc(sub_design, sub_problem, best_p, tau0)
         if a_iv is not None:
             p_iv = common.theta(a_iv)
             if tau_n is None:
@@ -1232,12 +1236,13 @@ def _fit_miso(segments, order, n_zeros, delay, max_delay, denominator, dc_gains,
         b_phys = b_low * unit ** (np.arange(nz + 1) - order)
         nums.append([float(v) for v in b_phys[::-1]])
         dens.append([float(v) for v in a_phys])
-    slow = [j for j in range(n_in) if j in k_of and _slow_mode_matters(nums[j], dens[j],
-                                                                        lo / unit)]
+    slow = [j for j in range(n_in) if j in k_of and _unsettled(nums[j], dens[j], 3 * t_max)]
     if slow:
-        notes.append(f"the slowest pole of G for {', '.join(names[j] for j in slow)} sits at "
-                     f"the bound 1/max_time_constant ({t_max:.3g} s): the records may be too "
-                     "short to settle; pass a larger max_time_constant")
+        notes.append(f"G for {', '.join(names[j] for j in slow)} has a pole at the slowest "
+                     f"admissible rate (time constant {t_max:.3g} s) and has not settled by "
+                     f"{3 * t_max:.3g} s (the median record): the model order may be too low "
+                     "for the data, or the records too short to settle (then pass a larger "
+                     "max_time_constant)")
     yhat = design.y - sol["resid"]
     model = MisoTF(
         numerators=nums,
