@@ -99,9 +99,10 @@ def run_sweep(rig: str, calibration: str | None, plan: str, output: str,
         con = console.console()
         from rich.table import Table
 
-        tab = Table(title=f"sweep plan {pl.name} ({plan}) on rig {cfg.name}", title_justify="left")
-        tab.add_column("")
-        tab.add_column("", justify="right")
+        tab = Table(title=f"sweep plan {pl.name} ({plan}) on rig {cfg.name}",
+                    title_justify="left", show_header=False)
+        tab.add_column("what")
+        tab.add_column("value", justify="right")
         tab.add_row("configurations", str(summary["configurations"]))
         tab.add_row("repeats", str(pl.repeats))
         tab.add_row("trials", str(total) + (f" ({done} already in the journal)" if done else ""))
@@ -172,7 +173,7 @@ def run_sweep(rig: str, calibration: str | None, plan: str, output: str,
             with console.progress(show_progress) as prog:
                 task = prog.add_task(f"sweep {pl.name}", total=total, completed=len(done),
                                      status="")
-                est_trial = pl.est_settle_s + pl.settle.hold_s + pl.settle.window_s
+                est_trial = pl.est_settle_s + pl.settle.window_s
                 state = {"n": 0, "passes_seen": set()}
 
                 def on_trial(rec: dict[str, Any], st: Any) -> None:
@@ -205,7 +206,7 @@ def run_sweep(rig: str, calibration: str | None, plan: str, output: str,
         finally:
             journal.close()
         if interrupted is not None:
-            n_done = len(Journal.open_existing(jdir).done_ids())
+            n_done = len(journal.done_ids())
             console.warn(f"stopped after {n_done} of {total} trials; the rig was vented and "
                          f"every finished trial is in {jdir}. Resume with:\n  "
                          f"{_resume_command(args)}")
