@@ -180,3 +180,43 @@ def test_pipeline_over_udp_matches_the_direct_sim_rig(direct: Path, over_udp) ->
     assert served["vents"] >= 3 * 2            # each command opens and closes the rig vented
     assert served["last_applied_kpa"] == [0.0] * 6
 
+
+
+def test_sweep_over_a_lossy_reordering_noisy_link_gives_the_same_dataset(
+        direct: Path, tmp_path: Path) -> None:
+    """20 % loss, 10 % reordering, garbage and intruder frames: the udp rig drops what it
+    must, the settling detector only sees fresh frames, and the dataset still matches."""
+    import pandas as pd
+
+    proc = subprocess.Popen([sys.executable, "-m", "scp.cli", "serve", "--rig", str(SIM_YAML),
+                             "--listen", "127.0.0.1:0", "--speed", "fast", "--loss", "0.2",
+                             "--reorder", "0.1", "--garbage", "0.1", "--intruder", "0.1",
+                             "--json"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=ENV)
+    try:
+        line = proc.stderr.readline()
+        addr = line.split("listening on ")[1].split(",")[0]
+        doc = yaml.safe_load(LOOPBACK_YAML.read_text())
+        doc["udp"].update(listen="127.0.0.1:0", gateway=addr, tracker_source=addr)
+        rig = tmp_path / "udp-lossy.yaml"
+        rig.write_text(yaml.safe_dump(doc, sort_keys=False))
+        scp("calibrate", "--rig", str(rig), "-o", str(tmp_path / "cal.yaml"))
+        sw = scp("sweep", "--rig", str(rig), "--calibration", str(tmp_path / "cal.yaml"),
+                 "--plan", str(PLAN), "-o", str(tmp_path / "ds.parquet"))
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, stderr
+    served = json.loads(stdout)
+    assert served["lost"] > 0.15 * served["frames"] and served["garbage"] > 0
+    assert served["intruder_frames"] > 0 and served["reordered"] > 0
+    assert served["last_applied_kpa"] == [0.0] * 6
+    assert sw["configurations_settled"] == sw["configurations"]
+    a = pd.read_parquet(direct / "ds.parquet").sort_values("config_id")
+    b = pd.read_parquet(tmp_path / "ds.parquet").sort_values("config_id")
+    diff = np.abs(a[POSE].to_numpy() - b[POSE].to_numpy())
+    assert diff[:, :3].max() < 0.5 and diff[:, 3:].max() < 0.2, diff
