@@ -1,12 +1,13 @@
 """Speed and accuracy of scp.identify.tfest on a sweep-sized synthetic problem.
 
-3 outputs x 6 inputs, a few hundred step segments of ~150 samples at 100 Hz, a plant like the
-DESIGN.md section 5 rig: regulator dead time 44 ms and lag 50 ms, structural lag 0.5-1 s,
-tracker noise 0.3 mm. Sweep-like excitation: monotone passes (each step raises a random subset
+3 outputs x 6 inputs, a few hundred step segments of ~200 samples at 100 Hz, a plant like the
+simulated rig: regulator dead time 44 ms and lag 50 ms, structural lag 0.15-0.3 s (what the
+fit finds on `scp sweep`'s simulated transients; records settle within them), tracker noise
+0.3 mm. Sweep-like excitation: monotone passes (each step raises a random subset
 of the pressures), vented to zero between passes. Order chosen per output on alternate
 (held-out) segments, input delay estimated.
 
-    .venv/bin/python benchmarks/tfest.py [--segments 300] [--samples 150] [--seed 0]
+    .venv/bin/python benchmarks/tfest.py [--segments 300] [--samples 200] [--seed 0]
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ DEAD = 0.044
 
 def plant(rng: np.random.Generator, n_out: int, n_in: int) -> list[list[control.TransferFunction]]:
     gains = rng.uniform(-0.15, 0.15, (n_out, n_in))  # mm per kPa
-    tau_struct = rng.uniform(0.5, 1.0, n_in)
+    tau_struct = rng.uniform(0.15, 0.3, n_in)
     return [[control.tf([gains[i, j]], [0.05, 1.0]) * control.tf([1.0], [tau_struct[j], 1.0])
              for j in range(n_in)] for i in range(n_out)]
 
@@ -62,7 +63,7 @@ def sweep(systems, n_seg: int, n_samples: int, noise: float, rng: np.random.Gene
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--segments", type=int, default=300)
-    ap.add_argument("--samples", type=int, default=150)
+    ap.add_argument("--samples", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--noise", type=float, default=0.3)
     args = ap.parse_args()
@@ -82,6 +83,9 @@ def main() -> None:
               + " ".join(f"{o}:{f:.2f}%" for o, f in scores.items())
               + f"  chosen {model.order}, delay {model.delay * 1e3:.1f} ms,"
               f" max |DC - K| {err:.4f} mm/kPa (|K| <= 0.15), shared={model.shared_denominator}")
+        true_p = np.sort(np.real(control.poles(systems[i][0])))
+        print(f"   G_{name}1 poles {np.round(np.sort_complex(model.poles()[0]), 2)}"
+              f" (plant {np.round(true_p, 2)} and a {DEAD * 1e3:.0f} ms dead time)")
     print(f"total {total:.2f} s for 3 outputs x 6 inputs x orders 1-3, "
           f"{args.segments} segments x {args.samples} samples")
 

@@ -195,7 +195,8 @@ def test_collinear_steps_fall_back_to_shared_denominator_with_warning():
     assert any("collinear" in m for m in messages) and any("u3 never" in m for m in messages)
     assert model.shared_denominator
     assert model.identified == [True, True, False]
-    assert model.dc_gains[2] == 0.0
+    assert math.isnan(model.dc_gains[2]) and model.numerators[2] == [0.0]
+    assert np.all(np.isfinite(model.simulate(segs[0])))
     # the identifiable combination 2 K1 + K2 (per unit of input 2) is still right
     k = model.dc_gains
     assert 2 * k[0] + k[1] == pytest.approx(3 * control.dcgain(G1), rel=0.02)

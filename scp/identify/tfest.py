@@ -281,9 +281,12 @@ class MisoTF:
 
     @property
     def dc_gains(self) -> np.ndarray:
-        """G_j(0) = b_0 / a_0 per input: the static gains of Eq. 5 (0 for unidentified inputs)."""
-        return np.array([b[-1] / a[-1] for b, a in zip(self.numerators, self.denominators,
-                                                     strict=True)])
+        """G_j(0) = b_0 / a_0 per input: the static gains of Eq. 5.
+
+        NaN for an input the data did not identify (it never changed; its G is simulated as 0).
+        """
+        return np.array([b[-1] / a[-1] if ok else math.nan for b, a, ok in
+                         zip(self.numerators, self.denominators, self.identified, strict=True)])
 
     def poles(self) -> list[np.ndarray]:
         """The poles of each G_j (complex arrays)."""
@@ -378,7 +381,7 @@ class MisoTF:
             "shared_denominator": bool(self.shared_denominator),
             "numerators": [[float(v) for v in b] for b in self.numerators],
             "denominators": [[float(v) for v in a] for a in self.denominators],
-            "dc_gains": [float(v) for v in self.dc_gains],
+            "dc_gains": [float(v) for v in self.dc_gains],  # NaN: not identified
             "identified": [bool(v) for v in self.identified],
             "fit_percent": float(self.fit_percent),
             "rmse": float(self.rmse),
@@ -1271,14 +1274,16 @@ def select_order(
     segments_val: Sequence[Segment],
     orders: Sequence[int] = ORDERS,
     *,
-    tolerance: float = 0.25,
+    tolerance: float = 0.05,
     **fit_kwargs: Any,
 ) -> tuple[MisoTF, dict[int, float]]:
     """Fit each order on ``segments_train``, score it on ``segments_val`` (pooled fit percent).
 
     Returns the chosen model (fitted on the training segments) and ``{order: val_fit}``. The
-    chosen order is the lowest whose validation fit is within ``tolerance`` percentage points of
-    the best (parsimony: a higher order that only matches a lower one is not preferred).
+    chosen order is the lowest whose validation misfit ``100 - fit`` is within a fraction
+    ``tolerance`` of the best order's (parsimony: a higher order that only matches a lower one,
+    or improves it by less than 5 % of the remaining error, is not preferred).
+    ``fit_kwargs`` go to :func:`fit_miso`.
     """
     train = _check_segments(segments_train, "select_order (train)")
     val = _check_segments(segments_val, "select_order (validation)")
@@ -1293,8 +1298,11 @@ def select_order(
     for o in sorted(set(orders)):
         models[o] = fit_miso(train, o, warn=False, **fit_kwargs)
         scores[o] = models[o].evaluate(val)
-    best = max(scores.values())
-    chosen = min(o for o, f in scores.items() if f >= best - tolerance)
+    if not (math.isfinite(tolerance) and tolerance >= 0):
+        raise InputError(f"select_order: field 'tolerance' must be >= 0, got {tolerance!r}")
+    best_misfit = 100.0 - max(scores.values())
+    chosen = min(o for o, f in scores.items()
+                 if 100.0 - f <= (1.0 + tolerance) * best_misfit + 1e-9)
     model = models[chosen]
     if warn:  # only the chosen model's caveats
         for note in model.notes:
