@@ -322,6 +322,15 @@ def test_bad_udp_sections_are_input_errors_naming_file_and_field(section, fragme
     assert fragment.replace("' : '", "': '") in msg or fragment in msg
 
 
+def test_overrides_are_checked_like_the_file() -> None:
+    from scp.rig.config import open_rig
+
+    with pytest.raises(InputError, match=r"udp\.watchdog_s' must be a positive number"):
+        open_rig(udp_config(), watchdog_s=-1)
+    with pytest.raises(InputError, match=r"udp\.colour' is not a known setting"):
+        open_rig(udp_config(), colour="red")
+
+
 def test_addresses_are_ip_literals() -> None:
     assert parse_address("localhost:5", "x") == ("127.0.0.1", 5)
     assert parse_address(["127.0.0.1", "9"], "x") == ("127.0.0.1", 9)

@@ -48,7 +48,7 @@ import math
 import socket
 import threading
 import time
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -134,7 +134,6 @@ class UdpSettings:
     retries: int = 3
     vent_repeats: int = 5
     recv_buffer_bytes: int = 4 << 20
-    extra: dict[str, Any] = field(default_factory=dict)
 
     @property
     def source(self) -> tuple[str, int | None]:
@@ -148,7 +147,7 @@ class UdpSettings:
     def from_section(cls, sec: dict[str, Any], sensors: list[str], n_actuators: int,
                      path: Any = "rig") -> UdpSettings:
         w = f"{path}: field 'udp"
-        known = {f.name for f in fields(cls)} - {"extra"}
+        known = {f.name for f in fields(cls)}
         unknown = sorted(set(sec) - known)
         if unknown:
             raise InputError(f"{w}.{unknown[0]}' is not a known setting")
@@ -234,20 +233,9 @@ class UdpRig:
         """Open the rig described by ``cfg`` (a RigConfig). ``overrides`` replace settings
         of the ``udp`` section, e.g. ``listen=("127.0.0.1", 0)``, ``gateway="127.0.0.1:9"``."""
         sec = dict(cfg.section or {})
+        sec.update(overrides)  # checked exactly as if they were in the file
         settings = UdpSettings.from_section(sec, list(cfg.sensors), len(cfg.actuators),
                                             getattr(cfg, "path", "rig"))
-        if overrides:
-            kw: dict[str, Any] = {}
-            names = {f.name for f in fields(UdpSettings)}
-            for key, value in overrides.items():
-                if key not in names:
-                    raise InputError(f"udp rig: unknown setting {key!r}")
-                if key in ("listen", "gateway"):
-                    value = parse_address(value, f"udp rig: {key}")
-                elif key in ("tracker_source", "reply_source") and value is not None:
-                    value = parse_address(value, f"udp rig: {key}", port_optional=True)
-                kw[key] = value
-            settings = replace(settings, **kw)
         rig = cls(cfg, settings)
         rig.open()
         return rig
@@ -470,7 +458,10 @@ class UdpRig:
                 del self._partial[t]
                 self.counters["incomplete"] += 1
         if fault is not None:
+            unconfirmed = self.counters["vent_unconfirmed"]
             self.vent()
+            if self.counters["vent_unconfirmed"] > unconfirmed:
+                fault = fault.replace("the rig was vented", "a vent was sent, unacknowledged")
             raise RigFault(fault)
         if not out:
             return Samples.empty(n)
