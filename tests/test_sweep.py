@@ -485,3 +485,13 @@ repeats: 5
     err = np.linalg.norm(kept - truth[:, 0, :3], axis=1)
     assert err.max() < 1.0, err
     assert (ds["n_dropped"] > 0).any()
+
+
+def test_cli_resume_with_an_edited_plan_is_refused(tmp_path, cal):
+    plan = tmp_path / "plan.yaml"
+    plan.write_text("schema: scp.plan/1\ndesign: {kind: list, configs: "
+                    "[[0, 0, 0, 0, 0, 100], [0, 0, 0, 0, 100, 100]]}\nrepeats: 1\n")
+    scp(*sweep_args(cal, plan=str(plan)), cwd=tmp_path, check=0)
+    plan.write_text(plan.read_text().replace("repeats: 1", "repeats: 2"))
+    p = scp(*sweep_args(cal, plan=str(plan), extra=["--resume"]), cwd=tmp_path)
+    assert p.returncode == 2 and "different plan" in p.stderr
