@@ -2,7 +2,7 @@ schema: scp.plan/1
 name: small
 description: >
   A tiny plan for tests: a 2-level factorial of the first segment plus three explicit
-  vectors, 3 repeats, short timeouts.
+  vectors, 3 repeats, slightly shorter timeouts than the defaults.
 seed: 0
 design:
   - kind: factorial
@@ -15,5 +15,5 @@ design:
       - [0, 0, 0, 0, 250, 250]
 repeats: 3
 settle:
-  timeout_s: 8.0
-  vent_timeout_s: 6.0
+  timeout_s: 12.0
+  vent_timeout_s: 8.0
