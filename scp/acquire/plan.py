@@ -81,7 +81,7 @@ from scp.artefacts import as_float, read_yaml, sha256_file
 from scp.errors import InputError
 
 #: above this many configurations the exact (matching) cover is replaced by the greedy one
-EXACT_LIMIT = 20000
+EXACT_LIMIT = 8192
 
 
 @dataclass(frozen=True)
