@@ -213,8 +213,12 @@ def test_doc_round_trip_through_yaml():
         np.testing.assert_allclose(a, b)
     np.testing.assert_allclose(again.simulate(segs[0]), model.simulate(segs[0]))
     assert doc["inputs"] == ["p1", "p2"] and doc["output"] == "z"
-    with pytest.raises(InputError, match="numerators"):
+    with pytest.raises(InputError, match="model.yaml: transfer_functions.x: missing field"):
         MisoTF.from_doc({"denominators": [[1.0, 1.0]]}, where="model.yaml: transfer_functions.x")
+    with pytest.raises(InputError, match="'inputs'|'input_names'"):
+        MisoTF.from_doc({**doc, "inputs": ["p1"]})
+    with pytest.raises(InputError, match="improper"):
+        MisoTF.from_doc({**doc, "numerators": [[1.0, 2.0, 3.0, 4.0], [1.0]]})
 
 
 def test_segments_from_transients_table():

@@ -16,32 +16,43 @@ Estimation is prediction-error minimisation of the *output error* (the simulated
 model output against the measurement, as ``tfest`` does for an output-error structure):
 
 1. The data are step segments: in each the commanded input is piecewise constant (normally
-   one step at t = 0 from the previous set-point ``u0`` to the new one) and the system starts
-   at rest, so the fit works on deviations ``u - u0`` and ``y - y0``.
+   one step, at the command time ``t_step``, from the previous set-point ``u0`` to the new
+   one) and the system starts at rest, so the fit works on deviations ``u - u0``, ``y - y0``.
 2. Simulation is exact: the response of a state ``x' = A x + B u`` to a step of a
    piecewise-constant input is ``expm(M tau)`` of the augmented matrix ``M = [[A, B], [0, 0]]``
    (zero-order-hold exact discretisation); on a uniform sample grid it is the matrix powers
    ``E^k`` of ``E = expm(M dt)``, computed once per evaluation for all segments by repeated
    squaring, and a fractional input delay is one more ``expm`` (Astrom & Wittenmark, Computer
    Controlled Systems, ch. 2). Each segment's output is the sum of delayed step responses
-   weighted by its input increments (a sparse product), so the cost does not grow with the
-   number of segments beyond one sparse matrix product. Off-grid (jittered) samples are
+   weighted by its input increments (a sparse product). Off-grid (jittered) samples are
    evaluated exactly by an eigen- or batched-``expm`` path.
-3. The model is linear in the numerator coefficients, so they are eliminated by linear least
+3. Sweep segments (one step each, uniform grid) are compressed without approximation: the
+   output-error sum of squares only depends, per lag k, on ``sum_s du_s du_s'`` and
+   ``sum_s du_s y_s[k]`` over the segments still running, so the residual has n_inputs rows
+   per lag instead of one per sample (:class:`_CompressedDesign`); metrics are computed on
+   the raw samples.
+4. The model is linear in the numerator coefficients, so they are eliminated by linear least
    squares (variable projection, Golub & Pereyra 1973) and only the denominators and the delay
    are optimised, by ``scipy.optimize.least_squares`` (trust-region reflective) with Kaufman's
-   Jacobian. Stability is enforced by construction: each denominator is a product of a
-   first-order and a second-order factor with positive coefficients, ``(s + e^t0)`` and
-   ``(s^2 + e^t1 s + e^t2)``, which covers every stable real polynomial of degree <= 3 and no
-   unstable one.
-4. Initialisation: a simplified refined instrumental-variable (SRIVC, Young & Jakeman 1980) fit
+   Jacobian (forward differences of the step responses). Stability is enforced by
+   construction: a denominator is ``(s + a)``, a quadratic with poles
+   ``-sigma +/- (sigma - lo) sqrt(v)`` (real for v >= 0, complex for v < 0), or their product,
+   with ``a, sigma`` in ``[lo, hi]`` and ``v <= 1``: every stable real polynomial of degree
+   <= 3 whose poles decay no slower than ``lo = 1/max_time_constant`` is reachable and nothing
+   unstable is. ``max_time_constant`` defaults to a third of the median record (records run
+   until the transient settles), which stops a nearly cancelled pole-zero pair near the
+   origin from extrapolating an arbitrary DC gain; a significant mode on that bound is noted.
+5. Initialisation: a simplified refined instrumental-variable (SRIVC, Young & Jakeman 1980) fit
    of a common-denominator model, started from a log-spaced scan of time constants (and of the
    delay when it is estimated), then output-error refinement with the common denominator, then
-   (MATLAB's MISO structure) each G_j gets its own denominator and everything is refined again.
+   (MATLAB's MISO structure) each G_j gets its own denominator and everything is refined again;
+   the separate model is kept only if it lowers the cost.
+6. The order (1..3) is chosen by :func:`select_order` on held-out segments.
 
 Identifiability: with sweep data several inputs step at once. Each G_j is identifiable only if
 the input increments across the segments span every input direction. The increments matrix
-is checked: an input that never moves is reported and its G_j left at zero (not identified);
+is checked: an input that never moves is reported and its G_j left at zero (not identified,
+DC gain NaN);
 collinear or badly conditioned increments (condition > ``max_condition`` after scaling) make
 ``denominator="auto"`` keep one denominator shared by all inputs of the output (the numerators,
 hence the DC gains, are then minimum-norm least squares) and a note says why. Notes are kept on
@@ -50,7 +61,8 @@ the model (:attr:`MisoTF.notes`) and issued as :class:`TfestWarning`.
 Fit percent is MATLAB ``compare``'s: ``100 (1 - ||y - yhat|| / ||y - mean(y)||)``; on a set of
 segments it is computed on the pooled deviation signals ``y - y0``.
 
-numpy is imported at module level; scipy and control inside functions.
+OpenBLAS runs single-threaded during a fit (see :func:`_single_thread_blas`). numpy is
+imported at module level; scipy and control inside functions.
 """
 
 from __future__ import annotations
@@ -274,6 +286,10 @@ class MisoTF:
             self.identified = [True] * len(nums)
         if not self.input_names:
             self.input_names = [f"u{j + 1}" for j in range(len(nums))]
+        for key in ("identified", "input_names"):
+            if len(getattr(self, key)) != len(nums):
+                raise InputError(f"transfer function: field '{key}' has "
+                                 f"{len(getattr(self, key))} entries for {len(nums)} inputs")
 
     @property
     def n_inputs(self) -> int:
