@@ -86,9 +86,11 @@ def test_ten_thousand_random_problems_match_lsq_linear_and_kkt():
         assert np.all(p >= lo) and np.all(p <= hi)
         ref = lsq_reference(K, c, t, lo, hi)
         f, fr = cost(K, c, t, p), cost(K, c, t, ref)
-        scale = 1.0 + float(np.abs(t - c).sum()) ** 2 * 1e-3
+        # relative 1e-9; for a residual near zero an absolute floor at rounding level of
+        # ||x* - c||^2 (1e-11: K's condition number here reaches 1e7)
+        scale = 1.0 + float(np.sum((t - c) ** 2))
         rel = (f - fr) / max(fr, 1e-300)
-        assert f <= fr * (1 + 1e-9) + 1e-12 * scale, (kind, i, f, fr)
+        assert f <= fr * (1 + 1e-9) + 1e-11 * scale, (kind, i, f, fr)
         worst = max(worst, rel)
         gscale = 1.0 + np.abs(K).sum() * (np.abs(t - c).sum() + np.abs(K).sum() * 3)
         assert kkt_ok(K, c, t, lo, hi, p, 1e-8 * gscale), (kind, i)

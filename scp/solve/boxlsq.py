@@ -102,6 +102,8 @@ class BoxLSQ:
             raise ValueError("weights must be positive and finite")
         if n > 62:
             raise ValueError("at most 62 inputs are supported")
+        # gains below sqrt(smallest normal float) square to zero: treat them as zero
+        K = np.where(np.abs(K) < np.sqrt(np.finfo(float).tiny), 0.0, K)
         self.K, self.c, self.lo, self.hi, self.w = K, c, lo, hi, w
         self.m, self.n = m, n
         self.sqrt_w = np.sqrt(w)
@@ -155,39 +157,53 @@ class BoxLSQ:
 
     # ---------------------------------------------------------------- active-set core
     def _active_set(self, rhs: np.ndarray, p: np.ndarray, status: np.ndarray,
-                    frozen: np.ndarray, rule: str, iters: np.ndarray) -> None:
+                    frozen: np.ndarray, rule: str, iters: np.ndarray,
+                    start_solved: bool = False) -> np.ndarray:
         """Run the active-set method in place on (p, status) for all columns.
 
         Arrays are actuator-major: rhs (m, N), p and status (n, N), frozen (n, N).
         rule 'lsq': minimise ||A p - rhs||^2 (stage 1; any feasible start);
         rule 'norm': minimise ||p||^2 subject to A p = rhs (stage 2; p must satisfy it).
+        start_solved: the free variables already hold their reduced solution (true after
+        stage 1), so the first iteration goes straight to the multiplier test.
         Each iteration: solve the reduced system of the free variables (Eq. 13-15); if
         the solution leaves the box, step to the first bound it crosses and fix that
         bound (the projection of Eq. 16, made exact); otherwise accept it and free the
         bound whose KKT multiplier has the wrong sign, or stop when none has.
+        Anti-cycling: a bound freed and at once hit again by a zero step is not freed
+        again until the method makes progress. Returns the columns that did not finish.
         """
         A, At = self.A, self.A.T
         lo, hi = self.lo[:, None], self.hi[:, None]
         eps = self._eps_p[:, None]
-        absA = np.abs(A)
+        amax, m = float(np.abs(A).max(initial=0.0)), self.m
+        colmax = np.abs(A).max(axis=0, initial=0.0)[:, None]  # per-actuator gain scale
         bound_scale = np.maximum(np.abs(lo), np.abs(hi))
         active = np.arange(p.shape[1])
+        last_freed = np.full(p.shape[1], -1)
+        stalled = np.zeros(p.shape[1], dtype=bool)  # ended with only blocked bounds to free
+        blocked = np.zeros(p.shape, dtype=bool)
         for _ in range(8 * self.n + 40):
             if active.size == 0:
-                return
+                return np.flatnonzero(stalled)
             whole = active.size == p.shape[1]  # all columns: work on views, no copies
             pa, sa = (p, status) if whole else (p[:, active], status[:, active])
             rhs_a = rhs if whole else rhs[:, active]
             free = sa == FREE
             M = self._pinv_columns(free)
-            r = rhs_a - _mm(A, np.where(free, 0.0, pa))
-            z = M[:, 0] * r[0]
-            for jm in range(1, self.m):
-                z += M[:, jm] * r[jm]
-            below = free & (z < lo - eps)
-            above = free & (z > hi + eps)
-            bad = below | above
-            infeasible = bad.any(axis=0)
+            if start_solved:
+                start_solved = False
+                z = pa
+                infeasible = np.zeros(active.size, dtype=bool)
+            else:
+                r = rhs_a - _mm(A, np.where(free, 0.0, pa))
+                z = M[:, 0] * r[0]
+                for jm in range(1, self.m):
+                    z += M[:, jm] * r[jm]
+                below = free & (z < lo - eps)
+                above = free & (z > hi + eps)
+                bad = below | above
+                infeasible = bad.any(axis=0)
             iters[active] += 1
 
             if infeasible.any():  # step to the first bound crossed, fix it
@@ -208,6 +224,11 @@ class BoxLSQ:
                 sk = sa[:, k]
                 sk[j, cols] = np.where(hit_low, LOWER, UPPER)
                 pa[:, k], sa[:, k] = pk, sk
+                ids = active[k]
+                zero_step = step <= 1e-14
+                cyc = zero_step & (j == last_freed[ids])
+                blocked[j[cyc], ids[cyc]] = True
+                blocked[:, ids[~zero_step]] = False
 
             ok = ~infeasible
             done = np.zeros(active.size, dtype=bool)
@@ -221,7 +242,8 @@ class BoxLSQ:
                 if rule == "lsq":  # g = A'(rhs - A p) = minus half the gradient
                     rk = rhs_a[:, k]
                     g = _mm(At, rk - _mm(A, pk))
-                    tol = 1e-11 * (_mm(absA.T, np.abs(rk) + _mm(absA, np.abs(pk))) + 1e-300)
+                    tol = 1e-11 * colmax * (np.abs(rk).sum(axis=0)
+                                            + (m * amax) * np.abs(pk).sum(axis=0)) + 1e-300
                     want = movable & ((at_lo & (g > tol)) | (at_hi & (g < -tol)))
                     score = np.where(want, np.abs(g), -1.0)
                 else:  # p_F = A_F' nu; bound multipliers mu from v = A' nu
@@ -231,18 +253,26 @@ class BoxLSQ:
                     for i in range(1, self.n):
                         nu += Mk[i] * pf[i]
                     v = _mm(At, nu)
-                    tol = 1e-11 * (_mm(absA.T, np.abs(nu)) + bound_scale + 1e-300)
+                    tol = 1e-11 * (colmax * np.abs(nu).sum(axis=0) + bound_scale) + 1e-300
                     want = movable & ((at_lo & (v > lo + tol)) | (at_hi & (v < hi - tol)))
                     score = np.where(want, np.abs(v - np.where(at_lo, lo, hi)), -1.0)
+                ids = active[k]
+                wanted = want.any(axis=0)
+                want &= ~blocked[:, ids]
+                score[~want] = -1.0
                 anyw = want.any(axis=0)
+                stalled[ids[wanted & ~anyw]] = True
                 j = np.argmax(score, axis=0)
                 cols = np.flatnonzero(anyw)
                 sk[j[cols], cols] = FREE
+                last_freed[ids[cols]] = j[cols]
                 pa[:, k], sa[:, k] = pk, sk
                 done[k[~anyw]] = True
             if not whole:
                 p[:, active], status[:, active] = pa, sa
             active = active[~done]
+        stalled[active] = True
+        return np.flatnonzero(stalled)
 
     # ---------------------------------------------------------------- public
     #: targets per block: small enough for the working set to stay in cache
@@ -282,22 +312,53 @@ class BoxLSQ:
         status[(p >= hi) & (status != LOWER)] = UPPER
         status[self.fixed] = LOWER
         frozen = np.broadcast_to(self.fixed[:, None], (self.n, N))
-        self._active_set(b, p, status, frozen, "lsq", iters)
+        stalled = self._active_set(b, p, status, frozen, "lsq", iters)
+        absA = np.abs(self.A)
+        g = _mm(self.A.T, b - _mm(self.A, p))
+        gscale = _mm(absA.T, np.abs(b) + _mm(absA, np.abs(p))) + 1e-300
+        notes: dict = {}
+        # with a badly conditioned face, rounding can stall the active set (a freed bound
+        # hit again at once, or no end in sight): those few columns are re-solved by
+        # scipy's BVLS and counted in notes["fallback"]
+        if stalled.size:
+            p[:, stalled] = self._fallback(b[:, stalled])
+            status[:, stalled] = np.where(p[:, stalled] <= lo, LOWER,
+                                          np.where(p[:, stalled] >= hi, UPPER, FREE))
+            g = _mm(self.A.T, b - _mm(self.A, p))
+            notes["fallback"] = int(stalled.size)
 
         # stage 2: among the minimisers, the least-norm one (or the sparsest)
         y = _mm(self.A, p)  # the unique optimal weighted prediction
-        absA = np.abs(self.A)
-        g = _mm(self.A.T, b - y)
-        gscale = _mm(absA.T, np.abs(b) + _mm(absA, np.abs(p))) + 1e-300
         held = (np.abs(g) > 1e-9 * gscale) | self.fixed[:, None]
         if mode == "least-norm":
-            self._active_set(y, p, status, held, "norm", iters)
-            p, status = p.T, status.T
-            if N == 1:
-                self._remember_region(status[0], held[:, 0])
+            unfinished = self._active_set(y, p, status, held, "norm", iters,
+                                          start_solved=not stalled.size)
+            if unfinished.size:  # still minimisers (every step keeps A p = y)
+                notes["least_norm_unverified"] = int(unfinished.size)
+            if N == 1 and not notes:
+                self._remember_region(status[:, 0], held[:, 0])
         else:
-            p, status = self._sparse(y.T, p.T, status.T, held.T)
-        return self._certify(t, p, status, iters, mode, single)
+            p_s, _ = self._sparse(y.T, p.T, status.T, held.T)
+            p = p_s.T
+        sol = self._certify(t, p, iters, mode, single)
+        sol.notes.update(notes)
+        return sol
+
+    def _fallback(self, b: np.ndarray) -> np.ndarray:
+        """scipy's BVLS for the rare columns the batched method could not finish."""
+        from scipy.optimize import lsq_linear
+
+        free = ~self.fixed
+        out = np.empty((self.n, b.shape[1]))
+        for i in range(b.shape[1]):
+            p = self.lo.copy()
+            if free.any():
+                rhs = b[:, i] - self.A[:, ~free] @ self.lo[~free]
+                res = lsq_linear(self.A[:, free], rhs, bounds=(self.lo[free], self.hi[free]),
+                                 method="bvls", tol=1e-14)
+                p[free] = np.clip(res.x, self.lo[free], self.hi[free])
+            out[:, i] = p
+        return out
 
     # ---------------------------------------------------------------- explicit regions
     # The least-norm solution is piecewise affine in the target (a multi-parametric QP):
@@ -452,19 +513,22 @@ class BoxLSQ:
             unresolved &= best_cnt > size
         return best_p, best_s
 
-    def _certify(self, t: np.ndarray, p: np.ndarray, status: np.ndarray, iters: np.ndarray,
-                 mode: str, single: bool) -> Solutions:
-        predicted = p @ self.K.T + self.c
-        diff = predicted - t
-        residual = np.sqrt(np.einsum("ij,ij->i", diff, diff))
-        grad = 2.0 * (diff * self.w) @ self.K  # Q p + f (Eq. 9-11)
-        stationarity = np.abs(p - np.clip(p - grad, self.lo, self.hi)).max(axis=1, initial=0.0)
-        lam_lo = np.maximum(grad, 0.0)
-        lam_hi = np.maximum(-grad, 0.0)
-        complementarity = np.maximum(lam_lo * (p - self.lo), lam_hi * (self.hi - p)).max(
-            axis=1, initial=0.0)
-        active = np.where(p <= self.lo, LOWER, np.where(p >= self.hi, UPPER, FREE)).astype(np.int8)
-        sol = Solutions(p, predicted, residual, active, stationarity, complementarity,
+    def _certify(self, t: np.ndarray, p: np.ndarray, iters: np.ndarray, mode: str,
+                 single: bool) -> Solutions:
+        """The certificate of solutions p (n, N) for targets t (N, m), in the QP form of
+        Eq. 9-11: gradient Q p + f, projected-gradient stationarity, complementarity."""
+        lo, hi = self.lo[:, None], self.hi[:, None]
+        predicted = _mm(self.K, p) + self.c[:, None]
+        diff = predicted - t.T
+        residual = np.sqrt((diff * diff).sum(axis=0))
+        grad = 2.0 * _mm(self.K.T, diff * self.w[:, None])  # Q p + f (Eq. 9-11)
+        stationarity = np.abs(p - np.clip(p - grad, lo, hi)).max(axis=0, initial=0.0)
+        complementarity = np.maximum(np.maximum(grad, 0.0) * (p - lo),
+                                     np.maximum(-grad, 0.0) * (hi - p)).max(axis=0, initial=0.0)
+        active = np.full(p.shape, FREE, dtype=np.int8)
+        active[p <= lo] = LOWER
+        active[(p >= hi) & (active == FREE)] = UPPER
+        sol = Solutions(p.T, predicted.T, residual, active.T, stationarity, complementarity,
                         residual <= self.reach_tol, iters, mode, self.reach_tol)
         if single:
             sol.notes["single"] = True
