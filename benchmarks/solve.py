@@ -69,7 +69,8 @@ def main() -> None:
     loop_per = per_call(lambda t: lsq_linear(K, t - c, bounds=(lo, hi), method="bvls"),
                         T[:sub], rounds=1 if args.quick else 2)
     ratio_a = loop_per * args.n / t_batch
-    print(f"(a) batched {args.n:,} targets: {t_batch:.2f} s ({t_batch / args.n * 1e6:.2f} us/target,"
+    per = t_batch / args.n * 1e6
+    print(f"(a) batched {args.n:,} targets: {t_batch:.2f} s ({per:.2f} us/target,"
           f" max KKT stationarity {sol.stationarity.max():.1e}, "
           f"{100 * sol.reachable.mean():.1f} % reachable)")
     print(f"    lsq_linear(bvls) loop: {loop_per * 1e6:.1f} us/target (timed on {sub:,}), "
