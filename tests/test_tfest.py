@@ -168,6 +168,30 @@ def test_select_order_picks_true_order_on_held_out_segments(g, true_order):
     assert scores[true_order] > scores[1] + 1
 
 
+def test_segments_with_several_input_changes():
+    # piecewise-constant inputs that change mid-segment (not the sweep's single step): the
+    # response is the superposition of delayed steps; no compression applies
+    rng = np.random.default_rng(13)
+    n = 300
+    t, steps = _unit_steps([G1, G2], n, delay=0.03)
+    segs = []
+    for s in range(12):
+        cut = int(rng.integers(60, 200))
+        d1, d2 = rng.uniform(-40, 40, 2), rng.uniform(-40, 40, 2)
+        u0 = np.array([100.0, 100.0])
+        u = np.vstack([np.tile(u0 + d1, (cut, 1)), np.tile(u0 + d1 + d2, (n - cut, 1))])
+        late = np.zeros_like(steps)
+        late[:, cut:] = steps[:, : n - cut]
+        y = 1.0 + d1 @ steps + d2 @ late + 0.02 * rng.standard_normal(n)
+        segs.append(Segment(t=t, u=u, y=y, u0=u0, y0=1.0, name=f"two-step {s}"))
+    model = fit_miso(segs, 2, delay="estimate")
+    assert model.delay == pytest.approx(0.03, abs=0.003)
+    _close(model.poles()[1], control.poles(G2))
+    np.testing.assert_allclose(model.dc_gains, [0.5, 0.4], rtol=0.02)
+    seg = segs[0]
+    assert np.max(np.abs(model.simulate(seg) - model.simulate(seg, method="control"))) < 1e-2
+
+
 def test_jittered_sampling_uses_exact_off_grid_path():
     segs = _sweep([G2], n_seg=20, seed=5, jitter=0.2)
     model = fit_miso(segs, 2, delay=0.0)

@@ -434,7 +434,8 @@ class MisoTF:
                 notes=[str(v) for v in doc.get("notes", [])],
             )
         except InputError as exc:
-            raise InputError(f"{where}: {exc}".replace("transfer function: ", "")) from None
+            msg = str(exc).replace("transfer function: ", "").replace("'input_names'", "'inputs'")
+            raise InputError(f"{where}: {msg}") from None
         except (TypeError, ValueError) as exc:
             raise InputError(f"{where}: bad value: {exc}") from None
 
