@@ -120,6 +120,16 @@ def test_siso_poles_and_dc_gain_recovered(g, order):
     assert model.order == order and model.n_zeros == order - 1
 
 
+def test_biproper_model_recovers_feedthrough():
+    g = control.tf([0.3, 0.5], [1.0, 2.0])  # G(inf) = 0.3, G(0) = 0.25, pole -2
+    segs = _sweep([g], n_seg=20, seed=14)
+    model = fit_miso(segs, 1, n_zeros=1, delay=0.0)
+    np.testing.assert_allclose(model.numerators[0], [0.3, 0.5], rtol=0.02)
+    _close(model.poles()[0], [-2.0])
+    proper = fit_miso(segs, 1, delay=0.0)  # strictly proper cannot jump at the step
+    assert proper.fit_percent < model.fit_percent - 1
+
+
 def test_miso_three_inputs_with_different_dynamics():
     ga = control.tf([0.4 * 4.0], [1.0, 2.4, 4.0])  # underdamped, -1.2 +/- 1.6j
     gb = control.tf([-0.6 * 30.0], [1.0, 11.0, 30.0])  # -5, -6
@@ -295,6 +305,12 @@ def test_bad_input_raises_input_error():
         fit_miso([Segment(t=t, u=u, y=y)], 1)
     with pytest.raises(InputError, match="delay"):
         fit_miso([seg], 1, delay=-1.0)
+    with pytest.raises(InputError, match="n_zeros"):
+        fit_miso([seg], 2, n_zeros=3)
+    with pytest.raises(InputError, match="denominator"):
+        fit_miso([seg], 1, denominator="common")
+    with pytest.raises(InputError, match="max_time_constant"):
+        fit_miso([seg], 1, max_time_constant=0.0)
     with pytest.raises(InputError, match="yhat"):
         fit_percent([1.0, 2.0], [1.0])
 
