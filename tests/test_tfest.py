@@ -276,6 +276,10 @@ def test_segments_from_transients_table():
     model = fit_miso(segs, 2, delay=0.0)
     assert model.fit_percent > 99.9
     assert model.delay == 0.0 and segs[0].t_step == 0.0
+    # an angle output crossing +180 deg within a step is unwrapped, not a 360 deg jump
+    frame["yaw_deg"] = (140.0 + frame["x_mm"] + 180.0) % 360.0 - 180.0  # 168 -> 200 deg
+    yaw = segments_from_transients(frame, "yaw_deg", ["p1_kpa", "p2_kpa"])
+    np.testing.assert_allclose(yaw[1].y - yaw[1].y0, segs[1].y - segs[1].y0, atol=1e-9)
     with pytest.raises(InputError, match="p3_kpa"):
         segments_from_transients(frame, "x_mm", ["p1_kpa", "p3_kpa"])
     with pytest.raises(InputError, match="y_mm"):

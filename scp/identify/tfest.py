@@ -1344,7 +1344,8 @@ def segments_from_transients(
     first tracker sample normally comes one period later). Samples before the command
     (``t_s < 0``), if any, are given the previous set-point. The rest output ``y0`` is the
     first sample, or the mean of the samples with ``t_s <= baseline_s`` (choose it below the
-    dead time to average out tracker noise).
+    dead time to average out tracker noise). Angle outputs (``*_deg``) are unwrapped along
+    each step, so a crossing of +/-180 deg is not a jump.
     """
     if not math.isfinite(baseline_s):
         raise InputError(f"{where}: field 'baseline_s' must be finite, got {baseline_s}")
@@ -1366,7 +1367,9 @@ def segments_from_transients(
         if len(grp) < 2:
             continue
         t = grp["t_s"].to_numpy(dtype=float)
-        y = grp[output_column].to_numpy(dtype=float)
+        y = grp[output_column].to_numpy(dtype=float, copy=True)
+        if output_column.endswith("_deg") and np.all(np.isfinite(y)):
+            y = np.unwrap(y, period=360.0)  # an angle crossing +/-180 within the step
         u = grp[list(input_columns)].to_numpy(dtype=float, copy=True)
         u0 = grp[[f"{c}_prev" for c in input_columns]].to_numpy(dtype=float)[0]
         before = t < 0
