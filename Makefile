@@ -11,7 +11,7 @@ OUT    ?= out/demo
 RIG    ?= configs/rigs/sim.yaml
 PLAN   ?= configs/sweeps/demo.yaml
 SEED   ?= 1
-TARGET ?= 60,-40,-30
+TARGET ?= 120,-30,55
 N_TARGETS ?= 40
 
 .PHONY: setup demo test test-fast bench lint calibrate sweep identify solve validate clean
@@ -51,7 +51,7 @@ solve: $(OUT)/solution.yaml
 validate: $(OUT)/validation.parquet
 
 demo: setup
-	$(MAKE) --no-print-directory validate solve OUT=$(OUT)
+	$(MAKE) --no-print-directory solve validate OUT=$(OUT)
 	@echo "artefacts in $(OUT)/ (validation report: $(OUT)/validation.png)"
 
 test: setup
