@@ -413,6 +413,7 @@ def test_cli_serve_speaks_the_polhemus_template_format_without_acks() -> None:
             assert np.linalg.norm(s1.pose[-1, 1, :3] - s0.pose[-1, 1, :3]) > 5.0
             st = rig.inner.stats()
             assert st.get("acks", 0) == 0 and st["commands_sent"] == 5 + 1
+        time.sleep(0.5)   # nothing confirms blind commands: let the last vent land
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=10)
     finally:
@@ -422,8 +423,8 @@ def test_cli_serve_speaks_the_polhemus_template_format_without_acks() -> None:
     assert proc.returncode == 0, err
     summary = json.loads(out)
     # each vent was sent 5 times: the gateway applied the first and only re-acked the
-    # repeats (those of the last vent may still be in flight when SIGTERM lands)
-    assert summary["applied"] == 3 and 4 <= summary["duplicate_commands"] <= 8
+    # repeats; the client's final vent was applied (before the server's own one on exit)
+    assert summary["applied"] == 3 and summary["duplicate_commands"] == 8
     assert summary["last_applied_kpa"] == [0.0] * 6
 
 
