@@ -19,7 +19,9 @@ N_TARGETS ?= 40
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[dev,bench]'
+	# a plain path entry (compat) starts faster than the import-hook editable install
+	$(BIN)/python -m pip install --quiet -e '.[dev,bench]' --config-settings editable_mode=compat \
+		|| $(BIN)/python -m pip install --quiet -e '.[dev,bench]'
 	touch $@
 
 setup: $(VENV)/.installed

@@ -8,19 +8,15 @@ schema metadata. Writes are atomic (temporary file in the same folder, then rena
 an interrupted command never leaves a half-written artefact. Readers check schema and
 version and raise :class:`~scp.errors.InputError` with one line naming file and field.
 
-Only PyYAML is imported at module load; pandas and pyarrow are imported by the Parquet
-functions when they are called.
+Only PyYAML is imported at module load (start-up time matters for ``scp solve``); hashlib,
+tempfile, pandas and pyarrow are imported by the functions that use them.
 """
 
 from __future__ import annotations
 
 import contextlib
-import datetime as _dt
-import hashlib
-import json
 import math
 import os
-import tempfile
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -60,6 +56,8 @@ def schema_tag(kind: str, version: int | None = None) -> str:
 
 
 def sha256_file(path: str | os.PathLike) -> str:
+    import hashlib
+
     h = hashlib.sha256()
     with open(path, "rb") as fh:
         for chunk in iter(lambda: fh.read(1 << 20), b""):
@@ -68,6 +66,8 @@ def sha256_file(path: str | os.PathLike) -> str:
 
 
 def now_iso() -> str:
+    import datetime as _dt
+
     return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
 
 
@@ -98,6 +98,8 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     parent = path.parent if str(path.parent) else Path(".")
     if not parent.exists():
         raise InputError(f"{path}: output folder {parent} does not exist")
+    import tempfile
+
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=parent)
     os.close(fd)
     tmp_path = Path(tmp)
@@ -228,6 +230,8 @@ def write_parquet(
     meta: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Write a pandas DataFrame as a Parquet artefact with the header in the Arrow metadata."""
+    import json
+
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -244,6 +248,8 @@ def write_parquet(
 
 
 def read_parquet_meta(path: str | os.PathLike) -> dict[str, Any]:
+    import json
+
     import pyarrow.parquet as pq
 
     path = Path(path)

@@ -1,11 +1,13 @@
 """``scp solve``: the pressures that put the tip at a target (Eq. 7-16).
 
-One target from the command line, or many from a file. Imports only NumPy, PyYAML and
-click on the one-target path (pyarrow only for Parquet files).
+One target from the command line, or many from a file. The one-target path imports only
+NumPy, PyYAML and click (its table is plain text, so rich stays out of start-up); pyarrow
+is imported only for Parquet files.
 """
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import click
@@ -18,39 +20,40 @@ def _fmt(v: float) -> str:
     return f"{v:.3f}"
 
 
+def _table(headers: list[str], rows: list[list[str]], right: set[int]) -> list[str]:
+    """A plain aligned text table (the one-target path keeps rich out of start-up)."""
+    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(headers)]
+
+    def line(cells: list[str]) -> str:
+        return "  ".join(c.rjust(w) if i in right else c.ljust(w)
+                         for i, (c, w) in enumerate(zip(cells, widths, strict=True))).rstrip()
+
+    return [line(headers), "  ".join("-" * w for w in widths)] + [line(r) for r in rows]
+
+
 def _print_one(model, rec: dict, target: np.ndarray) -> None:
-    from rich.table import Table
-
-    from scp.console import console
-
-    con = console()
     unit_in = model.inputs[0].unit
-    t = Table(title=f"pressures ({rec['mode']})", title_justify="left")
-    t.add_column("input")
-    t.add_column(f"pressure [{unit_in}]" if unit_in else "value", justify="right")
-    t.add_column("bound")
-    for ch in model.inputs:
-        state = rec["active"][ch.name]
-        t.add_row(ch.name, _fmt(rec["pressures"][ch.name]), "" if state == "free" else state)
-    con.print(t)
-    t2 = Table(title="position", title_justify="left")
-    t2.add_column("output")
-    t2.add_column("target", justify="right")
-    t2.add_column("predicted", justify="right")
-    t2.add_column("error", justify="right")
+    out = [f"pressures ({rec['mode']})"]
+    out += _table(["input", f"pressure [{unit_in}]" if unit_in else "value", "bound"],
+                  [[ch.name, _fmt(rec["pressures"][ch.name]),
+                    "" if rec["active"][ch.name] == "free" else rec["active"][ch.name]]
+                   for ch in model.inputs], {1})
+    out += ["", "position"]
+    rows = []
     for ch, tv in zip(model.outputs, target, strict=True):
         pv = rec["predicted"][ch.name]
-        t2.add_row(f"{ch.name} [{ch.unit}]" if ch.unit else ch.name, _fmt(tv), _fmt(pv),
-                   _fmt(pv - tv))
-    con.print(t2)
+        rows.append([f"{ch.name} [{ch.unit}]" if ch.unit else ch.name, _fmt(tv), _fmt(pv),
+                     _fmt(pv - tv)])
+    out += _table(["output", "target", "predicted", "error"], rows, {1, 2, 3})
     kkt = rec["kkt"]
-    con.print(f"residual {rec['residual_mm']:.6g} mm; KKT stationarity {kkt['stationarity']:.2e}, "
-              f"complementarity {kkt['complementarity']:.2e}; "
-              f"{rec['energised']} of {len(model.inputs)} inputs energised")
+    out.append(f"residual {rec['residual_mm']:.6g} mm; KKT stationarity "
+               f"{kkt['stationarity']:.2e}, complementarity {kkt['complementarity']:.2e}; "
+               f"{rec['energised']} of {len(model.inputs)} inputs energised")
     if not rec["reachable"]:
         closest = ", ".join(f"{k}={v:.3f}" for k, v in rec["predicted"].items())
-        con.print(f"[bold red]unreachable:[/bold red] the closest reachable point is "
-                  f"({closest}), {rec['residual_mm']:.3f} mm from the target")
+        out.append(f"unreachable: the closest reachable point is ({closest}), "
+                   f"{rec['residual_mm']:.3f} mm from the target")
+    sys.stderr.write("\n".join(out) + "\n")
 
 
 def _frame_of(model, sol, targets: np.ndarray, names: list[str]):

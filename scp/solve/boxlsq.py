@@ -147,11 +147,13 @@ class BoxLSQ:
         if self._dense is not None:  # small n: a table indexed by the free-set bitmask
             missing = np.flatnonzero(~self._dense_ok[masks])
             if missing.size:
-                for u in np.unique(masks[missing]):
+                for u in sorted(set(masks[missing].tolist())):  # (np.unique imports numpy.ma)
                     self._dense[:, :, u] = self._pinv_for(int(u))
                     self._dense_ok[u] = True
             return self._dense[:, :, masks]
-        uniq, inverse = np.unique(masks, return_inverse=True)
+        uniq = sorted(set(masks.tolist()))
+        index = {u: i for i, u in enumerate(uniq)}
+        inverse = np.array([index[u] for u in masks.tolist()], dtype=np.int64)
         stack = np.stack([self._pinv_for(int(u)) for u in uniq], axis=-1)
         return stack[:, :, inverse]
 
@@ -183,6 +185,7 @@ class BoxLSQ:
         last_freed = np.full(p.shape[1], -1)
         stalled = np.zeros(p.shape[1], dtype=bool)  # ended with only blocked bounds to free
         blocked = np.zeros(p.shape, dtype=bool)
+        any_blocked = False
         for _ in range(8 * self.n + 40):
             if active.size == 0:
                 return np.flatnonzero(stalled)
@@ -227,20 +230,26 @@ class BoxLSQ:
                 ids = active[k]
                 zero_step = step <= 1e-14
                 cyc = zero_step & (j == last_freed[ids])
-                blocked[j[cyc], ids[cyc]] = True
-                blocked[:, ids[~zero_step]] = False
+                if cyc.any():
+                    blocked[j[cyc], ids[cyc]] = True
+                    any_blocked = True
+                if any_blocked:
+                    blocked[:, ids[~zero_step]] = False
 
             ok = ~infeasible
             done = np.zeros(active.size, dtype=bool)
             if ok.any():  # accept the reduced solution, test the bound multipliers
                 k = np.flatnonzero(ok)
-                fk = free[:, k]
-                pk = np.where(fk, np.clip(z[:, k], lo, hi), pa[:, k])
-                sk = sa[:, k]
+                allk = k.size == active.size  # the usual case: index with views, not copies
+                sel = slice(None) if allk else k
+                ids = active if allk else active[k]
+                fk = free[:, sel]
+                pk = np.where(fk, np.clip(z[:, sel], lo, hi), pa[:, sel])
+                sk = sa[:, sel]
                 at_lo, at_hi = sk == LOWER, sk == UPPER
-                movable = ~frozen[:, active[k]]
+                movable = ~(frozen if whole and allk else frozen[:, ids])
                 if rule == "lsq":  # g = A'(rhs - A p) = minus half the gradient
-                    rk = rhs_a[:, k]
+                    rk = rhs_a[:, sel]
                     g = _mm(At, rk - _mm(A, pk))
                     tol = 1e-11 * colmax * (np.abs(rk).sum(axis=0)
                                             + (m * amax) * np.abs(pk).sum(axis=0)) + 1e-300
@@ -248,7 +257,7 @@ class BoxLSQ:
                     score = np.where(want, np.abs(g), -1.0)
                 else:  # p_F = A_F' nu; bound multipliers mu from v = A' nu
                     pf = np.where(fk, pk, 0.0)
-                    Mk = M[:, :, k]
+                    Mk = M[:, :, sel]
                     nu = Mk[0] * pf[0]
                     for i in range(1, self.n):
                         nu += Mk[i] * pf[i]
@@ -256,17 +265,20 @@ class BoxLSQ:
                     tol = 1e-11 * (colmax * np.abs(nu).sum(axis=0) + bound_scale) + 1e-300
                     want = movable & ((at_lo & (v > lo + tol)) | (at_hi & (v < hi - tol)))
                     score = np.where(want, np.abs(v - np.where(at_lo, lo, hi)), -1.0)
-                ids = active[k]
-                wanted = want.any(axis=0)
-                want &= ~blocked[:, ids]
-                score[~want] = -1.0
-                anyw = want.any(axis=0)
-                stalled[ids[wanted & ~anyw]] = True
-                j = np.argmax(score, axis=0)
+                if any_blocked:
+                    wanted = want.any(axis=0)
+                    want &= ~blocked[:, ids]
+                    score[~want] = -1.0
+                    anyw = want.any(axis=0)
+                    stalled[ids[wanted & ~anyw]] = True
+                else:
+                    anyw = want.any(axis=0)
                 cols = np.flatnonzero(anyw)
-                sk[j[cols], cols] = FREE
-                last_freed[ids[cols]] = j[cols]
-                pa[:, k], sa[:, k] = pk, sk
+                if cols.size:
+                    j = np.argmax(score[:, cols], axis=0)
+                    sk[j, cols] = FREE
+                    last_freed[ids[cols]] = j
+                pa[:, sel], sa[:, sel] = pk, sk
                 done[k[~anyw]] = True
             if not whole:
                 p[:, active], status[:, active] = pa, sa
@@ -276,7 +288,7 @@ class BoxLSQ:
 
     # ---------------------------------------------------------------- public
     #: targets per block: small enough for the working set to stay in cache
-    chunk = 8192
+    chunk = 32768
 
     def solve(self, targets: np.ndarray, mode: str = "least-norm") -> Solutions:
         """Solve for one target (m,) or a batch (N, m); see the module docstring."""
@@ -413,6 +425,8 @@ class BoxLSQ:
         self._stack = None
 
     def _stack_regions(self) -> None:
+        """Stack every region's rows; x = C t + d with the weights and offset folded in
+        (the regions map the weighted right-hand side b = sqrt(w) (t - c))."""
         regs = self._regions
         C = np.vstack([r[1] for r in regs])
         d = np.concatenate([r[2] for r in regs])
@@ -420,7 +434,8 @@ class BoxLSQ:
             self._b_scale)
         lo_adj = np.concatenate([r[3] for r in regs]) - tol
         hi_adj = np.concatenate([r[4] for r in regs]) + tol
-        self._stack = (C, d, lo_adj, hi_adj, len(regs[0][2]), [r[7].tolist() for r in regs])
+        Cw = C * self.sqrt_w[None, :]
+        self._stack = (Cw, d - Cw @ self.c, lo_adj, hi_adj, len(regs[0][2]), len(regs))
 
     def _solve_explicit(self, t: np.ndarray) -> Solutions | None:
         """Look one target up among the known regions; None if it lies in none of them.
@@ -433,37 +448,38 @@ class BoxLSQ:
             return None
         if self._stack is None:
             self._stack_regions()
-        C, d, lo_adj, hi_adj, q, statuses = self._stack
-        b = (t - self.c) * self.sqrt_w
-        x = C @ b
+        C, d, lo_adj, hi_adj, q, n_regions = self._stack
+        x = C @ t  # the regions' affine maps, weights and offset folded in
         x += d
         bad = np.flatnonzero((x < lo_adj) | (x > hi_adj))
-        if bad.size == 0:
-            r = 0
-        else:
-            counts = np.bincount(bad // q, minlength=len(statuses))
+        r = 0
+        if bad.size:
+            counts = np.bincount(bad // q, minlength=n_regions)
             r = int(counts.argmin())
             if counts[r]:
                 return None
         n, m = self.n, self.m
         xs = x[r * q:(r + 1) * q].tolist()
         lo, hi = self._lo_list, self._hi_list
-        p = [lo[i] if v < lo[i] else hi[i] if v > hi[i] else v for i, v in enumerate(xs[:n])]
         # KKT certificate of the QP (Eq. 9-11): gradient Q p + f = -2 A'(b - A p)
-        grad = [-2.0 * v for v in xs[n:2 * n]]
-        stat = max([abs(pi - min(max(pi - gi, lo[i]), hi[i]))
-                    for i, (pi, gi) in enumerate(zip(p, grad, strict=True))], default=0.0)
-        comp = max([gi * (pi - lo[i]) if gi > 0 else -gi * (hi[i] - pi)
-                    for i, (pi, gi) in enumerate(zip(p, grad, strict=True))], default=0.0)
+        p, active = [], []
+        stat = comp = 0.0
+        for i in range(n):
+            v, gi, li, ui = xs[i], -2.0 * xs[n + i], lo[i], hi[i]
+            v = li if v < li else ui if v > ui else v
+            p.append(v)
+            active.append(LOWER if v <= li else UPPER if v >= ui else FREE)
+            w = v - gi
+            stat = max(stat, abs(v - (li if w < li else ui if w > ui else w)))
+            comp = max(comp, gi * (v - li) if gi > 0 else -gi * (ui - v))
         pred = xs[3 * n:3 * n + m]
         res = math.dist(pred, t.tolist())
         vals = np.array(p + pred + [res, stat, comp])
-        active = np.array([[LOWER if pi <= lo[i] else UPPER if pi >= hi[i] else FREE
-                            for i, pi in enumerate(p)]], dtype=np.int8)
-        return Solutions(vals[None, :n], vals[None, n:n + m], vals[n + m:n + m + 1], active,
-                         vals[n + m + 1:n + m + 2], vals[n + m + 2:],
-                         np.array([res <= self.reach_tol]), np.zeros(1, dtype=np.int64),
-                         "least-norm", self.reach_tol, {"single": True})
+        return Solutions(vals[None, :n], vals[None, n:n + m], vals[n + m:n + m + 1],
+                         np.array([active], dtype=np.int8), vals[n + m + 1:n + m + 2],
+                         vals[n + m + 2:], np.array([res <= self.reach_tol]),
+                         np.zeros(1, dtype=np.int64), "least-norm", self.reach_tol,
+                         {"single": True})
 
     def _sparse(self, y: np.ndarray, p1: np.ndarray, status1: np.ndarray,
                 held: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
