@@ -30,6 +30,14 @@ solver returns one documented answer (``mode``):
     behaviour the paper reports; ties broken by least norm. It enumerates supports of
     increasing size (exponential in n, so limited to n <= 12).
 
+Explicit regions (a multi-parametric view of the same method): the least-norm answer is
+piecewise affine in the target, p = G b + h on the set of targets that share a final
+active set, and every KKT condition there is an interval test on an affine function of the
+target. The solver records the active sets it ends on (the one of a single target, the
+most shared ones of a batch) and looks later targets up among them first, by one stacked
+matrix-vector product; a target in none of them takes the active-set path. Regions are
+used only for a well-conditioned K, where answers are identical to rounding either way.
+
 Every solution comes with a certificate: the predicted position, the residual, which
 bounds are active, and the KKT stationarity (projected-gradient) and complementarity
 residuals of the QP of Eq. 9-11.
@@ -112,6 +120,7 @@ class BoxLSQ:
         self._bits = (1 << np.arange(n, dtype=np.int64))
         self._pinv: dict[int, np.ndarray] = {}
         self._regions: list[list] = []
+        self._region_keys: set = set()
         # explicit regions only where the least-norm answer is numerically well posed: with
         # an ill-conditioned gain, minimisers that differ at rounding level have visibly
         # different pressures, and only the active-set path gives batch-identical answers
@@ -194,6 +203,7 @@ class BoxLSQ:
             rhs_a = rhs if whole else rhs[:, active]
             free = sa == FREE
             M = self._pinv_columns(free)
+            solved = start_solved
             if start_solved:
                 start_solved = False
                 z = pa
@@ -244,7 +254,10 @@ class BoxLSQ:
                 sel = slice(None) if allk else k
                 ids = active if allk else active[k]
                 fk = free[:, sel]
-                pk = np.where(fk, np.clip(z[:, sel], lo, hi), pa[:, sel])
+                if solved:  # p already holds the reduced solution
+                    pk = pa[:, sel]
+                else:
+                    pk = np.where(fk, np.minimum(np.maximum(z[:, sel], lo), hi), pa[:, sel])
                 sk = sa[:, sel]
                 at_lo, at_hi = sk == LOWER, sk == UPPER
                 movable = ~(frozen if whole and allk else frozen[:, ids])
@@ -296,10 +309,15 @@ class BoxLSQ:
         if t.ndim == 2 and t.shape[0] > self.chunk:
             parts = [self.solve(t[i:i + self.chunk], mode)
                      for i in range(0, t.shape[0], self.chunk)]
-            return Solutions(*(np.concatenate([getattr(q, f) for q in parts]) for f in
-                               ("pressures", "predicted", "residual", "active", "stationarity",
-                                "complementarity", "reachable", "iterations")),
-                             mode=mode, reach_tol=self.reach_tol)
+            merged = Solutions(*(np.concatenate([getattr(q, f) for q in parts]) for f in
+                                 ("pressures", "predicted", "residual", "active",
+                                  "stationarity", "complementarity", "reachable",
+                                  "iterations")), mode=mode, reach_tol=self.reach_tol)
+            for q in parts:
+                for k, v in q.notes.items():
+                    if isinstance(v, int) and not isinstance(v, bool):
+                        merged.notes[k] = merged.notes.get(k, 0) + v
+            return merged
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         single = t.ndim == 1
@@ -313,8 +331,34 @@ class BoxLSQ:
         if not np.all(np.isfinite(t)):
             raise ValueError("targets must be finite")
         N = t.shape[0]
-        b = ((t - self.c) * self.sqrt_w).T  # weighted right-hand side, (m, N)
         iters = np.zeros(N, dtype=np.int64)
+        notes: dict = {}
+        p = np.empty((self.n, N))
+        todo = np.arange(N)
+        if mode == "least-norm" and self._regions and N >= 16:
+            hit = self._screen(t, p)
+            todo = np.flatnonzero(~hit)
+            notes["explicit"] = int(hit.sum())
+        if todo.size:
+            sub = todo.size < N
+            t_sub = t[todo] if sub else t
+            it_sub = np.zeros(todo.size, dtype=np.int64)
+            p_sub, sub_notes = self._active_path(t_sub, mode, it_sub)
+            if sub:
+                p[:, todo], iters[todo] = p_sub, it_sub
+            else:
+                p, iters = p_sub, it_sub
+            for k, v in sub_notes.items():
+                notes[k] = notes.get(k, 0) + v
+        sol = self._certify(t, p, iters, mode, single)
+        sol.notes.update(notes)
+        return sol
+
+    def _active_path(self, t: np.ndarray, mode: str, iters: np.ndarray
+                     ) -> tuple[np.ndarray, dict]:
+        """Both stages of the active-set method for targets t (N, m): p (n, N), notes."""
+        N = t.shape[0]
+        b = ((t - self.c) * self.sqrt_w).T  # weighted right-hand side, (m, N)
 
         # stage 1: a minimiser, from the clipped unconstrained least-norm solution
         lo, hi = self.lo[:, None], self.hi[:, None]
@@ -347,14 +391,12 @@ class BoxLSQ:
                                           start_solved=not stalled.size)
             if unfinished.size:  # still minimisers (every step keeps A p = y)
                 notes["least_norm_unverified"] = int(unfinished.size)
-            if N == 1 and not notes:
-                self._remember_region(status[:, 0], held[:, 0])
+            if self._regions_enabled and not notes:
+                self._learn_regions(status, held)
         else:
             p_s, _ = self._sparse(y.T, p.T, status.T, held.T)
             p = p_s.T
-        sol = self._certify(t, p, iters, mode, single)
-        sol.notes.update(notes)
-        return sol
+        return p, notes
 
     def _fallback(self, b: np.ndarray) -> np.ndarray:
         """scipy's BVLS for the rare columns the batched method could not finish."""
@@ -383,7 +425,7 @@ class BoxLSQ:
 
     def _remember_region(self, status: np.ndarray, held: np.ndarray) -> None:
         key = (status.tobytes(), held.tobytes())
-        if any(r[0] == key for r in self._regions):
+        if key in self._region_keys or len(self._regions) >= self._max_regions:
             return
         n, m, A, lo, hi = self.n, self.m, self.A, self.lo, self.hi
         if not self._regions_enabled:
@@ -419,23 +461,57 @@ class BoxLSQ:
         tol_b = np.concatenate([np.zeros(n), 1e-9 * gs, np.zeros(n), np.zeros(m)])
         lo_row = np.concatenate([p_lo, g_lo, v_lo, np.full(m, -inf)])
         hi_row = np.concatenate([p_hi, g_hi, v_hi, np.full(m, inf)])
-        region = [key, C, d, lo_row, hi_row, tol_base, tol_b, status.copy()]
+        tol = tol_base + tol_b * self._b_scale
+        # fold the weights and offset in: the rows map the target t, not b = sqrt(w)(t - c)
+        Cw = C * self.sqrt_w[None, :]
+        region = [key, Cw, d - Cw @ self.c, lo_row - tol, hi_row + tol, 0]
         self._regions.append(region)
-        del self._regions[self._max_regions:]
+        self._region_keys.add(key)
         self._stack = None
 
     def _stack_regions(self) -> None:
-        """Stack every region's rows; x = C t + d with the weights and offset folded in
-        (the regions map the weighted right-hand side b = sqrt(w) (t - c))."""
         regs = self._regions
-        C = np.vstack([r[1] for r in regs])
-        d = np.concatenate([r[2] for r in regs])
-        tol = np.concatenate([r[5] for r in regs]) + np.concatenate([r[6] for r in regs]) * (
-            self._b_scale)
-        lo_adj = np.concatenate([r[3] for r in regs]) - tol
-        hi_adj = np.concatenate([r[4] for r in regs]) + tol
-        Cw = C * self.sqrt_w[None, :]
-        self._stack = (Cw, d - Cw @ self.c, lo_adj, hi_adj, len(regs[0][2]), len(regs))
+        self._stack = (np.vstack([r[1] for r in regs]), np.concatenate([r[2] for r in regs]),
+                       np.concatenate([r[3] for r in regs]), np.concatenate([r[4] for r in regs]),
+                       regs[0][1].shape[0], len(regs))
+
+    def _learn_regions(self, status: np.ndarray, held: np.ndarray) -> None:
+        """Record the final active sets that many columns of a batch share (and the one
+        of a single target), so later solves can look them up."""
+        N = status.shape[1]
+        if N == 1:
+            self._remember_region(status[:, 0], held[:, 0])
+            return
+        code = (status.astype(np.int64) * 2 + held).T @ (6 ** np.arange(self.n, dtype=np.int64))
+        values, first, counts = np.unique(code, return_index=True, return_counts=True)
+        for i in np.argsort(-counts)[:4]:
+            if counts[i] < max(8, N // 50):
+                break
+            j = first[i]
+            self._remember_region(status[:, j], held[:, j])
+
+    def _screen(self, t: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """Batch lookup among the most used regions: fills p (n, N) where a target lies in
+        one and returns that mask; the rest take the active-set path."""
+        N = t.shape[0]
+        hit = np.zeros(N, dtype=bool)
+        rest = np.arange(N)
+        order = sorted(range(len(self._regions)), key=lambda i: -self._regions[i][5])
+        for i in order[:6]:
+            reg = self._regions[i]
+            _, Cw, dw, lo_adj, hi_adj, _ = reg
+            x = _mm(Cw, t[rest].T) + dw[:, None]
+            ok = ((x >= lo_adj[:, None]) & (x <= hi_adj[:, None])).all(axis=0)
+            if ok.any():
+                cols = rest[ok]
+                p[:, cols] = np.minimum(np.maximum(x[:self.n, ok], self.lo[:, None]),
+                                        self.hi[:, None])
+                hit[cols] = True
+                reg[5] += int(ok.sum())
+                rest = rest[~ok]
+            if rest.size == 0:
+                break
+        return hit
 
     def _solve_explicit(self, t: np.ndarray) -> Solutions | None:
         """Look one target up among the known regions; None if it lies in none of them.
@@ -458,6 +534,7 @@ class BoxLSQ:
             r = int(counts.argmin())
             if counts[r]:
                 return None
+        self._regions[r][5] += 1
         n, m = self.n, self.m
         xs = x[r * q:(r + 1) * q].tolist()
         lo, hi = self._lo_list, self._hi_list
@@ -538,7 +615,8 @@ class BoxLSQ:
         diff = predicted - t.T
         residual = np.sqrt((diff * diff).sum(axis=0))
         grad = 2.0 * _mm(self.K.T, diff * self.w[:, None])  # Q p + f (Eq. 9-11)
-        stationarity = np.abs(p - np.clip(p - grad, lo, hi)).max(axis=0, initial=0.0)
+        stationarity = np.abs(p - np.minimum(np.maximum(p - grad, lo), hi)).max(axis=0,
+                                                                               initial=0.0)
         complementarity = np.maximum(np.maximum(grad, 0.0) * (p - lo),
                                      np.maximum(-grad, 0.0) * (hi - p)).max(axis=0, initial=0.0)
         active = np.full(p.shape, FREE, dtype=np.int8)
