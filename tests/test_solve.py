@@ -110,6 +110,10 @@ def test_batch_equals_one_by_one_and_is_deterministic():
             batch = solver.solve(T)
             again = BoxLSQ(K, c, lo, hi).solve(T)
             np.testing.assert_array_equal(batch.pressures, again.pressures)
+            # a second batch on the same solver looks targets up among learned regions
+            warm = solver.solve(T)
+            np.testing.assert_allclose(warm.pressures, batch.pressures, rtol=0,
+                                       atol=1e-7 * (1 + np.abs(hi).max()))
             for j in range(len(T)):  # the one-target path (explicit regions after the first)
                 one = solver.solve(T[j])
                 np.testing.assert_allclose(one.pressures[0], batch.pressures[j], rtol=0,
@@ -255,3 +259,19 @@ def test_property_optimal_feasible_kkt_and_deterministic(prob):
     scale = 1.0 + (np.abs(K).sum() * np.abs(hi).max(initial=1) + np.abs(t - c).sum()) ** 2
     assert f <= fr + 1e-9 * max(fr, 1e-3 * scale) + 1e-12 * scale
     np.testing.assert_array_equal(p, solve_box_lsq(K, c, t, lo, hi).pressures[0])
+
+
+def test_learned_regions_serve_later_batches_with_the_same_answers():
+    rng = np.random.default_rng(2)
+    K = rng.normal(size=(3, 6))
+    c = rng.normal(size=3)
+    lo, hi = np.zeros(6), np.full(6, 5.0)
+    T = (K @ rng.uniform(lo, hi, size=(5000, 6)).T).T + c + rng.normal(size=(5000, 3)) * 0.3
+    solver = BoxLSQ(K, c, lo, hi)
+    first = solver.solve(T[:2500])
+    assert "explicit" not in first.notes  # nothing learned yet: all by the active set
+    second = solver.solve(T)
+    assert second.notes["explicit"] > 2500  # most targets found in a learned region
+    cold = BoxLSQ(K, c, lo, hi).solve(T)
+    np.testing.assert_allclose(second.pressures, cold.pressures, atol=1e-9)
+    assert second.stationarity.max() < 1e-9
