@@ -97,12 +97,16 @@ def test_mutated_valid_lines_are_a_sample_or_counted_once(name: str, data) -> No
     check_sample_or_counted(fmt, data.draw(mutated_lines(fmt)))
 
 
-@pytest.mark.filterwarnings("ignore::hypothesis.errors.NonInteractiveExampleWarning")
 def test_the_mutation_strategy_reaches_both_outcomes() -> None:
     fmt = FORMATS["default"]
     stats = WireStats()
-    for _ in range(120):
-        fmt.parse(mutated_lines(fmt).example(), stats)
+
+    @settings(max_examples=400, deadline=None, derandomize=True, database=None)
+    @given(data=st.data())
+    def parse_some(data) -> None:
+        fmt.parse(data.draw(mutated_lines(fmt)), stats)
+
+    parse_some()  # derandomized: the same 400 lines every run, so the counts are stable
     assert stats.valid > 10 and stats.malformed > 10 and stats.out_of_range > 2
 
 
