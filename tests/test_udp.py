@@ -413,7 +413,7 @@ def test_cli_serve_speaks_the_polhemus_template_format_without_acks() -> None:
             assert np.linalg.norm(s1.pose[-1, 1, :3] - s0.pose[-1, 1, :3]) > 5.0
             st = rig.inner.stats()
             assert st.get("acks", 0) == 0 and st["commands_sent"] == 5 + 1
-        time.sleep(0.5)   # nothing confirms blind commands: let the last vent land
+        time.sleep(1.0)   # nothing confirms blind commands: let the last vent land
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=10)
     finally:
