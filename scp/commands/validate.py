@@ -31,12 +31,13 @@ def _siblings(output: str) -> tuple[Path, Path, Path]:
     return out, out.with_suffix(".yaml"), out.with_suffix(".png")
 
 
-def _print_summary(summary: dict[str, Any], title: str) -> None:
+def _print_summary(summary: dict[str, Any], title: str,
+                   first: str = "measured - target") -> None:
     from rich.table import Table
 
     from scp.console import console
 
-    rows = [("measured - target", summary.get("error")),
+    rows = [(first, summary.get("error")),
             ("truth - target", summary.get("truth_error")),
             ("model (predicted - truth)", summary.get("model_error")),
             ("tracker (measured - truth)", summary.get("measurement_error"))]
@@ -109,7 +110,8 @@ def _model_only(model_path: str, dataset: str, output: str, as_json: bool, plot:
 
         emit_json(summary)
     else:
-        _print_summary(summary, f"model-only validation on {dataset} (predicted - measured)")
+        _print_summary(summary, f"model-only validation on {dataset}",
+                       first="predicted - measured")
 
 
 def run_validation(rig: str, calibration: str, model_path: str, output: str,
