@@ -56,25 +56,6 @@ def _print_one(model, rec: dict, target: np.ndarray) -> None:
     sys.stderr.write("\n".join(out) + "\n")
 
 
-def _frame_of(model, sol, targets: np.ndarray, names: list[str]):
-    import pandas as pd
-
-    cols: dict[str, object] = {"name": names}
-    for j, ch in enumerate(model.outputs):
-        cols[f"target_{ch.column}"] = targets[:, j]
-    for j, ch in enumerate(model.inputs):
-        cols[ch.column] = sol.pressures[:, j]
-    for j, ch in enumerate(model.outputs):
-        cols[f"predicted_{ch.column}"] = sol.predicted[:, j]
-    cols["residual_mm"] = sol.residual
-    cols["reachable"] = sol.reachable
-    for j, ch in enumerate(model.inputs):
-        cols[f"active_{ch.name}"] = [("free", "lower", "upper")[a] for a in sol.active[:, j]]
-    cols["kkt_stationarity"] = sol.stationarity
-    cols["kkt_complementarity"] = sol.complementarity
-    return pd.DataFrame(cols)
-
-
 @click.command("solve")
 @click.option("--model", "model_path", required=True, type=click.Path(dir_okay=False),
               help="Model artefact (scp.model/1 YAML).")
@@ -149,9 +130,13 @@ def command(model_path, target, targets_path, output, mode, min_spec, max_spec, 
     sol = solver.solve(T, mode)
     n_unreach = int(np.sum(~sol.reachable))
     if output is not None:
-        from scp.artefacts import write_parquet
+        import pandas as pd
 
-        write_parquet(output, "solutions", _frame_of(model, sol, T, names), inputs=inputs,
+        from scp.artefacts import write_parquet
+        from scp.solve import solution_columns
+
+        frame = pd.DataFrame(solution_columns(model, sol, T, names))
+        write_parquet(output, "solutions", frame, inputs=inputs,
                       meta={"mode": mode, "reach_tol": tol,
                             "inputs": [ch.to_doc(True) for ch in model.inputs],
                             "outputs": [ch.to_doc(False) for ch in model.outputs]})

@@ -128,8 +128,7 @@ def run_validation(rig: str, calibration: str, model_path: str, output: str,
     from scp.calibration import Calibration
     from scp.model import load_model
     from scp.rig.config import load_rig_config, open_rig
-    from scp.solve import solver_for
-    from scp.solve.boxlsq import ACTIVE_NAMES
+    from scp.solve import solution_columns, solver_for
     from scp.targets import load_targets
     from scp.validate import (
         check_model_fits_rig,
@@ -197,13 +196,8 @@ def run_validation(rig: str, calibration: str, model_path: str, output: str,
                     "grid_dropped_unreachable": dropped,
                     "targets_source": targets or (f"random {random_n} (seed {seed0})"
                                                   if random_n else f"grid {grid}")})
-    cols: dict[str, Any] = {"name": names}
+    cols = solution_columns(model, sol, T, names)
     for j, ch in enumerate(model.outputs):
-        cols[f"target_{ch.column}"] = T[:, j]
-    for j, ch in enumerate(model.inputs):
-        cols[ch.column] = sol.pressures[:, j]
-    for j, ch in enumerate(model.outputs):
-        cols[f"predicted_{ch.column}"] = sol.predicted[:, j]
         cols[f"measured_{ch.column}"] = measured[:, j]
         cols[f"error_{ch.column}"] = measured[:, j] - T[:, j]
         if truth is not None:
@@ -212,13 +206,9 @@ def run_validation(rig: str, calibration: str, model_path: str, output: str,
     if truth is not None:
         cols["truth_error_3d_mm"] = np.linalg.norm(truth - T, axis=1)
         cols["model_error_3d_mm"] = np.linalg.norm(sol.predicted - truth, axis=1)
-    cols["residual_mm"] = sol.residual
-    cols["reachable"] = sol.reachable
     cols["settled"] = settled
     cols["settle_time_s"] = [np.nan if r.settle_time_s is None else r.settle_time_s
                              for r in results]
-    cols["energised"] = (sol.active != 1).sum(axis=1)
-    cols["active"] = [",".join(ACTIVE_NAMES[a] for a in row) for row in sol.active]
     frame = pd.DataFrame(cols)
     inputs = {"rig": rig, "calibration": calibration, "model": model_path}
     if targets is not None:

@@ -17,7 +17,7 @@ from scp.model import AffineModel
 from scp.solve.boxlsq import ACTIVE_NAMES, MODES, BoxLSQ, Solutions
 
 __all__ = ["BoxLSQ", "Solutions", "MODES", "solver_for", "parse_channel_values",
-           "solution_record", "tightened_bounds"]
+           "solution_record", "solution_columns", "tightened_bounds"]
 
 
 def parse_channel_values(spec: str | None, names: list[str], option: str) -> dict[str, float]:
@@ -108,3 +108,25 @@ def solution_record(model: AffineModel, sol: Solutions, i: int,
         "mode": sol.mode,
         "energised": int(np.sum(sol.active[i] != 1)),
     }
+
+
+def solution_columns(model: AffineModel, sol: Solutions, targets: np.ndarray,
+                     names: list[str]) -> dict[str, Any]:
+    """The columns of the solutions table (scp.solutions/1), also the start of validate's:
+    name, target_<output>, <input> pressures, predicted_<output>, residual, reachable,
+    active_<input>, KKT residuals."""
+    cols: dict[str, Any] = {"name": list(names)}
+    for j, ch in enumerate(model.outputs):
+        cols[f"target_{ch.column}"] = targets[:, j]
+    for j, ch in enumerate(model.inputs):
+        cols[ch.column] = sol.pressures[:, j]
+    for j, ch in enumerate(model.outputs):
+        cols[f"predicted_{ch.column}"] = sol.predicted[:, j]
+    cols["residual_mm"] = sol.residual
+    cols["reachable"] = sol.reachable
+    for j, ch in enumerate(model.inputs):
+        cols[f"active_{ch.name}"] = [ACTIVE_NAMES[a] for a in sol.active[:, j]]
+    cols["energised"] = (sol.active != 1).sum(axis=1)
+    cols["kkt_stationarity"] = sol.stationarity
+    cols["kkt_complementarity"] = sol.complementarity
+    return cols
