@@ -57,3 +57,13 @@ def test_describe_refuses_files_that_are_not_artefacts(tmp_path):
     assert r.returncode == 2 and "'schema' is missing" in r.stderr
     r = scp("describe", tmp_path / "missing.parquet")
     assert r.returncode == 2 and "no such file" in r.stderr
+
+
+def test_an_os_error_is_one_line_naming_the_file(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    r = scp("solve", "--model", ROOT / "configs" / "models" / "example-affine.yaml",
+            "--target", "1,2,-3", "-o", blocker / "out.yaml")
+    assert r.returncode in (1, 2)
+    assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+    assert str(blocker) in r.stderr
