@@ -98,6 +98,8 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     parent = path.parent if str(path.parent) else Path(".")
     if not parent.exists():
         raise InputError(f"{path}: output folder {parent} does not exist")
+    if not parent.is_dir():
+        raise InputError(f"{path}: {parent} is a file, not a folder")
     import tempfile
 
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=parent)
