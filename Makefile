@@ -32,9 +32,11 @@ $(OUT):
 $(OUT)/calibration.yaml: $(RIG) | setup $(OUT)
 	$(SCP) calibrate --rig $(RIG) --seed $(SEED) -o $@
 
+# an interrupted sweep leaves its journal: the next `make sweep` resumes it
 $(OUT)/dataset.parquet: $(OUT)/calibration.yaml $(PLAN) $(RIG)
 	$(SCP) sweep --rig $(RIG) --calibration $(OUT)/calibration.yaml --plan $(PLAN) \
-		--seed $(SEED) --transients $(OUT)/transients.parquet -o $@
+		--seed $(SEED) --transients $(OUT)/transients.parquet -o $@ \
+		$$(test -d $@.journal && echo --resume)
 
 $(OUT)/model.yaml: $(OUT)/dataset.parquet
 	$(SCP) identify $(OUT)/dataset.parquet --transients $(OUT)/transients.parquet -o $@
