@@ -104,34 +104,41 @@ _CORE_KEYS = {"schema", "scp_version", "created", "made_from", "inputs", "output
               "offset", "kind"}
 
 
-def _channels(doc: Any, path: Path, key: str, bounds: bool) -> list[Channel]:
+def parse_channels(doc: Any, path: str | os.PathLike, key: str, bounds: bool,
+                   label: str = "field") -> list[Channel]:
+    """The channel list ``doc[key]`` of a model file (label 'field') or of a dataset's
+    metadata (label 'metadata field'): names, units and, with ``bounds``, min and max."""
     items = doc.get(key)
+    if items is None:
+        raise InputError(f"{path}: {label} '{key}' is missing")
     if not isinstance(items, list) or not items:
-        raise InputError(f"{path}: field '{key}' must be a non-empty list")
+        raise InputError(f"{path}: {label} '{key}' must be a non-empty list")
     out: list[Channel] = []
     for i, item in enumerate(items):
         where = f"{key}[{i}]"
         if not isinstance(item, dict):
-            raise InputError(f"{path}: field '{where}' must be a mapping with 'name'")
+            raise InputError(f"{path}: {label} '{where}' must be a mapping with 'name'")
         name = item.get("name")
         if not isinstance(name, str) or not _NAME.match(name):
-            raise InputError(f"{path}: field '{where}.name' must be an identifier, got {name!r}")
+            raise InputError(f"{path}: {label} '{where}.name' must be an identifier, "
+                             f"got {name!r}")
         unit = item.get("unit", "")
         if not isinstance(unit, str):
-            raise InputError(f"{path}: field '{where}.unit' must be a string")
+            raise InputError(f"{path}: {label} '{where}.unit' must be a string")
         lo, hi = -math.inf, math.inf
         if bounds:
             for b in ("min", "max"):
-                if b not in item:
-                    raise InputError(f"{path}: field '{where}.{b}' is missing")
+                if item.get(b) is None:
+                    raise InputError(f"{path}: {label} '{where}.{b}' is missing")
             lo = as_float(item["min"], path, f"{where}.min")
             hi = as_float(item["max"], path, f"{where}.max")
             if lo > hi:
-                raise InputError(f"{path}: field '{where}': min {lo:g} is above max {hi:g}")
+                raise InputError(f"{path}: {label} '{where}': min {lo:g} is above max {hi:g}")
         out.append(Channel(name, unit, lo, hi))
     names = [c.name for c in out]
-    if len(set(names)) != len(names):
-        raise InputError(f"{path}: field '{key}' has duplicate names")
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise InputError(f"{path}: {label} '{key}' names '{dup[0]}' twice")
     return out
 
 
@@ -154,8 +161,8 @@ def model_from_doc(doc: dict[str, Any], path: str | os.PathLike = "<model>") -> 
     kind = doc.get("kind", "affine")
     if kind != "affine":
         raise InputError(f"{path}: field 'kind' is {kind!r}; this scp reads 'affine' models")
-    inputs = _channels(doc, path, "inputs", True)
-    outputs = _channels(doc, path, "outputs", False)
+    inputs = parse_channels(doc, path, "inputs", True)
+    outputs = parse_channels(doc, path, "outputs", False)
     gain = _matrix(doc.get("gain"), (len(outputs), len(inputs)), path, "gain")
     offset = _matrix(doc.get("offset"), (len(outputs),), path, "offset")
     extra = {k: v for k, v in doc.items() if k not in _CORE_KEYS}

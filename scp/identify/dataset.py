@@ -9,7 +9,6 @@ row, what is wrong when it cannot.
 
 from __future__ import annotations
 
-import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,10 +16,10 @@ from typing import Any
 
 import numpy as np
 
-from scp.artefacts import as_float, read_parquet, sha256_file
+from scp.artefacts import read_parquet, sha256_file
 from scp.errors import InputError
 from scp.identify.affine import min_configurations
-from scp.model import Channel
+from scp.model import Channel, parse_channels
 
 #: Outputs identified when none are asked for (the paper's Eq. 2: position only).
 DEFAULT_OUTPUTS = ("x", "y", "z")
@@ -55,39 +54,6 @@ class IdentificationData:
                         "data_min": float(col.min()), "data_max": float(col.max()),
                         "distinct_values": int(np.unique(col).size)})
         return out
-
-
-def _channels_from_meta(meta: dict[str, Any], path: Path, key: str,
-                        bounds: bool) -> list[Channel]:
-    items = meta.get(key)
-    if items is None:
-        raise InputError(f"{path}: metadata field '{key}' is missing")
-    if not isinstance(items, list) or not items:
-        raise InputError(f"{path}: metadata field '{key}' must be a non-empty list")
-    out: list[Channel] = []
-    for i, item in enumerate(items):
-        where = f"{key}[{i}]"
-        if not isinstance(item, dict) or not isinstance(item.get("name"), str):
-            raise InputError(f"{path}: metadata field '{where}' must be a mapping with 'name'")
-        unit = item.get("unit", "")
-        if not isinstance(unit, str):
-            raise InputError(f"{path}: metadata field '{where}.unit' must be a string")
-        lo, hi = -math.inf, math.inf
-        if bounds:
-            for b in ("min", "max"):
-                if item.get(b) is None:
-                    raise InputError(f"{path}: metadata field '{where}.{b}' is missing")
-            lo = as_float(item["min"], path, f"{where}.min")
-            hi = as_float(item["max"], path, f"{where}.max")
-            if lo > hi:
-                raise InputError(f"{path}: metadata field '{where}': min {lo:g} is above "
-                                 f"max {hi:g}")
-        out.append(Channel(item["name"], unit, lo, hi))
-    names = [c.name for c in out]
-    dup = {n for n in names if names.count(n) > 1}
-    if dup:
-        raise InputError(f"{path}: metadata field '{key}' names '{sorted(dup)[0]}' twice")
-    return out
 
 
 def select_outputs(available: list[Channel], names: list[str] | None,
@@ -139,8 +105,8 @@ def frame_arrays(frame: Any, meta: dict[str, Any], path: str | os.PathLike,
     """Check a dataset frame and its metadata; return (inputs, selected outputs, available
     outputs, P, Y). Every problem is one line naming ``path`` and the column or row."""
     path = Path(path)
-    inputs = _channels_from_meta(meta, path, "inputs", True)
-    available = _channels_from_meta(meta, path, "outputs", False)
+    inputs = parse_channels(meta, path, "inputs", True, "metadata field")
+    available = parse_channels(meta, path, "outputs", False, "metadata field")
     selected = select_outputs(available, outputs, path)
     cols_in = [c.column for c in inputs]
     cols_out = [c.column for c in selected]
