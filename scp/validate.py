@@ -19,14 +19,14 @@ from typing import Any
 import numpy as np
 
 from scp.errors import InputError
-from scp.model import AffineModel
+from scp.model import Model
 from scp.rig.base import POSE_FIELDS
 
 PLANES = {"xy": (0, 1, 2), "xz": (0, 2, 1), "yz": (1, 2, 0)}
 
 
 # ---------------------------------------------------------------- model vs rig
-def output_pose_index(model: AffineModel, source: str = "model") -> list[int]:
+def output_pose_index(model: Model, source: str = "model") -> list[int]:
     """Index into the pose (POSE_FIELDS) of every model output; refuse other outputs."""
     idx = []
     for ch in model.outputs:
@@ -38,7 +38,7 @@ def output_pose_index(model: AffineModel, source: str = "model") -> list[int]:
     return idx
 
 
-def check_model_fits_rig(model: AffineModel, actuators: list[str], p_min: np.ndarray,
+def check_model_fits_rig(model: Model, actuators: list[str], p_min: np.ndarray,
                          p_max: np.ndarray, source: str = "model") -> tuple[np.ndarray, np.ndarray]:
     """The model's inputs must be the rig's actuators, in order; returns the solver bounds:
     the model's, tightened to the rig's configured limits."""
@@ -60,7 +60,7 @@ def check_model_fits_rig(model: AffineModel, actuators: list[str], p_min: np.nda
 
 
 # ---------------------------------------------------------------- targets
-def random_reachable_targets(model: AffineModel, lo: np.ndarray, hi: np.ndarray, n: int,
+def random_reachable_targets(model: Model, lo: np.ndarray, hi: np.ndarray, n: int,
                              seed: int = 0) -> tuple[np.ndarray, list[str]]:
     """N targets the model says are reachable: the model's image of uniform random
     pressures in the box (so each has an exact solution)."""
@@ -71,7 +71,7 @@ def random_reachable_targets(model: AffineModel, lo: np.ndarray, hi: np.ndarray,
     return model.predict(P), [f"r{i + 1}" for i in range(n)]
 
 
-def plane_grid_targets(model: AffineModel, lo: np.ndarray, hi: np.ndarray, plane: str,
+def plane_grid_targets(model: Model, lo: np.ndarray, hi: np.ndarray, plane: str,
                        n_side: int, at: float | None, solver: Any,
                        seed: int = 0) -> tuple[np.ndarray, list[str], int]:
     """A grid of targets over a plane of the model's workspace, reachable ones only.

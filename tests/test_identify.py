@@ -35,7 +35,7 @@ from scp.identify.affine import (
     rmse,
 )
 from scp.identify.dataset import load_dataset
-from scp.model import AffineModel, Channel, load_model
+from scp.model import Channel, Model, load_model
 
 REPO = Path(__file__).resolve().parents[1]
 POSE = ("x", "y", "z", "roll", "pitch", "yaw")
@@ -257,8 +257,8 @@ def test_gain_standard_errors_without_residual_dof_are_nan():
 
 
 # ------------------------------------------------------------------ prediction helpers
-def _model() -> AffineModel:
-    return AffineModel(
+def _model() -> Model:
+    return Model(
         inputs=[Channel("p1", "kPa", 0, 500), Channel("p2", "kPa", 0, 500)],
         outputs=[Channel("x", "mm"), Channel("y", "mm"), Channel("z", "mm")],
         gain=np.array([[0.1, 0.0], [0.0, 0.2], [0.1, 0.1]]),

@@ -56,12 +56,12 @@ def _finite_or_none(v: float) -> float | None:
 
 def identify_dataset(dataset_path: str, outputs: list[str] | None = None, folds: int = 5,
                      seed: int = 0) -> tuple[Any, Any, Any]:
-    """Load a dataset and fit Eq. 5: (IdentificationData, AffineFit, AffineModel)."""
+    """Load a dataset and fit Eq. 5: (IdentificationData, AffineFit, Model)."""
     import numpy as np
 
     from scp.identify.affine import fit_affine, position_error_summary
     from scp.identify.dataset import load_dataset
-    from scp.model import AffineModel
+    from scp.model import Model
 
     data = load_dataset(dataset_path, outputs)
     fit = fit_affine(data.P, data.Y, folds=folds, seed=seed,
@@ -100,7 +100,7 @@ def identify_dataset(dataset_path: str, outputs: list[str] | None = None, folds:
         if data.meta.get(key) is not None:
             extra["data"][key] = data.meta[key]
     extra["warnings"] = list(data.warnings) + list(fit.warnings)
-    model = AffineModel(data.inputs, data.outputs, fit.gain, fit.offset, extra)
+    model = Model(data.inputs, data.outputs, fit.gain, fit.offset, extra)
     return data, fit, model
 
 

@@ -22,7 +22,7 @@ Warnings say when the data cannot identify a gain: an input that never varies, i
 are collinear (a near null space of the centred inputs), or too few configurations.
 
 Only numpy is needed; nothing here reads files. Dataset helpers (``predict_dataset``,
-``point_errors``) take a pandas DataFrame and an :class:`scp.model.AffineModel`.
+``point_errors``) take a pandas DataFrame and an :class:`scp.model.Model`.
 """
 
 from __future__ import annotations

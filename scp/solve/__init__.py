@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from scp.errors import InputError
-from scp.model import AffineModel
+from scp.model import Model
 from scp.solve.boxlsq import ACTIVE_NAMES, MODES, BoxLSQ, Solutions
 
 __all__ = ["BoxLSQ", "Solutions", "MODES", "solver_for", "parse_channel_values",
@@ -51,7 +51,7 @@ def parse_channel_values(spec: str | None, names: list[str], option: str) -> dic
     return out
 
 
-def tightened_bounds(model: AffineModel, p_min: dict[str, float] | None = None,
+def tightened_bounds(model: Model, p_min: dict[str, float] | None = None,
                      p_max: dict[str, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The model's bounds, tightened by the user; loosening past the model is refused."""
     lo, hi = model.p_min.copy(), model.p_max.copy()
@@ -73,7 +73,7 @@ def tightened_bounds(model: AffineModel, p_min: dict[str, float] | None = None,
     return lo, hi
 
 
-def solver_for(model: AffineModel, p_min: dict[str, float] | None = None,
+def solver_for(model: Model, p_min: dict[str, float] | None = None,
                p_max: dict[str, float] | None = None,
                weights: dict[str, float] | None = None, reach_tol: float = 1e-6) -> BoxLSQ:
     """Build the solver for a model, with optional tightened bounds and output weights."""
@@ -90,7 +90,7 @@ def solver_for(model: AffineModel, p_min: dict[str, float] | None = None,
     return BoxLSQ(model.gain, model.offset, lo, hi, w, reach_tol)
 
 
-def solution_record(model: AffineModel, sol: Solutions, i: int,
+def solution_record(model: Model, sol: Solutions, i: int,
                     target: np.ndarray) -> dict[str, Any]:
     """One solution as a plain dict (the --json output and the YAML solution body)."""
     return {
@@ -110,7 +110,7 @@ def solution_record(model: AffineModel, sol: Solutions, i: int,
     }
 
 
-def solution_columns(model: AffineModel, sol: Solutions, targets: np.ndarray,
+def solution_columns(model: Model, sol: Solutions, targets: np.ndarray,
                      names: list[str]) -> dict[str, Any]:
     """The columns of the solutions table (scp.solutions/1), also the start of validate's:
     name, target_<output>, <input> pressures, predicted_<output>, residual, reachable,

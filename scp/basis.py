@@ -1,0 +1,171 @@
+"""Input bases for quasi-static models: the features a model is linear in.
+
+The paper's Eq. 5 is linear in the pressures, x = K p + c. A pneumatic muscle is not: it
+produces no force below a threshold pressure, and a continuum arm shortens with the square of
+its bend, so the tip's height is close to quadratic in the pressures. A *basis* keeps the
+model linear in its coefficients (identified by the same least squares as Eq. 5) while
+letting it follow those effects:
+
+    e_j = max(p_j - theta_j, 0) / s_j                          (effective pressure)
+    phi(p) = [e_1, ..., e_n]                                   degree 1
+           + [e_i e_j for i <= j]                              degree 2
+           + [e_i e_j e_k for i <= j <= k]                     degree 3
+    x = K phi(p) + c
+
+With ``theta = 0`` and ``s = 1`` at degree 1, ``phi(p) = p`` and the model is exactly Eq. 5.
+The same features drive the transfer functions of Eq. 6 (a Hammerstein model: a static
+nonlinearity followed by linear dynamics, X(s) = sum_k G_k(s) Phi_k(s)); their DC gains are
+the static coefficients K. NumPy only.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from scp.errors import InputError
+
+DEGREES = (1, 2, 3)
+
+
+@dataclass(frozen=True)
+class Basis:
+    """The feature map ``phi`` of a model over ``n`` inputs (see the module docstring)."""
+
+    input_names: tuple[str, ...]
+    degree: int = 1
+    threshold: tuple[float, ...] | None = None   # theta_j, input units; None = all zero
+    scale: tuple[float, ...] | None = None       # s_j, input units; None = all one
+
+    def __post_init__(self) -> None:
+        n = len(self.input_names)
+        if n < 1:
+            raise InputError("basis: no inputs")
+        if self.degree not in DEGREES:
+            raise InputError(f"basis: field 'degree' must be 1, 2 or 3, got {self.degree!r}")
+        for key, default in (("threshold", 0.0), ("scale", 1.0)):
+            v = getattr(self, key)
+            v = (default,) * n if v is None else tuple(float(x) for x in v)
+            if len(v) != n:
+                raise InputError(f"basis: field '{key}' has {len(v)} values for {n} inputs")
+            if not all(math.isfinite(x) for x in v):
+                raise InputError(f"basis: field '{key}' has a value that is not finite")
+            object.__setattr__(self, key, v)
+        if any(s <= 0 for s in self.scale):
+            raise InputError("basis: field 'scale' must be positive")
+        object.__setattr__(self, "input_names", tuple(self.input_names))
+        object.__setattr__(self, "_terms", _terms(n, self.degree))
+
+    # ------------------------------------------------------------------ structure
+    @property
+    def n_inputs(self) -> int:
+        return len(self.input_names)
+
+    @property
+    def n_features(self) -> int:
+        return len(self._terms)  # type: ignore[attr-defined]
+
+    @property
+    def terms(self) -> list[tuple[int, ...]]:
+        """Each feature as the tuple of input indices it multiplies (``(0,)``, ``(0, 1)``)."""
+        return list(self._terms)  # type: ignore[attr-defined]
+
+    @property
+    def names(self) -> list[str]:
+        """Feature names: ``p1``, ``p1^2``, ``p1*p2``, ``p1^2*p3`` ..."""
+        out = []
+        for term in self.terms:
+            parts = []
+            for j in sorted(set(term)):
+                k = term.count(j)
+                parts.append(self.input_names[j] + (f"^{k}" if k > 1 else ""))
+            out.append("*".join(parts))
+        return out
+
+    @property
+    def is_identity(self) -> bool:
+        """phi(p) = p: the model is the paper's affine Eq. 5."""
+        return (self.degree == 1 and all(t == 0 for t in self.threshold)
+                and all(s == 1 for s in self.scale))
+
+    # ------------------------------------------------------------------ evaluation
+    def effective(self, P: Any) -> tuple[np.ndarray, np.ndarray]:
+        """``e`` (N, n) and its derivative ``de/dp`` (N, n) for inputs P (N, n) or (n,)."""
+        P = np.atleast_2d(np.asarray(P, dtype=float))
+        if P.shape[-1] != self.n_inputs:
+            raise InputError(f"basis: {P.shape[-1]} input values for {self.n_inputs} inputs")
+        th = np.asarray(self.threshold)
+        s = np.asarray(self.scale)
+        above = P > th
+        e = np.where(above, (P - th) / s, 0.0)
+        return e, np.where(above, 1.0 / s, 0.0)
+
+    def features(self, P: Any) -> np.ndarray:
+        """phi(P): (N, n_features) for P (N, n) or (n,)."""
+        e, _ = self.effective(P)
+        return np.stack([np.prod(e[:, list(t)], axis=1) for t in self.terms], axis=1)
+
+    def jacobian(self, P: Any) -> np.ndarray:
+        """d phi / d p: (N, n_features, n) for P (N, n) or (n,)."""
+        e, de = self.effective(P)
+        N, n = e.shape
+        J = np.zeros((N, self.n_features, n))
+        for f, term in enumerate(self.terms):
+            for pos, j in enumerate(term):
+                rest = term[:pos] + term[pos + 1:]
+                J[:, f, j] += de[:, j] * (np.prod(e[:, list(rest)], axis=1) if rest else 1.0)
+        return J
+
+    # ------------------------------------------------------------------ files
+    def to_doc(self) -> dict[str, Any]:
+        return {"degree": self.degree, "threshold": list(self.threshold),
+                "scale": list(self.scale), "features": self.names}
+
+    @classmethod
+    def from_doc(cls, doc: Any, input_names: list[str], path: str | os.PathLike,
+                 key: str = "basis") -> Basis:
+        """Read a basis mapping (``{degree, threshold, scale}``); errors name file and field."""
+        if not isinstance(doc, dict):
+            raise InputError(f"{path}: field '{key}' must be a mapping with 'degree'")
+        unknown = sorted(set(doc) - {"degree", "threshold", "scale", "features"})
+        if unknown:
+            raise InputError(f"{path}: unknown field '{key}.{unknown[0]}'")
+        degree = doc.get("degree", 1)
+        if isinstance(degree, bool) or degree not in DEGREES:
+            raise InputError(f"{path}: field '{key}.degree' must be 1, 2 or 3, got {degree!r}")
+        n = len(input_names)
+        vals: dict[str, tuple[float, ...]] = {}
+        for name, default in (("threshold", 0.0), ("scale", 1.0)):
+            raw = doc.get(name, default)
+            if not isinstance(raw, list):
+                raw = [raw] * n
+            if len(raw) != n:
+                raise InputError(f"{path}: field '{key}.{name}' has {len(raw)} values for "
+                                 f"{n} inputs")
+            try:
+                v = tuple(float(x) for x in raw)
+            except (TypeError, ValueError):
+                raise InputError(f"{path}: field '{key}.{name}' must be numbers") from None
+            if not all(math.isfinite(x) for x in v):
+                raise InputError(f"{path}: field '{key}.{name}' has a value that is not finite")
+            vals[name] = v
+        if any(s <= 0 for s in vals["scale"]):
+            raise InputError(f"{path}: field '{key}.scale' must be positive")
+        basis = cls(tuple(input_names), int(degree), vals["threshold"], vals["scale"])
+        listed = doc.get("features")
+        if listed is not None and list(listed) != basis.names:
+            raise InputError(f"{path}: field '{key}.features' does not match the basis "
+                             f"(expected {', '.join(basis.names)})")
+        return basis
+
+
+def _terms(n: int, degree: int) -> tuple[tuple[int, ...], ...]:
+    out: list[tuple[int, ...]] = []
+    for d in range(1, degree + 1):
+        out.extend(itertools.combinations_with_replacement(range(n), d))
+    return tuple(out)
