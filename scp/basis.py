@@ -7,12 +7,13 @@ model linear in its coefficients (identified by the same least squares as Eq. 5)
 letting it follow those effects:
 
     e_j = max(p_j - theta_j, 0) / s_j                          (effective pressure)
+    e_j = p_j / s_j                                            (no threshold)
     phi(p) = [e_1, ..., e_n]                                   degree 1
            + [e_i e_j for i <= j]                              degree 2
            + [e_i e_j e_k for i <= j <= k]                     degree 3
     x = K phi(p) + c
 
-With ``theta = 0`` and ``s = 1`` at degree 1, ``phi(p) = p`` and the model is exactly Eq. 5.
+Without a threshold and with ``s = 1`` at degree 1, ``phi(p) = p`` and the model is exactly Eq. 5.
 The same features drive the transfer functions of Eq. 6 (a Hammerstein model: a static
 nonlinearity followed by linear dynamics, X(s) = sum_k G_k(s) Phi_k(s)); their DC gains are
 the static coefficients K. NumPy only.
@@ -39,7 +40,7 @@ class Basis:
 
     input_names: tuple[str, ...]
     degree: int = 1
-    threshold: tuple[float, ...] | None = None   # theta_j, input units; None = all zero
+    threshold: tuple[float, ...] | None = None   # theta_j, input units; None = no threshold
     scale: tuple[float, ...] | None = None       # s_j, input units; None = all one
 
     def __post_init__(self) -> None:
@@ -48,8 +49,10 @@ class Basis:
             raise InputError("basis: no inputs")
         if self.degree not in DEGREES:
             raise InputError(f"basis: field 'degree' must be 1, 2 or 3, got {self.degree!r}")
-        for key, default in (("threshold", 0.0), ("scale", 1.0)):
+        for key, default in (("threshold", None), ("scale", 1.0)):
             v = getattr(self, key)
+            if v is None and default is None:
+                continue
             v = (default,) * n if v is None else tuple(float(x) for x in v)
             if len(v) != n:
                 raise InputError(f"basis: field '{key}' has {len(v)} values for {n} inputs")
@@ -90,7 +93,7 @@ class Basis:
     @property
     def is_identity(self) -> bool:
         """phi(p) = p: the model is the paper's affine Eq. 5."""
-        return (self.degree == 1 and all(t == 0 for t in self.threshold)
+        return (self.degree == 1 and self.threshold is None
                 and all(s == 1 for s in self.scale))
 
     # ------------------------------------------------------------------ evaluation
@@ -99,8 +102,10 @@ class Basis:
         P = np.atleast_2d(np.asarray(P, dtype=float))
         if P.shape[-1] != self.n_inputs:
             raise InputError(f"basis: {P.shape[-1]} input values for {self.n_inputs} inputs")
-        th = np.asarray(self.threshold)
         s = np.asarray(self.scale)
+        if self.threshold is None:
+            return P / s, np.broadcast_to(1.0 / s, P.shape).copy()
+        th = np.asarray(self.threshold)
         above = P > th
         e = np.where(above, (P - th) / s, 0.0)
         return e, np.where(above, 1.0 / s, 0.0)
@@ -123,7 +128,8 @@ class Basis:
 
     # ------------------------------------------------------------------ files
     def to_doc(self) -> dict[str, Any]:
-        return {"degree": self.degree, "threshold": list(self.threshold),
+        return {"degree": self.degree,
+                "threshold": None if self.threshold is None else list(self.threshold),
                 "scale": list(self.scale), "features": self.names}
 
     @classmethod
@@ -139,9 +145,11 @@ class Basis:
         if isinstance(degree, bool) or degree not in DEGREES:
             raise InputError(f"{path}: field '{key}.degree' must be 1, 2 or 3, got {degree!r}")
         n = len(input_names)
-        vals: dict[str, tuple[float, ...]] = {}
-        for name, default in (("threshold", 0.0), ("scale", 1.0)):
+        vals: dict[str, tuple[float, ...] | None] = {"threshold": None}
+        for name, default in (("threshold", None), ("scale", 1.0)):
             raw = doc.get(name, default)
+            if raw is None:
+                continue
             if not isinstance(raw, list):
                 raw = [raw] * n
             if len(raw) != n:
@@ -154,7 +162,7 @@ class Basis:
             if not all(math.isfinite(x) for x in v):
                 raise InputError(f"{path}: field '{key}.{name}' has a value that is not finite")
             vals[name] = v
-        if any(s <= 0 for s in vals["scale"]):
+        if any(s <= 0 for s in vals["scale"] or ()):
             raise InputError(f"{path}: field '{key}.scale' must be positive")
         basis = cls(tuple(input_names), int(degree), vals["threshold"], vals["scale"])
         listed = doc.get("features")

@@ -544,15 +544,21 @@ def _first_order_transients(K: np.ndarray, T: np.ndarray, c: np.ndarray, n_steps
         y = (K @ u_prev + c)[:, None] + sum(
             K[:, [j]] * (u[j] - u_prev[j]) * (1 - np.exp(-t / T[:, [j]])) for j in range(n))
         y = y + rng.normal(0, 0.01, y.shape)
-        part = {"trial_id": step, "config_id": step, "pass_id": 0, "step": step, "t_s": t}
-        for j in range(n):
-            part[f"p{j + 1}_kpa"] = np.full(t.size, u[j])
-            part[f"p{j + 1}_kpa_prev"] = np.full(t.size, u_prev[j])
-        for i, name in enumerate(("x_mm", "y_mm", "z_mm")[:K.shape[0]]):
-            part[name] = y[i]
-        parts.append(pd.DataFrame(part))
+        parts.append(transient_rows(step, 0, step, t, u, u_prev, y))
         u_prev = u
     return pd.concat(parts, ignore_index=True)
+
+
+def transient_rows(trial: int, pass_id: int, step: int, t: np.ndarray, u: np.ndarray,
+                   u_prev: np.ndarray, y: np.ndarray) -> pd.DataFrame:
+    """One step's rows of the scp.transients/1 long format (outputs x, y, z in mm)."""
+    part = {"trial_id": trial, "config_id": trial, "pass_id": pass_id, "step": step, "t_s": t}
+    for j in range(u.size):
+        part[f"p{j + 1}_kpa"] = np.full(t.size, u[j])
+        part[f"p{j + 1}_kpa_prev"] = np.full(t.size, u_prev[j])
+    for i, name in enumerate(("x_mm", "y_mm", "z_mm")[:y.shape[0]]):
+        part[name] = y[i]
+    return pd.DataFrame(part)
 
 
 def test_identify_with_transients_reports_dc_gains_beside_static_gains(tmp_path, capsys):

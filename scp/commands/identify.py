@@ -54,31 +54,83 @@ def _finite_or_none(v: float) -> float | None:
     return float(v) if math.isfinite(v) else None
 
 
+BASES = ("affine", "quadratic", "cubic", "auto")
+_DEGREES = {"affine": (1,), "quadratic": (2,), "cubic": (3,), "auto": (1, 2, 3)}
+
+
+def _parse_threshold(value: str) -> str | float:
+    from scp.errors import InputError
+
+    if value.strip().lower() == "auto":
+        return "auto"
+    try:
+        v = float(value)
+    except ValueError:
+        raise InputError(f"option '--threshold': {value!r} is not 'auto' or a number") from None
+    if not v == v or v in (float("inf"), float("-inf")):
+        raise InputError(f"option '--threshold': {value!r} is not finite")
+    return v
+
+
 def identify_dataset(dataset_path: str, outputs: list[str] | None = None, folds: int = 5,
-                     seed: int = 0) -> tuple[Any, Any, Any]:
-    """Load a dataset and fit Eq. 5: (IdentificationData, AffineFit, Model)."""
+                     seed: int = 0, basis: str = "affine",
+                     threshold: str | float = "auto") -> tuple[Any, Any, Any]:
+    """Load a dataset and fit Eq. 5, or Eq. 5 on a feature basis: (data, fit, Model).
+
+    ``basis`` ``affine`` is the paper's Eq. 5 on the pressures themselves; ``quadratic`` /
+    ``cubic`` fit the same least squares on the effective pressures above a threshold and
+    their products (scp.basis), the threshold chosen by cross-validation (``auto``) or given;
+    ``auto`` also chooses the degree (1-3) by cross-validation."""
     import numpy as np
 
-    from scp.identify.affine import fit_affine, position_error_summary
+    from scp.errors import InputError
+    from scp.identify.affine import fit_affine, fit_basis, position_error_summary, select_basis
     from scp.identify.dataset import load_dataset
     from scp.model import Model
 
+    if basis not in BASES:
+        raise InputError(f"option '--basis': {basis!r} is not one of {', '.join(BASES)}")
     data = load_dataset(dataset_path, outputs)
-    fit = fit_affine(data.P, data.Y, folds=folds, seed=seed,
-                     input_names=[c.name for c in data.inputs])
+    names_in = [c.name for c in data.inputs]
+    selection = None
+    if basis == "affine" and threshold in ("auto", 0.0):
+        chosen = None
+        fit = fit_affine(data.P, data.Y, folds=folds, seed=seed, input_names=names_in)
+    else:
+        lo = np.array([c.min for c in data.inputs])
+        hi = np.array([c.max for c in data.inputs])
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            lo, hi = data.P.min(axis=0), data.P.max(axis=0)
+        if threshold != "auto" and np.any(threshold >= hi):
+            raise InputError(f"option '--threshold': {threshold:g} is not below every input's "
+                             f"maximum ({np.min(hi):g})")
+        chosen, selection = select_basis(data.P, data.Y, names_in, lo, hi,
+                                         degrees=_DEGREES[basis], thresholds=threshold,
+                                         folds=folds, seed=seed)
+        if chosen.is_identity:
+            chosen = None
+            fit = fit_affine(data.P, data.Y, folds=folds, seed=seed, input_names=names_in)
+        else:
+            fit = fit_basis(data.P, data.Y, chosen, folds=folds, seed=seed)
     metrics = {ch.name: fit.metrics[i].to_doc(ch.unit) for i, ch in enumerate(data.outputs)}
     names = [ch.name for ch in data.outputs]
-    extra: dict[str, Any] = {
-        "identification": {
-            "method": "ordinary least squares with an intercept (Eq. 5)",
-            "condition": _finite_or_none(fit.condition),
-            "condition_scaled": _finite_or_none(fit.condition_scaled),
-            "residual_dof": int(data.n_configurations - len(data.inputs) - 1),
-            "folds": fit.folds,
-            "seed": seed,
-        },
-        "metrics": metrics,
+    n_coef = len(data.inputs) if chosen is None else chosen.n_features
+    ident: dict[str, Any] = {
+        "method": "ordinary least squares with an intercept (Eq. 5)" if chosen is None else
+                  f"ordinary least squares with an intercept on a degree-{chosen.degree} "
+                  f"basis of effective pressures (Eq. 5 with phi(p) for p)",
+        "condition": _finite_or_none(fit.condition),
+        "condition_scaled": _finite_or_none(fit.condition_scaled),
+        "residual_dof": int(data.n_configurations - n_coef - 1),
+        "folds": fit.folds,
+        "seed": seed,
     }
+    if selection is not None:
+        ident["basis_selection"] = {
+            "requested": basis, "threshold": threshold,
+            "criterion": "mean normalised cross-validated squared error over outputs",
+            "candidates": selection}
+    extra: dict[str, Any] = {"identification": ident, "metrics": metrics}
     pos_idx = [names.index(n) for n in ("x", "y", "z") if n in names]
     if len(pos_idx) == 3 and len({data.outputs[i].unit for i in pos_idx}) == 1:
         unit = data.outputs[pos_idx[0]].unit
@@ -100,7 +152,7 @@ def identify_dataset(dataset_path: str, outputs: list[str] | None = None, folds:
         if data.meta.get(key) is not None:
             extra["data"][key] = data.meta[key]
     extra["warnings"] = list(data.warnings) + list(fit.warnings)
-    model = Model(data.inputs, data.outputs, fit.gain, fit.offset, extra)
+    model = Model(data.inputs, data.outputs, fit.gain, fit.offset, extra, chosen)
     return data, fit, model
 
 
@@ -141,7 +193,8 @@ def _transfer_functions(path: str, model: Any, max_transients: int | None = None
     return {
         "method": "continuous-time MISO transfer functions (Eq. 4, 6) by output-error "
                   "prediction-error minimisation; order 1-3 chosen by held-out fit",
-        "split": "step transients alternate: even positions fit, odd positions validate "
+        "split": "by distinct step (repeats of a step stay together): alternate distinct "
+                 "steps fit and validate "
                  "(the validation fit also chooses the order)",
         "transients": {"path": str(path), "sha256": sha256_file(path)},
         "outputs": outputs,
@@ -162,8 +215,14 @@ def _output_transfer_functions(tfest: Any, frame: Any, path: str, model: Any, i:
 
     ch = model.outputs[i]
     in_cols = [c.column for c in model.inputs]
-    names = [c.name for c in model.inputs]
+    names = model.feature_names
     segs = tfest.segments_from_transients(frame, ch.column, in_cols, where=str(path))
+    if not model.is_affine:
+        # Hammerstein form: the commanded pressures pass through the model's basis phi, and
+        # each feature gets its G (piecewise-constant set-points stay piecewise constant)
+        segs = [tfest.Segment(t=sg.t, u=model.basis.features(sg.u), y=sg.y,
+                              u0=model.basis.features(sg.u0)[0], y0=sg.y0, name=sg.name,
+                              t_step=sg.t_step) for sg in segs]
     # A transient whose set-point did not change (e.g. a zero vector commanded from vented)
     # has no step to identify a G_xj from; it is left out of both fit and validation.
     stepped = [sg for sg in segs if sg.increments()[0].size]
@@ -182,10 +241,13 @@ def _output_transfer_functions(tfest: Any, frame: Any, path: str, model: Any, i:
     if len(segs) < 2:
         raise InputError(f"{path}: {len(segs)} step transient for output '{ch.name}'; "
                          f"need at least 2 (one to fit, one to validate)")
-    train, val = tfest.split_alternate(segs)
+    train, val = tfest.split_by_step(segs)
+    if not train or not val:
+        train, val = tfest.split_alternate(segs)  # one distinct step only: its repeats
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", tfest.TfestWarning)
-        tf, fits = tfest.select_order(train, val, input_names=names, output_name=ch.name)
+        tf, fits = tfest.select_order(train, val, input_names=names, output_name=ch.name,
+                                      denominator="auto" if model.is_affine else "shared")
     for w in caught:
         if issubclass(w.category, tfest.TfestWarning):
             msg = f"transfer function {ch.name}: {w.message}"
@@ -228,8 +290,9 @@ def _summary_tables(data: Any, fit: Any, model: Any) -> None:
     from scp import console
 
     con = console.console()
-    t = Table(title=f"Eq. 5 least squares: {data.n_configurations} configurations, "
-                    f"{len(data.inputs)} inputs", title_justify="left")
+    t = Table(title=f"Eq. 5 least squares{'' if model.is_affine else ' on the basis'}: "
+                    f"{data.n_configurations} configurations, {len(data.inputs)} inputs",
+              title_justify="left")
     for col in ("output", "unit", "fit %", "RMSE", "max |err|", "R²", "CV RMSE", "CV fit %"):
         t.add_column(col, justify="left" if col in ("output", "unit") else "right")
 
@@ -242,6 +305,12 @@ def _summary_tables(data: Any, fit: Any, model: Any) -> None:
                   f(m["max_abs_error"]), f(m["r_squared"], ".3f"), f(m["cv_rmse"]),
                   f(m["cv_fit_percent"], ".1f"))
     con.print(t)
+    if not model.is_affine:
+        b = model.basis
+        th = "none" if b.threshold is None else \
+            f"{', '.join(sorted({f'{v:g}' for v in b.threshold}))} {data.inputs[0].unit}"
+        con.print(f"basis: degree {b.degree}, threshold {th}, {b.n_features} features "
+                  "(the gains per feature are in the model file)")
     g = Table(title="gains ± standard error (output unit per input unit)", title_justify="left")
     g.add_column("input", no_wrap=True)
     for ch in data.outputs:
@@ -253,9 +322,11 @@ def _summary_tables(data: Any, fit: Any, model: Any) -> None:
                     for i in range(len(data.outputs))])
     g.add_row("offset", *[f"{fit.offset[i]:.4g} ± {f(fit.metrics[i].offset_stderr, '.2g')}"
                           for i in range(len(data.outputs))])
-    con.print(g)
+    if model.is_affine:
+        con.print(g)
     ident = model.extra["identification"]
-    line = (f"condition of [P, 1]: {f(ident['condition'])} "
+    line = (f"condition of [{'P' if model.is_affine else 'phi(P)'}, 1]: "
+            f"{f(ident['condition'])} "
             f"(columns scaled: {f(ident['condition_scaled'])})")
     pe = model.extra.get("position_error")
     if pe:
@@ -272,6 +343,14 @@ def _summary_tables(data: Any, fit: Any, model: Any) -> None:
                     "held-out fit %"):
             tt.add_column(col, justify="left" if col in ("output", "input") else "right")
         for out_name, sec in tfs.get("outputs", {}).items():
+            if not model.is_affine:  # one row per output: the worst feature's difference
+                diffs = [g_["difference"] for g_ in sec.get("inputs", {}).values()
+                         if g_.get("difference") is not None]
+                tt.add_row(out_name, f"{len(sec.get('inputs', {}))} features",
+                           str(sec.get("order", "")), "-", "-",
+                           f"max {max(map(abs, diffs)):.3g}" if diffs else "-",
+                           f(sec.get("validation_fit_percent"), ".1f"))
+                continue
             for in_name, g_ in sec.get("inputs", {}).items():
                 tt.add_row(out_name, in_name, str(sec.get("order", "")),
                            f(g_.get("dc_gain"), ".4g"), f(g_.get("static_gain"), ".4g"),
@@ -291,6 +370,14 @@ def _summary_tables(data: Any, fit: Any, model: Any) -> None:
               help="Folds of the cross-validated RMSE.")
 @click.option("--seed", default=0, show_default=True, type=int,
               help="Seed of the cross-validation shuffle.")
+@click.option("--basis", default="affine", show_default=True,
+              type=click.Choice(BASES),
+              help="affine: Eq. 5 on the pressures (the paper's model). quadratic/cubic: "
+                   "Eq. 5 on effective pressures above a threshold and their products; auto: "
+                   "the degree (1-3) chosen by cross-validation.")
+@click.option("--threshold", default="auto", show_default=True, metavar="auto|VALUE",
+              help="Threshold of the effective pressures (input units), for the non-affine "
+                   "bases: auto = chosen by cross-validation.")
 @click.option("--transients", default=None, type=click.Path(dir_okay=False, path_type=str),
               help="Transients (scp.transients/1) to fit the transfer functions of Eq. 4/6.")
 @click.option("--max-transients", default=None, type=click.IntRange(min=2), metavar="N",
@@ -298,7 +385,8 @@ def _summary_tables(data: Any, fit: Any, model: Any) -> None:
                    "(default: all).")
 @click.option("--json", "as_json", is_flag=True, help="Print the fit as JSON on stdout.")
 def command(dataset: str, output: str, outputs: str | None, folds: int, seed: int,
-            transients: str | None, max_transients: int | None, as_json: bool) -> None:
+            basis: str, threshold: str, transients: str | None, max_transients: int | None,
+            as_json: bool) -> None:
     """Fit the quasi-static model (Eq. 5) to DATASET and write it to --output."""
     from rich.markup import escape
 
@@ -308,7 +396,8 @@ def command(dataset: str, output: str, outputs: str | None, folds: int, seed: in
 
     if folds < 2:
         raise InputError(f"option '--folds': must be at least 2, got {folds}")
-    data, fit, model = identify_dataset(dataset, _parse_outputs(outputs), folds, seed)
+    data, fit, model = identify_dataset(dataset, _parse_outputs(outputs), folds, seed, basis,
+                                        _parse_threshold(threshold))
     made_from: dict[str, Any] = {"dataset": dataset}
     if transients is not None:
         model.extra["transfer_functions"] = transfer_function_section(transients, model,
@@ -321,6 +410,7 @@ def command(dataset: str, output: str, outputs: str | None, folds: int, seed: in
     _summary_tables(data, fit, model)
     console.info(f"wrote {output}")
     if as_json:
-        keys = ("schema", "made_from", "inputs", "outputs", "gain", "offset", "identification",
+        keys = ("schema", "made_from", "kind", "basis", "inputs", "outputs", "gain", "offset",
+                "identification",
                 "metrics", "position_error", "data", "transfer_functions", "warnings")
         console.emit_json({"model": output, **{k: doc[k] for k in keys if k in doc}})

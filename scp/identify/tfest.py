@@ -87,6 +87,7 @@ __all__ = [
     "select_order",
     "segments_from_transients",
     "split_alternate",
+    "split_by_step",
 ]
 
 ORDERS = (1, 2, 3)
@@ -229,6 +230,23 @@ def split_alternate(segments: Sequence[Segment]) -> tuple[list[Segment], list[Se
     """Alternate segments into (train, validation): even positions train, odd validate."""
     segs = list(segments)
     return segs[0::2], segs[1::2]
+
+
+def split_by_step(segments: Sequence[Segment]) -> tuple[list[Segment], list[Segment]]:
+    """Split into (train, validation) by distinct step: segments with the same step (same
+    set-point before, ``u0``, and after, the last ``u``) are repeats of one experiment and
+    all go to the same side, so no validation step was seen in training. Distinct steps
+    alternate in order of first appearance (both halves span the whole sweep)."""
+    segs = list(segments)
+    side: dict[bytes, int] = {}
+    train: list[Segment] = []
+    val: list[Segment] = []
+    for sg in segs:
+        key = np.concatenate([sg.u0, sg.u[-1]]).tobytes()
+        if key not in side:
+            side[key] = len(side) % 2
+        (val if side[key] else train).append(sg)
+    return train, val
 
 
 # ----------------------------------------------------------------------------- model

@@ -1,0 +1,237 @@
+"""Feature bases (scp.basis), basis models (scp.model) and their identification: the basis
+selection by cross-validation, ``scp identify --basis``, and the Hammerstein transfer
+functions fitted on the basis features."""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from scp.artefacts import write_parquet
+from scp.basis import Basis
+from scp.errors import InputError
+from scp.identify.affine import fit_basis, select_basis
+from scp.model import Channel, Model, load_model, model_from_doc, save_model
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_identify import make_dataset, run_cli, transient_rows  # noqa: E402
+
+NAMES = ("p1", "p2", "p3")
+
+
+def _grid(levels, n=3):
+    g = np.meshgrid(*[levels] * n, indexing="ij")
+    return np.stack([a.ravel() for a in g], axis=1)
+
+
+def _true_model(degree=2, theta=60.0, seed=3, n=3, m=3):
+    rng = np.random.default_rng(seed)
+    names = tuple(f"p{j + 1}" for j in range(n))
+    b = Basis(names, degree, (theta,) * n, (500.0 - theta,) * n)
+    K = rng.normal(0, 40.0, (m, b.n_features))
+    c = rng.normal(0, 10.0, m)
+    inputs = [Channel(nm, "kPa", 0.0, 500.0) for nm in names]
+    outputs = [Channel(nm, "mm") for nm in ("x", "y", "z")[:m]]
+    return Model(inputs, outputs, K, c, basis=b)
+
+
+# ------------------------------------------------------------------ the basis itself
+def test_identity_basis_is_the_pressures_and_names_say_the_products():
+    b = Basis(NAMES)
+    P = np.array([[1.0, 2.0, 3.0], [0.0, -5.0, 7.5]])
+    assert b.is_identity and np.array_equal(b.features(P), P)
+    q = Basis(NAMES, 2, (10.0,) * 3, (100.0,) * 3)
+    assert q.names == ["p1", "p2", "p3", "p1^2", "p1*p2", "p1*p3", "p2^2", "p2*p3", "p3^2"]
+    assert Basis(NAMES, 3).n_features == 3 + 6 + 10
+    F = q.features(np.array([60.0, 5.0, 110.0]))
+    e = np.array([0.5, 0.0, 1.0])  # below the threshold an input contributes nothing
+    assert np.allclose(F[0], [*e, e[0] ** 2, 0, e[0] * e[2], 0, 0, e[2] ** 2])
+
+
+@settings(max_examples=60, deadline=None)
+@given(degree=st.sampled_from([1, 2, 3]), theta=st.floats(0, 200),
+       seed=st.integers(0, 2**31 - 1))
+def test_jacobian_matches_finite_differences(degree, theta, seed):
+    rng = np.random.default_rng(seed)
+    b = Basis(NAMES, degree, (theta,) * 3, (500.0 - theta,) * 3)
+    P = rng.uniform(0, 500, (5, 3))
+    P[np.abs(P - theta) < 1e-3] += 1.0  # away from the kink
+    J = b.jacobian(P)
+    h = 1e-4
+    for j in range(3):
+        d = np.zeros(3)
+        d[j] = h
+        fd = (b.features(P + d) - b.features(P - d)) / (2 * h)
+        near = np.abs(P[:, j] - theta) < 2 * h
+        assert np.allclose(J[~near, :, j], fd[~near], atol=1e-6)
+
+
+def test_bad_basis_documents_fail_in_one_line():
+    for doc, msg in [({"degree": 4}, "basis.degree' must be 1, 2 or 3"),
+                     ({"degree": 2, "threshold": [1, 2]}, "basis.threshold' has 2 values"),
+                     ({"degree": 2, "scale": 0}, "basis.scale' must be positive"),
+                     ({"degree": 2, "colour": 1}, "unknown field 'basis.colour'"),
+                     ({"degree": 2, "features": ["x"]}, "basis.features' does not match"),
+                     ([], "field 'basis' must be a mapping")]:
+        with pytest.raises(InputError, match=msg):
+            Basis.from_doc(doc, list(NAMES), "m.yaml")
+
+
+# ------------------------------------------------------------------ the model
+def test_basis_model_round_trips_and_predicts(tmp_path):
+    m = _true_model()
+    path = tmp_path / "m.yaml"
+    save_model(path, m)
+    doc = yaml.safe_load(path.read_text())
+    assert doc["kind"] == "basis" and doc["basis"]["degree"] == 2
+    back = load_model(path)
+    P = np.random.default_rng(0).uniform(0, 500, (20, 3))
+    assert np.allclose(back.predict(P), m.predict(P))
+    assert back.predict(P[0]).shape == (3,)
+    assert np.allclose(back.predict(P), m.basis.features(P) @ m.gain.T + m.offset)
+    J = back.jacobian(P)
+    fd = (m.predict(P + [1e-3, 0, 0]) - m.predict(P - [1e-3, 0, 0])) / 2e-3
+    assert J.shape == (20, 3, 3) and np.allclose(J[:, :, 0], fd, atol=1e-6)
+
+
+def test_model_kind_and_basis_errors(tmp_path):
+    base = _true_model().to_doc()
+    bad = dict(base, kind="basis")
+    bad.pop("basis")
+    with pytest.raises(InputError, match="field 'basis' is missing"):
+        model_from_doc(bad, "m.yaml")
+    with pytest.raises(InputError, match="only read with kind: basis"):
+        model_from_doc(dict(base, kind="affine"), "m.yaml")
+    with pytest.raises(InputError, match=r"field 'gain' has shape \[3, 3\], expected \[3, 9\]"):
+        model_from_doc(dict(base, gain=[[0.0] * 3] * 3), "m.yaml")
+    with pytest.raises(InputError, match="reads 'affine' and 'basis' models"):
+        model_from_doc(dict(base, kind="neural"), "m.yaml")
+
+
+# ------------------------------------------------------------------ identification
+def test_select_basis_recovers_degree_threshold_and_gains_from_noise_free_data():
+    truth = _true_model(degree=2, theta=60.0)
+    P = _grid(np.linspace(0, 500, 6))
+    Y = truth.predict(P)
+    b, table = select_basis(P, Y, list(NAMES), 0.0, 500.0, thresholds=[0, 30, 60, 90])
+    assert (b.degree, b.threshold) == (2, (60.0,) * 3)
+    fit = fit_basis(P, Y, b)
+    assert np.allclose(fit.gain, truth.gain, atol=1e-8)
+    assert np.allclose(fit.offset, truth.offset, atol=1e-8)
+    assert all(mt.fit_percent > 99.999 for mt in fit.metrics)
+    best = max((r for r in table if r["cv_fit_percent"] is not None),
+               key=lambda r: r["cv_fit_percent"])
+    assert best["degree"] == 2 and best["threshold"] == [60.0] * 3
+
+
+def test_a_basis_the_configurations_cannot_identify_is_not_chosen():
+    # three levels per input: a cubic's e^3 is aliased with e and e^2 (rank-deficient)
+    truth = _true_model(degree=2, theta=0.0)
+    P = _grid(np.array([0.0, 250.0, 500.0]))
+    b, table = select_basis(P, truth.predict(P), list(NAMES), 0.0, 500.0,
+                            degrees=(1, 2, 3), thresholds=[0.0])
+    assert b.degree == 2
+    cubic = [r for r in table if r["degree"] == 3]
+    assert cubic and all(r["cv_fit_percent"] is None and "not identifiable" in r["skipped"]
+                         for r in cubic)
+
+
+def test_identify_cli_with_a_basis_and_its_errors(tmp_path, capsys):
+    truth = _true_model(degree=2, theta=50.0)
+    P = _grid(np.linspace(0, 500, 5))
+    ds = make_dataset(tmp_path / "d.parquet", P, truth.predict(P))
+    out = tmp_path / "m.yaml"
+    rc, _, err = run_cli(["identify", str(ds), "-o", str(out), "--basis", "quadratic",
+                          "--threshold", "50"], capsys)
+    assert rc == 0, err
+    m = load_model(out)
+    assert m.kind == "basis" and m.basis.threshold == (50.0,) * 3
+    assert np.allclose(m.gain, truth.gain, atol=1e-7)
+    assert "basis: degree 2, threshold 50 kPa, 9 features" in " ".join(err.split())
+    rc, _, err = run_cli(["identify", str(ds), "-o", str(out), "--basis", "auto"], capsys)
+    assert rc == 0, err
+    assert load_model(out).basis.degree == 2
+    # the affine default is still Eq. 5 itself
+    rc, _, err = run_cli(["identify", str(ds), "-o", str(out)], capsys)
+    assert rc == 0 and load_model(out).kind == "affine"
+    for args, msg in [(["--threshold", "abc"], "'--threshold': 'abc' is not 'auto' or a number"),
+                      (["--threshold", "nan"], "is not finite"),
+                      (["--basis", "quadratic", "--threshold", "600"], "is not below"),
+                      (["--basis", "spline"], "Invalid value for '--basis'")]:
+        bad = tmp_path / "bad.yaml"
+        rc, _, err = run_cli(["identify", str(ds), "-o", str(bad), *args], capsys)
+        assert rc == 2 and msg in err and not bad.exists(), err
+
+
+# ------------------------------------------------------------------ Hammerstein transfer functions
+def _hammerstein_transients(model: Model, T: float, n_steps: int, seed: int = 0) -> pd.DataFrame:
+    """Exact step transients of x(t) = K phi(p(t)) + c through one first-order lag T (the
+    commanded set-point steps monotonically), plus tracker noise: scp.transients/1 long format."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(0.0, 3.0, 0.02)
+    parts = []
+    u_prev = np.zeros(3)
+    for step in range(n_steps):
+        if step % 6 == 0:
+            u_prev = np.zeros(3)  # a new pass from vented
+        u = np.minimum(u_prev + rng.uniform(0, 160, 3), 500.0)
+        y0, y1 = model.predict(u_prev), model.predict(u)
+        y = y0[:, None] + (y1 - y0)[:, None] * (1 - np.exp(-t / T))[None, :]
+        y = y + rng.normal(0, 0.01, y.shape)
+        parts.append(transient_rows(step, step // 6, step % 6, t, u, u_prev, y))
+        u_prev = u
+    return pd.concat(parts, ignore_index=True)
+
+
+def test_identify_fits_hammerstein_transfer_functions_on_the_basis(tmp_path, capsys):
+    pytest.importorskip("scp.identify.tfest")
+    truth = _true_model(degree=2, theta=40.0, seed=5)
+    P = _grid(np.linspace(0, 500, 5))
+    ds = make_dataset(tmp_path / "d.parquet", P, truth.predict(P))
+    tr = tmp_path / "t.parquet"
+    write_parquet(tr, "transients", _hammerstein_transients(truth, 0.3, 60))
+    out = tmp_path / "m.yaml"
+    rc, _, err = run_cli(["identify", str(ds), "-o", str(out), "--basis", "quadratic",
+                          "--threshold", "40", "--transients", str(tr)], capsys)
+    assert rc == 0, err
+    doc = yaml.safe_load(out.read_text())
+    for name in ("x", "y", "z"):
+        sec = doc["transfer_functions"]["outputs"][name]
+        assert sec["validation_fit_percent"] > 99
+        assert sec["shared_denominator"]
+        assert list(sec["inputs"]) == truth.basis.names  # one G per feature
+        for k, g in enumerate(sec["inputs"].values()):
+            assert g["static_gain"] == pytest.approx(truth.gain["xyz".index(name), k],
+                                                     abs=1e-6)
+            # DC gains are the static coefficients (the dynamics carry no gain of their own)
+            assert g["dc_gain"] == pytest.approx(g["static_gain"],
+                                                 abs=0.02 * np.abs(truth.gain).max())
+        if sec["order"] == 1:
+            den = next(iter(sec["inputs"].values()))["denominator"]
+            assert 1 / den[-1] == pytest.approx(0.3, rel=0.05)
+    # the held-out transients are other steps than the training ones
+    assert "by distinct step" in doc["transfer_functions"]["split"]
+
+
+def test_split_by_step_keeps_repeats_of_a_step_together():
+    from scp.identify.tfest import Segment, split_by_step
+
+    t = np.arange(0.0, 1.0, 0.1)
+    segs = []
+    for rep in range(3):
+        for k in range(4):
+            u = np.full((t.size, 2), 100.0 * (k + 1))
+            segs.append(Segment(t=t, u=u, y=np.zeros(t.size), u0=np.full(2, 100.0 * k),
+                                name=f"r{rep}k{k}", t_step=0.0))
+    train, val = split_by_step(segs)
+    key = lambda s: (tuple(s.u0), tuple(s.u[-1]))  # noqa: E731
+    assert {key(s) for s in train}.isdisjoint({key(s) for s in val})
+    assert len(train) == len(val) == 6 and not math.isnan(len(train))
