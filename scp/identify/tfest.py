@@ -32,7 +32,9 @@ model output against the measurement, as ``tfest`` does for an output-error stru
    per lag instead of one per sample (:class:`_CompressedDesign`); metrics are computed on
    the raw samples.
 4. The model is linear in the numerator coefficients, so they are eliminated by linear least
-   squares (variable projection, Golub & Pereyra 1973) and only the denominators and the delay
+   squares (a thin QR; with many numerators, e.g. the features of a basis model, the normal
+   equations by an eigendecomposition of their small Gram matrix) (variable projection,
+   Golub & Pereyra 1973) and only the denominators and the delay
    are optimised, by ``scipy.optimize.least_squares`` (trust-region reflective) with Kaufman's
    Jacobian (forward differences of the step responses). Stability is enforced by
    construction: a denominator is ``(s + a)``, a quadratic with poles
@@ -47,7 +49,12 @@ model output against the measurement, as ``tfest`` does for an output-error stru
    delay when it is estimated), then output-error refinement with the common denominator, then
    (MATLAB's MISO structure) each G_j gets its own denominator and everything is refined again;
    the separate model is kept only if it lowers the cost.
-6. The order (1..3) is chosen by :func:`select_order` on held-out segments.
+6. The order (1..3) is chosen by :func:`select_order` on held-out segments
+   (:func:`split_by_step`: no held-out step was seen in training).
+
+The inputs need not be pressures: ``scp identify`` with a basis model passes the commanded
+pressures through the basis (:mod:`scp.basis`) first, a Hammerstein model whose static
+nonlinearity is the basis and whose G per feature has the feature's static gain as DC gain.
 
 Identifiability: with sweep data several inputs step at once. Each G_j is identifiable only if
 the input increments across the segments span every input direction. The increments matrix
@@ -723,8 +730,10 @@ class _CompressedDesign:
             for i, (sg, lead) in enumerate(members):
                 yv[i, lead: lead + sg.t.size] = sg.y - sg.y0
                 mask[i, lead: lead + sg.t.size] = 1.0
-            q = np.einsum("sk,si,sj->kij", mask, du, du)
-            r = np.einsum("sk,si->ki", yv, du)
+            n_s, n_in = du.shape  # Q_k = sum_s mask_sk du_s du_s', r_k = sum_s y_sk du_s
+            q = (mask.T @ (du[:, :, None] * du[:, None, :]).reshape(n_s, -1)).reshape(
+                kmax, n_in, n_in)
+            r = yv.T @ du
             lam, vec = np.linalg.eigh(q)  # (k, n), (k, n, n)
             keep = lam > 1e-12 * np.max(lam, axis=1, keepdims=True)
             root = np.where(keep, np.sqrt(np.where(keep, lam, 1.0)), 0.0)
@@ -834,6 +843,9 @@ class _Problem:
         self.n_den = 1 if shared else len(active)
         self._cache: tuple[bytes, Any] | None = None
 
+    #: numerator columns up to which the linear step uses a QR (more: the normal equations)
+    qr_max_columns = 48
+
     # parameter vector: [theta of each denominator ..., tau?]
     def unpack(self, p: np.ndarray) -> tuple[list[np.ndarray], float]:
         n = self.n
@@ -873,19 +885,38 @@ class _Problem:
         if phi.shape[1]:
             scale = np.linalg.norm(phi, axis=0)
             scale[scale == 0] = 1.0
-            # thin QR then the SVD of the small R (a tall SVD is slow with threaded BLAS);
-            # singular directions below 1e-10 are dropped (minimum-norm numerators)
-            q, r = np.linalg.qr(phi / scale)
-            ur, sv, vt = np.linalg.svd(r)
-            keep = sv > sv[0] * 1e-10 if sv.size and sv[0] > 0 else np.zeros(sv.size, bool)
-            u, sv, vt = q @ ur[:, keep], sv[keep], vt[keep]
-            coef = (vt.T @ ((u.T @ target) / sv)) / scale
+            phis = phi / scale
+            if phis.shape[1] <= self.qr_max_columns:
+                # thin QR then the SVD of the small R (a tall SVD is slow with threaded
+                # BLAS); singular directions below 1e-10 are dropped (minimum-norm numerators)
+                q, r = np.linalg.qr(phis)
+                ur, sv, vt = np.linalg.svd(r)
+                keep = sv > sv[0] * 1e-10 if sv.size and sv[0] > 0 else np.zeros(sv.size, bool)
+                u, sv, vt = q @ ur[:, keep], sv[keep], vt[keep]
+                coef = (vt.T @ ((u.T @ target) / sv)) / scale
+
+                def project(dm: np.ndarray, u: np.ndarray = u) -> np.ndarray:
+                    return u @ (u.T @ dm)
+            else:
+                # many numerators (a basis of features): the QR of the tall matrix dominates,
+                # so solve the normal equations by an eigendecomposition of the small Gram
+                # matrix; directions below 1e-7 of the largest singular value are dropped
+                lam, vec = np.linalg.eigh(phis.T @ phis)
+                keep = lam > max(float(lam[-1]), 0.0) * 1e-14
+                vec, inv = vec[:, keep], 1.0 / lam[keep]
+                coef = (vec @ (inv * (vec.T @ (phis.T @ target)))) / scale
+
+                def project(dm: np.ndarray, vec: np.ndarray = vec, inv: np.ndarray = inv,
+                            phis: np.ndarray = phis) -> np.ndarray:
+                    return phis @ (vec @ (inv * (vec.T @ (phis.T @ dm))))
             resid = target - phi @ coef
         else:
-            u = np.zeros((self.d.n_rows, 0))
             coef = np.zeros(0)
             resid = target
-        out = {"dens": dens, "tau": tau, "coef": coef, "resid": resid, "u": u,
+
+            def project(dm: np.ndarray) -> np.ndarray:
+                return np.zeros_like(dm)
+        out = {"dens": dens, "tau": tau, "coef": coef, "resid": resid, "project": project,
                "frees": frees, "fixed": fixed}
         self._cache = (key, out)
         return out
@@ -896,7 +927,7 @@ class _Problem:
     def jac(self, p: np.ndarray) -> np.ndarray:
         """Kaufman's variable-projection Jacobian, d(model)/dp by forward differences."""
         base = self.solve(p)
-        coef, u = base["coef"], base["u"]
+        coef, project = base["coef"], base["project"]
         widths = [f.shape[1] for f in base["frees"]]
         starts = np.concatenate([[0], np.cumsum(widths)])
         model0 = self._model(base["frees"], base["fixed"], coef, starts, range(len(widths)))
@@ -915,7 +946,7 @@ class _Problem:
                 frees, fixed = self.blocks(dens, tau)
                 dm = self._model(frees, fixed, coef, starts, range(len(widths))) - model0
             dm = dm / h
-            cols.append(-(dm - u @ (u.T @ dm)))
+            cols.append(-(dm - project(dm)))
         return np.column_stack(cols)
 
     @staticmethod
