@@ -235,3 +235,20 @@ def test_split_by_step_keeps_repeats_of_a_step_together():
     key = lambda s: (tuple(s.u0), tuple(s.u[-1]))  # noqa: E731
     assert {key(s) for s in train}.isdisjoint({key(s) for s in val})
     assert len(train) == len(val) == 6 and not math.isnan(len(train))
+
+
+def test_a_cubic_basis_beats_eq5_on_the_real_asl_trunk_data(tmp_path, capsys):
+    """Real data (datasets/asl-trunk): the CV-chosen basis lowers the 5-fold cross-validated
+    median 3-D error from Eq. 5's ~33.8 mm; the selection is recorded in the model."""
+    asl = Path(__file__).resolve().parents[1] / "datasets" / "asl-trunk" / "dataset.parquet"
+    out = tmp_path / "asl.yaml"
+    rc, _, err = run_cli(["identify", str(asl), "-o", str(out), "--basis", "auto"], capsys)
+    assert rc == 0, err
+    doc = yaml.safe_load(out.read_text())
+    assert doc["kind"] == "basis" and doc["basis"]["degree"] in (2, 3)
+    med = doc["position_error"]["cross_validated"]["median"]
+    assert med < 30.0
+    cands = doc["identification"]["basis_selection"]["candidates"]
+    affine_like = [c for c in cands if c["degree"] == 1 and c["cv_fit_percent"] is not None]
+    best = max(c["cv_fit_percent"] for c in cands if c["cv_fit_percent"] is not None)
+    assert affine_like and best > max(c["cv_fit_percent"] for c in affine_like)
