@@ -1,20 +1,24 @@
 """Inverse solve: the pressures that put the tip at a target (Eq. 7-16).
 
-``boxlsq`` is the production solver (exact, batched); ``reference`` follows the paper's
-KKT procedure literally and is what the tests hold it to. This package imports NumPy
-only, so ``scp solve`` starts fast.
+``boxlsq`` is the production solver for affine models (exact, batched); ``reference``
+follows the paper's KKT procedure literally and is what the tests hold it to; ``nonlinear``
+solves basis models (x = K phi(p) + c, multi-start local least squares, scipy imported per
+solve). This package imports NumPy only, so ``scp solve`` starts fast.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from scp.errors import InputError
 from scp.model import Model
 from scp.solve.boxlsq import ACTIVE_NAMES, MODES, BoxLSQ, Solutions
+
+if TYPE_CHECKING:
+    from scp.solve.nonlinear import BasisLSQ
 
 __all__ = ["BoxLSQ", "Solutions", "MODES", "solver_for", "parse_channel_values",
            "solution_record", "solution_columns", "tightened_bounds"]
@@ -75,8 +79,10 @@ def tightened_bounds(model: Model, p_min: dict[str, float] | None = None,
 
 def solver_for(model: Model, p_min: dict[str, float] | None = None,
                p_max: dict[str, float] | None = None,
-               weights: dict[str, float] | None = None, reach_tol: float = 1e-6) -> BoxLSQ:
-    """Build the solver for a model, with optional tightened bounds and output weights."""
+               weights: dict[str, float] | None = None,
+               reach_tol: float = 1e-6) -> BoxLSQ | BasisLSQ:
+    """Build the solver for a model, with optional tightened bounds and output weights:
+    :class:`BoxLSQ` for an affine model (Eq. 5), :class:`BasisLSQ` for a basis model."""
     lo, hi = tightened_bounds(model, p_min, p_max)
     w = np.ones(len(model.outputs))
     for j, ch in enumerate(model.outputs):
@@ -87,7 +93,11 @@ def solver_for(model: Model, p_min: dict[str, float] | None = None,
             w[j] = weights[ch.name]
     if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
         raise InputError("model inputs need finite min and max bounds to be solved")
-    return BoxLSQ(model.gain, model.offset, lo, hi, w, reach_tol)
+    if model.is_affine:
+        return BoxLSQ(model.gain, model.offset, lo, hi, w, reach_tol)
+    from scp.solve.nonlinear import BasisLSQ
+
+    return BasisLSQ(model, lo, hi, w, reach_tol)
 
 
 def solution_record(model: Model, sol: Solutions, i: int,
