@@ -1,7 +1,7 @@
 # scp: make targets mirror the pipeline stages; each one sets up the environment first.
 #   make demo   calibrate -> sweep -> identify -> solve -> validate on the simulated rig
 #   make test   the test suite
-# Variables: OUT (artefact folder), RIG, PLAN, SEED, TARGET, N_TARGETS.
+# Variables: OUT (artefact folder), RIG, PLAN, BASIS, SEED, TARGET, N_TARGETS.
 
 PYTHON ?= python3
 VENV   ?= .venv
@@ -10,6 +10,7 @@ SCP    := $(BIN)/scp
 OUT    ?= out/demo
 RIG    ?= configs/rigs/sim.yaml
 PLAN   ?= configs/sweeps/demo.yaml
+BASIS  ?= auto
 SEED   ?= 1
 TARGET ?= 120,-30,55
 N_TARGETS ?= 40
@@ -39,7 +40,8 @@ $(OUT)/dataset.parquet: $(OUT)/calibration.yaml $(PLAN) $(RIG)
 		$$(test -d $@.journal && echo --resume)
 
 $(OUT)/model.yaml: $(OUT)/dataset.parquet
-	$(SCP) identify $(OUT)/dataset.parquet --transients $(OUT)/transients.parquet -o $@
+	$(SCP) identify $(OUT)/dataset.parquet --basis $(BASIS) \
+		--transients $(OUT)/transients.parquet -o $@
 
 $(OUT)/solution.yaml: $(OUT)/model.yaml
 	$(SCP) solve --model $(OUT)/model.yaml --target $(TARGET) -o $@

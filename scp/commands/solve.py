@@ -77,7 +77,9 @@ def _print_one(model, rec: dict, target: np.ndarray) -> None:
 @click.option("--json", "as_json", is_flag=True, help="Print JSON on stdout.")
 def command(model_path, target, targets_path, output, mode, min_spec, max_spec, weights, tol,
             strict, as_json):
-    """Solve min ||K p + c - x*||^2 subject to the input bounds (Eq. 7-16)."""
+    """Solve min ||h(p) - x*||^2 subject to the input bounds (Eq. 7-16): h(p) = K p + c for
+    an affine model (exact active-set solver), K phi(p) + c for a basis model (local least
+    squares from several starts)."""
     from scp.model import load_model
     from scp.solve import parse_channel_values, solution_record, solver_for
 
