@@ -156,6 +156,7 @@ def test_identify_cli_with_a_basis_and_its_errors(tmp_path, capsys):
     assert m.kind == "basis" and m.basis.threshold == (50.0,) * 3
     assert np.allclose(m.gain, truth.gain, atol=1e-7)
     assert "basis: degree 2, threshold 50 kPa, 9 features" in " ".join(err.split())
+    assert "condition of [phi(P), 1]:" in err
     rc, _, err = run_cli(["identify", str(ds), "-o", str(out), "--basis", "auto"], capsys)
     assert rc == 0, err
     assert load_model(out).basis.degree == 2

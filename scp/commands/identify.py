@@ -285,6 +285,7 @@ def _output_transfer_functions(tfest: Any, frame: Any, path: str, model: Any, i:
 
 
 def _summary_tables(data: Any, fit: Any, model: Any) -> None:
+    from rich.markup import escape
     from rich.table import Table
 
     from scp import console
@@ -334,7 +335,7 @@ def _summary_tables(data: Any, fit: Any, model: Any) -> None:
         if "cross_validated" in pe:
             line += (f", {fit.folds}-fold cross-validated "
                      f"{pe['cross_validated']['median']:.3g} {pe['unit']}")
-    con.print(line)
+    con.print(escape(line))
     tfs = model.extra.get("transfer_functions")
     if tfs:
         tt = Table(title="transfer functions (Eq. 4/6): DC gain vs static gain",
@@ -344,11 +345,15 @@ def _summary_tables(data: Any, fit: Any, model: Any) -> None:
             tt.add_column(col, justify="left" if col in ("output", "input") else "right")
         for out_name, sec in tfs.get("outputs", {}).items():
             if not model.is_affine:  # one row per output: the worst feature's difference
-                diffs = [g_["difference"] for g_ in sec.get("inputs", {}).values()
+                pairs = [(abs(g_["difference"]), abs(g_["static_gain"]))
+                         for g_ in sec.get("inputs", {}).values()
                          if g_.get("difference") is not None]
+                worst = max((d for d, _ in pairs), default=None)
+                top = max((k for _, k in pairs), default=0.0)
                 tt.add_row(out_name, f"{len(sec.get('inputs', {}))} features",
-                           str(sec.get("order", "")), "-", "-",
-                           f"max {max(map(abs, diffs)):.3g}" if diffs else "-",
+                           str(sec.get("order", "")), "-", f"max {top:.3g}",
+                           "-" if worst is None else
+                           f"max {worst:.3g}" + (f" ({100 * worst / top:.0f} %)" if top else ""),
                            f(sec.get("validation_fit_percent"), ".1f"))
                 continue
             for in_name, g_ in sec.get("inputs", {}).items():
