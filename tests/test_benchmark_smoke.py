@@ -21,3 +21,12 @@ def test_solver_benchmark_prints_the_three_ratios():
     assert re.search(r"\(c\) process: .* ratio [\d.]+x", out)
     stat = float(re.search(r"max KKT stationarity ([\d.e+-]+)", out).group(1))
     assert stat < 1e-8
+
+
+def test_basis_solver_benchmark_prints_its_ratios():
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "solve_basis.py"),
+                        "--targets", "3"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert re.search(r"model: degree \d, threshold [\d.]+ kPa", r.stdout)
+    assert len(re.findall(r"ratio least_squares .* / scp: time [\d.]+x", r.stdout)) == 2
+    assert re.search(r"scp BasisLSQ \(least-norm\) .* solved 100.0 %", r.stdout)
