@@ -253,3 +253,19 @@ def test_a_cubic_basis_beats_eq5_on_the_real_asl_trunk_data(tmp_path, capsys):
     affine_like = [c for c in cands if c["degree"] == 1 and c["cv_fit_percent"] is not None]
     best = max(c["cv_fit_percent"] for c in cands if c["cv_fit_percent"] is not None)
     assert affine_like and best > max(c["cv_fit_percent"] for c in affine_like)
+
+
+def test_affine_with_a_threshold_is_eq5_on_the_effective_pressures(tmp_path, capsys):
+    rng = np.random.default_rng(2)
+    P = rng.uniform(0, 500, (60, 3))
+    K = rng.normal(0, 0.2, (3, 3))
+    Y = np.maximum(P - 70.0, 0.0) @ K.T + 5.0
+    ds = make_dataset(tmp_path / "d.parquet", P, Y)
+    out = tmp_path / "m.yaml"
+    rc, _, err = run_cli(["identify", str(ds), "-o", str(out), "--threshold", "70"], capsys)
+    assert rc == 0, err
+    m = load_model(out)
+    assert m.kind == "basis" and m.basis.degree == 1 and m.basis.threshold == (70.0,) * 3
+    assert np.allclose(m.predict(P), Y, atol=1e-8)
+    assert all(v["fit_percent"] > 99.999 for v in yaml.safe_load(out.read_text())["metrics"]
+               .values())

@@ -93,7 +93,7 @@ def identify_dataset(dataset_path: str, outputs: list[str] | None = None, folds:
     data = load_dataset(dataset_path, outputs)
     names_in = [c.name for c in data.inputs]
     selection = None
-    if basis == "affine" and threshold in ("auto", 0.0):
+    if basis == "affine" and threshold == "auto":  # Eq. 5 itself
         chosen = None
         fit = fit_affine(data.P, data.Y, folds=folds, seed=seed, input_names=names_in)
     else:
@@ -107,11 +107,7 @@ def identify_dataset(dataset_path: str, outputs: list[str] | None = None, folds:
         chosen, selection = select_basis(data.P, data.Y, names_in, lo, hi,
                                          degrees=_DEGREES[basis], thresholds=threshold,
                                          folds=folds, seed=seed)
-        if chosen.is_identity:
-            chosen = None
-            fit = fit_affine(data.P, data.Y, folds=folds, seed=seed, input_names=names_in)
-        else:
-            fit = fit_basis(data.P, data.Y, chosen, folds=folds, seed=seed)
+        fit = fit_basis(data.P, data.Y, chosen, folds=folds, seed=seed)
     metrics = {ch.name: fit.metrics[i].to_doc(ch.unit) for i, ch in enumerate(data.outputs)}
     names = [ch.name for ch in data.outputs]
     n_coef = len(data.inputs) if chosen is None else chosen.n_features
@@ -381,8 +377,9 @@ def _summary_tables(data: Any, fit: Any, model: Any) -> None:
                    "Eq. 5 on effective pressures above a threshold and their products; auto: "
                    "the degree (1-3) chosen by cross-validation.")
 @click.option("--threshold", default="auto", show_default=True, metavar="auto|VALUE",
-              help="Threshold of the effective pressures (input units), for the non-affine "
-                   "bases: auto = chosen by cross-validation.")
+              help="Threshold of the effective pressures (input units): auto = chosen by "
+                   "cross-validation (none for --basis affine, which is Eq. 5 itself); a "
+                   "value with --basis affine gives Eq. 5 on the effective pressures.")
 @click.option("--transients", default=None, type=click.Path(dir_okay=False, path_type=str),
               help="Transients (scp.transients/1) to fit the transfer functions of Eq. 4/6.")
 @click.option("--max-transients", default=None, type=click.IntRange(min=2), metavar="N",
