@@ -339,3 +339,36 @@ def test_no_warning_for_well_excited_data():
     # constant would exceed what the records can settle, and the model says so
     with pytest.warns(TfestWarning, match="slowest admissible rate"):
         fit_miso(segs, 1, delay=0.0)
+
+
+def test_structured_shared_problem_equals_the_generic_one():
+    """Many inputs (a basis's features) on a compressed design: the structured problem that
+    never forms the regression matrix gives the generic problem's coefficients, residual and
+    Jacobian."""
+    from scp.identify import tfest as tf
+
+    rng = np.random.default_rng(4)
+    n_in, dt = 50, 0.01
+    segs = []
+    for s in range(40):
+        k = int(rng.integers(60, 120))
+        t = dt * (1 + np.arange(k))
+        u0 = rng.uniform(0, 1, n_in)
+        u = np.tile(u0 + rng.uniform(0, 0.5, n_in) * (rng.random(n_in) < 0.6), (k, 1))
+        gain = rng.normal(0, 1, n_in)
+        y = (u[0] - u0) @ gain * (1 - np.exp(-t / 0.2)) + rng.normal(0, 0.01, k)
+        segs.append(Segment(t=t, u=u, y=y, u0=u0, y0=0.0, name=f"s{s}", t_step=0.0))
+    design = tf._CompressedDesign(segs, n_in, 1.0)
+    active = list(range(n_in))
+    for order in (1, 3):
+        nz = order - 1
+        args = (order, nz, active, True, 0.02, (0.0, 0.1), None, 0.5, 500.0)
+        fast = tf._problem(design, *args)
+        slow = tf._Problem(design, *args)
+        assert isinstance(fast, tf._StructuredProblem) and type(slow) is tf._Problem
+        p = fast.theta(np.poly(-rng.uniform(2, 20, order)))
+        a, b = fast.solve(p), slow.solve(p)
+        assert np.allclose(a["coef"], b["coef"], rtol=1e-7, atol=1e-9)
+        assert np.allclose(a["resid"], b["resid"], atol=1e-9)
+        assert np.allclose(fast.jac(p), slow.jac(p), rtol=1e-5, atol=1e-7)
+        assert fast.cost(p) == pytest.approx(slow.cost(p), rel=1e-9)

@@ -991,6 +991,116 @@ class _Problem:
         return float(np.sum(self.solve(p)["resid"] ** 2))
 
 
+class _StructuredProblem(_Problem):
+    """:class:`_Problem` for a shared denominator on a fully compressed design, without
+    forming the (n_inputs x lags) x (n_inputs x (nz+1)) regression matrix.
+
+    Lag k of a compressed group has rows ``W_k`` (n x n) times the input vector, and with one
+    denominator every input's columns there are ``W_k[:, j] st_k'`` (``st_k`` the nz+1 basis
+    step responses at lag k). So the Gram matrix of the numerator least squares is
+    ``sum_k Q_k[j, j'] st_k st_k'`` with ``Q_k = W_k' W_k``, its right-hand side
+    ``sum_k (W_k' z_k)[j] st_k``, and the model at lag k is ``W_k (B st_k)``: every product
+    costs lags x n^2 instead of lags x n^3 (n^2 (nz+1)^2), the same minimiser and residual
+    as the normal-equations path of :meth:`_Problem.solve`. Used when there are more
+    numerator columns than :attr:`_Problem.qr_max_columns` (e.g. the features of a basis)."""
+
+    def __init__(self, design: _CompressedDesign, *args: Any) -> None:
+        super().__init__(design, *args)
+        act = np.asarray(self.active)
+        self._groups = []
+        for (_dt, _kmax, w), z in zip(design.groups, self._targets(design), strict=True):
+            wa = w[:, :, act]                                   # (k, r, a)
+            q = np.swapaxes(wa, 1, 2) @ wa                       # Q_k on the active inputs
+            rz = (z[:, None, :] @ wa)[:, 0, :]                  # W_k' z_k
+            self._groups.append((wa, q, rz, z))
+
+    @staticmethod
+    def _targets(design: _CompressedDesign) -> list[np.ndarray]:
+        out, start = [], 0
+        for _dt, kmax, w in design.groups:
+            size = kmax * w.shape[1]
+            out.append(design.y[start:start + size].reshape(kmax, w.shape[1]))
+            start += size
+        return out
+
+    def _states(self, p: np.ndarray) -> tuple[list[np.ndarray], float, list[np.ndarray]]:
+        dens, tau = self.unpack(p)
+        return dens, tau, self.d.responses(dens[0], self.nz, tau)
+
+    def _apply(self, sts: list[np.ndarray], coef: np.ndarray) -> np.ndarray:
+        """phi @ coef, in the compressed rows."""
+        b = coef.reshape(len(self.active), self.nz + 1)
+        return np.concatenate([(wa @ (st @ b.T)[:, :, None]).ravel()
+                               for (wa, _q, _rz, _z), st in zip(self._groups, sts,
+                                                                strict=True)])
+
+    def _adjoint(self, sts: list[np.ndarray], v: np.ndarray) -> np.ndarray:
+        """phi' @ v for v in the compressed rows."""
+        out = np.zeros((len(self.active), self.nz + 1))
+        start = 0
+        for (wa, _q, _rz, _z), st in zip(self._groups, sts, strict=True):
+            size = wa.shape[0] * wa.shape[1]
+            vk = v[start:start + size].reshape(wa.shape[0], wa.shape[1])
+            out += (vk[:, None, :] @ wa)[:, 0, :].T @ st
+            start += size
+        return out.ravel()
+
+    def solve(self, p: np.ndarray) -> dict[str, Any]:
+        key = p.tobytes()
+        if self._cache is not None and self._cache[0] == key:
+            return self._cache[1]
+        dens, tau, sts = self._states(p)
+        a, m = len(self.active), self.nz + 1
+        gram = np.zeros((a * m, a * m))
+        rhs = np.zeros(a * m)
+        for (_wa, q, rz, _z), st in zip(self._groups, sts, strict=True):
+            ss = (st[:, :, None] * st[:, None, :]).reshape(st.shape[0], m * m)
+            g4 = (q.reshape(q.shape[0], a * a).T @ ss).reshape(a, a, m, m)
+            gram += g4.transpose(0, 2, 1, 3).reshape(a * m, a * m)
+            rhs += (rz.T @ st).ravel()
+        scale = np.sqrt(np.maximum(np.diag(gram), 0.0))
+        scale[scale == 0] = 1.0
+        lam, vec = np.linalg.eigh(gram / np.outer(scale, scale))
+        keep = lam > max(float(lam[-1]), 0.0) * 1e-14
+        vec, inv = vec[:, keep], 1.0 / lam[keep]
+        coef = (vec @ (inv * (vec.T @ (rhs / scale)))) / scale
+        resid = self.d.y - self._apply(sts, coef)
+
+        def project(dm: np.ndarray) -> np.ndarray:
+            x = self._adjoint(sts, dm) / scale
+            return self._apply(sts, (vec @ (inv * (vec.T @ x))) / scale)
+
+        out = {"dens": dens, "tau": tau, "coef": coef, "resid": resid, "project": project,
+               "states": sts}
+        self._cache = (key, out)
+        return out
+
+    def jac(self, p: np.ndarray) -> np.ndarray:
+        """Kaufman's variable-projection Jacobian, d(model)/dp by forward differences."""
+        base = self.solve(p)
+        coef, project = base["coef"], base["project"]
+        model0 = self._apply(base["states"], coef)
+        cols = []
+        for i in range(p.size):
+            h = 1e-6 * max(1.0, abs(p[i])) if i < self.n_den * self.n else 1e-6
+            q = p.copy()
+            q[i] += h
+            dm = (self._apply(self._states(q)[2], coef) - model0) / h
+            cols.append(-(dm - project(dm)))
+        return np.column_stack(cols)
+
+
+def _problem(design: Any, order: int, nz: int, active: list[int], shared: bool,
+             tau: float | None, tau_bounds: tuple[float, float], dc: np.ndarray | None,
+             lo: float, hi: float) -> _Problem:
+    """The problem for a design: :class:`_StructuredProblem` where it applies and pays."""
+    if (shared and dc is None and isinstance(design, _CompressedDesign) and design.raw is None
+            and design.groups and len(active) * (nz + 1) > _Problem.qr_max_columns):
+        return _StructuredProblem(design, order, nz, active, shared, tau, tau_bounds, dc,
+                                  lo, hi)
+    return _Problem(design, order, nz, active, shared, tau, tau_bounds, dc, lo, hi)
+
+
 def _scan_poles(order: int, lo: float, hi: float, count: int) -> list[np.ndarray]:
     """Starting denominators: real poles spread around a scanned characteristic rate."""
     starts = []
@@ -1239,7 +1349,7 @@ def _fit_miso(segments, order, n_zeros, delay, max_delay, denominator, dc_gains,
 
     # 1. common-denominator initialisation: scan rates (and delays), SRIVC, OE refinement
     packed = _CompressedDesign(segs, n_in, unit)  # same minimiser, far fewer residual rows
-    common = _Problem(packed, order, nz, active, True, tau_n, tau_b, dc, lo, hi)
+    common = _problem(packed, order, nz, active, True, tau_n, tau_b, dc, lo, hi)
     delays = [tau_n] if tau_n is not None else list(np.linspace(0.0, tau_b[1], 5))
     best_p, best_c = None, math.inf
     for d0 in delays:
@@ -1257,7 +1367,7 @@ def _fit_miso(segments, order, n_zeros, delay, max_delay, denominator, dc_gains,
         sub = segs if len(segs) <= 120 else [segs[i] for i in
                                              np.linspace(0, len(segs) - 1, 120).astype(int)]
         sub_design = design if sub is segs else _Design(sub, n_in, unit)
-        sub_problem = _Problem(_CompressedDesign(sub, n_in, unit), order, nz, active, True,
+        sub_problem = _problem(_CompressedDesign(sub, n_in, unit), order, nz, active, True,
                                tau_n, tau_b, dc, lo, hi) if sub is not segs else common
         a_iv = _srivc(sub_design, sub_problem, best_p, tau0)
         if a_iv is not None:
