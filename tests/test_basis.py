@@ -269,3 +269,27 @@ def test_affine_with_a_threshold_is_eq5_on_the_effective_pressures(tmp_path, cap
     assert np.allclose(m.predict(P), Y, atol=1e-8)
     assert all(v["fit_percent"] > 99.999 for v in yaml.safe_load(out.read_text())["metrics"]
                .values())
+
+
+def test_solve_many_targets_on_a_basis_model_in_chunks_equals_one_batch(tmp_path, capsys):
+    """`scp solve --targets` solves a basis model in chunks (for its progress bar); the
+    answers are those of one batch."""
+    from scp.solve import solver_for
+
+    truth = _true_model(degree=2, theta=50.0, seed=8)
+    mpath = tmp_path / "m.yaml"
+    save_model(mpath, truth)
+    rng = np.random.default_rng(1)
+    T = truth.predict(rng.uniform(0, 500, (40, 3)))
+    tpath = tmp_path / "t.csv"
+    pd.DataFrame(T, columns=["x_mm", "y_mm", "z_mm"]).to_csv(tpath, index=False)
+    out = tmp_path / "s.parquet"
+    rc, _, err = run_cli(["solve", "--model", str(mpath), "--targets", str(tpath), "-o",
+                          str(out)], capsys)
+    assert rc == 0, err
+    got = pd.read_parquet(out)
+    ref = solver_for(load_model(mpath)).solve(T)
+    assert np.array_equal(got[["p1_kpa", "p2_kpa", "p3_kpa"]].to_numpy(), ref.pressures)
+    assert got["reachable"].all() and (got["residual_mm"] < 1e-6).all()
+    assert ((got[["p1_kpa", "p2_kpa", "p3_kpa"]] >= 0) & (got[["p1_kpa", "p2_kpa", "p3_kpa"]]
+                                                          <= 500)).all().all()

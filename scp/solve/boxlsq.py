@@ -76,6 +76,19 @@ class Solutions:
     def __len__(self) -> int:
         return int(self.pressures.shape[0])
 
+    @classmethod
+    def concat(cls, parts: list[Solutions]) -> Solutions:
+        """The solutions of consecutive batches as one (integer notes are summed)."""
+        merged = cls(*(np.concatenate([getattr(q, f) for q in parts]) for f in
+                       ("pressures", "predicted", "residual", "active", "stationarity",
+                        "complementarity", "reachable", "iterations")),
+                     mode=parts[0].mode, reach_tol=parts[0].reach_tol)
+        for q in parts:
+            for k, v in q.notes.items():
+                if isinstance(v, int) and not isinstance(v, bool):
+                    merged.notes[k] = merged.notes.get(k, 0) + v
+        return merged
+
 
 def _mm(A: np.ndarray, X: np.ndarray) -> np.ndarray:
     """A (p, q) times X (q, k), summed in a fixed order so every column's result is the same
@@ -307,17 +320,8 @@ class BoxLSQ:
         """Solve for one target (m,) or a batch (N, m); see the module docstring."""
         t = np.asarray(targets, dtype=float)
         if t.ndim == 2 and t.shape[0] > self.chunk:
-            parts = [self.solve(t[i:i + self.chunk], mode)
-                     for i in range(0, t.shape[0], self.chunk)]
-            merged = Solutions(*(np.concatenate([getattr(q, f) for q in parts]) for f in
-                                 ("pressures", "predicted", "residual", "active",
-                                  "stationarity", "complementarity", "reachable",
-                                  "iterations")), mode=mode, reach_tol=self.reach_tol)
-            for q in parts:
-                for k, v in q.notes.items():
-                    if isinstance(v, int) and not isinstance(v, bool):
-                        merged.notes[k] = merged.notes.get(k, 0) + v
-            return merged
+            return Solutions.concat([self.solve(t[i:i + self.chunk], mode)
+                                     for i in range(0, t.shape[0], self.chunk)])
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         single = t.ndim == 1
