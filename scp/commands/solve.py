@@ -31,9 +31,9 @@ def _table(headers: list[str], rows: list[list[str]], right: set[int]) -> list[s
     return [line(headers), "  ".join("-" * w for w in widths)] + [line(r) for r in rows]
 
 
-def _solve_many(solver, T: np.ndarray, mode: str, show_progress: bool, chunk: int = 32):
+def solve_many(solver, T: np.ndarray, mode: str, show_progress: bool, chunk: int = 32):
     """All targets at once, or (a slow solver, e.g. for a basis model) in chunks with a
-    progress bar on stderr."""
+    progress bar on stderr; the answers are the same."""
     if not show_progress or len(T) <= chunk:
         return solver.solve(T, mode)
     from scp.console import progress
@@ -146,7 +146,7 @@ def command(model_path, target, targets_path, output, mode, min_spec, max_spec, 
 
     T, names = load_targets(targets_path, model.outputs)
     inputs["targets"] = targets_path
-    sol = _solve_many(solver, T, mode, show_progress=not model.is_affine)
+    sol = solve_many(solver, T, mode, show_progress=not model.is_affine)
     n_unreach = int(np.sum(~sol.reachable))
     if output is not None:
         import pandas as pd

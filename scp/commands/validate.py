@@ -160,7 +160,9 @@ def run_validation(rig: str, calibration: str, model_path: str, output: str,
         T, names = random_reachable_targets(model, lo, hi, int(random_n), seed0)
     else:
         T, names, dropped = plane_grid_targets(model, lo, hi, grid, grid_size, at, solver, seed0)
-    sol = solver.solve(T, mode)
+    from scp.commands.solve import solve_many
+
+    sol = solve_many(solver, T, mode, show_progress=not model.is_affine)
     settle = load_plan(plan).settle if plan else SettleSpec()
     tip_only = None if settle.sensors == "all" else np.array([len(cfg.sensors) - 1])
     settle = resolve_settle(settle, cal.std, cal.rate_hz, tip_only)
