@@ -293,3 +293,43 @@ def test_solve_many_targets_on_a_basis_model_in_chunks_equals_one_batch(tmp_path
     assert got["reachable"].all() and (got["residual_mm"] < 1e-6).all()
     assert ((got[["p1_kpa", "p2_kpa", "p3_kpa"]] >= 0) & (got[["p1_kpa", "p2_kpa", "p3_kpa"]]
                                                           <= 500)).all().all()
+
+
+def test_on_the_simulated_rig_a_basis_model_validates_far_better_than_eq5(tmp_path):
+    """The whole path on the simulator: sweep the demo plan, identify Eq. 5 and the
+    CV-chosen basis, validate both on the same targets; the basis model's measured error is
+    well under half of Eq. 5's, with every command inside the rig's limits."""
+    import json
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    rig = root / "configs" / "rigs" / "sim.yaml"
+
+    def scp(*args):
+        r = subprocess.run([sys.executable, "-m", "scp.cli", *map(str, args)],
+                           capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+        return r
+
+    d = tmp_path
+    scp("calibrate", "--rig", rig, "--seed", 2, "-o", d / "cal.yaml")
+    scp("sweep", "--rig", rig, "--calibration", d / "cal.yaml", "--plan",
+        root / "configs" / "sweeps" / "demo.yaml", "--seed", 2, "-o", d / "ds.parquet")
+    scp("identify", d / "ds.parquet", "-o", d / "affine.yaml")
+    scp("identify", d / "ds.parquet", "--basis", "auto", "-o", d / "basis.yaml")
+    basis = load_model(d / "basis.yaml")
+    assert basis.kind == "basis" and basis.basis.degree == 2  # three levels: no cubic
+    rng = np.random.default_rng(5)
+    T = basis.predict(rng.uniform(0, 500, (12, 6)))
+    pd.DataFrame(T, columns=["x_mm", "y_mm", "z_mm"]).to_csv(d / "t.csv", index=False)
+    rms = {}
+    for name in ("affine", "basis"):
+        out = d / f"v-{name}.parquet"
+        r = scp("validate", "--rig", rig, "--calibration", d / "cal.yaml", "--model",
+                d / f"{name}.yaml", "--targets", d / "t.csv", "--seed", 2, "-o", out, "--json")
+        rms[name] = json.loads(r.stdout)["error"]["3d"]["rms"]
+        frame = pd.read_parquet(out)
+        assert frame["settled"].all()
+        P = frame[[f"p{j}_kpa" for j in range(1, 7)]].to_numpy()
+        assert np.all((P >= 0) & (P <= 500))
+    assert rms["basis"] < 0.5 * rms["affine"], rms
