@@ -145,20 +145,19 @@ class Basis:
         if isinstance(degree, bool) or degree not in DEGREES:
             raise InputError(f"{path}: field '{key}.degree' must be 1, 2 or 3, got {degree!r}")
         n = len(input_names)
-        vals: dict[str, tuple[float, ...] | None] = {"threshold": None}
-        for name, default in (("threshold", None), ("scale", 1.0)):
-            raw = doc.get(name, default)
-            if raw is None:
+        vals: dict[str, tuple[float, ...] | None] = {"threshold": None, "scale": None}
+        for name in ("threshold", "scale"):
+            raw = doc.get(name)
+            if raw is None:  # no threshold; unit scale
                 continue
             if not isinstance(raw, list):
                 raw = [raw] * n
             if len(raw) != n:
                 raise InputError(f"{path}: field '{key}.{name}' has {len(raw)} values for "
                                  f"{n} inputs")
-            try:
-                v = tuple(float(x) for x in raw)
-            except (TypeError, ValueError):
-                raise InputError(f"{path}: field '{key}.{name}' must be numbers") from None
+            if any(isinstance(x, bool) or not isinstance(x, int | float) for x in raw):
+                raise InputError(f"{path}: field '{key}.{name}' must be numbers")
+            v = tuple(float(x) for x in raw)
             if not all(math.isfinite(x) for x in v):
                 raise InputError(f"{path}: field '{key}.{name}' has a value that is not finite")
             vals[name] = v
@@ -166,7 +165,7 @@ class Basis:
             raise InputError(f"{path}: field '{key}.scale' must be positive")
         basis = cls(tuple(input_names), int(degree), vals["threshold"], vals["scale"])
         listed = doc.get("features")
-        if listed is not None and list(listed) != basis.names:
+        if listed is not None and (not isinstance(listed, list) or listed != basis.names):
             raise InputError(f"{path}: field '{key}.features' does not match the basis "
                              f"(expected {', '.join(basis.names)})")
         return basis

@@ -333,3 +333,23 @@ def test_on_the_simulated_rig_a_basis_model_validates_far_better_than_eq5(tmp_pa
         P = frame[[f"p{j}_kpa" for j in range(1, 7)]].to_numpy()
         assert np.all((P >= 0) & (P <= 500))
     assert rms["basis"] < 0.5 * rms["affine"], rms
+
+
+_JUNK = st.one_of(st.none(), st.booleans(), st.integers(-5, 5), st.floats(allow_nan=True),
+                  st.text(max_size=4), st.lists(st.floats(allow_nan=True), max_size=4))
+
+
+@settings(max_examples=200, deadline=None)
+@given(degree=_JUNK, threshold=_JUNK, scale=_JUNK, features=st.one_of(_JUNK, st.just(None)))
+def test_any_basis_document_is_read_or_refused_in_one_line(degree, threshold, scale, features):
+    doc = _true_model().to_doc()
+    doc["basis"] = {"degree": degree, "threshold": threshold, "scale": scale}
+    if features is not None:
+        doc["basis"]["features"] = features
+    try:
+        m = model_from_doc(doc, "m.yaml")
+    except InputError as exc:
+        msg = str(exc)
+        assert msg.startswith("m.yaml: ") and "\n" not in msg
+    else:
+        assert np.all(np.isfinite(m.predict(np.full(3, 250.0))))
