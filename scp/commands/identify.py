@@ -8,9 +8,15 @@ regression, the data it came from and any identifiability warnings. With ``--tra
 it also fits the continuous-time transfer functions of Eq. 4/6 and reports their DC gains
 beside the static gains.
 
-Sections the model gets besides the affine core (kept verbatim by :mod:`scp.model`)::
+With ``--basis quadratic|cubic|auto`` the same least squares runs on the features of a
+:class:`scp.basis.Basis` (effective pressures above a threshold and their products; threshold
+and, with ``auto``, degree chosen by cross-validation) and the model is ``kind: basis``; the
+transfer functions are then fitted per feature (a Hammerstein model).
 
-    identification: {method, condition, condition_scaled, residual_dof, folds, seed}
+Sections the model gets besides its core (kept verbatim by :mod:`scp.model`)::
+
+    identification: {method, condition, condition_scaled, residual_dof, folds, seed,
+                     basis_selection: {requested, threshold, criterion, candidates}}
     metrics:                      # per output, in the output's unit
       x: {unit, fit_percent, rmse, max_abs_error, r_squared, cv_rmse, cv_fit_percent,
           gain_stderr: [per input], offset_stderr}
