@@ -353,3 +353,19 @@ def test_any_basis_document_is_read_or_refused_in_one_line(degree, threshold, sc
         assert msg.startswith("m.yaml: ") and "\n" not in msg
     else:
         assert np.all(np.isfinite(m.predict(np.full(3, 250.0))))
+
+
+def test_auto_on_affine_data_gives_the_affine_model(tmp_path, capsys):
+    """When cross-validation prefers degree 1 with no effective threshold, the model is
+    Eq. 5 itself (kind affine, the exact solver), with the selection recorded."""
+    rng = np.random.default_rng(3)
+    P = rng.uniform(0, 500, (80, 3))
+    K = rng.normal(0, 0.2, (3, 3))
+    ds = make_dataset(tmp_path / "d.parquet", P, P @ K.T + 2.0 + rng.normal(0, 0.05, (80, 3)))
+    out = tmp_path / "m.yaml"
+    rc, _, err = run_cli(["identify", str(ds), "-o", str(out), "--basis", "auto"], capsys)
+    assert rc == 0, err
+    doc = yaml.safe_load(out.read_text())
+    assert doc["kind"] == "affine" and "basis" not in doc
+    assert np.allclose(load_model(out).gain, K, atol=1e-3)
+    assert doc["identification"]["basis_selection"]["requested"] == "auto"

@@ -113,7 +113,13 @@ def identify_dataset(dataset_path: str, outputs: list[str] | None = None, folds:
         chosen, selection = select_basis(data.P, data.Y, names_in, lo, hi,
                                          degrees=_DEGREES[basis], thresholds=threshold,
                                          folds=folds, seed=seed)
-        fit = fit_basis(data.P, data.Y, chosen, folds=folds, seed=seed)
+        if chosen.degree == 1 and np.all(np.asarray(chosen.threshold) <= lo):
+            # no input ever below its threshold: the candidate is Eq. 5 itself, which the
+            # exact affine solver inverts
+            chosen = None
+            fit = fit_affine(data.P, data.Y, folds=folds, seed=seed, input_names=names_in)
+        else:
+            fit = fit_basis(data.P, data.Y, chosen, folds=folds, seed=seed)
     metrics = {ch.name: fit.metrics[i].to_doc(ch.unit) for i, ch in enumerate(data.outputs)}
     names = [ch.name for ch in data.outputs]
     n_coef = len(data.inputs) if chosen is None else chosen.n_features
