@@ -90,6 +90,18 @@ class Solutions:
         return merged
 
 
+def checked_targets(t: np.ndarray, m: int) -> np.ndarray:
+    """Targets as an (N, m) array; ValueError for a wrong shape or a non-finite value."""
+    if t.ndim not in (1, 2):
+        raise ValueError(f"targets must be (m,) or (N, m), got shape {t.shape}")
+    t = np.atleast_2d(t)
+    if t.shape[1] != m:
+        raise ValueError(f"targets must have {m} coordinates, got {t.shape[1]}")
+    if not np.all(np.isfinite(t)):
+        raise ValueError("targets must be finite")
+    return t
+
+
 def _mm(A: np.ndarray, X: np.ndarray) -> np.ndarray:
     """A (p, q) times X (q, k), summed in a fixed order so every column's result is the same
     whatever k is (BLAS picks different kernels, hence different rounding, for k = 1 and
@@ -329,11 +341,7 @@ class BoxLSQ:
             hit = self._solve_explicit(t.reshape(self.m))
             if hit is not None:
                 return hit
-        t = np.atleast_2d(t)
-        if t.shape[1] != self.m:
-            raise ValueError(f"targets must have {self.m} coordinates, got {t.shape[1]}")
-        if not np.all(np.isfinite(t)):
-            raise ValueError("targets must be finite")
+        t = checked_targets(t, self.m)
         N = t.shape[0]
         iters = np.zeros(N, dtype=np.int64)
         notes: dict = {}

@@ -71,7 +71,7 @@ import itertools
 import numpy as np
 
 from scp.model import Model
-from scp.solve.boxlsq import FREE, LOWER, MODES, UPPER, BoxLSQ, Solutions
+from scp.solve.boxlsq import FREE, LOWER, MODES, UPPER, BoxLSQ, Solutions, checked_targets
 
 N_QUASI_RANDOM = 4      # quasi-random starts of stage 1, besides the centre and the linearisation
 _PRIMES = (2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37, 41, 43, 47, 53, 59, 61, 67, 71, 73, 79,
@@ -195,13 +195,7 @@ class BasisLSQ:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         t = np.asarray(targets, dtype=float)
         single = t.ndim == 1
-        if t.ndim not in (1, 2):
-            raise ValueError(f"targets must be (m,) or (N, m), got shape {t.shape}")
-        t = np.atleast_2d(t)
-        if t.shape[1] != self.m:
-            raise ValueError(f"targets must have {self.m} coordinates, got {t.shape[1]}")
-        if not np.all(np.isfinite(t)):
-            raise ValueError("targets must be finite")
+        t = checked_targets(t, self.m)
         N = t.shape[0]
         P = np.empty((N, self.n))
         iters = np.zeros(N, dtype=np.int64)
