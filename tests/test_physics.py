@@ -314,3 +314,35 @@ def test_gravity_gradient_matches_finite_differences_of_the_potential(mounting):
             fd = (potential(q + d) - potential(q - d)) / (2 * h)
             np.testing.assert_allclose(grad[:, s, k], fd, atol=1e-3, rtol=1e-6)
     np.testing.assert_array_equal(grad[:5, :, 1:], 0.0)  # no sideways pull on a straight arm
+
+
+def test_shape_function_branches_agree_with_the_elementwise_choice():
+    # the fast paths (all series, all closed form) give the values of the mixed path
+    from scp.rig.physics import _shape_functions
+
+    t2 = np.array([0.0, 1e-6, 5e-5, 2e-4, 0.01, 0.3, 1.2]) ** 2
+    mixed = _shape_functions(t2)
+    for part in (t2[t2 < 1e-4], t2[t2 >= 1e-4]):
+        sub = _shape_functions(part)
+        idx = np.isin(t2, part)
+        for a, b in zip(sub, mixed, strict=True):
+            np.testing.assert_array_equal(a, b[idx])
+
+
+@pytest.mark.parametrize("mounting", ["hanging", "upright"])
+def test_chain_poses_sign_flip_path_equals_the_rotation_products(mounting):
+    import dataclasses
+
+    from scp.rig.physics import DEFAULT_ARM, _segment, chain_poses
+
+    arm = dataclasses.replace(DEFAULT_ARM, mounting=mounting)
+    rng = np.random.default_rng(3)
+    q = np.empty((50, 2, 3))
+    q[..., 0] = rng.uniform(380, 400, (50, 2))
+    q[..., 1:] = rng.normal(scale=1e-3, size=(50, 2, 2))
+    R, x = chain_poses(q, arm)
+    Rs, ps = _segment(q)
+    Rb = arm.base_rotation()
+    x2 = ps[:, 0] + np.einsum("nij,nj->ni", Rs[:, 0], ps[:, 1])
+    np.testing.assert_allclose(x[:, 1], x2 @ Rb.T + np.asarray(arm.base_mm), atol=1e-9)
+    np.testing.assert_allclose(R[:, 1], Rb @ (Rs[:, 0] @ Rs[:, 1]) @ Rb.T, atol=1e-12)

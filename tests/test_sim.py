@@ -189,14 +189,29 @@ def test_virtual_clock_runs_an_hour_in_seconds():
     assert n == 360_000 and rig.now() == pytest.approx(3600.0)
 
 
-def test_many_short_steps_are_cheap():
+def test_many_short_steps_are_cheap(monkeypatch):
+    # what makes a step cheap is the look-ahead: one batched equilibrium solve per command,
+    # over the samples where the pressure moves, not one per sample or per read (a wall-time
+    # bound would fail on a loaded machine; the work count does not)
+    from scp.rig import physics, sim
+
+    calls: list[int] = []
+    orig = physics.equilibrium_configs
+
+    def counted(P, *a, **kw):
+        calls.append(len(np.atleast_2d(P)))
+        return orig(P, *a, **kw)
+
     rig = make()
+    monkeypatch.setattr(sim.physics, "equilibrium_configs", counted)
     rng = np.random.default_rng(1)
-    t0 = time.perf_counter()
     for _ in range(100):
         rig.command(rng.uniform(0, 500, 6))
-        rig.read(1.5)
-    assert time.perf_counter() - t0 < 5.0
+        for _ in range(3):
+            rig.read(0.5)
+    assert len(calls) == 100
+    # the pressure of a step moves for well under a second (dead time, 50-120 ms lags)
+    assert max(calls) < 100 and sum(calls) < 100 * 60
 
 
 def test_jump_zone_near_the_field_axis_makes_outliers():

@@ -107,13 +107,13 @@ class ForceMap:
         p = np.asarray(p_kpa, float)
         c = np.asarray(contraction, float)
         P, CF, T, S = self._p, self._cf, self._table, self._s  # type: ignore[attr-defined]
-        pc = np.clip(p, P[0], P[-1])
-        j = np.clip(np.searchsorted(P, pc, side="right") - 1, 0, P.size - 2)
+        pc = np.minimum(np.maximum(p, P[0]), P[-1])  # np.clip's values, without its overhead
+        j = np.minimum(np.maximum(np.searchsorted(P, pc, side="right") - 1, 0), P.size - 2)
         w = (pc - P[j]) / (P[j + 1] - P[j])
         cfree = (1.0 - w) * CF[j] + w * CF[j + 1]
         cfree_safe = np.maximum(cfree, 1e-6)
         s = c / cfree_safe
-        k = np.clip(np.searchsorted(S, s, side="right") - 1, 0, S.size - 2)
+        k = np.minimum(np.maximum(np.searchsorted(S, s, side="right") - 1, 0), S.size - 2)
         ds = S[k + 1] - S[k]
         t = (s - S[k]) / ds  # t < 0 for a stretched muscle: extends the first cell's slope
         f0 = (1.0 - w) * T[j, k] + w * T[j + 1, k]
@@ -186,15 +186,30 @@ class ArmParams:
 # ---------------------------------------------------------------- kinematics
 def _shape_functions(t2: np.ndarray):
     """f1 = sin(t)/t, f2 = (1-cos t)/t^2 of the bend angle t (given t^2) and their
-    derivatives with respect to t^2; Taylor series below t = 1e-2 (exact to ~1e-16)."""
+    derivatives with respect to t^2; Taylor series below t = 1e-2 (exact to ~1e-16).
+
+    Only the branch a batch needs is evaluated (the values are those of the element-wise
+    choice either way): all series (a vented arm), all closed form (a bent one) or mixed."""
     t = np.sqrt(t2)
     small = t < 1e-2
+    n_small = int(np.count_nonzero(small))
+    if n_small == small.size:
+        t4 = t2 * t2
+        return (1.0 - t2 / 6.0 + t4 / 120.0, 0.5 - t2 / 24.0 + t4 / 720.0,
+                -1.0 / 6.0 + t2 / 60.0 - t4 / 1680.0, -1.0 / 24.0 + t2 / 360.0 - t4 / 13440.0)
+    half = 0.5 * t
+    sh, ch = np.sin(half), np.cos(half)
+    shsh2 = 2.0 * sh * sh
+    if n_small == 0:
+        f1 = 2.0 * sh * ch / t
+        f2 = shsh2 / t2
+        tt = 2.0 * t2
+        return f1, f2, (1.0 - shsh2 - f1) / tt, (f1 - 2.0 * f2) / tt
     with np.errstate(invalid="ignore", divide="ignore"):
-        sh, ch = np.sin(0.5 * t), np.cos(0.5 * t)
         f1 = np.where(small, 1.0 - t2 / 6.0 + t2 * t2 / 120.0, 2.0 * sh * ch / t)
-        f2 = np.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, 2.0 * sh * sh / t2)
+        f2 = np.where(small, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, shsh2 / t2)
         d1 = np.where(small, -1.0 / 6.0 + t2 / 60.0 - t2 * t2 / 1680.0,
-                      (1.0 - 2.0 * sh * sh - f1) / (2.0 * t2))
+                      (1.0 - shsh2 - f1) / (2.0 * t2))
         d2 = np.where(small, -1.0 / 24.0 + t2 / 360.0 - t2 * t2 / 13440.0,
                       (f1 - 2.0 * f2) / (2.0 * t2))
     return f1, f2, d1, d2
@@ -208,7 +223,11 @@ def _segment(q: np.ndarray, jacobian: bool = False):
     f1, f2, d1, d2 = _shape_functions(t2)
     wx, wy = -l * uy, l * ux
     ll = l * l
-    p = np.stack([ll * f2 * ux, ll * f2 * uy, l * f1], axis=-1)
+    p = np.empty(q.shape)
+    llf2 = ll * f2
+    p[..., 0] = llf2 * ux
+    p[..., 1] = llf2 * uy
+    p[..., 2] = l * f1
     # R = I + f1 [w]x + f2 [w]x^2 with w = (wx, wy, 0)
     R = np.empty(q.shape[:-1] + (3, 3))
     fxy = f2 * wx * wy
@@ -224,7 +243,10 @@ def _segment(q: np.ndarray, jacobian: bool = False):
     if not jacobian:
         return R, p
     # dp/dq for p = (l^2 f2 ux, l^2 f2 uy, l f1), t2 = l^2 |u|^2
-    dt = np.stack([2.0 * l * uu, 2.0 * ll * ux, 2.0 * ll * uy], axis=-1)
+    dt = np.empty(q.shape)
+    dt[..., 0] = 2.0 * l * uu
+    dt[..., 1] = 2.0 * ll * ux
+    dt[..., 2] = 2.0 * ll * uy
     J = np.empty(q.shape[:-1] + (3, 3))
     J[..., 0, :] = (ll * ux * d2)[..., None] * dt
     J[..., 1, :] = (ll * uy * d2)[..., None] * dt
@@ -289,16 +311,25 @@ def chain_poses(q: np.ndarray, params: ArmParams) -> tuple[np.ndarray, np.ndarra
     rotation conjugated into the tracker frame.
     """
     q = np.asarray(q, float)
-    R1, p1 = segment_transform(q[..., 0, :])
-    R2, p2 = segment_transform(q[..., 1, :])
+    Rs, ps = _segment(q)  # both segments in one batch (element-wise, the same values)
+    R1, R2 = Rs[..., 0, :, :], Rs[..., 1, :, :]
+    p1, p2 = ps[..., 0, :], ps[..., 1, :]
     Rb = params.base_rotation()
     base = np.asarray(params.base_mm, float)
-    R12 = R1 @ R2
-    x1 = p1
-    x2 = p1 + np.einsum("...ij,...j->...i", R1, p2)
-    x = np.stack([x1, x2], axis=-2) @ Rb.T + base
-    R = np.stack([R1, R12], axis=-3)
-    R = Rb @ R @ Rb.T
+    R = np.empty(Rs.shape)
+    R[..., 0, :, :] = R1
+    np.matmul(R1, R2, out=R[..., 1, :, :])
+    x = np.empty(ps.shape)
+    x[..., 0, :] = p1
+    x[..., 1, :] = p1 + np.einsum("...ij,...j->...i", R1, p2)
+    d = np.diag(Rb)
+    if np.array_equal(Rb, np.diag(d)):
+        # a diagonal base rotation (both mountings): the products with it are sign flips
+        x = x * d + base
+        R = R * np.outer(d, d)
+    else:
+        x = x @ Rb.T + base
+        R = Rb @ R @ Rb.T
     return R, x
 
 
@@ -333,13 +364,16 @@ def _gravity_gradient(q: np.ndarray, params: ArmParams) -> np.ndarray:
     """
     g = params.gravity_in_base()
     m1, m2 = params.plate_mass_kg
-    q1, q2 = q[:, 0, :], q[:, 1, :]
-    R1, _, J1, (f1, f2, d1, d2) = _segment(q1, jacobian=True)
-    _, v, J2, _ = _segment(q2, jacobian=True)
+    q1 = q[:, 0, :]
+    Rs, ps, Js, fs = _segment(q, jacobian=True)  # both segments in one batch
+    R1, J1, J2, v = Rs[:, 0], Js[:, 0], Js[:, 1], ps[:, 1]
+    f1, f2, d1, d2 = (f[:, 0] for f in fs)
     grad = np.empty(q.shape)
-    g1 = np.einsum("nji,j->ni", R1, g)  # gravity in segment 1's tip frame
-    grad[:, 1, :] = -m2 * np.einsum("ni,nij->nj", g1, J2)
-    grad[:, 0, :] = -(m1 + m2) * np.einsum("i,nij->nj", g, J1)
+    # the contractions over three components written out (summed in einsum's order)
+    g1 = R1[:, 0, :] * g[0] + R1[:, 1, :] * g[1] + R1[:, 2, :] * g[2]  # g in tip-1 frame
+    grad[:, 1, :] = -m2 * (g1[:, 0, None] * J2[:, 0, :] + g1[:, 1, None] * J2[:, 1, :]
+                           + g1[:, 2, None] * J2[:, 2, :])
+    grad[:, 0, :] = -(m1 + m2) * (g[0] * J1[:, 0, :] + g[1] * J1[:, 1, :] + g[2] * J1[:, 2, :])
     l, ux, uy = q1[:, 0], q1[:, 1], q1[:, 2]
     w = np.stack([-l * uy, l * ux, np.zeros_like(l)], axis=-1)
     t2 = (w * w).sum(-1)
@@ -401,7 +435,13 @@ def _local_terms(q: np.ndarray, P: np.ndarray, params: ArmParams, e: np.ndarray)
     cross = (dFdl[..., None] * dl_dl[..., None] * dl_du).sum(-2) - d * (F[..., None] * e).sum(-2)
     H[..., 0, 1:] = cross
     H[..., 1:, 0] = cross
-    H[..., 1:, 1:] = kb * np.eye(2) + np.einsum("nsi,nsia,nsib->nsab", dFdl, dl_du, dl_du)
+    # sum_i dF_i/dl_i (dl_i/du)(dl_i/du)^T, the three muscles summed in order (as einsum
+    # "nsi,nsia,nsib->nsab" does, at a fraction of its cost on small batches)
+    X = dFdl[..., None] * dl_du
+    outer = X[..., 0, :, None] * dl_du[..., 0, None, :]
+    outer += X[..., 1, :, None] * dl_du[..., 1, None, :]
+    outer += X[..., 2, :, None] * dl_du[..., 2, None, :]
+    H[..., 1:, 1:] = kb * np.eye(2) + outer
     return grad, H
 
 

@@ -270,6 +270,7 @@ class SimRig:
         self._dist_k *= (2 * math.pi / tr.distortion_wavelength_mm) / np.linalg.norm(
             self._dist_k, axis=1, keepdims=True)
         self._dist_phase = drng.uniform(0, 2 * math.pi, 3)
+        self._dist_kt = np.ascontiguousarray(self._dist_k.T)
         self._closed = False
         self._reset_state()
 
@@ -422,9 +423,9 @@ class SimRig:
             seg_t = times[start:stop]
             if seg_t.size:
                 p = _lag(p0, tgt, seg_t[:, None] - t0, tau)
-                out[start:stop] = np.clip(y0, p, p + w)
+                out[start:stop] = np.minimum(np.maximum(y0, p), p + w)  # clip
             pb = _lag(p0, tgt, np.array([[b - t0]]), tau)[0]
-            y0 = np.clip(y0, pb, pb + w)
+            y0 = np.minimum(np.maximum(y0, pb), pb + w)
             p0, t0 = pb, b
             target = tgt
             start = stop
@@ -510,7 +511,8 @@ class SimRig:
         k, ns = x.shape[0], x.shape[1]
         # smooth static distortion of the field: each axis a plane wave, |d| <= distortion_mm
         amp = tr.distortion_mm / math.sqrt(3.0)
-        dist = amp * np.sin(x @ self._dist_k.T + self._dist_phase)
+        phase = (x.reshape(-1, 3) @ self._dist_kt).reshape(x.shape)  # x @ k.T, as one GEMM
+        dist = amp * np.sin(phase + self._dist_phase)
         meas = np.concatenate([x + dist, ang], axis=-1)
         # jump zone near the field's symmetry axis: readings jump in episodes
         if tr.jump_rate_hz > 0 and tr.jump_mm > 0:
