@@ -152,9 +152,37 @@ def write_yaml(
     return doc
 
 
-def load_yaml_file(path: str | os.PathLike) -> Any:
-    """Parse a YAML file; any problem is one line naming the file."""
+PARQUET_MAGIC = b"PAR1"
+
+
+def sniff(path: str | os.PathLike) -> str:
+    """``'parquet'`` when the file starts with the Parquet magic bytes, else ``'yaml'``
+    (text: YAML or CSV). Readers decide by content, not by the file name."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(4)
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise InputError(f"{path}: is a folder, not a file") from None
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    return "parquet" if head == PARQUET_MAGIC else "yaml"
+
+
+def load_yaml_file(path: str | os.PathLike, expected: str | None = None) -> Any:
+    """Parse a YAML file; any problem is one line naming the file. ``expected`` names what
+    the caller wanted (e.g. ``'scp.model/1'``) when the file turns out to be Parquet."""
     path = Path(path)
+    if sniff(path) == "parquet":
+        what = f"'{expected}'" if expected else "YAML"
+        hint = ""
+        try:
+            found = read_parquet_meta(path).get("schema")
+            hint = f" (a '{found}' artefact)" if found else ""
+        except InputError:
+            pass
+        raise InputError(f"{path}: is a Parquet file{hint}, expected {what} (YAML text)")
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
@@ -196,7 +224,7 @@ def check_schema(path: str | os.PathLike, found: Any, kind: str) -> int:
 
 def read_yaml(path: str | os.PathLike, kind: str) -> dict[str, Any]:
     """Read a YAML artefact of ``kind`` and check its schema header."""
-    doc = load_yaml_file(path)
+    doc = load_yaml_file(path, schema_tag(kind))
     if not isinstance(doc, dict):
         raise InputError(f"{path}: expected a mapping with 'schema: {schema_tag(kind)}'")
     check_schema(path, doc.get("schema"), kind)
@@ -249,7 +277,7 @@ def write_parquet(
     return doc
 
 
-def read_parquet_meta(path: str | os.PathLike) -> dict[str, Any]:
+def read_parquet_meta(path: str | os.PathLike, expected: str | None = None) -> dict[str, Any]:
     import json
 
     import pyarrow.parquet as pq
@@ -257,6 +285,9 @@ def read_parquet_meta(path: str | os.PathLike) -> dict[str, Any]:
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: no such file")
+    if sniff(path) != "parquet":
+        what = f"'{expected}'" if expected else "a Parquet artefact"
+        raise InputError(f"{path}: is a text file (YAML or CSV), not Parquet; expected {what}")
     try:
         schema = pq.read_schema(path)
     except Exception as exc:  # pyarrow raises several types for a bad file
@@ -274,7 +305,7 @@ def read_parquet(path: str | os.PathLike, kind: str) -> tuple[Any, dict[str, Any
     """Read a Parquet artefact of ``kind``: (DataFrame, header metadata)."""
     import pyarrow.parquet as pq
 
-    meta = read_parquet_meta(path)
+    meta = read_parquet_meta(path, schema_tag(kind))
     check_schema(path, meta.get("schema"), kind)
     try:
         frame = pq.read_table(path).to_pandas()
@@ -293,7 +324,7 @@ def require_columns(frame: Any, columns: list[str], path: str | os.PathLike) -> 
 def artefact_kind(path: str | os.PathLike) -> str:
     """Return the ``schema`` tag of any scp artefact (YAML or Parquet)."""
     path = Path(path)
-    if path.suffix.lower() == ".parquet":
+    if sniff(path) == "parquet":
         return str(read_parquet_meta(path).get("schema"))
     doc = load_yaml_file(path)
     if not isinstance(doc, dict) or "schema" not in doc:

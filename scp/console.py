@@ -14,12 +14,20 @@ _console = None
 
 
 def console() -> Any:
-    """The rich Console writing to stderr."""
+    """The rich Console writing to stderr.
+
+    When stderr is not a terminal (a pipe, a log file, make's output) nothing is
+    word-wrapped: a line is one line whatever its length (``soft_wrap``), and tables are
+    laid out for a wide page instead of 80 columns, so a logged ``--resume`` command or
+    a summary can be copied and grepped whole."""
     global _console
     if _console is None:
         from rich.console import Console
 
-        _console = Console(stderr=True, highlight=False)
+        con = Console(stderr=True, highlight=False)
+        if not con.is_terminal:
+            con = Console(stderr=True, highlight=False, soft_wrap=True, width=200)
+        _console = con
     return _console
 
 
