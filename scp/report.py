@@ -1,5 +1,18 @@
-"""The validation picture (matplotlib, headless): where the tip went against where it was
-sent, the error distribution, and the error against distance from the straight pose."""
+"""The pictures scp draws (matplotlib, headless), with one shared look.
+
+* :func:`validation_png`: where the tip went against where it was sent (top and side
+  views, each target joined to its measurement), the error distribution, and the error
+  against the target's displacement from the rest pose; the title states model kind,
+  solver mode and the 3-D RMS error.
+* :func:`identify_png`: the fit of ``scp identify --report``: per output, predicted
+  (in-sample and cross-validated) against measured with fit % and CV RMSE, the residuals
+  against each input, and for transfer functions (Eq. 4/6) a held-out step response
+  against its measurement.
+
+Shared styling lives here (:data:`COLORS`, :func:`new_figure`, :func:`save`,
+:func:`style_axes`, :func:`error_hist`, :func:`joined_views`) so every picture (also
+reach's) looks the same. matplotlib is imported inside the functions (never at start-up).
+"""
 
 from __future__ import annotations
 
@@ -10,73 +23,225 @@ import numpy as np
 
 from scp.artefacts import atomic_path
 
+#: one palette for every picture: targets, what was achieved/predicted, truth, errors
+COLORS = {"target": "tab:blue", "achieved": "tab:orange", "truth": "black",
+          "cv": "tab:green", "bad": "tab:red", "rms": "tab:red", "p95": "tab:purple",
+          "link": "0.45", "model": "tab:blue", "measured": "0.35"}
+DPI = 110
 
-def validation_png(path: str | os.PathLike, target: np.ndarray, achieved: np.ndarray,
-                   truth: np.ndarray | None, reachable: np.ndarray, summary: dict[str, Any],
-                   title: str, achieved_label: str = "measured") -> None:
-    """Write the four-panel validation report as a PNG (atomically)."""
+
+def model_label(model: Any) -> str:
+    """'affine (Eq. 5)' or 'basis degree 2 (...)': the model kind in a picture's title."""
+    if getattr(model, "is_affine", True):
+        return "affine (Eq. 5)"
+    b = model.basis
+    th = sorted({f"{v:g}" for v in (b.threshold if b.threshold is not None else [])})
+    return f"basis degree {b.degree}" + (f", threshold {'/'.join(th)} kPa" if th else "")
+
+
+def new_figure(nrows: int, ncols: int, title: str, subtitle: str | None = None,
+               size: tuple[float, float] | None = None) -> tuple[Any, Any]:
+    """A figure with the shared look: constrained layout, bold title, optional subtitle."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    fig, axes = plt.subplots(nrows, ncols, figsize=size or (5.5 * ncols, 4.5 * nrows),
+                             constrained_layout=True, squeeze=False)
+    fig.suptitle(title if not subtitle else f"{title}\n{subtitle}", fontsize=12,
+                 fontweight="bold")
+    return fig, axes
+
+
+def style_axes(ax: Any, title: str, xlabel: str, ylabel: str, legend: bool = True,
+               legend_loc: str = "best") -> None:
+    ax.set_title(title, fontsize=10)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    if legend and ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8, loc=legend_loc, framealpha=0.85)
+
+
+def save(fig: Any, path: str | os.PathLike) -> None:
+    """Write the figure as a PNG atomically and free it."""
+    import matplotlib.pyplot as plt
+
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=DPI, format="png")
+    plt.close(fig)
+
+
+def joined_views(axes: Any, target: np.ndarray, achieved: np.ndarray,
+                 reachable: np.ndarray | None = None, achieved_label: str = "measured",
+                 views: tuple = ((0, 1, "top view (x-y)", True),
+                                 (0, 2, "side view (x-z)", False))) -> None:
+    """Top and side views: each target (circle) joined by a line to where the tip went
+    (dot). The top view keeps equal axes (x and y span alike); the side view does not, so
+    a shallow z range is not squashed into a band."""
+    from matplotlib.collections import LineCollection
+
     target = np.asarray(target, dtype=float)
     achieved = np.asarray(achieved, dtype=float)
+    reachable = np.ones(len(target), bool) if reachable is None else np.asarray(reachable)
     ok = np.all(np.isfinite(achieved), axis=1)
-    err = np.linalg.norm(achieved - target, axis=1)
-    fig, axes = plt.subplots(2, 2, figsize=(11, 9), constrained_layout=True)
-    fig.suptitle(title)
-    views = [((0, 1), "x [mm]", "y [mm]", "top view (x-y)"),
-             ((0, 2), "x [mm]", "z [mm]", "side view (x-z)")]
-    for ax, ((a, b), la, lb, name) in zip(axes[0], views, strict=True):
+    names = "xyz"
+    for ax, (a, b, name, equal) in zip(axes, views, strict=False):
         if target.shape[1] <= max(a, b):
             ax.set_visible(False)
             continue
-        for i in np.flatnonzero(ok):
-            ax.plot([target[i, a], achieved[i, a]], [target[i, b], achieved[i, b]],
-                    color="0.6", lw=0.8, zorder=1)
-        ax.scatter(target[reachable, a], target[reachable, b], s=28, facecolors="none",
-                   edgecolors="tab:blue", label="target", zorder=2)
+        segs = np.stack([target[ok][:, [a, b]], achieved[ok][:, [a, b]]], axis=1)
+        ax.add_collection(LineCollection(segs, colors=COLORS["link"], linewidths=1.0,
+                                         zorder=1, label=f"target → {achieved_label}"))
+        ax.scatter(target[reachable, a], target[reachable, b], s=30, facecolors="none",
+                   edgecolors=COLORS["target"], label="target", zorder=2)
         if (~reachable).any():
-            ax.scatter(target[~reachable, a], target[~reachable, b], s=28, marker="x",
-                       color="tab:red", label="target (unreachable)", zorder=2)
-        ax.scatter(achieved[ok, a], achieved[ok, b], s=10, color="tab:orange",
+            ax.scatter(target[~reachable, a], target[~reachable, b], s=30, marker="x",
+                       color=COLORS["bad"], label="target (unreachable)", zorder=2)
+        ax.scatter(achieved[ok, a], achieved[ok, b], s=12, color=COLORS["achieved"],
                    label=achieved_label, zorder=3)
-        ax.set_xlabel(la)
-        ax.set_ylabel(lb)
-        ax.set_title(name)
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, loc="best")
-    ax = axes[1, 0]
-    bins = max(5, min(30, int(np.sqrt(max(ok.sum(), 1))) + 3))
-    ax.hist(err[ok & reachable], bins=bins, color="tab:orange", alpha=0.8,
-            label=f"{achieved_label} - target")
-    if truth is not None:
-        terr = np.linalg.norm(np.asarray(truth) - target, axis=1)
-        ax.hist(terr[reachable], bins=bins, histtype="step", color="k", lw=1.5,
-                label="noise-free truth - target")
-    e3 = summary.get("error", {}).get("3d")
+        if equal:
+            ax.set_aspect("equal", adjustable="datalim")
+        ax.autoscale_view()
+        style_axes(ax, name, f"{names[a]} [mm]", f"{names[b]} [mm]")
+
+
+def error_hist(ax: Any, errors: np.ndarray, label: str, truth_errors: np.ndarray | None = None,
+               rms: float | None = None, p95: float | None = None) -> None:
+    """Histogram of 3-D errors with RMS and 95 % lines; the legend sits below the axes so it
+    never covers a bar."""
+    errors = np.asarray(errors, dtype=float)
+    errors = errors[np.isfinite(errors)]
+    bins = max(5, min(30, int(np.sqrt(max(errors.size, 1))) + 3))
+    ax.hist(errors, bins=bins, color=COLORS["achieved"], alpha=0.8, label=label)
+    if truth_errors is not None:
+        ax.hist(truth_errors[np.isfinite(truth_errors)], bins=bins, histtype="step",
+                color=COLORS["truth"], lw=1.5, label="noise-free truth - target")
+    if rms is not None:
+        ax.axvline(rms, color=COLORS["rms"], ls="--", lw=1, label=f"RMS {rms:.2f} mm")
+    if p95 is not None:
+        ax.axvline(p95, color=COLORS["p95"], ls=":", lw=1, label=f"95 % {p95:.2f} mm")
+    style_axes(ax, "error distribution", "3-D error [mm]", "targets", legend=False)
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2,
+              frameon=False)
+
+
+def validation_png(path: str | os.PathLike, *args: Any, **kwargs: Any) -> None:
+    """Write the four-panel validation report (:func:`validation_figure`) as a PNG."""
+    save(validation_figure(*args, **kwargs), path)
+
+
+def validation_figure(target: np.ndarray, achieved: np.ndarray, truth: np.ndarray | None,
+                      reachable: np.ndarray, summary: dict[str, Any], title: str,
+                      achieved_label: str = "measured", model_kind: str | None = None) -> Any:
+    """The four-panel validation report (a matplotlib Figure)."""
+    target = np.asarray(target, dtype=float)
+    achieved = np.asarray(achieved, dtype=float)
+    reachable = np.asarray(reachable, dtype=bool)
+    ok = np.all(np.isfinite(achieved), axis=1)
+    err = np.linalg.norm(achieved - target, axis=1)
+    e3 = (summary.get("error") or {}).get("3d") or {}
+    parts = []
+    if model_kind:
+        parts.append(f"model {model_kind}")
+    if summary.get("mode"):
+        parts.append(f"mode {summary['mode']}")
     if e3:
-        ax.axvline(e3["rms"], color="tab:red", ls="--", lw=1, label=f"RMS {e3['rms']:.2f} mm")
-        ax.axvline(e3["p95"], color="tab:purple", ls=":", lw=1, label=f"95 % {e3['p95']:.2f} mm")
-    ax.set_xlabel("3-D error [mm]")
-    ax.set_ylabel("targets")
-    ax.set_title("error distribution")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
+        parts.append(f"3-D RMS {e3['rms']:.2f} mm, 95 % {e3['p95']:.2f} mm, "
+                     f"max {e3['max']:.2f} mm")
+    fig, axes = new_figure(2, 2, title, ", ".join(parts) or None, size=(11, 9.5))
+    joined_views(axes[0], target, achieved, reachable, achieved_label)
+    terr = None
+    if truth is not None:
+        terr = np.linalg.norm(np.asarray(truth) - target, axis=1)[reachable]
+    error_hist(axes[1, 0], err[ok & reachable], f"{achieved_label} - target", terr,
+               e3.get("rms"), e3.get("p95"))
     ax = axes[1, 1]
+    # targets are relative to the calibration's zero (the vented, straight arm), so |target|
+    # is how far the arm was asked to move from its rest pose
     dist = np.linalg.norm(target[:, :3], axis=1)
-    ax.scatter(dist[ok & reachable], err[ok & reachable], s=14, color="tab:orange",
+    ax.scatter(dist[ok & reachable], err[ok & reachable], s=14, color=COLORS["achieved"],
                label=achieved_label)
     if truth is not None:
-        ax.scatter(dist[reachable], terr[reachable], s=10, marker="+", color="k",
+        ax.scatter(dist[reachable], terr, s=12, marker="+", color=COLORS["truth"],
                    label="noise-free truth")
-    ax.set_xlabel("target distance from the straight (zero) pose [mm]")
-    ax.set_ylabel("3-D error [mm]")
-    ax.set_title("error against bend")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    style_axes(ax, "error against displacement from the rest pose",
+               "target's distance from the rest (zero) pose [mm]", "3-D error [mm]")
+    return fig
+
+
+# ---------------------------------------------------------------- identify report
+def identify_png(path: str | os.PathLike, *args: Any, **kwargs: Any) -> None:
+    """Write the identify report (:func:`identify_figure`) as a PNG."""
+    save(identify_figure(*args, **kwargs), path)
+
+
+def identify_figure(model: Any, P: np.ndarray, Y: np.ndarray, predictions: np.ndarray,
+                    cv_predictions: np.ndarray | None, title: str,
+                    step_examples: dict[str, Any] | None = None) -> Any:
+    """The identify report (a matplotlib Figure): one row per output.
+
+    Columns: predicted against measured (in-sample and cross-validated, with the identity
+    line, fit % and CV RMSE from the model's metrics); the residual (measured - predicted)
+    against each input; and, when ``step_examples`` has the output, a held-out step
+    response: ``{output: (t, measured, simulated, label)}`` from the transfer function of
+    Eq. 4/6 on a step never used in its fit.
+    """
+    P = np.asarray(P, dtype=float)
+    Y = np.asarray(Y, dtype=float)
+    pred = np.asarray(predictions, dtype=float)
+    outs = model.outputs
+    ins = model.inputs
+    steps = step_examples or {}
+    has_tf = any(ch.name in steps for ch in outs)
+    ncols = 1 + len(ins) + (1 if has_tf else 0)
+    metrics = model.extra.get("metrics", {}) if hasattr(model, "extra") else {}
+    kind = model_label(model)
+    pe = (model.extra.get("position_error") or {}) if hasattr(model, "extra") else {}
+    sub = f"model {kind}, {len(Y)} configurations"
+    if pe.get("fit"):
+        sub += f"; 3-D RMS {pe['fit']['rms']:.2f} {pe.get('unit', '')}"
+        if pe.get("cross_validated"):
+            sub += f" (cross-validated {pe['cross_validated']['rms']:.2f})"
+    fig, axes = new_figure(len(outs), ncols, title, sub,
+                           size=(3.3 * ncols + 1.5, 3.2 * len(outs) + 0.8))
+    for i, ch in enumerate(outs):
+        unit = f" [{ch.unit}]" if ch.unit else ""
+        m = metrics.get(ch.name, {})
+        ax = axes[i, 0]
+        lo = float(np.nanmin([Y[:, i].min(), pred[:, i].min()]))
+        hi = float(np.nanmax([Y[:, i].max(), pred[:, i].max()]))
+        ax.plot([lo, hi], [lo, hi], color=COLORS["link"], lw=1, zorder=1)
+        if cv_predictions is not None:
+            ax.scatter(Y[:, i], np.asarray(cv_predictions)[:, i], s=8, color=COLORS["cv"],
+                       alpha=0.6, label="cross-validated", zorder=2)
+        ax.scatter(Y[:, i], pred[:, i], s=8, color=COLORS["achieved"], label="fit", zorder=3)
+        ax.set_aspect("equal", adjustable="datalim")
+        head = f"{ch.name}: fit {m.get('fit_percent', float('nan')):.1f} %"
+        if m.get("cv_rmse") is not None:
+            head += f", CV RMSE {m['cv_rmse']:.2f}{unit.strip(' []') and ' ' + ch.unit}"
+        style_axes(ax, head, f"measured {ch.name}{unit}", f"predicted {ch.name}{unit}",
+                   legend_loc="upper left")
+        res = Y[:, i] - pred[:, i]
+        for j, inp in enumerate(ins):
+            ax = axes[i, 1 + j]
+            ax.axhline(0.0, color=COLORS["link"], lw=1)
+            ax.scatter(P[:, j], res, s=6, color=COLORS["achieved"], alpha=0.7)
+            if cv_predictions is not None:
+                ax.scatter(P[:, j], Y[:, i] - np.asarray(cv_predictions)[:, i], s=4,
+                           color=COLORS["cv"], alpha=0.35)
+            iu = f" [{inp.unit}]" if inp.unit else ""
+            style_axes(ax, f"{ch.name} residual vs {inp.name}", f"{inp.name}{iu}",
+                       f"measured - predicted{unit}" if j == 0 else "", legend=False)
+        if has_tf:
+            ax = axes[i, -1]
+            if ch.name in steps:
+                t, meas, sim, label = steps[ch.name]
+                ax.plot(t, meas, color=COLORS["measured"], lw=1, label="measured")
+                ax.plot(t, sim, color=COLORS["model"], lw=1.5, label="transfer function")
+                style_axes(ax, f"{ch.name}: held-out step {label}", "time since command [s]",
+                           f"{ch.name}{unit}", legend_loc="best")
+            else:
+                ax.set_visible(False)
+    return fig

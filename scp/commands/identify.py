@@ -165,7 +165,8 @@ def identify_dataset(dataset_path: str, outputs: list[str] | None = None, folds:
 
 
 def transfer_function_section(transients_path: str, model: Any,
-                              max_transients: int | None = None) -> dict[str, Any]:
+                              max_transients: int | None = None,
+                              examples: dict[str, Any] | None = None) -> dict[str, Any]:
     """Fit Eq. 4/6 transfer functions to recorded transients (see scp.identify.tfest)."""
     from scp.errors import InputError
 
@@ -174,11 +175,11 @@ def transfer_function_section(transients_path: str, model: Any,
     except ImportError:
         raise InputError(f"{transients_path}: transfer-function estimation "
                          f"(scp.identify.tfest) is not available in this build") from None
-    return _transfer_functions(transients_path, model, max_transients)
+    return _transfer_functions(transients_path, model, max_transients, examples)
 
 
-def _transfer_functions(path: str, model: Any, max_transients: int | None = None
-                        ) -> dict[str, Any]:
+def _transfer_functions(path: str, model: Any, max_transients: int | None = None,
+                        examples: dict[str, Any] | None = None) -> dict[str, Any]:
     """Per output, the MISO transfer functions of Eq. 6, X(s) = sum_j G_xj(s) P_j(s), fitted
     by output-error minimisation (scp.identify.tfest) on alternate step transients and scored
     on the others; order 1..3 chosen by held-out fit. Each G_xj's DC gain G_xj(0) is set
@@ -196,7 +197,7 @@ def _transfer_functions(path: str, model: Any, max_transients: int | None = None
         for i, ch in enumerate(model.outputs):
             bar.update(task, status=ch.name)
             outputs[ch.name] = _output_transfer_functions(tfest, frame, path, model, i, notes,
-                                                          max_transients)
+                                                          max_transients, examples)
             bar.advance(task)
     return {
         "method": "continuous-time MISO transfer functions (Eq. 4, 6) by output-error "
@@ -211,9 +212,12 @@ def _transfer_functions(path: str, model: Any, max_transients: int | None = None
 
 
 def _output_transfer_functions(tfest: Any, frame: Any, path: str, model: Any, i: int,
-                               notes: list[str], max_transients: int | None = None
-                               ) -> dict[str, Any]:
-    """One output's section: order, held-out fit, and per input G_xj with its DC gain."""
+                               notes: list[str], max_transients: int | None = None,
+                               examples: dict[str, Any] | None = None) -> dict[str, Any]:
+    """One output's section: order, held-out fit, and per input G_xj with its DC gain.
+
+    ``examples`` (for the identify report) receives, per output, the held-out step with the
+    largest excursion: ``(t, measured, simulated, label)``."""
     import math
     import warnings
 
@@ -261,6 +265,11 @@ def _output_transfer_functions(tfest: Any, frame: Any, path: str, model: Any, i:
             msg = f"transfer function {ch.name}: {w.message}"
             if msg not in notes:
                 notes.append(msg)
+    if examples is not None and val:
+        big = max(val, key=lambda sg: float(np.max(np.abs(sg.y - sg.y0))))
+        sim = tf.simulate(big)
+        examples[ch.name] = (big.t, big.y, sim,
+                             f"(fit {tfest.fit_percent(big.y, sim):.0f} %)")
     dc = tf.dc_gains
     per_input: dict[str, Any] = {}
     for j, name in enumerate(names):
@@ -397,10 +406,14 @@ def _summary_tables(data: Any, fit: Any, model: Any) -> None:
 @click.option("--max-transients", default=None, type=click.IntRange(min=2), metavar="N",
               help="Fit the transfer functions on N evenly spaced step transients "
                    "(default: all).")
+@click.option("--report", default=None, type=click.Path(dir_okay=False, path_type=str),
+              metavar="FIT.png",
+              help="Draw the fit: predicted vs measured per output (with CV error), "
+                   "residuals against each input, held-out step responses (--transients).")
 @click.option("--json", "as_json", is_flag=True, help="Print the fit as JSON on stdout.")
 def command(dataset: str, output: str, outputs: str | None, folds: int, seed: int,
             basis: str, threshold: str, transients: str | None, max_transients: int | None,
-            as_json: bool) -> None:
+            report: str | None, as_json: bool) -> None:
     """Fit the quasi-static model (Eq. 5) to DATASET and write it to --output."""
     from rich.markup import escape
 
@@ -410,15 +423,26 @@ def command(dataset: str, output: str, outputs: str | None, folds: int, seed: in
 
     if folds < 2:
         raise InputError(f"option '--folds': must be at least 2, got {folds}")
+    if report is not None and not report.lower().endswith(".png"):
+        raise InputError(f"--report {report}: the report is a .png file")
     data, fit, model = identify_dataset(dataset, _parse_outputs(outputs), folds, seed, basis,
                                         _parse_threshold(threshold))
     made_from: dict[str, Any] = {"dataset": dataset}
+    examples: dict[str, Any] | None = {} if report is not None else None
     if transients is not None:
         model.extra["transfer_functions"] = transfer_function_section(transients, model,
-                                                                      max_transients)
+                                                                      max_transients, examples)
         model.extra["warnings"].extend(model.extra["transfer_functions"].pop("warnings", []))
         made_from["transients"] = transients
     doc = save_model(output, model, inputs=made_from)
+    if report is not None:
+        from pathlib import Path
+
+        from scp.report import identify_png
+
+        identify_png(report, model, data.P, data.Y, fit.predictions, fit.cv_predictions,
+                     f"identification of {Path(output).name} from {Path(dataset).name}",
+                     examples)
     for w in model.extra["warnings"]:
         console.warn(escape(w))
     _summary_tables(data, fit, model)

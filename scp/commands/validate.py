@@ -22,6 +22,12 @@ import numpy as np
 from scp.errors import InputError
 
 
+def model_label(model: Any) -> str:
+    from scp.report import model_label as label
+
+    return label(model)
+
+
 def _siblings(output: str) -> tuple[Path, Path, Path]:
     out = Path(output)
     if out.suffix.lower() != ".parquet":
@@ -103,7 +109,7 @@ def _model_only(model_path: str, dataset: str, output: str, as_json: bool, plot:
     png_args = dict(target=measured, achieved=predicted, truth=None,
                     reachable=np.ones(len(table), dtype=bool), summary=summary,
                     title=f"model {Path(model_path).name} on {Path(dataset).name}",
-                    achieved_label="predicted")
+                    achieved_label="predicted", model_kind=model_label(model))
     _write_outputs(table, summary, out, yaml_path, png_path, inputs, png_args, plot)
     if as_json:
         from scp.console import emit_json
@@ -217,7 +223,7 @@ def run_validation(rig: str, calibration: str, model_path: str, output: str,
         inputs["targets"] = targets
     png_args = dict(target=T, achieved=measured, truth=truth, reachable=sol.reachable,
                     summary=summary, title=f"validation of {Path(model_path).name} on "
-                    f"{cfg.name} ({len(T)} targets)")
+                    f"{cfg.name} ({len(T)} targets)", model_kind=model_label(model))
     _write_outputs(frame, summary, out, yaml_path, png_path, inputs, png_args, plot)
     if show_progress is not False:
         con.print(f"wrote {out}, {yaml_path}" + (f", {png_path}" if plot else ""))
