@@ -232,10 +232,21 @@ def read_yaml(path: str | os.PathLike, kind: str) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------- field helpers
+def near_miss(key: str, present: Any) -> str:
+    """' (found 'gian': misspelt?)' when a present key is a near miss of ``key``, else ''."""
+    import difflib
+
+    close = difflib.get_close_matches(key, [str(k) for k in present if k != key], n=1,
+                                      cutoff=0.7)
+    return f" (found '{close[0]}': misspelt?)" if close else ""
+
+
 def field(doc: Mapping[str, Any], key: str, path: str | os.PathLike, where: str = "") -> Any:
-    """Return ``doc[key]`` or fail naming the file and field."""
+    """Return ``doc[key]`` or fail naming the file and field: "field 'gain' is missing",
+    with the near miss when there is one ("(found 'gian': misspelt?)")."""
     if not isinstance(doc, Mapping) or key not in doc:
-        raise InputError(f"{path}: field '{where}{key}' is missing")
+        hint = near_miss(key, doc) if isinstance(doc, Mapping) else ""
+        raise InputError(f"{path}: field '{where}{key}' is missing{hint}")
     return doc[key]
 
 

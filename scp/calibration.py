@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from scp.artefacts import as_float, read_yaml
+from scp.artefacts import field as field_
 from scp.errors import InputError, RigFault
 from scp.rig.base import POSE_FIELDS, Samples
 
@@ -66,10 +67,10 @@ class Calibration:
     def load(cls, path: str | os.PathLike) -> Calibration:
         path = Path(path)
         doc = read_yaml(path, "calibration")
-        rig = doc.get("rig")
+        rig = field_(doc, "rig", path)
         if not isinstance(rig, dict) or not isinstance(rig.get("name"), str):
             raise InputError(f"{path}: field 'rig' must be a mapping with the rig's 'name'")
-        sensors_doc = doc.get("sensors")
+        sensors_doc = field_(doc, "sensors", path)
         if not isinstance(sensors_doc, dict) or not sensors_doc:
             raise InputError(f"{path}: field 'sensors' must map each sensor to its reference")
         names, mean, std, drift, count = [], [], [], [], []

@@ -30,7 +30,8 @@ from typing import Any
 
 import numpy as np
 
-from scp.artefacts import as_float, read_yaml, write_yaml
+from scp.artefacts import as_float, near_miss, read_yaml, write_yaml
+from scp.artefacts import field as field_
 from scp.basis import Basis
 from scp.errors import InputError
 
@@ -148,7 +149,7 @@ def parse_channels(doc: Any, path: str | os.PathLike, key: str, bounds: bool,
     metadata (label 'metadata field'): names, units and, with ``bounds``, min and max."""
     items = doc.get(key)
     if items is None:
-        raise InputError(f"{path}: {label} '{key}' is missing")
+        raise InputError(f"{path}: {label} '{key}' is missing{near_miss(key, doc)}")
     if not isinstance(items, list) or not items:
         raise InputError(f"{path}: {label} '{key}' must be a non-empty list")
     out: list[Channel] = []
@@ -211,8 +212,8 @@ def model_from_doc(doc: dict[str, Any], path: str | os.PathLike = "<model>") -> 
     elif "basis" in doc:
         raise InputError(f"{path}: field 'basis' is only read with kind: basis")
     n_cols = len(inputs) if basis is None else basis.n_features
-    gain = _matrix(doc.get("gain"), (len(outputs), n_cols), path, "gain")
-    offset = _matrix(doc.get("offset"), (len(outputs),), path, "offset")
+    gain = _matrix(field_(doc, "gain", path), (len(outputs), n_cols), path, "gain")
+    offset = _matrix(field_(doc, "offset", path), (len(outputs),), path, "offset")
     extra = {k: v for k, v in doc.items() if k not in _CORE_KEYS}
     return Model(inputs, outputs, gain, offset, extra, basis)
 

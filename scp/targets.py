@@ -59,26 +59,28 @@ def _column_for(columns: list[str], ch: Channel, path: Path) -> str:
 
 
 def _finite_matrix(rows: list[list[Any]], path: Path, outputs: list[Channel],
-                   label: str = "row") -> np.ndarray:
+                   label: str = "row", numbers: list[int] | None = None) -> np.ndarray:
+    """``numbers``: what to call each row in messages (a CSV's line numbers); default 1.."""
     out = np.empty((len(rows), len(outputs)))
     for i, row in enumerate(rows):
+        n = numbers[i] if numbers is not None else i + 1
         for j, (ch, v) in enumerate(zip(outputs, row, strict=True)):
             if isinstance(v, bool):
                 v = None
             try:
                 f = float(v)
             except (TypeError, ValueError):
-                raise InputError(f"{path}: {label} {i + 1}, field '{ch.name}': {v!r} is not a "
+                raise InputError(f"{path}: {label} {n}, field '{ch.name}': {v!r} is not a "
                                  "number") from None
             if not math.isfinite(f):
-                raise InputError(f"{path}: {label} {i + 1}, field '{ch.name}': {v!r} is not "
+                raise InputError(f"{path}: {label} {n}, field '{ch.name}': {v!r} is not "
                                  "finite")
             out[i, j] = f
     return out
 
 
 def _from_yaml(path: Path, outputs: list[Channel]) -> tuple[np.ndarray, list[str]]:
-    doc = load_yaml_file(path)
+    doc = load_yaml_file(path, "scp.targets/1")
     if isinstance(doc, dict):
         if "schema" in doc:
             check_schema(path, doc["schema"], "targets")
@@ -117,12 +119,29 @@ def _from_yaml(path: Path, outputs: list[Channel]) -> tuple[np.ndarray, list[str
     return _finite_matrix(rows, path, outputs, "target"), names
 
 
+def _delimiter(header_line: str) -> str:
+    """The CSV's separator: ',' unless the header has none and ';' or a tab instead (a
+    spreadsheet's "CSV" in a locale with a decimal comma)."""
+    counts = {d: header_line.count(d) for d in (",", ";", "\t")}
+    best = max(counts, key=lambda d: counts[d])
+    return best if counts[best] and counts[","] == 0 else ","
+
+
 def _from_csv(path: Path, outputs: list[Channel]) -> tuple[np.ndarray, list[str]]:
+    from scp.artefacts import sniff
+
+    if sniff(path) == "parquet":
+        raise InputError(f"{path}: is a Parquet file, expected CSV targets (text)")
     try:
         with open(path, newline="", encoding="utf-8") as fh:
-            reader = csv.reader(fh)
+            first = fh.readline()
+            fh.seek(0)
+            reader = csv.reader(fh, delimiter=_delimiter(first))
             header = next(reader, None)
-            body = [r for r in reader if any(s.strip() for s in r)]
+            body = []  # (the file's line number, fields): the header is line 1
+            for r in reader:
+                if any(s.strip() for s in r):
+                    body.append((reader.line_num, r))
     except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise InputError(f"{path}: cannot read CSV: {exc}") from None
     if not header:
@@ -131,21 +150,33 @@ def _from_csv(path: Path, outputs: list[Channel]) -> tuple[np.ndarray, list[str]
     header = [h.strip() for h in header]
     cols = [header.index(_column_for(header, ch, path)) for ch in outputs]
     name_col = header.index("name") if "name" in header else None
-    rows, names = [], []
-    for i, r in enumerate(body):
+    rows, names, lines = [], [], []
+    for line, r in body:
         if len(r) != len(header):
-            raise InputError(f"{path}: line {i + 2} has {len(r)} fields, header has "
+            raise InputError(f"{path}: line {line} has {len(r)} fields, header has "
                              f"{len(header)}")
         rows.append([r[c].strip() for c in cols])
-        names.append(r[name_col].strip() if name_col is not None else f"t{i + 1}")
+        names.append(r[name_col].strip() if name_col is not None else f"t{len(rows)}")
+        lines.append(line)
     if not rows:
         raise InputError(f"{path}: no targets (only a header)")
-    return _finite_matrix(rows, path, outputs, "line"), names
+    return _finite_matrix(rows, path, outputs, "line", lines), names
 
 
 def _from_parquet(path: Path, outputs: list[Channel]) -> tuple[np.ndarray, list[str]]:
     import pyarrow.parquet as pq
 
+    from scp.artefacts import read_parquet_meta
+
+    try:
+        found = read_parquet_meta(path, "targets").get("schema")
+    except InputError as exc:
+        if "no scp metadata" not in str(exc):
+            raise
+        found = None  # a plain Parquet table of targets
+    if found is not None and not str(found).startswith("scp.targets/"):
+        raise InputError(f"{path}: is a '{found}' artefact, not targets (give a table with "
+                         f"columns {', '.join(c.column for c in outputs)}, or scp.targets/1)")
     try:
         frame = pq.read_table(path).to_pandas()
     except Exception as exc:

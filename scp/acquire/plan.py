@@ -78,6 +78,7 @@ from typing import Any
 import numpy as np
 
 from scp.artefacts import as_float, read_yaml, sha256_file
+from scp.artefacts import field as field_
 from scp.errors import InputError
 
 #: above this many configurations the exact (matching) cover is replaced by the greedy one
@@ -303,7 +304,7 @@ def load_plan(path: str | os.PathLike) -> Plan:
     name = doc.get("name", path.stem)
     if not isinstance(name, str):
         raise InputError(f"{path}: field 'name' must be a string")
-    design = doc.get("design")
+    design = field_(doc, "design", path)
     if isinstance(design, dict):
         design = [design]
     if not isinstance(design, list) or not design or not all(isinstance(d, dict) for d in design):

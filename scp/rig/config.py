@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from scp.artefacts import as_float, read_yaml, sha256_file
+from scp.artefacts import field as field_
 from scp.errors import InputError
 from scp.rig.guard import GuardedRig
 
@@ -64,16 +65,16 @@ def _per_actuator(value: Any, n: int, path: Path, name: str) -> np.ndarray:
 def load_rig_config(path: str | os.PathLike) -> RigConfig:
     path = Path(path)
     doc = read_yaml(path, "rig")
-    name = doc.get("name")
+    name = field_(doc, "name", path)
     if not isinstance(name, str) or not name:
         raise InputError(f"{path}: field 'name' must be a non-empty string")
     kind = doc.get("kind", "sim")
     if kind not in RIG_KINDS:
         raise InputError(f"{path}: field 'kind' is {kind!r}; known kinds: {', '.join(RIG_KINDS)}")
-    act = doc.get("actuators")
+    act = field_(doc, "actuators", path)
     if not isinstance(act, dict):
         raise InputError(f"{path}: field 'actuators' must be a mapping with 'names'")
-    names = act.get("names")
+    names = field_(act, "names", path, "actuators.")
     if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
         raise InputError(f"{path}: field 'actuators.names' must be a list of names")
     if len(set(names)) != len(names):
