@@ -45,8 +45,23 @@ def emit_json(obj: Any) -> None:
     sys.stdout.flush()
 
 
+#: seconds between the plain progress lines written when stderr is not a terminal
+PLAIN_INTERVAL_S = 10.0
+
+
 def progress(enabled: bool | None = None, transient: bool = False) -> Any:
-    """A rich Progress with bar, counts and ETA; disabled when stderr is not a terminal."""
+    """A progress display with the rich Progress interface (``add_task``, ``update``,
+    ``advance``, a context manager).
+
+    ``enabled=None`` (the default): a rich bar with counts and ETA when stderr is a
+    terminal, otherwise :class:`PlainProgress`, one plain line every ``PLAIN_INTERVAL_S``
+    (so a log shows that a long command is alive and when it will end). ``True``: the rich
+    bar. ``False``: nothing at all (``--json``, benchmarks)."""
+    con = console()
+    if enabled is None:
+        if not con.is_terminal:
+            return PlainProgress(con)
+        enabled = True
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -55,9 +70,82 @@ def progress(enabled: bool | None = None, transient: bool = False) -> Any:
         TimeRemainingColumn,
     )
 
-    con = console()
-    if enabled is None:
-        enabled = con.is_terminal
     return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                     TextColumn("{task.fields[status]}"), TimeRemainingColumn(),
                     console=con, disable=not enabled, transient=transient)
+
+
+def _clock(seconds: float) -> str:
+    s = int(round(max(seconds, 0.0)))
+    if s >= 3600:
+        return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
+    return f"{s // 60}:{s % 60:02d}"
+
+
+class PlainProgress:
+    """The rich Progress interface as plain lines on stderr, at most one every
+    ``interval`` seconds per task: ``sweep demo: 120/729 (16 %), 0:31 elapsed, ETA 2:38;
+    status``. Once a task has printed, its final state is printed on exit."""
+
+    def __init__(self, con: Any = None, interval: float | None = None,
+                 clock: Any = None) -> None:
+        import time
+
+        self.console = con if con is not None else console()
+        self.interval = PLAIN_INTERVAL_S if interval is None else float(interval)
+        self._now = clock or time.monotonic
+        self._tasks: dict[int, dict[str, Any]] = {}
+
+    def __enter__(self) -> PlainProgress:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        for tid, t in self._tasks.items():
+            if t["printed"] and t["last_line"] != t["done"]:
+                self._line(tid, final=True)
+
+    def add_task(self, description: str, total: float | None = None, completed: float = 0,
+                 **fields: Any) -> int:
+        tid = len(self._tasks)
+        now = self._now()
+        self._tasks[tid] = {"description": description, "total": total, "done": completed,
+                            "start_done": completed, "start": now, "last": now,
+                            "printed": False, "last_line": None, "fields": dict(fields)}
+        return tid
+
+    def update(self, task_id: int, *, advance: float | None = None,
+               completed: float | None = None, total: float | None = None,
+               description: str | None = None, **fields: Any) -> None:
+        t = self._tasks[task_id]
+        if total is not None:
+            t["total"] = total
+        if completed is not None:
+            t["done"] = completed
+        if advance:
+            t["done"] += advance
+        if description is not None:
+            t["description"] = description
+        t["fields"].update(fields)
+        if self._now() - t["last"] >= self.interval:
+            self._line(task_id)
+
+    def advance(self, task_id: int, advance: float = 1) -> None:
+        self.update(task_id, advance=advance)
+
+    def _line(self, task_id: int, final: bool = False) -> None:
+        t = self._tasks[task_id]
+        now = self._now()
+        t["last"], t["printed"], t["last_line"] = now, True, t["done"]
+        elapsed = now - t["start"]
+        done, total = t["done"], t["total"]
+        parts = [f"{t['description']}: {done:g}" + (f"/{total:g}" if total else "")]
+        if total:
+            parts[0] += f" ({100.0 * done / total:.0f} %)"
+        parts.append(f"{_clock(elapsed)} elapsed")
+        rate_done = done - t["start_done"]
+        if total and not final and rate_done > 0:
+            parts.append(f"ETA {_clock(elapsed / rate_done * (total - done))}")
+        line = ", ".join(parts)
+        status = str(t["fields"].get("status") or "")
+        self.console.print(line + (f"; {status}" if status else ""), markup=False,
+                           highlight=False)
