@@ -36,6 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from scp.acquire.plan import format_duration, load_plan, order_passes, schedule  # noqa: E402
+from scp.acquire.session import sweep  # noqa: E402
 from scp.acquire.sweep import (  # noqa: E402
     Journal,
     SweepRunner,
@@ -44,7 +45,6 @@ from scp.acquire.sweep import (  # noqa: E402
     resolve_settle,
 )
 from scp.calibration import Calibration  # noqa: E402
-from scp.commands.sweep import run_sweep  # noqa: E402
 from scp.rig.config import load_rig_config, open_rig  # noqa: E402
 
 
@@ -64,8 +64,8 @@ def calibrate(tmp: Path) -> tuple[Path, Path]:
 def bench_demo(tmp: Path, rig: Path, cal: Path) -> None:
     plan = ROOT / "configs" / "sweeps" / "demo.yaml"
     w0, c0 = time.perf_counter(), time.process_time()
-    s = run_sweep(str(rig), str(cal), str(plan), str(tmp / "demo.parquet"),
-                  transients=str(tmp / "demo-transients.parquet"), show_progress=False)
+    s = sweep(str(rig), str(cal), str(plan), str(tmp / "demo.parquet"),
+                  transients=str(tmp / "demo-transients.parquet")).summary
     wall, cpu = time.perf_counter() - w0, time.process_time() - c0
     print(f"demo plan ({plan.name}): {s['configurations']} configurations x {s['repeats']} "
           f"repeats = {s['trials']} trials in {s['passes']} passes")

@@ -33,6 +33,11 @@ from scp.errors import InputError
 
 DEGREES = (1, 2, 3)
 
+#: the bases ``scp identify --basis`` and :func:`scp.identify` accept, and the degrees each
+#: lets the cross-validated selection choose from (``affine`` is Eq. 5 itself)
+BASES = ("affine", "quadratic", "cubic", "auto")
+BASIS_DEGREES = {"affine": (1,), "quadratic": (2,), "cubic": (3,), "auto": (1, 2, 3)}
+
 
 @dataclass(frozen=True)
 class Basis:

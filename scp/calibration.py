@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from scp.artefacts import as_float, read_yaml
+from scp.artefacts import as_float, read_yaml, write_yaml
 from scp.errors import InputError, RigFault
 from scp.rig.base import POSE_FIELDS, Samples
 
@@ -60,6 +60,8 @@ class Calibration:
     rate_hz: float
     path: Path | None = None
     doc: dict[str, Any] = field(default_factory=dict)
+    #: role -> path of the artefacts it was made from (the rig config), for :meth:`save`
+    made_from: dict[str, Any] = field(default_factory=dict)
 
     # ------------------------------------------------------------ reading
     @classmethod
@@ -113,6 +115,22 @@ class Calibration:
                    samples=np.array([e["samples"] for e in entries], int),
                    duration_s=float(body["duration_s"]), rate_hz=float(body["rate_hz"]),
                    path=Path(path) if path is not None else None, doc=dict(body))
+
+    def body(self) -> dict[str, Any]:
+        """The artefact's body (what :func:`calibrate_rig` returns; no header)."""
+        return {"rig": dict(self.rig), "duration_s": float(self.duration_s),
+                "rate_hz": float(self.rate_hz),
+                "sensors": {n: {"mean": [float(v) for v in self.mean[s]],
+                                "std": [float(v) for v in self.std[s]],
+                                "drift_per_s": [float(v) for v in self.drift_per_s[s]],
+                                "samples": int(self.samples[s])}
+                            for s, n in enumerate(self.sensors)}}
+
+    def save(self, path: str | os.PathLike) -> dict[str, Any]:
+        """Write the ``scp.calibration/1`` artefact atomically; returns the document."""
+        doc = write_yaml(path, "calibration", self.body(), inputs=self.made_from or None)
+        self.path = Path(path)
+        return doc
 
     # ------------------------------------------------------------ use
     def check_rig(self, rig_or_config: Any) -> None:
@@ -286,3 +304,29 @@ def calibrate_rig(
         },
     }
     return body
+
+
+def calibrate(rig: Any, duration_s: float = 5.0, settle_s: float = 5.0, *,
+              max_std_mm: float = MAX_STD_MM, max_std_deg: float = MAX_STD_DEG,
+              max_drift_mm_per_s: float = MAX_DRIFT_MM_PER_S,
+              max_drift_deg_per_s: float = MAX_DRIFT_DEG_PER_S,
+              progress: Callable[[float, float], None] | None = None) -> Calibration:
+    """Record the zero reference of an open rig (paper section 2.2): the calibration stage.
+
+    ``rig`` is a GuardedRig from :func:`scp.open_rig`. Vents it, waits ``settle_s``, records
+    ``duration_s`` and returns the :class:`Calibration` (``.save(path)`` writes it). Refused
+    (RigFault) as :func:`calibrate_rig` says."""
+    body = calibrate_rig(rig, duration_s=duration_s, max_std_mm=max_std_mm,
+                         max_std_deg=max_std_deg, max_drift_mm_per_s=max_drift_mm_per_s,
+                         max_drift_deg_per_s=max_drift_deg_per_s, settle_s=settle_s,
+                         progress=progress)
+    cal = Calibration.from_body(body)
+    config = getattr(rig, "config", None)
+    if getattr(config, "path", None) is not None:
+        cal.made_from = {"rig": config.path}
+    return cal
+
+
+def load_calibration(path: str | os.PathLike) -> Calibration:
+    """Read and check a calibration artefact (``Calibration.load``)."""
+    return Calibration.load(path)

@@ -6,8 +6,10 @@ terminal, so logs and CI output stay clean.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
+from collections.abc import Callable, Iterator
 from typing import Any
 
 _console = None
@@ -53,3 +55,27 @@ def progress(enabled: bool | None = None, transient: bool = False) -> Any:
     return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                     TextColumn("{task.fields[status]}"), TimeRemainingColumn(),
                     console=con, disable=not enabled, transient=transient)
+
+
+@contextlib.contextmanager
+def progress_callback(description: str, enabled: bool | None = None,
+                      transient: bool = True) -> Iterator[Callable[[int, int, str], None]]:
+    """A ``progress(done, total, what)`` callback for the core's stage functions, drawn as a
+    rich progress bar (started on the first call, so nothing shows when it is never called;
+    disabled when stderr is not a terminal)."""
+    bar = None
+    task = None
+
+    def report(done: int, total: int, what: str = "") -> None:
+        nonlocal bar, task
+        if bar is None:
+            bar = progress(enabled, transient)
+            bar.start()
+            task = bar.add_task(description, total=total, status="")
+        bar.update(task, total=total, completed=done, **({"status": what} if what else {}))
+
+    try:
+        yield report
+    finally:
+        if bar is not None:
+            bar.stop()

@@ -1,9 +1,18 @@
-"""Exceptions that map to the command line's exit statuses.
+"""Exceptions that map to the command line's exit statuses, and scp's warning categories.
 
 0 success, 1 a run-time fault (rig, tracker), 2 bad usage or bad input,
 3 an unreachable target under ``--strict``. Every message is one line that names
-the file, field or value at fault.
+the file, field or value at fault. The core names its own arguments and fields, never a
+command-line flag: ``InputError(..., argument="duration")`` marks a message about a
+function argument, and the command layer, which knows which flag sets it, says so
+(:func:`scp.commands.flags`).
+
+Warnings (something the user should know, not a failure) are issued with
+:func:`warnings.warn` in a subclass of :class:`ScpWarning`; the CLI collects them and
+prints them as its notes (and the identification stage records them in the model).
 """
+
+from __future__ import annotations
 
 
 class ScpError(Exception):
@@ -12,10 +21,17 @@ class ScpError(Exception):
     exit_code = 1
 
 
-class InputError(ScpError):
-    """Bad usage or bad input (a file, a field, a value): exit status 2."""
+class InputError(ScpError, ValueError):
+    """Bad usage or bad input (a file, a field, a value): exit status 2.
+
+    ``argument``: the name of the function argument the message is about (its first word),
+    so a command line can name its flag instead."""
 
     exit_code = 2
+
+    def __init__(self, message: str, *, argument: str | None = None) -> None:
+        super().__init__(message)
+        self.argument = argument
 
 
 class RigFault(ScpError):
@@ -32,3 +48,16 @@ class Unreachable(ScpError):
     """A target the model cannot reach (reported as a fault only under --strict)."""
 
     exit_code = 3
+
+
+class ScpWarning(UserWarning):
+    """Base class of scp's warnings (issued with :func:`warnings.warn`)."""
+
+
+class DataWarning(ScpWarning):
+    """Something in the data limits what can be identified from it (left-out rows,
+    poorly excited inputs, an ill-conditioned regression)."""
+
+
+class FitWarning(ScpWarning):
+    """A fit that converged poorly or chose a limit (e.g. transfer-function estimation)."""

@@ -123,6 +123,11 @@ class Model:
         J = np.einsum("mf,Nfn->Nmn", self.gain, self.basis.jacobian(p))
         return J[0] if p.ndim == 1 else J
 
+    def save(self, path: str | os.PathLike,
+             made_from: dict[str, Any] | None = None) -> dict[str, Any]:
+        """Write the ``scp.model/1`` artefact atomically (:func:`save_model`)."""
+        return save_model(path, self, inputs=made_from)
+
     def to_doc(self) -> dict[str, Any]:
         doc: dict[str, Any] = {"kind": self.kind}
         if not self.is_affine:

@@ -8,19 +8,28 @@ noise-free equilibrium is recorded too, so model error (predicted - truth) and
 measurement error (measured - truth) can be told apart.
 
 The pure parts (target generation, summaries) take arrays; the runner takes a GuardedRig.
+:func:`validate` is the stage (``scp.validate(rig, calibration, model, targets)``: calling
+this module is calling it, see scp/_stage.py), :func:`validate_dataset` its model-only form.
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from scp._stage import make_stage_module
 from scp.errors import InputError
 from scp.model import Model
 from scp.rig.base import POSE_FIELDS
+
+__all__ = ["Validation", "RandomTargets", "GridTargets", "validate", "validate_dataset",
+           "measure_targets", "summarise", "error_stats", "random_reachable_targets",
+           "plane_grid_targets", "check_model_fits_rig", "output_pose_index"]
 
 PLANES = {"xy": (0, 1, 2), "xz": (0, 2, 1), "yz": (1, 2, 0)}
 
@@ -192,3 +201,218 @@ def summarise(target: np.ndarray, predicted: np.ndarray, measured: np.ndarray,
         summary["model_error"] = error_stats(predicted[use] - truth[use], axis_names)
         summary["measurement_error"] = error_stats(measured[use] - truth[use], axis_names)
     return summary
+
+
+# ---------------------------------------------------------------- the stage
+@dataclass
+class RandomTargets:
+    """``n`` random targets the model can reach (its image of uniform random pressures)."""
+
+    n: int
+    seed: int = 0
+
+
+@dataclass
+class GridTargets:
+    """A grid of ``n_side`` x ``n_side`` targets over a plane (xy, xz, yz) of the model's
+    workspace at ``at`` (default: its mean); the unreachable points are dropped."""
+
+    plane: str
+    n_side: int = 7
+    at: float | None = None
+    seed: int = 0
+
+
+@dataclass
+class Validation:
+    """What :func:`validate` and :func:`validate_dataset` return."""
+
+    frame: Any                     # per target: target, pressures, predicted, measured, errors
+    summary: dict[str, Any]        # error statistics (see :func:`summarise`)
+    made_from: dict[str, Any]      # role -> path of the artefacts it used
+    report: dict[str, Any]         # the arguments of scp.report.validation_png
+
+    def save(self, table: str | os.PathLike, summary: str | os.PathLike,
+             png: str | os.PathLike | None = None) -> None:
+        """Write the ``scp.validation/1`` table, the PNG report (if ``png``) and the
+        ``scp.validation-summary/1`` YAML (which names the other two)."""
+        from scp.artefacts import write_parquet, write_yaml
+
+        write_parquet(table, "validation", self.frame, inputs=self.made_from)
+        if png is not None:
+            from scp.report import validation_png
+
+            validation_png(png, **self.report)
+            self.summary["report_png"] = str(png)
+        self.summary["table"] = str(table)
+        write_yaml(summary, "validation-summary", {"summary": self.summary},
+                   inputs=self.made_from)
+
+
+def _path(obj: Any) -> Any:
+    return getattr(obj, "path", obj)
+
+
+def _resolve_targets(targets: Any, model: Model, lo: np.ndarray, hi: np.ndarray,
+                     solver: Any) -> tuple[np.ndarray, list[str], int, str]:
+    """(targets, names, grid points dropped, description) of any accepted ``targets``."""
+    if isinstance(targets, RandomTargets):
+        T, names = random_reachable_targets(model, lo, hi, int(targets.n), targets.seed)
+        return T, names, 0, f"random {targets.n} (seed {targets.seed})"
+    if isinstance(targets, GridTargets):
+        T, names, dropped = plane_grid_targets(model, lo, hi, targets.plane, targets.n_side,
+                                               targets.at, solver, targets.seed)
+        return T, names, dropped, f"grid {targets.plane}"
+    if isinstance(targets, (str, os.PathLike)):
+        from scp.targets import load_targets
+
+        T, names = load_targets(targets, model.outputs)
+        return T, names, 0, str(targets)
+    from scp.solve.boxlsq import checked_targets
+
+    try:
+        T = checked_targets(np.asarray(targets, dtype=float), len(model.outputs))
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"targets: {exc}") from None
+    return T, [f"t{i + 1}" for i in range(len(T))], 0, "array"
+
+
+def validate(rig: Any, calibration: Any, model: Model | str | os.PathLike, targets: Any, *,
+             mode: str = "least-norm", plan: Any = None, seed: int | None = None,
+             progress: Callable[[int, int, str], None] | None = None,
+             solve_progress: Callable[[int, int, str], None] | None = None) -> Validation:
+    """Validate ``model`` on a rig without feedback: solve each target (Eq. 7-16), command the
+    pressures from a vented rig, measure the settled tip, and summarise the errors.
+
+    ``rig``: an open GuardedRig or a rig config (or its path; opened here after every check,
+    ``seed`` seeding a simulator). ``calibration``: a Calibration or its path. ``model``: a
+    Model or its path. ``targets``: an (N, m) array of the model's outputs, a targets file
+    (YAML, CSV, Parquet), :class:`RandomTargets` or :class:`GridTargets`. ``plan``: take the
+    settling thresholds from this sweep plan (a Plan or its path). Everything that can be
+    refused is refused before the rig moves."""
+    import time
+
+    import pandas as pd
+
+    from scp.acquire.plan import Plan, SettleSpec, load_plan
+    from scp.acquire.sweep import resolve_settle
+    from scp.calibration import Calibration
+    from scp.model import load_model
+    from scp.rig.config import RigConfig, load_rig_config
+    from scp.solve import solution_columns, solve_targets, solver_for
+
+    cfg = getattr(rig, "config", rig)
+    cfg = cfg if isinstance(cfg, RigConfig) else load_rig_config(cfg)
+    cal = calibration if isinstance(calibration, Calibration) else Calibration.load(calibration)
+    cal.check_rig(cfg)
+    model_path = _path(model) if not isinstance(model, Model) else None
+    model = model if isinstance(model, Model) else load_model(model)
+    where = str(model_path) if model_path is not None else "model"
+    out_idx = output_pose_index(model, where)
+    lo, hi = check_model_fits_rig(model, cfg.actuators, cfg.p_min, cfg.p_max, where)
+    bounds = {"min": {c.name: float(v) for c, v in zip(model.inputs, lo, strict=True)},
+              "max": {c.name: float(v) for c, v in zip(model.inputs, hi, strict=True)}}
+    solver = solver_for(model, bounds["min"], bounds["max"])
+    T, names, dropped, source = _resolve_targets(targets, model, lo, hi, solver)
+    sol = solve_targets(solver, T, mode, None if model.is_affine else solve_progress)
+    spec = plan if isinstance(plan, Plan) else (load_plan(plan) if plan else None)
+    settle = spec.settle if spec is not None else SettleSpec()
+    tip_only = None if settle.sensors == "all" else np.array([len(cfg.sensors) - 1])
+    settle = resolve_settle(settle, cal.std, cal.rate_hz, tip_only)
+    overrides: dict[str, Any] = {}
+    if seed is not None:
+        if cfg.kind != "sim":
+            raise InputError(f"--seed applies to the sim rig only; {cfg.path} is kind "
+                             f"{cfg.kind!r}")
+        overrides["seed"] = int(seed)
+
+    wall0 = time.perf_counter()
+
+    def on_target(i: int, res: TargetResult) -> None:
+        if progress is not None:
+            progress(i + 1, len(T), "" if res.measured is None else
+                     f"last error {np.linalg.norm(res.measured - T[i]):.2f} mm")
+
+    if progress is not None:
+        progress(0, len(T), "")
+    if hasattr(rig, "command"):  # an open GuardedRig
+        results = measure_targets(rig, cal.zero, settle, sol.pressures, out_idx, on_target)
+    else:
+        from scp.rig.config import open_rig
+
+        with open_rig(cfg, **overrides) as grig:
+            results = measure_targets(grig, cal.zero, settle, sol.pressures, out_idx,
+                                      on_target)
+    wall = time.perf_counter() - wall0
+
+    m = len(model.outputs)
+    measured = np.array([r.measured if r.measured is not None else np.full(m, np.nan)
+                         for r in results])
+    settled = np.array([r.settled for r in results])
+    has_truth = all(r.truth is not None for r in results)
+    truth = np.array([r.truth for r in results]) if has_truth else None
+    axis = [ch.name for ch in model.outputs]
+    summary = summarise(T, sol.predicted, measured, truth, sol.reachable, settled, axis)
+    summary.update({"kind": "rig", "rig": cfg.name, "mode": mode, "wall_s": round(wall, 2),
+                    "grid_dropped_unreachable": dropped, "targets_source": source})
+    cols = solution_columns(model, sol, T, names)
+    for j, ch in enumerate(model.outputs):
+        cols[f"measured_{ch.column}"] = measured[:, j]
+        cols[f"error_{ch.column}"] = measured[:, j] - T[:, j]
+        if truth is not None:
+            cols[f"truth_{ch.column}"] = truth[:, j]
+    cols["error_3d_mm"] = np.linalg.norm(measured - T, axis=1)
+    if truth is not None:
+        cols["truth_error_3d_mm"] = np.linalg.norm(truth - T, axis=1)
+        cols["model_error_3d_mm"] = np.linalg.norm(sol.predicted - truth, axis=1)
+    cols["settled"] = settled
+    cols["settle_time_s"] = [np.nan if r.settle_time_s is None else r.settle_time_s
+                             for r in results]
+    made_from = {k: v for k, v in (("rig", cfg.path), ("calibration", cal.path),
+                                   ("model", model_path)) if v is not None}
+    if isinstance(targets, (str, os.PathLike)):
+        made_from["targets"] = targets
+    name = Path(model_path).name if model_path is not None else "the model"
+    report = dict(target=T, achieved=measured, truth=truth, reachable=sol.reachable,
+                  summary=summary,
+                  title=f"validation of {name} on {cfg.name} ({len(T)} targets)")
+    return Validation(pd.DataFrame(cols), summary, made_from, report)
+
+
+def validate_dataset(model: Model | str | os.PathLike, dataset: str | os.PathLike
+                     ) -> Validation:
+    """Model-only validation on a (held-out) dataset: the model's prediction at each measured
+    configuration against the measured pose; no rig."""
+    from scp.artefacts import read_parquet
+    from scp.identify.affine import point_errors, predict_dataset
+    from scp.model import load_model
+
+    model_path = _path(model) if not isinstance(model, Model) else None
+    model = model if isinstance(model, Model) else load_model(model)
+    frame, _ = read_parquet(dataset, "dataset")
+    if "n_kept" in frame.columns:
+        frame = frame.loc[frame["n_kept"].to_numpy() > 0]
+    errs = point_errors(model, frame, str(dataset))
+    pred = predict_dataset(model, frame, str(dataset))
+    cols = [ch.column for ch in model.outputs if f"{ch.column}_err" in errs.columns]
+    names = [c.split("_")[0] for c in cols]
+    measured = frame[cols].to_numpy(dtype=float)
+    predicted = pred[cols].to_numpy(dtype=float)
+    table = frame[[ch.column for ch in model.inputs]].reset_index(drop=True).copy()
+    for j, c in enumerate(cols):
+        table[f"measured_{c}"] = measured[:, j]
+        table[f"predicted_{c}"] = predicted[:, j]
+        table[f"error_{c}"] = predicted[:, j] - measured[:, j]
+    table["error_3d_mm"] = np.linalg.norm(predicted - measured, axis=1)
+    summary = {"kind": "model-only", "targets": int(len(table)),
+               "error": error_stats(predicted - measured, names)}
+    made_from = {k: v for k, v in (("model", model_path), ("dataset", dataset))
+                 if v is not None}
+    name = Path(model_path).name if model_path is not None else "the model"
+    report = dict(target=measured, achieved=predicted, truth=None,
+                  reachable=np.ones(len(table), dtype=bool), summary=summary,
+                  title=f"model {name} on {Path(dataset).name}", achieved_label="predicted")
+    return Validation(table, summary, made_from, report)
+
+
+make_stage_module(__name__, "scp.validate:validate")

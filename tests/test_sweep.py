@@ -299,7 +299,7 @@ def test_cli_plan_beyond_limits_is_refused_before_anything_moves(tmp_path, cal):
 
 def test_refusals_happen_before_the_rig_is_opened(tmp_path, cal, monkeypatch):
     import scp.rig.config as config
-    from scp.commands.sweep import run_sweep
+    from scp.acquire.session import sweep as run_sweep
     from scp.errors import InputError
 
     def no_rig(*a, **k):
@@ -452,8 +452,8 @@ def test_sim_jump_zone_readings_are_caught(tmp_path, cal):
     """Configurations that put segment 1's tip in the tracker's jump zone: some trials are
     millimetres off, yet every configuration's kept mean is within the static distortion
     (< 1 mm) of the simulator's noise-free equilibrium."""
+    from scp.acquire.session import sweep as run_sweep
     from scp.calibration import Calibration
-    from scp.commands.sweep import run_sweep
     from scp.rig.config import open_rig
 
     plan = tmp_path / "zone.yaml"
@@ -469,7 +469,7 @@ repeats: 5
 """)
     rig = str(cal.parent / "rig.yaml")
     out = tmp_path / "z.parquet"
-    run_sweep(rig, str(cal), str(plan), str(out), seed=2, show_progress=False)
+    run_sweep(rig, str(cal), str(plan), str(out), seed=2)
     ds, _ = read_parquet(out, "dataset")
     trials = Journal.open_existing(tmp_path / "z.parquet.journal").trials()
     c = Calibration.load(cal)

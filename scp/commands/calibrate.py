@@ -19,7 +19,7 @@ from scp.calibration import (
     MAX_DRIFT_MM_PER_S,
     MAX_STD_DEG,
     MAX_STD_MM,
-    calibrate_rig,
+    calibrate,
 )
 from scp.errors import InputError
 from scp.rig.base import POSE_FIELDS
@@ -69,8 +69,6 @@ def command(rig_path: Path, out_path: Path, duration: float, settle: float, seed
     if not parent.is_dir():
         raise InputError(f"{out_path}: output folder {parent} does not exist")
 
-    from scp.artefacts import write_yaml
-
     with open_rig(cfg, **overrides) as rig:
         with console.progress(transient=True) as prog:
             task = prog.add_task(f"calibrating {cfg.name}", total=duration, status="vented")
@@ -78,11 +76,11 @@ def command(rig_path: Path, out_path: Path, duration: float, settle: float, seed
             def report(done: float, total: float) -> None:
                 prog.update(task, completed=done, status=f"{done:.1f}/{total:g} s")
 
-            body = calibrate_rig(rig, duration_s=duration, max_std_mm=max_std_mm,
-                                 max_std_deg=max_std_deg, max_drift_mm_per_s=max_drift_mm_per_s,
-                                 max_drift_deg_per_s=max_drift_deg_per_s, settle_s=settle,
-                                 progress=report)
-    write_yaml(out_path, "calibration", body, inputs={"rig": cfg.path})
+            cal = calibrate(rig, duration, settle, max_std_mm=max_std_mm,
+                            max_std_deg=max_std_deg, max_drift_mm_per_s=max_drift_mm_per_s,
+                            max_drift_deg_per_s=max_drift_deg_per_s, progress=report)
+    cal.save(out_path)
+    body = cal.body()
     _summary(out_path, cfg.name, body)
     if as_json:
         console.emit_json({"calibration": str(out_path), "rig": body["rig"],

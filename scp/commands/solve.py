@@ -31,23 +31,6 @@ def _table(headers: list[str], rows: list[list[str]], right: set[int]) -> list[s
     return [line(headers), "  ".join("-" * w for w in widths)] + [line(r) for r in rows]
 
 
-def solve_many(solver, T: np.ndarray, mode: str, show_progress: bool, chunk: int = 32):
-    """All targets at once, or (a slow solver, e.g. for a basis model) in chunks with a
-    progress bar on stderr; the answers are the same."""
-    if not show_progress or len(T) <= chunk:
-        return solver.solve(T, mode)
-    from scp.console import progress
-    from scp.solve import Solutions
-
-    parts = []
-    with progress(transient=True) as bar:
-        task = bar.add_task("solving", total=len(T), status="")
-        for i in range(0, len(T), chunk):
-            parts.append(solver.solve(T[i:i + chunk], mode))
-            bar.advance(task, len(parts[-1]))
-    return Solutions.concat(parts)
-
-
 def _print_one(model, rec: dict, target: np.ndarray) -> None:
     unit_in = model.inputs[0].unit
     out = [f"pressures ({rec['mode']})"]
@@ -146,7 +129,11 @@ def command(model_path, target, targets_path, output, mode, min_spec, max_spec, 
 
     T, names = load_targets(targets_path, model.outputs)
     inputs["targets"] = targets_path
-    sol = solve_many(solver, T, mode, show_progress=not model.is_affine)
+    from scp.console import progress_callback
+    from scp.solve import solve_targets
+
+    with progress_callback("solving") as progress:
+        sol = solve_targets(solver, T, mode, None if model.is_affine else progress)
     n_unreach = int(np.sum(~sol.reachable))
     if output is not None:
         import pandas as pd

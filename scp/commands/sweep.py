@@ -11,18 +11,14 @@ fault exits 1; Ctrl-C vents the rig and prints the command that resumes the swee
 
 from __future__ import annotations
 
+import json
 import shlex
-import time
-from pathlib import Path
 from typing import Any
 
 import click
 import numpy as np
 
-from scp.errors import InputError, RigFault
-
-#: seed offset per resumed run, so a resumed simulator draws fresh noise
-_RUN_SEED_STRIDE = 1_000_003
+from scp.errors import RigFault
 
 
 def _resume_command(args: dict[str, Any]) -> str:
@@ -36,231 +32,74 @@ def _resume_command(args: dict[str, Any]) -> str:
     return " ".join(shlex.quote(p) for p in parts)
 
 
-def _check_header(jdir: Path, header: dict[str, Any], expect: dict[str, Any]) -> None:
-    for key, label in (("plan_sha256", "plan"), ("rig_sha256", "rig config"),
-                       ("calibration_sha256", "calibration"), ("seed", "seed"),
-                       ("schedule_sha256", "schedule"), ("transients", "--transients setting")):
-        if header.get(key) != expect[key]:
-            raise InputError(
-                f"{jdir}: this journal was made with a different {label} "
-                f"({header.get(key)!r} vs {expect[key]!r}); resume with the original inputs "
-                "or delete the journal to start again")
+def _dry_run(rig: str, calibration: str | None, plan: str, output: str, resume: bool,
+             seed: int | None) -> dict[str, Any]:
+    """Print the passes, trials and rig time of the sweep; move nothing."""
+    from rich.table import Table
 
-
-def run_sweep(rig: str, calibration: str | None, plan: str, output: str,
-              transients: str | None = None, resume: bool = False, dry_run: bool = False,
-              seed: int | None = None, show_progress: bool | None = None,
-              rig_overrides: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The whole ``scp sweep`` (returns the JSON summary). See the module docstring."""
     from scp import console
-    from scp.acquire.plan import format_duration, load_plan, order_passes, schedule
-    from scp.acquire.sweep import (
-        Journal,
-        SweepRunner,
-        journal_dir,
-        plan_summary,
-        resolve_settle,
-        schedule_hash,
-    )
-    from scp.rig.config import load_rig_config, open_rig
+    from scp.acquire.plan import format_duration
+    from scp.acquire.session import prepare_sweep, trials_in_journal
+    from scp.acquire.sweep import journal_dir
 
-    pl = load_plan(plan)
-    cfg = load_rig_config(rig)
-    cal = None
-    if calibration is not None:
-        from scp.calibration import Calibration
-
-        cal = Calibration.load(calibration)
-        cal.check_rig(cfg)
-    elif not dry_run:
-        raise InputError("--calibration is required (only --dry-run can do without it)")
-    seed = pl.seed if seed is None else int(seed)
-    configs = pl.configurations(cfg.actuators, cfg.p_min, cfg.p_max, seed)
-    passes = order_passes(configs, pl.order_method)
-    sched = schedule(passes, pl.repeats, seed, pl.shuffle)
-    summary = plan_summary(pl, configs, passes, sched)
-    summary["seed"] = seed
-    settle = pl.settle
-    if cal is not None:
-        tip_only = None if settle.sensors == "all" else np.array([len(cfg.sensors) - 1])
-        settle = resolve_settle(settle, cal.std, cal.rate_hz, tip_only)
-        summary["derivative_window_s"] = settle.derivative_window_s
-    out_path = Path(output)
-    jdir = journal_dir(out_path)
-    total = summary["trials"]
-
-    if dry_run:
-        done = 0
-        if resume and (jdir / "header.json").exists():
-            j = Journal.open_existing(jdir)
-            done = len(j.done_ids())
-            j.close()
-        summary["trials_done"] = done
-        con = console.console()
-        from rich.table import Table
-
-        tab = Table(title=f"sweep plan {pl.name} ({plan}) on rig {cfg.name}",
-                    title_justify="left", show_header=False)
-        tab.add_column("what")
-        tab.add_column("value", justify="right")
-        tab.add_row("configurations", str(summary["configurations"]))
-        tab.add_row("repeats", str(pl.repeats))
-        tab.add_row("trials", str(total) + (f" ({done} already in the journal)" if done else ""))
-        tab.add_row("passes per repeat (vent cycles)", str(summary["passes_per_repeat"]))
-        tab.add_row("passes in all", str(summary["passes"]))
-        tab.add_row("configurations per pass", f"{summary['pass_length_min']}"
-                    f"-{summary['pass_length_max']}")
-        tab.add_row("estimated rig time", format_duration(summary["estimated_rig_time_s"]))
-        if settle.derivative_window_s is not None:
-            tab.add_row("speed regression window", f"{settle.derivative_window_s:g} s")
-        con.print(tab)
-        show = min(len(passes), 5)
-        for k in range(show):
-            seq = " -> ".join("(" + ",".join(f"{v:g}" for v in configs[c]) + ")"
-                              for c in passes[k][:4])
-            more = f" ... ({len(passes[k])} configurations)" if len(passes[k]) > 4 else ""
-            con.print(f"  pass {k}: {seq}{more}")
-        if len(passes) > show:
-            con.print(f"  ... and {len(passes) - show} more passes per repeat")
-        return summary
-
-    if not out_path.parent.exists():
-        raise InputError(f"{out_path}: output folder {out_path.parent} does not exist")
-    if transients is not None:
-        tpath = Path(transients)
-        if not tpath.parent.exists():
-            raise InputError(f"{tpath}: output folder {tpath.parent} does not exist")
-    assert cal is not None
-    expect = {"plan_sha256": pl.sha256, "rig_sha256": cfg.sha256,
-              "calibration_sha256": _sha(calibration), "seed": seed,
-              "schedule_sha256": schedule_hash(configs, sched),
-              "transients": transients is not None}
-    if (jdir / "header.json").exists():
-        if not resume:
-            raise InputError(f"{jdir}: a sweep journal already exists; add --resume to continue "
-                             "it, or delete it to start again")
-        journal = Journal.open_existing(jdir)
-        _check_header(jdir, journal.header, expect)
-    else:
-        if jdir.exists():
-            raise InputError(f"{jdir}: exists but is not a sweep journal; remove it")
-        header = dict(expect)
-        header.update({"plan": str(plan), "rig": str(rig), "calibration": str(calibration),
-                       "rig_identity": cfg.identity, "actuators": cfg.actuators,
-                       "sensors": cfg.sensors, "repeats": pl.repeats,
-                       "n_trials": total, "n_passes": len(sched),
-                       "settle": settle.__dict__,
-                       "configs": configs.tolist()})
-        journal = Journal.create(jdir, header)
-
-    args = {"rig": rig, "calibration": calibration, "plan": plan, "output": output,
-            "transients": transients, "seed": seed if seed != pl.seed else None}
-    done = journal.done_ids()
-    run = journal.n_runs()
-    trep = pl.transient_repeats
-    wall0 = time.perf_counter()
-    remaining = total - len(done)
-    interrupted: BaseException | None = None
-    stats = None
-    if remaining:
-        journal.append({"type": "run", "run": run, "started": time.time(),
-                        "done_before": len(done)})
-        overrides = dict(rig_overrides or {})
-        if cfg.kind == "sim":
-            overrides.setdefault("seed", seed + _RUN_SEED_STRIDE * run)
-        pending_passes = sum(1 for p in sched if any(t.trial_id not in done for t in p))
-        try:
-            with console.progress(show_progress) as prog:
-                task = prog.add_task(f"sweep {pl.name}", total=total, completed=len(done),
-                                     status="")
-                est_trial = pl.est_settle_s + pl.settle.window_s
-                state = {"n": 0, "passes_seen": set()}
-
-                def on_trial(rec: dict[str, Any], st: Any) -> None:
-                    state["n"] += 1
-                    state["passes_seen"].add(rec["pass_id"])
-                    left = remaining - state["n"]
-                    per = st.trial_rig_s / max(st.trials_done, 1) if st.trials_done else est_trial
-                    vent = st.vent_rig_s / max(st.vents, 1) if st.vents else pl.est_vent_s
-                    passes_left = max(pending_passes - len(state["passes_seen"]), 0)
-                    eta = left * per + passes_left * vent
-                    rig_s = st.trial_rig_s + st.vent_rig_s
-                    prog.update(task, advance=1, status=f"rig {format_duration(rig_s)}, "
-                                f"rig ETA {format_duration(eta)}, unsettled "
-                                f"{st.trials_unsettled}")
-
-                with open_rig(cfg, **overrides) as grig:
-                    runner = SweepRunner(
-                        grig, cal.zero, settle, configs, journal, run=run,
-                        record_transient=(lambda tr: transients is not None
-                                          and (trep is None or tr.repeat < trep)),
-                        on_trial=on_trial)
-                    try:
-                        runner.run_schedule(sched, done)
-                    finally:
-                        stats = runner.stats
-        except KeyboardInterrupt as exc:
-            interrupted = exc
-        except RigFault as exc:
-            interrupted = exc
-        finally:
-            journal.close()
-        if interrupted is not None:
-            n_done = len(journal.done_ids())
-            console.warn(f"stopped after {n_done} of {total} trials; the rig was vented and "
-                         f"every finished trial is in {jdir}. Resume with:\n  "
-                         f"{_resume_command(args)}")
-            raise interrupted
-    else:
-        journal.close()
-
-    # ------------------------------------------------------------ aggregate
-    from scp.acquire.sweep import aggregate_trials, dataset_frame, transients_frame
-    from scp.artefacts import write_parquet
-
-    journal = Journal.open_existing(jdir)
-    trials = journal.trials()
-    agg = aggregate_trials(configs, trials, len(cfg.sensors), pl.outliers)
-    frame = dataset_frame(agg, cfg.actuators, cfg.sensors)
-    rig_time = float(sum(r["duration_s"] for r in journal.records
-                         if r.get("type") in ("trial", "vent")))
-    inputs = {"plan": plan, "rig": rig, "calibration": calibration}
-    meta = {
-        "inputs": [{"name": a, "unit": "kPa", "min": float(cfg.p_min[i]),
-                    "max": float(cfg.p_max[i])} for i, a in enumerate(cfg.actuators)],
-        "outputs": [{"name": n.rsplit("_", 1)[0], "unit": n.rsplit("_", 1)[1]}
-                    for n in ("x_mm", "y_mm", "z_mm", "roll_deg", "pitch_deg", "yaw_deg")],
-        "tip_sensor": cfg.sensors[-1], "sensors": cfg.sensors, "rig": cfg.identity,
-        "sweep": {"plan": pl.name, "repeats": pl.repeats, "seed": seed,
-                  "passes": len(sched), "trials": len(trials),
-                  "trials_unsettled": int(sum(1 for r in trials if not r["settled"])),
-                  "rig_time_s": rig_time, "runs": journal.n_runs(),
-                  "settle": settle.__dict__, "outliers": pl.outliers.__dict__},
-    }
-    write_parquet(out_path, "dataset", frame, inputs=inputs, meta=meta)
-    if transients is not None:
-        tf = transients_frame(journal, cfg.actuators)
-        write_parquet(transients, "transients", tf, inputs=inputs,
-                      meta={"inputs": meta["inputs"], "tip_sensor": cfg.sensors[-1],
-                            "rig": cfg.identity})
-    journal.close()
-    wall = time.perf_counter() - wall0
-    summary.update({
-        "output": str(out_path), "transients": transients, "journal": str(jdir),
-        "trials_done": len(trials), "trials_unsettled": meta["sweep"]["trials_unsettled"],
-        "trials_kept": int(agg.n_kept.sum()), "trials_dropped": int(agg.n_dropped.sum()),
-        "configurations_settled": int((agg.n_kept > 0).sum()), "rig_time_s": rig_time,
-        "wall_time_s": wall, "runs": journal.n_runs(),
-    })
-    if stats is not None:
-        summary["samples_read"] = stats.samples
+    setup = prepare_sweep(rig, calibration, plan, seed, dry_run=True)
+    pl, cfg, summary, configs, passes = (setup.plan, setup.config, setup.summary,
+                                         setup.configs, setup.passes)
+    done = trials_in_journal(journal_dir(output)) if resume else 0
+    summary["trials_done"] = done
+    tab = Table(title=f"sweep plan {pl.name} ({plan}) on rig {cfg.name}",
+                title_justify="left", show_header=False)
+    tab.add_column("what")
+    tab.add_column("value", justify="right")
+    tab.add_row("configurations", str(summary["configurations"]))
+    tab.add_row("repeats", str(pl.repeats))
+    tab.add_row("trials", str(summary["trials"])
+                + (f" ({done} already in the journal)" if done else ""))
+    tab.add_row("passes per repeat (vent cycles)", str(summary["passes_per_repeat"]))
+    tab.add_row("passes in all", str(summary["passes"]))
+    tab.add_row("configurations per pass", f"{summary['pass_length_min']}"
+                f"-{summary['pass_length_max']}")
+    tab.add_row("estimated rig time", format_duration(summary["estimated_rig_time_s"]))
+    if setup.settle.derivative_window_s is not None:
+        tab.add_row("speed regression window", f"{setup.settle.derivative_window_s:g} s")
+    con = console.console()
+    con.print(tab)
+    show = min(len(passes), 5)
+    for k in range(show):
+        seq = " -> ".join("(" + ",".join(f"{v:g}" for v in configs[c]) + ")"
+                          for c in passes[k][:4])
+        more = f" ... ({len(passes[k])} configurations)" if len(passes[k]) > 4 else ""
+        con.print(f"  pass {k}: {seq}{more}")
+    if len(passes) > show:
+        con.print(f"  ... and {len(passes) - show} more passes per repeat")
     return summary
 
 
-def _sha(path: str | None) -> str | None:
-    from scp.artefacts import sha256_file
+def _run(rig: str, calibration: str | None, plan: str, output: str, transients: str | None,
+         resume: bool, seed: int | None) -> dict[str, Any]:
+    """Run the sweep with a progress bar; on Ctrl-C or a rig fault, say how to resume."""
+    from scp import console
+    from scp.acquire.plan import load_plan
+    from scp.acquire.session import sweep, trials_in_journal
+    from scp.acquire.sweep import journal_dir
 
-    return None if path is None else sha256_file(path)
+    pl = load_plan(plan)
+    try:
+        with console.progress_callback(f"sweep {pl.name}", transient=False) as bar:
+            result = sweep(rig, calibration, pl, output, transients=transients or False,
+                           resume=resume, seed=seed, progress=bar)
+    except (KeyboardInterrupt, RigFault):
+        jdir = journal_dir(output)
+        if (jdir / "header.json").exists():
+            args = {"rig": rig, "calibration": calibration, "plan": plan, "output": output,
+                    "transients": transients,
+                    "seed": seed if seed is not None and seed != pl.seed else None}
+            total = json.loads((jdir / "header.json").read_text())["n_trials"]
+            console.warn(f"stopped after {trials_in_journal(jdir)} of {total} trials; the rig "
+                         f"was vented and every finished trial is in {jdir}. Resume with:\n  "
+                         f"{_resume_command(args)}")
+        raise
+    return result.summary
 
 
 def _print_summary(s: dict[str, Any]) -> None:
@@ -297,8 +136,10 @@ def command(rig: str, calibration: str | None, plan: str, output: str, transient
     """Acquire quasi-static equilibria over a pressure plan, in monotonic passes."""
     from scp import console
 
-    summary = run_sweep(rig, calibration, plan, output, transients=transients, resume=resume,
-                        dry_run=dry_run, seed=seed)
+    if dry_run:
+        summary = _dry_run(rig, calibration, plan, output, resume, seed)
+    else:
+        summary = _run(rig, calibration, plan, output, transients, resume, seed)
     if as_json:
         console.emit_json(_jsonable(summary))
     elif not dry_run:

@@ -12,12 +12,10 @@ calibration from another rig.
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 from typing import Any
 
 import click
-import numpy as np
 
 from scp.errors import InputError
 
@@ -61,167 +59,42 @@ def _print_summary(summary: dict[str, Any], title: str,
     con.print("; ".join(extra))
 
 
-def _write_outputs(frame, summary, out, yaml_path, png_path, inputs, png_args, plot) -> None:
-    from scp.artefacts import write_parquet, write_yaml
-
-    write_parquet(out, "validation", frame, inputs=inputs)
-    if plot:
-        from scp.report import validation_png
-
-        validation_png(png_path, **png_args)
-        summary["report_png"] = str(png_path)
-    summary["table"] = str(out)
-    write_yaml(yaml_path, "validation-summary", {"summary": summary}, inputs=inputs)
-
-
 def _model_only(model_path: str, dataset: str, output: str, as_json: bool, plot: bool) -> None:
-    from scp.artefacts import read_parquet
-    from scp.identify.affine import point_errors, predict_dataset
-    from scp.model import load_model
-    from scp.validate import error_stats
+    from scp.validate import validate_dataset
 
     out, yaml_path, png_path = _siblings(output)
-    model = load_model(model_path)
-    frame, _ = read_parquet(dataset, "dataset")
-    if "n_kept" in frame.columns:
-        frame = frame.loc[frame["n_kept"].to_numpy() > 0]
-    errs = point_errors(model, frame, str(dataset))
-    pred = predict_dataset(model, frame, str(dataset))
-    cols = [ch.column for ch in model.outputs if f"{ch.column}_err" in errs.columns]
-    names = [c.split("_")[0] for c in cols]
-    measured = frame[cols].to_numpy(dtype=float)
-    predicted = pred[cols].to_numpy(dtype=float)
-    table = frame[[ch.column for ch in model.inputs]].reset_index(drop=True).copy()
-    for j, c in enumerate(cols):
-        table[f"measured_{c}"] = measured[:, j]
-        table[f"predicted_{c}"] = predicted[:, j]
-        table[f"error_{c}"] = predicted[:, j] - measured[:, j]
-    table["error_3d_mm"] = np.linalg.norm(predicted - measured, axis=1)
-    summary = {"kind": "model-only", "targets": int(len(table)),
-               "error": error_stats(predicted - measured, names)}
-    inputs = {"model": model_path, "dataset": dataset}
-    png_args = dict(target=measured, achieved=predicted, truth=None,
-                    reachable=np.ones(len(table), dtype=bool), summary=summary,
-                    title=f"model {Path(model_path).name} on {Path(dataset).name}",
-                    achieved_label="predicted")
-    _write_outputs(table, summary, out, yaml_path, png_path, inputs, png_args, plot)
+    result = validate_dataset(model_path, dataset)
+    result.save(out, yaml_path, png_path if plot else None)
     if as_json:
         from scp.console import emit_json
 
-        emit_json(summary)
+        emit_json(result.summary)
     else:
-        _print_summary(summary, f"model-only validation on {dataset}",
+        _print_summary(result.summary, f"model-only validation on {dataset}",
                        first="predicted - measured")
 
 
-def run_validation(rig: str, calibration: str, model_path: str, output: str,
-                   targets: str | None = None, random_n: int | None = None,
-                   grid: str | None = None, grid_size: int = 7, at: float | None = None,
-                   seed: int | None = None, mode: str = "least-norm", plan: str | None = None,
-                   plot: bool = True, show_progress: bool | None = None) -> dict[str, Any]:
-    """The whole ``scp validate`` on a rig; returns the summary."""
-    import pandas as pd
-
+def _run(rig: str, calibration: str, model_path: str, output: str, targets: str | None,
+         random_n: int | None, grid: str | None, grid_size: int, at: float | None,
+         seed: int | None, mode: str, plan: str | None, plot: bool) -> dict[str, Any]:
     from scp import console
-    from scp.acquire.plan import SettleSpec, load_plan
-    from scp.acquire.sweep import resolve_settle
-    from scp.calibration import Calibration
-    from scp.model import load_model
-    from scp.rig.config import load_rig_config, open_rig
-    from scp.solve import solution_columns, solver_for
-    from scp.targets import load_targets
-    from scp.validate import (
-        check_model_fits_rig,
-        measure_targets,
-        output_pose_index,
-        plane_grid_targets,
-        random_reachable_targets,
-        summarise,
-    )
+    from scp.validate import GridTargets, RandomTargets, validate
 
     out, yaml_path, png_path = _siblings(output)
     chosen = [x is not None for x in (targets, random_n, grid)]
     if sum(chosen) != 1:
         raise InputError("give exactly one of --targets FILE, --random N or --grid PLANE")
-    cfg = load_rig_config(rig)
-    cal = Calibration.load(calibration)
-    cal.check_rig(cfg)
-    model = load_model(model_path)
-    out_idx = output_pose_index(model, str(model_path))
-    lo, hi = check_model_fits_rig(model, cfg.actuators, cfg.p_min, cfg.p_max, str(model_path))
-    bounds = {"min": {c.name: float(v) for c, v in zip(model.inputs, lo, strict=True)},
-              "max": {c.name: float(v) for c, v in zip(model.inputs, hi, strict=True)}}
-    solver = solver_for(model, bounds["min"], bounds["max"])
     seed0 = 0 if seed is None else int(seed)
-    dropped = 0
-    if targets is not None:
-        T, names = load_targets(targets, model.outputs)
-    elif random_n is not None:
-        T, names = random_reachable_targets(model, lo, hi, int(random_n), seed0)
-    else:
-        T, names, dropped = plane_grid_targets(model, lo, hi, grid, grid_size, at, solver, seed0)
-    from scp.commands.solve import solve_many
-
-    sol = solve_many(solver, T, mode, show_progress=not model.is_affine)
-    settle = load_plan(plan).settle if plan else SettleSpec()
-    tip_only = None if settle.sensors == "all" else np.array([len(cfg.sensors) - 1])
-    settle = resolve_settle(settle, cal.std, cal.rate_hz, tip_only)
-    overrides: dict[str, Any] = {}
-    if seed is not None:
-        if cfg.kind != "sim":
-            raise InputError(f"--seed applies to the sim rig only; {rig} is kind {cfg.kind!r}")
-        overrides["seed"] = int(seed)
-
-    con = console.console()
-    wall0 = time.perf_counter()
-    with console.progress(show_progress) as prog:
-        task = prog.add_task("validating", total=len(T), status="")
-
-        def on_target(i: int, res: Any) -> None:
-            err = "" if res.measured is None else (
-                f"last error {np.linalg.norm(res.measured - T[i]):.2f} mm")
-            prog.update(task, advance=1, status=err)
-
-        with open_rig(cfg, **overrides) as grig:
-            results = measure_targets(grig, cal.zero, settle, sol.pressures, out_idx, on_target)
-    wall = time.perf_counter() - wall0
-
-    m = len(model.outputs)
-    measured = np.array([r.measured if r.measured is not None else np.full(m, np.nan)
-                         for r in results])
-    settled = np.array([r.settled for r in results])
-    has_truth = all(r.truth is not None for r in results)
-    truth = np.array([r.truth for r in results]) if has_truth else None
-    axis = [ch.name for ch in model.outputs]
-    summary = summarise(T, sol.predicted, measured, truth, sol.reachable, settled, axis)
-    summary.update({"kind": "rig", "rig": cfg.name, "mode": mode, "wall_s": round(wall, 2),
-                    "grid_dropped_unreachable": dropped,
-                    "targets_source": targets or (f"random {random_n} (seed {seed0})"
-                                                  if random_n else f"grid {grid}")})
-    cols = solution_columns(model, sol, T, names)
-    for j, ch in enumerate(model.outputs):
-        cols[f"measured_{ch.column}"] = measured[:, j]
-        cols[f"error_{ch.column}"] = measured[:, j] - T[:, j]
-        if truth is not None:
-            cols[f"truth_{ch.column}"] = truth[:, j]
-    cols["error_3d_mm"] = np.linalg.norm(measured - T, axis=1)
-    if truth is not None:
-        cols["truth_error_3d_mm"] = np.linalg.norm(truth - T, axis=1)
-        cols["model_error_3d_mm"] = np.linalg.norm(sol.predicted - truth, axis=1)
-    cols["settled"] = settled
-    cols["settle_time_s"] = [np.nan if r.settle_time_s is None else r.settle_time_s
-                             for r in results]
-    frame = pd.DataFrame(cols)
-    inputs = {"rig": rig, "calibration": calibration, "model": model_path}
-    if targets is not None:
-        inputs["targets"] = targets
-    png_args = dict(target=T, achieved=measured, truth=truth, reachable=sol.reachable,
-                    summary=summary, title=f"validation of {Path(model_path).name} on "
-                    f"{cfg.name} ({len(T)} targets)")
-    _write_outputs(frame, summary, out, yaml_path, png_path, inputs, png_args, plot)
-    if show_progress is not False:
-        con.print(f"wrote {out}, {yaml_path}" + (f", {png_path}" if plot else ""))
-    return summary
+    spec: Any = targets if targets is not None else (
+        RandomTargets(random_n, seed0) if random_n is not None
+        else GridTargets(grid, grid_size, at, seed0))
+    with console.progress_callback("solving") as solving, \
+            console.progress_callback("validating", transient=False) as measuring:
+        result = validate(rig, calibration, model_path, spec, mode=mode, plan=plan, seed=seed,
+                          progress=measuring, solve_progress=solving)
+    result.save(out, yaml_path, png_path if plot else None)
+    console.console().print(f"wrote {out}, {yaml_path}" + (f", {png_path}" if plot else ""))
+    return result.summary
 
 
 @click.command("validate")
@@ -260,9 +133,8 @@ def command(rig, calibration, model_path, targets, random_n, grid, grid_size, at
     if rig is None or calibration is None:
         raise InputError("--rig and --calibration are required (or --dataset for a model-only "
                          "check)")
-    summary = run_validation(rig, calibration, model_path, output, targets, random_n, grid,
-                             grid_size, at, seed, mode, plan, not no_plot,
-                             None if not as_json else None)
+    summary = _run(rig, calibration, model_path, output, targets, random_n, grid, grid_size, at,
+                   seed, mode, plan, not no_plot)
     if as_json:
         from scp.console import emit_json
 

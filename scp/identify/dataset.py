@@ -45,6 +45,15 @@ class IdentificationData:
     def n_configurations(self) -> int:
         return int(self.P.shape[0])
 
+    def with_outputs(self, outputs: list[str]) -> IdentificationData:
+        """The same dataset with other outputs selected for identification."""
+        inputs, selected, available, P, Y = frame_arrays(self.frame, self.meta, self.path,
+                                                         outputs, self.excluded)
+        return IdentificationData(path=self.path, sha256=self.sha256, frame=self.frame,
+                                  meta=self.meta, inputs=inputs, outputs=selected, P=P, Y=Y,
+                                  available_outputs=available, excluded=self.excluded,
+                                  warnings=list(self.warnings))
+
     def input_ranges(self) -> list[dict[str, Any]]:
         """Per input: the limits declared in the metadata and the range the data covers."""
         out = []
@@ -138,6 +147,15 @@ def load_dataset(path: str | os.PathLike, outputs: list[str] | None = None
     the column and row."""
     path = Path(path)
     frame, meta = read_parquet(path, "dataset")
+    return dataset_from_frame(frame, meta, path, outputs, sha256_file(path))
+
+
+def dataset_from_frame(frame: Any, meta: dict[str, Any], path: str | os.PathLike,
+                       outputs: list[str] | None = None, sha256: str = ""
+                       ) -> IdentificationData:
+    """A dataset frame and its metadata (as :func:`load_dataset` reads them, or from
+    :func:`scp.sweep`), checked for identification; ``path`` names it in messages."""
+    path = Path(path)
     notes: list[str] = []
     excluded = 0
     empty = np.zeros(len(frame), dtype=bool)
@@ -154,6 +172,6 @@ def load_dataset(path: str | os.PathLike, outputs: list[str] | None = None
                      f"(n_kept = 0 / settled = false) and are left out of the fit")
         frame = frame.loc[~empty]
     inputs, selected, available, P, Y = frame_arrays(frame, meta, path, outputs, excluded)
-    return IdentificationData(path=path, sha256=sha256_file(path), frame=frame, meta=meta,
+    return IdentificationData(path=path, sha256=sha256, frame=frame, meta=meta,
                               inputs=inputs, outputs=selected, P=P, Y=Y,
                               available_outputs=available, excluded=excluded, warnings=notes)

@@ -3,16 +3,19 @@
 ``boxlsq`` is the production solver for affine models (exact, batched); ``reference``
 follows the paper's KKT procedure literally and is what the tests hold it to; ``nonlinear``
 solves basis models (x = K phi(p) + c, multi-start local least squares, scipy imported per
-solve). This package imports NumPy only, so ``scp solve`` starts fast.
+solve). This package imports NumPy only, so ``scp solve`` starts fast. Calling the package,
+``scp.solve(model, targets)``, is :func:`solve` (see scp/_stage.py).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from scp._stage import make_stage_module
 from scp.errors import InputError
 from scp.model import Model
 from scp.solve.boxlsq import ACTIVE_NAMES, MODES, BoxLSQ, Solutions
@@ -20,8 +23,8 @@ from scp.solve.boxlsq import ACTIVE_NAMES, MODES, BoxLSQ, Solutions
 if TYPE_CHECKING:
     from scp.solve.nonlinear import BasisLSQ
 
-__all__ = ["BoxLSQ", "Solutions", "MODES", "solver_for", "parse_channel_values",
-           "solution_record", "solution_columns", "tightened_bounds"]
+__all__ = ["BoxLSQ", "Solutions", "MODES", "solve", "solve_targets", "solver_for",
+           "parse_channel_values", "solution_record", "solution_columns", "tightened_bounds"]
 
 
 def parse_channel_values(spec: str | None, names: list[str], option: str) -> dict[str, float]:
@@ -140,3 +143,44 @@ def solution_columns(model: Model, sol: Solutions, targets: np.ndarray,
     cols["kkt_stationarity"] = sol.stationarity
     cols["kkt_complementarity"] = sol.complementarity
     return cols
+
+
+def solve_targets(solver: BoxLSQ | BasisLSQ, targets: np.ndarray, mode: str = "least-norm",
+                  progress: Callable[[int, int, str], None] | None = None,
+                  chunk: int = 32) -> Solutions:
+    """All targets at once, or, given ``progress(done, total, what)``, in chunks of ``chunk``
+    reporting after each (a slow solver, e.g. for a basis model); the answers are the same."""
+    if progress is None or len(targets) <= chunk:
+        return solver.solve(targets, mode)
+    parts = []
+    done = 0
+    progress(0, len(targets), "")
+    for i in range(0, len(targets), chunk):
+        parts.append(solver.solve(targets[i:i + chunk], mode))
+        done += len(parts[-1])
+        progress(done, len(targets), "")
+    return Solutions.concat(parts)
+
+
+def solve(model: Model, targets: Any, mode: str = "least-norm", *,
+          p_min: dict[str, float] | None = None, p_max: dict[str, float] | None = None,
+          weights: dict[str, float] | None = None, reach_tol: float = 1e-6,
+          progress: Callable[[int, int, str], None] | None = None) -> Solutions:
+    """The pressures that put the model's outputs at ``targets`` (Eq. 7-16): min
+    ||W (h(p) - x*)||^2 subject to p_min <= p <= p_max, per target.
+
+    ``targets``: (N, m) or (m,) values of the model's outputs in their units. ``mode``:
+    ``least-norm`` or ``sparse`` (which minimiser when several exist). ``p_min``/``p_max``
+    tighten the model's bounds per input name; ``weights`` weigh the outputs by name.
+    Returns :class:`Solutions` (``.pressures`` (N, n), ``.predicted``, ``.residual``,
+    ``.reachable``, ``.active``, KKT residuals)."""
+    solver = solver_for(model, p_min, p_max, weights, reach_tol=reach_tol)
+    try:
+        t = np.asarray(targets, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(f"targets: not an array of numbers ({type(targets).__name__})"
+                         ) from None
+    return solve_targets(solver, t, mode, progress)
+
+
+make_stage_module(__name__, "scp.solve:solve")

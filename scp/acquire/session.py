@@ -1,0 +1,333 @@
+"""The sweep stage: a plan run on a rig into a dataset (``scp.sweep``; paper section 2.2).
+
+:func:`prepare_sweep` resolves a plan on a rig (configurations, monotonic passes, schedule,
+settling thresholds from the calibration's noise) without moving anything: it is what a dry
+run shows. :func:`sweep` runs it: the journal (``<output>.journal/``, scp/acquire/sweep.py)
+is created, or checked against the plan, rig, calibration, seed and schedule on resume; the
+rig is opened (or the open rig given is used), every trial not yet in the journal is run by
+:class:`scp.acquire.sweep.SweepRunner`, and the journal is aggregated into the dataset (and
+transients) frames. Everything that can be refused is refused before anything moves.
+Progress goes through a callback, ``progress(done, total, status)``; nothing here prints.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from scp.errors import InputError
+
+__all__ = ["Sweep", "SweepSetup", "prepare_sweep", "sweep", "trials_in_journal"]
+
+#: seed offset per resumed run, so a resumed simulator draws fresh noise
+RUN_SEED_STRIDE = 1_000_003
+
+
+@dataclass
+class SweepSetup:
+    """A plan resolved on a rig: what would run (nothing has moved)."""
+
+    plan: Any                 # scp.acquire.plan.Plan
+    config: Any               # scp.rig.config.RigConfig
+    calibration: Any          # scp.calibration.Calibration, or None (a dry run only)
+    seed: int
+    configs: np.ndarray       # (n_configurations, n_actuators) kPa
+    passes: list[list[int]]   # monotonic passes (configuration indices)
+    schedule: list[Any]       # per pass, the ScheduledTrials
+    settle: Any               # SettleSpec, resolved against the calibration's noise
+    summary: dict[str, Any]   # plan_summary + seed (+ derivative_window_s)
+
+
+@dataclass
+class Sweep:
+    """What :func:`sweep` returns: the dataset (and transients) frames and a summary."""
+
+    frame: Any                # the scp.dataset/1 frame, one row per configuration
+    meta: dict[str, Any]      # its metadata
+    transients: Any           # the scp.transients/1 frame, or None
+    transients_meta: dict[str, Any]
+    made_from: dict[str, Any]
+    summary: dict[str, Any]
+    path: Path | None = None  # where the dataset was written, if it was
+
+    def dataset(self, outputs: list[str] | None = None) -> Any:
+        """The dataset ready for :func:`scp.identify` (an IdentificationData)."""
+        from scp.identify.dataset import dataset_from_frame
+
+        return dataset_from_frame(self.frame, self.meta, self.path or "<sweep>", outputs)
+
+    def save(self, path: str | os.PathLike, transients: str | os.PathLike | None = None
+             ) -> None:
+        """Write the dataset (and the transients) artefacts atomically."""
+        from scp.artefacts import write_parquet
+
+        write_parquet(path, "dataset", self.frame, inputs=self.made_from, meta=self.meta)
+        self.path = Path(path)
+        if transients is not None:
+            if self.transients is None:
+                raise InputError(f"{transients}: this sweep recorded no transients")
+            write_parquet(transients, "transients", self.transients, inputs=self.made_from,
+                          meta=self.transients_meta)
+
+
+def _path_of(obj: Any) -> str | None:
+    """The path of an artefact given as a path or as an object loaded from one (or None)."""
+    path = None if obj is None else getattr(obj, "path", obj)
+    return None if path is None else str(path)
+
+
+def prepare_sweep(rig: Any, calibration: Any, plan: Any, seed: int | None = None,
+                  dry_run: bool = False) -> SweepSetup:
+    """Resolve ``plan`` (a Plan or its path) on ``rig`` (a rig config, its path, or an open
+    GuardedRig) with ``calibration`` (a Calibration or its path; only a dry run can do
+    without). Refuses a plan beyond the rig's limits and a calibration from another rig."""
+    from scp.acquire.plan import Plan, load_plan, order_passes, schedule
+    from scp.acquire.sweep import plan_summary, resolve_settle
+    from scp.calibration import Calibration
+    from scp.rig.config import RigConfig, load_rig_config
+
+    pl = plan if isinstance(plan, Plan) else load_plan(plan)
+    cfg = getattr(rig, "config", rig)
+    cfg = cfg if isinstance(cfg, RigConfig) else load_rig_config(cfg)
+    cal = calibration
+    if cal is not None:
+        if not isinstance(cal, Calibration):
+            cal = Calibration.load(cal)
+        cal.check_rig(cfg)
+    elif not dry_run:
+        raise InputError("--calibration is required (only --dry-run can do without it)")
+    seed = pl.seed if seed is None else int(seed)
+    configs = pl.configurations(cfg.actuators, cfg.p_min, cfg.p_max, seed)
+    passes = order_passes(configs, pl.order_method)
+    sched = schedule(passes, pl.repeats, seed, pl.shuffle)
+    summary = plan_summary(pl, configs, passes, sched)
+    summary["seed"] = seed
+    settle = pl.settle
+    if cal is not None:
+        tip_only = None if settle.sensors == "all" else np.array([len(cfg.sensors) - 1])
+        settle = resolve_settle(settle, cal.std, cal.rate_hz, tip_only)
+        summary["derivative_window_s"] = settle.derivative_window_s
+    return SweepSetup(pl, cfg, cal, seed, configs, passes, sched, settle, summary)
+
+
+def trials_in_journal(jdir: str | os.PathLike) -> int:
+    """How many trials the sweep journal in ``jdir`` holds (0 when there is none)."""
+    from scp.acquire.sweep import Journal
+
+    if not (Path(jdir) / "header.json").exists():
+        return 0
+    j = Journal.open_existing(Path(jdir))
+    try:
+        return len(j.done_ids())
+    finally:
+        j.close()
+
+
+def _check_header(jdir: Path, header: dict[str, Any], expect: dict[str, Any]) -> None:
+    for key, label in (("plan_sha256", "plan"), ("rig_sha256", "rig config"),
+                       ("calibration_sha256", "calibration"), ("seed", "seed"),
+                       ("schedule_sha256", "schedule"), ("transients", "--transients setting")):
+        if header.get(key) != expect[key]:
+            raise InputError(
+                f"{jdir}: this journal was made with a different {label} "
+                f"({header.get(key)!r} vs {expect[key]!r}); resume with the original inputs "
+                "or delete the journal to start again")
+
+
+def _open_journal(setup: SweepSetup, jdir: Path, resume: bool, record: bool,
+                  paths: dict[str, Any]) -> Any:
+    """Create the journal, or open it for a resume after checking it is this sweep's."""
+    from scp.acquire.sweep import Journal, schedule_hash
+    from scp.artefacts import sha256_file
+
+    cfg, pl = setup.config, setup.plan
+    cal_path = _path_of(setup.calibration)
+    expect = {"plan_sha256": pl.sha256, "rig_sha256": cfg.sha256,
+              "calibration_sha256": None if cal_path is None else sha256_file(cal_path),
+              "seed": setup.seed,
+              "schedule_sha256": schedule_hash(setup.configs, setup.schedule),
+              "transients": record}
+    if (jdir / "header.json").exists():
+        if not resume:
+            raise InputError(f"{jdir}: a sweep journal already exists; add --resume to continue "
+                             "it, or delete it to start again")
+        journal = Journal.open_existing(jdir)
+        _check_header(jdir, journal.header, expect)
+        return journal
+    if jdir.exists():
+        raise InputError(f"{jdir}: exists but is not a sweep journal; remove it")
+    header = dict(expect)
+    header.update({"plan": str(paths["plan"]), "rig": str(paths["rig"]),
+                   "calibration": cal_path,
+                   "rig_identity": cfg.identity, "actuators": cfg.actuators,
+                   "sensors": cfg.sensors, "repeats": pl.repeats,
+                   "n_trials": setup.summary["trials"], "n_passes": len(setup.schedule),
+                   "settle": setup.settle.__dict__,
+                   "configs": setup.configs.tolist()})
+    return Journal.create(jdir, header)
+
+
+def sweep(rig: Any, calibration: Any, plan: Any, output: str | os.PathLike | None = None, *,
+          transients: bool | str | os.PathLike = False, resume: bool = False,
+          seed: int | None = None, rig_overrides: dict[str, Any] | None = None,
+          progress: Callable[[int, int, str], None] | None = None) -> Sweep:
+    """Run the sweep ``plan`` on ``rig`` and return the dataset (paper section 2.2).
+
+    ``rig``: an open GuardedRig (from :func:`scp.open_rig`), or a rig config or its path
+    (opened here only if trials remain, a simulator seeded per run). ``calibration``: a
+    Calibration or its path. ``output``: the dataset path; the journal is
+    ``<output>.journal/`` (``resume`` continues it) and the dataset (and, with
+    ``transients`` a path, the transients) are written there at the end. Without
+    ``output`` the journal is temporary and nothing is written. ``transients``: record the
+    step transients (True or the path to write them to). A rig fault or Ctrl-C vents the
+    rig, leaves every finished trial in the journal and is raised."""
+    from scp.acquire.plan import format_duration
+    from scp.acquire.sweep import SweepRunner, journal_dir
+
+    setup = prepare_sweep(rig, calibration, plan, seed)
+    cfg, pl = setup.config, setup.plan
+    record = transients is not False and transients is not None
+    tpath = None if isinstance(transients, bool) or transients is None else Path(transients)
+    with tempfile.TemporaryDirectory(prefix="scp-sweep-") as tmp:
+        out_path = Path(output) if output is not None else Path(tmp) / "dataset.parquet"
+        if not out_path.parent.exists():
+            raise InputError(f"{out_path}: output folder {out_path.parent} does not exist")
+        if tpath is not None and not tpath.parent.exists():
+            raise InputError(f"{tpath}: output folder {tpath.parent} does not exist")
+        jdir = journal_dir(out_path)
+        paths = {"plan": _path_of(pl) if not isinstance(plan, (str, os.PathLike)) else plan,
+                 "rig": _path_of(cfg) if not isinstance(rig, (str, os.PathLike)) else rig}
+        journal = _open_journal(setup, jdir, resume, record, paths)
+        total = setup.summary["trials"]
+        done = journal.done_ids()
+        run = journal.n_runs()
+        trep = pl.transient_repeats
+        wall0 = time.perf_counter()
+        remaining = total - len(done)
+        stats = None
+        if remaining:
+            journal.append({"type": "run", "run": run, "started": time.time(),
+                            "done_before": len(done)})
+            pending_passes = sum(1 for p in setup.schedule
+                                 if any(t.trial_id not in done for t in p))
+            est_trial = pl.est_settle_s + pl.settle.window_s
+            state = {"n": 0, "passes_seen": set()}
+
+            def on_trial(rec: dict[str, Any], st: Any) -> None:
+                state["n"] += 1
+                state["passes_seen"].add(rec["pass_id"])
+                left = remaining - state["n"]
+                per = st.trial_rig_s / max(st.trials_done, 1) if st.trials_done else est_trial
+                vent = st.vent_rig_s / max(st.vents, 1) if st.vents else pl.est_vent_s
+                passes_left = max(pending_passes - len(state["passes_seen"]), 0)
+                eta = left * per + passes_left * vent
+                rig_s = st.trial_rig_s + st.vent_rig_s
+                if progress is not None:
+                    progress(len(done) + state["n"], total,
+                             f"rig {format_duration(rig_s)}, rig ETA {format_duration(eta)}, "
+                             f"unsettled {st.trials_unsettled}")
+
+            if progress is not None:
+                progress(len(done), total, "")
+            try:
+                with _rig_session(rig, cfg, setup.seed, run, rig_overrides) as grig:
+                    runner = SweepRunner(
+                        grig, setup.calibration.zero, setup.settle, setup.configs, journal,
+                        run=run,
+                        record_transient=(lambda tr: record
+                                          and (trep is None or tr.repeat < trep)),
+                        on_trial=on_trial)
+                    try:
+                        runner.run_schedule(setup.schedule, done)
+                    finally:
+                        stats = runner.stats
+            finally:
+                journal.close()
+        else:
+            journal.close()
+        result, counts = _aggregate(setup, jdir, record, paths)
+        if output is not None:
+            result.save(out_path, tpath)
+        runs = counts.pop("runs")
+        result.summary.update({
+            "output": None if output is None else str(out_path),
+            "transients": None if tpath is None else str(transients),
+            "journal": None if output is None else str(jdir), **counts,
+            "wall_time_s": time.perf_counter() - wall0, "runs": runs})
+        if stats is not None:
+            result.summary["samples_read"] = stats.samples
+    return result
+
+
+class _rig_session:
+    """The rig to run on: the open rig given, or the config opened (and vented) here."""
+
+    def __init__(self, rig: Any, cfg: Any, seed: int, run: int,
+                 overrides: dict[str, Any] | None) -> None:
+        self.rig, self.cfg, self.seed, self.run = rig, cfg, seed, run
+        self.overrides = dict(overrides or {})
+        self.opened: Any = None
+
+    def __enter__(self) -> Any:
+        if hasattr(self.rig, "command"):  # already an open GuardedRig
+            return self.rig
+        from scp.rig.config import open_rig
+
+        if self.cfg.kind == "sim":
+            self.overrides.setdefault("seed", self.seed + RUN_SEED_STRIDE * self.run)
+        self.opened = open_rig(self.cfg, **self.overrides)
+        return self.opened.__enter__()
+
+    def __exit__(self, *exc: Any) -> None:
+        if self.opened is not None:
+            self.opened.__exit__(*exc)
+
+
+def _aggregate(setup: SweepSetup, jdir: Path, record: bool, paths: dict[str, Any]
+               ) -> tuple[Sweep, dict[str, Any]]:
+    """The journal's trials as the dataset (and transients) frames with their metadata, and
+    the trial counts."""
+    from scp.acquire.sweep import Journal, aggregate_trials, dataset_frame, transients_frame
+
+    cfg, pl = setup.config, setup.plan
+    journal = Journal.open_existing(jdir)
+    try:
+        trials = journal.trials()
+        agg = aggregate_trials(setup.configs, trials, len(cfg.sensors), pl.outliers)
+        frame = dataset_frame(agg, cfg.actuators, cfg.sensors)
+        rig_time = float(sum(r["duration_s"] for r in journal.records
+                             if r.get("type") in ("trial", "vent")))
+        made_from = {k: v for k, v in (("plan", paths["plan"]), ("rig", paths["rig"]),
+                                       ("calibration", _path_of(setup.calibration)))
+                     if v is not None}
+        meta = {
+            "inputs": [{"name": a, "unit": "kPa", "min": float(cfg.p_min[i]),
+                        "max": float(cfg.p_max[i])} for i, a in enumerate(cfg.actuators)],
+            "outputs": [{"name": n.rsplit("_", 1)[0], "unit": n.rsplit("_", 1)[1]}
+                        for n in ("x_mm", "y_mm", "z_mm", "roll_deg", "pitch_deg", "yaw_deg")],
+            "tip_sensor": cfg.sensors[-1], "sensors": cfg.sensors, "rig": cfg.identity,
+            "sweep": {"plan": pl.name, "repeats": pl.repeats, "seed": setup.seed,
+                      "passes": len(setup.schedule), "trials": len(trials),
+                      "trials_unsettled": int(sum(1 for r in trials if not r["settled"])),
+                      "rig_time_s": rig_time, "runs": journal.n_runs(),
+                      "settle": setup.settle.__dict__, "outliers": pl.outliers.__dict__},
+        }
+        tframe = transients_frame(journal, cfg.actuators) if record else None
+        tmeta = {"inputs": meta["inputs"], "tip_sensor": cfg.sensors[-1], "rig": cfg.identity}
+        runs = journal.n_runs()
+    finally:
+        journal.close()
+    counts = {
+        "trials_done": len(trials), "trials_unsettled": meta["sweep"]["trials_unsettled"],
+        "trials_kept": int(agg.n_kept.sum()), "trials_dropped": int(agg.n_dropped.sum()),
+        "configurations_settled": int((agg.n_kept > 0).sum()), "rig_time_s": rig_time,
+        "runs": runs,
+    }
+    return Sweep(frame, meta, tframe, tmeta, made_from, dict(setup.summary)), counts

@@ -1,0 +1,308 @@
+"""The identification stage: a dataset in, a model with its metrics out (``scp.identify``).
+
+Fits the static affine model of the paper's Eq. 5 (one MISO model per output, least squares
+with an intercept) to an ``scp.dataset/1`` artefact and returns the ``scp.model/1`` model
+``scp.solve`` inverts, with per-output metrics (MATLAB-compare fit percent, RMSE, max error,
+R^2, k-fold cross-validated RMSE, standard errors of the gains), the condition of the
+regression, the data it came from and any identifiability warnings. Given transients it also
+fits the continuous-time transfer functions of Eq. 4/6 and reports their DC gains beside the
+static gains.
+
+With ``basis`` ``quadratic``, ``cubic`` or ``auto`` the same least squares runs on the
+features of a :class:`scp.basis.Basis` (effective pressures above a threshold and their
+products; threshold and, with ``auto``, degree chosen by cross-validation) and the model is
+``kind: basis``; the transfer functions are then fitted per feature (a Hammerstein model).
+
+Sections the model gets besides its core (kept verbatim by :mod:`scp.model`)::
+
+    identification: {method, condition, condition_scaled, residual_dof, folds, seed,
+                     basis_selection: {requested, threshold, criterion, candidates}}
+    metrics:                      # per output, in the output's unit
+      x: {unit, fit_percent, rmse, max_abs_error, r_squared, cv_rmse, cv_fit_percent,
+          gain_stderr: [per input], offset_stderr}
+    position_error:               # 3-D tip error, when x, y, z share a unit
+      {unit, fit: {median, mean, rms, p95, max}, cross_validated: {...}}
+    data: {dataset: {path, sha256}, n_configurations, excluded_configurations,
+           distinct_configurations, inputs: [{name, unit, min, max, data_min, data_max,
+           distinct_values}], rig, tip_sensor}
+    warnings: [...]
+    transfer_functions:           # given transients
+      {method, split, transients: {path, sha256},
+       outputs: {x: {order, n_zeros, delay_s, shared_denominator, validation_fit_percent,
+                     order_fits: {"1": .., "2": .., "3": ..}, train_fit_percent,
+                     n_train_segments, n_validation_segments, notes,
+                     inputs: {p1: {numerator, denominator, dc_gain, static_gain,
+                                   difference, relative_difference, identified}}}}}
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from scp.basis import BASES, BASIS_DEGREES
+from scp.errors import InputError
+from scp.identify.dataset import IdentificationData, load_dataset
+from scp.model import Model
+
+__all__ = ["Identification", "identify", "transfer_functions"]
+
+#: progress(done, total, what): called before each unit of work and once at the end
+Progress = Callable[[int, int, str], None]
+
+
+@dataclass
+class Identification:
+    """What :func:`identify` returns: the model and how well it fits."""
+
+    model: Model                  # the scp.model/1 model; .save(path) writes it
+    data: IdentificationData      # the dataset it was fitted to
+    fit: Any                      # the least-squares fit (scp.identify.affine.AffineFit)
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def metrics(self) -> dict[str, Any]:
+        """Per output: fit %, RMSE, max error, R^2, cross-validated RMSE and fit, stderrs."""
+        return self.model.extra["metrics"]
+
+    @property
+    def selection(self) -> list[dict[str, Any]] | None:
+        """The cross-validated basis candidates (None for Eq. 5 fitted directly)."""
+        sel = self.model.extra["identification"].get("basis_selection")
+        return None if sel is None else sel["candidates"]
+
+    @property
+    def transfer_functions(self) -> dict[str, Any] | None:
+        """The Eq. 4/6 transfer-function section (None unless transients were given)."""
+        return self.model.extra.get("transfer_functions")
+
+
+def _finite_or_none(v: float) -> float | None:
+    return float(v) if math.isfinite(v) else None
+
+
+def identify(data: IdentificationData | Any | str | os.PathLike, basis: str = "affine", *,
+             outputs: list[str] | None = None, threshold: str | float = "auto",
+             folds: int = 5, seed: int = 0, transients: str | os.PathLike | None = None,
+             max_transients: int | None = None,
+             progress: Progress | None = None) -> Identification:
+    """Fit Eq. 5, or Eq. 5 on a feature basis, to a dataset; with ``transients`` also the
+    transfer functions of Eq. 4/6.
+
+    ``data`` is a dataset from :func:`scp.load_dataset`, its path, or a sweep from
+    :func:`scp.sweep` (``outputs`` picks the outputs to model, default x, y, z). ``basis``
+    ``affine`` is the paper's Eq. 5 on the pressures themselves; ``quadratic`` / ``cubic``
+    fit the same least squares on the effective pressures above a threshold and their
+    products (scp.basis), the threshold chosen by cross-validation (``auto``) or given;
+    ``auto`` also chooses the degree (1-3) by cross-validation. ``folds``/``seed``: the
+    k-fold cross-validation."""
+    from scp.identify.affine import fit_affine, fit_basis, select_basis
+
+    if basis not in BASES:
+        raise InputError(f"option '--basis': {basis!r} is not one of {', '.join(BASES)}")
+    if isinstance(data, IdentificationData):
+        if outputs is not None:
+            data = data.with_outputs(outputs)
+    elif hasattr(data, "dataset"):  # a Sweep (scp.sweep's result)
+        data = data.dataset(outputs)
+    else:
+        data = load_dataset(data, outputs)
+    names_in = [c.name for c in data.inputs]
+    selection = None
+    if basis == "affine" and threshold == "auto":  # Eq. 5 itself
+        chosen = None
+        fit = fit_affine(data.P, data.Y, folds=folds, seed=seed, input_names=names_in)
+    else:
+        lo = np.array([c.min for c in data.inputs])
+        hi = np.array([c.max for c in data.inputs])
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            lo, hi = data.P.min(axis=0), data.P.max(axis=0)
+        if threshold != "auto" and np.any(threshold >= hi):
+            raise InputError(f"option '--threshold': {threshold:g} is not below every input's "
+                             f"maximum ({np.min(hi):g})")
+        chosen, selection = select_basis(data.P, data.Y, names_in, lo, hi,
+                                         degrees=BASIS_DEGREES[basis], thresholds=threshold,
+                                         folds=folds, seed=seed)
+        if chosen.degree == 1 and np.all(np.asarray(chosen.threshold) <= lo):
+            # no input ever below its threshold: the candidate is Eq. 5 itself, which the
+            # exact affine solver inverts
+            chosen = None
+            fit = fit_affine(data.P, data.Y, folds=folds, seed=seed, input_names=names_in)
+        else:
+            fit = fit_basis(data.P, data.Y, chosen, folds=folds, seed=seed)
+    extra = _model_sections(data, fit, chosen, basis, threshold, seed, selection)
+    model = Model(data.inputs, data.outputs, fit.gain, fit.offset, extra, chosen)
+    if transients is not None:
+        section = transfer_functions(transients, model, max_transients, progress)
+        model.extra["warnings"].extend(section.pop("warnings", []))
+        model.extra["transfer_functions"] = section
+    return Identification(model=model, data=data, fit=fit, warnings=model.extra["warnings"])
+
+
+def _model_sections(data: IdentificationData, fit: Any, chosen: Any, basis: str,
+                    threshold: str | float, seed: int,
+                    selection: list[dict[str, Any]] | None) -> dict[str, Any]:
+    """The model's identification, metrics, position_error, data and warnings sections."""
+    from scp.identify.affine import position_error_summary
+
+    metrics = {ch.name: fit.metrics[i].to_doc(ch.unit) for i, ch in enumerate(data.outputs)}
+    names = [ch.name for ch in data.outputs]
+    n_coef = len(data.inputs) if chosen is None else chosen.n_features
+    ident: dict[str, Any] = {
+        "method": "ordinary least squares with an intercept (Eq. 5)" if chosen is None else
+                  f"ordinary least squares with an intercept on a degree-{chosen.degree} "
+                  f"basis of effective pressures (Eq. 5 with phi(p) for p)",
+        "condition": _finite_or_none(fit.condition),
+        "condition_scaled": _finite_or_none(fit.condition_scaled),
+        "residual_dof": int(data.n_configurations - n_coef - 1),
+        "folds": fit.folds,
+        "seed": seed,
+    }
+    if selection is not None:
+        ident["basis_selection"] = {
+            "requested": basis, "threshold": threshold,
+            "criterion": "mean normalised cross-validated squared error over outputs",
+            "candidates": selection}
+    extra: dict[str, Any] = {"identification": ident, "metrics": metrics}
+    pos_idx = [names.index(n) for n in ("x", "y", "z") if n in names]
+    if len(pos_idx) == 3 and len({data.outputs[i].unit for i in pos_idx}) == 1:
+        unit = data.outputs[pos_idx[0]].unit
+        resid = fit.predictions[:, pos_idx] - data.Y[:, pos_idx]
+        pe: dict[str, Any] = {"unit": unit,
+                              "fit": position_error_summary(np.linalg.norm(resid, axis=1))}
+        if fit.cv_predictions is not None:
+            cv_resid = fit.cv_predictions[:, pos_idx] - data.Y[:, pos_idx]
+            pe["cross_validated"] = position_error_summary(np.linalg.norm(cv_resid, axis=1))
+        extra["position_error"] = pe
+    extra["data"] = {
+        "dataset": {"path": str(data.path), "sha256": data.sha256},
+        "n_configurations": data.n_configurations,
+        "excluded_configurations": data.excluded,
+        "distinct_configurations": int(np.unique(data.P, axis=0).shape[0]),
+        "inputs": data.input_ranges(),
+    }
+    for key in ("rig", "tip_sensor"):
+        if data.meta.get(key) is not None:
+            extra["data"][key] = data.meta[key]
+    extra["warnings"] = list(data.warnings) + list(fit.warnings)
+    return extra
+
+
+def transfer_functions(transients: str | os.PathLike, model: Model,
+                       max_transients: int | None = None,
+                       progress: Progress | None = None) -> dict[str, Any]:
+    """Per output, the MISO transfer functions of Eq. 6, X(s) = sum_j G_xj(s) P_j(s), fitted
+    by output-error minimisation (scp.identify.tfest) on alternate step transients and scored
+    on the others; order 1..3 chosen by held-out fit. Each G_xj's DC gain G_xj(0) is set
+    beside the static gain K_xj of Eq. 5 and their difference. Returns the model's
+    ``transfer_functions`` section (with its notes under ``warnings``)."""
+    try:
+        from scp.identify import tfest
+    except ImportError:
+        raise InputError(f"{transients}: transfer-function estimation "
+                         f"(scp.identify.tfest) is not available in this build") from None
+    from scp.artefacts import read_parquet, sha256_file
+
+    path = str(transients)
+    frame, _meta = read_parquet(path, "transients")
+    notes: list[str] = []
+    outputs: dict[str, Any] = {}
+    for i, ch in enumerate(model.outputs):
+        if progress is not None:
+            progress(i, len(model.outputs), ch.name)
+        outputs[ch.name] = _output_transfer_functions(tfest, frame, path, model, i, notes,
+                                                      max_transients)
+    if progress is not None:
+        progress(len(model.outputs), len(model.outputs), "")
+    return {
+        "method": "continuous-time MISO transfer functions (Eq. 4, 6) by output-error "
+                  "prediction-error minimisation; order 1-3 chosen by held-out fit",
+        "split": "by distinct step (repeats of a step stay together): alternate distinct "
+                 "steps fit and validate "
+                 "(the validation fit also chooses the order)",
+        "transients": {"path": path, "sha256": sha256_file(path)},
+        "outputs": outputs,
+        "warnings": notes,
+    }
+
+
+def _output_transfer_functions(tfest: Any, frame: Any, path: str, model: Model, i: int,
+                               notes: list[str], max_transients: int | None = None
+                               ) -> dict[str, Any]:
+    """One output's section: order, held-out fit, and per input G_xj with its DC gain."""
+    import warnings
+
+    ch = model.outputs[i]
+    in_cols = [c.column for c in model.inputs]
+    names = model.feature_names
+    segs = tfest.segments_from_transients(frame, ch.column, in_cols, where=str(path))
+    if not model.is_affine:
+        # Hammerstein form: the commanded pressures pass through the model's basis phi, and
+        # each feature gets its G (piecewise-constant set-points stay piecewise constant)
+        segs = [tfest.Segment(t=sg.t, u=model.basis.features(sg.u), y=sg.y,
+                              u0=model.basis.features(sg.u0)[0], y0=sg.y0, name=sg.name,
+                              t_step=sg.t_step) for sg in segs]
+    # A transient whose set-point did not change (e.g. a zero vector commanded from vented)
+    # has no step to identify a G_xj from; it is left out of both fit and validation.
+    stepped = [sg for sg in segs if sg.increments()[0].size]
+    if len(stepped) < len(segs) and i == 0:
+        notes.append(f"transfer functions: {len(segs) - len(stepped)} of {len(segs)} "
+                     f"transients have no input step and are left out")
+    segs = stepped
+    n_available = len(segs)
+    if max_transients is not None and len(segs) > max_transients:
+        # an evenly spaced, deterministic subset across the whole sweep (all passes)
+        keep = np.unique(np.linspace(0, len(segs) - 1, max_transients).round().astype(int))
+        segs = [segs[k] for k in keep]
+        if i == 0:
+            notes.append(f"transfer functions: fitted on {len(segs)} of {n_available} step "
+                         f"transients (--max-transients)")
+    if len(segs) < 2:
+        raise InputError(f"{path}: {len(segs)} step transient for output '{ch.name}'; "
+                         f"need at least 2 (one to fit, one to validate)")
+    train, val = tfest.split_by_step(segs)
+    if not train or not val:
+        train, val = tfest.split_alternate(segs)  # one distinct step only: its repeats
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", tfest.TfestWarning)
+        tf, fits = tfest.select_order(train, val, input_names=names, output_name=ch.name,
+                                      denominator="auto" if model.is_affine else "shared")
+    for w in caught:
+        if issubclass(w.category, tfest.TfestWarning):
+            msg = f"transfer function {ch.name}: {w.message}"
+            if msg not in notes:
+                notes.append(msg)
+    dc = tf.dc_gains
+    per_input: dict[str, Any] = {}
+    for j, name in enumerate(names):
+        static = float(model.gain[i, j])
+        entry: dict[str, Any] = {
+            "numerator": [float(v) for v in tf.numerators[j]],
+            "denominator": [float(v) for v in tf.denominators[j]],
+            "dc_gain": _finite_or_none(float(dc[j])),
+            "static_gain": static,
+            "difference": _finite_or_none(float(dc[j]) - static),
+            "identified": bool(tf.identified[j]),
+        }
+        if static != 0.0 and math.isfinite(float(dc[j])):
+            entry["relative_difference"] = (float(dc[j]) - static) / abs(static)
+        per_input[name] = entry
+    return {
+        "order": int(tf.order),
+        "n_zeros": int(tf.n_zeros),
+        "delay_s": float(tf.delay),
+        "shared_denominator": bool(tf.shared_denominator),
+        "validation_fit_percent": _finite_or_none(float(fits[tf.order])),
+        "order_fits": {str(o): _finite_or_none(float(f)) for o, f in sorted(fits.items())},
+        "train_fit_percent": _finite_or_none(float(tf.fit_percent)),
+        "n_transients": n_available,
+        "n_train_segments": len(train),
+        "n_validation_segments": len(val),
+        "inputs": per_input,
+        "notes": list(tf.notes),
+    }
