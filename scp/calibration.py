@@ -240,7 +240,8 @@ def calibrate_rig(
     ``max_drift_*``. ``progress(done_s, total_s)`` is called while recording.
     """
     if not (duration_s > 0 and math.isfinite(duration_s)):
-        raise InputError(f"--duration must be a positive number of seconds, got {duration_s}")
+        raise InputError(f"duration_s must be a positive number of seconds, got {duration_s}",
+                         argument="duration_s")
     sensors = list(rig.sensors)
     rig.vent()
     blocks: list[Samples] = []

@@ -24,12 +24,13 @@ class ScpError(Exception):
 class InputError(ScpError, ValueError):
     """Bad usage or bad input (a file, a field, a value): exit status 2.
 
-    ``argument``: the name of the function argument the message is about (its first word),
-    so a command line can name its flag instead."""
+    ``argument``: the name (or names) of the function argument(s) the message is about, as
+    the message spells them (``name`` or ``name=True``), so a command line can name its
+    flag instead (:func:`scp.commands.flags`)."""
 
     exit_code = 2
 
-    def __init__(self, message: str, *, argument: str | None = None) -> None:
+    def __init__(self, message: str, *, argument: str | tuple[str, ...] | None = None) -> None:
         super().__init__(message)
         self.argument = argument
 

@@ -32,16 +32,18 @@ def parse_target(text: str, outputs: list[Channel]) -> np.ndarray:
     parts = [s.strip() for s in text.replace(";", ",").split(",")]
     names = ",".join(c.name for c in outputs)
     if len(parts) != len(outputs):
-        raise InputError(f"--target {text!r}: expected {len(outputs)} values ({names}), "
-                         f"got {len(parts)}")
+        raise InputError(f"target {text!r}: expected {len(outputs)} values ({names}), "
+                         f"got {len(parts)}", argument="target")
     values = []
     for c, s in zip(outputs, parts, strict=True):
         try:
             v = float(s)
         except ValueError:
-            raise InputError(f"--target {text!r}: {c.name} = {s!r} is not a number") from None
+            raise InputError(f"target {text!r}: {c.name} = {s!r} is not a number",
+                             argument="target") from None
         if not math.isfinite(v):
-            raise InputError(f"--target {text!r}: {c.name} = {s!r} is not finite")
+            raise InputError(f"target {text!r}: {c.name} = {s!r} is not finite",
+                             argument="target")
         values.append(v)
     return np.array(values)
 

@@ -74,7 +74,7 @@ def random_reachable_targets(model: Model, lo: np.ndarray, hi: np.ndarray, n: in
     """N targets the model says are reachable: the model's image of uniform random
     pressures in the box (so each has an exact solution)."""
     if n < 1:
-        raise InputError(f"--random {n}: need at least one target")
+        raise InputError(f"random {n}: need at least one target", argument="random")
     rng = np.random.default_rng(seed)
     P = rng.uniform(lo, hi, size=(n, len(lo)))
     return model.predict(P), [f"r{i + 1}" for i in range(n)]
@@ -89,12 +89,14 @@ def plane_grid_targets(model: Model, lo: np.ndarray, hi: np.ndarray, plane: str,
     fixed at ``at`` (default: the workspace's mean). Returns targets, names and the number
     of grid points dropped as unreachable."""
     if plane not in PLANES:
-        raise InputError(f"--grid {plane!r}: plane must be one of {', '.join(PLANES)}")
+        raise InputError(f"grid {plane!r}: plane must be one of {', '.join(PLANES)}",
+                         argument="grid")
     names = [ch.name for ch in model.outputs]
     if names[:3] != ["x", "y", "z"]:
-        raise InputError("--grid needs a model whose outputs are x, y, z")
+        raise InputError("grid needs a model whose outputs are x, y, z", argument="grid")
     if n_side < 2:
-        raise InputError(f"--grid-size {n_side}: need at least 2 points per side")
+        raise InputError(f"grid_size {n_side}: need at least 2 points per side",
+                         argument="grid_size")
     a, b, c = PLANES[plane]
     rng = np.random.default_rng(seed)
     cloud = model.predict(rng.uniform(lo, hi, size=(4000, len(lo))))
@@ -108,7 +110,8 @@ def plane_grid_targets(model: Model, lo: np.ndarray, hi: np.ndarray, plane: str,
     keep = sol.reachable
     T = T[keep]
     if len(T) == 0:
-        raise InputError(f"--grid {plane}: no reachable grid point (try another --at)")
+        raise InputError(f"grid {plane}: no reachable grid point (try another at)",
+                         argument=("grid", "at"))
     return T, [f"g{i + 1}" for i in range(len(T))], int((~keep).sum())
 
 
@@ -322,8 +325,8 @@ def validate(rig: Any, calibration: Any, model: Model | str | os.PathLike, targe
     overrides: dict[str, Any] = {}
     if seed is not None:
         if cfg.kind != "sim":
-            raise InputError(f"--seed applies to the sim rig only; {cfg.path} is kind "
-                             f"{cfg.kind!r}")
+            raise InputError(f"seed applies to the sim rig only; {cfg.path} is kind "
+                             f"{cfg.kind!r}", argument="seed")
         overrides["seed"] = int(seed)
 
     wall0 = time.perf_counter()

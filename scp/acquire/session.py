@@ -102,7 +102,8 @@ def prepare_sweep(rig: Any, calibration: Any, plan: Any, seed: int | None = None
             cal = Calibration.load(cal)
         cal.check_rig(cfg)
     elif not dry_run:
-        raise InputError("--calibration is required (only --dry-run can do without it)")
+        raise InputError("calibration is required (only dry_run=True can do without it)",
+                         argument=("calibration", "dry_run"))
     seed = pl.seed if seed is None else int(seed)
     configs = pl.configurations(cfg.actuators, cfg.p_min, cfg.p_max, seed)
     passes = order_passes(configs, pl.order_method)
@@ -133,12 +134,13 @@ def trials_in_journal(jdir: str | os.PathLike) -> int:
 def _check_header(jdir: Path, header: dict[str, Any], expect: dict[str, Any]) -> None:
     for key, label in (("plan_sha256", "plan"), ("rig_sha256", "rig config"),
                        ("calibration_sha256", "calibration"), ("seed", "seed"),
-                       ("schedule_sha256", "schedule"), ("transients", "--transients setting")):
+                       ("schedule_sha256", "schedule"), ("transients", "transients setting")):
         if header.get(key) != expect[key]:
             raise InputError(
                 f"{jdir}: this journal was made with a different {label} "
                 f"({header.get(key)!r} vs {expect[key]!r}); resume with the original inputs "
-                "or delete the journal to start again")
+                "or delete the journal to start again",
+                argument="transients" if key == "transients" else None)
 
 
 def _open_journal(setup: SweepSetup, jdir: Path, resume: bool, record: bool,
@@ -156,8 +158,8 @@ def _open_journal(setup: SweepSetup, jdir: Path, resume: bool, record: bool,
               "transients": record}
     if (jdir / "header.json").exists():
         if not resume:
-            raise InputError(f"{jdir}: a sweep journal already exists; add --resume to continue "
-                             "it, or delete it to start again")
+            raise InputError(f"{jdir}: a sweep journal already exists; add resume=True to continue "
+                             "it, or delete it to start again", argument="resume")
         journal = Journal.open_existing(jdir)
         _check_header(jdir, journal.header, expect)
         return journal

@@ -21,6 +21,7 @@ from scp.calibration import (
     MAX_STD_MM,
     calibrate,
 )
+from scp.commands import flags
 from scp.errors import InputError
 from scp.rig.base import POSE_FIELDS
 from scp.rig.config import load_rig_config, open_rig
@@ -76,9 +77,11 @@ def command(rig_path: Path, out_path: Path, duration: float, settle: float, seed
             def report(done: float, total: float) -> None:
                 prog.update(task, completed=done, status=f"{done:.1f}/{total:g} s")
 
-            cal = calibrate(rig, duration, settle, max_std_mm=max_std_mm,
-                            max_std_deg=max_std_deg, max_drift_mm_per_s=max_drift_mm_per_s,
-                            max_drift_deg_per_s=max_drift_deg_per_s, progress=report)
+            with flags(duration_s="--duration"):
+                cal = calibrate(rig, duration, settle, max_std_mm=max_std_mm,
+                                max_std_deg=max_std_deg,
+                                max_drift_mm_per_s=max_drift_mm_per_s,
+                                max_drift_deg_per_s=max_drift_deg_per_s, progress=report)
     cal.save(out_path)
     body = cal.body()
     _summary(out_path, cfg.name, body)

@@ -153,13 +153,16 @@ def command(dataset: str, output: str, outputs: str | None, folds: int, seed: in
     from rich.markup import escape
 
     from scp import console
+    from scp.commands import flags
     from scp.errors import InputError
     from scp.identify.stage import identify
     from scp.model import save_model
 
     if folds < 2:
         raise InputError(f"option '--folds': must be at least 2, got {folds}")
-    with console.progress_callback("transfer functions") as progress:
+    with flags(outputs="option '--outputs'", folds="option '--folds'", basis="option '--basis'",
+               threshold="option '--threshold'"), \
+            console.progress_callback("transfer functions") as progress:
         fitted = identify(dataset, basis, outputs=_parse_outputs(outputs), folds=folds,
                           seed=seed, threshold=_parse_threshold(threshold),
                           transients=transients, max_transients=max_transients,

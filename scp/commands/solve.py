@@ -80,6 +80,7 @@ def command(model_path, target, targets_path, output, mode, min_spec, max_spec, 
     """Solve min ||h(p) - x*||^2 subject to the input bounds (Eq. 7-16): h(p) = K p + c for
     an affine model (exact active-set solver), K phi(p) + c for a basis model (local least
     squares from several starts)."""
+    from scp.commands import flags
     from scp.model import load_model
     from scp.solve import parse_channel_values, solution_record, solver_for
 
@@ -89,13 +90,14 @@ def command(model_path, target, targets_path, output, mode, min_spec, max_spec, 
         raise InputError(f"--tol {tol}: must be a non-negative number")
     model = load_model(model_path)
     names_in = model.input_names
-    solver = solver_for(
-        model,
-        parse_channel_values(min_spec, names_in, "--min"),
-        parse_channel_values(max_spec, names_in, "--max"),
-        parse_channel_values(weights, model.output_names, "--weights"),
-        reach_tol=tol,
-    )
+    with flags(p_min="--min", p_max="--max", weights="--weights"):
+        solver = solver_for(
+            model,
+            parse_channel_values(min_spec, names_in, "--min"),
+            parse_channel_values(max_spec, names_in, "--max"),
+            parse_channel_values(weights, model.output_names, "--weights"),
+            reach_tol=tol,
+        )
     if output is not None:
         suffix = Path(output).suffix.lower()
         want = (".yaml", ".yml") if target is not None else (".parquet",)
@@ -107,7 +109,8 @@ def command(model_path, target, targets_path, output, mode, min_spec, max_spec, 
     if target is not None:
         from scp.targets import parse_target
 
-        t = parse_target(target, model.outputs)
+        with flags(target="--target"):
+            t = parse_target(target, model.outputs)
         sol = solver.solve(t[None, :], mode)
         rec = solution_record(model, sol, 0, t)
         if output is not None:

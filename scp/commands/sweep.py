@@ -18,6 +18,7 @@ from typing import Any
 import click
 import numpy as np
 
+from scp.commands import flags
 from scp.errors import RigFault
 
 
@@ -42,7 +43,8 @@ def _dry_run(rig: str, calibration: str | None, plan: str, output: str, resume: 
     from scp.acquire.session import prepare_sweep, trials_in_journal
     from scp.acquire.sweep import journal_dir
 
-    setup = prepare_sweep(rig, calibration, plan, seed, dry_run=True)
+    with flags(calibration="--calibration"):
+        setup = prepare_sweep(rig, calibration, plan, seed, dry_run=True)
     pl, cfg, summary, configs, passes = (setup.plan, setup.config, setup.summary,
                                          setup.configs, setup.passes)
     done = trials_in_journal(journal_dir(output)) if resume else 0
@@ -85,7 +87,9 @@ def _run(rig: str, calibration: str | None, plan: str, output: str, transients: 
 
     pl = load_plan(plan)
     try:
-        with console.progress_callback(f"sweep {pl.name}", transient=False) as bar:
+        with flags(calibration="--calibration", dry_run="--dry-run", transients="--transients",
+                   resume="--resume"), \
+                console.progress_callback(f"sweep {pl.name}", transient=False) as bar:
             result = sweep(rig, calibration, pl, output, transients=transients or False,
                            resume=resume, seed=seed, progress=bar)
     except (KeyboardInterrupt, RigFault):

@@ -17,6 +17,7 @@ from typing import Any
 
 import click
 
+from scp.commands import flags
 from scp.errors import InputError
 
 
@@ -88,7 +89,9 @@ def _run(rig: str, calibration: str, model_path: str, output: str, targets: str 
     spec: Any = targets if targets is not None else (
         RandomTargets(random_n, seed0) if random_n is not None
         else GridTargets(grid, grid_size, at, seed0))
-    with console.progress_callback("solving") as solving, \
+    with flags(random="--random", grid="--grid", grid_size="--grid-size", at="--at",
+               seed="--seed"), \
+            console.progress_callback("solving") as solving, \
             console.progress_callback("validating", transient=False) as measuring:
         result = validate(rig, calibration, model_path, spec, mode=mode, plan=plan, seed=seed,
                           progress=measuring, solve_progress=solving)

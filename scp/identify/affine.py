@@ -119,10 +119,10 @@ def kfold_indices(n_rows: int, folds: int, seed: int = 0) -> list[np.ndarray]:
     """Deterministic shuffled k-fold split: a list of ``folds`` disjoint index arrays that
     together cover ``range(n_rows)`` exactly once; sizes differ by at most one."""
     if folds < 2:
-        raise InputError(f"option '--folds': must be at least 2, got {folds}")
+        raise InputError(f"folds: must be at least 2, got {folds}", argument="folds")
     if folds > n_rows:
-        raise InputError(f"option '--folds': {folds} folds need at least {folds} "
-                         f"configurations, the data has {n_rows}")
+        raise InputError(f"folds: {folds} folds need at least {folds} "
+                         f"configurations, the data has {n_rows}", argument="folds")
     order = np.random.default_rng(seed).permutation(n_rows)
     return [np.sort(part) for part in np.array_split(order, folds)]
 
@@ -304,7 +304,7 @@ def fit_affine(P: Any, Y: Any, *, folds: int | None = 5, seed: int = 0,
     used_folds = folds
     if folds is not None:
         if folds < 2:
-            raise InputError(f"option '--folds': must be at least 2, got {folds}")
+            raise InputError(f"folds: must be at least 2, got {folds}", argument="folds")
         smallest_train = N - int(np.ceil(N / folds))
         if folds > N or smallest_train < n + 1:
             warnings.append(f"cross-validation skipped: {folds} folds of {N} configurations "

@@ -75,7 +75,8 @@ def select_outputs(available: list[Channel], names: list[str] | None,
     else:
         wanted = [n for n in DEFAULT_OUTPUTS if n in by_name] or list(by_name)
     if len(set(wanted)) != len(wanted):
-        raise InputError(f"option '--outputs': names an output twice ({','.join(wanted)})")
+        raise InputError(f"outputs: names an output twice ({','.join(wanted)})",
+                         argument="outputs")
     missing = [n for n in wanted if n not in by_name]
     if missing:
         raise InputError(f"{path}: output '{missing[0]}' is not in the dataset (it has "

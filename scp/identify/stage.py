@@ -104,7 +104,8 @@ def identify(data: IdentificationData | Any | str | os.PathLike, basis: str = "a
     from scp.identify.affine import fit_affine, fit_basis, select_basis
 
     if basis not in BASES:
-        raise InputError(f"option '--basis': {basis!r} is not one of {', '.join(BASES)}")
+        raise InputError(f"basis: {basis!r} is not one of {', '.join(BASES)}",
+                         argument="basis")
     if isinstance(data, IdentificationData):
         if outputs is not None:
             data = data.with_outputs(outputs)
@@ -123,8 +124,8 @@ def identify(data: IdentificationData | Any | str | os.PathLike, basis: str = "a
         if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
             lo, hi = data.P.min(axis=0), data.P.max(axis=0)
         if threshold != "auto" and np.any(threshold >= hi):
-            raise InputError(f"option '--threshold': {threshold:g} is not below every input's "
-                             f"maximum ({np.min(hi):g})")
+            raise InputError(f"threshold: {threshold:g} is not below every input's "
+                             f"maximum ({np.min(hi):g})", argument="threshold")
         chosen, selection = select_basis(data.P, data.Y, names_in, lo, hi,
                                          degrees=BASIS_DEGREES[basis], thresholds=threshold,
                                          folds=folds, seed=seed)
@@ -261,7 +262,7 @@ def _output_transfer_functions(tfest: Any, frame: Any, path: str, model: Model, 
         segs = [segs[k] for k in keep]
         if i == 0:
             notes.append(f"transfer functions: fitted on {len(segs)} of {n_available} step "
-                         f"transients (--max-transients)")
+                         f"transients (max_transients)")
     if len(segs) < 2:
         raise InputError(f"{path}: {len(segs)} step transient for output '{ch.name}'; "
                          f"need at least 2 (one to fit, one to validate)")

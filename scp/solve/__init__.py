@@ -66,14 +66,16 @@ def tightened_bounds(model: Model, p_min: dict[str, float] | None = None,
         if p_min and ch.name in p_min:
             v = p_min[ch.name]
             if v < ch.min:
-                raise InputError(f"--min {ch.name}={v:g} would loosen the model's limit "
-                                 f"{ch.min:g} {ch.unit}; bounds can only be tightened")
+                raise InputError(f"p_min {ch.name}={v:g} would loosen the model's limit "
+                                 f"{ch.min:g} {ch.unit}; bounds can only be tightened",
+                                 argument="p_min")
             lo[i] = v
         if p_max and ch.name in p_max:
             v = p_max[ch.name]
             if v > ch.max:
-                raise InputError(f"--max {ch.name}={v:g} would loosen the model's limit "
-                                 f"{ch.max:g} {ch.unit}; bounds can only be tightened")
+                raise InputError(f"p_max {ch.name}={v:g} would loosen the model's limit "
+                                 f"{ch.max:g} {ch.unit}; bounds can only be tightened",
+                                 argument="p_max")
             hi[i] = v
         if lo[i] > hi[i]:
             raise InputError(f"bounds for {ch.name}: min {lo[i]:g} is above max {hi[i]:g}")
@@ -91,8 +93,8 @@ def solver_for(model: Model, p_min: dict[str, float] | None = None,
     for j, ch in enumerate(model.outputs):
         if weights and ch.name in weights:
             if not weights[ch.name] > 0:
-                raise InputError(f"--weights {ch.name}={weights[ch.name]:g}: weights must be "
-                                 "positive")
+                raise InputError(f"weights {ch.name}={weights[ch.name]:g}: weights must be "
+                                 "positive", argument="weights")
             w[j] = weights[ch.name]
     if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
         raise InputError("model inputs need finite min and max bounds to be solved")
@@ -175,11 +177,13 @@ def solve(model: Model, targets: Any, mode: str = "least-norm", *,
     Returns :class:`Solutions` (``.pressures`` (N, n), ``.predicted``, ``.residual``,
     ``.reachable``, ``.active``, KKT residuals)."""
     solver = solver_for(model, p_min, p_max, weights, reach_tol=reach_tol)
+    from scp.solve.boxlsq import checked_targets
+
     try:
-        t = np.asarray(targets, dtype=float)
-    except (TypeError, ValueError):
-        raise InputError(f"targets: not an array of numbers ({type(targets).__name__})"
-                         ) from None
+        t = checked_targets(np.asarray(targets, dtype=float), len(model.outputs))
+    except (TypeError, ValueError) as exc:
+        msg = str(exc) if str(exc).startswith("targets") else f"targets: {exc}"
+        raise InputError(msg, argument="targets") from None
     return solve_targets(solver, t, mode, progress)
 
 
