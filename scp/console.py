@@ -6,8 +6,10 @@ terminal, so logs and CI output stay clean.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
+from collections.abc import Callable, Iterator
 from typing import Any
 
 _console = None
@@ -100,6 +102,13 @@ class PlainProgress:
         return self
 
     def __exit__(self, *exc: Any) -> None:
+        self.stop()
+
+    def start(self) -> None:
+        """(rich's interface; nothing to start)"""
+
+    def stop(self) -> None:
+        """Print the final state of every task that has printed a line."""
         for tid, t in self._tasks.items():
             if t["printed"] and t["last_line"] != t["done"]:
                 self._line(tid, final=True)
@@ -149,3 +158,27 @@ class PlainProgress:
         status = str(t["fields"].get("status") or "")
         self.console.print(line + (f"; {status}" if status else ""), markup=False,
                            highlight=False)
+
+
+@contextlib.contextmanager
+def progress_callback(description: str, enabled: bool | None = None,
+                      transient: bool = True) -> Iterator[Callable[[int, int, str], None]]:
+    """A ``progress(done, total, what)`` callback for the core's stage functions, drawn as a
+    rich progress bar (started on the first call, so nothing shows when it is never called;
+    a plain line every ``PLAIN_INTERVAL_S`` when stderr is not a terminal; see progress)."""
+    bar = None
+    task = None
+
+    def report(done: int, total: int, what: str = "") -> None:
+        nonlocal bar, task
+        if bar is None:
+            bar = progress(enabled, transient)
+            bar.start()
+            task = bar.add_task(description, total=total, status="")
+        bar.update(task, total=total, completed=done, **({"status": what} if what else {}))
+
+    try:
+        yield report
+    finally:
+        if bar is not None:
+            bar.stop()

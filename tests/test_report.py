@@ -41,7 +41,7 @@ def test_identify_report_has_a_row_per_output_and_a_step_panel_with_transients(t
 
 
 def test_identify_step_example_is_held_out_and_fits(tmp_path):
-    from scp.commands.identify import identify_dataset, transfer_function_section
+    from scp.identify.stage import identify
 
     K = np.array([[0.08, -0.03]])
     c = np.array([1.0])
@@ -53,9 +53,7 @@ def test_identify_step_example_is_held_out_and_fits(tmp_path):
     frame = _first_order_transients(np.vstack([K, K]), np.array([[0.4, 0.7]] * 2),
                                     np.array([1.0, 1.0]))
     write_parquet(tr, "transients", frame)
-    _, _, model = identify_dataset(str(ds), ["x"])
-    examples: dict = {}
-    transfer_function_section(str(tr), model, examples=examples)
+    examples = identify(str(ds), outputs=["x"], transients=tr).step_examples
     t, meas, sim, label = examples["x"]
     assert len(t) == len(meas) == len(sim) and "fit" in label
     # the exact first-order data is reproduced on a step it was not fitted on
