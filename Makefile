@@ -41,7 +41,7 @@ $(OUT)/dataset.parquet: $(OUT)/calibration.yaml $(PLAN) $(RIG)
 
 $(OUT)/model.yaml: $(OUT)/dataset.parquet
 	$(SCP) identify $(OUT)/dataset.parquet --basis $(BASIS) \
-		--transients $(OUT)/transients.parquet -o $@
+		--transients $(OUT)/transients.parquet --report $(OUT)/fit.png -o $@
 
 $(OUT)/solution.yaml: $(OUT)/model.yaml
 	$(SCP) solve --model $(OUT)/model.yaml --target $(TARGET) -o $@
@@ -56,9 +56,11 @@ identify: $(OUT)/model.yaml
 solve: $(OUT)/solution.yaml
 validate: $(OUT)/validation.parquet
 
+# the summary comes from the artefacts, so it is printed even when nothing had to be rebuilt
 demo: setup
 	$(MAKE) --no-print-directory solve validate OUT=$(OUT)
-	@echo "artefacts in $(OUT)/ (validation report: $(OUT)/validation.png)"
+	@$(SCP) describe $(OUT)/validation.parquet
+	@echo "artefacts in $(OUT)/ (fit: $(OUT)/fit.png, validation: $(OUT)/validation.png)"
 
 test: setup
 	$(BIN)/python -m pytest

@@ -87,7 +87,9 @@ def _clock(seconds: float) -> str:
 class PlainProgress:
     """The rich Progress interface as plain lines on stderr, at most one every
     ``interval`` seconds per task: ``sweep demo: 120/729 (16 %), 0:31 elapsed, ETA 2:38;
-    status``. Once a task has printed, its final state is printed on exit."""
+    status``. A heartbeat thread prints too when no update comes for ``interval`` (one
+    long step, e.g. a transfer-function fit, still shows it is alive). Once a task has
+    printed, its final state is printed on exit."""
 
     def __init__(self, con: Any = None, interval: float | None = None,
                  clock: Any = None) -> None:
@@ -97,6 +99,13 @@ class PlainProgress:
         self.interval = PLAIN_INTERVAL_S if interval is None else float(interval)
         self._now = clock or time.monotonic
         self._tasks: dict[int, dict[str, Any]] = {}
+        self._stop: Any = None
+
+    def _heartbeat(self) -> None:
+        while not self._stop.wait(self.interval):
+            for tid, t in list(self._tasks.items()):
+                if self._now() - t["last"] >= self.interval:
+                    self._line(tid)
 
     def __enter__(self) -> PlainProgress:
         return self
@@ -109,6 +118,8 @@ class PlainProgress:
 
     def stop(self) -> None:
         """Print the final state of every task that has printed a line."""
+        if self._stop is not None:
+            self._stop.set()
         for tid, t in self._tasks.items():
             if t["printed"] and t["last_line"] != t["done"]:
                 self._line(tid, final=True)
@@ -117,6 +128,11 @@ class PlainProgress:
                  **fields: Any) -> int:
         tid = len(self._tasks)
         now = self._now()
+        if self._stop is None and self.interval > 0:
+            import threading
+
+            self._stop = threading.Event()
+            threading.Thread(target=self._heartbeat, daemon=True).start()
         self._tasks[tid] = {"description": description, "total": total, "done": completed,
                             "start_done": completed, "start": now, "last": now,
                             "printed": False, "last_line": None, "fields": dict(fields)}

@@ -12,6 +12,7 @@ import contextlib
 import re
 import warnings
 from collections.abc import Iterator
+from typing import Any
 
 from scp.errors import InputError, ScpWarning
 
@@ -52,3 +53,36 @@ def collect_warnings() -> Iterator[list[str]]:
                         notes.append(str(w.message))
                 else:
                     warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+
+
+# ---------------------------------------------------------------- shared option types
+def output_path(*suffixes: str, what: str) -> Any:
+    """A click path type for ``-o`` and other outputs that refuses a name whose extension
+    is not one of ``suffixes`` before anything runs: ``sweep -o x.csv`` would otherwise
+    write Parquet under a CSV name. ``what`` names the artefact in the message."""
+    import click
+
+    class _Output(click.Path):
+        name = "output"
+
+        def convert(self, value: Any, param: Any, ctx: Any) -> Any:
+            value = super().convert(value, param, ctx)
+            if not str(value).lower().endswith(tuple(suffixes)):
+                self.fail(f"{value}: {what} is written as {' or '.join(suffixes)}", param, ctx)
+            return value
+
+    return _Output(dir_okay=False, path_type=str)
+
+
+def rig_option(required: bool = True) -> Any:
+    """``--rig``, spelt and documented the same in every command that talks to a rig."""
+    import click
+
+    return click.option("--rig", "rig", required=required, type=click.Path(dir_okay=False),
+                        help="Rig config YAML (configs/rigs/sim.yaml: the simulator; "
+                             "udp-*.yaml: a real rig over UDP).")
+
+
+def epilog(*examples: str) -> str:
+    """A ``--help`` epilog listing examples (kept verbatim by click: ``\\b``)."""
+    return "\b\nExamples:\n" + "\n".join(f"  {e}" for e in examples)

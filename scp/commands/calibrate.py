@@ -21,17 +21,19 @@ from scp.calibration import (
     MAX_STD_MM,
     calibrate,
 )
-from scp.commands import flags
+from scp.commands import epilog, flags, output_path, rig_option
 from scp.errors import InputError
 from scp.rig.base import POSE_FIELDS
 from scp.rig.config import load_rig_config, open_rig
 
 
-@click.command("calibrate")
-@click.option("--rig", "rig_path", default="configs/rigs/sim.yaml", show_default=True,
-              type=click.Path(dir_okay=False, path_type=Path), help="Rig config YAML.")
+@click.command("calibrate", epilog=epilog(
+    "scp calibrate --rig configs/rigs/sim.yaml -o out/calibration.yaml",
+    "scp calibrate --rig configs/rigs/udp-loopback.yaml --duration 10 -o cal.yaml --json"))
+@rig_option()
 @click.option("-o", "--output", "out_path", required=True,
-              type=click.Path(dir_okay=False, path_type=Path), help="Calibration YAML to write.")
+              type=output_path(".yaml", ".yml", what="a calibration"),
+              help="Calibration YAML to write.")
 @click.option("--duration", default=5.0, show_default=True, type=float,
               help="Seconds of rest pose to record.")
 @click.option("--settle", default=5.0, show_default=True, type=float,
@@ -46,10 +48,11 @@ from scp.rig.config import load_rig_config, open_rig
 @click.option("--max-drift-deg-per-s", default=MAX_DRIFT_DEG_PER_S, show_default=True,
               type=float, help="Refuse if an angle drifts faster than this.")
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON on stdout.")
-def command(rig_path: Path, out_path: Path, duration: float, settle: float, seed: int | None,
+def command(rig: str, out_path: str, duration: float, settle: float, seed: int | None,
             max_std_mm: float, max_std_deg: float, max_drift_mm_per_s: float,
             max_drift_deg_per_s: float, as_json: bool) -> None:
     """Record the zero reference of a vented rig."""
+    rig_path, out_path = Path(rig), Path(out_path)
     if not duration > 0:
         raise InputError(f"--duration must be positive, got {duration:g}")
     if settle < 0:
@@ -71,7 +74,7 @@ def command(rig_path: Path, out_path: Path, duration: float, settle: float, seed
         raise InputError(f"{out_path}: output folder {parent} does not exist")
 
     with open_rig(cfg, **overrides) as rig:
-        with console.progress(transient=True) as prog:
+        with console.progress(False if as_json else None, transient=True) as prog:
             task = prog.add_task(f"calibrating {cfg.name}", total=duration, status="vented")
 
             def report(done: float, total: float) -> None:
@@ -84,8 +87,9 @@ def command(rig_path: Path, out_path: Path, duration: float, settle: float, seed
                                 max_drift_deg_per_s=max_drift_deg_per_s, progress=report)
     cal.save(out_path)
     body = cal.body()
-    _summary(out_path, cfg.name, body)
-    if as_json:
+    if not as_json:
+        _summary(out_path, cfg.name, body)
+    else:
         console.emit_json({"calibration": str(out_path), "rig": body["rig"],
                            "duration_s": body["duration_s"], "rate_hz": body["rate_hz"],
                            "sensors": body["sensors"]})

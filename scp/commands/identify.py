@@ -12,6 +12,7 @@ from typing import Any
 import click
 
 from scp.basis import BASES
+from scp.commands import epilog, output_path
 
 
 def _parse_outputs(value: str | None) -> list[str] | None:
@@ -120,9 +121,13 @@ def _summary_tables(data: Any, fit: Any, model: Any) -> None:
         con.print(tt)
 
 
-@click.command("identify")
+@click.command("identify", epilog=epilog(
+    "scp identify out/dataset.parquet -o out/model.yaml --report out/fit.png",
+    "scp identify out/dataset.parquet --basis auto --transients out/transients.parquet \\",
+    "    -o out/model.yaml",
+    "scp identify datasets/asl-trunk/dataset.parquet -o asl.yaml --json | jq .metrics"))
 @click.argument("dataset", type=click.Path(dir_okay=False, path_type=str))
-@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=str),
+@click.option("-o", "--output", required=True, type=output_path(".yaml", ".yml", what="a model"),
               help="Model to write (scp.model/1 YAML).")
 @click.option("--outputs", "outputs", default=None, metavar="x,y,z",
               help="Outputs to model, comma-separated (default x,y,z; e.g. "
@@ -145,7 +150,7 @@ def _summary_tables(data: Any, fit: Any, model: Any) -> None:
 @click.option("--max-transients", default=None, type=click.IntRange(min=2), metavar="N",
               help="Fit the transfer functions on N evenly spaced step transients "
                    "(default: all).")
-@click.option("--report", default=None, type=click.Path(dir_okay=False, path_type=str),
+@click.option("--report", default=None, type=output_path(".png", what="the report"),
               metavar="FIT.png",
               help="Draw the fit: predicted vs measured per output (with CV error), "
                    "residuals against each input, held-out step responses (--transients).")
@@ -164,11 +169,10 @@ def command(dataset: str, output: str, outputs: str | None, folds: int, seed: in
 
     if folds < 2:
         raise InputError(f"option '--folds': must be at least 2, got {folds}")
-    if report is not None and not report.lower().endswith(".png"):
-        raise InputError(f"--report {report}: the report is a .png file")
     with flags(outputs="option '--outputs'", folds="option '--folds'", basis="option '--basis'",
                threshold="option '--threshold'"), \
-            console.progress_callback("transfer functions") as progress:
+            console.progress_callback("transfer functions",
+                                      False if as_json else None) as progress:
         fitted = identify(dataset, basis, outputs=_parse_outputs(outputs), folds=folds,
                           seed=seed, threshold=_parse_threshold(threshold),
                           transients=transients, max_transients=max_transients,
@@ -186,10 +190,11 @@ def command(dataset: str, output: str, outputs: str | None, folds: int, seed: in
         identify_png(report, model, data.P, data.Y, fit.predictions, fit.cv_predictions,
                      f"identification of {Path(output).name} from {Path(dataset).name}",
                      fitted.step_examples)
-    for w in model.extra["warnings"]:
-        console.warn(escape(w))
-    _summary_tables(data, fit, model)
-    console.info(f"wrote {output}")
+    if not as_json:  # --json: warnings and tables are in the JSON; stderr stays quiet
+        for w in model.extra["warnings"]:
+            console.warn(escape(w))
+        _summary_tables(data, fit, model)
+        console.info(f"wrote {output}")
     if as_json:
         keys = ("schema", "made_from", "kind", "basis", "inputs", "outputs", "gain", "offset",
                 "identification",

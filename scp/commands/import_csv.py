@@ -9,12 +9,16 @@ from __future__ import annotations
 
 import click
 
+from scp.commands import epilog, output_path
 
-@click.command("import-csv")
+
+@click.command("import-csv", epilog=epilog(
+    "scp import-csv trunk.csv --map datasets/asl-trunk/map.yaml -o trunk.parquet",
+    "scp import-csv lab.csv --map map.yaml -o lab.parquet --json | jq .configurations"))
 @click.argument("csv_file", type=click.Path(dir_okay=False, path_type=str))
 @click.option("--map", "map_file", required=True, type=click.Path(dir_okay=False, path_type=str),
               help="Column mapping (scp.import-map/1 YAML).")
-@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False, path_type=str),
+@click.option("-o", "--output", required=True, type=output_path(".parquet", what="a dataset"),
               help="Dataset to write (scp.dataset/1 Parquet).")
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary on stdout.")
 def command(csv_file: str, map_file: str, output: str, as_json: bool) -> None:
@@ -25,7 +29,7 @@ def command(csv_file: str, map_file: str, output: str, as_json: bool) -> None:
     from scp.identify.importer import convert_csv
 
     result = convert_csv(csv_file, map_file, output)
-    for w in result.warnings:
+    for w in result.warnings if not as_json else []:  # --json: they are in the JSON
         console.warn(escape(w))
     meta = result.meta
     summary = {
@@ -41,7 +45,8 @@ def command(csv_file: str, map_file: str, output: str, as_json: bool) -> None:
                     for c in meta["inputs"])
     outs = ", ".join(f"{c['name']} ({c['unit']})" if c["unit"] else c["name"]
                      for c in meta["outputs"])
-    console.info(f"wrote {output}: {len(result.frame)} configurations from "
-                 f"{result.rows_read} CSV rows; inputs {ins}; outputs {outs}")
     if as_json:
         console.emit_json(summary)
+    else:
+        console.info(f"wrote {output}: {len(result.frame)} configurations from "
+                     f"{result.rows_read} CSV rows; inputs {ins}; outputs {outs}")

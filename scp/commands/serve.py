@@ -18,6 +18,7 @@ from pathlib import Path
 import click
 
 from scp import console
+from scp.commands import epilog, rig_option
 from scp.errors import InputError, RigFault
 from scp.rig.config import load_rig_config, open_rig
 from scp.rig.guard import Terminated
@@ -25,9 +26,11 @@ from scp.rig.serve import Faults, RigServer, parse_speed
 from scp.rig.udp import UdpSettings, format_address, parse_address
 
 
-@click.command("serve")
-@click.option("--rig", "rig_path", default="configs/rigs/sim.yaml", show_default=True,
-              type=click.Path(dir_okay=False, path_type=Path), help="Rig config to serve.")
+@click.command("serve", epilog=epilog(
+    "scp serve --rig configs/rigs/sim.yaml --listen 127.0.0.1:9870 \\",
+    "    --send-to 127.0.0.1:9871 --speed 10 &",
+    "scp calibrate --rig configs/rigs/udp-loopback.yaml -o cal.yaml   # talks to it"))
+@rig_option()
 @click.option("--listen", default="127.0.0.1:9870", show_default=True,
               help="host:port for commands in (and the source of poses); port 0 = any free.")
 @click.option("--send-to", default=None,
@@ -57,11 +60,12 @@ from scp.rig.udp import UdpSettings, format_address, parse_address
 @click.option("--ack-loss", default=0.0, show_default=True, type=float,
               help="Fault: fraction of acknowledgements dropped.")
 @click.option("--json", "as_json", is_flag=True, help="Print a summary as JSON on stdout.")
-def command(rig_path: Path, listen: str, send_to: str | None, speed: str,
+def command(rig: str, listen: str, send_to: str | None, speed: str,
             duration: float | None, seed: int | None, wire_path: Path | None, loss: float,
             reorder: float, garbage: float, stall_after: float | None, other_port: bool,
             intruder: float, ack_loss: float, as_json: bool) -> None:
     """Serve the simulated rig over the UDP protocol."""
+    rig_path = Path(rig)
     listen_addr = parse_address(listen, "--listen")
     dest = parse_address(send_to, "--send-to") if send_to else None
     if dest is not None and dest[1] == 0:

@@ -56,7 +56,29 @@ def _print_one(model, rec: dict, target: np.ndarray) -> None:
     sys.stderr.write("\n".join(out) + "\n")
 
 
-@click.command("solve")
+EPILOG = """\b
+Examples:
+  scp solve --model configs/models/example-affine.yaml --target 30,20,-25
+  scp solve --model out/demo/model.yaml --target 120,-30,55 --json | jq .pressures
+  scp solve --model out/demo/model.yaml --targets configs/targets/demo.csv -o sol.parquet
+  scp solve --model out/demo/model.yaml --targets configs/targets/demo.csv --format csv \\
+      | cut -d, -f1-7          # name and pressures, one row per target
+"""
+
+
+def _write_rows(model, sol, names: list[str], sep: str) -> None:
+    """One row per target on stdout: name, the pressures, residual, reachable."""
+    head = ["name", *[ch.column for ch in model.inputs], "residual_mm", "reachable"]
+    lines = [sep.join(head)]
+    for i, name in enumerate(names):
+        cells = [name.replace(sep, "_"), *[f"{v:.6g}" for v in sol.pressures[i]],
+                 f"{sol.residual[i]:.6g}", "true" if sol.reachable[i] else "false"]
+        lines.append(sep.join(cells))
+    sys.stdout.write("\n".join(lines) + "\n")
+    sys.stdout.flush()
+
+
+@click.command("solve", epilog=EPILOG)
 @click.option("--model", "model_path", required=True, type=click.Path(dir_okay=False),
               help="Model artefact (scp.model/1 YAML).")
 @click.option("--target", help="One target, one value per model output: x,y,z.")
@@ -74,9 +96,14 @@ def _print_one(model, rec: dict, target: np.ndarray) -> None:
 @click.option("--tol", type=float, default=1e-6, show_default=True,
               help="Residual (output units) under which a target counts as reachable.")
 @click.option("--strict", is_flag=True, help="Exit with status 3 if any target is unreachable.")
-@click.option("--json", "as_json", is_flag=True, help="Print JSON on stdout.")
+@click.option("--format", "fmt", type=click.Choice(["table", "csv", "tsv"]), default="table",
+              show_default=True,
+              help="csv/tsv: one row per target on stdout (name, pressures, residual, "
+                   "reachable) for a shell pipeline; nothing on stderr.")
+@click.option("--json", "as_json", is_flag=True,
+              help="Print JSON on stdout (nothing on stderr but errors).")
 def command(model_path, target, targets_path, output, mode, min_spec, max_spec, weights, tol,
-            strict, as_json):
+            strict, fmt, as_json):
     """Solve min ||h(p) - x*||^2 subject to the input bounds (Eq. 7-16): h(p) = K p + c for
     an affine model (exact active-set solver), K phi(p) + c for a basis model (local least
     squares from several starts)."""
@@ -88,6 +115,9 @@ def command(model_path, target, targets_path, output, mode, min_spec, max_spec, 
         raise InputError("give exactly one of --target x,y,z or --targets FILE")
     if not tol >= 0:
         raise InputError(f"--tol {tol}: must be a non-negative number")
+    if as_json and fmt != "table":
+        raise InputError(f"give --json or --format {fmt}, not both")
+    sep = {"csv": ",", "tsv": "\t"}.get(fmt)
     model = load_model(model_path)
     names_in = model.input_names
     with flags(p_min="--min", p_max="--max", weights="--weights"):
@@ -121,6 +151,8 @@ def command(model_path, target, targets_path, output, mode, min_spec, max_spec, 
             from scp.console import emit_json
 
             emit_json(rec)
+        elif sep is not None:
+            _write_rows(model, sol, ["t1"], sep)
         else:
             _print_one(model, rec, t)
         if strict and not rec["reachable"]:
@@ -135,7 +167,7 @@ def command(model_path, target, targets_path, output, mode, min_spec, max_spec, 
     from scp.console import progress_callback
     from scp.solve import solve_targets
 
-    with progress_callback("solving") as progress:
+    with progress_callback("solving", False if (as_json or sep) else None) as progress:
         sol = solve_targets(solver, T, mode, None if model.is_affine else progress)
     n_unreach = int(np.sum(~sol.reachable))
     if output is not None:
@@ -161,9 +193,12 @@ def command(model_path, target, targets_path, output, mode, min_spec, max_spec, 
     if as_json:
         from scp.console import emit_json
 
-        emit_json(summary | {"solutions": [solution_record(model, sol, i, T[i])
+        emit_json(summary | {"solutions": [{"name": names[i],
+                                            **solution_record(model, sol, i, T[i])}
                                            for i in range(min(len(T), 1000))]}
                   if output is None else summary)
+    elif sep is not None:
+        _write_rows(model, sol, names, sep)
     else:
         from scp.console import console
 

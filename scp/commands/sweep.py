@@ -18,7 +18,7 @@ from typing import Any
 import click
 import numpy as np
 
-from scp.commands import flags
+from scp.commands import epilog, flags, output_path, rig_option
 from scp.errors import RigFault
 
 
@@ -34,7 +34,7 @@ def _resume_command(args: dict[str, Any]) -> str:
 
 
 def _dry_run(rig: str, calibration: str | None, plan: str, output: str, resume: bool,
-             seed: int | None) -> dict[str, Any]:
+             seed: int | None, quiet: bool = False) -> dict[str, Any]:
     """Print the passes, trials and rig time of the sweep; move nothing."""
     from rich.table import Table
 
@@ -49,6 +49,8 @@ def _dry_run(rig: str, calibration: str | None, plan: str, output: str, resume: 
                                          setup.configs, setup.passes)
     done = trials_in_journal(journal_dir(output)) if resume else 0
     summary["trials_done"] = done
+    if quiet:  # --json: the summary goes to stdout, nothing to stderr
+        return summary
     tab = Table(title=f"sweep plan {pl.name} ({plan}) on rig {cfg.name}",
                 title_justify="left", show_header=False)
     tab.add_column("what")
@@ -78,7 +80,7 @@ def _dry_run(rig: str, calibration: str | None, plan: str, output: str, resume: 
 
 
 def _run(rig: str, calibration: str | None, plan: str, output: str, transients: str | None,
-         resume: bool, seed: int | None) -> dict[str, Any]:
+         resume: bool, seed: int | None, quiet: bool = False) -> dict[str, Any]:
     """Run the sweep with a progress bar; on Ctrl-C or a rig fault, say how to resume."""
     from scp import console
     from scp.acquire.plan import load_plan
@@ -89,7 +91,8 @@ def _run(rig: str, calibration: str | None, plan: str, output: str, transients: 
     try:
         with flags(calibration="--calibration", dry_run="--dry-run", transients="--transients",
                    resume="--resume"), \
-                console.progress_callback(f"sweep {pl.name}", transient=False) as bar:
+                console.progress_callback(f"sweep {pl.name}", False if quiet else None,
+                                          transient=False) as bar:
             result = sweep(rig, calibration, pl, output, transients=transients or False,
                            resume=resume, seed=seed, progress=bar)
     except (KeyboardInterrupt, RigFault):
@@ -119,16 +122,20 @@ def _print_summary(s: dict[str, Any]) -> None:
         console.info(f"[green]wrote[/green] {s['transients']}")
 
 
-@click.command("sweep")
-@click.option("--rig", "rig", required=True, type=click.Path(dir_okay=False),
-              help="Rig config YAML (configs/rigs/sim.yaml).")
+@click.command("sweep", epilog=epilog(
+    "scp sweep --rig configs/rigs/sim.yaml --calibration out/calibration.yaml \\",
+    "    --plan configs/sweeps/demo.yaml --transients out/transients.parquet \\",
+    "    -o out/dataset.parquet",
+    "scp sweep --rig configs/rigs/sim.yaml --plan configs/sweeps/lhs.yaml --dry-run -o x.parquet",
+    "scp sweep ... -o out/dataset.parquet --resume     # after Ctrl-C: the journal resumes"))
+@rig_option()
 @click.option("--calibration", "calibration", type=click.Path(dir_okay=False),
               help="Calibration from `scp calibrate` on this rig.")
 @click.option("--plan", "plan", required=True, type=click.Path(dir_okay=False),
               help="Sweep plan YAML (configs/sweeps/*.yaml).")
-@click.option("-o", "--output", "output", required=True, type=click.Path(dir_okay=False),
-              help="Dataset Parquet to write.")
-@click.option("--transients", "transients", type=click.Path(dir_okay=False),
+@click.option("-o", "--output", "output", required=True,
+              type=output_path(".parquet", what="a dataset"), help="Dataset Parquet to write.")
+@click.option("--transients", "transients", type=output_path(".parquet", what="transients"),
               help="Also write the step transients (for transfer-function fits).")
 @click.option("--resume", is_flag=True, help="Continue the sweep in <output>.journal/.")
 @click.option("--dry-run", is_flag=True, help="Print passes, trials and rig time; move nothing.")
@@ -141,9 +148,10 @@ def command(rig: str, calibration: str | None, plan: str, output: str, transient
     from scp import console
 
     if dry_run:
-        summary = _dry_run(rig, calibration, plan, output, resume, seed)
+        summary = _dry_run(rig, calibration, plan, output, resume, seed, quiet=as_json)
     else:
-        summary = _run(rig, calibration, plan, output, transients, resume, seed)
+        summary = _run(rig, calibration, plan, output, transients, resume, seed,
+                       quiet=as_json)
     if as_json:
         console.emit_json(_jsonable(summary))
     elif not dry_run:

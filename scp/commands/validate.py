@@ -17,7 +17,7 @@ from typing import Any
 
 import click
 
-from scp.commands import flags
+from scp.commands import epilog, flags, output_path, rig_option
 from scp.errors import InputError
 
 
@@ -77,7 +77,8 @@ def _model_only(model_path: str, dataset: str, output: str, as_json: bool, plot:
 
 def _run(rig: str, calibration: str, model_path: str, output: str, targets: str | None,
          random_n: int | None, grid: str | None, grid_size: int, at: float | None,
-         seed: int | None, mode: str, plan: str | None, plot: bool) -> dict[str, Any]:
+         seed: int | None, mode: str, plan: str | None, plot: bool,
+         quiet: bool = False) -> dict[str, Any]:
     from scp import console
     from scp.validate import GridTargets, RandomTargets, validate
 
@@ -91,17 +92,23 @@ def _run(rig: str, calibration: str, model_path: str, output: str, targets: str 
         else GridTargets(grid, grid_size, at, seed0))
     with flags(random="--random", grid="--grid", grid_size="--grid-size", at="--at",
                seed="--seed"), \
-            console.progress_callback("solving") as solving, \
-            console.progress_callback("validating", transient=False) as measuring:
+            console.progress_callback("solving", False if quiet else None) as solving, \
+            console.progress_callback("validating", False if quiet else None,
+                                      transient=False) as measuring:
         result = validate(rig, calibration, model_path, spec, mode=mode, plan=plan, seed=seed,
                           progress=measuring, solve_progress=solving)
     result.save(out, yaml_path, png_path if plot else None)
-    console.console().print(f"wrote {out}, {yaml_path}" + (f", {png_path}" if plot else ""))
+    if not quiet:
+        console.console().print(f"wrote {out}, {yaml_path}" + (f", {png_path}" if plot else ""))
     return result.summary
 
 
-@click.command("validate")
-@click.option("--rig", "rig", type=click.Path(dir_okay=False), help="Rig config YAML.")
+@click.command("validate", epilog=epilog(
+    "scp validate --rig configs/rigs/sim.yaml --calibration out/calibration.yaml \\",
+    "    --model out/model.yaml --random 40 --seed 1 -o out/validation.parquet",
+    "scp validate --rig R --calibration C --model M --grid xy --grid-size 9 -o grid.parquet",
+    "scp validate --model M --dataset held-out.parquet -o check.parquet   # no rig"))
+@rig_option(required=False)
 @click.option("--calibration", type=click.Path(dir_okay=False),
               help="Calibration from `scp calibrate` on this rig.")
 @click.option("--model", "model_path", required=True, type=click.Path(dir_okay=False),
@@ -118,9 +125,12 @@ def _run(rig: str, calibration: str, model_path: str, output: str, targets: str 
 @click.option("--plan", type=click.Path(dir_okay=False),
               help="Take the settling thresholds from this sweep plan.")
 @click.option("--mode", type=click.Choice(["least-norm", "sparse"]), default="least-norm",
-              show_default=True)
+              show_default=True,
+              help="Which minimiser `scp solve` returns when several exist: least pressure "
+                   "norm, or fewest energised actuators.")
 @click.option("--seed", type=int, help="Seed of the simulated rig and of random targets.")
-@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False),
+@click.option("-o", "--output", required=True,
+              type=output_path(".parquet", what="the validation table"),
               help="validation.parquet (summary .yaml and report .png beside it).")
 @click.option("--no-plot", is_flag=True, help="Skip the PNG report.")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON on stdout.")
@@ -137,7 +147,7 @@ def command(rig, calibration, model_path, targets, random_n, grid, grid_size, at
         raise InputError("--rig and --calibration are required (or --dataset for a model-only "
                          "check)")
     summary = _run(rig, calibration, model_path, output, targets, random_n, grid, grid_size, at,
-                   seed, mode, plan, not no_plot)
+                   seed, mode, plan, not no_plot, quiet=as_json)
     if as_json:
         from scp.console import emit_json
 
