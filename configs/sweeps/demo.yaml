@@ -6,7 +6,7 @@ description: >
   0 mod 3, resolution VI, so every input's linear and quadratic effects and every
   two-input interaction are estimable), 3 repeats each so outlier rejection has a
   majority to work with, and the transients of every step for the transfer functions.
-  About 1.2 hours of rig time; well under a minute on the simulator. For the full grid,
+  About 1.6 hours of rig time; about 48 s of CPU on the simulator (README, 'What to expect'). For the full grid,
   drop `fraction` (729 configurations); for the paper's scale use full4.yaml.
 seed: 0
 design:

@@ -5,8 +5,8 @@ description: >
   1024 Latin-hypercube pressure vectors over the whole 0-500 kPa box, rounded to 5 kPa, so
   the model sees every pressure range, including the band just above the muscles' threshold
   where a grid of a few levels sees nothing. 3 repeats for outlier rejection; the transients
-  of one repeat feed the transfer functions. About 6.5 hours of rig time; about 30 s on the
-  simulator.
+  of one repeat feed the transfer functions. About 6.5 hours of rig time; about 165 s of CPU on
+  the simulator (README, 'What to expect').
 seed: 0
 design:
   kind: lhs
