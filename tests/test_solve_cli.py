@@ -176,7 +176,8 @@ def test_missing_model_file_and_bad_targets_file(tmp_path):
     assert not out.exists()  # no half-written artefact
     bad.write_text("x,y,z\n1,2,nan\n")
     r = scp("solve", "--model", MODEL, "--targets", bad, "-o", out)
-    assert r.returncode == 2 and "line 1" in r.stderr and "'z'" in r.stderr
+    # the file's line (the header is line 1)
+    assert r.returncode == 2 and "line 2" in r.stderr and "'z'" in r.stderr
     assert not out.exists()
 
 
