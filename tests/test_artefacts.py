@@ -63,7 +63,7 @@ def test_wrong_kind_and_future_version_are_refused_naming_the_file(tmp_path):
     with pytest.raises(InputError, match="no scp metadata"):
         read_parquet(pq, "dataset")
     pq.write_bytes(b"not parquet at all")
-    with pytest.raises(InputError, match="not a readable Parquet"):
+    with pytest.raises(InputError, match="not Parquet; expected 'scp.dataset/1'"):
         read_parquet(pq, "dataset")
 
 

@@ -140,6 +140,9 @@ def test_cli_good_calibration_writes_the_artefact(tmp_path):
     out_json = json.loads(r.stdout)
     assert out_json["calibration"] == str(out)
     assert out_json["sensors"]["tip2"]["mean"] == doc["sensors"]["tip2"]["mean"]
+    assert r.stderr == ""  # --json: nothing but the JSON (issue 16)
+    r = scp("calibrate", "--rig", str(SIM_YAML), "-o", str(tmp_path / "table.yaml"),
+            "--duration", "1", cwd=tmp_path)
     assert "tip2 std" in r.stderr and "wrote" in r.stderr  # the summary table, on stderr
     assert leftovers(tmp_path) == []
     # same seed, same calibration

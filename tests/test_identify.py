@@ -396,7 +396,7 @@ def test_identify_command_writes_a_model_solve_can_load(tmp_path, capsys):
     js = json.loads(stdout)
     assert js["metrics"]["x"]["rmse"] == pytest.approx(doc["metrics"]["x"]["rmse"])
     assert js["gain"] == doc["gain"]
-    assert "fit %" in err and "wrote" in err
+    assert err == ""  # --json: the JSON on stdout, nothing on stderr (issue 16)
     # the per-point helpers agree with the recorded fit
     from scp.artefacts import read_parquet
     frame, _ = read_parquet(ds, "dataset")
@@ -596,7 +596,7 @@ def test_identify_with_transients_reports_dc_gains_beside_static_gains(tmp_path,
                 assert 1 / g["denominator"][-1] == pytest.approx(T[i, j], rel=0.1)
     assert any("1 of 9 transients have no input step" in w for w in doc["warnings"])
     assert json.loads(stdout)["transfer_functions"]["outputs"]["x"]["order"] >= 1
-    assert "DC gain" in err
+    assert err == ""  # --json keeps stderr quiet; the table is printed without it
     # the model stays the affine kind solve inverts
     assert load_model(out).gain.shape == (2, 2)
 
