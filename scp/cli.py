@@ -12,11 +12,13 @@ from __future__ import annotations
 import importlib
 import os
 import sys
+import warnings
+from typing import Any
 
 import click
 
 from scp import __version__
-from scp.errors import ScpError
+from scp.errors import ScpError, ScpWarning
 
 #: command name -> (module, one-line help shown by ``scp --help``)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -70,9 +72,27 @@ def _debug_requested(argv: list[str]) -> bool:
     return "--debug" in argv or os.environ.get("SCP_DEBUG", "") not in ("", "0")
 
 
+def _show_warning(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+                  file: Any = None, line: str | None = None) -> None:
+    """scp's warnings (scp.errors.ScpWarning) a command did not collect itself are printed as
+    its notes (``warning: ...``); any other warning as Python prints it."""
+    if issubclass(category, ScpWarning):
+        from rich.markup import escape
+
+        from scp import console
+
+        console.warn(escape(str(message)))
+    else:
+        _python_show_warning(message, category, filename, lineno, file, line)
+
+
+_python_show_warning = warnings.showwarning
+
+
 def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = _debug_requested(argv)
+    shown, warnings.showwarning = warnings.showwarning, _show_warning
     try:
         rc = cli.main(args=argv, prog_name="scp", standalone_mode=False)
     except ScpError as exc:
@@ -103,6 +123,8 @@ def main(argv: list[str] | None = None) -> None:
         click.echo(f"scp: internal error: {type(exc).__name__}: {exc} "
                    "(run with --debug for the traceback)", err=True)
         sys.exit(1)
+    finally:
+        warnings.showwarning = shown
     sys.exit(rc if isinstance(rc, int) else 0)
 
 

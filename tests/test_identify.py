@@ -7,6 +7,7 @@ import json
 import math
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +19,7 @@ from hypothesis import strategies as st
 
 from scp.artefacts import sha256_file, write_parquet, write_yaml
 from scp.cli import main as cli_main
-from scp.errors import InputError
+from scp.errors import DataWarning, InputError, ScpWarning
 from scp.identify.affine import (
     error_summary,
     fit_affine,
@@ -81,14 +82,15 @@ def run_cli(argv: list[str], capsys) -> tuple[int, str, str]:
 # ------------------------------------------------------------------ the fit
 def test_exact_recovery_of_known_gains_from_noise_free_data():
     P, Y, K, c = synthetic(N=30, n=6, m=3)
-    fit = fit_affine(P, Y, folds=5)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ScpWarning)  # no caveat on well-spread data
+        fit = fit_affine(P, Y, folds=5)
     np.testing.assert_allclose(fit.gain, K, rtol=0, atol=1e-10)
     np.testing.assert_allclose(fit.offset, c, rtol=0, atol=1e-8)
     for m in fit.metrics:
         assert m.fit_percent == pytest.approx(100.0, abs=1e-6)
         assert m.rmse < 1e-9 and m.max_abs_error < 1e-8 and m.cv_rmse < 1e-8
         assert m.r_squared == pytest.approx(1.0, abs=1e-12)
-    assert fit.warnings == []
 
 
 def test_two_input_recovery_any_units():
@@ -204,11 +206,11 @@ def test_warnings_for_gains_the_data_cannot_identify():
     assert "'c'" not in coll[0]
     # the fit of such data still reports, with NaN standard errors for the confounded gains
     Y = P[:, :3] @ np.array([1.0, 2.0, 3.0]) + 4.0
-    fit = fit_affine(P, Y[:, None], folds=5, input_names=["a", "b", "c", "d"])
+    with pytest.warns(DataWarning, match="collinear"):
+        fit = fit_affine(P, Y[:, None], folds=5, input_names=["a", "b", "c", "d"])
     se = fit.metrics[0].gain_stderr
     assert math.isnan(se[0]) and math.isnan(se[1]) and math.isnan(se[3])
     assert math.isfinite(se[2])
-    assert any("collinear" in s for s in fit.warnings)
     assert fit.condition_scaled > 1e8
     # well-spread data: no warning
     assert identifiability_warnings(rng.uniform(0, 1, (30, 4))) == []
@@ -219,11 +221,11 @@ def test_too_few_configurations():
     with pytest.raises(InputError, match="too few configurations"):
         fit_affine(P, Y)
     P, Y, _, _ = synthetic(N=10, n=6, m=3)
-    fit = fit_affine(P, Y, folds=5)   # training folds of 8 rows < 7 coefficients? 8 >= 7: ok
-    assert any("fragile" in s for s in fit.warnings)
-    fit = fit_affine(P[:9], Y[:9], folds=3)   # train 6 rows < 7 coefficients
+    with pytest.warns(DataWarning, match="fragile"):
+        fit_affine(P, Y, folds=5)   # training folds of 8 rows < 7 coefficients? 8 >= 7: ok
+    with pytest.warns(DataWarning, match="cross-validation skipped"):
+        fit = fit_affine(P[:9], Y[:9], folds=3)   # train 6 rows < 7 coefficients
     assert fit.folds is None and fit.metrics[0].cv_rmse is None
-    assert any("cross-validation skipped" in s for s in fit.warnings)
 
 
 @settings(max_examples=40, deadline=None)
@@ -414,9 +416,9 @@ def test_configurations_without_kept_trials_are_left_out(tmp_path, capsys):
     frame["n_kept"] = 20
     frame.loc[[4, 9], "n_kept"] = 0
     write_parquet(path, "dataset", frame, meta={k: meta[k] for k in ("inputs", "outputs")})
-    d = load_dataset(path)
+    with pytest.warns(DataWarning, match="2 of 30 configurations have no kept trial"):
+        d = load_dataset(path)
     assert d.n_configurations == 28 and d.excluded == 2
-    assert "2 of 30 configurations have no kept trial" in d.warnings[0]
     out = tmp_path / "m.yaml"
     rc, _, err = run_cli(["identify", str(path), "-o", str(out)], capsys)
     assert rc == 0 and "no kept trial" in err

@@ -14,7 +14,7 @@ import pytest
 
 from scp.artefacts import read_parquet, sha256_file, write_yaml
 from scp.cli import main as cli_main
-from scp.errors import InputError
+from scp.errors import DataWarning, InputError
 from scp.identify.dataset import load_dataset
 from scp.identify.importer import convert_csv, import_csv, load_import_map, parse_import_map
 
@@ -70,7 +70,8 @@ def test_import_scales_maps_and_writes_the_dataset_schema(tmp_path):
     src = make_csv(tmp_path / "data.csv")
     mp = write_map(tmp_path / "map.yaml", BASIC_MAP)
     out = tmp_path / "d.parquet"
-    result = convert_csv(tmp_path / "data.csv", mp, out)
+    with pytest.warns(DataWarning) as caught:
+        convert_csv(tmp_path / "data.csv", mp, out)
     frame, meta = read_parquet(out, "dataset")
     assert list(frame.columns) == ["config_id", "u1_pct", "u2_pct", "x_mm", "y_mm", "z_mm",
                                    "base_x_mm", "source_run", "n_kept", "n_dropped"]
@@ -85,7 +86,7 @@ def test_import_scales_maps_and_writes_the_dataset_schema(tmp_path):
     assert meta["inputs"][0] == {"name": "u1", "unit": "pct", "min": -100.0, "max": 100.0}
     assert meta["inputs"][1]["min"] == pytest.approx(src["cmd_b"].min() * 100)
     assert meta["inputs"][1]["max"] == pytest.approx(src["cmd_b"].max() * 100)
-    assert any("'u2': limits taken from the data" in w for w in result.warnings)
+    assert any("'u2': limits taken from the data" in str(w.message) for w in caught)
     assert meta["outputs"] == [{"name": "x", "unit": "mm"}, {"name": "y", "unit": "mm"},
                                {"name": "z", "unit": "mm"}]
     assert meta["tip_sensor"] == "tip" and meta["rig"] == {"name": "bench"}
@@ -113,7 +114,8 @@ def test_grouping_averages_rows_sharing_an_input_configuration(tmp_path):
             "outputs": [{"column": "x", "name": "x", "unit": "mm"}],
             "group": {"decimals": 3}}
     mp = write_map(tmp_path / "m.yaml", body)
-    result = import_csv(tmp_path / "g.csv", load_import_map(mp))
+    with pytest.warns(DataWarning, match="averaged 6 rows into 3"):
+        result = import_csv(tmp_path / "g.csv", load_import_map(mp))
     f = result.frame
     # configurations in order of first appearance: (0,0) x3, (100,0) x2, (200,50) x1
     np.testing.assert_allclose(f["p1_kpa"], [0, 100, 200])
@@ -122,7 +124,6 @@ def test_grouping_averages_rows_sharing_an_input_configuration(tmp_path):
     assert np.isnan(f["x_mm_std"][2])
     assert f["n_kept"].tolist() == [3, 2, 1]
     assert f["config_id"].tolist() == [0, 1, 2]
-    assert any("averaged 6 rows into 3" in w for w in result.warnings)
     # exact grouping keeps the 1e-7 row apart
     body["group"] = True
     result = import_csv(tmp_path / "g.csv", parse_import_map(body, "m.yaml"))
@@ -157,12 +158,12 @@ def test_on_missing_drop_skips_incomplete_rows(tmp_path):
     df = make_csv(tmp_path / "data.csv")
     df.loc[[2, 5], "tip_z"] = np.nan
     df.to_csv(tmp_path / "data.csv", index=False)
-    result = import_csv(tmp_path / "data.csv",
-                        parse_import_map({**BASIC_MAP, "on_missing": "drop"}, "map.yaml"))
+    with pytest.warns(DataWarning, match="dropped 2 of 12 rows"):
+        result = import_csv(tmp_path / "data.csv",
+                            parse_import_map({**BASIC_MAP, "on_missing": "drop"}, "map.yaml"))
     assert len(result.frame) == 10 and result.rows_dropped == 2
     assert result.frame["config_id"].tolist() == list(range(10))
     assert not result.frame[["x_mm", "y_mm", "z_mm"]].isna().any().any()
-    assert any("dropped 2 of 12 rows" in w for w in result.warnings)
 
 
 @pytest.mark.parametrize("body, message", [

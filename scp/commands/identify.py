@@ -153,7 +153,7 @@ def command(dataset: str, output: str, outputs: str | None, folds: int, seed: in
     from rich.markup import escape
 
     from scp import console
-    from scp.commands import flags
+    from scp.commands import collect_warnings, flags
     from scp.errors import InputError
     from scp.identify.stage import identify
     from scp.model import save_model
@@ -161,7 +161,7 @@ def command(dataset: str, output: str, outputs: str | None, folds: int, seed: in
     if folds < 2:
         raise InputError(f"option '--folds': must be at least 2, got {folds}")
     with flags(outputs="option '--outputs'", folds="option '--folds'", basis="option '--basis'",
-               threshold="option '--threshold'"), \
+               threshold="option '--threshold'"), collect_warnings() as notes, \
             console.progress_callback("transfer functions") as progress:
         fitted = identify(dataset, basis, outputs=_parse_outputs(outputs), folds=folds,
                           seed=seed, threshold=_parse_threshold(threshold),
@@ -172,7 +172,7 @@ def command(dataset: str, output: str, outputs: str | None, folds: int, seed: in
     if transients is not None:
         made_from["transients"] = transients
     doc = save_model(output, model, inputs=made_from)
-    for w in model.extra["warnings"]:
+    for w in notes:
         console.warn(escape(w))
     _summary_tables(data, fit, model)
     console.info(f"wrote {output}")

@@ -22,10 +22,12 @@ def command(csv_file: str, map_file: str, output: str, as_json: bool) -> None:
     from rich.markup import escape
 
     from scp import console
+    from scp.commands import collect_warnings
     from scp.identify.importer import convert_csv
 
-    result = convert_csv(csv_file, map_file, output)
-    for w in result.warnings:
+    with collect_warnings() as notes:
+        result = convert_csv(csv_file, map_file, output)
+    for w in notes:
         console.warn(escape(w))
     meta = result.meta
     summary = {
@@ -35,7 +37,7 @@ def command(csv_file: str, map_file: str, output: str, as_json: bool) -> None:
         "configurations": int(len(result.frame)),
         "inputs": meta["inputs"],
         "outputs": meta["outputs"],
-        "warnings": result.warnings,
+        "warnings": notes,
     }
     ins = ", ".join(f"{c['name']} [{c['min']:g}, {c['max']:g}] {c['unit']}".rstrip()
                     for c in meta["inputs"])

@@ -28,12 +28,13 @@ Only numpy is needed; nothing here reads files. Dataset helpers (``predict_datas
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+import warnings
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from scp.errors import InputError
+from scp.errors import DataWarning, InputError
 
 #: Relative spread below which an input is taken as never varied.
 _CONSTANT_RTOL = 1e-9
@@ -260,7 +261,8 @@ class OutputMetrics:
 
 @dataclass
 class AffineFit:
-    """The result of :func:`fit_affine`: Eq. 5 coefficients, metrics and warnings."""
+    """The result of :func:`fit_affine`: Eq. 5 coefficients and metrics (its caveats are
+    issued as :class:`scp.errors.DataWarning`)."""
 
     gain: np.ndarray                # (m, n)
     offset: np.ndarray              # (m,)
@@ -270,7 +272,6 @@ class AffineFit:
     folds: int | None
     seed: int
     n_configurations: int
-    warnings: list[str] = field(default_factory=list)
     cv_predictions: np.ndarray | None = None   # (N, m) out-of-fold predictions
     predictions: np.ndarray | None = None      # (N, m) in-sample predictions
 
@@ -298,7 +299,8 @@ def fit_affine(P: Any, Y: Any, *, folds: int | None = 5, seed: int = 0,
     R = Y - Yhat
     se_K, se_c = gain_standard_errors(P, R)
     cond_raw, cond_scaled = regression_condition(P)
-    warnings = identifiability_warnings(P, input_names)
+    for note in identifiability_warnings(P, input_names):
+        warnings.warn(note, DataWarning, stacklevel=2)
 
     cv: np.ndarray | None = None
     used_folds = folds
@@ -307,8 +309,8 @@ def fit_affine(P: Any, Y: Any, *, folds: int | None = 5, seed: int = 0,
             raise InputError(f"folds: must be at least 2, got {folds}", argument="folds")
         smallest_train = N - int(np.ceil(N / folds))
         if folds > N or smallest_train < n + 1:
-            warnings.append(f"cross-validation skipped: {folds} folds of {N} configurations "
-                            f"leave fewer than {n + 1} rows to fit on")
+            warnings.warn(f"cross-validation skipped: {folds} folds of {N} configurations "
+                          f"leave fewer than {n + 1} rows to fit on", DataWarning, stacklevel=2)
             used_folds = None
         else:
             cv = cross_validated_predictions(P, Y, folds, seed)
@@ -328,7 +330,7 @@ def fit_affine(P: Any, Y: Any, *, folds: int | None = 5, seed: int = 0,
         ))
     return AffineFit(gain=K, offset=c, metrics=metrics, condition=cond_raw,
                      condition_scaled=cond_scaled, folds=used_folds, seed=seed,
-                     n_configurations=N, warnings=warnings, cv_predictions=cv,
+                     n_configurations=N, cv_predictions=cv,
                      predictions=Yhat)
 
 

@@ -10,6 +10,7 @@ row, what is wrong when it cannot.
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -17,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from scp.artefacts import read_parquet, sha256_file
-from scp.errors import InputError
+from scp.errors import DataWarning, InputError
 from scp.identify.affine import min_configurations
 from scp.model import Channel, parse_channels
 
@@ -39,7 +40,6 @@ class IdentificationData:
     Y: np.ndarray                 # (N, m)
     available_outputs: list[Channel] = field(default_factory=list)
     excluded: int = 0             # configurations left out (no kept trial)
-    warnings: list[str] = field(default_factory=list)
 
     @property
     def n_configurations(self) -> int:
@@ -51,8 +51,7 @@ class IdentificationData:
                                                          outputs, self.excluded)
         return IdentificationData(path=self.path, sha256=self.sha256, frame=self.frame,
                                   meta=self.meta, inputs=inputs, outputs=selected, P=P, Y=Y,
-                                  available_outputs=available, excluded=self.excluded,
-                                  warnings=list(self.warnings))
+                                  available_outputs=available, excluded=self.excluded)
 
     def input_ranges(self) -> list[dict[str, Any]]:
         """Per input: the limits declared in the metadata and the range the data covers."""
@@ -157,7 +156,6 @@ def dataset_from_frame(frame: Any, meta: dict[str, Any], path: str | os.PathLike
     """A dataset frame and its metadata (as :func:`load_dataset` reads them, or from
     :func:`scp.sweep`), checked for identification; ``path`` names it in messages."""
     path = Path(path)
-    notes: list[str] = []
     excluded = 0
     empty = np.zeros(len(frame), dtype=bool)
     # scp sweep writes a row for every planned configuration; one whose trials were all
@@ -169,10 +167,11 @@ def dataset_from_frame(frame: Any, meta: dict[str, Any], path: str | os.PathLike
         empty |= ~settled.to_numpy(dtype=bool)
     if empty.any():
         excluded = int(empty.sum())
-        notes.append(f"{excluded} of {len(frame)} configurations have no kept trial "
-                     f"(n_kept = 0 / settled = false) and are left out of the fit")
+        warnings.warn(f"{excluded} of {len(frame)} configurations have no kept trial "
+                      f"(n_kept = 0 / settled = false) and are left out of the fit",
+                      DataWarning, stacklevel=2)
         frame = frame.loc[~empty]
     inputs, selected, available, P, Y = frame_arrays(frame, meta, path, outputs, excluded)
     return IdentificationData(path=path, sha256=sha256, frame=frame, meta=meta,
                               inputs=inputs, outputs=selected, P=P, Y=Y,
-                              available_outputs=available, excluded=excluded, warnings=notes)
+                              available_outputs=available, excluded=excluded)

@@ -32,6 +32,7 @@ from __future__ import annotations
 import math
 import os
 import re
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -39,7 +40,7 @@ from typing import Any
 import numpy as np
 
 from scp.artefacts import as_float, read_yaml, sha256_file, write_parquet
-from scp.errors import InputError
+from scp.errors import DataWarning, InputError
 
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _UNIT = re.compile(r"^[A-Za-z0-9]*$")
@@ -83,7 +84,6 @@ class ImportMap:
 class ImportResult:
     frame: Any
     meta: dict[str, Any]
-    warnings: list[str]
     rows_read: int
     rows_dropped: int
 
@@ -254,13 +254,17 @@ def _numeric(raw: Any, path: Path, column: str) -> tuple[np.ndarray, np.ndarray]
     return values, missing
 
 
+def _warn(message: str) -> None:
+    warnings.warn(message, DataWarning, stacklevel=3)
+
+
 def import_csv(csv_path: str | os.PathLike, mapping: ImportMap) -> ImportResult:
-    """Convert a CSV file with ``mapping``: the dataset frame, its metadata, warnings."""
+    """Convert a CSV file with ``mapping``: the dataset frame and its metadata (caveats are
+    issued as :class:`scp.errors.DataWarning`)."""
     import pandas as pd
 
     csv_path = Path(csv_path)
     raw = _read_csv(csv_path, mapping.delimiter)
-    warnings: list[str] = []
     needed = [c.column for c in mapping.inputs + mapping.outputs]
     needed += [c.column for cols in mapping.sensors.values() for c in cols]
     needed += list(mapping.keep)
@@ -290,7 +294,7 @@ def import_csv(csv_path: str | os.PathLike, mapping: ImportMap) -> ImportResult:
     keep_rows = ~any_missing
     dropped = int(any_missing.sum())
     if dropped:
-        warnings.append(f"dropped {dropped} of {rows_read} rows with an empty or NaN cell")
+        _warn(f"dropped {dropped} of {rows_read} rows with an empty or NaN cell")
     if not keep_rows.any():
         raise InputError(f"{csv_path}: no row has every mapped column filled")
 
@@ -339,7 +343,7 @@ def import_csv(csv_path: str | os.PathLike, mapping: ImportMap) -> ImportResult:
         n_kept = counts[order]
         n_groups = len(out)
         if n_groups < rows_read - dropped:
-            warnings.append(f"averaged {rows_read - dropped} rows into {n_groups} "
+            _warn(f"averaged {rows_read - dropped} rows into {n_groups} "
                             f"configurations")
     else:
         out = frame
@@ -354,17 +358,17 @@ def import_csv(csv_path: str | os.PathLike, mapping: ImportMap) -> ImportResult:
         lo = float(col.min()) if c.min is None else c.min
         hi = float(col.max()) if c.max is None else c.max
         if c.min is None or c.max is None:
-            warnings.append(f"input '{c.name}': limits taken from the data "
+            _warn(f"input '{c.name}': limits taken from the data "
                             f"[{lo:g}, {hi:g}] {c.unit}".rstrip())
         if lo > hi:
             raise InputError(f"{mapping.path}: input '{c.name}': min {lo:g} is above the "
                              f"data's max {hi:g}")
         outside = int(np.sum((col < lo) | (col > hi)))
         if outside:
-            warnings.append(f"input '{c.name}': {outside} configurations lie outside the "
+            _warn(f"input '{c.name}': {outside} configurations lie outside the "
                             f"limits [{lo:g}, {hi:g}]")
         if math.isclose(float(col.min()), float(col.max())):
-            warnings.append(f"input '{c.name}' never varies in the data")
+            _warn(f"input '{c.name}' never varies in the data")
         inputs_meta.append({"name": c.name, "unit": c.unit, "min": lo, "max": hi})
     meta: dict[str, Any] = {
         "inputs": inputs_meta,
@@ -376,7 +380,7 @@ def import_csv(csv_path: str | os.PathLike, mapping: ImportMap) -> ImportResult:
         "import": {"source": str(csv_path), "rows_read": rows_read, "rows_dropped": dropped,
                    "configurations": len(out), "map": mapping.doc},
     }
-    return ImportResult(frame=out, meta=meta, warnings=warnings, rows_read=rows_read,
+    return ImportResult(frame=out, meta=meta, rows_read=rows_read,
                         rows_dropped=dropped)
 
 

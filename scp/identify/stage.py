@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -46,7 +47,7 @@ from typing import Any
 import numpy as np
 
 from scp.basis import BASES, BASIS_DEGREES
-from scp.errors import InputError
+from scp.errors import FitWarning, InputError, ScpWarning
 from scp.identify.dataset import IdentificationData, load_dataset
 from scp.model import Model
 
@@ -63,7 +64,7 @@ class Identification:
     model: Model                  # the scp.model/1 model; .save(path) writes it
     data: IdentificationData      # the dataset it was fitted to
     fit: Any                      # the least-squares fit (scp.identify.affine.AffineFit)
-    warnings: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)  # scp's warnings issued on the way
 
     @property
     def metrics(self) -> dict[str, Any]:
@@ -101,6 +102,25 @@ def identify(data: IdentificationData | Any | str | os.PathLike, basis: str = "a
     products (scp.basis), the threshold chosen by cross-validation (``auto``) or given;
     ``auto`` also chooses the degree (1-3) by cross-validation. ``folds``/``seed``: the
     k-fold cross-validation."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ScpWarning)
+        result = _identify(data, basis, outputs, threshold, folds, seed, transients,
+                           max_transients, progress)
+    notes: list[str] = []
+    for w in caught:  # the model records scp's warnings (once each); the caller sees them
+        if issubclass(w.category, ScpWarning):
+            if str(w.message) in notes:
+                continue
+            notes.append(str(w.message))
+        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    result.model.extra["warnings"] = notes
+    result.warnings = notes
+    return result
+
+
+def _identify(data: Any, basis: str, outputs: list[str] | None, threshold: str | float,
+              folds: int, seed: int, transients: str | os.PathLike | None,
+              max_transients: int | None, progress: Progress | None) -> Identification:
     from scp.identify.affine import fit_affine, fit_basis, select_basis
 
     if basis not in BASES:
@@ -139,10 +159,9 @@ def identify(data: IdentificationData | Any | str | os.PathLike, basis: str = "a
     extra = _model_sections(data, fit, chosen, basis, threshold, seed, selection)
     model = Model(data.inputs, data.outputs, fit.gain, fit.offset, extra, chosen)
     if transients is not None:
-        section = transfer_functions(transients, model, max_transients, progress)
-        model.extra["warnings"].extend(section.pop("warnings", []))
-        model.extra["transfer_functions"] = section
-    return Identification(model=model, data=data, fit=fit, warnings=model.extra["warnings"])
+        model.extra["transfer_functions"] = transfer_functions(transients, model,
+                                                               max_transients, progress)
+    return Identification(model=model, data=data, fit=fit)
 
 
 def _model_sections(data: IdentificationData, fit: Any, chosen: Any, basis: str,
@@ -190,7 +209,7 @@ def _model_sections(data: IdentificationData, fit: Any, chosen: Any, basis: str,
     for key in ("rig", "tip_sensor"):
         if data.meta.get(key) is not None:
             extra["data"][key] = data.meta[key]
-    extra["warnings"] = list(data.warnings) + list(fit.warnings)
+    extra["warnings"] = []  # filled by identify with the warnings issued on the way
     return extra
 
 
@@ -201,7 +220,7 @@ def transfer_functions(transients: str | os.PathLike, model: Model,
     by output-error minimisation (scp.identify.tfest) on alternate step transients and scored
     on the others; order 1..3 chosen by held-out fit. Each G_xj's DC gain G_xj(0) is set
     beside the static gain K_xj of Eq. 5 and their difference. Returns the model's
-    ``transfer_functions`` section (with its notes under ``warnings``)."""
+    ``transfer_functions`` section; caveats are issued as :class:`scp.errors.FitWarning`."""
     try:
         from scp.identify import tfest
     except ImportError:
@@ -211,12 +230,11 @@ def transfer_functions(transients: str | os.PathLike, model: Model,
 
     path = str(transients)
     frame, _meta = read_parquet(path, "transients")
-    notes: list[str] = []
     outputs: dict[str, Any] = {}
     for i, ch in enumerate(model.outputs):
         if progress is not None:
             progress(i, len(model.outputs), ch.name)
-        outputs[ch.name] = _output_transfer_functions(tfest, frame, path, model, i, notes,
+        outputs[ch.name] = _output_transfer_functions(tfest, frame, path, model, i,
                                                       max_transients)
     if progress is not None:
         progress(len(model.outputs), len(model.outputs), "")
@@ -228,16 +246,12 @@ def transfer_functions(transients: str | os.PathLike, model: Model,
                  "(the validation fit also chooses the order)",
         "transients": {"path": path, "sha256": sha256_file(path)},
         "outputs": outputs,
-        "warnings": notes,
     }
 
 
 def _output_transfer_functions(tfest: Any, frame: Any, path: str, model: Model, i: int,
-                               notes: list[str], max_transients: int | None = None
-                               ) -> dict[str, Any]:
+                               max_transients: int | None = None) -> dict[str, Any]:
     """One output's section: order, held-out fit, and per input G_xj with its DC gain."""
-    import warnings
-
     ch = model.outputs[i]
     in_cols = [c.column for c in model.inputs]
     names = model.feature_names
@@ -252,8 +266,9 @@ def _output_transfer_functions(tfest: Any, frame: Any, path: str, model: Model, 
     # has no step to identify a G_xj from; it is left out of both fit and validation.
     stepped = [sg for sg in segs if sg.increments()[0].size]
     if len(stepped) < len(segs) and i == 0:
-        notes.append(f"transfer functions: {len(segs) - len(stepped)} of {len(segs)} "
-                     f"transients have no input step and are left out")
+        warnings.warn(f"transfer functions: {len(segs) - len(stepped)} of {len(segs)} "
+                      f"transients have no input step and are left out", FitWarning,
+                      stacklevel=3)
     segs = stepped
     n_available = len(segs)
     if max_transients is not None and len(segs) > max_transients:
@@ -261,8 +276,8 @@ def _output_transfer_functions(tfest: Any, frame: Any, path: str, model: Model, 
         keep = np.unique(np.linspace(0, len(segs) - 1, max_transients).round().astype(int))
         segs = [segs[k] for k in keep]
         if i == 0:
-            notes.append(f"transfer functions: fitted on {len(segs)} of {n_available} step "
-                         f"transients (max_transients)")
+            warnings.warn(f"transfer functions: fitted on {len(segs)} of {n_available} step "
+                          f"transients (max_transients)", FitWarning, stacklevel=3)
     if len(segs) < 2:
         raise InputError(f"{path}: {len(segs)} step transient for output '{ch.name}'; "
                          f"need at least 2 (one to fit, one to validate)")
@@ -273,11 +288,8 @@ def _output_transfer_functions(tfest: Any, frame: Any, path: str, model: Model, 
         warnings.simplefilter("always", tfest.TfestWarning)
         tf, fits = tfest.select_order(train, val, input_names=names, output_name=ch.name,
                                       denominator="auto" if model.is_affine else "shared")
-    for w in caught:
-        if issubclass(w.category, tfest.TfestWarning):
-            msg = f"transfer function {ch.name}: {w.message}"
-            if msg not in notes:
-                notes.append(msg)
+    for w in caught:  # said again with the output's name
+        warnings.warn(f"transfer function {ch.name}: {w.message}", FitWarning, stacklevel=3)
     dc = tf.dc_gains
     per_input: dict[str, Any] = {}
     for j, name in enumerate(names):

@@ -83,7 +83,7 @@ from typing import Any
 
 import numpy as np
 
-from scp.errors import InputError
+from scp.errors import FitWarning, InputError
 
 __all__ = [
     "Segment",
@@ -100,7 +100,7 @@ __all__ = [
 ORDERS = (1, 2, 3)
 
 
-class TfestWarning(UserWarning):
+class TfestWarning(FitWarning):
     """A caveat about an estimate (an input never varied, collinear steps, weak excitation)."""
 
 
