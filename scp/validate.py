@@ -295,14 +295,12 @@ def validate(rig: Any, calibration: Any, model: Model | str | os.PathLike, targe
     refused is refused before the rig moves."""
     import time
 
-    import pandas as pd
-
     from scp.acquire.plan import Plan, SettleSpec, load_plan
     from scp.acquire.sweep import resolve_settle
     from scp.calibration import Calibration
     from scp.model import load_model
     from scp.rig.config import RigConfig, load_rig_config
-    from scp.solve import solution_columns, solve_targets, solver_for
+    from scp.solve import solve_targets, solver_for
 
     cfg = getattr(rig, "config", rig)
     cfg = cfg if isinstance(cfg, RigConfig) else load_rig_config(cfg)
@@ -348,16 +346,36 @@ def validate(rig: Any, calibration: Any, model: Model | str | os.PathLike, targe
                                       on_target)
     wall = time.perf_counter() - wall0
 
+    frame, measured, truth, settled = _rig_frame(model, sol, T, names, results)
+    summary = summarise(T, sol.predicted, measured, truth, sol.reachable, settled,
+                        [ch.name for ch in model.outputs])
+    summary.update({"kind": "rig", "rig": cfg.name, "mode": mode, "wall_s": round(wall, 2),
+                    "grid_dropped_unreachable": dropped, "targets_source": source})
+    made_from = {k: v for k, v in (("rig", cfg.path), ("calibration", cal.path),
+                                   ("model", model_path)) if v is not None}
+    if isinstance(targets, (str, os.PathLike)):
+        made_from["targets"] = targets
+    name = Path(model_path).name if model_path is not None else "the model"
+    report = dict(target=T, achieved=measured, truth=truth, reachable=sol.reachable,
+                  summary=summary,
+                  title=f"validation of {name} on {cfg.name} ({len(T)} targets)")
+    return Validation(frame, summary, made_from, report)
+
+
+def _rig_frame(model: Model, sol: Any, T: np.ndarray, names: list[str],
+               results: list[TargetResult]) -> tuple[Any, np.ndarray, np.ndarray | None,
+                                                     np.ndarray]:
+    """The per-target table (scp.validation/1) and the measured, truth and settled arrays."""
+    import pandas as pd
+
+    from scp.solve import solution_columns
+
     m = len(model.outputs)
     measured = np.array([r.measured if r.measured is not None else np.full(m, np.nan)
                          for r in results])
     settled = np.array([r.settled for r in results])
     has_truth = all(r.truth is not None for r in results)
     truth = np.array([r.truth for r in results]) if has_truth else None
-    axis = [ch.name for ch in model.outputs]
-    summary = summarise(T, sol.predicted, measured, truth, sol.reachable, settled, axis)
-    summary.update({"kind": "rig", "rig": cfg.name, "mode": mode, "wall_s": round(wall, 2),
-                    "grid_dropped_unreachable": dropped, "targets_source": source})
     cols = solution_columns(model, sol, T, names)
     for j, ch in enumerate(model.outputs):
         cols[f"measured_{ch.column}"] = measured[:, j]
@@ -371,15 +389,7 @@ def validate(rig: Any, calibration: Any, model: Model | str | os.PathLike, targe
     cols["settled"] = settled
     cols["settle_time_s"] = [np.nan if r.settle_time_s is None else r.settle_time_s
                              for r in results]
-    made_from = {k: v for k, v in (("rig", cfg.path), ("calibration", cal.path),
-                                   ("model", model_path)) if v is not None}
-    if isinstance(targets, (str, os.PathLike)):
-        made_from["targets"] = targets
-    name = Path(model_path).name if model_path is not None else "the model"
-    report = dict(target=T, achieved=measured, truth=truth, reachable=sol.reachable,
-                  summary=summary,
-                  title=f"validation of {name} on {cfg.name} ({len(T)} targets)")
-    return Validation(pd.DataFrame(cols), summary, made_from, report)
+    return pd.DataFrame(cols), measured, truth, settled
 
 
 def validate_dataset(model: Model | str | os.PathLike, dataset: str | os.PathLike

@@ -82,7 +82,7 @@ def command(model_path, target, targets_path, output, mode, min_spec, max_spec, 
     squares from several starts)."""
     from scp.commands import flags
     from scp.model import load_model
-    from scp.solve import parse_channel_values, solution_record, solver_for
+    from scp.solve import parse_channel_values, solver_for
 
     if (target is None) == (targets_path is None):
         raise InputError("give exactly one of --target x,y,z or --targets FILE")
@@ -105,36 +105,47 @@ def command(model_path, target, targets_path, output, mode, min_spec, max_spec, 
             raise InputError(f"-o {output}: use a {' or '.join(want)} file for "
                              f"{'one target' if target is not None else 'many targets'}")
     inputs = {"model": model_path}
-
     if target is not None:
-        from scp.targets import parse_target
+        _solve_one(model, solver, target, mode, output, inputs, strict, as_json)
+    else:
+        _solve_many(model, solver, targets_path, mode, tol, output, inputs, strict, as_json)
 
-        with flags(target="--target"):
-            t = parse_target(target, model.outputs)
-        sol = solver.solve(t[None, :], mode)
-        rec = solution_record(model, sol, 0, t)
-        if output is not None:
-            from scp.artefacts import write_yaml
 
-            write_yaml(output, "solution", rec, inputs=inputs)
-        if as_json:
-            from scp.console import emit_json
+def _solve_one(model, solver, target: str, mode: str, output: str | None, inputs: dict,
+               strict: bool, as_json: bool) -> None:
+    """One target from the command line: solve, print (plain text or JSON), write YAML."""
+    from scp.commands import flags
+    from scp.solve import solution_record
+    from scp.targets import parse_target
 
-            emit_json(rec)
-        else:
-            _print_one(model, rec, t)
-        if strict and not rec["reachable"]:
-            raise Unreachable(f"target {target} is unreachable: closest reachable point is "
-                              f"{rec['residual_mm']:.3f} mm away")
-        return
+    with flags(target="--target"):
+        t = parse_target(target, model.outputs)
+    sol = solver.solve(t[None, :], mode)
+    rec = solution_record(model, sol, 0, t)
+    if output is not None:
+        from scp.artefacts import write_yaml
 
+        write_yaml(output, "solution", rec, inputs=inputs)
+    if as_json:
+        from scp.console import emit_json
+
+        emit_json(rec)
+    else:
+        _print_one(model, rec, t)
+    if strict and not rec["reachable"]:
+        raise Unreachable(f"target {target} is unreachable: closest reachable point is "
+                          f"{rec['residual_mm']:.3f} mm away")
+
+
+def _solve_many(model, solver, targets_path: str, mode: str, tol: float, output: str | None,
+                inputs: dict, strict: bool, as_json: bool) -> None:
+    """Targets from a file: solve (a progress bar for a slow solver), write Parquet, print."""
+    from scp.console import progress_callback
+    from scp.solve import solve_targets
     from scp.targets import load_targets
 
     T, names = load_targets(targets_path, model.outputs)
     inputs["targets"] = targets_path
-    from scp.console import progress_callback
-    from scp.solve import solve_targets
-
     with progress_callback("solving") as progress:
         sol = solve_targets(solver, T, mode, None if model.is_affine else progress)
     n_unreach = int(np.sum(~sol.reachable))
@@ -160,6 +171,7 @@ def command(model_path, target, targets_path, output, mode, min_spec, max_spec, 
     }
     if as_json:
         from scp.console import emit_json
+        from scp.solve import solution_record
 
         emit_json(summary | {"solutions": [solution_record(model, sol, i, T[i])
                                            for i in range(min(len(T), 1000))]}
