@@ -18,10 +18,6 @@ does: no scipy, pandas, control or matplotlib until a stage needs them. Errors a
 issued with :func:`warnings.warn` in the categories of :mod:`scp.errors`.
 """
 
-from __future__ import annotations
-
-import importlib
-from typing import Any
 
 __version__ = "0.1.0"
 
@@ -64,7 +60,9 @@ _API: dict[str, str] = {
 __all__ = sorted(_API)
 
 
-def __getattr__(name: str) -> Any:
+def __getattr__(name: str) -> object:  # PEP 562; nothing is imported before this runs
+    import importlib
+
     try:
         target = _API[name]
     except KeyError:
