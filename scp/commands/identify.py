@@ -162,7 +162,7 @@ def command(dataset: str, output: str, outputs: str | None, folds: int, seed: in
     from rich.markup import escape
 
     from scp import console
-    from scp.commands import flags
+    from scp.commands import collect_warnings, flags
     from scp.errors import InputError
     from scp.identify.stage import identify
     from scp.model import save_model
@@ -170,7 +170,7 @@ def command(dataset: str, output: str, outputs: str | None, folds: int, seed: in
     if folds < 2:
         raise InputError(f"option '--folds': must be at least 2, got {folds}")
     with flags(outputs="option '--outputs'", folds="option '--folds'", basis="option '--basis'",
-               threshold="option '--threshold'"), \
+               threshold="option '--threshold'"), collect_warnings() as notes, \
             console.progress_callback("transfer functions",
                                       False if as_json else None) as progress:
         fitted = identify(dataset, basis, outputs=_parse_outputs(outputs), folds=folds,
@@ -191,7 +191,7 @@ def command(dataset: str, output: str, outputs: str | None, folds: int, seed: in
                      f"identification of {Path(output).name} from {Path(dataset).name}",
                      fitted.step_examples)
     if not as_json:  # --json: warnings and tables are in the JSON; stderr stays quiet
-        for w in model.extra["warnings"]:
+        for w in notes:
             console.warn(escape(w))
         _summary_tables(data, fit, model)
         console.info(f"wrote {output}")

@@ -109,7 +109,7 @@ def command(model_path, target, targets_path, output, mode, min_spec, max_spec, 
     squares from several starts)."""
     from scp.commands import flags
     from scp.model import load_model
-    from scp.solve import parse_channel_values, solution_record, solver_for
+    from scp.solve import parse_channel_values, solver_for
 
     if (target is None) == (targets_path is None):
         raise InputError("give exactly one of --target x,y,z or --targets FILE")
@@ -135,38 +135,51 @@ def command(model_path, target, targets_path, output, mode, min_spec, max_spec, 
             raise InputError(f"-o {output}: use a {' or '.join(want)} file for "
                              f"{'one target' if target is not None else 'many targets'}")
     inputs = {"model": model_path}
-
     if target is not None:
-        from scp.targets import parse_target
+        _solve_one(model, solver, target, mode, output, inputs, strict, as_json, sep)
+    else:
+        _solve_many(model, solver, targets_path, mode, tol, output, inputs, strict, as_json,
+                    sep)
 
-        with flags(target="--target"):
-            t = parse_target(target, model.outputs)
-        sol = solver.solve(t[None, :], mode)
-        rec = solution_record(model, sol, 0, t)
-        if output is not None:
-            from scp.artefacts import write_yaml
 
-            write_yaml(output, "solution", rec, inputs=inputs)
-        if as_json:
-            from scp.console import emit_json
+def _solve_one(model, solver, target: str, mode: str, output: str | None, inputs: dict,
+               strict: bool, as_json: bool, sep: str | None = None) -> None:
+    """One target from the command line: solve, print (plain text or JSON), write YAML."""
+    from scp.commands import flags
+    from scp.solve import solution_record
+    from scp.targets import parse_target
 
-            emit_json(rec)
-        elif sep is not None:
+    with flags(target="--target"):
+        t = parse_target(target, model.outputs)
+    sol = solver.solve(t[None, :], mode)
+    rec = solution_record(model, sol, 0, t)
+    if output is not None:
+        from scp.artefacts import write_yaml
+
+        write_yaml(output, "solution", rec, inputs=inputs)
+    if as_json:
+        from scp.console import emit_json
+
+        emit_json(rec)
+    else:
+        if sep is not None:
             _write_rows(model, sol, ["t1"], sep)
         else:
             _print_one(model, rec, t)
-        if strict and not rec["reachable"]:
-            raise Unreachable(f"target {target} is unreachable: closest reachable point is "
-                              f"{rec['residual_mm']:.3f} mm away")
-        return
+    if strict and not rec["reachable"]:
+        raise Unreachable(f"target {target} is unreachable: closest reachable point is "
+                          f"{rec['residual_mm']:.3f} mm away")
 
+
+def _solve_many(model, solver, targets_path: str, mode: str, tol: float, output: str | None,
+                inputs: dict, strict: bool, as_json: bool, sep: str | None = None) -> None:
+    """Targets from a file: solve (a progress bar for a slow solver), write Parquet, print."""
+    from scp.console import progress_callback
+    from scp.solve import solve_targets
     from scp.targets import load_targets
 
     T, names = load_targets(targets_path, model.outputs)
     inputs["targets"] = targets_path
-    from scp.console import progress_callback
-    from scp.solve import solve_targets
-
     with progress_callback("solving", False if (as_json or sep) else None) as progress:
         sol = solve_targets(solver, T, mode, None if model.is_affine else progress)
     n_unreach = int(np.sum(~sol.reachable))
@@ -192,6 +205,7 @@ def command(model_path, target, targets_path, output, mode, min_spec, max_spec, 
     }
     if as_json:
         from scp.console import emit_json
+        from scp.solve import solution_record
 
         emit_json(summary | {"solutions": [{"name": names[i],
                                             **solution_record(model, sol, i, T[i])}
