@@ -127,3 +127,133 @@ def test_tighter_configured_limits_are_enforced(tmp_path):
             rig.command([10, 10, 10, 201, 10, 10])
         with pytest.raises(SafetyError, match="p1"):
             rig.command([0, 10, 10, 10, 10, 10])
+
+
+# ---------------------------------------------------------------- odd inputs (issue 11, item 4)
+class Exploding:
+    """A rig whose command raises: the guard must still vent."""
+
+    def __init__(self, inner, exc: BaseException):
+        self.inner, self.exc = inner, exc
+        self.actuators, self.sensors, self.identity = inner.actuators, inner.sensors, {}
+        self.vents = 0
+
+    def command(self, p):
+        raise self.exc
+
+    def vent(self):
+        self.vents += 1
+        self.inner.vent()
+
+    def now(self):
+        return self.inner.now()
+
+    def read(self, d):
+        return self.inner.read(d)
+
+    def close(self):
+        self.inner.close()
+
+
+_HUGE = [10 ** 309, -(10 ** 309), 10 ** 400, 2 ** 1024]
+_ODD = st.one_of(
+    st.sampled_from(_HUGE),
+    st.integers(min_value=10 ** 308 * 2, max_value=10 ** 500),
+    st.booleans(),
+    st.sampled_from([np.bool_(True), np.bool_(False)]),
+    st.text(max_size=5),
+    st.sampled_from(["100", "1e2", b"100", "nan"]),
+    st.lists(st.floats(0, 100), max_size=3),
+    st.floats(allow_nan=True, allow_infinity=True).filter(lambda v: not np.isfinite(v)),
+    st.complex_numbers(max_magnitude=100),
+    st.none(),
+    st.just({"p1": 1.0}),
+)
+
+
+def _odd_command(draw_odd, ok, where):
+    cmd = list(ok)
+    cmd[where] = draw_odd
+    return cmd
+
+
+@pytest.mark.parametrize("huge", _HUGE, ids=["1e309", "-1e309", "1e400", "2**1024"])
+def test_ints_too_large_for_a_float_are_refused_and_vent(huge):
+    """Before: OverflowError escaped GuardedRig.command and the rig stayed pressurised."""
+    with open_rig(SIM_YAML) as rig:
+        _pressurise(rig)
+        with pytest.raises(SafetyError, match="refused pressure command: value 2 .* too large"):
+            rig.command([0, huge, 0, 0, 0, 0])
+        np.testing.assert_array_equal(rig.inner.setpoint, np.zeros(6))
+        with pytest.raises(SafetyError, match="refused"):
+            rig.command(np.array([0, huge, 0, 0, 0, 0], dtype=object))
+        assert rig.commands_sent == 1
+
+
+@settings(max_examples=300, deadline=None)
+@given(odd=_ODD, where=st.integers(0, 5),
+       ok=st.lists(st.floats(0, 500), min_size=6, max_size=6),
+       container=st.sampled_from(["list", "tuple", "object-array"]))
+def test_odd_values_in_a_command_are_refused_and_vent(odd, where, ok, container):
+    cmd = _odd_command(odd, ok, where)
+    if container == "tuple":
+        cmd = tuple(cmd)
+    elif container == "object-array":
+        arr = np.empty(6, dtype=object)
+        arr[:] = [None] * 6
+        for i, v in enumerate(cmd):
+            arr[i] = v
+        cmd = arr
+    with open_rig(SIM_YAML) as rig:
+        rig.command([400.0, 0, 0, 0, 0, 0])
+        with pytest.raises(SafetyError, match="^refused pressure command"):
+            rig.command(cmd)
+        np.testing.assert_array_equal(rig.inner.setpoint, np.zeros(6))
+        assert rig.commands_sent == 1
+
+
+@settings(max_examples=100, deadline=None)
+@given(odd=st.one_of(
+    st.booleans(), st.integers(), st.floats(), st.text(max_size=8), st.none(),
+    st.lists(st.booleans(), min_size=6, max_size=6),
+    st.lists(st.text(max_size=3), min_size=6, max_size=6),
+    st.lists(st.lists(st.floats(0, 10), min_size=1, max_size=2), min_size=6, max_size=6),
+    st.sampled_from([np.zeros((2, 6)), np.zeros((1, 6)), np.array(["1"] * 6),
+                     np.array([True] * 6), np.zeros(6, dtype=complex), np.zeros(7),
+                     np.array(5.0), {"a": 1}, set(), iter([0.0] * 6), "000000",
+                     np.array([1, 2, 3, 4, 5, 6], dtype=np.uint8).view(bool)])))
+def test_odd_whole_commands_are_refused_and_vent(odd):
+    with open_rig(SIM_YAML) as rig:
+        rig.command([0, 0, 300.0, 0, 0, 0])
+        with pytest.raises(SafetyError, match="^refused pressure command"):
+            rig.command(odd)
+        np.testing.assert_array_equal(rig.inner.setpoint, np.zeros(6))
+        assert rig.commands_sent == 1
+
+
+def test_numpy_and_python_reals_are_accepted():
+    with open_rig(SIM_YAML) as rig:
+        rig.command([np.float32(1.5), np.int64(2), 3, 4.0, np.uint8(5), np.float64(6)])
+        np.testing.assert_array_equal(rig.inner.setpoint, [1.5, 2, 3, 4, 5, 6])
+        rig.command(np.arange(6, dtype=np.int16))
+        rig.command(np.array([1.0, 2, 3, 4, 5, 6], dtype=object))
+        assert rig.commands_sent == 3
+
+
+@pytest.mark.parametrize("exc", [RuntimeError("wire"), OSError("sendto"), KeyboardInterrupt(),
+                                 SafetyError("gateway")])
+def test_every_exception_on_the_command_path_vents(exc):
+    from udp_helpers import sim_config
+
+    from scp.rig.guard import GuardedRig
+    from scp.rig.sim import SimRig
+
+    cfg = sim_config()
+    sim = SimRig.from_config(cfg, seed=0)
+    sim.command(np.array([300.0, 0, 0, 0, 0, 0]))
+    rig = GuardedRig(Exploding(sim, exc), cfg.p_min, cfg.p_max, cfg.hardware_max)
+    with pytest.raises(type(exc)):
+        rig.command([100.0, 0, 0, 0, 0, 0])
+    assert rig.inner.vents == 1
+    np.testing.assert_array_equal(sim.setpoint, np.zeros(6))
+    assert rig.commands_sent == 0

@@ -19,6 +19,54 @@ import numpy as np
 from scp.errors import InputError, RigFault, SafetyError
 from scp.rig.base import Rig, Samples
 
+_REAL_TYPES = (int, float, np.integer, np.floating)
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    try:
+        text = " ".join(repr(value).split())
+    except Exception:  # a hostile __repr__
+        text = f"<{type(value).__name__}>"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _as_pressures(value: Any, n: int) -> np.ndarray:
+    """One float per actuator from a list/tuple/1-D array of real numbers, or SafetyError."""
+    if isinstance(value, np.ndarray):
+        if value.ndim != 1:
+            raise SafetyError(f"refused pressure command of shape {value.shape}: "
+                              f"need {n} values")
+        if value.dtype.kind in "iuf":
+            items: list[Any] | None = None
+            arr = value.astype(float)
+        elif value.dtype.kind == "O":
+            items = list(value)
+        else:
+            raise SafetyError(f"refused pressure command {_short(value)}: "
+                              f"not numbers (dtype {value.dtype})")
+    elif isinstance(value, (list, tuple)):
+        items = list(value)
+    else:
+        raise SafetyError(f"refused pressure command {_short(value)}: "
+                          f"need a list of {n} numbers")
+    if items is not None:
+        if len(items) != n:
+            raise SafetyError(f"refused pressure command of {len(items)} values: need {n}")
+        out = np.empty(n)
+        for i, v in enumerate(items):
+            if isinstance(v, (bool, np.bool_)) or not isinstance(v, _REAL_TYPES):
+                raise SafetyError(f"refused pressure command: value {i + 1} is "
+                                  f"{_short(v)}, not a number")
+            try:
+                out[i] = float(v)
+            except (OverflowError, ValueError, TypeError):
+                raise SafetyError(f"refused pressure command: value {i + 1} "
+                                  f"({_short(v)}) is too large for a pressure") from None
+        arr = out
+    if arr.shape != (n,):
+        raise SafetyError(f"refused pressure command of shape {arr.shape}: need {n} values")
+    return arr
+
 
 class Terminated(RigFault):
     """The process received SIGTERM while the rig was open."""
@@ -81,14 +129,15 @@ class GuardedRig:
 
     # ---------------------------------------------------------------- guarded
     def check(self, pressures_kpa: Any) -> np.ndarray:
-        """Return the command as a float array, or raise SafetyError. Sends nothing."""
-        try:
-            p = np.asarray(pressures_kpa, dtype=float)
-        except (TypeError, ValueError):
-            raise SafetyError(f"refused pressure command {pressures_kpa!r}: not numbers") from None
+        """Return the command as a float array, or raise SafetyError. Sends nothing.
+
+        A command is a list, tuple or 1-D array of exactly one real number per actuator:
+        Python ``int`` (not ``bool``) or ``float``, or a numpy integer or float. Anything
+        else (booleans, strings, nested lists, complex numbers, ints too large for a float)
+        is refused, never converted.
+        """
         n = len(self.actuators)
-        if p.shape != (n,):
-            raise SafetyError(f"refused pressure command of shape {p.shape}: need {n} values")
+        p = _as_pressures(pressures_kpa, n)
         bad = ~np.isfinite(p)
         if bad.any():
             i = int(np.argmax(bad))
@@ -105,12 +154,15 @@ class GuardedRig:
         return p
 
     def command(self, pressures_kpa: Any) -> None:
+        """Check and send one command. Any exception on the way (a refused command, a rig
+        fault, an interrupt) vents the rig before it propagates."""
         try:
             p = self.check(pressures_kpa)
-        except SafetyError:
-            self.vent()
+            self._rig.command(p)
+        except BaseException:
+            with contextlib.suppress(Exception):
+                self.vent()
             raise
-        self._rig.command(p)
         self.last_command = p.copy()
         self.commands_sent += 1
 
