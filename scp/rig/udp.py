@@ -207,6 +207,16 @@ class UdpRig:
         self._p_max = np.asarray(cfg.p_max, dtype=float)
         self._name = getattr(cfg, "path", "rig")
         self._sensor_index = {s: i for i, s in enumerate(self.sensors)}
+        for i, name in enumerate(self.actuators):  # the limits must be expressible on the wire
+            try:
+                settings.command.wire_values([self._p_max[i]], [self._p_min[i]],
+                                             [self._p_max[i]])
+            except ValueError:
+                c = settings.command
+                raise InputError(
+                    f"{self._name}: field 'udp.command': no {c.decimals}-decimal value in "
+                    f"{c.pressure_unit} lies within [{self._p_min[i]:g}, {self._p_max[i]:g}] "
+                    f"kPa of actuator {name}; use more decimals") from None
         self.wire = WireStats()
         self.counters: collections.Counter[str] = collections.Counter()
         self._lock = threading.Lock()
@@ -469,9 +479,10 @@ class UdpRig:
         return Samples(ts, np.stack([out[t] for t in ts]))
 
     def command(self, pressures_kpa: np.ndarray) -> None:
-        vals = np.clip(self.settings.command.quantise(np.asarray(pressures_kpa, dtype=float)),
-                       self._p_min, self._p_max)
-        self._send(list(vals), vent=False)
+        """Send one set-point per actuator. The numbers on the wire, read back in kPa, are
+        within the configured limits (rounded toward the inside, see
+        :meth:`scp.rig.wire.CommandFormat.wire_values`)."""
+        self._send([float(v) for v in np.asarray(pressures_kpa, dtype=float)], vent=False)
 
     def vent(self) -> None:
         """Send zeros; with acks, retry until acknowledged (at most ``vent_repeats`` tries);
@@ -490,7 +501,7 @@ class UdpRig:
         with self._cmd_lock:
             self._seq += 1
             seq = self._seq
-            line = s.command.format(seq, vals)
+            line = s.command.format(seq, vals, self._p_min, self._p_max)
             tries = s.vent_repeats if vent else 1 + s.retries
             sent_at = self._latest()
             reply = None
@@ -507,7 +518,7 @@ class UdpRig:
                 reply = self._wait_reply(seq, s.ack_timeout_s)
                 if reply is not None:
                     break
-            self.last_sent = list(vals)
+            self.last_sent = s.command.quantise(vals, self._p_min, self._p_max)
             if not s.ack:
                 self._took_effect(sent_at + s.command_latency_s)
                 return

@@ -21,6 +21,7 @@ import math
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from fractions import Fraction
 from typing import Any, NamedTuple
 
 from scp.errors import InputError
@@ -406,16 +407,90 @@ class CommandFormat:
     def _sep(self) -> str:
         return " " if self.separator is None else self.separator
 
-    def quantise(self, pressures_kpa: Sequence[float]) -> list[float]:
-        """The set-points (kPa) as they arrive after formatting and parsing."""
-        f = PRESSURE_UNITS[self.pressure_unit]
-        return [round(float(p) / f, self.decimals) * f for p in pressures_kpa]
+    def wire_values(self, pressures_kpa: Sequence[float],
+                    p_min: Sequence[float] | None = None,
+                    p_max: Sequence[float] | None = None) -> list[str]:
+        """The numbers written on the wire for these set-points (kPa).
 
-    def format(self, seq: int, pressures_kpa: Sequence[float]) -> bytes:
+        Each is the nearest number with ``decimals`` digits in ``pressure_unit``; when that
+        number, read back and converted to kPa, would fall outside ``[p_min, p_max]`` it is
+        moved one step at a time toward the inside of the interval, so the value the gateway
+        reads is always within the limits: read as :meth:`parse` reads it (a double times
+        the unit) and also exactly (the decimal times the unit, up to the limits' own
+        representation error of 1e-12). A set-point of exactly 0 (a
+        vent) is written as 0, whatever ``p_min``. Raises ValueError for a non-finite value
+        or when no number of this resolution lies within the limits.
+        """
+        f = PRESSURE_UNITS[self.pressure_unit]
+        scale = 10 ** self.decimals
+        out = []
+        for i, p in enumerate(pressures_kpa):
+            p = float(p)
+            if not math.isfinite(p):
+                raise ValueError(f"set-point {i + 1} is {p}, not a finite pressure")
+            if p == 0.0:
+                out.append(self._token(0))
+                continue
+            n = round(p / f * scale)
+            if p_min is not None and p_max is not None:
+                n = self._inside(n, float(p_min[i]), float(p_max[i]), i)
+            out.append(self._token(n))
+        return out
+
+    def _token(self, n: int) -> str:
+        d = self.decimals
+        digits = str(abs(n)).rjust(d + 1, "0")
+        text = digits if d == 0 else f"{digits[:-d]}.{digits[-d:]}"
+        return f"-{text}" if n < 0 else text
+
+    def _kpa(self, n: int) -> tuple[float, Fraction]:
+        """The value of wire integer ``n`` in kPa: as a double (``float(token) * unit``, the
+        way :meth:`parse` reads it) and exactly."""
+        f = PRESSURE_UNITS[self.pressure_unit]
+        return float(self._token(n)) * f, Fraction(n, 10 ** self.decimals) * Fraction(f)
+
+    def _inside(self, n: int, lo: float, hi: float, i: int) -> int:
+        # exactly: within the limits up to their own representation error as doubles (a
+        # limit written 0.4 is stored as 0.400000000000000022..., and 0.4 on the wire is it)
+        slack = Fraction(max(abs(lo), abs(hi))) * Fraction(1, 10 ** 12)
+        flo, fhi = Fraction(lo) - slack, Fraction(hi) + slack
+
+        def side(k: int) -> int:  # -1 below the interval, +1 above, 0 inside
+            approx, exact = self._kpa(k)
+            if approx > hi or exact > fhi:
+                return 1
+            if approx < lo or exact < flo:
+                return -1
+            return 0
+
+        first = side(n)
+        if first == 0:
+            return n
+        step = -first
+        for _ in range(4):  # one step nearly always suffices; a few guard float ties
+            n += step
+            now = side(n)
+            if now == 0:
+                return n
+            if now != first:
+                break
+        raise ValueError(f"no {self.decimals}-decimal value in {self.pressure_unit} lies "
+                         f"within [{lo:g}, {hi:g}] kPa (set-point {i + 1})")
+
+    def quantise(self, pressures_kpa: Sequence[float], p_min: Sequence[float] | None = None,
+                 p_max: Sequence[float] | None = None) -> list[float]:
+        """The set-points (kPa) as the gateway reads them after formatting and parsing."""
+        f = PRESSURE_UNITS[self.pressure_unit]
+        return [float(tok) * f for tok in self.wire_values(pressures_kpa, p_min, p_max)]
+
+    def format(self, seq: int, pressures_kpa: Sequence[float],
+               p_min: Sequence[float] | None = None,
+               p_max: Sequence[float] | None = None) -> bytes:
+        """The command line for these set-points; with limits, every value on the wire is
+        within them (:meth:`wire_values`)."""
         if len(pressures_kpa) != self.n:
             raise ValueError(f"need {self.n} pressures, got {len(pressures_kpa)}")
-        f = PRESSURE_UNITS[self.pressure_unit]
-        vals = [f"{float(p) / f:.{self.decimals}f}" for p in pressures_kpa]
+        vals = self.wire_values(pressures_kpa, p_min, p_max)
         return (self._sep.join([str(int(seq)), *vals]) + "\n").encode("ascii")
 
     def parse(self, line: bytes | str,
