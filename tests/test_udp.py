@@ -159,9 +159,9 @@ def test_garbage_lines_are_counted_and_dropped() -> None:
 def test_stalled_stream_trips_the_watchdog_and_vents() -> None:
     with served(Faults(stall_after_s=1.5)) as (server, rec):
         rig = open_udp(server, watchdog_s=0.3)
-        with pytest.raises(RigFault, match=r"tracker watchdog: no valid pose from 127\.0\.0\.1:"
-                                           r"\d+ for 0\.\d+ s \(limit 0\.3 s\); the rig was "
-                                           r"vented"):
+        with pytest.raises(RigFault, match=r"tracker watchdog: no fresh pose frame from "
+                                           r"127\.0\.0\.1:\d+ for 0\.\d+ s \(limit 0\.3 s\); "
+                                           r"the rig was vented"):
             with rig:
                 rig.command(P)
                 rig.read(0.5)

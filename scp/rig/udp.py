@@ -11,7 +11,9 @@ Rig config (``kind: udp``)::
       clock: source                   # source: the pose lines' own times are the rig clock
                                       # local: arrival time x time_scale (lines without 't')
       time_scale: 1.0                 # local clock only: rig seconds per wall second
-      watchdog_s: 1.0                 # wall seconds without a valid pose -> RigFault, vent
+      watchdog_s: 1.0                 # wall seconds without a fresh complete frame -> fault
+      max_time_jump_s: 1.0            # clock source: a sensor's time stepping back or ahead
+                                      # by more than this (rig s) is a tracker fault
       connect_timeout_s: 5.0          # wall seconds to wait for the first pose at open
       max_age_s: 0.5                  # frames buffered longer than this (wall) are stale
       command_latency_s: 0.0          # rig seconds until a command acts, when not acked
@@ -30,7 +32,11 @@ Timing. ``read(d)`` returns the tracker frames (one pose per sensor at one time)
 next ``d`` seconds of rig time, waiting in real time for them. With ``clock: source`` the
 rig clock is the time carried in the pose lines, so a served simulator running faster than
 real time (``scp serve --speed``) is read on its own virtual clock; the watchdog and ack
-timeouts are always wall-clock. ``now()`` is where the next read starts (the end of the
+timeouts are always wall-clock. Only a fresh, complete frame (every sensor at one time,
+later than anything already delivered) feeds the watchdog; a pose time that steps back or
+ahead of its sensor's stream by more than ``max_time_jump_s`` (a relay that restarted its
+clock, a corrupted time) is a tracker fault: the next ``read`` or ``command`` vents and
+raises RigFault. ``now()`` is where the next read starts (the end of the
 last read, or the moment the last command took effect), as on the simulator, so
 ``command(p); t0 = now(); read(d)`` yields frames after ``t0`` only. Stale frames are
 never returned: frames older than the moment the last command took effect (the ack's
@@ -125,6 +131,7 @@ class UdpSettings:
     clock: str = "source"
     time_scale: float = 1.0
     watchdog_s: float = 1.0
+    max_time_jump_s: float = 1.0
     connect_timeout_s: float = 5.0
     max_age_s: float = 0.5
     command_latency_s: float = 0.0
@@ -168,7 +175,7 @@ class UdpSettings:
                 raise InputError(f"{w}.clock' is {sec['clock']!r}; use 'source' or 'local'")
             kw["clock"] = sec["clock"]
         for key in ("time_scale", "watchdog_s", "connect_timeout_s", "max_age_s",
-                    "ack_timeout_s", "command_latency_s"):
+                    "ack_timeout_s", "command_latency_s", "max_time_jump_s"):
             if key in sec:
                 v = sec[key]
                 if isinstance(v, bool) or not isinstance(v, (int, float)) \
@@ -229,11 +236,13 @@ class UdpRig:
         self._frames: collections.deque[tuple[float, float, np.ndarray]] = collections.deque()
         self._partial: dict[float, tuple[float, dict[str, tuple[float, ...]]]] = {}
         self._replies: dict[int, Reply] = {}
-        self._heard_t = -math.inf       # latest time on any valid pose line
+        self._heard_t = -math.inf       # every sensor has been heard up to this time
+        self._sensor_t: dict[str, float] = {}   # latest accepted time per sensor
+        self._fault: str | None = None  # a latched tracker fault (time jump)
         self._complete_t = -math.inf    # latest time of a complete frame
         self._cursor = -math.inf        # rig time delivered by read() so far
         self._fresh_after = -math.inf   # the last command took effect at this rig time
-        self._last_pose_wall = -math.inf
+        self._last_frame_wall = -math.inf   # wall time of the last fresh complete frame
         self._seq = 0
         self.last_sent: list[float] = [0.0] * len(self.actuators)
 
@@ -274,7 +283,7 @@ class UdpRig:
             self.vent()  # start from a known, safe state (and tell the gateway who we are)
             deadline = time.monotonic() + s.connect_timeout_s
             with self._cv:
-                while self._complete_t == -math.inf:
+                while self._complete_t == -math.inf and self._fault is None:
                     left = deadline - time.monotonic()
                     if left <= 0:
                         break
@@ -282,6 +291,9 @@ class UdpRig:
                 got = self._complete_t != -math.inf
                 if got:
                     self._cursor = self._complete_t
+                fault = self._fault
+            if fault is not None:
+                raise RigFault(fault)
             if not got:
                 raise RigFault(
                     f"udp rig: no pose from tracker {format_address(s.source)} on "
@@ -346,13 +358,18 @@ class UdpRig:
             got = s.pose.parse(line, self.wire)
             if got is None:
                 continue
-            self._last_pose_wall = wall
             if s.clock == "local":
                 local_frame[got.sensor] = got.pose
                 continue
             t = float(got.t)  # type: ignore[arg-type]
-            if t > self._heard_t:
-                self._heard_t = t
+            last = self._sensor_t.get(got.sensor)
+            if last is not None and abs(t - last) > s.max_time_jump_s:
+                self._time_jump(got.sensor, t, last)
+                continue
+            if last is None or t > last:
+                self._sensor_t[got.sensor] = t
+                if len(self._sensor_t) == len(self.sensors):
+                    self._heard_t = min(self._sensor_t.values())
             if t <= self._cursor + _EPS_T:
                 c["stale"] += 1  # its time has already been delivered (reordered/late)
                 continue
@@ -380,7 +397,18 @@ class UdpRig:
                 del self._partial[t]
                 c["incomplete"] += 1
 
+    def _time_jump(self, sensor: str, t: float, last: float) -> None:
+        self.counters["time_jumps"] += 1
+        if self._fault is None:
+            s = self.settings
+            self._fault = (
+                f"tracker time jump: a pose line of {sensor} from {format_address(s.source)} "
+                f"has t = {t:.6f} s, {t - last:+.3f} s from that sensor's stream (limit "
+                f"{s.max_time_jump_s:g} s, udp.max_time_jump_s); the rig was vented")
+
     def _push_frame(self, t: float, wall: float, by_sensor: dict[str, tuple[float, ...]]) -> None:
+        """A fresh complete frame: the only thing that feeds the watchdog."""
+        self._last_frame_wall = wall
         pose = np.empty((len(self.sensors), 6))
         for name, p in by_sensor.items():
             pose[self._sensor_index[name]] = p
@@ -411,17 +439,17 @@ class UdpRig:
             return max(self._heard_t, self._cursor, self._fresh_after)
 
     def _silence(self) -> float:
-        return time.monotonic() - self._last_pose_wall
+        return time.monotonic() - self._last_frame_wall
 
     def _watchdog_message(self, silent: float) -> str:
         s = self.settings
-        return (f"tracker watchdog: no valid pose from {format_address(s.source)} for "
+        return (f"tracker watchdog: no fresh pose frame from {format_address(s.source)} for "
                 f"{silent:.2f} s (limit {s.watchdog_s:g} s); the rig was vented "
                 f"({self._ignored_summary()})")
 
     def _ignored_summary(self) -> str:
         c, w = self.counters, self.wire
-        return (f"{w.valid} valid pose lines, {w.rejected} rejected, "
+        return (f"{w.valid} valid pose lines, {c['stale']} stale, {w.rejected} rejected, "
                 f"{c['foreign_datagrams']} datagrams from other senders ignored")
 
     def read(self, duration_s: float) -> Samples:
@@ -441,6 +469,9 @@ class UdpRig:
                     start = t
             end = start + duration_s
             while True:
+                if self._fault is not None:
+                    fault = self._fault
+                    break
                 if s.clock == "local":
                     if self._local_now() >= end:
                         break
@@ -482,6 +513,9 @@ class UdpRig:
         """Send one set-point per actuator. The numbers on the wire, read back in kPa, are
         within the configured limits (rounded toward the inside, see
         :meth:`scp.rig.wire.CommandFormat.wire_values`)."""
+        if self._fault is not None:
+            self.vent()
+            raise RigFault(self._fault)
         self._send([float(v) for v in np.asarray(pressures_kpa, dtype=float)], vent=False)
 
     def vent(self) -> None:
@@ -564,7 +598,7 @@ class UdpRig:
         """All counters: wire (lines, valid, malformed, out_of_range, unknown_sensor) and
         rig (datagrams, foreign_datagrams, frames, stale, incomplete, duplicates,
         commands_sent, acks, naks, retries, ack_timeouts, vents, vent_unconfirmed,
-        watchdog_faults, send_errors...)."""
+        watchdog_faults, time_jumps, send_errors...)."""
         with self._lock:
             out = dict(self.counters)
             out.update(self.wire.as_dict())

@@ -1,0 +1,209 @@
+"""Issue 11, item 2: stale and jumping tracker times.
+
+Only a fresh, accepted pose frame feeds the watchdog; a time that steps back or ahead of its
+sensor's stream by more than ``udp.max_time_jump_s`` is a tracker fault (RigFault, vented);
+a trial a faulty tracker left without samples is marked in the journal and re-run on resume.
+A hand-driven relay on 127.0.0.1 plays the tracker and the gateway (no acks).
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+from udp_helpers import udp_config, wait_for
+
+from scp.errors import RigFault
+from scp.rig.config import open_rig
+from scp.rig.wire import PoseFormat
+
+POSE = np.array([[1.0, 1, 200, 0, 0, 0], [2, 3, 150, 0, 1, 0]])
+
+
+class Relay:
+    """Tracker relay + blind gateway on one socket."""
+
+    def __init__(self) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.address = self.sock.getsockname()
+        self.fmt = PoseFormat(sensors=("tip1", "tip2"))
+        self.client = None
+        self.received: list[bytes] = []
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+
+    def send(self, t: float, sensors=("tip1", "tip2")) -> None:
+        lines = [self.fmt.format(s, t, POSE[i]) for i, s in enumerate(("tip1", "tip2"))
+                 if s in sensors]
+        self.sock.sendto(("\n".join(lines) + "\n").encode(), self.client)
+
+    def _listen(self) -> None:
+        self.sock.settimeout(0.05)
+        while not self._stop.is_set():
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (TimeoutError, OSError):
+                continue
+            with self._lock:
+                if self.client is None:
+                    self.client = addr
+                self.received.extend(data.splitlines())
+
+    def vents(self) -> int:
+        with self._lock:
+            return sum(1 for ln in self.received
+                       if ln.split()[1:] and all(float(v) == 0 for v in ln.split()[1:]))
+
+    def stream(self, times, period: float = 0.005) -> threading.Thread:
+        def run() -> None:
+            for t in times:
+                if self._stop.is_set():
+                    return
+                self.send(t)
+                time.sleep(period)
+        th = threading.Thread(target=run, daemon=True)
+        th.start()
+        return th
+
+    def __enter__(self) -> Relay:
+        threading.Thread(target=self._listen, daemon=True).start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        time.sleep(0.06)
+        self.sock.close()
+
+
+def open_relay_rig(relay: Relay, **kw):
+    kw.setdefault("watchdog_s", 0.4)
+    opener = threading.Thread(target=lambda: (wait_for(lambda: relay.client is not None),
+                                              relay.send(0.01)), daemon=True)
+    opener.start()
+    rig = open_rig(udp_config({"ack": False}), listen=("127.0.0.1", 0), gateway=relay.address,
+                   tracker_source=relay.address, max_age_s=5.0, **kw)
+    opener.join()
+    return rig
+
+
+def _healthy_start(relay: Relay, rig) -> None:
+    relay.stream([k / 100 for k in range(2, 40)], period=0.001).join()
+    s = rig.read(0.3)
+    assert len(s) >= 25
+
+
+def test_a_relay_restarting_its_clock_is_a_fault_not_a_quiet_watchdog() -> None:
+    """Before: the restarted (stale) times fed the watchdog, so the read hung for as long
+    as they came (here 3 s) and then faulted as a silence, not as a clock jump."""
+    with Relay() as relay:
+        rig = open_relay_rig(relay)
+        with pytest.raises(RigFault, match=r"tracker time jump: a pose line of tip\d from "
+                                           r"127\.0\.0\.1:\d+ has t = 0\.0\d+ s, -2\.9\d+ s"):
+            with rig:
+                _healthy_start(relay, rig)
+                relay.stream([k / 100 for k in range(40, 300)], period=0.001).join()
+                assert len(rig.read(2.5)) > 200       # the real stream, delivered; it stalls
+                # and the relay restarts its clock: times from 0 again, for 3 s
+                feeder = relay.stream([k / 100 for k in range(1, 600)], period=0.005)
+                t0 = time.monotonic()
+                try:
+                    rig.read(1.0)
+                finally:
+                    elapsed = time.monotonic() - t0
+                    relay._stop.set()
+                    feeder.join()
+        assert elapsed < 1.0
+        assert rig.inner.stats()["time_jumps"] >= 1
+        assert wait_for(lambda: relay.vents() >= 2)      # the read vented, and the guard
+
+
+def test_stale_times_within_the_bound_do_not_feed_the_watchdog() -> None:
+    """A relay repeating an already delivered time: before, every line counted as 'heard'
+    and the watchdog stayed quiet for as long as they came."""
+    with Relay() as relay:
+        rig = open_relay_rig(relay)
+        with pytest.raises(RigFault, match=r"tracker watchdog: no fresh pose frame from "
+                                           r"127\.0\.0\.1:\d+ for 0\.\d+ s \(limit 0\.4 s\); "
+                                           r"the rig was vented \(\d+ valid pose lines, "
+                                           r"[1-9]\d* stale"):
+            with rig:
+                _healthy_start(relay, rig)
+                feeder = relay.stream([0.2] * 600, period=0.005)   # 3 s of one stale time
+                t0 = time.monotonic()
+                try:
+                    rig.read(1.0)
+                finally:
+                    elapsed = time.monotonic() - t0
+                    relay._stop.set()
+                    feeder.join()
+        assert 0.35 < elapsed < 1.5
+        assert rig.inner.stats()["watchdog_faults"] == 1
+        assert wait_for(lambda: relay.vents() >= 2)
+
+
+def test_one_sensor_alone_does_not_feed_the_watchdog() -> None:
+    """Lines of one sensor never make a frame: the watchdog fires (before, they fed it)."""
+    with Relay() as relay:
+        rig = open_relay_rig(relay)
+        with pytest.raises(RigFault, match="tracker watchdog: no fresh pose frame"):
+            with rig:
+                _healthy_start(relay, rig)
+                stop = threading.Event()
+
+                def tip1_only() -> None:
+                    for k in range(40, 800):
+                        if stop.is_set():
+                            return
+                        relay.send(k / 100, sensors=("tip1",))
+                        time.sleep(0.004)
+                th = threading.Thread(target=tip1_only, daemon=True)
+                th.start()
+                t0 = time.monotonic()
+                try:
+                    rig.read(1.0)
+                finally:
+                    elapsed = time.monotonic() - t0
+                    stop.set()
+                    th.join()
+        assert elapsed < 1.5
+
+
+def test_one_far_future_line_is_a_fault_and_commands_are_refused() -> None:
+    """Before: one line at t + 1000 s made every read return at once with nothing in it,
+    so the following trials timed out 'unsettled' and were journaled as done."""
+    with Relay() as relay:
+        rig = open_relay_rig(relay)
+        inner = rig.inner
+        with pytest.raises(RigFault, match=r"tracker time jump: a pose line of tip1 .* "
+                                           r"\+1000\.\d+ s from that sensor's stream \(limit "
+                                           r"1 s, udp\.max_time_jump_s\); the rig was vented"):
+            with rig:
+                _healthy_start(relay, rig)
+                relay.send(1000.4, sensors=("tip1",))
+                assert wait_for(lambda: inner.stats().get("time_jumps", 0) == 1)
+                n_vents = relay.vents()
+                relay.stream([k / 100 for k in range(40, 200)])
+                try:
+                    rig.command([100, 0, 0, 0, 0, 0])
+                finally:
+                    assert wait_for(lambda: relay.vents() > n_vents)
+        # the refused command never went out: the only lines are vents
+        sent = [ln for ln in relay.received if ln.split()[1:]]
+        assert all(float(v) == 0 for ln in sent for v in ln.split()[1:])
+
+
+def test_normal_jitter_lost_and_reordered_lines_are_not_jumps() -> None:
+    with Relay() as relay:
+        with open_relay_rig(relay) as rig:
+            _healthy_start(relay, rig)
+            ts = [k / 100 for k in range(40, 140) if k % 7]     # lost frames
+            ts[10], ts[11] = ts[11], ts[10]                      # one reordered pair
+            ts.insert(30, ts[29] + 0.9)                          # a gap just inside the bound
+            relay.stream(ts, period=0.002).join()
+            s = rig.read(0.5)
+            assert len(s) > 30
+            assert rig.inner.stats().get("time_jumps", 0) == 0
