@@ -207,3 +207,65 @@ def test_normal_jitter_lost_and_reordered_lines_are_not_jumps() -> None:
             s = rig.read(0.5)
             assert len(s) > 30
             assert rig.inner.stats().get("time_jumps", 0) == 0
+
+
+# ---------------------------------------------------------------- the sweep journal
+class StarvedRig:
+    """The sweep's fake rig (tests/test_sweep.py) whose tracker goes quiet for the trials
+    in ``starve`` (numbered by command): reads advance the clock and return nothing, as the
+    udp rig did after a far-future pose time."""
+
+    def __init__(self, starve, **kw):
+        from test_sweep import FakeRig
+
+        self.rig = FakeRig(**kw)
+        self.starve = set(starve)
+        self.actuators, self.sensors, self.identity = (self.rig.actuators, self.rig.sensors,
+                                                       self.rig.identity)
+
+    def __getattr__(self, name):
+        return getattr(self.rig, name)
+
+    def command(self, p):
+        self.rig.command(p)
+
+    def vent(self):
+        self.rig.vent()
+
+    def read(self, d):
+        s = self.rig.read(d)
+        if self.rig.n_commands - 1 in self.starve and self.rig.history[-1][0] == "command":
+            return type(s).empty(len(self.sensors))
+        return s
+
+
+def test_a_trial_starved_by_the_tracker_is_a_fault_and_is_rerun_on_resume(tmp_path) -> None:
+    """Before: the starved trials were journaled as unsettled and counted done, so resume
+    never re-ran them and the dataset lost their configurations."""
+    from test_sweep import CONFIGS, run
+
+    from scp.acquire.sweep import Journal, pose_coverage
+
+    with pytest.raises(RigFault, match=r"tracker fault: trial \d+ timed out with poses for "
+                                       r"only 0% of its 6\.\d s; the trial will be re-run on "
+                                       r"resume"):
+        run(tmp_path, StarvedRig({7}), repeats=2)
+    jdir = tmp_path / "ds.parquet.journal"
+    j = Journal.open_existing(jdir)
+    faulty = [r for r in j.records if r.get("tracker_fault")]
+    assert len(faulty) == 1 and not faulty[0]["settled"]
+    assert faulty[0]["trial_id"] not in j.done_ids()
+    assert len(j.done_ids()) == 7
+    j.close()
+    run(tmp_path, StarvedRig(set()), repeats=2)        # resume on a healthy tracker
+    j = Journal.open_existing(jdir)
+    trials = j.trials()
+    assert sorted(r["trial_id"] for r in trials) == list(range(2 * len(CONFIGS)))
+    assert all(r["settled"] and not r["tracker_fault"] for r in trials)
+    assert faulty[0]["trial_id"] in {r["trial_id"] for r in trials}
+    j.close()
+    # the measure itself: an unbroken stream, a lossy one, and nothing
+    t = np.arange(0, 6, 0.01)
+    assert pose_coverage(t, 6.0) == pytest.approx(1.0, abs=0.01)
+    assert pose_coverage(t[np.arange(len(t)) % 5 != 0], 6.0) == pytest.approx(0.8, abs=0.01)
+    assert pose_coverage(t[:2], 6.0) < 0.01 and pose_coverage(t[:0], 6.0) == 0.0

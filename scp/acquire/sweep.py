@@ -19,8 +19,10 @@ Journal (``<output>.journal/``, ``scp.journal/1``):
   ``{"type": "run", ...}`` at every start or resume, ``{"type": "vent", ...}`` per vent,
   ``{"type": "trial", "trial_id", "config_id", "pass_id", "repeat", "step", "run",
   "p", "p_prev", "t_command", "settled", "settle_time_s", "duration_s", "n_window",
-  "mean", "wstd", "tr_offset", "tr_rows"}`` per trial (``mean``/``wstd``: per sensor the
-  six window values relative to the calibration; null when unsettled).
+  "mean", "wstd", "tr_offset", "tr_rows", "tracker_fault"}`` per trial (``mean``/``wstd``:
+  per sensor the six window values relative to the calibration; null when unsettled;
+  ``tracker_fault``: the trial timed out starved of poses, see :data:`MIN_POSE_COVERAGE`;
+  such a record is kept but not done, the sweep stops with a RigFault and resume re-runs it).
 - ``transients.bin`` -- float32 rows ``(t_s, x, y, z, roll, pitch, yaw)`` of the tip
   sensor, appended per trial before its line; the line's ``tr_offset``/``tr_rows`` say
   where its rows are.
@@ -54,7 +56,7 @@ from scp.acquire.outliers import kept_mean_std, outlier_mask
 from scp.acquire.plan import OutlierSpec, Plan, ScheduledTrial, SettleSpec
 from scp.acquire.settle import SettleDetector, auto_derivative_window, jump_flags, window_mean
 from scp.artefacts import now_iso
-from scp.errors import InputError
+from scp.errors import InputError, RigFault
 from scp.rig.base import POSE_FIELDS
 
 JOURNAL_SCHEMA = "scp.journal/1"
@@ -188,17 +190,20 @@ class Journal:
 
     # ------------------------------------------------------------ reading
     def trials(self) -> list[dict[str, Any]]:
-        """Committed trial records, first occurrence of each trial id."""
+        """Committed trial records, first occurrence of each trial id; a trial a tracker
+        fault left without samples (``tracker_fault``) is not one: it is re-run on resume."""
         seen: set[int] = set()
         out = []
         for r in self.records:
-            if r.get("type") == "trial" and r["trial_id"] not in seen:
+            if r.get("type") == "trial" and not r.get("tracker_fault") \
+                    and r["trial_id"] not in seen:
                 seen.add(r["trial_id"])
                 out.append(r)
         return out
 
     def done_ids(self) -> set[int]:
-        return {r["trial_id"] for r in self.records if r.get("type") == "trial"}
+        return {r["trial_id"] for r in self.records
+                if r.get("type") == "trial" and not r.get("tracker_fault")}
 
     def n_runs(self) -> int:
         return sum(1 for r in self.records if r.get("type") == "run")
@@ -250,6 +255,23 @@ def _read_lines(path: Path) -> list[dict[str, Any]]:
 
 
 # ---------------------------------------------------------------- the runner
+#: an unsettled trial whose poses cover less than this share of its duration was starved by
+#: the tracker, not unsettled by the arm: it is a tracker fault, and re-run on resume
+MIN_POSE_COVERAGE = 0.5
+
+
+def pose_coverage(t: np.ndarray, duration_s: float) -> float:
+    """The share of ``duration_s`` the sample times ``t`` cover at their own median spacing
+    (1 for an unbroken stream, 0.8 with a fifth of the samples lost, 0 with none)."""
+    t = np.asarray(t, dtype=float)
+    if duration_s <= 0:
+        return 1.0
+    if len(t) < 2:
+        return 0.0
+    dt = float(np.median(np.diff(t)))
+    return min(1.0, len(t) * dt / duration_s) if dt > 0 else 0.0
+
+
 @dataclass
 class TrialOutcome:
     settled: bool
@@ -388,8 +410,17 @@ class SweepRunner:
             "mean": None if out.mean is None else np.round(out.mean, 6).tolist(),
             "wstd": None if out.wstd is None else np.round(out.wstd, 6).tolist(),
             "tr_offset": None, "tr_rows": 0,
+            "tracker_fault": False,
         }
+        coverage = 1.0 if out.settled else pose_coverage(out.transient[:, 0], out.duration_s)
+        if coverage < MIN_POSE_COVERAGE:
+            rec["tracker_fault"] = True   # journaled (for the record), but not done
         self.journal.append(rec, out.transient if self.record_transient(tr) else None)
+        if rec["tracker_fault"]:
+            raise RigFault(
+                f"tracker fault: trial {tr.trial_id} timed out with poses for only "
+                f"{coverage:.0%} of its {out.duration_s:.1f} s; the trial will be re-run on "
+                "resume")
         st = self.stats
         st.trials_done += 1
         st.trials_unsettled += 0 if out.settled else 1
