@@ -244,7 +244,7 @@ def test_a_trial_starved_by_the_tracker_is_a_fault_and_is_rerun_on_resume(tmp_pa
     never re-ran them and the dataset lost their configurations."""
     from test_sweep import CONFIGS, run
 
-    from scp.acquire.sweep import Journal, pose_coverage
+    from scp.acquire.sweep import Journal
 
     with pytest.raises(RigFault, match=r"tracker fault: trial \d+ timed out with poses for "
                                        r"only 0% of its 6\.\d s; the trial will be re-run on "
@@ -264,7 +264,11 @@ def test_a_trial_starved_by_the_tracker_is_a_fault_and_is_rerun_on_resume(tmp_pa
     assert all(r["settled"] and not r["tracker_fault"] for r in trials)
     assert faulty[0]["trial_id"] in {r["trial_id"] for r in trials}
     j.close()
-    # the measure itself: an unbroken stream, a lossy one, and nothing
+
+
+def test_pose_coverage_of_unbroken_lossy_and_empty_streams() -> None:
+    from scp.acquire.sweep import pose_coverage
+
     t = np.arange(0, 6, 0.01)
     assert pose_coverage(t, 6.0) == pytest.approx(1.0, abs=0.01)
     assert pose_coverage(t[np.arange(len(t)) % 5 != 0], 6.0) == pytest.approx(0.8, abs=0.01)
