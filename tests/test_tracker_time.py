@@ -53,10 +53,15 @@ class Relay:
                     self.client = addr
                 self.received.extend(data.splitlines())
 
-    def vents(self) -> int:
+    def commands(self) -> list[list[float]]:
+        """The pressure command lines received (session hello/bye lines left out)."""
         with self._lock:
-            return sum(1 for ln in self.received
-                       if ln.split()[1:] and all(float(v) == 0 for v in ln.split()[1:]))
+            lines = [ln.split() for ln in self.received]
+        return [[float(v) for v in tok[1:]] for tok in lines
+                if len(tok) == 7 and b"hello" not in tok and b"bye" not in tok]
+
+    def vents(self) -> int:
+        return sum(1 for p in self.commands() if not any(p))
 
     def stream(self, times, period: float = 0.005) -> threading.Thread:
         def run() -> None:
@@ -192,8 +197,7 @@ def test_one_far_future_line_is_a_fault_and_commands_are_refused() -> None:
                 finally:
                     assert wait_for(lambda: relay.vents() > n_vents)
         # the refused command never went out: the only lines are vents
-        sent = [ln for ln in relay.received if ln.split()[1:]]
-        assert all(float(v) == 0 for ln in sent for v in ln.split()[1:])
+        assert relay.commands() and not any(any(p) for p in relay.commands())
 
 
 def test_normal_jitter_lost_and_reordered_lines_are_not_jumps() -> None:

@@ -160,11 +160,19 @@ def test_thousands_of_commands_on_the_wire_are_inside_the_limits(gateway) -> Non
     assert checked >= 3000
 
 
+def inside(token: str, unit: str, lo: float, hi: float) -> bool:
+    return outside([token], unit, lo, hi) == 0 and (Decimal(token) != 0 or lo <= 0)
+
+
 def representable(unit: str, decimals: int, lo: float, hi: float) -> bool:
-    f = Fraction(PRESSURE_UNITS[unit])
-    scale = 10 ** decimals
-    first = -((-Fraction(lo) * scale / f).__floor__())   # ceil
-    return first * f / scale <= Fraction(hi)
+    """Is some number with ``decimals`` digits in ``unit`` inside [lo, hi] (by brute force
+    near the edges; a wide interval always holds one)?"""
+    step = PRESSURE_UNITS[unit] / 10 ** decimals
+    if hi - lo > 3 * step:
+        return True
+    fmt = CommandFormat(n=1, pressure_unit=unit, decimals=decimals)
+    first, last = int(lo // step) - 2, int(hi // step) + 3
+    return any(inside(fmt._token(k), unit, lo, hi) for k in range(first, last))
 
 
 @settings(max_examples=400, deadline=None)
@@ -178,9 +186,8 @@ def test_wire_values_are_inside_any_limits(unit, decimals, lo, width, frac) -> N
     try:
         tokens = fmt.wire_values(p, [lo] * 6, [hi] * 6)
     except ValueError:
-        # only when no value of this resolution lies within the limits (up to a float tie
-        # at an edge, where the guard's double and the exact value disagree)
-        assert not representable(unit, decimals, lo * (1 - 1e-12), hi * (1 + 1e-12))
+        # only when no value of this resolution lies within the limits
+        assert not representable(unit, decimals, lo, hi)
         return
     zero = [t for t, v in zip(tokens, p, strict=True) if v == 0]
     assert all(Decimal(t) == 0 for t in zero)

@@ -7,8 +7,12 @@ outside the served rig's limits), in real time or faster. Point a ``kind: udp`` 
 
     scp serve --rig configs/rigs/sim.yaml --listen 127.0.0.1:9870 --send-to 127.0.0.1:9871
 
-Without ``--send-to`` poses go to whoever sent the latest valid command (scp's udp rig vents
-on opening, which is such a command). Fault-injection options exist for tests.
+The server serves one client: the ``--send-to`` address, or else the first that says
+``hello`` (a udp rig does when it opens) or sends a valid command; with ``--session ID`` only
+a client whose rig config has ``udp.session: ID``. Any other sender is answered ``nak``,
+counted and ignored, so ``scp calibrate`` against a server started for someone else is
+refused; a client's ``bye`` (on closing) frees the server for the next one.
+Fault-injection options exist for tests.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from scp.rig.config import load_rig_config, open_rig
 from scp.rig.guard import Terminated
 from scp.rig.serve import Faults, RigServer, parse_speed
 from scp.rig.udp import UdpSettings, format_address, parse_address
+from scp.rig.wire import is_session_id
 
 
 @click.command("serve")
@@ -31,7 +36,11 @@ from scp.rig.udp import UdpSettings, format_address, parse_address
 @click.option("--listen", default="127.0.0.1:9870", show_default=True,
               help="host:port for commands in (and the source of poses); port 0 = any free.")
 @click.option("--send-to", default=None,
-              help="host:port to stream poses to [default: the latest command's sender].")
+              help="host:port of the one client: poses go there, only its commands are "
+                   "obeyed [default: the first client].")
+@click.option("--session", default=None,
+              help="Serve only a client whose hello names this session (its rig config's "
+                   "udp.session).")
 @click.option("--speed", default="1.0", show_default=True,
               help="Rig seconds per wall second, or 'fast' (about "
                    "8000 pose lines/s, or as fast as the simulator computes).")
@@ -57,7 +66,7 @@ from scp.rig.udp import UdpSettings, format_address, parse_address
 @click.option("--ack-loss", default=0.0, show_default=True, type=float,
               help="Fault: fraction of acknowledgements dropped.")
 @click.option("--json", "as_json", is_flag=True, help="Print a summary as JSON on stdout.")
-def command(rig_path: Path, listen: str, send_to: str | None, speed: str,
+def command(rig_path: Path, listen: str, send_to: str | None, session: str | None, speed: str,
             duration: float | None, seed: int | None, wire_path: Path | None, loss: float,
             reorder: float, garbage: float, stall_after: float | None, other_port: bool,
             intruder: float, ack_loss: float, as_json: bool) -> None:
@@ -66,6 +75,9 @@ def command(rig_path: Path, listen: str, send_to: str | None, speed: str,
     dest = parse_address(send_to, "--send-to") if send_to else None
     if dest is not None and dest[1] == 0:
         raise InputError("--send-to: port 0 is not a destination")
+    if session is not None and not is_session_id(session):
+        raise InputError(f"--session must be 1-64 letters, digits, '.', '_' or '-', "
+                         f"got {session!r}")
     speed_v = parse_speed(speed)
     if duration is not None and not duration > 0:
         raise InputError(f"--duration must be positive, got {duration:g}")
@@ -90,9 +102,11 @@ def command(rig_path: Path, listen: str, send_to: str | None, speed: str,
     with open_rig(cfg, **overrides) as rig:
         server = RigServer(rig, listen=listen_addr, send_to=dest, speed=speed_v,
                            pose_format=pose_fmt, command_format=command_fmt, faults=faults,
-                           seed=seed, duration_s=duration)
+                           seed=seed, duration_s=duration, session=session)
         try:
-            where = format_address(dest) if dest else "the latest command's sender"
+            where = format_address(dest) if dest else "the first client"
+            if session is not None:
+                where += f" of session {session}"
             shown = "fast" if speed_v == float("inf") else f"{speed_v:g}x"
             # plain echo (not rich): scripts wait for this exact line to learn the port
             click.echo(f"scp serve: {cfg.name} listening on {format_address(server.address)}, "

@@ -8,8 +8,18 @@ advanced in small ticks), so a lab can rehearse an experiment in real time and t
 run the UDP path quickly; pose lines carry the rig time, so the controller reads the
 simulator on its own clock (``clock: source`` in the udp rig config).
 
+One client. The server obeys one controller at a time and streams poses to it only: the
+configured ``send_to`` address, or else the first sender; with ``session`` set, only a
+client whose ``hello`` names that session (docs/wire-format.md, section 2). Commands and
+hellos from any other sender are not applied, answered ``nak`` and counted
+(``foreign_commands``, ``sessions_refused``); the client's ``bye`` (sent when a udp rig is
+closed) vents the rig and frees the server for the next client, and a new ``hello`` from
+the client's own address (its process restarted) or naming the configured session takes
+over.
+
 Faults can be injected for tests: lost, reordered and garbage datagrams, a stall of the pose
-stream, poses sent from another port, and intruder frames from another port.
+stream, poses sent from another port, intruder frames from another port, and a jump of the
+pose times (one far-off line, or a clock that restarts).
 """
 
 from __future__ import annotations
@@ -28,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from scp.errors import InputError, SafetyError
-from scp.rig.wire import CommandFormat, CommandStats, PoseFormat, split_lines
+from scp.rig.wire import CommandFormat, CommandStats, PoseFormat, is_session_id, split_lines
 
 #: with ``speed="fast"`` the server picks the speed that streams about this many lines/s
 FAST_LINES_PER_S = 8000.0
@@ -57,6 +67,10 @@ class Faults:
     intruder: float = 0.0         # also send this fraction of frames, shifted, from another port
     intruder_offset_mm: float = 100.0
     ack_loss: float = 0.0         # drop this fraction of the gateway's replies (ack/nak)
+    jump_after_s: float | None = None    # after this much streamed rig time, jump the times:
+    jump_s: float = 1000.0               # ... by this much (rig s),
+    jump_once: bool = True               # ... in one line of the first sensor (else: every
+                                         # later time is shifted, a relay restarting its clock)
 
     def __post_init__(self) -> None:
         for name in ("loss", "reorder", "garbage", "intruder", "ack_loss"):
@@ -64,8 +78,11 @@ class Faults:
             if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
                 flag = name.replace("_", "-")
                 raise InputError(f"serve: --{flag} must be a fraction in [0, 1], got {v!r}")
-        if self.stall_after_s is not None and not self.stall_after_s >= 0:
-            raise InputError(f"serve: --stall-after must be >= 0, got {self.stall_after_s!r}")
+        for name in ("stall_after_s", "jump_after_s"):
+            v = getattr(self, name)
+            if v is not None and not v >= 0:
+                flag = name[:-2].replace("_", "-")
+                raise InputError(f"serve: --{flag} must be >= 0, got {v!r}")
 
 
 def parse_speed(value: Any) -> float:
@@ -86,9 +103,10 @@ class RigServer:
 
     listen: (host, port) for commands in, and the source of the pose stream; port 0 picks
     a free port (see :attr:`address`). send_to: where poses go, and the only address whose
-    commands are obeyed (others are counted as ``foreign_commands`` and ignored); ``None``
-    sends poses to the sender of the latest valid command (so a client only needs to know
-    the server).
+    commands are obeyed; ``None``: the first client (the sender of the first ``hello`` or
+    valid command), so a client only needs to know the server. session: if set, only a
+    client that says ``hello <session>`` is served. Anything from another sender is not
+    applied, answered ``nak`` and counted (see the module docstring).
     """
 
     def __init__(self, rig: Any, *, listen: tuple[str, int] = ("127.0.0.1", 0),
@@ -96,7 +114,11 @@ class RigServer:
                  pose_format: PoseFormat | None = None,
                  command_format: CommandFormat | None = None,
                  faults: Faults | None = None, seed: int | None = None,
-                 tick_s: float = 0.004, duration_s: float | None = None):
+                 tick_s: float = 0.004, duration_s: float | None = None,
+                 session: str | None = None):
+        if session is not None and not is_session_id(session):
+            raise InputError(f"serve: --session must be 1-64 letters, digits, '.', '_' or '-', "
+                             f"got {session!r}")
         self.rig = rig
         self.pose_format = pose_format or PoseFormat(sensors=tuple(rig.sensors))
         self.command_format = command_format or CommandFormat(n=len(rig.actuators))
@@ -105,6 +127,11 @@ class RigServer:
         self.tick_s = float(tick_s)
         self.duration_s = duration_s
         self.send_to = send_to
+        self.session = session
+        self.client: tuple[str, int] | None = None     # the one client served
+        self.client_session: str | None = None
+        self._foreign: set[tuple[str, int]] = set()
+        self._stream_t0: float | None = None           # rig time of the first pose sent
         self.counters: collections.Counter[str] = collections.Counter()
         self.command_stats = CommandStats()
         self.last_applied: np.ndarray = np.zeros(len(rig.actuators))
@@ -248,18 +275,89 @@ class RigServer:
         with contextlib.suppress(OSError):
             self._sock.sendto(data, addr)
 
+    def _describe_client(self) -> str:
+        who = f"{self.client[0]}:{self.client[1]}" if self.client else "nobody"
+        return who + (f" (session {self.client_session})" if self.client_session else "")
+
+    def _foreign_sender(self, addr: tuple[str, int], seq: int, reason: str) -> None:
+        self.counters["foreign_commands"] += 1
+        self._foreign.add(tuple(addr))
+        self.counters["foreign_senders"] = len(self._foreign)
+        self._reply(self.command_format.format_nak(seq, reason), addr)
+
+    def _bind(self, addr: tuple[str, int], session: str | None) -> None:
+        if self.client is not None and (tuple(addr), session) != (self.client,
+                                                                  self.client_session):
+            self._release()                          # a takeover: vent first
+        self.client, self.client_session = tuple(addr), session
+        self._last_seq, self._last_reply = None, b""
+        self.counters["clients"] += 1
+
+    def _release(self) -> None:
+        with contextlib.suppress(Exception):
+            self.rig.vent()
+        self.last_applied = np.zeros(len(self.rig.actuators))
+        self.client = self.client_session = None
+        self._last_seq, self._last_reply = None, b""
+        self.counters["releases"] += 1
+
+    def _not_for_us(self, addr: tuple[str, int]) -> str | None:
+        """Why a command from ``addr`` is not obeyed (None: it is, binding a first client)."""
+        addr = tuple(addr)
+        if self.send_to is not None and addr != tuple(self.send_to):
+            return f"not the configured controller {self.send_to[0]}:{self.send_to[1]}"
+        if self.client is not None:
+            return None if addr == self.client else \
+                f"busy: serving another client, {self._describe_client()}"
+        if self.session is not None:
+            return "this server serves one session: send '<seq> hello <session>' first"
+        self._bind(addr, None)
+        return None
+
+    def _on_session(self, seq: int, kind: str, session: str, addr: tuple[str, int]) -> None:
+        c = self.counters
+        addr = tuple(addr)
+        fmt = self.command_format
+        if kind == "bye":
+            if addr == self.client and self.client_session in (None, session):
+                self._release()
+                self._reply(fmt.format_ack(seq), addr)
+            else:
+                self._foreign_sender(addr, seq, "not the client of this server")
+            return
+        if self.send_to is not None and addr != tuple(self.send_to):
+            self._foreign_sender(addr, seq, f"not the configured controller "
+                                            f"{self.send_to[0]}:{self.send_to[1]}")
+            return
+        if self.session is not None:
+            if session != self.session:
+                c["sessions_refused"] += 1
+                self._foreign_sender(addr, seq, f"session {session} refused: this server "
+                                                "was started for another session")
+                return
+        elif self.client is not None and addr != self.client:
+            self._foreign_sender(addr, seq, f"busy: serving another client, "
+                                            f"{self._describe_client()}")
+            return
+        self._bind(addr, session)
+        c["hellos"] += 1
+        self._reply(fmt.format_ack(seq), addr)
+
     def _on_command(self, line: bytes, addr: tuple[str, int]) -> None:
         c = self.counters
         c["command_lines"] += 1
+        sess = self.command_format.parse_session(line)
+        if sess is not None:
+            self._on_session(*sess, addr)
+            return
         parsed = self.command_format.parse(line, self.command_stats)
         if parsed is None:
             c["malformed_commands"] += 1
             return
         seq, values = parsed
-        if self.send_to is None:
-            self._dest = addr
-        elif tuple(addr) != tuple(self.send_to):  # a gateway obeys its controller only
-            c["foreign_commands"] += 1
+        refusal = self._not_for_us(addr)
+        if refusal is not None:   # a gateway obeys its one controller only
+            self._foreign_sender(addr, seq, refusal)
             return
         if seq == self._last_seq:  # a retry: the ack was lost; answer again, do not re-apply
             c["duplicate_commands"] += 1
@@ -283,7 +381,7 @@ class RigServer:
     # ------------------------------------------------------------ poses out
     @property
     def destination(self) -> tuple[str, int] | None:
-        return self.send_to if self.send_to is not None else getattr(self, "_dest", None)
+        return self.send_to if self.send_to is not None else self.client
 
     def _stream(self, block: Any) -> None:
         dest = self.destination
@@ -296,11 +394,22 @@ class RigServer:
         sensors = list(self.rig.sensors)
         for i in range(len(block)):
             t = float(block.t[i])
-            if f.stall_after_s is not None and t - self.v0 > f.stall_after_s:
+            if self._stream_t0 is None:
+                self._stream_t0 = t
+            since = t - self._stream_t0   # stalls and jumps count from the first pose sent
+            if f.stall_after_s is not None and since > f.stall_after_s:
                 c["frames_stalled"] += 1
                 continue
             pose = block.pose[i]
-            data = ("\n".join(fmt.format(s, t, pose[j]) for j, s in enumerate(sensors))
+            t_wire = t
+            if f.jump_after_s is not None and since > f.jump_after_s:
+                if not f.jump_once:
+                    t_wire = t + f.jump_s
+                elif not c["time_jumps"]:
+                    c["time_jumps"] += 1
+                    self._send(self._sock, (fmt.format(sensors[0], t + f.jump_s, pose[0])
+                                            + "\n").encode("ascii"), dest)
+            data = ("\n".join(fmt.format(s, t_wire, pose[j]) for j, s in enumerate(sensors))
                     + "\n").encode("ascii")
             c["frames"] += 1
             if f.intruder and self._rng.random() < f.intruder:
@@ -337,7 +446,8 @@ class RigServer:
         out: dict[str, Any] = {"listen": f"{self.address[0]}:{self.address[1]}",
                                "speed": self.speed, "rig_time_s": round(self.rig_time, 6)}
         counts = dict.fromkeys(("frames", "datagrams", "applied", "refused", "vents",
-                                "malformed_commands", "duplicate_commands"), 0)
+                                "malformed_commands", "duplicate_commands", "clients",
+                                "foreign_commands", "foreign_senders"), 0)
         counts.update(self.counters)
         out.update({k: int(v) for k, v in sorted(counts.items())})
         out["last_applied_kpa"] = [float(v) for v in self.last_applied]

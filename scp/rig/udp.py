@@ -23,6 +23,10 @@ Rig config (``kind: udp``)::
       retries: 3                      # re-sends of an unacknowledged command
       vent_repeats: 5                 # tries (or blind repeats, without acks) of a vent
       recv_buffer_bytes: 4194304      # socket receive buffer (a sped-up stream is dense)
+      session: lab-a                  # the session id this client presents in its 'hello';
+                                      # set: the gateway must accept it (scp serve --session);
+                                      # absent: a fresh id per run, and a gateway that does
+                                      # not answer hellos is still used
       pose: {fields: [...], separator: ',', sensor_ids: {...}, position_unit: mm, ...}
       command: {separator: ' ', decimals: 2, pressure_unit: kpa}
 
@@ -51,6 +55,7 @@ import collections
 import contextlib
 import ipaddress
 import math
+import secrets
 import socket
 import threading
 import time
@@ -67,6 +72,7 @@ from scp.rig.wire import (
     Reply,
     WireStats,
     is_reply,
+    is_session_id,
     split_lines,
 )
 
@@ -141,6 +147,7 @@ class UdpSettings:
     retries: int = 3
     vent_repeats: int = 5
     recv_buffer_bytes: int = 4 << 20
+    session: str | None = None
 
     @property
     def source(self) -> tuple[str, int | None]:
@@ -194,6 +201,11 @@ class UdpSettings:
                         or (v == 0 and key != "retries"):
                     raise InputError(f"{w}.{key}' must be a whole number, got {v!r}")
                 kw[key] = v
+        if sec.get("session") is not None:
+            if not is_session_id(sec["session"]):
+                raise InputError(f"{w}.session' must be 1-64 letters, digits, '.', '_' or '-', "
+                                 f"got {sec['session']!r}")
+            kw["session"] = sec["session"]
         out = cls(**kw)
         if out.clock == "source" and not pose.has_time:
             raise InputError(f"{w}.clock' is 'source' but udp.pose.fields has no 't'; "
@@ -244,6 +256,9 @@ class UdpRig:
         self._fresh_after = -math.inf   # the last command took effect at this rig time
         self._last_frame_wall = -math.inf   # wall time of the last fresh complete frame
         self._seq = 0
+        #: the session id of this client's hello/bye (docs/wire-format.md, section 2)
+        self.session = settings.session or secrets.token_hex(6)
+        self._said_hello = False
         self.last_sent: list[float] = [0.0] * len(self.actuators)
 
     # ------------------------------------------------------------ opening
@@ -280,7 +295,8 @@ class UdpRig:
                                         daemon=True)
         self._thread.start()
         try:
-            self.vent()  # start from a known, safe state (and tell the gateway who we are)
+            self._hello()  # say who we are: a gateway serving someone else refuses us here
+            self.vent()  # start from a known, safe state
             deadline = time.monotonic() + s.connect_timeout_s
             with self._cv:
                 while self._complete_t == -math.inf and self._fault is None:
@@ -604,9 +620,51 @@ class UdpRig:
             out.update(self.wire.as_dict())
         return out
 
+    def _session_line(self, kind: str, tries: int) -> Reply | None:
+        """Send ``<seq> hello|bye <session>``; the gateway's reply, or None (none, or no
+        acks configured)."""
+        s = self.settings
+        sock = self._sock
+        if sock is None:
+            return None
+        with self._cmd_lock:
+            self._seq += 1
+            seq = self._seq
+            line = s.command.format_session(seq, kind, self.session)
+            for _ in range(tries if s.ack else 1):
+                try:
+                    sock.sendto(line, s.gateway)
+                except OSError:
+                    self.counters["send_errors"] += 1
+                if not s.ack:
+                    return None
+                reply = self._wait_reply(seq, s.ack_timeout_s)
+                if reply is not None:
+                    return reply
+        return None
+
+    def _hello(self) -> None:
+        s = self.settings
+        gw = format_address(s.gateway)
+        required = s.session is not None
+        reply = self._session_line("hello", 1 + s.retries if required else 1)
+        if reply is not None and reply.kind == "nak":
+            self.counters["sessions_refused"] += 1
+            raise RigFault(f"pressure gateway {gw} refused this client (session "
+                           f"{self.session}): {reply.reason}")
+        if reply is None and s.ack and required:
+            raise RigFault(f"pressure gateway {gw} did not answer the hello of session "
+                           f"{self.session} (udp.session); a gateway without sessions needs "
+                           "no udp.session")
+        self.counters["hellos_acked"] += reply is not None
+        self._said_hello = True
+
     def close(self) -> None:
         if self._closed.is_set():
             return
+        if self._said_hello:  # free the gateway for the next client (after the final vent)
+            with contextlib.suppress(Exception):
+                self._session_line("bye", 1)
         self._closed.set()
         if self._thread is not None:
             self._thread.join(timeout=1.0)

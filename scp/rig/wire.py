@@ -13,6 +13,9 @@ config (see :mod:`scp.rig.udp`):
 * a **command line** (scp -> pressure gateway) is ``<seq> <v1> ... <vN>``: a sequence
   number and one set-point per actuator. The gateway may reply ``ack <seq> [<t>]`` or
   ``nak <seq> <reason>``.
+* a **session line** (scp -> gateway) ``<seq> hello <session>`` when a rig is opened and
+  ``<seq> bye <session>`` when it is closed: it names the one client a gateway serves
+  (``scp serve``); a gateway that does not know sessions ignores it as a malformed command.
 """
 
 from __future__ import annotations
@@ -40,6 +43,8 @@ KNOWN_FIELDS = ("sensor", "t", *POSITION_FIELDS, *EULER_FIELDS, *QUAT_FIELDS, "_
 
 _NUMBER = re.compile(r"[+-]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?")
 _UINT = re.compile(r"\d{1,12}")
+_SESSION = re.compile(r"[A-Za-z0-9._-]{1,64}")
+SESSION_KINDS = ("hello", "bye")
 _SEPARATORS = {"comma": ",", "space": " ", "tab": "\t", "semicolon": ";",
                "whitespace": None}
 
@@ -513,6 +518,25 @@ class CommandFormat:
         stats.valid += 1
         return int(tokens[0]), [v * f for v in vals]  # type: ignore[operator]
 
+    # ------------------------------------------------------------ sessions
+    def format_session(self, seq: int, kind: str, session: str) -> bytes:
+        """``<seq> hello <session>`` (or ``bye``), with the command separator."""
+        if kind not in SESSION_KINDS or not is_session_id(session):
+            raise ValueError(f"bad session line {kind!r} {session!r}")
+        return (self._sep.join([str(int(seq)), kind, session]) + "\n").encode("ascii")
+
+    def parse_session(self, line: bytes | str) -> tuple[int, str, str] | None:
+        """Gateway side: ``(seq, 'hello' | 'bye', session)``, or None if the line is not a
+        session line."""
+        text = _decode(line)
+        if text is None:
+            return None
+        tokens = _split(text.strip(), self.separator)
+        if len(tokens) != 3 or _UINT.fullmatch(tokens[0]) is None \
+                or tokens[1].lower() not in SESSION_KINDS or not is_session_id(tokens[2]):
+            return None
+        return int(tokens[0]), tokens[1].lower(), tokens[2]
+
     # ------------------------------------------------------------ replies
     @staticmethod
     def format_ack(seq: int, t: float | None = None) -> bytes:
@@ -542,6 +566,11 @@ class CommandFormat:
                 return None
             return Reply("ack", seq, t, "")
         return Reply("nak", seq, None, " ".join(tokens[2:]) or "refused")
+
+
+def is_session_id(value: Any) -> bool:
+    """1-64 characters of letters, digits, '.', '_' and '-'."""
+    return isinstance(value, str) and _SESSION.fullmatch(value) is not None
 
 
 def is_reply(line: bytes) -> bool:
