@@ -277,3 +277,25 @@ def test_pose_coverage_of_unbroken_lossy_and_empty_streams() -> None:
     assert pose_coverage(t, 6.0) == pytest.approx(1.0, abs=0.01)
     assert pose_coverage(t[np.arange(len(t)) % 5 != 0], 6.0) == pytest.approx(0.8, abs=0.01)
     assert pose_coverage(t[:2], 6.0) < 0.01 and pose_coverage(t[:0], 6.0) == 0.0
+
+
+# ---------------------------------------------------------------- through scp serve
+@pytest.mark.parametrize(("faults", "fragment"), [
+    ({"jump_after_s": 1.0, "jump_s": 1000.0}, r"tip1 .* \+1000\.\d+ s from"),
+    ({"jump_after_s": 1.0, "jump_s": -50.0, "jump_once": False}, r"tip\d .* -49\.9\d+ s from"),
+])
+def test_served_time_jumps_fault_and_vent(faults, fragment) -> None:
+    from udp_helpers import open_udp, served
+
+    from scp.rig.serve import Faults
+
+    with served(Faults(**faults)) as (server, rec):
+        rig = open_udp(server, watchdog_s=2.0)
+        with pytest.raises(RigFault, match=r"tracker time jump: a pose line of " + fragment):
+            with rig:
+                rig.command([200.0, 0, 0, 0, 0, 0])
+                for _ in range(40):
+                    rig.read(0.25)
+        assert wait_for(rec.vented)
+        assert not np.any(rec.inner.setpoint)
+        assert rig.inner.stats()["time_jumps"] >= 1
