@@ -133,6 +133,26 @@ def test_the_session_holder_may_take_over_from_a_dead_client() -> None:
             open_udp(server, {"session": "mallory"})
 
 
+def test_a_restarted_client_on_its_own_address_takes_over() -> None:
+    """No configured session: a new process on the dead client's port (a fixed
+    udp.listen, as in configs/rigs/udp-loopback.yaml) is the same client; the rig is vented
+    before it is served."""
+    with served() as (server, rec):
+        dead = open_udp(server)
+        port = dead.inner.address[1]
+        dead.command(P)
+        dead.inner._said_hello = False                 # killed: no bye
+        dead.inner.close()
+        with open_udp(server, listen=("127.0.0.1", port)) as rig:
+            assert server.counters["releases"] == 1
+            assert server.client == ("127.0.0.1", port)
+            rig.command(P / 2)
+            check_against_truth(rig.read(0.3), rec)
+        # ... its opening vent, its command, its final vent, and the server's on its bye
+        np.testing.assert_allclose([p for _, p in rec.commands][-4:],
+                                   [np.zeros(6), P / 2, np.zeros(6), np.zeros(6)])
+
+
 def test_a_required_session_needs_a_gateway_that_answers_hellos() -> None:
     """A gateway that ignores session lines (every gateway before them): with udp.session
     set the rig refuses to run; without it the rig works as before."""
