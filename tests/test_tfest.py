@@ -14,6 +14,8 @@ import numpy as np
 import pandas as pd
 import pytest
 import yaml
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from scp.errors import InputError
 from scp.identify.tfest import (
@@ -108,6 +110,76 @@ def test_fit_percent_matches_hand_computation():
     assert fit_percent(y, yhat) == pytest.approx(100 * (1 - 1 / math.sqrt(5)), abs=1e-12)
     assert fit_percent(y, y) == 100.0
     assert fit_percent(y, [2.5] * 4) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_one_fit_percent_with_nan_for_a_constant_output():
+    """The static fit and the transfer functions share one fit_percent: a constant y has no
+    variation to explain, so the fit is NaN whatever yhat is (not 100 or -inf)."""
+    from scp.identify import affine, metrics
+
+    assert fit_percent is metrics.fit_percent is affine.fit_percent
+    assert math.isnan(fit_percent([2.0, 2.0, 2.0], [2.0, 2.0, 2.0]))
+    assert math.isnan(fit_percent([2.0, 2.0, 2.0], [1.0, 2.0, 3.0]))
+    assert fit_percent([[1.0, 2.0], [3.0, 4.0]], [1.0, 2.0, 3.0, 5.0]) == pytest.approx(
+        100 * (1 - 1 / math.sqrt(5)))  # flattened
+    with pytest.raises(InputError, match="argument 'yhat' has a non-finite value"):
+        fit_percent([1.0, 2.0], [1.0, math.nan])
+    with pytest.raises(InputError, match="argument 'y' is empty"):
+        fit_percent([], [])
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(-1e3, 1e3), min_size=2, max_size=30).flatmap(
+    lambda y: st.tuples(st.just(y), st.lists(st.floats(-1e3, 1e3), min_size=len(y),
+                                              max_size=len(y)))),
+       st.floats(0.01, 100.0), st.floats(-1e3, 1e3))
+def test_fit_percent_is_affine_invariant_and_at_most_100(pair, scale, shift):
+    y, yhat = (np.array(v) for v in pair)
+    f = fit_percent(y, yhat)
+    if np.ptp(y) == 0.0:
+        assert math.isnan(f)
+        return
+    assert f <= 100.0
+    assert fit_percent(y, y) == 100.0
+    assert fit_percent(y, np.full(y.size, y.mean())) == pytest.approx(0.0, abs=1e-9)
+    if np.linalg.norm(y - y.mean()) > 1e-6 * max(1.0, np.max(np.abs(y))):
+        g = fit_percent(scale * y + shift, scale * yhat + shift)
+        assert g == pytest.approx(f, rel=1e-6, abs=1e-6)
+
+
+def test_select_order_on_a_constant_validation_output_picks_the_lowest_order():
+    """Held-out segments whose output never moves give every order a NaN score: the lowest
+    order is chosen (and a NaN score never wins over a finite one)."""
+    from scp.identify.tfest.order import choose_order
+
+    segs = _sweep([G2], n_seg=16, seed=30)
+    flat = [Segment(t=s.t, u=s.u, y=np.full(s.t.size, 3.0), u0=s.u0, y0=3.0, name="flat")
+            for s in segs[8:]]
+    with pytest.warns(TfestWarning, match="slowest admissible rate"):  # order 1 of a G2
+        model, scores = select_order(segs[:8], flat, delay=0.0)
+    assert all(math.isnan(v) for v in scores.values()) and model.order == 1
+    assert choose_order({1: math.nan, 2: 90.0, 3: 90.3}) == 2
+    assert choose_order({1: 80.0, 2: math.nan, 3: 99.0}) == 3
+
+
+def test_fit_runs_blas_single_threaded_and_restores_it():
+    """threadpoolctl limits every loaded BLAS to one thread during a fit, then restores it."""
+    threadpoolctl = pytest.importorskip("threadpoolctl")
+    import scipy.linalg  # noqa: F401  (scipy's own BLAS is loaded too)
+
+    from scp.identify.tfest.simulate import single_threaded_blas
+
+    before = {i["filepath"]: i["num_threads"] for i in threadpoolctl.threadpool_info()
+              if i["user_api"] == "blas"}
+    assert before, "no BLAS found by threadpoolctl"
+    with single_threaded_blas():
+        inside = {i["filepath"]: i["num_threads"] for i in threadpoolctl.threadpool_info()
+                  if i["user_api"] == "blas"}
+    assert set(inside) >= set(before) and set(inside.values()) == {1}
+    after = {i["filepath"]: i["num_threads"] for i in threadpoolctl.threadpool_info()
+             if i["user_api"] == "blas"}
+    assert after == {k: v for k, v in after.items() if k in before} and \
+        all(after[k] == before[k] for k in before)
 
 
 @pytest.mark.parametrize("g, order", [(G1, 1), (G2, 2), (G3, 3)], ids=["first", "second", "third"])
@@ -345,7 +417,7 @@ def test_structured_shared_problem_equals_the_generic_one():
     """Many inputs (a basis's features) on a compressed design: the structured problem that
     never forms the regression matrix gives the generic problem's coefficients, residual and
     Jacobian."""
-    from scp.identify import tfest as tf
+    from scp.identify.tfest import simulate, varpro
 
     rng = np.random.default_rng(4)
     n_in, dt = 50, 0.01
@@ -358,14 +430,14 @@ def test_structured_shared_problem_equals_the_generic_one():
         gain = rng.normal(0, 1, n_in)
         y = (u[0] - u0) @ gain * (1 - np.exp(-t / 0.2)) + rng.normal(0, 0.01, k)
         segs.append(Segment(t=t, u=u, y=y, u0=u0, y0=0.0, name=f"s{s}", t_step=0.0))
-    design = tf._CompressedDesign(segs, n_in, 1.0)
+    design = simulate.CompressedDesign(segs, n_in, 1.0)
     active = list(range(n_in))
     for order in (1, 3):
         nz = order - 1
         args = (order, nz, active, True, 0.02, (0.0, 0.1), None, 0.5, 500.0)
-        fast = tf._problem(design, *args)
-        slow = tf._Problem(design, *args)
-        assert isinstance(fast, tf._StructuredProblem) and type(slow) is tf._Problem
+        fast = varpro.make_problem(design, *args)
+        slow = varpro.Problem(design, *args)
+        assert isinstance(fast, varpro.StructuredProblem) and type(slow) is varpro.Problem
         p = fast.theta(np.poly(-rng.uniform(2, 20, order)))
         a, b = fast.solve(p), slow.solve(p)
         assert np.allclose(a["coef"], b["coef"], rtol=1e-7, atol=1e-9)

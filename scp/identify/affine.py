@@ -7,8 +7,9 @@ For every output coordinate x_i (a MISO model, Section 2.3, Eq. 3 and 5)
 is fitted by ordinary least squares on the regression matrix X = [P, 1] (one row per
 quasi-static configuration). What is reported per output, and how:
 
-* fit percent as MATLAB's ``compare`` defines it (DESIGN.md section 2):
-  ``100 (1 - ||y - yhat|| / ||y - mean(y)||)``;
+* fit percent as MATLAB's ``compare`` defines it (:func:`scp.identify.metrics.fit_percent`,
+  the one the transfer functions use): ``100 (1 - ||y - yhat|| / ||y - mean(y)||)``, NaN
+  for a constant output;
 * RMSE and maximum absolute error, in the output's units;
 * the coefficient of determination R^2 = 1 - SS_res / SS_tot;
 * k-fold cross-validated RMSE, on deterministic shuffled folds (seeded), disjoint and
@@ -34,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from scp.errors import InputError
+from scp.identify.metrics import fit_percent
 
 #: Relative spread below which an input is taken as never varied.
 _CONSTANT_RTOL = 1e-9
@@ -84,18 +86,6 @@ def least_squares_affine(P: Any, Y: Any) -> tuple[np.ndarray, np.ndarray]:
 
 
 # ------------------------------------------------------------------ metrics
-def fit_percent(y: Any, yhat: Any) -> float:
-    """MATLAB ``compare`` fit: 100 (1 - ||y - yhat|| / ||y - mean(y)||) (DESIGN.md s. 2).
-
-    NaN when y is constant (the normalisation is zero)."""
-    y = np.asarray(y, dtype=float)
-    yhat = np.asarray(yhat, dtype=float)
-    den = float(np.linalg.norm(y - y.mean()))
-    if den == 0.0:
-        return float("nan")
-    return 100.0 * (1.0 - float(np.linalg.norm(y - yhat)) / den)
-
-
 def rmse(y: Any, yhat: Any) -> float:
     e = np.asarray(y, dtype=float) - np.asarray(yhat, dtype=float)
     return float(np.sqrt(np.mean(e * e)))
