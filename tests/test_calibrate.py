@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -15,14 +13,12 @@ from scp.artefacts import read_yaml, sha256_file
 from scp.calibration import Calibration, calibrate_rig
 from scp.errors import InputError, RigFault
 from scp.rig.config import load_rig_config, open_rig
+from tests.conftest import run_cli as scp
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM_YAML = ROOT / "configs" / "rigs" / "sim.yaml"
-SCP = [sys.executable, "-m", "scp.cli"]
 
 
-def scp(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([*SCP, *args], cwd=cwd, capture_output=True, text=True, timeout=120)
 
 
 def rig_yaml(tmp_path: Path, name: str = "rig.yaml", rig_name: str | None = None,

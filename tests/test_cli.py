@@ -3,23 +3,18 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import pandas as pd
 
 from scp.artefacts import sha256_file, write_parquet, write_yaml
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def scp(*args):
-    return subprocess.run([sys.executable, "-m", "scp.cli", *map(str, args)],
-                          capture_output=True, text=True)
+from tests.conftest import ROOT
+from tests.conftest import run_cli as scp
 
 
-def test_help_lists_every_stage_and_bad_commands_exit_2():
+def test_help_lists_every_stage_and_bad_commands_exit_2(scp_proc):
+    r = scp_proc("--help")  # end to end: the interpreter's exit status and stdout
+    assert r.returncode == 0
+    assert "calibrate" in r.stdout
     r = scp("--help")
     assert r.returncode == 0
     for name in ("calibrate", "sweep", "identify", "solve", "validate", "import-csv", "serve",

@@ -1,0 +1,147 @@
+"""Shared fixtures and helpers of the test suite.
+
+- ``ROOT``, ``SIM_YAML``, ``SMALL_PLAN``, ``DEMO_PLAN``: the repository and its configs.
+- :func:`run_scp` / fixture ``scp_proc``: ``python -m scp.cli ARGS`` in a subprocess, for the
+  few end-to-end tests that need a real process (exit status through the interpreter, signals,
+  start-up cost, stdio of a separate program).
+- :func:`run_cli` / fixture ``cli``: the same command line in-process (``scp.cli.main``), with
+  stdout and stderr captured; the result has ``returncode``, ``stdout`` and ``stderr`` like a
+  ``subprocess.CompletedProcess``, so policy tests run without an interpreter start-up.
+- ``sim_small`` (session): calibration, dataset, transients and model of the simulated rig on
+  the small plan (``configs/sweeps/small.yaml``), built once per session.
+- ``sim_demo`` (session): the same on the demo plan (``configs/sweeps/demo.yaml``, 243
+  configurations x 3 repeats, no transients) with the affine and the CV-chosen basis model.
+
+The UDP helpers are in :mod:`tests.udp_helpers` (``tests`` is a package, so test modules
+import shared helpers by name, no ``sys.path`` edits).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+import subprocess
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SIM_YAML = ROOT / "configs" / "rigs" / "sim.yaml"
+SMALL_PLAN = ROOT / "configs" / "sweeps" / "small.yaml"
+DEMO_PLAN = ROOT / "configs" / "sweeps" / "demo.yaml"
+SCP = [sys.executable, "-m", "scp.cli"]
+
+
+def run_scp(*args: Any, cwd: Path | str | None = None, timeout: float = 300,
+            check: int | None = None) -> subprocess.CompletedProcess:
+    """Run ``scp ARGS`` as a separate process (text stdout/stderr captured).
+
+    ``check``: the exit status expected (asserted, with stderr in the message)."""
+    proc = subprocess.run([*SCP, *map(str, args)], cwd=cwd, capture_output=True, text=True,
+                          timeout=timeout)
+    if check is not None:
+        assert proc.returncode == check, proc.stderr
+    return proc
+
+
+@dataclass(frozen=True)
+class CliResult:
+    """What an in-process ``scp`` run returned (the fields of a CompletedProcess)."""
+
+    returncode: int
+    stdout: str
+    stderr: str
+
+
+def run_cli(*args: Any, cwd: Path | str | None = None, check: int | None = None) -> CliResult:
+    """Run ``scp ARGS`` in this process through :func:`scp.cli.main`.
+
+    stdout and stderr are captured (rich's console is created afresh on the captured stream,
+    as in a process whose stderr is not a terminal); ``cwd`` is entered for the run only.
+    ``check``: the exit status expected (asserted, with stderr in the message)."""
+    from scp import console
+    from scp.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    saved = console._console
+    console._console = None
+    here = os.getcwd()
+    try:
+        if cwd is not None:
+            os.chdir(cwd)
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                main([str(a) for a in args])
+                code: Any = 0
+            except SystemExit as exc:
+                code = exc.code
+    finally:
+        os.chdir(here)
+        console._console = saved
+    if code is None:
+        code = 0
+    elif not isinstance(code, int):  # sys.exit("message"): printed, status 1
+        err.write(f"{code}\n")
+        code = 1
+    result = CliResult(code, out.getvalue(), err.getvalue())
+    if check is not None:
+        assert result.returncode == check, result.stderr
+    return result
+
+
+@pytest.fixture(scope="session")
+def scp_proc() -> Callable[..., subprocess.CompletedProcess]:
+    """:func:`run_scp`: the command line in a subprocess."""
+    return run_scp
+
+
+@pytest.fixture(scope="session")
+def cli() -> Callable[..., CliResult]:
+    """:func:`run_cli`: the command line in-process."""
+    return run_cli
+
+
+@dataclass(frozen=True)
+class SimRun:
+    """Artefacts of one simulated-rig pipeline run, in ``folder``."""
+
+    folder: Path
+    rig: Path
+    plan: Path
+    calibration: Path
+    dataset: Path
+    transients: Path | None
+    model: Path
+
+
+@pytest.fixture(scope="session")
+def sim_small(tmp_path_factory) -> SimRun:
+    """calibrate -> sweep (small plan, with transients) -> identify, once per session
+    (seed 3). Read-only for the tests: copy a file before changing it."""
+    d = tmp_path_factory.mktemp("sim_small")
+    run_cli("calibrate", "--rig", SIM_YAML, "--seed", 3, "-o", d / "calibration.yaml", check=0)
+    run_cli("sweep", "--rig", SIM_YAML, "--calibration", d / "calibration.yaml", "--plan",
+            SMALL_PLAN, "--seed", 3, "--transients", d / "transients.parquet", "-o",
+            d / "dataset.parquet", check=0)
+    run_cli("identify", d / "dataset.parquet", "-o", d / "model.yaml", check=0)
+    return SimRun(d, SIM_YAML, SMALL_PLAN, d / "calibration.yaml", d / "dataset.parquet",
+                  d / "transients.parquet", d / "model.yaml")
+
+
+@pytest.fixture(scope="session")
+def sim_demo(tmp_path_factory) -> SimRun:
+    """calibrate -> sweep (demo plan, no transients) -> identify (affine ``model`` and the
+    CV-chosen basis, ``folder / "basis.yaml"``), once per session (seed 2)."""
+    d = tmp_path_factory.mktemp("sim_demo")
+    run_cli("calibrate", "--rig", SIM_YAML, "--seed", 2, "-o", d / "cal.yaml", check=0)
+    run_cli("sweep", "--rig", SIM_YAML, "--calibration", d / "cal.yaml", "--plan", DEMO_PLAN,
+            "--seed", 2, "-o", d / "ds.parquet", check=0)
+    run_cli("identify", d / "ds.parquet", "-o", d / "affine.yaml", check=0)
+    run_cli("identify", d / "ds.parquet", "--basis", "auto", "-o", d / "basis.yaml", check=0)
+    return SimRun(d, SIM_YAML, DEMO_PLAN, d / "cal.yaml", d / "ds.parquet", None,
+                  d / "affine.yaml")
