@@ -5,7 +5,6 @@ functions fitted on the basis features."""
 from __future__ import annotations
 
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -20,9 +19,8 @@ from scp.basis import Basis
 from scp.errors import InputError
 from scp.identify.affine import fit_basis, select_basis
 from scp.model import Channel, Model, load_model, model_from_doc, save_model
-
-sys.path.insert(0, str(Path(__file__).parent))
-from test_identify import make_dataset, run_cli, transient_rows  # noqa: E402
+from tests.conftest import run_cli as cli
+from tests.test_identify import make_dataset, run_cli, transient_rows
 
 NAMES = ("p1", "p2", "p3")
 
@@ -295,38 +293,25 @@ def test_solve_many_targets_on_a_basis_model_in_chunks_equals_one_batch(tmp_path
                                                           <= 500)).all().all()
 
 
-def test_on_the_simulated_rig_a_basis_model_validates_far_better_than_eq5(tmp_path):
+def test_on_the_simulated_rig_a_basis_model_validates_far_better_than_eq5(sim_demo, tmp_path):
     """The whole path on the simulator: sweep the demo plan, identify Eq. 5 and the
-    CV-chosen basis, validate both on the same targets; the basis model's measured error is
-    well under half of Eq. 5's, with every command inside the rig's limits."""
+    CV-chosen basis (the session's ``sim_demo``), validate both on the same targets; the basis
+    model's measured error is well under half of Eq. 5's, with every command inside the rig's
+    limits."""
     import json
-    import subprocess
 
-    root = Path(__file__).resolve().parents[1]
-    rig = root / "configs" / "rigs" / "sim.yaml"
-
-    def scp(*args):
-        r = subprocess.run([sys.executable, "-m", "scp.cli", *map(str, args)],
-                           capture_output=True, text=True)
-        assert r.returncode == 0, r.stderr
-        return r
-
-    d = tmp_path
-    scp("calibrate", "--rig", rig, "--seed", 2, "-o", d / "cal.yaml")
-    scp("sweep", "--rig", rig, "--calibration", d / "cal.yaml", "--plan",
-        root / "configs" / "sweeps" / "demo.yaml", "--seed", 2, "-o", d / "ds.parquet")
-    scp("identify", d / "ds.parquet", "-o", d / "affine.yaml")
-    scp("identify", d / "ds.parquet", "--basis", "auto", "-o", d / "basis.yaml")
+    d = sim_demo.folder
     basis = load_model(d / "basis.yaml")
     assert basis.kind == "basis" and basis.basis.degree == 2  # three levels: no cubic
     rng = np.random.default_rng(5)
     T = basis.predict(rng.uniform(0, 500, (12, 6)))
-    pd.DataFrame(T, columns=["x_mm", "y_mm", "z_mm"]).to_csv(d / "t.csv", index=False)
+    pd.DataFrame(T, columns=["x_mm", "y_mm", "z_mm"]).to_csv(tmp_path / "t.csv", index=False)
     rms = {}
     for name in ("affine", "basis"):
-        out = d / f"v-{name}.parquet"
-        r = scp("validate", "--rig", rig, "--calibration", d / "cal.yaml", "--model",
-                d / f"{name}.yaml", "--targets", d / "t.csv", "--seed", 2, "-o", out, "--json")
+        out = tmp_path / f"v-{name}.parquet"
+        r = cli("validate", "--rig", sim_demo.rig, "--calibration", sim_demo.calibration,
+                "--model", d / f"{name}.yaml", "--targets", tmp_path / "t.csv", "--seed", 2,
+                "-o", out, "--json", check=0)
         rms[name] = json.loads(r.stdout)["error"]["3d"]["rms"]
         frame = pd.read_parquet(out)
         assert frame["settled"].all()

@@ -42,8 +42,9 @@ __all__ = ["ORDERS", "FitOptions", "InputStructure", "fit_miso", "input_structur
 ORDERS = (1, 2, 3)
 DENOMINATORS = ("auto", "separate", "shared")
 
-#: SRIVC initialises on at most this many evenly spread segments (a start need not use all)
-SRIVC_MAX_SEGMENTS = 120
+#: SRIVC initialises on at most this many evenly spread segments (a start need not use all;
+#: measured on the demo sweep: 40 instead of 120 cuts the fit by a quarter, the same estimate)
+SRIVC_MAX_SEGMENTS = 40
 #: time constants scanned per delay for the starting denominator
 SCAN_POINTS = 8
 #: delays scanned in [0, max_delay] when the delay is estimated

@@ -197,6 +197,9 @@ class StructuredProblem(Problem):
     as the normal-equations path of :meth:`Problem.solve`. Used when there are more
     numerator columns than :attr:`Problem.qr_max_columns` (e.g. the features of a basis)."""
 
+    #: inputs from which :func:`make_problem` prefers this problem to the generic one
+    min_inputs = 12
+
     def __init__(self, design: CompressedDesign, *args: Any) -> None:
         super().__init__(design, *args)
         act = np.asarray(self.active)
@@ -286,9 +289,17 @@ class StructuredProblem(Problem):
 def make_problem(design: Any, order: int, nz: int, active: list[int], shared: bool,
              tau: float | None, tau_bounds: tuple[float, float], dc: np.ndarray | None,
              lo: float, hi: float) -> Problem:
-    """The problem for a design: :class:`StructuredProblem` where it applies and pays."""
+    """The problem for a design: :class:`StructuredProblem` where it applies and pays.
+
+    It applies to a shared denominator without fixed DC gains on a fully compressed design,
+    and pays from :attr:`StructuredProblem.min_inputs` inputs on (its products cost n^2
+    instead of n^3 per lag; measured on the demo sweep's 27 basis features at order 1: 3.5
+    times faster than the QR of the generic problem, the same estimate to 1e-9), or when
+    the generic problem would solve the normal equations anyway (more than
+    :attr:`Problem.qr_max_columns` numerator columns)."""
     if (shared and dc is None and isinstance(design, CompressedDesign) and design.raw is None
-            and design.groups and len(active) * (nz + 1) > Problem.qr_max_columns):
+            and design.groups and (len(active) >= StructuredProblem.min_inputs
+                                   or len(active) * (nz + 1) > Problem.qr_max_columns)):
         return StructuredProblem(design, order, nz, active, shared, tau, tau_bounds, dc,
                                   lo, hi)
     return Problem(design, order, nz, active, shared, tau, tau_bounds, dc, lo, hi)
