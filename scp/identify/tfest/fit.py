@@ -37,7 +37,8 @@ from scp.identify.tfest.simulate import (
 from scp.identify.tfest.srivc import srivc
 from scp.identify.tfest.varpro import Problem, make_problem
 
-__all__ = ["ORDERS", "FitOptions", "InputStructure", "fit_miso", "input_structure"]
+__all__ = ["ORDERS", "Designs", "FitOptions", "InputStructure", "fit_miso",
+           "fit_with_options", "input_structure"]
 
 ORDERS = (1, 2, 3)
 DENOMINATORS = ("auto", "separate", "shared")
@@ -157,13 +158,47 @@ class _Scaling:
 
     @classmethod
     def of(cls, segments: Sequence[Segment], opts: FitOptions) -> _Scaling:
-        dt_min = float(min(np.median(np.diff(s.t)) for s in segments))
-        dur_max = float(max(s.t[-1] - s.t_step for s in segments))
-        unit = math.sqrt(dt_min * dur_max)
+        unit, dt_min = _time_unit(segments)
         lo = unit / opts.max_time_constant
         hi = max(10.0 * unit / dt_min, 10 * lo)  # fastest: time constant dt/10
         tau = None if opts.delay is None else opts.delay / unit
         return cls(unit, lo, hi, (0.0, opts.max_delay / unit), tau)
+
+
+def _time_unit(segments: Sequence[Segment]) -> tuple[float, float]:
+    """(the internal time unit sqrt(shortest dt x longest record), the shortest dt)."""
+    dt_min = float(min(np.median(np.diff(s.t)) for s in segments))
+    dur_max = float(max(s.t[-1] - s.t_step for s in segments))
+    return math.sqrt(dt_min * dur_max), dt_min
+
+
+class Designs:
+    """The designs of one list of segments, built once and shared by the fits of several
+    orders (:func:`~scp.identify.tfest.order.select_order`): the raw samples, the compressed
+    rows and, on first use, the subset SRIVC starts from."""
+
+    def __init__(self, segments: Sequence[Segment]) -> None:
+        self.segments = list(segments)
+        self.unit = _time_unit(self.segments)[0]
+        n_in = self.segments[0].n_inputs
+        self.raw = Design(self.segments, n_in, self.unit)
+        self.packed = CompressedDesign(self.segments, n_in, self.unit)
+        self._srivc: tuple[Design, CompressedDesign] | None = None
+
+    def srivc_subset(self) -> tuple[Design, CompressedDesign]:
+        """Raw and compressed designs of at most :data:`SRIVC_MAX_SEGMENTS` evenly spread
+        segments (the raw and compressed designs themselves when there are no more)."""
+        if self._srivc is None:
+            segs = self.segments
+            if len(segs) <= SRIVC_MAX_SEGMENTS:
+                self._srivc = (self.raw, self.packed)
+            else:
+                pick = np.linspace(0, len(segs) - 1, SRIVC_MAX_SEGMENTS).astype(int)
+                sub = [segs[i] for i in pick]
+                n_in = segs[0].n_inputs
+                self._srivc = (Design(sub, n_in, self.unit),
+                               CompressedDesign(sub, n_in, self.unit))
+        return self._srivc
 
 
 @dataclass(frozen=True)
@@ -259,15 +294,18 @@ def fit_miso(
     return model
 
 
-def fit_with_options(segs: list[Segment], opts: FitOptions) -> MisoTF:
-    """:func:`fit_miso` on checked segments with resolved options (no warnings issued)."""
+def fit_with_options(segs: list[Segment], opts: FitOptions,
+                     designs: Designs | None = None) -> MisoTF:
+    """:func:`fit_miso` on checked segments with resolved options (no warnings issued);
+    ``designs``: those of ``segs`` if already built (:class:`Designs`)."""
+    if designs is None:
+        designs = Designs(segs)
     sc = _Scaling.of(segs, opts)
-    design = Design(segs, segs[0].n_inputs, sc.unit)
+    design, packed = designs.raw, designs.packed  # compressed: same minimiser, fewer rows
     struct = input_structure(design.increments, opts.input_names, opts.denominator,
                              opts.max_condition)
-    packed = CompressedDesign(segs, design.n_inputs, sc.unit)  # same minimiser, fewer rows
     common = _problem(make_problem, packed, opts, sc, struct.active, shared=True)
-    p_common = _fit_common(segs, design, common, opts, sc, struct.active)
+    p_common = _fit_common(designs, common, opts, sc, struct.active)
     final, p_final = common, p_common
     if not struct.shared:  # MATLAB's MISO structure: a denominator per input
         sep = _problem(Problem, packed, opts, sc, struct.active, shared=False)
@@ -289,8 +327,8 @@ def _problem(factory: Callable[..., Problem], design: Design | CompressedDesign,
                    opts.dc_gains, sc.lo, sc.hi)
 
 
-def _fit_common(segs: list[Segment], design: Design, common: Problem, opts: FitOptions,
-                sc: _Scaling, active: list[int]) -> np.ndarray:
+def _fit_common(designs: Designs, common: Problem, opts: FitOptions, sc: _Scaling,
+                active: list[int]) -> np.ndarray:
     """The common-denominator stage: scan, SRIVC, refine each start; the best parameters."""
     best_p, best_c = None, math.inf
     delays = [sc.tau] if sc.tau is not None else list(np.linspace(0.0, sc.tau_bounds[1],
@@ -305,29 +343,19 @@ def _fit_common(segs: list[Segment], design: Design, common: Problem, opts: FitO
                 best_p, best_c = p, c
     candidates = [best_p]
     if opts.dc_gains is None:
-        a_iv = _srivc_start(segs, design, common, opts, sc, active, best_p)
+        # SRIVC on an evenly spread subset: an initialisation need not use every segment
+        tau0 = sc.tau if sc.tau is not None else float(best_p[-1])
+        sub_raw, sub_packed = designs.srivc_subset()
+        sub_problem = common if sub_packed is designs.packed else _problem(
+            make_problem, sub_packed, opts, sc, active, shared=True)
+        a_iv = srivc(sub_raw, sub_problem, best_p, tau0)
         if a_iv is not None:
             p_iv = common.theta(a_iv)
             if sc.tau is None:
-                p_iv = np.append(p_iv, best_p[-1])
+                p_iv = np.append(p_iv, tau0)
             candidates.append(p_iv)
     refined = [common.refine(p, opts.max_nfev) for p in candidates]
     return min(refined, key=common.cost)
-
-
-def _srivc_start(segs: list[Segment], design: Design, common: Problem, opts: FitOptions,
-                 sc: _Scaling, active: list[int], p0: np.ndarray) -> np.ndarray | None:
-    """SRIVC's common denominator on at most :data:`SRIVC_MAX_SEGMENTS` evenly spread
-    segments, started from ``p0``."""
-    tau0 = sc.tau if sc.tau is not None else float(p0[-1])
-    if len(segs) <= SRIVC_MAX_SEGMENTS:
-        return srivc(design, common, p0, tau0)
-    pick = np.linspace(0, len(segs) - 1, SRIVC_MAX_SEGMENTS).astype(int)
-    sub = [segs[i] for i in pick]
-    sub_design = Design(sub, design.n_inputs, sc.unit)
-    sub_problem = _problem(make_problem, CompressedDesign(sub, design.n_inputs, sc.unit),
-                           opts, sc, active, shared=True)
-    return srivc(sub_design, sub_problem, p0, tau0)
 
 
 def assemble_model(raw: Problem, p: np.ndarray, opts: FitOptions, sc: _Scaling,

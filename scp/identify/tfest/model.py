@@ -126,7 +126,11 @@ class MisoTF:
 
     def _deviations(self, segments: Sequence[Segment]) -> np.ndarray:
         """Simulated deviations from y0 of all segments, stacked (one exact superposition)."""
-        design = Design(segments, self.n_inputs, time_unit=1.0)
+        return self.deviations_on(Design(segments, self.n_inputs, time_unit=1.0))
+
+    def deviations_on(self, design: Design) -> np.ndarray:
+        """Simulated deviations from y0 on the rows of a :class:`Design` of segments (any time
+        unit), so that several models can be scored on one design."""
         dev = np.zeros(design.n_rows)
         for j in range(self.n_inputs):
             if not any(self.numerators[j]):

@@ -8,9 +8,11 @@ from collections.abc import Sequence
 from typing import Any
 
 from scp.errors import InputError
-from scp.identify.tfest.fit import ORDERS, fit_miso
+from scp.identify.metrics import fit_percent
+from scp.identify.tfest.fit import ORDERS, Designs, FitOptions, fit_with_options
 from scp.identify.tfest.model import MisoTF, TfestWarning
 from scp.identify.tfest.segments import Segment, check_segments
+from scp.identify.tfest.simulate import Design, single_threaded_blas
 
 __all__ = ["choose_order", "select_order"]
 
@@ -45,9 +47,17 @@ def select_order(
     models: dict[int, MisoTF] = {}
     scores: dict[int, float] = {}
     warn = bool(fit_kwargs.pop("warn", True))
+    designs = val_design = None
     for o in sorted(set(orders)):
-        models[o] = fit_miso(train, o, warn=False, **fit_kwargs)
-        scores[o] = models[o].evaluate(val)
+        opts = FitOptions.resolve(train, o, **fit_kwargs)
+        with single_threaded_blas():  # the designs are built once for every order
+            designs = designs or Designs(train)
+            models[o] = fit_with_options(train, opts, designs)
+            if val_design is None:
+                for s in val:
+                    models[o]._check_segment(s)
+                val_design = Design(val, val[0].n_inputs, time_unit=1.0)
+            scores[o] = fit_percent(val_design.y, models[o].deviations_on(val_design))
     model = models[choose_order(scores, tolerance)]
     if warn:  # only the chosen model's caveats
         for note in model.notes:
