@@ -49,19 +49,36 @@ def segments_from_transients(
     keys = [k for k in ("trial_id", "pass_id", "step") if k in cols]
     if not keys:
         raise InputError(f"{where}: missing column 'trial_id' (no step key to group by)")
+    t_all = _column(frame, "t_s", where)
+    y_all = _column(frame, output_column, where)
+    u_all = np.column_stack([_column(frame, c, where) for c in input_columns])
+    u0_all = np.column_stack([_column(frame, f"{c}_prev", where) for c in input_columns])
+    key_all = [frame[k].to_numpy() for k in keys]
+    # one sort by (keys..., t_s) and a split at key changes (a groupby without pandas'
+    # per-group cost); rows with a missing key are left out, as groupby does
+    known = np.ones(t_all.size, bool)
+    for k in key_all:
+        known &= ~_isnan(k)
+    rows = np.flatnonzero(known)
+    rows = rows[np.lexsort([t_all[rows], *[k[rows] for k in key_all[::-1]]])]
+    change = np.zeros(rows.size, bool)
+    change[:1] = True
+    for k in key_all:
+        change[1:] |= k[rows][1:] != k[rows][:-1]
+    starts = np.flatnonzero(change)
     segs: list[Segment] = []
-    for key, grp in frame.groupby(keys, sort=True):
-        grp = grp.sort_values("t_s")
-        label = ", ".join(f"{k}={v}" for k, v in zip(keys, np.atleast_1d(key), strict=True))
-        name = f"{where} ({label})"
-        if len(grp) < 2:
+    for a, b in zip(starts, [*starts[1:], rows.size], strict=True):
+        if b - a < 2:
             continue
-        t = grp["t_s"].to_numpy(dtype=float)
-        y = grp[output_column].to_numpy(dtype=float, copy=True)
+        r = rows[a:b]
+        label = ", ".join(f"{k}={v[r[0]]}" for k, v in zip(keys, key_all, strict=True))
+        name = f"{where} ({label})"
+        t = t_all[r]
+        y = y_all[r]
         if output_column.endswith("_deg") and np.all(np.isfinite(y)):
             y = np.unwrap(y, period=360.0)  # an angle crossing +/-180 within the step
-        u = grp[list(input_columns)].to_numpy(dtype=float, copy=True)
-        u0 = grp[[f"{c}_prev" for c in input_columns]].to_numpy(dtype=float)[0]
+        u = u_all[r]
+        u0 = u0_all[r[0]]
         before = t < 0
         u[before] = u0
         early = t <= max(baseline_s, t[0])
@@ -71,3 +88,18 @@ def segments_from_transients(
     if not segs:
         raise InputError(f"{where}: no step with at least 2 samples")
     return segs
+
+
+def _column(frame: Any, name: str, where: str) -> np.ndarray:
+    try:
+        return frame[name].to_numpy(dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(f"{where}: column '{name}' is not numeric") from None
+
+
+def _isnan(values: np.ndarray) -> np.ndarray:
+    if values.dtype.kind == "f":
+        return np.isnan(values)
+    if values.dtype.kind == "O":
+        return np.array([v is None or (isinstance(v, float) and math.isnan(v)) for v in values])
+    return np.zeros(values.shape, bool)
