@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from scp.errors import InputError
+from scp.errors import FitWarning, InputError
 from scp.identify.metrics import fit_percent
 from scp.identify.tfest.segments import Segment, as_array, check_segments
 from scp.identify.tfest.simulate import Design, single_threaded_blas
@@ -24,8 +24,9 @@ from scp.identify.tfest.simulate import Design, single_threaded_blas
 __all__ = ["MisoTF", "TfestWarning"]
 
 
-class TfestWarning(UserWarning):
-    """A caveat about an estimate (an input never varied, collinear steps, weak excitation)."""
+class TfestWarning(FitWarning):
+    """A caveat about an estimate (an input never varied, collinear steps, weak excitation);
+    one of scp's warning categories (:class:`scp.errors.FitWarning`)."""
 
 
 @dataclass
