@@ -14,14 +14,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from scp.artefacts import read_parquet, read_yaml
+from tests.conftest import run_cli as scp
+from tests.conftest import run_scp
 
 ROOT = Path(__file__).resolve().parents[1]
 MODEL = ROOT / "configs" / "models" / "example-affine.yaml"
 
 
-def scp(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "scp.cli", *map(str, args)], capture_output=True,
-                          text=True, cwd=cwd)
 
 
 def model_doc():
@@ -29,7 +28,7 @@ def model_doc():
 
 
 def test_one_target_json_has_the_documented_keys_and_reproduces_the_target():
-    r = scp("solve", "--model", MODEL, "--target", "30,20,-25", "--json")
+    r = run_scp("solve", "--model", MODEL, "--target", "30,20,-25", "--json")  # end to end
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     for key in ("pressures", "predicted", "residual_mm", "reachable", "active"):

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +10,7 @@ import pytest
 import yaml
 
 from scp.artefacts import read_parquet, read_parquet_meta, read_yaml, sha256_file
+from tests.conftest import run_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 RIG = ROOT / "configs" / "rigs" / "sim.yaml"
@@ -19,11 +18,7 @@ PLAN = ROOT / "configs" / "sweeps" / "small.yaml"
 
 
 def scp(*args, check=True):
-    r = subprocess.run([sys.executable, "-m", "scp.cli", *map(str, args)], capture_output=True,
-                       text=True)
-    if check:
-        assert r.returncode == 0, r.stderr
-    return r
+    return run_cli(*args, check=0 if check else None)
 
 
 @pytest.fixture(scope="module")
