@@ -19,7 +19,12 @@ import pytest
 import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from udp_helpers import (
+
+from scp.errors import InputError, RigFault, SafetyError
+from scp.rig.serve import Faults, RigServer, parse_speed
+from scp.rig.udp import UdpRig, UdpSettings, parse_address
+from scp.rig.wire import CommandFormat, PoseFormat
+from tests.udp_helpers import (
     LOOPBACK_YAML,
     ROOT,
     SIM_YAML,
@@ -29,11 +34,6 @@ from udp_helpers import (
     udp_config,
     wait_for,
 )
-
-from scp.errors import InputError, RigFault, SafetyError
-from scp.rig.serve import Faults, RigServer, parse_speed
-from scp.rig.udp import UdpRig, UdpSettings, parse_address
-from scp.rig.wire import CommandFormat, PoseFormat
 
 P = np.array([250.0, 0.0, 0.0, 150.0, 0.0, 0.0])
 SCP = [sys.executable, "-m", "scp.cli"]
