@@ -72,19 +72,9 @@ def segments_from_transients(
             continue
         r = rows[a:b]
         label = ", ".join(f"{k}={v[r[0]]}" for k, v in zip(keys, key_all, strict=True))
-        name = f"{where} ({label})"
-        t = t_all[r]
-        y = y_all[r]
-        if output_column.endswith("_deg") and np.all(np.isfinite(y)):
-            y = np.unwrap(y, period=360.0)  # an angle crossing +/-180 within the step
-        u = u_all[r]
-        u0 = u0_all[r[0]]
-        before = t < 0
-        u[before] = u0
-        early = t <= max(baseline_s, t[0])
-        y0 = float(np.mean(y[early])) if np.all(np.isfinite(y[early])) else None
-        segs.append(Segment(t=t, u=u, y=y, u0=u0, y0=y0, name=name,
-                            t_step=0.0 if t[0] >= 0 else None))
+        segs.append(_step_segment(t_all[r], u_all[r], u0_all[r[0]], y_all[r],
+                                  f"{where} ({label})", output_column.endswith("_deg"),
+                                  baseline_s))
     if not segs:
         raise InputError(f"{where}: no step with at least 2 samples")
     return segs
@@ -103,3 +93,15 @@ def _isnan(values: np.ndarray) -> np.ndarray:
     if values.dtype.kind == "O":
         return np.array([v is None or (isinstance(v, float) and math.isnan(v)) for v in values])
     return np.zeros(values.shape, bool)
+
+
+def _step_segment(t: np.ndarray, u: np.ndarray, u0: np.ndarray, y: np.ndarray, name: str,
+                  angle: bool, baseline_s: float) -> Segment:
+    """One step's rows (sorted by time) as a Segment: an angle unwrapped, the samples before
+    the command at the previous set-point, the rest output from the first samples."""
+    if angle and np.all(np.isfinite(y)):
+        y = np.unwrap(y, period=360.0)  # an angle crossing +/-180 within the step
+    u[t < 0] = u0
+    early = t <= max(baseline_s, t[0])
+    y0 = float(np.mean(y[early])) if np.all(np.isfinite(y[early])) else None
+    return Segment(t=t, u=u, y=y, u0=u0, y0=y0, name=name, t_step=0.0 if t[0] >= 0 else None)
