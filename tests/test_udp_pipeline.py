@@ -17,8 +17,6 @@ import numpy as np
 import pytest
 import yaml
 
-from tests.conftest import run_cli
-
 ROOT = Path(__file__).resolve().parents[1]
 SIM_YAML = ROOT / "configs" / "rigs" / "sim.yaml"
 LOOPBACK_YAML = ROOT / "configs" / "rigs" / "udp-loopback.yaml"
@@ -27,9 +25,9 @@ ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 POSE = ["x_mm", "y_mm", "z_mm", "roll_deg", "pitch_deg", "yaw_deg"]
 
 
-def scp(*args: str) -> dict:
-    """The command in-process (the simulator it talks to is a separate `scp serve`)."""
-    res = run_cli(*args, "--json", cwd=ROOT)
+def scp(*args: str, timeout: float = 180) -> dict:
+    res = subprocess.run([sys.executable, "-m", "scp.cli", *args, "--json"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=timeout, env=ENV)
     assert res.returncode == 0, f"scp {' '.join(args)} -> {res.returncode}\n{res.stderr}"
     return json.loads(res.stdout.strip().splitlines()[-1])
 
