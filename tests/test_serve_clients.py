@@ -16,7 +16,7 @@ import sys
 import numpy as np
 import pytest
 import yaml
-from udp_helpers import (
+from tests.udp_helpers import (
     LOOPBACK_YAML,
     ROOT,
     check_against_truth,

@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 import pytest
-from udp_helpers import udp_config, wait_for
+from tests.udp_helpers import udp_config, wait_for
 
 from scp.errors import RigFault
 from scp.rig.config import open_rig

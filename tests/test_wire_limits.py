@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from udp_helpers import udp_config
+from tests.udp_helpers import udp_config
 
 from scp.errors import InputError
 from scp.rig.config import open_rig
