@@ -16,6 +16,11 @@ import sys
 import numpy as np
 import pytest
 import yaml
+
+from scp.errors import InputError, RigFault
+from scp.rig.serve import RigServer
+from scp.rig.udp import UdpSettings
+from scp.rig.wire import CommandFormat
 from tests.udp_helpers import (
     LOOPBACK_YAML,
     ROOT,
@@ -25,11 +30,6 @@ from tests.udp_helpers import (
     udp_config,
     wait_for,
 )
-
-from scp.errors import InputError, RigFault
-from scp.rig.serve import RigServer
-from scp.rig.udp import UdpSettings
-from scp.rig.wire import CommandFormat
 
 P = np.array([250.0, 0.0, 0.0, 150.0, 0.0, 0.0])
 

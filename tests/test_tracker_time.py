@@ -14,11 +14,11 @@ import time
 
 import numpy as np
 import pytest
-from tests.udp_helpers import udp_config, wait_for
 
 from scp.errors import RigFault
 from scp.rig.config import open_rig
 from scp.rig.wire import PoseFormat
+from tests.udp_helpers import udp_config, wait_for
 
 POSE = np.array([[1.0, 1, 200, 0, 0, 0], [2, 3, 150, 0, 1, 0]])
 

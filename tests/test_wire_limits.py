@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from tests.udp_helpers import udp_config
 
 from scp.errors import InputError
 from scp.rig.config import open_rig
 from scp.rig.wire import PRESSURE_UNITS, CommandFormat, PoseFormat
+from tests.udp_helpers import udp_config
 
 UNITS = sorted(PRESSURE_UNITS)
 
