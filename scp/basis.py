@@ -63,6 +63,7 @@ class Basis:
             raise InputError("basis: field 'scale' must be positive")
         object.__setattr__(self, "input_names", tuple(self.input_names))
         object.__setattr__(self, "_terms", _terms(n, self.degree))
+        object.__setattr__(self, "_plan", _plan(self._terms, n))  # type: ignore[attr-defined]
 
     # ------------------------------------------------------------------ structure
     @property
@@ -113,17 +114,37 @@ class Basis:
     def features(self, P: Any) -> np.ndarray:
         """phi(P): (N, n_features) for P (N, n) or (n,)."""
         e, _ = self.effective(P)
-        return np.stack([np.prod(e[:, list(t)], axis=1) for t in self.terms], axis=1)
+        return self._monomials(e)
+
+    def _monomials(self, e: np.ndarray) -> np.ndarray:
+        """Every feature from e (N, n): each product of degree d is one of degree d - 1 times
+        one e_j (elementwise, so a row's values do not depend on the batch around it)."""
+        plan = self._plan  # type: ignore[attr-defined]
+        cols = [e]
+        for lower, factor in plan["steps"]:
+            cols.append(cols[-1][:, lower] * e[:, factor])
+        return np.concatenate(cols, axis=1) if len(cols) > 1 else e.copy()
+
+    def derivative_terms(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The sparse structure of d phi / d e: entries (f, j, l, k) meaning
+        d phi_f / d e_j = sum k * low_l, where low = [1, phi_1, ..., phi_L] are the constant
+        and the features of degree below the basis degree (the first features)."""
+        plan = self._plan  # type: ignore[attr-defined]
+        return plan["df"], plan["dj"], plan["dl"], plan["dk"]
+
+    def lower_features(self, phi: np.ndarray) -> np.ndarray:
+        """[1, features of degree < degree] (N, 1 + L) from phi (N, n_features)."""
+        L = self._plan["n_lower"]  # type: ignore[attr-defined]
+        return np.concatenate([np.ones((phi.shape[0], 1)), phi[:, :L]], axis=1)
 
     def jacobian(self, P: Any) -> np.ndarray:
         """d phi / d p: (N, n_features, n) for P (N, n) or (n,)."""
         e, de = self.effective(P)
         N, n = e.shape
+        low = self.lower_features(self._monomials(e))
+        df, dj, dl, dk = self.derivative_terms()
         J = np.zeros((N, self.n_features, n))
-        for f, term in enumerate(self.terms):
-            for pos, j in enumerate(term):
-                rest = term[:pos] + term[pos + 1:]
-                J[:, f, j] += de[:, j] * (np.prod(e[:, list(rest)], axis=1) if rest else 1.0)
+        J[:, df, dj] = low[:, dl] * (dk * de[:, dj])  # each (f, j) occurs once
         return J
 
     # ------------------------------------------------------------------ files
@@ -176,3 +197,29 @@ def _terms(n: int, degree: int) -> tuple[tuple[int, ...], ...]:
     for d in range(1, degree + 1):
         out.extend(itertools.combinations_with_replacement(range(n), d))
     return tuple(out)
+
+
+def _plan(terms: tuple[tuple[int, ...], ...], n: int) -> dict[str, Any]:
+    """Index arrays for evaluating the features and their derivatives without a Python loop
+    over features: per degree above 1, the lower term and the factor of each term; and the
+    entries of d phi / d e (see :meth:`Basis.derivative_terms`)."""
+    index = {t: i for i, t in enumerate(terms)}
+    degree = max(len(t) for t in terms)
+    start = {d: min(i for i, t in enumerate(terms) if len(t) == d) for d in range(1, degree + 1)}
+    steps = []
+    for d in range(2, degree + 1):
+        block = [t for t in terms if len(t) == d]
+        lower = np.array([index[t[:-1]] - start[d - 1] for t in block], dtype=np.intp)
+        steps.append((lower, np.array([t[-1] for t in block], dtype=np.intp)))
+    df, dj, dl, dk = [], [], [], []
+    for f, t in enumerate(terms):
+        for j in sorted(set(t)):
+            rest = list(t)
+            rest.remove(j)
+            df.append(f)
+            dj.append(j)
+            dl.append(0 if not rest else 1 + index[tuple(rest)])
+            dk.append(float(t.count(j)))
+    n_lower = sum(1 for t in terms if len(t) < degree)
+    return {"steps": steps, "df": np.array(df, dtype=np.intp), "dj": np.array(dj, dtype=np.intp),
+            "dl": np.array(dl, dtype=np.intp), "dk": np.array(dk), "n_lower": n_lower}

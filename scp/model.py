@@ -110,17 +110,35 @@ class Model:
 
     def predict(self, pressures: np.ndarray) -> np.ndarray:
         """x = K phi(p) + c (Eq. 5 for the identity basis), for a (n_inputs,) vector or an
-        (N, n_inputs) batch."""
+        (N, n_inputs) batch. Row by row: a point's value does not depend on the batch it is
+        evaluated in (no BLAS kernel choice by batch size), which the solvers' batch
+        invariance relies on."""
         p = np.asarray(pressures, dtype=float)
         if self.is_affine:
-            return p @ self.gain.T + self.offset
-        out = self.basis.features(p) @ self.gain.T + self.offset
+            out = np.einsum("Nn,mn->Nm", np.atleast_2d(p), self.gain) + self.offset
+        else:
+            out = np.einsum("Nf,mf->Nm", self.basis.features(p), self.gain) + self.offset
         return out[0] if p.ndim == 1 else out
 
     def jacobian(self, pressures: np.ndarray) -> np.ndarray:
-        """dx/dp: (N, n_outputs, n_inputs) for an (N, n_inputs) batch ((m, n) for a vector)."""
+        """dx/dp: (N, n_outputs, n_inputs) for an (N, n_inputs) batch ((m, n) for a vector).
+
+        dx_i/dp_j = sum_f K_if d phi_f/d e_j * de_j/dp_j, with d phi_f / d e_j a constant or a
+        lower-degree feature (:meth:`Basis.derivative_terms`): one contraction of the
+        lower features with a (lower, outputs, inputs) coefficient array, row by row."""
         p = np.asarray(pressures, dtype=float)
-        J = np.einsum("mf,Nfn->Nmn", self.gain, self.basis.jacobian(p))
+        P = np.atleast_2d(p)
+        m, n = len(self.outputs), len(self.inputs)
+        if self.is_affine:
+            J = np.broadcast_to(self.gain, (P.shape[0], m, n)).copy()
+        else:
+            e, de = self.basis.effective(P)
+            low = self.basis.lower_features(self.basis._monomials(e))
+            df, dj, dl, dk = self.basis.derivative_terms()
+            D = np.zeros((low.shape[1], m, n))
+            np.add.at(D, (dl, slice(None), dj), (self.gain[:, df] * dk).T)
+            J = np.einsum("Nl,lk->Nk", low, D.reshape(low.shape[1], m * n)).reshape(-1, m, n)
+            J *= de[:, None, :]
         return J[0] if p.ndim == 1 else J
 
     def to_doc(self) -> dict[str, Any]:

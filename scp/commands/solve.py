@@ -31,9 +31,9 @@ def _table(headers: list[str], rows: list[list[str]], right: set[int]) -> list[s
     return [line(headers), "  ".join("-" * w for w in widths)] + [line(r) for r in rows]
 
 
-def solve_many(solver, T: np.ndarray, mode: str, show_progress: bool, chunk: int = 32):
-    """All targets at once, or (a slow solver, e.g. for a basis model) in chunks with a
-    progress bar on stderr; the answers are the same."""
+def solve_many(solver, T: np.ndarray, mode: str, show_progress: bool, chunk: int = 4096):
+    """All targets at once, or (a slower solver, for a non-affine model) in chunks with a
+    progress bar on stderr; the answers are the same (every solver is batch invariant)."""
     if not show_progress or len(T) <= chunk:
         return solver.solve(T, mode)
     from scp.console import progress
@@ -95,8 +95,8 @@ def _print_one(model, rec: dict, target: np.ndarray) -> None:
 def command(model_path, target, targets_path, output, mode, min_spec, max_spec, weights, tol,
             strict, as_json):
     """Solve min ||h(p) - x*||^2 subject to the input bounds (Eq. 7-16): h(p) = K p + c for
-    an affine model (exact active-set solver), K phi(p) + c for a basis model (local least
-    squares from several starts)."""
+    an affine model (exact active-set solver), any other model (a basis model K phi(p) + c)
+    by batched projected Gauss-Newton from a table of warm starts (local, several starts)."""
     from scp.model import load_model
     from scp.solve import parse_channel_values, solution_record, solver_for
 

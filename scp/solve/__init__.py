@@ -1,9 +1,12 @@
 """Inverse solve: the pressures that put the tip at a target (Eq. 7-16).
 
 ``boxlsq`` is the production solver for affine models (exact, batched); ``reference``
-follows the paper's KKT procedure literally and is what the tests hold it to; ``nonlinear``
-solves basis models (x = K phi(p) + c, multi-start local least squares, scipy imported per
-solve). This package imports NumPy only, so ``scp solve`` starts fast.
+follows the paper's KKT procedure literally and is what the tests hold it to;
+``gauss_newton`` solves every non-affine model (basis today, any kind with ``predict`` and
+``jacobian``: batched projected Gauss-Newton from a warm-start table, NumPy only);
+``nonlinear`` (BasisLSQ, scipy least squares and SLSQP from fixed starts, one target at a
+time) is kept as its test oracle. This package imports NumPy only, so ``scp solve`` starts
+fast.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ from scp.model import Model
 from scp.solve.boxlsq import ACTIVE_NAMES, MODES, BoxLSQ, Solutions
 
 if TYPE_CHECKING:
-    from scp.solve.nonlinear import BasisLSQ
+    from scp.solve.gauss_newton import GaussNewtonLSQ
 
 __all__ = ["BoxLSQ", "Solutions", "MODES", "solver_for", "parse_channel_values",
            "solution_record", "solution_columns", "tightened_bounds"]
@@ -80,9 +83,11 @@ def tightened_bounds(model: Model, p_min: dict[str, float] | None = None,
 def solver_for(model: Model, p_min: dict[str, float] | None = None,
                p_max: dict[str, float] | None = None,
                weights: dict[str, float] | None = None,
-               reach_tol: float = 1e-6) -> BoxLSQ | BasisLSQ:
+               reach_tol: float = 1e-6) -> BoxLSQ | GaussNewtonLSQ:
     """Build the solver for a model, with optional tightened bounds and output weights:
-    :class:`BoxLSQ` for an affine model (Eq. 5), :class:`BasisLSQ` for a basis model."""
+    :class:`BoxLSQ` for an affine model (Eq. 5), :class:`GaussNewtonLSQ`
+    (scp/solve/gauss_newton.py) for any other (a basis model, or any kind exposing
+    ``predict`` and ``jacobian``)."""
     lo, hi = tightened_bounds(model, p_min, p_max)
     w = np.ones(len(model.outputs))
     for j, ch in enumerate(model.outputs):
@@ -95,9 +100,9 @@ def solver_for(model: Model, p_min: dict[str, float] | None = None,
         raise InputError("model inputs need finite min and max bounds to be solved")
     if model.is_affine:
         return BoxLSQ(model.gain, model.offset, lo, hi, w, reach_tol)
-    from scp.solve.nonlinear import BasisLSQ
+    from scp.solve.gauss_newton import GaussNewtonLSQ
 
-    return BasisLSQ(model, lo, hi, w, reach_tol)
+    return GaussNewtonLSQ(model, lo, hi, w, reach_tol)
 
 
 def solution_record(model: Model, sol: Solutions, i: int,

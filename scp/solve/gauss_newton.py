@@ -1,0 +1,554 @@
+"""The solver for every non-affine model: batched projected Gauss-Newton from a table.
+
+Solves the paper's problem (Eq. 7-8 with any smooth map h in place of Eq. 5)
+
+    min_p  || W^(1/2) (h(p) - x*) ||^2     subject to  p_min <= p <= p_max
+
+for many targets at once, using only the model's ``predict`` (h) and ``jacobian`` (dh/dp):
+a basis model (x = K phi(p) + c, scp/basis.py) today, any other kind that offers the two
+(a Gaussian process) unchanged. NumPy only; every array has a leading axis over
+(target, start) rows and no Python loop runs per target.
+
+How starts are chosen (the warm-start table)
+    On construction the model is evaluated at ``table_size`` fixed points of a Halton
+    sequence over the box, stretched so that a share of every coordinate lies exactly on
+    its bounds (least-norm answers sit on p_min, unreachable ones on the faces of the
+    box). Its images are the table. For each target, chunk by chunk (an exact brute-force
+    nearest-neighbour search, no tree), the starts are: the entry whose image is nearest
+    the target, and the entries of least ||p|| among those whose image is within a small
+    and a larger radius of the nearest distance (the radii are multiples of the table's
+    own spacing in output space). Building the table takes a few milliseconds (the
+    benchmark measures it beside loading it from a cache file), so it is built on load
+    and never cached.
+
+Where it is local
+    From each start, stage 1 is a projected Levenberg-Marquardt on the squared residual
+    (the step -J_F' (J_F J_F' + lambda I)^(-1) r over the inputs not held at a bound, a
+    bound held while the gradient pushes outward), and stage 2 the least-norm point of
+    {p in box : h(p) = h(p_1)} by Newton steps on the linearised constraint, each the
+    exact least-norm solution of J q = J p + (y - h(p)) over the box (a small active set
+    with multiplier tests), safeguarded by an exact-penalty merit and a trust region.
+    Both are local: the answer is the best of the starts, so "least norm" and "closest"
+    hold among the basins the table's starts lead into. The table is dense enough on the
+    models of this project that the benchmark (benchmarks/solve_basis.py) finds no
+    better answer with scipy multistart or BasisLSQ on all but a fraction of a percent of
+    targets.
+
+The answer of a target: the smallest stage-1 squared residual r_1^2 over its starts
+defines the minimisers (squared residual within r_1^2 (1 + 1e-9) plus (1e-3 reach_tol)^2,
+as in :mod:`scp.solve.nonlinear`); among the stage-2 points that are minimisers, the
+least-norm one (``mode="least-norm"``), or (``mode="sparse"``) the one with the fewest
+energised inputs, found by stage 1 on every support of m inputs, then m + 1, ... (the
+others at p_min) while none reaches the minimal residual; ties by norm.
+
+Deterministic: each row's iterations depend only on its own target and start (stopping
+tests are per row, never batch-wide), the starts are fixed, and every operation is row by
+row (einsum and elementwise NumPy, no BLAS kernel whose rounding depends on the batch
+size), so a target gets bit-identical pressures alone or in any batch when the model's
+predict and jacobian are row by row too (scp's are). Pressures never leave the bounds
+(every step is clipped). Every answer carries the certificate of
+:class:`~scp.solve.boxlsq.Solutions`, with the gradient 2 J(p)' W (h(p) - x*).
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+
+from scp.solve.boxlsq import FREE, LOWER, MODES, UPPER, Solutions, checked_targets
+
+_PRIMES = (2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37, 41, 43, 47, 53, 59, 61, 67, 71, 73, 79,
+           83, 89, 97, 101, 103, 107, 109, 113, 127, 131)
+TABLE_SIZE = 4096
+LOWER_SHARE, UPPER_SHARE = 0.2, 0.1  # of every table coordinate, exactly on the bound
+CHUNK = 2048                         # targets per block
+NN_CHUNK = 64                        # targets per nearest-neighbour block (in cache)
+
+
+def halton(count: int, dim: int, skip: int = 1) -> np.ndarray:
+    """``count`` points of the Halton sequence in [0, 1)^dim, vectorised (radical inverse
+    of the indices skip .. skip + count - 1 in the first ``dim`` primes)."""
+    if dim > len(_PRIMES):
+        raise ValueError(f"at most {len(_PRIMES)} inputs are supported")
+    idx = np.arange(skip, skip + count, dtype=np.int64)
+    out = np.empty((count, dim))
+    for j in range(dim):
+        b, k, f = _PRIMES[j], idx.copy(), 1.0
+        x = np.zeros(count)
+        while np.any(k):
+            f /= b
+            x += f * (k % b)
+            k //= b
+        out[:, j] = x
+    return out
+
+
+def _spd_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Solve A x = b for a batch of small symmetric positive definite A (R, m, m), b (R, m)
+    by an unrolled Cholesky factorisation (elementwise over the rows, no LAPACK call per
+    matrix, and a row's result does not depend on the batch)."""
+    m = b.shape[1]
+    L: list[list] = [[None] * m for _ in range(m)]
+    for j in range(m):
+        d = A[:, j, j].copy()
+        for k in range(j):
+            d -= L[j][k] * L[j][k]
+        L[j][j] = np.sqrt(np.maximum(d, 1e-300))
+        for i in range(j + 1, m):
+            v = A[:, i, j].copy()
+            for k in range(j):
+                v -= L[i][k] * L[j][k]
+            L[i][j] = v / L[j][j]
+    z: list = [None] * m
+    for i in range(m):
+        v = b[:, i].copy()
+        for k in range(i):
+            v -= L[i][k] * z[k]
+        z[i] = v / L[i][i]
+    x: list = [None] * m
+    for i in range(m - 1, -1, -1):
+        v = z[i].copy()
+        for k in range(i + 1, m):
+            v -= L[k][i] * x[k]
+        x[i] = v / L[i][i]
+    return np.stack(x, axis=1)
+
+
+def _gram(J: np.ndarray, reg: float) -> np.ndarray:
+    """J J' + reg * (mean diagonal + tiny) I for J (R, m, n)."""
+    A = np.einsum("rmn,rkn->rmk", J, J)
+    m = A.shape[1]
+    tr = np.einsum("rii->r", A) / m
+    A[:, np.arange(m), np.arange(m)] += (reg * tr + 1e-300)[:, None]
+    return A
+
+
+class GaussNewtonLSQ:
+    """The solver for one non-affine model (anything with ``inputs``, ``outputs``,
+    ``predict`` and ``jacobian``), bounds (n,), optional output weights (m,).
+
+    Build once per model (it evaluates the warm-start table), then call :meth:`solve` with
+    one target (m,) or a batch (N, m)."""
+
+    def __init__(self, model, p_min: np.ndarray, p_max: np.ndarray,
+                 weights: np.ndarray | None = None, reach_tol: float = 1e-6,
+                 table_size: int = TABLE_SIZE):
+        m, n = len(model.outputs), len(model.inputs)
+        lo = np.asarray(p_min, dtype=float).reshape(n)
+        hi = np.asarray(p_max, dtype=float).reshape(n)
+        w = np.ones(m) if weights is None else np.asarray(weights, dtype=float).reshape(m)
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))) or np.any(lo > hi):
+            raise ValueError("bounds must be finite with p_min <= p_max")
+        if np.any(w <= 0) or not np.all(np.isfinite(w)):
+            raise ValueError("weights must be positive and finite")
+        if not reach_tol >= 0:
+            raise ValueError("reach_tol must be a non-negative number")
+        if table_size < 1:
+            raise ValueError("table_size must be positive")
+        self.model = model
+        self.m, self.n = m, n
+        self.lo, self.hi, self.w = lo, hi, w
+        self.sqrt_w = np.sqrt(w)
+        self.reach_tol = float(reach_tol)
+        self.fixed = lo == hi
+        self.span = np.where(self.fixed, 1.0, hi - lo)
+        self.p_scale = max(1.0, float(np.abs(np.concatenate([lo, hi])).max()))
+        self.centre = 0.5 * (lo + hi)
+        self._build_table(table_size)
+
+    # ---------------------------------------------------------------- the table
+    def _build_table(self, size: int) -> None:
+        """Model images of a stretched Halton set over the live box (see the module
+        docstring)."""
+        self.dead = self._dead_zones()
+        live = np.minimum(self.dead + 1e-3 * (self.hi - self.lo), self.hi)
+        u = halton(size, self.n)
+        v = np.clip((u - LOWER_SHARE) / (1.0 - LOWER_SHARE - UPPER_SHARE), 0.0, 1.0)
+        P = live + v * (self.hi - live)
+        Y = self._h(P)
+        self.table_p = P
+        self.table_y = Y * self.sqrt_w  # weighted images: distances in the solver's metric
+        self.table_norm = np.einsum("mn,mn->m", P, P)
+        self._table_y32 = np.ascontiguousarray(self.table_y.T, dtype=np.float32)
+        self._table_norm32 = self.table_norm.astype(np.float32)
+        self.h0 = self._h(self.centre[None, :])[0]
+        # the spread of the images (for far targets) and their spacing (for the radii)
+        ext = self.table_y.max(axis=0) - self.table_y.min(axis=0)
+        self.spread = 1.0 + float(np.abs(ext / self.sqrt_w).max())
+        dim = max(1, min(self.m, int(np.sum(ext > 0))))
+        vol = float(np.prod(ext[ext > 0])) if np.any(ext > 0) else 1.0
+        self.spacing = max((vol / size) ** (1.0 / dim), 1e-12)
+
+    def _dead_zones(self, probes: int = 8, steps: int = 30) -> np.ndarray:
+        """Per input, the top of the range above p_min over which the model does not move
+        at all (a muscle under its threshold), found from ``predict`` alone: at a few
+        interior points, the largest p_j for which h is unchanged from p_j = p_min, by
+        bisection. A Jacobian column is zero there, so no Gauss-Newton step can energise
+        such an input: the table's starts lie above it (the images are the same), and
+        stage 2 puts inputs that end there back on p_min."""
+        n, lo, hi = self.n, self.lo, self.hi
+        base = lo + (0.1 + 0.8 * halton(probes, n, skip=probes + 7)) * (hi - lo)
+        rows = np.repeat(np.arange(n), probes)  # input j of each probe row
+        B = np.tile(base, (n, 1))
+        at_lo = B.copy()
+        at_lo[np.arange(n * probes), rows] = lo[rows]
+        ref = self._h(at_lo)
+        tol = 1e-12 * (1.0 + np.abs(ref).max())
+        a = lo.copy()        # dead up to here
+        b = hi.copy()        # moves by here (or the bound)
+        for _ in range(steps):
+            mid = 0.5 * (a + b)
+            Q = at_lo.copy()
+            Q[np.arange(n * probes), rows] = mid[rows]
+            same = (np.abs(self._h(Q) - ref) <= tol).all(axis=1)
+            dead = np.ones(n, dtype=bool)
+            np.logical_and.at(dead, rows, same)
+            a, b = np.where(dead, mid, a), np.where(dead, b, mid)
+        return np.where(self.fixed, lo, a)
+
+    def _h(self, P: np.ndarray) -> np.ndarray:
+        return np.asarray(self.model.predict(P), dtype=float).reshape(P.shape[0], self.m)
+
+    def _jac(self, P: np.ndarray) -> np.ndarray:
+        return np.asarray(self.model.jacobian(P), dtype=float).reshape(P.shape[0], self.m,
+                                                                       self.n)
+
+    def starts(self, tw: np.ndarray) -> np.ndarray:
+        """Table indices of the starts of weighted targets tw (N, m): (N, 3) (see the
+        module docstring). Exact brute force in blocks of targets, in float32 (a start
+        needs no more digits), elementwise so that a target's starts never depend on the
+        others."""
+        N = tw.shape[0]
+        out = np.empty((N, 3), dtype=np.intp)
+        Y = self._table_y32
+        nrm = self._table_norm32
+        r1, r2 = (2.0 * self.spacing) ** 2, (6.0 * self.spacing) ** 2
+        y2 = np.einsum("mk,mk->m", self.table_y, self.table_y).astype(np.float32)
+        t32 = tw.astype(np.float32)
+        t2 = np.einsum("nk,nk->n", tw, tw)
+        for a in range(0, N, NN_CHUNK):
+            t = t32[a:a + NN_CHUNK]
+            # |y|^2 - 2 t.y; |t|^2 is added only to the minimum
+            d2 = y2 - 2.0 * t[:, 0, None] * Y[0]
+            for k in range(1, self.m):
+                d2 -= 2.0 * t[:, k, None] * Y[k]
+            near = d2.argmin(axis=1)
+            dmin = d2[np.arange(len(t)), near]
+            out[a:a + NN_CHUNK, 0] = near
+            scale = np.maximum(t2[a:a + NN_CHUNK] + dmin, 0.0)  # the nearest distance^2
+            for c, r in ((1, r1), (2, r2)):
+                thr = (dmin + r + 1e-6 * scale).astype(np.float32)
+                out[a:a + NN_CHUNK, c] = np.where(d2 <= thr[:, None], nrm, np.inf).argmin(axis=1)
+        return out
+
+    # ---------------------------------------------------------------- public
+    def solve(self, targets: np.ndarray, mode: str = "least-norm") -> Solutions:
+        """Solve for one target (m,) or a batch (N, m); see the module docstring."""
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        t = np.asarray(targets, dtype=float)
+        single = t.ndim == 1
+        t = checked_targets(t, self.m)
+        N = t.shape[0]
+        P = np.empty((N, self.n))
+        iters = np.zeros(N, dtype=np.int64)
+        notes: dict = {}
+        for a in range(0, N, CHUNK):
+            P[a:a + CHUNK], iters[a:a + CHUNK] = self._solve_block(t[a:a + CHUNK], mode, notes)
+        sol = self._certify(t, P, iters, mode)
+        sol.notes.update(notes)
+        if single:
+            sol.notes["single"] = True
+        return sol
+
+    # ---------------------------------------------------------------- the block
+    def _solve_block(self, t: np.ndarray, mode: str, notes: dict
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        N = t.shape[0]
+        # a target absurdly far from the workspace: only its direction matters; solve for
+        # the point in that direction at 1e7 workspace sizes (as scp.solve.nonlinear does)
+        d = t - self.h0
+        size = np.abs(d).max(axis=1)
+        far = size > 1e7 * self.spread
+        if far.any():
+            t = t.copy()
+            t[far] = self.h0 + d[far] * (1e7 * self.spread / size[far])[:, None]
+            notes["far_target"] = notes.get("far_target", 0) + int(far.sum())
+        tw = t * self.sqrt_w
+        idx = self.starts(tw)
+        S = idx.shape[1]
+        row_t = np.repeat(np.arange(N), S)
+        P0 = self.table_p[idx.reshape(-1)]
+        # duplicate starts of one target are solved once
+        dup = np.zeros((N, S), dtype=bool)
+        for c in range(1, S):
+            dup[:, c] = (idx[:, :c] == idx[:, c, None]).any(axis=1)
+        keep = ~dup.reshape(-1)
+        row_t, P0 = row_t[keep], P0[keep]
+        fixed = np.broadcast_to(self.fixed, P0.shape)
+        P1, f1, it1 = self._lm(tw[row_t], P0, fixed)
+        P1 = self._off(P1, fixed)
+        f_best = np.full(N, np.inf)
+        np.minimum.at(f_best, row_t, f1)
+        allowed = self._allowed(f_best, t)
+        ok = f1 <= allowed[row_t]
+        # stage 2 from the minimisers: the least-norm point on h(p) = y, y the target when
+        # it is reached, else the minimiser's image
+        rows = np.flatnonzero(ok)
+        y = tw[row_t[rows]].copy()
+        unreached = f_best[row_t[rows]] > self.reach_tol ** 2
+        y[unreached] = self._h(P1[rows[unreached]])[..., :] * self.sqrt_w
+        P2, it2 = self._least_norm(tw[row_t[rows]], y, P1[rows], fixed[rows],
+                                   allowed[row_t[rows]])
+        # polish (Gauss-Newton steps, nearly undamped: the minimal move that brings the
+        # residual to rounding level), then the least-norm point among every row's stage-1
+        # and stage-2 points that are minimisers
+        P2, f2, it3 = self._lm(tw[row_t[rows]], P2, fixed[rows], max_iter=6, lam0=1e-12)
+        iters = np.zeros(N, dtype=np.int64)
+        np.add.at(iters, row_t, it1)
+        np.add.at(iters, row_t[rows], it2 + it3)
+        cand_t = np.concatenate([row_t[rows], row_t[rows]])
+        cand_p = np.concatenate([P2, P1[rows]])
+        cand_ok = np.concatenate([f2 <= allowed[row_t[rows]], np.ones(rows.size, bool)])
+        nrm = np.where(cand_ok, np.einsum("rn,rn->r", cand_p, cand_p), np.inf)
+        best = np.full(N, np.inf)
+        np.minimum.at(best, cand_t, nrm)
+        pick = np.zeros(N, dtype=np.intp)
+        sel = np.flatnonzero(nrm <= best[cand_t])
+        pick[cand_t[sel][::-1]] = sel[::-1]  # a tie goes to the first
+        P = cand_p[pick]
+        if mode == "sparse":
+            P, it3 = self._sparse(t, tw, P, f_best, allowed)
+            iters += it3
+        return np.clip(P, self.lo, self.hi), iters
+
+    def _allowed(self, fsq: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """The squared residual a point may have and still count as a minimiser (as in
+        scp.solve.nonlinear): the best one, relative 1e-9, plus a floor far under
+        reach_tol, and never past reach_tol when the best reaches."""
+        floor = np.maximum(1e-3 * self.reach_tol, 1e-12 * (1.0 + np.abs(t).max(axis=1)))
+        allowed = fsq * (1.0 + 1e-9) + floor * floor
+        reach = fsq <= self.reach_tol ** 2
+        return np.where(reach, np.minimum(allowed, np.maximum(self.reach_tol ** 2, fsq)),
+                        allowed)
+
+    # ---------------------------------------------------------------- stage 1
+    def _lm(self, tw: np.ndarray, P: np.ndarray, fixed: np.ndarray, max_iter: int = 60,
+            lam0: float = 1e-3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Projected Levenberg-Marquardt on ||W^(1/2)(h(p) - x*)||^2 for rows (R, .):
+        points, squared residuals, model evaluations used."""
+        R = P.shape[0]
+        P = P.copy()
+        sw, lo, hi = self.sqrt_w, self.lo, self.hi
+        r = self._h(P) * sw - tw
+        f = np.einsum("rm,rm->r", r, r)
+        J = self._jac(P) * sw[:, None]
+        lam = np.full(R, lam0)
+        evals = np.ones(R, dtype=np.int64)
+        act = np.flatnonzero(f > 0)
+        tiny = (1e-3 * self.reach_tol) ** 2 * 1e-6
+        for _ in range(max_iter):
+            if act.size == 0:
+                break
+            p, Ja, ra = P[act], J[act], r[act]
+            g = np.einsum("rmn,rm->rn", Ja, ra)
+            held = fixed[act] | ((p <= lo) & (g > 0)) | ((p >= hi) & (g < 0))
+            Jf = Ja * ~held[:, None, :]
+            step = -np.einsum("rmn,rm->rn", Jf, _spd_solve(_gram(Jf, lam[act]), ra))
+            q = np.clip(p + step, lo, hi)
+            q[held] = p[held]
+            rq = self._h(q) * sw - tw[act]
+            fq = np.einsum("rm,rm->r", rq, rq)
+            evals[act] += 1
+            acc = fq < f[act]
+            fa = f[act]
+            a_idx = act[acc]
+            P[a_idx], r[a_idx], f[a_idx] = q[acc], rq[acc], fq[acc]
+            if a_idx.size:
+                J[a_idx] = self._jac(q[acc]) * sw[:, None]
+            lam[a_idx] = np.maximum(lam[a_idx] * 0.2, 1e-12)
+            lam[act[~acc]] *= 10.0
+            moved = np.abs(q - p) / self.span
+            done = (fq <= tiny) | (lam[act] > 1e8) | (
+                acc & ((fa - fq <= 1e-12 * fa) | (moved.max(axis=1) <= 1e-13)))
+            act = act[~done]
+        return P, f, evals
+
+    # ---------------------------------------------------------------- stage 2
+    def _ln_step(self, J: np.ndarray, e: np.ndarray, p: np.ndarray, fixed: np.ndarray,
+                 lo: np.ndarray) -> np.ndarray:
+        """The least-norm q with J q = J p + e over the box [lo (per row), p_max]: an
+        active set of at most 2n + 1 passes per row (clamp every violator; else free the
+        bound whose multiplier has the wrong sign most), each pass over the rows not yet
+        settled."""
+        hi = self.hi
+        R = p.shape[0]
+        at_lo = fixed | (p <= lo)
+        at_hi = ~at_lo & (p >= hi)
+        base = np.einsum("rmn,rn->rm", J, p) + e
+        q = np.empty_like(p)
+        act = np.arange(R)
+        for _ in range(2 * self.n + 1):
+            if act.size == 0:
+                break
+            Ja, la, ha, fa, lo_a = J[act], at_lo[act], at_hi[act], fixed[act], lo[act]
+            clamped = la | ha
+            z = np.where(la, np.where(fa, p[act], lo_a), hi)
+            b = base[act] - np.einsum("rmn,rn->rm", Ja, np.where(clamped, z, 0.0))
+            Jf = Ja * ~clamped[:, None, :]
+            nu = _spd_solve(_gram(Jf, 1e-14), b)
+            v = np.einsum("rmn,rm->rn", Ja, nu)
+            qa = np.where(clamped, z, v)
+            q[act] = qa
+            below, above = ~clamped & (qa < lo_a), ~clamped & (qa > hi)
+            has_viol = (below | above).any(axis=1)
+            wrong = (np.where(la & ~fa & (v > lo_a), v - lo_a, 0.0)
+                     + np.where(ha & (v < hi), hi - v, 0.0))
+            wrong[has_viol] = 0.0
+            j = wrong.argmax(axis=1)
+            free_one = wrong[np.arange(act.size), j] > 0
+            la, ha = la | below, ha | above
+            la[free_one, j[free_one]] = False
+            ha[free_one, j[free_one]] = False
+            at_lo[act], at_hi[act] = la, ha
+            act = act[has_viol | free_one]
+        return np.clip(q, lo, hi)
+
+    def _least_norm(self, tw: np.ndarray, y: np.ndarray, P: np.ndarray, fixed: np.ndarray,
+                    allowed: np.ndarray, max_iter: int = 20) -> tuple[np.ndarray, np.ndarray]:
+        """The least-norm point of {p in box : h(p) = y} near each row's P (a minimiser):
+        Newton steps on the linearised constraint, each the exact least-norm solution of
+        J q = J p + (y - h(p)) over the box, at most half the box wide; the smallest
+        iterate that is a minimiser of the original target (within ``allowed``) is
+        returned, so stage 2 never makes the residual worse than stage 1 allows.
+
+        Dead zones (an input that moves nothing up to some pressure, :meth:`_dead_zones`)
+        make the problem combinatorial: an energised input is bounded below by the top of
+        its dead zone, and one that reaches it goes to p_min (the same image, a smaller
+        norm); an input at p_min stays there (its Jacobian column is zero). Which inputs
+        are energised is chosen by the starts."""
+        sw, hi = self.sqrt_w, self.hi
+        loose = allowed * (1.0 + 1e-6) + (0.1 * self.reach_tol) ** 2  # polished after
+        live_floor = np.maximum(self.dead, self.lo)
+        has_dead = bool(np.any(live_floor > self.lo))
+        P = P.copy()
+        best = P.copy()
+        best_n = np.einsum("rn,rn->r", P, P)
+        c = y - self._h(P) * sw  # constraint residual (weighted)
+        evals = np.zeros(P.shape[0], dtype=np.int64)
+        act = np.arange(P.shape[0])
+        for _ in range(max_iter):
+            if act.size == 0:
+                break
+            p = P[act]
+            if has_dead:  # inputs in their dead zone: to p_min (h does not change)
+                off = (p > self.lo) & (p <= live_floor) & ~fixed[act]
+                if off.any():
+                    p = np.where(off, self.lo, p)
+                    rows = np.flatnonzero(off.any(axis=1))
+                    c[act[rows]] = y[act[rows]] - self._h(p[rows]) * sw
+            lo = np.where(p > self.lo, live_floor, self.lo)
+            J = self._jac(p) * sw[:, None]
+            q = self._ln_step(J, c[act], p, fixed[act], lo)
+            step = q - p
+            size = (np.abs(step) / self.span).max(axis=1)
+            scale = np.minimum(1.0, 0.5 / np.maximum(size, 1e-300))
+            q = np.clip(p + step * scale[:, None], lo, hi)
+            cq = y[act] - self._h(q) * sw
+            evals[act] += 1
+            P[act], c[act] = q, cq
+            rt = y[act] - cq - tw[act]  # W^(1/2)(h(q) - x*)
+            ft = np.einsum("rm,rm->r", rt, rt)
+            nq = np.einsum("rn,rn->r", q, q)
+            good = (ft <= loose[act]) & (nq < best_n[act])
+            g_idx = act[good]
+            best[g_idx], best_n[g_idx] = q[good], nq[good]
+            act = act[size * scale > 1e-12]
+        return self._off(best, fixed), evals
+
+    def _off(self, P: np.ndarray, fixed: np.ndarray) -> np.ndarray:
+        """Inputs inside their dead zone put on p_min: the same image, a smaller norm."""
+        off = (P > self.lo) & (P <= self.dead) & ~fixed
+        return np.where(off, self.lo, P) if off.any() else P
+
+    # ---------------------------------------------------------------- sparse
+    def _sparse(self, t: np.ndarray, tw: np.ndarray, P_ln: np.ndarray, f_best: np.ndarray,
+                allowed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Fewest energised inputs among the minimisers: stage 1 on every support of m
+        inputs, then m + 1, ..., the others at p_min, for the targets whose least-norm
+        answer energises more; ties by norm; least norm on a chosen support."""
+        N, n, lo = t.shape[0], self.n, self.lo
+        free = np.flatnonzero(~self.fixed)
+        iters = np.zeros(N, dtype=np.int64)
+        energised = (P_ln > lo).sum(axis=1)
+        best_p, best_cnt = P_ln.copy(), energised.copy()
+        best_n = np.einsum("rn,rn->r", P_ln, P_ln)
+        todo = np.ones(N, dtype=bool)
+        for size in range(min(self.m, free.size), free.size):
+            cand = np.flatnonzero(todo & (energised > size))
+            if cand.size == 0:
+                break
+            sups = list(itertools.combinations(free.tolist(), size))
+            rows_t = np.repeat(cand, 2 * len(sups))
+            masks = np.zeros((len(sups), n), dtype=bool)
+            for k, s in enumerate(sups):
+                masks[k, list(s)] = True
+            mask = np.tile(np.repeat(masks, 2, axis=0), (cand.size, 1))
+            start = np.tile(np.stack([P_ln[cand], np.broadcast_to(self.centre,
+                                                                  (cand.size, n))], 1),
+                            (1, len(sups), 1)).reshape(-1, n)
+            start = np.where(mask, start, lo)
+            fixed = ~mask | self.fixed
+            Ps, fs, its = self._lm(tw[rows_t], start, fixed)
+            np.add.at(iters, rows_t, its)
+            ok = fs <= allowed[rows_t]
+            Ps = np.where(mask, Ps, lo)
+            cnt = (Ps > lo).sum(axis=1)
+            nrm = np.einsum("rn,rn->r", Ps, Ps)
+            if ok.any():
+                r_ok = np.flatnonzero(ok)
+                # the least-norm point on the support for supports of more than m inputs
+                if size > self.m:
+                    Pl, il = self._least_norm(tw[rows_t[r_ok]], tw[rows_t[r_ok]], Ps[r_ok],
+                                              fixed[r_ok], allowed[rows_t[r_ok]])
+                    np.add.at(iters, rows_t[r_ok], il)
+                    Ps[r_ok] = Pl
+                    nrm[r_ok] = np.einsum("rn,rn->r", Pl, Pl)
+                    cnt[r_ok] = (Pl > lo).sum(axis=1)
+                for r in r_ok:  # few rows: the winners per target, in a fixed order
+                    i = rows_t[r]
+                    if (cnt[r], nrm[r]) < (best_cnt[i], best_n[i]):
+                        best_p[i], best_cnt[i], best_n[i] = Ps[r], cnt[r], nrm[r]
+                todo[np.unique(rows_t[r_ok])] = False
+        return best_p, iters
+
+    # ---------------------------------------------------------------- certificate
+    def _certify(self, t: np.ndarray, P: np.ndarray, iters: np.ndarray, mode: str
+                 ) -> Solutions:
+        """The certificate of solutions P (N, n) for targets t (N, m), as BasisLSQ's: the
+        formulas of BoxLSQ's with the gradient 2 J(p)' W (h(p) - x*)."""
+        predicted = self._h(P)
+        J = self._jac(P)
+        diff = predicted - t
+        with np.errstate(over="ignore", invalid="ignore"):  # |x*| near the float limit
+            grad = 2.0 * np.einsum("rmn,rm->rn", J, self.w * diff)
+        big = np.abs(diff).max(axis=1, keepdims=True)
+        big[big == 0] = 1.0
+        residual = big[:, 0] * np.sqrt(((diff / big) ** 2).sum(axis=1))
+        lo, hi = self.lo, self.hi
+        stationarity = np.abs(P - np.minimum(np.maximum(P - grad, lo), hi)).max(axis=1,
+                                                                               initial=0.0)
+        with np.errstate(over="ignore", invalid="ignore"):
+            complementarity = np.maximum(
+                np.where(P > lo, np.maximum(grad, 0.0) * (P - lo), 0.0),
+                np.where(P < hi, np.maximum(-grad, 0.0) * (hi - P), 0.0)).max(axis=1,
+                                                                               initial=0.0)
+        active = np.full(P.shape, FREE, dtype=np.int8)
+        active[P <= lo] = LOWER
+        active[(P >= hi) & (active == FREE)] = UPPER
+        return Solutions(P, predicted, residual, active, stationarity, complementarity,
+                         residual <= self.reach_tol, iters, mode, self.reach_tol)
+
+
+__all__ = ["GaussNewtonLSQ", "halton", "TABLE_SIZE"]
