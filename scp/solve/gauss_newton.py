@@ -63,6 +63,8 @@ _PRIMES = (2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37, 41, 43, 47, 53, 59, 61, 6
 TABLE_SIZE = 4096
 LOWER_SHARE, UPPER_SHARE = 0.2, 0.1  # of every table coordinate, exactly on the bound
 CHUNK = 2048                         # targets per block
+N_PARTS = 2                          # table parts, a nearest start from each
+N_EXTRA = 8                          # finer parts, for targets not reached from the others
 NN_CHUNK = 64                        # targets per nearest-neighbour block (in cache)
 
 
@@ -161,7 +163,11 @@ class GaussNewtonLSQ:
     def _build_table(self, size: int) -> None:
         """Model images of a stretched Halton set over the live box (see the module
         docstring)."""
-        self.dead = self._dead_zones()
+        self.dead, self.live = self._dead_zones()
+        # an energised input is kept at or above its live floor (a step into the dead zone
+        # could never come back: the Jacobian column is zero there); one that ends on it
+        # goes to p_min (:meth:`_off`)
+        self.floor = np.where(self.live > self.lo, self.live, self.lo)
         live = np.minimum(self.dead + 1e-3 * (self.hi - self.lo), self.hi)
         u = halton(size, self.n)
         v = np.clip((u - LOWER_SHARE) / (1.0 - LOWER_SHARE - UPPER_SHARE), 0.0, 1.0)
@@ -180,13 +186,14 @@ class GaussNewtonLSQ:
         vol = float(np.prod(ext[ext > 0])) if np.any(ext > 0) else 1.0
         self.spacing = max((vol / size) ** (1.0 / dim), 1e-12)
 
-    def _dead_zones(self, probes: int = 8, steps: int = 30) -> np.ndarray:
+    def _dead_zones(self, probes: int = 8, steps: int = 30) -> tuple[np.ndarray, np.ndarray]:
         """Per input, the top of the range above p_min over which the model does not move
         at all (a muscle under its threshold), found from ``predict`` alone: at a few
         interior points, the largest p_j for which h is unchanged from p_j = p_min, by
-        bisection. A Jacobian column is zero there, so no Gauss-Newton step can energise
+        bisection, and the first p_j found to move, a hair above it (the live floor). A
+        Jacobian column is zero in the dead zone, so no Gauss-Newton step can energise
         such an input: the table's starts lie above it (the images are the same), and
-        stage 2 puts inputs that end there back on p_min."""
+        inputs that end on the floor are put back on p_min."""
         n, lo, hi = self.n, self.lo, self.hi
         base = lo + (0.1 + 0.8 * halton(probes, n, skip=probes + 7)) * (hi - lo)
         rows = np.repeat(np.arange(n), probes)  # input j of each probe row
@@ -205,7 +212,7 @@ class GaussNewtonLSQ:
             dead = np.ones(n, dtype=bool)
             np.logical_and.at(dead, rows, same)
             a, b = np.where(dead, mid, a), np.where(dead, b, mid)
-        return np.where(self.fixed, lo, a)
+        return np.where(self.fixed, lo, a), np.where(self.fixed, lo, b)
 
     def _h(self, P: np.ndarray) -> np.ndarray:
         return np.asarray(self.model.predict(P), dtype=float).reshape(P.shape[0], self.m)
@@ -220,7 +227,7 @@ class GaussNewtonLSQ:
         needs no more digits), elementwise so that a target's starts never depend on the
         others."""
         N = tw.shape[0]
-        out = np.empty((N, 3), dtype=np.intp)
+        out = np.empty((N, 3 + N_PARTS + N_EXTRA), dtype=np.intp)
         Y = self._table_y32
         nrm = self._table_norm32
         r1, r2 = (2.0 * self.spacing) ** 2, (6.0 * self.spacing) ** 2
@@ -240,6 +247,14 @@ class GaussNewtonLSQ:
             for c, r in ((1, r1), (2, r2)):
                 thr = (dmin + r + 1e-6 * scale).astype(np.float32)
                 out[a:a + NN_CHUNK, c] = np.where(d2 <= thr[:, None], nrm, np.inf).argmin(axis=1)
+            # other points of the solution set: the nearest image in each of the table's
+            # parts (interleaved subsets: each covers the whole box)
+            for c in range(3, 3 + N_PARTS):
+                out[a:a + NN_CHUNK, c] = (c - 3) + N_PARTS * d2[:, c - 3::N_PARTS].argmin(axis=1)
+            # for targets that stage 1 does not reach: more of them, from finer parts
+            for k in range(N_EXTRA):
+                out[a:a + NN_CHUNK, 3 + N_PARTS + k] = k + N_EXTRA * d2[:, k::N_EXTRA].argmin(
+                    axis=1)
         return out
 
     # ---------------------------------------------------------------- public
@@ -254,8 +269,10 @@ class GaussNewtonLSQ:
         P = np.empty((N, self.n))
         iters = np.zeros(N, dtype=np.int64)
         notes: dict = {}
-        for a in range(0, N, CHUNK):
-            P[a:a + CHUNK], iters[a:a + CHUNK] = self._solve_block(t[a:a + CHUNK], mode, notes)
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):  # far targets
+            for a in range(0, N, CHUNK):
+                P[a:a + CHUNK], iters[a:a + CHUNK] = self._solve_block(t[a:a + CHUNK], mode,
+                                                                       notes)
         sol = self._certify(t, P, iters, mode)
         sol.notes.update(notes)
         if single:
@@ -278,50 +295,95 @@ class GaussNewtonLSQ:
         tw = t * self.sqrt_w
         idx = self.starts(tw)
         S = idx.shape[1]
-        row_t = np.repeat(np.arange(N), S)
-        P0 = self.table_p[idx.reshape(-1)]
         # duplicate starts of one target are solved once
         dup = np.zeros((N, S), dtype=bool)
         for c in range(1, S):
             dup[:, c] = (idx[:, :c] == idx[:, c, None]).any(axis=1)
-        keep = ~dup.reshape(-1)
-        row_t, P0 = row_t[keep], P0[keep]
-        fixed = np.broadcast_to(self.fixed, P0.shape)
-        P1, f1, it1 = self._lm(tw[row_t], P0, fixed)
-        P1 = self._off(P1, fixed)
+        first = 3 + N_PARTS
+        row_t, P1, f1, it1 = self._stage1(tw, idx[:, :first], dup[:, :first],
+                                          np.arange(N))
         f_best = np.full(N, np.inf)
         np.minimum.at(f_best, row_t, f1)
+        # a target not reached: stage 1 also from the extra starts
+        more = np.flatnonzero(f_best > self.reach_tol ** 2)
+        if more.size:
+            rt2, P12, f12, it12 = self._stage1(tw, idx[more, first:], dup[more, first:], more)
+            row_t, P1 = np.concatenate([row_t, rt2]), np.concatenate([P1, P12])
+            f1, it1 = np.concatenate([f1, f12]), np.concatenate([it1, it12])
+            np.minimum.at(f_best, rt2, f12)
+        order = np.argsort(row_t, kind="stable")  # rows in target order (ties: first start)
+        row_t, P1, f1, it1 = row_t[order], P1[order], f1[order], it1[order]
+        fixed = np.broadcast_to(self.fixed, P1.shape)
         allowed = self._allowed(f_best, t)
-        ok = f1 <= allowed[row_t]
-        # stage 2 from the minimisers: the least-norm point on h(p) = y, y the target when
-        # it is reached, else the minimiser's image
-        rows = np.flatnonzero(ok)
-        y = tw[row_t[rows]].copy()
-        unreached = f_best[row_t[rows]] > self.reach_tol ** 2
-        y[unreached] = self._h(P1[rows[unreached]])[..., :] * self.sqrt_w
-        P2, it2 = self._least_norm(tw[row_t[rows]], y, P1[rows], fixed[rows],
-                                   allowed[row_t[rows]])
-        # polish (Gauss-Newton steps, nearly undamped: the minimal move that brings the
-        # residual to rounding level), then the least-norm point among every row's stage-1
-        # and stage-2 points that are minimisers
-        P2, f2, it3 = self._lm(tw[row_t[rows]], P2, fixed[rows], max_iter=6, lam0=1e-12)
         iters = np.zeros(N, dtype=np.int64)
         np.add.at(iters, row_t, it1)
-        np.add.at(iters, row_t[rows], it2 + it3)
-        cand_t = np.concatenate([row_t[rows], row_t[rows]])
-        cand_p = np.concatenate([P2, P1[rows]])
-        cand_ok = np.concatenate([f2 <= allowed[row_t[rows]], np.ones(rows.size, bool)])
-        nrm = np.where(cand_ok, np.einsum("rn,rn->r", cand_p, cand_p), np.inf)
-        best = np.full(N, np.inf)
-        np.minimum.at(best, cand_t, nrm)
-        pick = np.zeros(N, dtype=np.intp)
-        sel = np.flatnonzero(nrm <= best[cand_t])
-        pick[cand_t[sel][::-1]] = sel[::-1]  # a tie goes to the first
-        P = cand_p[pick]
+        rows = np.flatnonzero(f1 <= allowed[row_t])
+        P, nrm = self._stage2(tw, row_t[rows], P1[rows], fixed[rows], f_best, allowed, iters)
+        # least norm across dead zones: an input just above its dead zone costs about its
+        # top squared, at p_min nothing, and on the way down it moves the tip, so stage 2
+        # stops there. Try each such input (in the lower quarter of its live range) at
+        # p_min, the residual restored by the others, and keep what is smaller.
+        floor = self.floor
+        band = (P > floor) & (P <= floor + 0.25 * (self.hi - floor)) & ~self.fixed \
+            & (floor > self.lo)
+        dt, dj = np.nonzero(band)
+        if dt.size:
+            Pd = P[dt].copy()
+            Pd[np.arange(dt.size), dj] = self.lo[dj]
+            fx = np.broadcast_to(self.fixed, Pd.shape).copy()
+            fx[np.arange(dt.size), dj] = True
+            Pd, fd, itd = self._lm(tw[dt], Pd, fx)
+            np.add.at(iters, dt, itd)
+            ok = np.flatnonzero(fd <= allowed[dt])
+            if ok.size:
+                Pn, nn = self._stage2(tw, dt[ok], self._off(Pd[ok], fx[ok]), fx[ok], f_best,
+                                      allowed, iters)
+                better = nn < nrm * (1.0 - 1e-12)
+                P[better], nrm[better] = Pn[better], nn[better]
         if mode == "sparse":
             P, it3 = self._sparse(t, tw, P, f_best, allowed)
             iters += it3
         return np.clip(P, self.lo, self.hi), iters
+
+    def _stage1(self, tw: np.ndarray, idx: np.ndarray, dup: np.ndarray, targets: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Stage 1 from the table entries idx (len(targets), k) of the given targets, the
+        duplicates left out: rows' targets, points, squared residuals, evaluations."""
+        keep = ~dup.reshape(-1)
+        row_t = np.repeat(targets, idx.shape[1])[keep]
+        P0 = self.table_p[idx.reshape(-1)[keep]]
+        fixed = np.broadcast_to(self.fixed, P0.shape)
+        P1, f1, it1 = self._lm(tw[row_t], P0, fixed)
+        return row_t, self._off(P1, fixed), f1, it1
+
+    def _stage2(self, tw: np.ndarray, row_t: np.ndarray, P1: np.ndarray, fixed: np.ndarray,
+                f_best: np.ndarray, allowed: np.ndarray, iters: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """Stage 2 from minimisers P1 (rows of targets row_t), then per target the least
+        norm point among the rows' stage-1 and stage-2 points that are minimisers: (N, n)
+        and its squared norm (inf, and p_min, for a target with no row)."""
+        N = tw.shape[0]
+        # the least-norm point on h(p) = y, y the target when it is reached, else the
+        # minimiser's image
+        y = tw[row_t].copy()
+        unreached = f_best[row_t] > self.reach_tol ** 2
+        y[unreached] = self._h(P1[unreached]) * self.sqrt_w
+        P2, it2 = self._least_norm(tw[row_t], y, P1, fixed, allowed[row_t])
+        # polish (Gauss-Newton steps, nearly undamped: the minimal move that brings the
+        # residual to rounding level)
+        P2, f2, it3 = self._lm(tw[row_t], P2, fixed, max_iter=6, lam0=1e-12)
+        np.add.at(iters, row_t, it2 + it3)
+        cand_t = np.concatenate([row_t, row_t])
+        cand_p = np.concatenate([P2, P1])
+        cand_ok = np.concatenate([f2 <= allowed[row_t], np.ones(row_t.size, bool)])
+        nrm = np.where(cand_ok, np.einsum("rn,rn->r", cand_p, cand_p), np.inf)
+        best = np.full(N, np.inf)
+        np.minimum.at(best, cand_t, nrm)
+        pick = np.full(N, -1, dtype=np.intp)
+        sel = np.flatnonzero(nrm <= best[cand_t])
+        pick[cand_t[sel][::-1]] = sel[::-1]  # a tie goes to the first
+        out = np.where((pick >= 0)[:, None], cand_p[np.maximum(pick, 0)], self.lo)
+        return out, best
 
     def _allowed(self, fsq: np.ndarray, t: np.ndarray) -> np.ndarray:
         """The squared residual a point may have and still count as a minimiser (as in
@@ -352,12 +414,13 @@ class GaussNewtonLSQ:
             if act.size == 0:
                 break
             p, Ja, ra = P[act], J[act], r[act]
+            lo_a = np.where(p > lo, self.floor, lo)
             g = np.einsum("rmn,rm->rn", Ja, ra)
-            held = fixed[act] | ((p <= lo) & (g > 0)) | ((p >= hi) & (g < 0))
+            held = fixed[act] | ((p <= lo_a) & (g > 0)) | ((p >= hi) & (g < 0))
             Jf = Ja * ~held[:, None, :]
             step = -np.einsum("rmn,rm->rn", Jf, _spd_solve(_gram(Jf, lam[act]), ra))
-            q = np.clip(p + step, lo, hi)
-            q[held] = p[held]
+            q = np.clip(p + step, lo_a, hi)
+            q[held | ~np.isfinite(q)] = p[held | ~np.isfinite(q)]
             rq = self._h(q) * sw - tw[act]
             fq = np.einsum("rm,rm->r", rq, rq)
             evals[act] += 1
@@ -430,7 +493,7 @@ class GaussNewtonLSQ:
         are energised is chosen by the starts."""
         sw, hi = self.sqrt_w, self.hi
         loose = allowed * (1.0 + 1e-6) + (0.1 * self.reach_tol) ** 2  # polished after
-        live_floor = np.maximum(self.dead, self.lo)
+        live_floor = self.floor
         has_dead = bool(np.any(live_floor > self.lo))
         P = P.copy()
         best = P.copy()
@@ -455,6 +518,7 @@ class GaussNewtonLSQ:
             size = (np.abs(step) / self.span).max(axis=1)
             scale = np.minimum(1.0, 0.5 / np.maximum(size, 1e-300))
             q = np.clip(p + step * scale[:, None], lo, hi)
+            q = np.where(np.isfinite(q), q, p)
             cq = y[act] - self._h(q) * sw
             evals[act] += 1
             P[act], c[act] = q, cq
@@ -468,8 +532,9 @@ class GaussNewtonLSQ:
         return self._off(best, fixed), evals
 
     def _off(self, P: np.ndarray, fixed: np.ndarray) -> np.ndarray:
-        """Inputs inside their dead zone put on p_min: the same image, a smaller norm."""
-        off = (P > self.lo) & (P <= self.dead) & ~fixed
+        """Inputs inside their dead zone or on its live floor put on p_min: the same image
+        (to a hair), a smaller norm."""
+        off = (P > self.lo) & (P <= self.floor) & ~fixed
         return np.where(off, self.lo, P) if off.any() else P
 
     # ---------------------------------------------------------------- sparse
