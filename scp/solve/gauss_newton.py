@@ -65,6 +65,7 @@ LOWER_SHARE, UPPER_SHARE = 0.2, 0.1  # of every table coordinate, exactly on the
 CHUNK = 2048                         # targets per block
 N_PARTS = 2                          # table parts, a nearest start from each
 N_EXTRA = 8                          # finer parts, for targets not reached from the others
+STAGE2_STARTS = 3                    # stage-1 minimisers (least norm first) stage 2 starts from
 NN_CHUNK = 64                        # targets per nearest-neighbour block (in cache)
 
 
@@ -317,7 +318,13 @@ class GaussNewtonLSQ:
         allowed = self._allowed(f_best, t)
         iters = np.zeros(N, dtype=np.int64)
         np.add.at(iters, row_t, it1)
-        rows = np.flatnonzero(f1 <= allowed[row_t])
+        # stage 2 from the STAGE2_STARTS minimisers of least norm of each target
+        nrm1 = np.where(f1 <= allowed[row_t], np.einsum("rn,rn->r", P1, P1), np.inf)
+        order = np.lexsort((nrm1, row_t))
+        rank = np.empty(row_t.size, dtype=np.intp)
+        first_of = np.searchsorted(row_t[order], row_t[order], side="left")
+        rank[order] = np.arange(row_t.size) - first_of
+        rows = np.flatnonzero(np.isfinite(nrm1) & (rank < STAGE2_STARTS))
         P, nrm = self._stage2(tw, row_t[rows], P1[rows], fixed[rows], f_best, allowed, iters)
         # least norm across dead zones: an input just above its dead zone costs about its
         # top squared, at p_min nothing, and on the way down it moves the tip, so stage 2
@@ -528,7 +535,7 @@ class GaussNewtonLSQ:
             good = (ft <= loose[act]) & (nq < best_n[act])
             g_idx = act[good]
             best[g_idx], best_n[g_idx] = q[good], nq[good]
-            act = act[size * scale > 1e-12]
+            act = act[size * scale > 1e-10]
         return self._off(best, fixed), evals
 
     def _off(self, P: np.ndarray, fixed: np.ndarray) -> np.ndarray:
