@@ -17,7 +17,8 @@ one thread (threadpoolctl). Solvers:
 * scp BasisLSQ (scipy least squares + SLSQP from fixed starts), on a subsample
   (``--sample``, default 200: it takes ~20 ms or more a target);
 * scipy ``least_squares`` (trf, bounds, analytic Jacobian) from the box centre and 10
-  random starts, the best kept, on the same subsample.
+  random starts, the best kept, on the first ``--scipy-sample`` (default 50) targets of the
+  subsample (seconds a target on a busy machine).
 
 "Best known" residual of a target = the minimum over every solver run on it (and, for a
 reachable target, the residual of the pressures that made it). Printed per model: time
@@ -77,6 +78,10 @@ def scipy_multistart(model, t, starts, lo, hi) -> np.ndarray:
     return best
 
 
+def pct(ok: np.ndarray) -> str:
+    return f"{100 * ok.mean():.2f} % (of {ok.size})" if ok.size else "n/a (no targets)"
+
+
 def residuals(model, P, T) -> np.ndarray:
     return np.linalg.norm(model.predict(P) - T, axis=1)
 
@@ -128,13 +133,17 @@ def bench_model(name: str, path: Path, args) -> None:
     ref = basis.solve(T[idx])
     w_ref, c_ref = since(t0)
     starts = np.vstack([0.5 * (lo + hi), rng.uniform(lo, hi, (10, n))])
+    S2 = min(args.scipy_sample, S)  # the first S2 of the subsample
     t0 = clock()
-    P_sc = np.array([scipy_multistart(model, T[i], starts, lo, hi) for i in idx])
+    P_sc = np.array([scipy_multistart(model, T[i], starts, lo, hi) for i in idx[:S2]])
     w_sc, c_sc = since(t0)
-    r_ref, r_sc = ref.residual, residuals(model, P_sc, T[idx])
-    per = {"BasisLSQ": (w_ref / S, c_ref / S), "scipy multistart (11 starts)": (w_sc / S, c_sc / S)}
+    r_ref = ref.residual
+    r_sc = np.full(S, np.inf)
+    r_sc[:S2] = residuals(model, P_sc, T[idx[:S2]])
+    per = {"BasisLSQ": (w_ref / S, c_ref / S),
+           f"scipy multistart (11 starts, {S2})": (w_sc / S2, c_sc / S2)}
     for k, (w, c) in per.items():
-        print(f"{k:28s} (subsample {S}): {1e3 * w:8.2f} ms/target wall, {1e3 * c:8.2f} ms CPU;"
+        print(f"{k:32s}: {1e3 * w:8.2f} ms/target wall, {1e3 * c:8.2f} ms CPU;"
               f" ratio to GaussNewtonLSQ: {w / (w_ours / args.targets):.0f}x wall, "
               f"{c / (c_ours / args.targets):.0f}x CPU")
 
@@ -146,14 +155,15 @@ def bench_model(name: str, path: Path, args) -> None:
     un_sub = unreach[idx]
     ok_un = r_ours[idx][un_sub] <= best_sub[un_sub] + 0.01
     ok_un_ref = r_ref[un_sub] <= best_sub[un_sub] + 0.01
-    ok_un_sc = r_sc[un_sub] <= best_sub[un_sub] + 0.01
+    ran = un_sub & (np.arange(S) < S2)
+    ok_un_sc = r_sc[ran] <= best_sub[ran] + 0.01
     ok_reach_ref = r_ref[~un_sub] <= best_sub[~un_sub] + 1e-6
     print(f"reachable within best + 1e-6 mm: GaussNewtonLSQ {100 * ok_reach.mean():.2f} % "
           f"(of {reach_all.sum()}); BasisLSQ {100 * ok_reach_ref.mean():.2f} % (of "
           f"{(~un_sub).sum()}); ratio {ok_reach.mean() / max(ok_reach_ref.mean(), 1e-9):.3f}x")
     print(f"unreachable within best + 0.01 mm (subsample, {un_sub.sum()} targets): "
-          f"GaussNewtonLSQ {100 * ok_un.mean():.2f} %, BasisLSQ {100 * ok_un_ref.mean():.2f} %,"
-          f" scipy multistart {100 * ok_un_sc.mean():.2f} %")
+          f"GaussNewtonLSQ {pct(ok_un)}, BasisLSQ {pct(ok_un_ref)}, "
+          f"scipy multistart {pct(ok_un_sc)}")
     # least norm against BasisLSQ, where both reach the same residual
     tol = np.where(un_sub, 0.01, 1e-6)
     same = np.abs(r_ours[idx] - r_ref) <= tol
@@ -195,6 +205,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--targets", type=int, default=10_000)
     ap.add_argument("--sample", type=int, default=200)
+    ap.add_argument("--scipy-sample", type=int, default=50,
+                    help="targets of the subsample scipy multistart solves (slow: seconds each)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--startup-runs", type=int, default=10)
     ap.add_argument("--models", default="all", help="'all', 'demo' or 'lhs'")
