@@ -11,15 +11,18 @@ a basis model (x = K phi(p) + c, scp/basis.py) today, any other kind that offers
 
 How starts are chosen (the warm-start table)
     On construction the model is evaluated at ``table_size`` fixed points of a Halton
-    sequence over the box, stretched so that a share of every coordinate lies exactly on
-    its bounds (least-norm answers sit on p_min, unreachable ones on the faces of the
-    box). Its images are the table. For each target, chunk by chunk (an exact brute-force
+    sequence over the live box (above each input's dead zone, :meth:`_dead_zones`),
+    stretched so that a share of every coordinate lies exactly on its bounds (least-norm
+    answers sit on the low end, unreachable ones on the faces of the box). Its images are
+    the table. For each target, chunk by chunk (an exact brute-force
     nearest-neighbour search, no tree), the starts are: the entry whose image is nearest
     the target, and the entries of least ||p|| among those whose image is within a small
     and a larger radius of the nearest distance (the radii are multiples of the table's
-    own spacing in output space). Building the table takes a few milliseconds (the
-    benchmark measures it beside loading it from a cache file), so it is built on load
-    and never cached.
+    own spacing in output space), and the nearest image in each of two interleaved halves
+    of the table. Building the table takes tens of milliseconds of CPU, about the cost of
+    the one-target solve itself (benchmarks/solve_basis.py measures it beside loading it
+    from a cache file), so it is built on load and never cached: no stale cache files
+    beside models.
 
 Where it is local
     From each start, stage 1 is a projected Levenberg-Marquardt on the squared residual
@@ -29,10 +32,12 @@ Where it is local
     exact least-norm solution of J q = J p + (y - h(p)) over the box (a small active set
     with multiplier tests), safeguarded by an exact-penalty merit and a trust region.
     Both are local: the answer is the best of the starts, so "least norm" and "closest"
-    hold among the basins the table's starts lead into. The table is dense enough on the
-    models of this project that the benchmark (benchmarks/solve_basis.py) finds no
-    better answer with scipy multistart or BasisLSQ on all but a fraction of a percent of
-    targets.
+    hold among the basins the table's starts lead into; benchmarks/solve_basis.py
+    measures, on the project's demo quadratic and LHS cubic models, how often BasisLSQ or
+    scipy multistart find a smaller residual or norm. Extra starts (the nearest image in
+    each of 8 parts of the table) are added for targets the first starts do not reach, and
+    one round of "drops" (an input just above its dead zone tried at p_min) for least norm
+    across dead zones.
 
 The answer of a target: the smallest stage-1 squared residual r_1^2 over its starts
 defines the minimisers (squared residual within r_1^2 (1 + 1e-9) plus (1e-3 reach_tol)^2,
