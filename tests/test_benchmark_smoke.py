@@ -25,8 +25,13 @@ def test_solver_benchmark_prints_the_three_ratios():
 
 def test_basis_solver_benchmark_prints_its_ratios():
     r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "solve_basis.py"),
-                        "--targets", "3"], capture_output=True, text=True, timeout=300)
+                        "--targets", "40", "--sample", "3", "--scipy-sample", "2",
+                        "--startup-runs", "1", "--models", "demo"],
+                       capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
-    assert re.search(r"model: degree \d, threshold [\d.]+ kPa", r.stdout)
-    assert len(re.findall(r"ratio least_squares .* / scp: time [\d.]+x", r.stdout)) == 2
-    assert re.search(r"scp BasisLSQ \(least-norm\) .* solved 100.0 %", r.stdout)
+    out = r.stdout
+    assert re.search(r"degree \d, threshold [\d.]+ kPa", out)
+    assert re.search(r"BasisLSQ .* ratio to GaussNewtonLSQ: \d+x wall", out)
+    assert re.search(r"scipy multistart .* ratio to GaussNewtonLSQ: \d+x wall", out)
+    assert re.search(r"reachable within best \+ 1e-6 mm: GaussNewtonLSQ 100.00 %", out)
+    assert re.search(r"start-up .* ratio [\d.]+x wall", out)

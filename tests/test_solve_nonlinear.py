@@ -26,6 +26,7 @@ from scp.basis import Basis
 from scp.model import Channel, Model, load_model, save_model
 from scp.solve import solver_for
 from scp.solve.boxlsq import LOWER, BoxLSQ
+from scp.solve.gauss_newton import GaussNewtonLSQ
 from scp.solve.nonlinear import BasisLSQ, _Map, halton
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -348,7 +349,7 @@ def test_solver_for_dispatches_on_the_model_kind():
     affine = load_model(ROOT / "configs" / "models" / "example-affine.yaml")
     assert type(solver_for(affine)) is BoxLSQ
     s = solver_for(basis_model(2, 20), p_max={"p1": 300.0}, weights={"z": 0.5})
-    assert type(s) is BasisLSQ
+    assert type(s) is GaussNewtonLSQ  # BasisLSQ is kept as the oracle of its tests
     assert s.hi[0] == 300.0 and s.w[2] == 0.5
 
 

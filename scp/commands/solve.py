@@ -78,8 +78,8 @@ def _print_one(model, rec: dict, target: np.ndarray) -> None:
 def command(model_path, target, targets_path, output, mode, min_spec, max_spec, weights, tol,
             strict, as_json):
     """Solve min ||h(p) - x*||^2 subject to the input bounds (Eq. 7-16): h(p) = K p + c for
-    an affine model (exact active-set solver), K phi(p) + c for a basis model (local least
-    squares from several starts)."""
+    an affine model (exact active-set solver), any other model (a basis model K phi(p) + c)
+    by batched projected Gauss-Newton from a table of warm starts (local, several starts)."""
     from scp.commands import flags
     from scp.model import load_model
     from scp.solve import parse_channel_values, solver_for
