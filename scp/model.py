@@ -13,7 +13,11 @@ up to degree 3): x_i = sum_k K_ik phi_k(p) + c_i. An affine model can be written
     offset: [...]
 
 A basis model adds ``kind: basis`` and ``basis: {degree, threshold, scale, features}``; its
-``gain`` has one column per feature.
+``gain`` has one column per feature. A gp model (``kind: gp``) is such a mean model (affine
+or basis, in ``gain``/``offset``/``basis``) plus a Gaussian process on its residuals
+(``gp:``, see scp/gp.py). Every kind may carry ``uncertainty:`` (the least-squares
+prediction std, scp/uncertainty.py; the gp kind's std comes from its GP) and
+``data_region:`` (the measured input box and the data points for the extrapolation flag).
 
 ``scp identify`` adds ``metrics``, ``transfer_functions`` and ``data`` sections; they are
 kept verbatim in :attr:`Model.extra` and written back unchanged.
@@ -33,6 +37,8 @@ import numpy as np
 from scp.artefacts import as_float, read_yaml, write_yaml
 from scp.basis import Basis
 from scp.errors import InputError
+from scp.gp import ResidualGP
+from scp.uncertainty import DataRegion, LinearStd
 
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
@@ -71,6 +77,9 @@ class Model:
     offset: np.ndarray
     extra: dict[str, Any] = field(default_factory=dict)
     basis: Basis | None = None
+    gp: ResidualGP | None = None            # kind gp: the GP on the mean model's residuals
+    uncertainty: LinearStd | None = None    # affine/basis: the least-squares prediction std
+    region: DataRegion | None = None        # the data's input region (extrapolation flags)
 
     def __post_init__(self) -> None:
         if self.basis is None:
@@ -81,12 +90,19 @@ class Model:
 
     @property
     def kind(self) -> str:
+        if self.gp is not None:
+            return "gp"
         return "affine" if self.basis.is_identity else "basis"
 
     @property
     def is_affine(self) -> bool:
         """True when the model is Eq. 5 itself (``gain`` is K, one column per input)."""
-        return self.basis.is_identity
+        return self.basis.is_identity and self.gp is None
+
+    @property
+    def mean_kind(self) -> str:
+        """The kind of the least-squares part: affine or basis (a gp model's mean)."""
+        return "affine" if self.basis.is_identity else "basis"
 
     @property
     def p_min(self) -> np.ndarray:
@@ -115,17 +131,45 @@ class Model:
         if self.is_affine:
             return p @ self.gain.T + self.offset
         out = self.basis.features(p) @ self.gain.T + self.offset
+        if self.gp is not None:
+            out = out + self.gp.predict(p)
         return out[0] if p.ndim == 1 else out
 
     def jacobian(self, pressures: np.ndarray) -> np.ndarray:
         """dx/dp: (N, n_outputs, n_inputs) for an (N, n_inputs) batch ((m, n) for a vector)."""
         p = np.asarray(pressures, dtype=float)
         J = np.einsum("mf,Nfn->Nmn", self.gain, self.basis.jacobian(p))
+        if self.gp is not None:
+            J = J + self.gp.jacobian(p)
         return J[0] if p.ndim == 1 else J
+
+    def predict_std(self, pressures: np.ndarray) -> np.ndarray:
+        """Predictive standard deviation of a measurement per output, (N, m) ((m,) for a
+        vector): the GP's (kind gp) or the least-squares prediction interval's; NaN for a
+        model without an ``uncertainty`` section (e.g. written by hand)."""
+        p = np.asarray(pressures, dtype=float)
+        P = np.atleast_2d(p)
+        if self.gp is not None:
+            out = self.gp.predict_std(P)
+        elif self.uncertainty is not None:
+            F = P if self.is_affine else self.basis.features(P)
+            out = self.uncertainty.predict_std(F)
+        else:
+            out = np.full((P.shape[0], len(self.outputs)), np.nan)
+        return out[0] if p.ndim == 1 else out
+
+    def extrapolating(self, pressures: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(flags (N,), distance (N,)): outside the measured input box or far from every
+        measured configuration (scp.uncertainty.DataRegion); all False and NaN distance for
+        a model without a ``data_region``."""
+        P = np.atleast_2d(np.asarray(pressures, dtype=float))
+        if self.region is None:
+            return np.zeros(P.shape[0], dtype=bool), np.full(P.shape[0], np.nan)
+        return self.region.extrapolating(P)
 
     def to_doc(self) -> dict[str, Any]:
         doc: dict[str, Any] = {"kind": self.kind}
-        if not self.is_affine:
+        if not self.basis.is_identity:
             doc["basis"] = self.basis.to_doc()
         doc.update({
             "inputs": [c.to_doc(True) for c in self.inputs],
@@ -134,12 +178,23 @@ class Model:
             "offset": self.offset.tolist(),
         })
         doc.update(self.extra)
+        if self.uncertainty is not None:
+            doc["uncertainty"] = self.uncertainty.to_doc()
+        if self.region is not None:
+            doc["data_region"] = self.region.to_doc()
+        if self.gp is not None:
+            doc["gp"] = self.gp.to_doc()
         return doc
+
+    def save(self, path: str | os.PathLike, inputs: dict[str, Any] | None = None
+             ) -> dict[str, Any]:
+        """Write the model artefact (see :func:`save_model`)."""
+        return save_model(path, self, inputs)
 
 
 _CORE_KEYS = {"schema", "scp_version", "created", "made_from", "inputs", "outputs", "gain",
-              "offset", "kind", "basis"}
-KINDS = ("affine", "basis")
+              "offset", "kind", "basis", "gp", "uncertainty", "data_region"}
+KINDS = ("affine", "basis", "gp")
 
 
 def parse_channels(doc: Any, path: str | os.PathLike, key: str, bounds: bool,
@@ -204,17 +259,30 @@ def model_from_doc(doc: dict[str, Any], path: str | os.PathLike = "<model>") -> 
     inputs = parse_channels(doc, path, "inputs", True)
     outputs = parse_channels(doc, path, "outputs", False)
     basis = None
-    if kind == "basis":
+    if kind == "basis" or (kind == "gp" and "basis" in doc):
         if "basis" not in doc:
             raise InputError(f"{path}: field 'basis' is missing (kind: basis)")
         basis = Basis.from_doc(doc["basis"], [c.name for c in inputs], path)
     elif "basis" in doc:
-        raise InputError(f"{path}: field 'basis' is only read with kind: basis")
+        raise InputError(f"{path}: field 'basis' is only read with kind: basis or gp")
+    gp = None
+    if kind == "gp":
+        if "gp" not in doc:
+            raise InputError(f"{path}: field 'gp' is missing (kind: gp)")
+        gp = ResidualGP.from_doc(doc["gp"], len(inputs), len(outputs), path)
+    elif "gp" in doc:
+        raise InputError(f"{path}: field 'gp' is only read with kind: gp")
     n_cols = len(inputs) if basis is None else basis.n_features
     gain = _matrix(doc.get("gain"), (len(outputs), n_cols), path, "gain")
     offset = _matrix(doc.get("offset"), (len(outputs),), path, "offset")
+    unc = None
+    if doc.get("uncertainty") is not None:
+        unc = LinearStd.from_doc(doc["uncertainty"], n_cols, len(outputs), path)
+    region = None
+    if doc.get("data_region") is not None:
+        region = DataRegion.from_doc(doc["data_region"], len(inputs), path)
     extra = {k: v for k, v in doc.items() if k not in _CORE_KEYS}
-    return Model(inputs, outputs, gain, offset, extra, basis)
+    return Model(inputs, outputs, gain, offset, extra, basis, gp, unc, region)
 
 
 def load_model(path: str | os.PathLike) -> Model:

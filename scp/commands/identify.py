@@ -78,35 +78,86 @@ def _parse_threshold(value: str) -> str | float:
     return v
 
 
+KINDS = ("affine", "basis", "gp", "auto")
+
+
 def identify_dataset(dataset_path: str, outputs: list[str] | None = None, folds: int = 5,
                      seed: int = 0, basis: str = "affine",
-                     threshold: str | float = "auto") -> tuple[Any, Any, Any]:
-    """Load a dataset and fit Eq. 5, or Eq. 5 on a feature basis: (data, fit, Model).
+                     threshold: str | float = "auto", kind: str | None = None
+                     ) -> tuple[Any, Any, Any]:
+    """Load a dataset and fit the model: (data, fit, Model).
 
-    ``basis`` ``affine`` is the paper's Eq. 5 on the pressures themselves; ``quadratic`` /
-    ``cubic`` fit the same least squares on the effective pressures above a threshold and
-    their products (scp.basis), the threshold chosen by cross-validation (``auto``) or given;
-    ``auto`` also chooses the degree (1-3) by cross-validation."""
-    import numpy as np
-
+    ``kind`` affine is the paper's Eq. 5 on the pressures themselves; basis fits the same
+    least squares on the effective pressures above a threshold and their products
+    (scp.basis): ``basis`` quadratic / cubic / auto (degree by CV), the threshold chosen by
+    cross-validation (``auto``, per input where the plan identifies it) or given; gp adds a
+    Gaussian process on the residuals of the better of affine and basis; auto compares all
+    of them on the same folds (scp.identify.selection). Without ``kind``: basis when
+    ``basis`` or ``threshold`` asks for one, else affine (Eq. 5)."""
     from scp.errors import InputError
-    from scp.identify.affine import fit_affine, fit_basis, position_error_summary, select_basis
     from scp.identify.dataset import load_dataset
-    from scp.model import Model
 
     if basis not in BASES:
         raise InputError(f"option '--basis': {basis!r} is not one of {', '.join(BASES)}")
+    if kind is None:
+        kind = "affine" if basis == "affine" and threshold == "auto" else "basis"
+    if kind not in KINDS:
+        raise InputError(f"option '--kind': {kind!r} is not one of {', '.join(KINDS)}")
+    if kind == "affine" and (basis != "affine" or threshold != "auto"):
+        kind = "basis"  # --basis/--threshold keep their meaning: a basis was asked for
     data = load_dataset(dataset_path, outputs)
+    return (data, *_identify(data, folds, seed, basis, threshold, kind))
+
+
+def _input_box(data: Any) -> tuple[Any, Any]:
+    import numpy as np
+
+    lo = np.array([c.min for c in data.inputs])
+    hi = np.array([c.max for c in data.inputs])
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        lo, hi = data.P.min(axis=0), data.P.max(axis=0)
+    return lo, hi
+
+
+def _identify(data: Any, folds: int, seed: int, basis: str, threshold: str | float,
+              kind: str) -> tuple[Any, Any]:
+    import time
+
+    import numpy as np
+
+    from scp.errors import InputError
+    from scp.identify.affine import (
+        OutputMetrics,
+        fit_affine,
+        fit_basis,
+        fit_percent,
+        max_abs_error,
+        position_error_summary,
+        r_squared,
+        rmse,
+    )
+    from scp.identify.selection import (
+        data_region,
+        final_gp,
+        linear_std,
+        lsq_fit,
+        select_basis,
+        select_model,
+        single_threaded_blas,
+    )
+    from scp.model import Model
+
     names_in = [c.name for c in data.inputs]
+    names = [ch.name for ch in data.outputs]
+    lo, hi = _input_box(data)
+    t_start = time.perf_counter()
     selection = None
-    if basis == "affine" and threshold == "auto":  # Eq. 5 itself
+    model_selection = None
+    gp = None
+    if kind == "affine":  # Eq. 5 itself
         chosen = None
         fit = fit_affine(data.P, data.Y, folds=folds, seed=seed, input_names=names_in)
-    else:
-        lo = np.array([c.min for c in data.inputs])
-        hi = np.array([c.max for c in data.inputs])
-        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
-            lo, hi = data.P.min(axis=0), data.P.max(axis=0)
+    elif kind == "basis":
         if threshold != "auto" and np.any(threshold >= hi):
             raise InputError(f"option '--threshold': {threshold:g} is not below every input's "
                              f"maximum ({np.min(hi):g})")
@@ -120,13 +171,46 @@ def identify_dataset(dataset_path: str, outputs: list[str] | None = None, folds:
             fit = fit_affine(data.P, data.Y, folds=folds, seed=seed, input_names=names_in)
         else:
             fit = fit_basis(data.P, data.Y, chosen, folds=folds, seed=seed)
+    else:  # gp or auto: every kind on the same folds
+        model_selection = select_model(data.P, data.Y, names_in, names,
+                                       [c.unit for c in data.outputs], lo, hi, kind=kind,
+                                       folds=folds, seed=seed)
+        best = model_selection.chosen
+        selection = model_selection.basis_table
+        chosen = best.basis
+        if chosen is not None and chosen.degree == 1 and np.all(
+                np.asarray(chosen.threshold) <= lo):
+            chosen = None
+        fit = (fit_affine(data.P, data.Y, folds=folds, seed=seed, input_names=names_in)
+               if chosen is None else fit_basis(data.P, data.Y, chosen, folds=folds, seed=seed))
+        if best.kind == "gp":
+            _theta, gp = final_gp(data.P, data.Y, best, lo, hi)
+            pred = fit.predict(data.P if chosen is None else chosen.features(data.P)) \
+                + gp.predict(data.P)
+            cv = best.cv
+            fit.metrics = [OutputMetrics(
+                fit_percent=fit_percent(data.Y[:, i], pred[:, i]),
+                rmse=rmse(data.Y[:, i], pred[:, i]),
+                max_abs_error=max_abs_error(data.Y[:, i], pred[:, i]),
+                r_squared=r_squared(data.Y[:, i], pred[:, i]),
+                cv_rmse=rmse(data.Y[:, i], cv[:, i]),
+                cv_fit_percent=fit_percent(data.Y[:, i], cv[:, i]),
+                gain_stderr=fit.metrics[i].gain_stderr,
+                offset_stderr=fit.metrics[i].offset_stderr) for i in range(len(names))]
+            fit.predictions, fit.cv_predictions = pred, cv
     metrics = {ch.name: fit.metrics[i].to_doc(ch.unit) for i, ch in enumerate(data.outputs)}
-    names = [ch.name for ch in data.outputs]
     n_coef = len(data.inputs) if chosen is None else chosen.n_features
+    if gp is not None:
+        method = (f"Gaussian process ({gp.kernel}, ARD, shared by the outputs) on the "
+                  f"residuals of " + ("Eq. 5" if chosen is None else
+                                      f"a degree-{chosen.degree} basis model"))
+    elif chosen is None:
+        method = "ordinary least squares with an intercept (Eq. 5)"
+    else:
+        method = (f"ordinary least squares with an intercept on a degree-{chosen.degree} "
+                  f"basis of effective pressures (Eq. 5 with phi(p) for p)")
     ident: dict[str, Any] = {
-        "method": "ordinary least squares with an intercept (Eq. 5)" if chosen is None else
-                  f"ordinary least squares with an intercept on a degree-{chosen.degree} "
-                  f"basis of effective pressures (Eq. 5 with phi(p) for p)",
+        "method": method,
         "condition": _finite_or_none(fit.condition),
         "condition_scaled": _finite_or_none(fit.condition_scaled),
         "residual_dof": int(data.n_configurations - n_coef - 1),
@@ -135,9 +219,29 @@ def identify_dataset(dataset_path: str, outputs: list[str] | None = None, folds:
     }
     if selection is not None:
         ident["basis_selection"] = {
-            "requested": basis, "threshold": threshold,
+            "requested": basis if kind == "basis" else "auto", "threshold": threshold,
             "criterion": "mean normalised cross-validated squared error over outputs",
             "candidates": selection}
+    if model_selection is not None:
+        ident["selection"] = {
+            "requested": kind, "chosen": model_selection.chosen.kind,
+            "criterion": model_selection.criterion,
+            "folds": folds, "seed": seed,
+            "note": "every candidate on the same folds; the basis candidate's degree and "
+                    "thresholds and the GP's hyperparameters were chosen on all folds, so "
+                    "their CV errors are slightly optimistic",
+            "candidates": model_selection.table()}
+    # the predictive std of an affine/basis model, calibrated on its held-out residuals
+    unc = None
+    if gp is None and fit.cv_predictions is not None:
+        F = data.P if chosen is None else chosen.features(data.P)
+        with single_threaded_blas():
+            unc = linear_std(F, data.Y, lsq_fit(F, data.Y), fit.cv_predictions)
+    if gp is not None:
+        from scp.identify.gp import gp_section_fit
+
+        ident["gp"] = gp_section_fit(model_selection.chosen.hyper, gp.n_train,
+                                     data.n_configurations)
     extra: dict[str, Any] = {"identification": ident, "metrics": metrics}
     pos_idx = [names.index(n) for n in ("x", "y", "z") if n in names]
     if len(pos_idx) == 3 and len({data.outputs[i].unit for i in pos_idx}) == 1:
@@ -160,8 +264,10 @@ def identify_dataset(dataset_path: str, outputs: list[str] | None = None, folds:
         if data.meta.get(key) is not None:
             extra["data"][key] = data.meta[key]
     extra["warnings"] = list(data.warnings) + list(fit.warnings)
-    model = Model(data.inputs, data.outputs, fit.gain, fit.offset, extra, chosen)
-    return data, fit, model
+    ident["seconds"] = round(time.perf_counter() - t_start, 2)
+    model = Model(data.inputs, data.outputs, fit.gain, fit.offset, extra, chosen, gp, unc,
+                  data_region(data.P))
+    return fit, model
 
 
 def transfer_function_section(transients_path: str, model: Any,
@@ -314,7 +420,24 @@ def _summary_tables(data: Any, fit: Any, model: Any) -> None:
                   f(m["max_abs_error"]), f(m["r_squared"], ".3f"), f(m["cv_rmse"]),
                   f(m["cv_fit_percent"], ".1f"))
     con.print(t)
-    if not model.is_affine:
+    sel = model.extra["identification"].get("selection")
+    if sel:
+        st = Table(title=f"model selection ({sel['folds']}-fold CV, the same folds for every "
+                         f"kind): {sel['criterion']}", title_justify="left")
+        for col in ("kind", "model", "CV RMS", "CV median", "s", "chosen"):
+            st.add_column(col, justify="left" if col in ("kind", "model") else "right")
+        for c in sel["candidates"]:
+            b_ = c.get("basis")
+            desc = ("Eq. 5 (the paper's model)" if c["kind"] == "affine" else
+                    ("mean Eq. 5" if b_ == "affine" else
+                     f"degree {b_['degree']}, threshold "
+                     f"{'/'.join(sorted({f'{v:g}' for v in b_['threshold']}))}"))
+            if c.get("kernel"):
+                desc += f" + GP {c['kernel']}"
+            st.add_row(c["kind"], desc, f(c["cv_rms"]), f(c["cv_median"]),
+                       f(c["seconds"], ".1f"), "*" if c["chosen"] else "")
+        con.print(st)
+    if not model.basis.is_identity:
         b = model.basis
         th = "none" if b.threshold is None else \
             f"{', '.join(sorted({f'{v:g}' for v in b.threshold}))} {data.inputs[0].unit}"
@@ -331,7 +454,7 @@ def _summary_tables(data: Any, fit: Any, model: Any) -> None:
                     for i in range(len(data.outputs))])
     g.add_row("offset", *[f"{fit.offset[i]:.4g} ± {f(fit.metrics[i].offset_stderr, '.2g')}"
                           for i in range(len(data.outputs))])
-    if model.is_affine:
+    if model.kind == "affine":
         con.print(g)
     ident = model.extra["identification"]
     line = (f"condition of [{'P' if model.is_affine else 'phi(P)'}, 1]: "
@@ -383,6 +506,11 @@ def _summary_tables(data: Any, fit: Any, model: Any) -> None:
               help="Folds of the cross-validated RMSE.")
 @click.option("--seed", default=0, show_default=True, type=int,
               help="Seed of the cross-validation shuffle.")
+@click.option("--kind", "kind", default=None, type=click.Choice(KINDS),
+              help="affine: the paper's model, Eq. 5 (the default unless --basis asks for a "
+                   "basis). basis: Eq. 5 on a feature basis (see --basis). gp: a Gaussian "
+                   "process on the residuals of the better of the two. auto: all of them on "
+                   "the same cross-validation folds, the best by 3-D tip error kept.")
 @click.option("--basis", default="affine", show_default=True,
               type=click.Choice(BASES),
               help="affine: Eq. 5 on the pressures (the paper's model). quadratic/cubic: "
@@ -399,8 +527,8 @@ def _summary_tables(data: Any, fit: Any, model: Any) -> None:
                    "(default: all).")
 @click.option("--json", "as_json", is_flag=True, help="Print the fit as JSON on stdout.")
 def command(dataset: str, output: str, outputs: str | None, folds: int, seed: int,
-            basis: str, threshold: str, transients: str | None, max_transients: int | None,
-            as_json: bool) -> None:
+            kind: str | None, basis: str, threshold: str, transients: str | None,
+            max_transients: int | None, as_json: bool) -> None:
     """Fit the quasi-static model (Eq. 5) to DATASET and write it to --output."""
     from rich.markup import escape
 
@@ -411,7 +539,7 @@ def command(dataset: str, output: str, outputs: str | None, folds: int, seed: in
     if folds < 2:
         raise InputError(f"option '--folds': must be at least 2, got {folds}")
     data, fit, model = identify_dataset(dataset, _parse_outputs(outputs), folds, seed, basis,
-                                        _parse_threshold(threshold))
+                                        _parse_threshold(threshold), kind)
     made_from: dict[str, Any] = {"dataset": dataset}
     if transients is not None:
         model.extra["transfer_functions"] = transfer_function_section(transients, model,

@@ -27,7 +27,6 @@ Only numpy is needed; nothing here reads files. Dataset helpers (``predict_datas
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -341,83 +340,11 @@ def fit_basis(P: Any, Y: Any, basis: Any, *, folds: int | None = 5, seed: int = 
     return fit_affine(basis.features(P), Y, folds=folds, seed=seed, input_names=basis.names)
 
 
-def _identifiable(F: np.ndarray) -> bool:
-    """Full column rank of [F, 1] with unit-norm columns (condition below 1e8): every
-    feature's coefficient is determined by the data, none is an arbitrary minimum-norm
-    split between aliased features (e.g. a cubic term on three pressure levels)."""
-    X = regression_matrix(F)
-    X = X / np.maximum(np.linalg.norm(X, axis=0), 1e-300)
-    sv = np.linalg.svd(X, compute_uv=False)
-    return bool(X.shape[0] >= X.shape[1] and sv[-1] > sv[0] / _COLLINEAR_COND)
+def select_basis(*args: Any, **kwargs: Any) -> Any:
+    """Moved to :func:`scp.identify.selection.select_basis` (kept here for callers)."""
+    from scp.identify.selection import select_basis as _select
 
-
-def _normalised_cv_cost(F: np.ndarray, Y: np.ndarray, folds: int, seed: int) -> float:
-    """Mean over outputs of ||y - y_cv||^2 / ||y - mean y||^2 (unit-free; lower is better)."""
-    cv = cross_validated_predictions(F, Y, folds, seed)
-    den = np.sum((Y - Y.mean(axis=0)) ** 2, axis=0)
-    num = np.sum((Y - cv) ** 2, axis=0)
-    ok = den > 0
-    return float(np.mean(num[ok] / den[ok])) if ok.any() else float("inf")
-
-
-def select_basis(P: Any, Y: Any, input_names: list[str], p_min: Any, p_max: Any, *,
-                 degrees: tuple[int, ...] = (1, 2, 3),
-                 thresholds: Any = "auto", folds: int = 5,
-                 seed: int = 0) -> tuple[Any, list[dict[str, Any]]]:
-    """Choose a basis (degree, threshold) by k-fold cross-validation.
-
-    Candidates: every degree in ``degrees`` with every threshold in ``thresholds`` (input
-    units, the same for every input; ``"auto"`` scans 0 to 30 % of the input range in 2 %
-    steps above ``p_min``); the scale is ``p_max - threshold`` (features run from 0 to 1). A
-    candidate whose folds would leave fewer rows than coefficients is skipped. The choice
-    minimises the mean over outputs of the normalised cross-validated squared error (the CV
-    fit of every output counts alike, whatever its unit). A candidate the configurations
-    cannot identify (rank-deficient features, e.g. a cubic on three levels) is skipped:
-    between the measured levels its prediction would be an artefact of the fit. Returns the
-    basis and the table of candidates tried (degree, threshold,
-    cv_fit_percent = 100 (1 - sqrt(cost)))."""
-    from scp.basis import Basis
-
-    P, Y = _as_arrays(P, Y)
-    lo = np.broadcast_to(np.asarray(p_min, dtype=float), (P.shape[1],))
-    hi = np.broadcast_to(np.asarray(p_max, dtype=float), (P.shape[1],))
-    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))) or np.any(hi <= lo):
-        raise InputError("basis selection needs finite input ranges with min < max")
-    if isinstance(thresholds, str):
-        if thresholds != "auto":
-            raise InputError(f"threshold {thresholds!r}: give 'auto' or a value")
-        steps = np.arange(0.0, 0.30 + 1e-9, 0.02)
-        candidates = [lo + f * (hi - lo) for f in steps]
-    else:
-        candidates = [np.full(P.shape[1], float(t)) for t in np.atleast_1d(thresholds)]
-    N = P.shape[0]
-    smallest_train = N - int(np.ceil(N / folds))
-    table: list[dict[str, Any]] = []
-    best: tuple[float, Any] | None = None
-    for degree in degrees:
-        for th in candidates:
-            if np.any(th >= hi) or not np.all(np.isfinite(th)):
-                continue
-            basis = Basis(tuple(input_names), degree, tuple(th), tuple(hi - th))
-            if smallest_train < basis.n_features + 1 or N < basis.n_features + 2:
-                continue
-            F = basis.features(P)
-            if not _identifiable(F):
-                table.append({"degree": degree, "threshold": [float(v) for v in th],
-                              "cv_fit_percent": None,
-                              "skipped": "not identifiable from these configurations "
-                                         "(rank-deficient features)"})
-                continue
-            cost = _normalised_cv_cost(F, Y, folds, seed)
-            table.append({"degree": degree, "threshold": [float(v) for v in th],
-                          "cv_fit_percent": 100.0 * (1.0 - math.sqrt(cost))
-                          if math.isfinite(cost) else None})
-            if best is None or cost < best[0] - 1e-12 * abs(best[0]):
-                best = (cost, basis)
-    if best is None:
-        raise InputError(f"data: too few configurations ({N}) for any candidate basis with "
-                         f"{folds}-fold cross-validation")
-    return best[1], table
+    return _select(*args, **kwargs)
 
 
 def position_error_summary(errors: Any) -> dict[str, float]:

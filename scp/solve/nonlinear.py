@@ -107,11 +107,15 @@ class _Map:
         basis = model.basis
         n, d = basis.n_inputs, basis.degree
         self.affine = model.is_affine
+        # any other kind (gp): the model's own predict and jacobian (NumPy only)
+        self.general = model if model.kind not in ("affine", "basis") else None
         self.K, self.c = model.gain, model.offset
         # no threshold (None): e = p / s, linear; stored as -inf so that no input is
         # ever "under its threshold"
         self.linear_e = basis.threshold is None
         self.th = np.full(n, -np.inf) if self.linear_e else np.asarray(basis.threshold)
+        if self.general is not None:  # no flat region below a threshold to rely on
+            self.th = np.full(n, -np.inf)
         self.s = np.asarray(basis.scale)
         terms = basis.terms
         F = len(terms)
@@ -127,6 +131,9 @@ class _Map:
     def __call__(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self.affine:
             return self.K @ p + self.c, self.K
+        if self.general is not None:
+            q = p[None, :]
+            return self.general.predict(q)[0], self.general.jacobian(q)[0]
         if self.linear_e:
             e, de = np.append(p / self.s, 1.0), 1.0 / self.s
         else:
