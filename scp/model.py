@@ -145,12 +145,16 @@ class Model:
 
     def predict_std(self, pressures: np.ndarray) -> np.ndarray:
         """Predictive standard deviation of a measurement per output, (N, m) ((m,) for a
-        vector): the GP's (kind gp) or the least-squares prediction interval's; NaN for a
-        model without an ``uncertainty`` section (e.g. written by hand)."""
+        vector): the least-squares prediction interval's (affine, basis), or for kind gp the
+        GP's combined with the mean's coefficient std (so it grows away from the data where
+        the GP's own prior saturates); NaN for a model without either (written by hand)."""
         p = np.asarray(pressures, dtype=float)
         P = np.atleast_2d(p)
         if self.gp is not None:
             out = self.gp.predict_std(P)
+            if self.uncertainty is not None:  # and the mean's own coefficient uncertainty
+                F = P if self.basis.is_identity else self.basis.features(P)
+                out = np.hypot(out, self.uncertainty.parameter_std(F))
         elif self.uncertainty is not None:
             F = P if self.is_affine else self.basis.features(P)
             out = self.uncertainty.predict_std(F)

@@ -149,6 +149,12 @@ class LinearStd:
         lev = np.maximum(np.einsum("nf,fg,ng->n", X, self.xtx_inv, X), 0.0)
         return np.sqrt(1.0 + lev)[:, None] * (self.residual_std * self.std_scale)[None, :]
 
+    def parameter_std(self, F: np.ndarray) -> np.ndarray:
+        """The std of the fitted mean alone, q s sqrt(x' (X'X)^-1 x): (N, m)."""
+        X = np.hstack([F, np.ones((F.shape[0], 1))])
+        lev = np.maximum(np.einsum("nf,fg,ng->n", X, self.xtx_inv, X), 0.0)
+        return np.sqrt(lev)[:, None] * (self.residual_std * self.std_scale)[None, :]
+
     def to_doc(self) -> dict[str, Any]:
         return {"method": "least-squares prediction interval, s sqrt(1 + x'(X'X)^-1 x), "
                           "scaled by a cross-validated factor",

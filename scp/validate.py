@@ -172,10 +172,31 @@ def error_stats(err: np.ndarray, axis_names: list[str]) -> dict[str, Any]:
     return out
 
 
+def sigma_coverage(error: np.ndarray, std: np.ndarray, axis_names: list[str]
+                   ) -> dict[str, Any] | None:
+    """How often |error| <= 2 predicted std: pooled over axes (about 95 % for a calibrated
+    Gaussian), per axis, and the share of targets with every axis within; the mean
+    predicted std per axis. None without a predicted std."""
+    error = np.asarray(error, dtype=float).reshape(len(error), -1)
+    std = np.asarray(std, dtype=float).reshape(error.shape)
+    ok = np.all(np.isfinite(std), axis=1) & np.all(np.isfinite(error), axis=1)
+    if not ok.any():
+        return None
+    inside = np.abs(error[ok]) <= 2.0 * std[ok]
+    return {"count": int(ok.sum()), "within_2sigma": float(inside.mean()),
+            "per_axis": {n: float(inside[:, j].mean()) for j, n in enumerate(axis_names)},
+            "all_axes_within_2sigma": float(inside.all(axis=1).mean()),
+            "mean_predicted_std": {n: float(std[ok, j].mean())
+                                   for j, n in enumerate(axis_names)}}
+
+
 def summarise(target: np.ndarray, predicted: np.ndarray, measured: np.ndarray,
               truth: np.ndarray | None, reachable: np.ndarray, settled: np.ndarray,
-              axis_names: list[str]) -> dict[str, Any]:
-    """The validation summary: errors over reachable, settled targets; the rest counted."""
+              axis_names: list[str], predicted_std: np.ndarray | None = None,
+              extrapolating: np.ndarray | None = None) -> dict[str, Any]:
+    """The validation summary: errors over reachable, settled targets; the rest counted.
+    With the model's predicted std, the share of errors (measured - predicted) within
+    2 std; with its extrapolation flags, how many solutions extrapolate."""
     use = reachable & settled
     summary: dict[str, Any] = {
         "targets": int(len(target)),
@@ -191,4 +212,14 @@ def summarise(target: np.ndarray, predicted: np.ndarray, measured: np.ndarray,
         summary["truth_error"] = error_stats(truth[use] - target[use], axis_names)
         summary["model_error"] = error_stats(predicted[use] - truth[use], axis_names)
         summary["measurement_error"] = error_stats(measured[use] - truth[use], axis_names)
+    if predicted_std is not None:
+        cov = sigma_coverage(measured[use] - predicted[use], predicted_std[use], axis_names)
+        if cov is not None:
+            summary["uncertainty"] = cov
+    if extrapolating is not None:
+        ex = np.asarray(extrapolating, dtype=bool)
+        summary["extrapolating"] = int(ex.sum())
+        if ex.any() and (use & ex).any():
+            summary["extrapolating_error"] = error_stats(measured[use & ex] - target[use & ex],
+                                                         axis_names)
     return summary

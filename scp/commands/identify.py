@@ -233,10 +233,13 @@ def _identify(data: Any, folds: int, seed: int, basis: str, threshold: str | flo
             "candidates": model_selection.table()}
     # the predictive std of an affine/basis model, calibrated on its held-out residuals
     unc = None
-    if gp is None and fit.cv_predictions is not None:
+    if fit.cv_predictions is not None:
         F = data.P if chosen is None else chosen.features(data.P)
         with single_threaded_blas():
-            unc = linear_std(F, data.Y, lsq_fit(F, data.Y), fit.cv_predictions)
+            if gp is None:
+                unc = linear_std(F, data.Y, lsq_fit(F, data.Y), fit.cv_predictions)
+            else:  # the mean's coefficient std (the GP's std is calibrated on its own)
+                unc = linear_std(F, data.Y, lsq_fit(F, data.Y), None)
     if gp is not None:
         from scp.identify.gp import gp_section_fit
 

@@ -61,11 +61,19 @@ def _print_one(model, rec: dict, target: np.ndarray) -> None:
         pv = rec["predicted"][ch.name]
         rows.append([f"{ch.name} [{ch.unit}]" if ch.unit else ch.name, _fmt(tv), _fmt(pv),
                      _fmt(pv - tv)])
-    out += _table(["output", "target", "predicted", "error"], rows, {1, 2, 3})
+    out += _table(["output", "target", "predicted", "error", "predicted std"],
+                  [r + ["-" if rec["predicted_std"][ch.name] is None
+                        else _fmt(rec["predicted_std"][ch.name])]
+                   for r, ch in zip(rows, model.outputs, strict=True)], {1, 2, 3, 4})
     kkt = rec["kkt"]
     out.append(f"residual {rec['residual_mm']:.6g} mm; KKT stationarity "
                f"{kkt['stationarity']:.2e}, complementarity {kkt['complementarity']:.2e}; "
                f"{rec['energised']} of {len(model.inputs)} inputs energised")
+    if rec["extrapolating"]:
+        out.append(f"extrapolating: true (the pressures are outside the data the model was "
+                   f"identified on; distance to the nearest measured configuration "
+                   f"{rec['distance_to_data']:.3g}, data radius "
+                   f"{model.region.radius:.3g}): the prediction is not backed by data")
     if not rec["reachable"]:
         closest = ", ".join(f"{k}={v:.3f}" for k, v in rec["predicted"].items())
         out.append(f"unreachable: the closest reachable point is ({closest}), "
@@ -148,6 +156,9 @@ def command(model_path, target, targets_path, output, mode, min_spec, max_spec, 
     inputs["targets"] = targets_path
     sol = solve_many(solver, T, mode, show_progress=not model.is_affine)
     n_unreach = int(np.sum(~sol.reachable))
+    from scp.solve import diagnostics
+
+    n_extrap = int(np.sum(diagnostics(model, sol.pressures)[1]))
     if output is not None:
         import pandas as pd
 
@@ -163,6 +174,7 @@ def command(model_path, target, targets_path, output, mode, min_spec, max_spec, 
         "targets": len(T),
         "reachable": len(T) - n_unreach,
         "unreachable": n_unreach,
+        "extrapolating": n_extrap,
         "max_residual_mm": float(sol.residual.max()),
         "max_kkt_stationarity": float(sol.stationarity.max()),
         "mode": mode,
@@ -180,6 +192,7 @@ def command(model_path, target, targets_path, output, mode, min_spec, max_spec, 
         con = console()
         con.print(f"solved {len(T)} targets ({mode}): {len(T) - n_unreach} reachable, "
                   f"{n_unreach} unreachable (max residual {summary['max_residual_mm']:.3g} mm)"
+                  + (f", {n_extrap} extrapolating" if n_extrap else "")
                   + (f"; wrote {output}" if output else ""))
         if output is None and len(T) <= 50:
             for i in range(len(T)):

@@ -52,7 +52,15 @@ def _print_summary(summary: dict[str, Any], title: str,
                     f"{d['max']:.3f}", f"{100 * st['within_1mm']:.0f} %")
     con = console()
     con.print(tab)
+    unc = summary.get("uncertainty")
+    if unc:
+        con.print(f"errors within 2 predicted sigma: {100 * unc['within_2sigma']:.1f} % of "
+                  f"{unc['count']} x {len(unc['per_axis'])} axis values (" + ", ".join(
+                      f"{k} {100 * v:.0f} %" for k, v in unc["per_axis"].items())
+                  + f"); every axis within: {100 * unc['all_axes_within_2sigma']:.0f} %")
     extra = [f"{summary['targets']} targets"]
+    if summary.get("extrapolating"):
+        extra.append(f"{summary['extrapolating']} extrapolating (outside the model's data)")
     if "reachable" in summary:
         extra.append(f"{summary['reachable']} reachable, {summary['unreachable']} unreachable "
                      "(counted apart)")
@@ -97,8 +105,21 @@ def _model_only(model_path: str, dataset: str, output: str, as_json: bool, plot:
         table[f"predicted_{c}"] = predicted[:, j]
         table[f"error_{c}"] = predicted[:, j] - measured[:, j]
     table["error_3d_mm"] = np.linalg.norm(predicted - measured, axis=1)
+    from scp.validate import sigma_coverage
+
+    P_ds = frame[[ch.column for ch in model.inputs]].to_numpy(dtype=float)
+    out_pos = [[ch.column for ch in model.outputs].index(c) for c in cols]
+    std = model.predict_std(P_ds)[:, out_pos]
+    extrap = model.extrapolating(P_ds)[0]
+    for j, c in enumerate(cols):
+        table[f"predicted_std_{c}"] = std[:, j]
+    table["extrapolating"] = extrap
     summary = {"kind": "model-only", "targets": int(len(table)),
-               "error": error_stats(predicted - measured, names)}
+               "error": error_stats(predicted - measured, names),
+               "extrapolating": int(extrap.sum())}
+    cov = sigma_coverage(measured - predicted, std, names)
+    if cov is not None:
+        summary["uncertainty"] = cov
     inputs = {"model": model_path, "dataset": dataset}
     png_args = dict(target=measured, achieved=predicted, truth=None,
                     reachable=np.ones(len(table), dtype=bool), summary=summary,
@@ -193,7 +214,11 @@ def run_validation(rig: str, calibration: str, model_path: str, output: str,
     has_truth = all(r.truth is not None for r in results)
     truth = np.array([r.truth for r in results]) if has_truth else None
     axis = [ch.name for ch in model.outputs]
-    summary = summarise(T, sol.predicted, measured, truth, sol.reachable, settled, axis)
+    from scp.solve import diagnostics
+
+    std, extrap, _dist = diagnostics(model, sol.pressures)
+    summary = summarise(T, sol.predicted, measured, truth, sol.reachable, settled, axis, std,
+                        extrap)
     summary.update({"kind": "rig", "rig": cfg.name, "mode": mode, "wall_s": round(wall, 2),
                     "grid_dropped_unreachable": dropped,
                     "targets_source": targets or (f"random {random_n} (seed {seed0})"

@@ -14,11 +14,12 @@ candidate, so their cross-validated errors are comparable:
   In each fold the mean and the GP posterior are refitted on the training part.
 
 ``auto`` keeps the candidate with the smallest cross-validated RMS of the 3-D tip error
-(when the outputs include x, y, z in one unit; otherwise the mean normalised squared error
-over outputs). Every candidate's CV RMS and median are returned for
-``identification.selection``. The choice of degree and thresholds uses the same folds, so
-the basis candidate's CV error is slightly optimistic; so is the GP's (hyperparameters fitted
-once on all data); affine's is not. The predictive std of the chosen model is calibrated on
+(when the outputs include x, y, z in one unit; otherwise of the error norm over outputs),
+or the simplest one (affine, then basis, then gp) within 2 % of it. Every candidate's CV
+RMS and median are returned for ``identification.selection``. The choice of degree and
+thresholds uses the same folds, so the basis candidate's CV error is slightly optimistic;
+so is the GP's (hyperparameters fitted once on all data); affine's is not. The predictive
+std of the chosen model is calibrated on
 its held-out residuals (scp/uncertainty.py).
 """
 
@@ -39,6 +40,8 @@ from scp.uncertainty import DataRegion, LinearStd, calibration_factor
 KIND_CHOICES = ("affine", "basis", "gp", "auto")
 _COLLINEAR_COND = 1e8
 THRESHOLD_STEPS = np.arange(0.0, 0.30 + 1e-9, 0.02)
+#: A simpler kind is kept when its CV RMS is within this fraction of the best one's.
+SIMPLER_WITHIN = 0.02
 
 
 @contextlib.contextmanager
@@ -353,16 +356,21 @@ def select_model(P: Any, Y: Any, input_names: list[str], output_names: list[str]
             cands.extend(gp_candidates(P, Y, mean.basis, lo, hi, fold_idx, kernels, seed,
                                        pos))
     pool = cands if kind == "auto" else [c for c in cands if c.kind == kind]
-    chosen = min(pool, key=lambda c: c.scores["cv_rms"])
+    # the simplest candidate (affine, basis, gp: the order of ``pool``) within
+    # SIMPLER_WITHIN of the best CV RMS: a GP on the noise of affine data does not win by
+    # luck of the folds
+    best = min(c.scores["cv_rms"] for c in pool)
+    chosen = next(c for c in pool if c.scores["cv_rms"] <= best * (1.0 + SIMPLER_WITHIN))
     crit = ("smallest cross-validated RMS of the 3-D tip error" if pos is not None else
             "smallest cross-validated RMS of the error norm over outputs")
     return Selection(chosen, cands, basis_table, crit, folds, seed)
 
 
 # ---------------------------------------------------------------- the chosen model's parts
-def linear_std(F: np.ndarray, Y: np.ndarray, theta: np.ndarray, cv: np.ndarray) -> LinearStd:
+def linear_std(F: np.ndarray, Y: np.ndarray, theta: np.ndarray, cv: np.ndarray | None
+               ) -> LinearStd:
     """The least-squares prediction std of the fit theta on features F, calibrated on the
-    held-out residuals ``Y - cv``."""
+    held-out residuals ``Y - cv`` (not calibrated: factor 1, without ``cv``)."""
     X = regression_matrix(F)
     N, k = X.shape
     R = Y - X @ theta
@@ -370,7 +378,8 @@ def linear_std(F: np.ndarray, Y: np.ndarray, theta: np.ndarray, cv: np.ndarray) 
     s = np.sqrt(np.sum(R * R, axis=0) / dof)
     xtx_inv = np.linalg.pinv(X.T @ X)
     unc = LinearStd(xtx_inv, s, np.ones(Y.shape[1]))
-    unc.std_scale = calibration_factor(Y - cv, unc.predict_std(F))
+    if cv is not None:
+        unc.std_scale = calibration_factor(Y - cv, unc.predict_std(F))
     return unc
 
 

@@ -20,7 +20,7 @@ from scp.solve.boxlsq import ACTIVE_NAMES, MODES, BoxLSQ, Solutions
 if TYPE_CHECKING:
     from scp.solve.nonlinear import BasisLSQ
 
-__all__ = ["BoxLSQ", "Solutions", "MODES", "solver_for", "parse_channel_values",
+__all__ = ["BoxLSQ", "Solutions", "MODES", "solver_for", "parse_channel_values", "diagnostics",
            "solution_record", "solution_columns", "tightened_bounds"]
 
 
@@ -100,9 +100,25 @@ def solver_for(model: Model, p_min: dict[str, float] | None = None,
     return BasisLSQ(model, lo, hi, w, reach_tol)
 
 
+def diagnostics(model: Model, pressures: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What the model says about its answer at pressures (N, n): the predicted std per
+    output (N, m), the extrapolation flag (N,) and the scaled distance to the nearest
+    measured configuration (N,) (NaN / False for a model without those sections)."""
+    P = np.atleast_2d(np.asarray(pressures, dtype=float))
+    std = model.predict_std(P)
+    flags, dist = model.extrapolating(P)
+    return std, flags, dist
+
+
+def _num(v: float) -> float | None:
+    return float(v) if math.isfinite(v) else None
+
+
 def solution_record(model: Model, sol: Solutions, i: int,
                     target: np.ndarray) -> dict[str, Any]:
     """One solution as a plain dict (the --json output and the YAML solution body)."""
+    std, flags, dist = diagnostics(model, sol.pressures[i])
     return {
         "target": {c.name: float(v) for c, v in zip(model.outputs, target, strict=True)},
         "pressures": {c.name: float(v) for c, v in zip(model.inputs, sol.pressures[i],
@@ -117,6 +133,9 @@ def solution_record(model: Model, sol: Solutions, i: int,
                 "complementarity": float(sol.complementarity[i])},
         "mode": sol.mode,
         "energised": int(np.sum(sol.active[i] != 1)),
+        "predicted_std": {c.name: _num(v) for c, v in zip(model.outputs, std[0], strict=True)},
+        "extrapolating": bool(flags[0]),
+        "distance_to_data": _num(float(dist[0])),
     }
 
 
@@ -139,4 +158,9 @@ def solution_columns(model: Model, sol: Solutions, targets: np.ndarray,
     cols["energised"] = (sol.active != 1).sum(axis=1)
     cols["kkt_stationarity"] = sol.stationarity
     cols["kkt_complementarity"] = sol.complementarity
+    std, flags, dist = diagnostics(model, sol.pressures)
+    for j, ch in enumerate(model.outputs):
+        cols[f"predicted_std_{ch.column}"] = std[:, j]
+    cols["extrapolating"] = flags
+    cols["distance_to_data"] = dist
     return cols
