@@ -171,6 +171,11 @@ class Model:
             return np.zeros(P.shape[0], dtype=bool), np.full(P.shape[0], np.nan)
         return self.region.extrapolating(P)
 
+    def save(self, path: str | os.PathLike,
+             made_from: dict[str, Any] | None = None) -> dict[str, Any]:
+        """Write the ``scp.model/1`` artefact atomically (:func:`save_model`)."""
+        return save_model(path, self, inputs=made_from)
+
     def to_doc(self) -> dict[str, Any]:
         doc: dict[str, Any] = {"kind": self.kind}
         if not self.basis.is_identity:
@@ -189,11 +194,6 @@ class Model:
         if self.gp is not None:
             doc["gp"] = self.gp.to_doc()
         return doc
-
-    def save(self, path: str | os.PathLike, inputs: dict[str, Any] | None = None
-             ) -> dict[str, Any]:
-        """Write the model artefact (see :func:`save_model`)."""
-        return save_model(path, self, inputs)
 
 
 _CORE_KEYS = {"schema", "scp_version", "created", "made_from", "inputs", "outputs", "gain",

@@ -31,23 +31,6 @@ def _table(headers: list[str], rows: list[list[str]], right: set[int]) -> list[s
     return [line(headers), "  ".join("-" * w for w in widths)] + [line(r) for r in rows]
 
 
-def solve_many(solver, T: np.ndarray, mode: str, show_progress: bool, chunk: int = 32):
-    """All targets at once, or (a slow solver, e.g. for a basis model) in chunks with a
-    progress bar on stderr; the answers are the same."""
-    if not show_progress or len(T) <= chunk:
-        return solver.solve(T, mode)
-    from scp.console import progress
-    from scp.solve import Solutions
-
-    parts = []
-    with progress(transient=True) as bar:
-        task = bar.add_task("solving", total=len(T), status="")
-        for i in range(0, len(T), chunk):
-            parts.append(solver.solve(T[i:i + chunk], mode))
-            bar.advance(task, len(parts[-1]))
-    return Solutions.concat(parts)
-
-
 def _print_one(model, rec: dict, target: np.ndarray) -> None:
     unit_in = model.inputs[0].unit
     out = [f"pressures ({rec['mode']})"]
@@ -105,6 +88,7 @@ def command(model_path, target, targets_path, output, mode, min_spec, max_spec, 
     """Solve min ||h(p) - x*||^2 subject to the input bounds (Eq. 7-16): h(p) = K p + c for
     an affine model (exact active-set solver), K phi(p) + c for a basis model (local least
     squares from several starts)."""
+    from scp.commands import flags
     from scp.model import load_model
     from scp.solve import parse_channel_values, solution_record, solver_for
 
@@ -114,13 +98,14 @@ def command(model_path, target, targets_path, output, mode, min_spec, max_spec, 
         raise InputError(f"--tol {tol}: must be a non-negative number")
     model = load_model(model_path)
     names_in = model.input_names
-    solver = solver_for(
-        model,
-        parse_channel_values(min_spec, names_in, "--min"),
-        parse_channel_values(max_spec, names_in, "--max"),
-        parse_channel_values(weights, model.output_names, "--weights"),
-        reach_tol=tol,
-    )
+    with flags(p_min="--min", p_max="--max", weights="--weights"):
+        solver = solver_for(
+            model,
+            parse_channel_values(min_spec, names_in, "--min"),
+            parse_channel_values(max_spec, names_in, "--max"),
+            parse_channel_values(weights, model.output_names, "--weights"),
+            reach_tol=tol,
+        )
     if output is not None:
         suffix = Path(output).suffix.lower()
         want = (".yaml", ".yml") if target is not None else (".parquet",)
@@ -132,7 +117,8 @@ def command(model_path, target, targets_path, output, mode, min_spec, max_spec, 
     if target is not None:
         from scp.targets import parse_target
 
-        t = parse_target(target, model.outputs)
+        with flags(target="--target"):
+            t = parse_target(target, model.outputs)
         sol = solver.solve(t[None, :], mode)
         rec = solution_record(model, sol, 0, t)
         if output is not None:
@@ -154,7 +140,11 @@ def command(model_path, target, targets_path, output, mode, min_spec, max_spec, 
 
     T, names = load_targets(targets_path, model.outputs)
     inputs["targets"] = targets_path
-    sol = solve_many(solver, T, mode, show_progress=not model.is_affine)
+    from scp.console import progress_callback
+    from scp.solve import solve_targets
+
+    with progress_callback("solving") as progress:
+        sol = solve_targets(solver, T, mode, None if model.is_affine else progress)
     n_unreach = int(np.sum(~sol.reachable))
     from scp.solve import diagnostics
 
