@@ -1,7 +1,7 @@
 # scp: make targets mirror the pipeline stages; each one sets up the environment first.
 #   make demo   calibrate -> sweep -> identify -> solve -> validate on the simulated rig
 #   make test   the test suite
-# Variables: OUT (artefact folder), RIG, PLAN, BASIS, SEED, TARGET, N_TARGETS.
+# Variables: OUT (artefact folder), RIG, PLAN, KIND, BASIS, SEED, TARGET, N_TARGETS.
 
 PYTHON ?= python3
 VENV   ?= .venv
@@ -11,6 +11,7 @@ OUT    ?= out/demo
 RIG    ?= configs/rigs/sim.yaml
 PLAN   ?= configs/sweeps/demo.yaml
 BASIS  ?= auto
+KIND   ?= auto
 SEED   ?= 1
 TARGET ?= 120,-30,55
 N_TARGETS ?= 40
@@ -40,7 +41,7 @@ $(OUT)/dataset.parquet: $(OUT)/calibration.yaml $(PLAN) $(RIG)
 		$$(test -d $@.journal && echo --resume)
 
 $(OUT)/model.yaml: $(OUT)/dataset.parquet
-	$(SCP) identify $(OUT)/dataset.parquet --basis $(BASIS) \
+	$(SCP) identify $(OUT)/dataset.parquet --kind $(KIND) $(if $(filter basis,$(KIND)),--basis $(BASIS)) \
 		--transients $(OUT)/transients.parquet -o $@
 
 $(OUT)/solution.yaml: $(OUT)/model.yaml

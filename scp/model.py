@@ -259,7 +259,7 @@ def model_from_doc(doc: dict[str, Any], path: str | os.PathLike = "<model>") -> 
     kind = doc.get("kind", "affine")
     if kind not in KINDS:
         raise InputError(f"{path}: field 'kind' is {kind!r}; this scp reads "
-                         f"{' and '.join(repr(k) for k in KINDS)} models")
+                         f"{', '.join(repr(k) for k in KINDS[:-1])} and {KINDS[-1]!r} models")
     inputs = parse_channels(doc, path, "inputs", True)
     outputs = parse_channels(doc, path, "outputs", False)
     basis = None
