@@ -80,6 +80,13 @@ class Identification:
         return None if sel is None else sel["candidates"]
 
     @property
+    def kinds(self) -> list[dict[str, Any]] | None:
+        """The model kinds compared on the same folds (kind gp or auto): each candidate's
+        CV RMS and median 3-D error, which was chosen (``identification.selection``)."""
+        sel = self.model.extra["identification"].get("selection")
+        return None if sel is None else sel["candidates"]
+
+    @property
     def transfer_functions(self) -> dict[str, Any] | None:
         """The Eq. 4/6 transfer-function section (None unless transients were given)."""
         return self.model.extra.get("transfer_functions")
