@@ -100,6 +100,8 @@ def test_refuses_a_model_whose_inputs_do_not_match_the_rig(pipeline, tmp_path):
     doc = yaml.safe_load((d / "model.yaml").read_text())
     doc["inputs"] = doc["inputs"][:5]
     doc["gain"] = [row[:5] for row in doc["gain"]]
+    for key in ("uncertainty", "data_region"):  # sized for six inputs: refused on their own
+        doc.pop(key, None)
     bad = tmp_path / "model5.yaml"
     bad.write_text(yaml.safe_dump(doc))
     out = tmp_path / "v.parquet"
