@@ -28,8 +28,9 @@ from scp.model import Model
 from scp.rig.base import POSE_FIELDS
 
 __all__ = ["Validation", "RandomTargets", "GridTargets", "validate", "validate_dataset",
-           "measure_targets", "summarise", "error_stats", "random_reachable_targets",
-           "plane_grid_targets", "check_model_fits_rig", "output_pose_index"]
+           "measure_targets", "summarise", "sigma_coverage", "error_stats",
+           "random_reachable_targets", "plane_grid_targets", "check_model_fits_rig",
+           "output_pose_index"]
 
 PLANES = {"xy": (0, 1, 2), "xz": (0, 2, 1), "yz": (1, 2, 0)}
 
@@ -184,10 +185,31 @@ def error_stats(err: np.ndarray, axis_names: list[str]) -> dict[str, Any]:
     return out
 
 
+def sigma_coverage(error: np.ndarray, std: np.ndarray, axis_names: list[str]
+                   ) -> dict[str, Any] | None:
+    """How often |error| <= 2 predicted std: pooled over axes (about 95 % for a calibrated
+    Gaussian), per axis, and the share of targets with every axis within; the mean
+    predicted std per axis. None without a predicted std."""
+    error = np.asarray(error, dtype=float).reshape(len(error), -1)
+    std = np.asarray(std, dtype=float).reshape(error.shape)
+    ok = np.all(np.isfinite(std), axis=1) & np.all(np.isfinite(error), axis=1)
+    if not ok.any():
+        return None
+    inside = np.abs(error[ok]) <= 2.0 * std[ok]
+    return {"count": int(ok.sum()), "within_2sigma": float(inside.mean()),
+            "per_axis": {n: float(inside[:, j].mean()) for j, n in enumerate(axis_names)},
+            "all_axes_within_2sigma": float(inside.all(axis=1).mean()),
+            "mean_predicted_std": {n: float(std[ok, j].mean())
+                                   for j, n in enumerate(axis_names)}}
+
+
 def summarise(target: np.ndarray, predicted: np.ndarray, measured: np.ndarray,
               truth: np.ndarray | None, reachable: np.ndarray, settled: np.ndarray,
-              axis_names: list[str]) -> dict[str, Any]:
-    """The validation summary: errors over reachable, settled targets; the rest counted."""
+              axis_names: list[str], predicted_std: np.ndarray | None = None,
+              extrapolating: np.ndarray | None = None) -> dict[str, Any]:
+    """The validation summary: errors over reachable, settled targets; the rest counted.
+    With the model's predicted std, the share of errors (measured - predicted) within
+    2 std; with its extrapolation flags, how many solutions extrapolate."""
     use = reachable & settled
     summary: dict[str, Any] = {
         "targets": int(len(target)),
@@ -203,6 +225,16 @@ def summarise(target: np.ndarray, predicted: np.ndarray, measured: np.ndarray,
         summary["truth_error"] = error_stats(truth[use] - target[use], axis_names)
         summary["model_error"] = error_stats(predicted[use] - truth[use], axis_names)
         summary["measurement_error"] = error_stats(measured[use] - truth[use], axis_names)
+    if predicted_std is not None:
+        cov = sigma_coverage(measured[use] - predicted[use], predicted_std[use], axis_names)
+        if cov is not None:
+            summary["uncertainty"] = cov
+    if extrapolating is not None:
+        ex = np.asarray(extrapolating, dtype=bool)
+        summary["extrapolating"] = int(ex.sum())
+        if ex.any() and (use & ex).any():
+            summary["extrapolating_error"] = error_stats(measured[use & ex] - target[use & ex],
+                                                         axis_names)
     return summary
 
 
@@ -347,8 +379,11 @@ def validate(rig: Any, calibration: Any, model: Model | str | os.PathLike, targe
     wall = time.perf_counter() - wall0
 
     frame, measured, truth, settled = _rig_frame(model, sol, T, names, results)
+    from scp.solve import diagnostics
+
+    std, extrap, _dist = diagnostics(model, sol.pressures)
     summary = summarise(T, sol.predicted, measured, truth, sol.reachable, settled,
-                        [ch.name for ch in model.outputs])
+                        [ch.name for ch in model.outputs], std, extrap)
     summary.update({"kind": "rig", "rig": cfg.name, "mode": mode, "wall_s": round(wall, 2),
                     "grid_dropped_unreachable": dropped, "targets_source": source})
     made_from = {k: v for k, v in (("rig", cfg.path), ("calibration", cal.path),
@@ -417,8 +452,19 @@ def validate_dataset(model: Model | str | os.PathLike, dataset: str | os.PathLik
         table[f"predicted_{c}"] = predicted[:, j]
         table[f"error_{c}"] = predicted[:, j] - measured[:, j]
     table["error_3d_mm"] = np.linalg.norm(predicted - measured, axis=1)
+    P_ds = frame[[ch.column for ch in model.inputs]].to_numpy(dtype=float)
+    out_pos = [[ch.column for ch in model.outputs].index(c) for c in cols]
+    std = model.predict_std(P_ds)[:, out_pos]
+    extrap = model.extrapolating(P_ds)[0]
+    for j, c in enumerate(cols):
+        table[f"predicted_std_{c}"] = std[:, j]
+    table["extrapolating"] = extrap
     summary = {"kind": "model-only", "targets": int(len(table)),
-               "error": error_stats(predicted - measured, names)}
+               "error": error_stats(predicted - measured, names),
+               "extrapolating": int(extrap.sum())}
+    cov = sigma_coverage(measured - predicted, std, names)
+    if cov is not None:
+        summary["uncertainty"] = cov
     made_from = {k: v for k, v in (("model", model_path), ("dataset", dataset))
                  if v is not None}
     name = Path(model_path).name if model_path is not None else "the model"

@@ -62,7 +62,24 @@ def _summary_tables(data: Any, fit: Any, model: Any) -> None:
                   f(m["max_abs_error"]), f(m["r_squared"], ".3f"), f(m["cv_rmse"]),
                   f(m["cv_fit_percent"], ".1f"))
     con.print(t)
-    if not model.is_affine:
+    sel = model.extra["identification"].get("selection")
+    if sel:
+        st = Table(title=f"model selection ({sel['folds']}-fold CV, the same folds for every "
+                         f"kind): {sel['criterion']}", title_justify="left")
+        for col in ("kind", "model", "CV RMS", "CV median", "s", "chosen"):
+            st.add_column(col, justify="left" if col in ("kind", "model") else "right")
+        for c in sel["candidates"]:
+            b_ = c.get("basis")
+            desc = ("Eq. 5 (the paper's model)" if c["kind"] == "affine" else
+                    ("mean Eq. 5" if b_ == "affine" else
+                     f"degree {b_['degree']}, threshold "
+                     f"{'/'.join(sorted({f'{v:g}' for v in b_['threshold']}))}"))
+            if c.get("kernel"):
+                desc += f" + GP {c['kernel']}"
+            st.add_row(c["kind"], desc, f(c["cv_rms"]), f(c["cv_median"]),
+                       f(c["seconds"], ".1f"), "*" if c["chosen"] else "")
+        con.print(st)
+    if not model.basis.is_identity:
         b = model.basis
         th = "none" if b.threshold is None else \
             f"{', '.join(sorted({f'{v:g}' for v in b.threshold}))} {data.inputs[0].unit}"
@@ -79,7 +96,7 @@ def _summary_tables(data: Any, fit: Any, model: Any) -> None:
                     for i in range(len(data.outputs))])
     g.add_row("offset", *[f"{fit.offset[i]:.4g} ± {f(fit.metrics[i].offset_stderr, '.2g')}"
                           for i in range(len(data.outputs))])
-    if model.is_affine:
+    if model.kind == "affine":
         con.print(g)
     ident = model.extra["identification"]
     line = (f"condition of [{'P' if model.is_affine else 'phi(P)'}, 1]: "
@@ -131,6 +148,13 @@ def _summary_tables(data: Any, fit: Any, model: Any) -> None:
               help="Folds of the cross-validated RMSE.")
 @click.option("--seed", default=0, show_default=True, type=int,
               help="Seed of the cross-validation shuffle.")
+@click.option("--kind", "kind", default=None,
+              type=click.Choice(("affine", "basis", "gp", "auto")),
+              help="affine: the paper's model, Eq. 5 (the default unless --basis or "
+                   "--threshold asks for a basis). basis: Eq. 5 on a feature basis (see "
+                   "--basis). gp: a Gaussian process on the residuals of the better of the "
+                   "two. auto: all of them on the same cross-validation folds, the best by "
+                   "3-D tip error kept.")
 @click.option("--basis", default="affine", show_default=True,
               type=click.Choice(BASES),
               help="affine: Eq. 5 on the pressures (the paper's model). quadratic/cubic: "
@@ -147,8 +171,8 @@ def _summary_tables(data: Any, fit: Any, model: Any) -> None:
                    "(default: all).")
 @click.option("--json", "as_json", is_flag=True, help="Print the fit as JSON on stdout.")
 def command(dataset: str, output: str, outputs: str | None, folds: int, seed: int,
-            basis: str, threshold: str, transients: str | None, max_transients: int | None,
-            as_json: bool) -> None:
+            kind: str | None, basis: str, threshold: str, transients: str | None,
+            max_transients: int | None, as_json: bool) -> None:
     """Fit the quasi-static model (Eq. 5) to DATASET and write it to --output."""
     from rich.markup import escape
 
@@ -161,12 +185,13 @@ def command(dataset: str, output: str, outputs: str | None, folds: int, seed: in
     if folds < 2:
         raise InputError(f"option '--folds': must be at least 2, got {folds}")
     with flags(outputs="option '--outputs'", folds="option '--folds'", basis="option '--basis'",
-               threshold="option '--threshold'"), collect_warnings() as notes, \
+               threshold="option '--threshold'", kind="option '--kind'"), \
+            collect_warnings() as notes, \
             console.progress_callback("transfer functions") as progress:
         fitted = identify(dataset, basis, outputs=_parse_outputs(outputs), folds=folds,
                           seed=seed, threshold=_parse_threshold(threshold),
                           transients=transients, max_transients=max_transients,
-                          progress=progress)
+                          progress=progress, kind=kind)
     data, fit, model = fitted.data, fitted.fit, fitted.model
     made_from: dict[str, Any] = {"dataset": dataset}
     if transients is not None:

@@ -51,7 +51,15 @@ def _print_summary(summary: dict[str, Any], title: str,
                     f"{d['max']:.3f}", f"{100 * st['within_1mm']:.0f} %")
     con = console()
     con.print(tab)
+    unc = summary.get("uncertainty")
+    if unc:
+        con.print(f"errors within 2 predicted sigma: {100 * unc['within_2sigma']:.1f} % of "
+                  f"{unc['count']} x {len(unc['per_axis'])} axis values (" + ", ".join(
+                      f"{k} {100 * v:.0f} %" for k, v in unc["per_axis"].items())
+                  + f"); every axis within: {100 * unc['all_axes_within_2sigma']:.0f} %")
     extra = [f"{summary['targets']} targets"]
+    if summary.get("extrapolating"):
+        extra.append(f"{summary['extrapolating']} extrapolating (outside the model's data)")
     if "reachable" in summary:
         extra.append(f"{summary['reachable']} reachable, {summary['unreachable']} unreachable "
                      "(counted apart)")

@@ -51,7 +51,10 @@ from scp.errors import FitWarning, InputError, ScpWarning
 from scp.identify.dataset import IdentificationData, load_dataset
 from scp.model import Model
 
-__all__ = ["Identification", "identify", "transfer_functions"]
+__all__ = ["Identification", "KINDS", "identify", "transfer_functions"]
+
+#: The model kinds ``identify`` fits (``auto``: all of them, the best by CV kept).
+KINDS = ("affine", "basis", "gp", "auto")
 
 #: progress(done, total, what): called before each unit of work and once at the end
 Progress = Callable[[int, int, str], None]
@@ -78,6 +81,13 @@ class Identification:
         return None if sel is None else sel["candidates"]
 
     @property
+    def kinds(self) -> list[dict[str, Any]] | None:
+        """The model kinds compared on the same folds (kind gp or auto): each candidate's
+        CV RMS and median 3-D error, which was chosen (``identification.selection``)."""
+        sel = self.model.extra["identification"].get("selection")
+        return None if sel is None else sel["candidates"]
+
+    @property
     def transfer_functions(self) -> dict[str, Any] | None:
         """The Eq. 4/6 transfer-function section (None unless transients were given)."""
         return self.model.extra.get("transfer_functions")
@@ -91,7 +101,7 @@ def identify(data: IdentificationData | Any | str | os.PathLike, basis: str = "a
              outputs: list[str] | None = None, threshold: str | float = "auto",
              folds: int = 5, seed: int = 0, transients: str | os.PathLike | None = None,
              max_transients: int | None = None,
-             progress: Progress | None = None) -> Identification:
+             progress: Progress | None = None, kind: str | None = None) -> Identification:
     """Fit Eq. 5, or Eq. 5 on a feature basis, to a dataset; with ``transients`` also the
     transfer functions of Eq. 4/6.
 
@@ -101,11 +111,17 @@ def identify(data: IdentificationData | Any | str | os.PathLike, basis: str = "a
     fit the same least squares on the effective pressures above a threshold and their
     products (scp.basis), the threshold chosen by cross-validation (``auto``) or given;
     ``auto`` also chooses the degree (1-3) by cross-validation. ``folds``/``seed``: the
-    k-fold cross-validation."""
+    k-fold cross-validation.
+
+    ``kind`` ``affine`` is Eq. 5, ``basis`` the basis model of ``basis``, ``gp`` a Gaussian
+    process on the residuals of the better of the two (scp/identify/gp.py), ``auto`` all of
+    them compared on the same folds, the best by 3-D tip error kept
+    (scp/identify/selection.py). Without ``kind``: basis when ``basis`` or ``threshold``
+    asks for one, else affine (Eq. 5)."""
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ScpWarning)
-        result = _identify(data, basis, outputs, threshold, folds, seed, transients,
-                           max_transients, progress)
+        result = _identify_any(data, basis, outputs, threshold, folds, seed, transients,
+                               max_transients, progress, kind)
     notes: list[str] = []
     for w in caught:  # the model records scp's warnings (once each); the caller sees them
         if issubclass(w.category, ScpWarning):
@@ -118,14 +134,18 @@ def identify(data: IdentificationData | Any | str | os.PathLike, basis: str = "a
     return result
 
 
-def _identify(data: Any, basis: str, outputs: list[str] | None, threshold: str | float,
-              folds: int, seed: int, transients: str | os.PathLike | None,
-              max_transients: int | None, progress: Progress | None) -> Identification:
-    from scp.identify.affine import fit_affine, fit_basis, select_basis
-
+def _identify_any(data: Any, basis: str, outputs: list[str] | None, threshold: str | float,
+                  folds: int, seed: int, transients: str | os.PathLike | None,
+                  max_transients: int | None, progress: Progress | None,
+                  kind: str | None) -> Identification:
     if basis not in BASES:
         raise InputError(f"basis: {basis!r} is not one of {', '.join(BASES)}",
                          argument="basis")
+    if kind is None or (kind == "affine" and (basis != "affine" or threshold != "auto")):
+        # --basis/--threshold keep their meaning: a basis was asked for
+        kind = "affine" if basis == "affine" and threshold == "auto" else "basis"
+    if kind not in KINDS:
+        raise InputError(f"kind: {kind!r} is not one of {', '.join(KINDS)}", argument="kind")
     if isinstance(data, IdentificationData):
         if outputs is not None:
             data = data.with_outputs(outputs)
@@ -133,16 +153,62 @@ def _identify(data: Any, basis: str, outputs: list[str] | None, threshold: str |
         data = data.dataset(outputs)
     else:
         data = load_dataset(data, outputs)
+    fit, model = _identify(data, folds, seed, basis, threshold, kind)
+    if transients is not None:
+        model.extra["transfer_functions"] = transfer_functions(transients, model,
+                                                               max_transients, progress)
+    return Identification(model=model, data=data, fit=fit)
+
+
+def _input_box(data: Any) -> tuple[Any, Any]:
+    import numpy as np
+
+    lo = np.array([c.min for c in data.inputs])
+    hi = np.array([c.max for c in data.inputs])
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        lo, hi = data.P.min(axis=0), data.P.max(axis=0)
+    return lo, hi
+
+
+def _identify(data: Any, folds: int, seed: int, basis: str, threshold: str | float,
+              kind: str) -> tuple[Any, Any]:
+    import time
+
+    import numpy as np
+
+    from scp.errors import InputError
+    from scp.identify.affine import (
+        OutputMetrics,
+        fit_affine,
+        fit_basis,
+        fit_percent,
+        max_abs_error,
+        position_error_summary,
+        r_squared,
+        rmse,
+    )
+    from scp.identify.selection import (
+        data_region,
+        final_gp,
+        linear_std,
+        lsq_fit,
+        select_basis,
+        select_model,
+        single_threaded_blas,
+    )
+    from scp.model import Model
+
     names_in = [c.name for c in data.inputs]
+    names = [ch.name for ch in data.outputs]
+    lo, hi = _input_box(data)
+    t_start = time.perf_counter()
     selection = None
-    if basis == "affine" and threshold == "auto":  # Eq. 5 itself
+    model_selection = None
+    gp = None
+    if kind == "affine":  # Eq. 5 itself
         chosen = None
         fit = fit_affine(data.P, data.Y, folds=folds, seed=seed, input_names=names_in)
-    else:
-        lo = np.array([c.min for c in data.inputs])
-        hi = np.array([c.max for c in data.inputs])
-        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
-            lo, hi = data.P.min(axis=0), data.P.max(axis=0)
+    elif kind == "basis":
         if threshold != "auto" and np.any(threshold >= hi):
             raise InputError(f"threshold: {threshold:g} is not below every input's "
                              f"maximum ({np.min(hi):g})", argument="threshold")
@@ -156,27 +222,46 @@ def _identify(data: Any, basis: str, outputs: list[str] | None, threshold: str |
             fit = fit_affine(data.P, data.Y, folds=folds, seed=seed, input_names=names_in)
         else:
             fit = fit_basis(data.P, data.Y, chosen, folds=folds, seed=seed)
-    extra = _model_sections(data, fit, chosen, basis, threshold, seed, selection)
-    model = Model(data.inputs, data.outputs, fit.gain, fit.offset, extra, chosen)
-    if transients is not None:
-        model.extra["transfer_functions"] = transfer_functions(transients, model,
-                                                               max_transients, progress)
-    return Identification(model=model, data=data, fit=fit)
-
-
-def _model_sections(data: IdentificationData, fit: Any, chosen: Any, basis: str,
-                    threshold: str | float, seed: int,
-                    selection: list[dict[str, Any]] | None) -> dict[str, Any]:
-    """The model's identification, metrics, position_error, data and warnings sections."""
-    from scp.identify.affine import position_error_summary
-
+    else:  # gp or auto: every kind on the same folds
+        model_selection = select_model(data.P, data.Y, names_in, names,
+                                       [c.unit for c in data.outputs], lo, hi, kind=kind,
+                                       folds=folds, seed=seed)
+        best = model_selection.chosen
+        selection = model_selection.basis_table
+        chosen = best.basis
+        if chosen is not None and chosen.degree == 1 and np.all(
+                np.asarray(chosen.threshold) <= lo):
+            chosen = None
+        fit = (fit_affine(data.P, data.Y, folds=folds, seed=seed, input_names=names_in)
+               if chosen is None else fit_basis(data.P, data.Y, chosen, folds=folds, seed=seed))
+        if best.kind == "gp":
+            _theta, gp = final_gp(data.P, data.Y, best, lo, hi)
+            pred = fit.predict(data.P if chosen is None else chosen.features(data.P)) \
+                + gp.predict(data.P)
+            cv = best.cv
+            fit.metrics = [OutputMetrics(
+                fit_percent=fit_percent(data.Y[:, i], pred[:, i]),
+                rmse=rmse(data.Y[:, i], pred[:, i]),
+                max_abs_error=max_abs_error(data.Y[:, i], pred[:, i]),
+                r_squared=r_squared(data.Y[:, i], pred[:, i]),
+                cv_rmse=rmse(data.Y[:, i], cv[:, i]),
+                cv_fit_percent=fit_percent(data.Y[:, i], cv[:, i]),
+                gain_stderr=fit.metrics[i].gain_stderr,
+                offset_stderr=fit.metrics[i].offset_stderr) for i in range(len(names))]
+            fit.predictions, fit.cv_predictions = pred, cv
     metrics = {ch.name: fit.metrics[i].to_doc(ch.unit) for i, ch in enumerate(data.outputs)}
-    names = [ch.name for ch in data.outputs]
     n_coef = len(data.inputs) if chosen is None else chosen.n_features
+    if gp is not None:
+        method = (f"Gaussian process ({gp.kernel}, ARD, shared by the outputs) on the "
+                  f"residuals of " + ("Eq. 5" if chosen is None else
+                                      f"a degree-{chosen.degree} basis model"))
+    elif chosen is None:
+        method = "ordinary least squares with an intercept (Eq. 5)"
+    else:
+        method = (f"ordinary least squares with an intercept on a degree-{chosen.degree} "
+                  f"basis of effective pressures (Eq. 5 with phi(p) for p)")
     ident: dict[str, Any] = {
-        "method": "ordinary least squares with an intercept (Eq. 5)" if chosen is None else
-                  f"ordinary least squares with an intercept on a degree-{chosen.degree} "
-                  f"basis of effective pressures (Eq. 5 with phi(p) for p)",
+        "method": method,
         "condition": _finite_or_none(fit.condition),
         "condition_scaled": _finite_or_none(fit.condition_scaled),
         "residual_dof": int(data.n_configurations - n_coef - 1),
@@ -185,9 +270,32 @@ def _model_sections(data: IdentificationData, fit: Any, chosen: Any, basis: str,
     }
     if selection is not None:
         ident["basis_selection"] = {
-            "requested": basis, "threshold": threshold,
+            "requested": basis if kind == "basis" else "auto", "threshold": threshold,
             "criterion": "mean normalised cross-validated squared error over outputs",
             "candidates": selection}
+    if model_selection is not None:
+        ident["selection"] = {
+            "requested": kind, "chosen": model_selection.chosen.kind,
+            "criterion": model_selection.criterion,
+            "folds": folds, "seed": seed,
+            "note": "every candidate on the same folds; the basis candidate's degree and "
+                    "thresholds and the GP's hyperparameters were chosen on all folds, so "
+                    "their CV errors are slightly optimistic",
+            "candidates": model_selection.table()}
+    # the predictive std of an affine/basis model, calibrated on its held-out residuals
+    unc = None
+    if fit.cv_predictions is not None:
+        F = data.P if chosen is None else chosen.features(data.P)
+        with single_threaded_blas():
+            if gp is None:
+                unc = linear_std(F, data.Y, lsq_fit(F, data.Y), fit.cv_predictions)
+            else:  # the mean's coefficient std (the GP's std is calibrated on its own)
+                unc = linear_std(F, data.Y, lsq_fit(F, data.Y), None)
+    if gp is not None:
+        from scp.identify.gp import gp_section_fit
+
+        ident["gp"] = gp_section_fit(model_selection.chosen.hyper, gp.n_train,
+                                     data.n_configurations)
     extra: dict[str, Any] = {"identification": ident, "metrics": metrics}
     pos_idx = [names.index(n) for n in ("x", "y", "z") if n in names]
     if len(pos_idx) == 3 and len({data.outputs[i].unit for i in pos_idx}) == 1:
@@ -210,7 +318,10 @@ def _model_sections(data: IdentificationData, fit: Any, chosen: Any, basis: str,
         if data.meta.get(key) is not None:
             extra["data"][key] = data.meta[key]
     extra["warnings"] = []  # filled by identify with the warnings issued on the way
-    return extra
+    ident["seconds"] = round(time.perf_counter() - t_start, 2)
+    model = Model(data.inputs, data.outputs, fit.gain, fit.offset, extra, chosen, gp, unc,
+                  data_region(data.P))
+    return fit, model
 
 
 def transfer_functions(transients: str | os.PathLike, model: Model,
