@@ -17,7 +17,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +25,10 @@ import yaml
 
 from scp import __version__
 from scp.errors import InputError
+
+#: the largest magnitude of any number read from a file (far beyond any physical quantity
+#: scp reads in its units: kPa, mm, s, Hz; keeps arithmetic away from overflow)
+MAX_MAGNITUDE = 1e12
 
 #: Current version of every artefact kind scp writes.
 SCHEMA_VERSIONS: dict[str, int] = {
@@ -49,6 +53,113 @@ try:  # the C loader is several times faster; fall back to pure Python
 except AttributeError:  # pragma: no cover - depends on the PyYAML build
     _Loader = yaml.SafeLoader
     _Dumper = yaml.SafeDumper
+
+
+# ---------------------------------------------------------------- plain YAML
+#: aliases (``*name``) a YAML file may use; scp never writes one, a hand-written file may
+ALIAS_BUDGET = 64
+#: nodes that aliases may add to a document when expanded (a "billion laughs" stops here)
+EXPANSION_BUDGET = 100_000
+
+_CORE_TAGS = frozenset(f"tag:yaml.org,2002:{t}"
+                       for t in ("null", "bool", "int", "float", "str", "seq", "map"))
+#: YAML 1.1 resolvers that are not plain data: timestamps (read as the string written),
+#: merge keys ``<<`` and the ``=`` value key (read as plain string keys)
+_DROPPED_RESOLVERS = frozenset(f"tag:yaml.org,2002:{t}" for t in ("timestamp", "merge", "value"))
+
+
+class PlainYAMLError(yaml.constructor.ConstructorError):
+    """A YAML construct scp does not read (a tag, a duplicate key, an alias bomb)."""
+
+
+class PlainLoader(_Loader):
+    """The one YAML loader of every scp reader: ``yaml.SafeLoader`` (its C build when
+    available) restricted to plain data.
+
+    Refused: any tag outside the core schema (``!!binary``, ``!!set``, ``!!timestamp``,
+    ``!!omap``, ``!!pairs``, application tags), duplicate mapping keys, keys that are not
+    strings, numbers, booleans or null, recursive aliases, more than :data:`ALIAS_BUDGET`
+    aliases or aliases that expand the document by more than :data:`EXPANSION_BUDGET` nodes.
+    Unquoted dates and times are read as strings, ``<<`` as an ordinary key.
+    """
+
+    yaml_implicit_resolvers = {
+        first: [(tag, rx) for tag, rx in resolvers if tag not in _DROPPED_RESOLVERS]
+        for first, resolvers in _Loader.yaml_implicit_resolvers.items()
+    }
+
+    def construct_document(self, node: Any) -> Any:
+        _check_expansion(node)
+        return super().construct_document(node)
+
+    def construct_object(self, node: Any, deep: bool = False) -> Any:
+        if node.tag not in _CORE_TAGS:
+            tag = node.tag.replace("tag:yaml.org,2002:", "!!")
+            raise PlainYAMLError(None, None, f"tag {tag!r} is not plain YAML "
+                                 "(scp reads strings, numbers, booleans, null, lists "
+                                 "and mappings)", node.start_mark)
+        return super().construct_object(node, deep=deep)
+
+    def construct_mapping(self, node: Any, deep: bool = False) -> Any:
+        seen: dict[Any, int] = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=True)
+            if not isinstance(key, (str, int, float, bool)) and key is not None:
+                raise PlainYAMLError(None, None, f"a mapping key must be a string or a "
+                                     f"number, got a {type(key).__name__}",
+                                     key_node.start_mark)
+            if key in seen:
+                raise PlainYAMLError(None, None, f"key {key!r} appears twice (first at line "
+                                     f"{seen[key] + 1})", key_node.start_mark)
+            seen[key] = key_node.start_mark.line
+        return super().construct_mapping(node, deep=deep)
+
+
+def _check_expansion(root: Any) -> None:
+    """Refuse recursive aliases and alias expansion past the budgets (iteratively: a deep
+    document cannot exhaust the stack here)."""
+    size: dict[int, int] = {}
+    reached: set[int] = set()
+    aliases = 0
+    stack: list[tuple[Any, bool]] = [(root, False)]
+    on_path: set[int] = set()
+    literal = 0
+    while stack:
+        node, done = stack.pop()
+        key = id(node)
+        kids = _children(node)
+        if done:
+            on_path.discard(key)
+            size[key] = 1 + sum(size[id(k)] for k in kids)
+            continue
+        if key in reached:
+            if key in on_path:
+                raise PlainYAMLError(None, None, "a recursive alias is not plain YAML",
+                                     node.start_mark)
+            aliases += 1
+            if aliases > ALIAS_BUDGET:
+                raise PlainYAMLError(None, None, f"more than {ALIAS_BUDGET} aliases",
+                                     node.start_mark)
+            continue
+        reached.add(key)
+        literal += 1
+        on_path.add(key)
+        stack.append((node, True))
+        stack.extend((k, False) for k in reversed(kids))
+    # expanded size of the tree (a shared node counts each time it is reached)
+    expanded = size[id(root)]
+    if expanded - literal > EXPANSION_BUDGET:
+        raise PlainYAMLError(None, None, f"aliases expand the document to {expanded} nodes "
+                             f"(more than {EXPANSION_BUDGET} beyond the {literal} written)",
+                             root.start_mark)
+
+
+def _children(node: Any) -> list[Any]:
+    if isinstance(node, yaml.SequenceNode):
+        return list(node.value)
+    if isinstance(node, yaml.MappingNode):
+        return [n for pair in node.value for n in pair]
+    return []
 
 
 def schema_tag(kind: str, version: int | None = None) -> str:
@@ -144,6 +255,7 @@ def write_yaml(
     inputs: Mapping[str, str | os.PathLike] | None = None,
 ) -> dict[str, Any]:
     """Write a YAML artefact atomically; return the document written."""
+    check_output(path, kind, inputs)
     doc = header(kind, inputs)
     doc.update(body)
     text = dump_yaml_text(doc)
@@ -163,13 +275,32 @@ def load_yaml_file(path: str | os.PathLike) -> Any:
         raise InputError(f"{path}: is a folder, not a file") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise InputError(f"{path}: cannot read: {exc}") from None
+    return parse_yaml_text(text, path)
+
+
+def parse_yaml_text(text: str, path: str | os.PathLike = "<yaml>") -> Any:
+    """Parse plain YAML (:class:`PlainLoader`); any problem is one line naming ``path``."""
     try:
-        return yaml.load(text, Loader=_Loader)
+        return yaml.load(text, Loader=PlainLoader)
+    except PlainYAMLError as exc:
+        mark = exc.problem_mark
+        where = f"line {mark.line + 1}: " if mark is not None else ""
+        raise InputError(f"{path}: {where}{exc.problem}") from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark is not None else ""
-        problem = getattr(exc, "problem", None) or "invalid YAML"
+        problem = " ".join(str(getattr(exc, "problem", None) or "invalid YAML").split())
         raise InputError(f"{path}: not valid YAML{where}: {problem}") from None
+    except (ValueError, OverflowError) as exc:  # e.g. an integer past Python's digit limit
+        raise InputError(f"{path}: not valid YAML: {_one_line(exc)}") from None
+    except RecursionError:
+        raise InputError(f"{path}: not valid YAML: nested too deeply") from None
+
+
+def _one_line(exc: BaseException, limit: int = 200) -> str:
+    """An exception's message on one line (pyarrow's run to dozens), cut at ``limit``."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def check_schema(path: str | os.PathLike, found: Any, kind: str) -> int:
@@ -211,16 +342,68 @@ def field(doc: Mapping[str, Any], key: str, path: str | os.PathLike, where: str 
     return doc[key]
 
 
-def as_float(value: Any, path: str | os.PathLike, name: str, *, finite: bool = True) -> float:
-    if isinstance(value, bool):
-        raise InputError(f"{path}: field '{name}' must be a number, got {value!r}")
+def as_float(value: Any, path: str | os.PathLike, name: str, *, finite: bool = True,
+             lo: float | None = None, hi: float | None = None) -> float:
+    """A number from a file: an int or float (not a boolean, not a string such as
+    ``'550'``), finite unless ``finite=False``, within ``[lo, hi]`` when given and never
+    beyond :data:`MAX_MAGNITUDE` (a 400-digit integer is refused, not an OverflowError)."""
+    import numbers
+
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise InputError(f"{path}: field '{name}' must be a number, got {_short(value)}")
     try:
         out = float(value)
-    except (TypeError, ValueError):
-        raise InputError(f"{path}: field '{name}' must be a number, got {value!r}") from None
-    if finite and not math.isfinite(out):
-        raise InputError(f"{path}: field '{name}' must be finite, got {value!r}")
+    except (OverflowError, ValueError):
+        raise InputError(f"{path}: field '{name}' is out of range, got {_short(value)}") from None
+    if math.isnan(out) or (finite and not math.isfinite(out)):
+        raise InputError(f"{path}: field '{name}' must be finite, got {_short(value)}")
+    if math.isfinite(out) and abs(out) > MAX_MAGNITUDE:
+        raise InputError(f"{path}: field '{name}' is out of range (|value| above "
+                         f"{MAX_MAGNITUDE:g}), got {_short(value)}")
+    if (lo is not None and out < lo) or (hi is not None and out > hi):
+        raise InputError(f"{path}: field '{name}' must be within {_interval(lo, hi)}, "
+                         f"got {_short(value)}")
     return out
+
+
+def as_int(value: Any, path: str | os.PathLike, name: str, *, lo: int | None = None,
+           hi: int | None = None) -> int:
+    """An integer from a file (not a boolean, a float or a string), within ``[lo, hi]``."""
+    import numbers
+
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise InputError(f"{path}: field '{name}' must be an integer, got {_short(value)}")
+    out = int(value)
+    if (lo is not None and out < lo) or (hi is not None and out > hi):
+        raise InputError(f"{path}: field '{name}' must be within {_interval(lo, hi)}, "
+                         f"got {_short(value)}")
+    return out
+
+
+def _interval(lo: float | None, hi: float | None) -> str:
+    return f"[{'-inf' if lo is None else f'{lo:g}'}, {'inf' if hi is None else f'{hi:g}'}]"
+
+
+def _short(value: Any, limit: int = 40) -> str:
+    """``repr`` of a value from a file, cut short (a 400-digit number stays one short line)."""
+    if isinstance(value, int) and not isinstance(value, bool) and abs(value) > 10 ** 30:
+        return f"an integer of {len(str(abs(value)))} digits"
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def check_keys(doc: Mapping[str, Any], known: Iterable[str], path: str | os.PathLike,
+               where: str = "") -> None:
+    """Refuse a key of ``doc`` not in ``known``, naming the nearest known key."""
+    import difflib
+
+    known = list(known)
+    for key in doc:
+        if key not in known:
+            close = difflib.get_close_matches(str(key), known, n=1, cutoff=0.6)
+            hint = f" (did you mean '{where}{close[0]}'?)" if close else (
+                f" (known: {', '.join(known)})" if len(known) <= 12 else "")
+            raise InputError(f"{path}: field '{where}{key}' is unknown{hint}")
 
 
 # ---------------------------------------------------------------- Parquet
@@ -237,6 +420,7 @@ def write_parquet(
     import pyarrow as pa
     import pyarrow.parquet as pq
 
+    check_output(path, kind, inputs)
     doc = header(kind, inputs)
     if meta:
         doc.update(_plain(dict(meta)))
@@ -260,14 +444,19 @@ def read_parquet_meta(path: str | os.PathLike) -> dict[str, Any]:
     try:
         schema = pq.read_schema(path)
     except Exception as exc:  # pyarrow raises several types for a bad file
-        raise InputError(f"{path}: not a readable Parquet file ({type(exc).__name__})") from None
+        raise InputError(f"{path}: not a readable Parquet file ({type(exc).__name__}: "
+                         f"{_one_line(exc)})") from None
     raw = (schema.metadata or {}).get(b"scp")
     if raw is None:
         raise InputError(f"{path}: Parquet file has no scp metadata (field 'schema' missing)")
     try:
-        return json.loads(raw)
-    except json.JSONDecodeError:
+        meta = json.loads(raw)
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError, ValueError):
         raise InputError(f"{path}: scp metadata is not valid JSON") from None
+    if not isinstance(meta, dict):
+        raise InputError(f"{path}: scp metadata must be a mapping with 'schema', got "
+                         f"{type(meta).__name__ if meta is not None else 'null'}")
+    return meta
 
 
 def read_parquet(path: str | os.PathLike, kind: str) -> tuple[Any, dict[str, Any]]:
@@ -279,7 +468,8 @@ def read_parquet(path: str | os.PathLike, kind: str) -> tuple[Any, dict[str, Any
     try:
         frame = pq.read_table(path).to_pandas()
     except Exception as exc:
-        raise InputError(f"{path}: cannot read table ({type(exc).__name__}: {exc})") from None
+        raise InputError(f"{path}: cannot read table ({type(exc).__name__}: "
+                         f"{_one_line(exc)})") from None
     return frame, meta
 
 
@@ -299,3 +489,76 @@ def artefact_kind(path: str | os.PathLike) -> str:
     if not isinstance(doc, dict) or "schema" not in doc:
         raise InputError(f"{path}: field 'schema' is missing")
     return str(doc["schema"])
+
+
+# ---------------------------------------------------------------- outputs
+#: the write policy of the running command: its input files (never written over) and
+#: whether ``--force`` allows replacing an existing file of another kind
+_POLICY: dict[str, Any] = {"inputs": {}, "force": False}
+
+
+def reset_write_policy(inputs: Mapping[str, Any] | None = None, force: bool = False) -> None:
+    """Set the files the running command reads (``{role: path}``: no write may replace one)
+    and whether an existing output of another kind may be replaced (the CLI's ``--force``).
+    """
+    _POLICY["inputs"] = {k: v for k, v in (inputs or {}).items() if v is not None}
+    _POLICY["force"] = bool(force)
+
+
+def set_force(force: bool) -> None:
+    _POLICY["force"] = bool(force)
+
+
+def _same_file(a: Path, b: str | os.PathLike) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:  # one of them does not exist (or cannot be stat'ed): not the same file
+        return False
+
+
+def existing_kind(path: str | os.PathLike) -> str | None:
+    """``scp.<kind>`` of an existing file if it is an scp artefact, else None (cheap: the
+    Parquet footer, or the first lines of a YAML file)."""
+    import re
+
+    path = Path(path)
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(4096)
+    except OSError:
+        return None
+    if head.startswith(b"PAR1"):
+        try:
+            found = read_parquet_meta(path).get("schema")
+        except InputError:
+            return None
+    else:
+        m = re.search(rb"^schema:\s*['\"]?(scp\.[A-Za-z0-9_.-]+)/", head, re.MULTILINE)
+        found = m.group(1).decode() + "/" if m else None
+    return str(found).partition("/")[0] if found else None
+
+
+def check_output(path: str | os.PathLike, kind: str | None,
+                 inputs: Mapping[str, Any] | None = None, force: bool | None = None,
+                 flag: str = "--force") -> None:
+    """Refuse to write ``path`` when it is one of the command's inputs (the same file,
+    compared by inode, so links and ``./`` spellings are caught), and, unless ``force``,
+    when it exists as something other than a ``kind`` artefact (another kind of artefact,
+    or a file scp did not write). ``kind`` None checks the inputs only."""
+    path = Path(path)
+    roles = dict(_POLICY["inputs"])
+    roles.update({k: v for k, v in (inputs or {}).items() if v is not None})
+    for role, other in roles.items():
+        if _same_file(path, other):
+            raise InputError(f"{path}: is also the {role} this command reads; write the "
+                             "output to another path")
+    if path.is_dir():
+        raise InputError(f"{path}: is a folder, not a file")
+    force = _POLICY["force"] if force is None else force
+    if kind is None or force or not path.exists():
+        return
+    found = existing_kind(path)
+    if found != f"scp.{kind}":
+        what = f"a {found} artefact" if found else "a file that is not an scp artefact"
+        raise InputError(f"{path}: exists and is {what}, not scp.{kind}; add {flag} to "
+                         "replace it")

@@ -38,13 +38,50 @@ class LazyGroup(click.Group):
     def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
         if name not in COMMANDS or not _module_exists(COMMANDS[name][0]):
             return None
-        return importlib.import_module(COMMANDS[name][0]).command
+        module = importlib.import_module(COMMANDS[name][0])
+        return _guard_outputs(module.command, getattr(module, "OUTPUTS", {"output": None}))
 
     def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
         rows = [(n, COMMANDS[n][1]) for n in self.list_commands(ctx)]
         if rows:
             with formatter.section("Commands"):
                 formatter.write_dl(rows)
+
+
+def _guard_outputs(cmd: click.Command, outputs: dict[str, str | None]) -> click.Command:
+    """One mechanism for every command that writes: before the command runs, its outputs
+    (the parameters named in the module's ``OUTPUTS``, kind or None; default ``output``)
+    are checked against every file parameter it reads (no output may be one of its inputs)
+    and against what already exists there (another kind of file is replaced only with
+    ``--force``); the inputs stay protected for every later write of the command
+    (scp.artefacts.check_output)."""
+    if getattr(cmd, "_scp_guarded", False) or not any(p.name in outputs for p in cmd.params):
+        return cmd
+    from scp import artefacts
+
+    cmd.params.append(click.Option(
+        ["--force"], is_flag=True, expose_value=False, is_eager=True,
+        callback=lambda ctx, param, value: artefacts.set_force(value),
+        help="Replace an existing output file of another kind (never one of the inputs)."))
+    callback = cmd.callback
+    files = [p.name for p in cmd.params if isinstance(p.type, click.Path) and p.name]
+
+    def guarded(**kwargs: object) -> object:
+        force = artefacts._POLICY["force"]
+        inputs = {n.removesuffix("_path").replace("_", " "): kwargs[n] for n in files
+                  if n not in outputs and isinstance(kwargs.get(n), str)}
+        artefacts.reset_write_policy(inputs, force)
+        outs = {n: kwargs[n] for n in outputs if isinstance(kwargs.get(n), str)}
+        for n, path in outs.items():
+            artefacts.check_output(path, outputs[n])
+            for m, other in outs.items():
+                if m < n and os.path.abspath(other) == os.path.abspath(path):
+                    raise click.UsageError(f"--{n} and --{m} are the same file ({path})")
+        return callback(**kwargs) if callback is not None else None
+
+    cmd.callback = guarded
+    cmd._scp_guarded = True  # type: ignore[attr-defined]
+    return cmd
 
 
 def _module_exists(module: str) -> bool:
@@ -73,6 +110,9 @@ def _debug_requested(argv: list[str]) -> bool:
 def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = _debug_requested(argv)
+    from scp.artefacts import reset_write_policy
+
+    reset_write_policy()
     try:
         rc = cli.main(args=argv, prog_name="scp", standalone_mode=False)
     except ScpError as exc:

@@ -25,6 +25,9 @@ from scp.errors import InputError
 from scp.rig.base import POSE_FIELDS
 from scp.rig.config import load_rig_config, open_rig
 
+#: the outputs this command writes, by parameter (scp.cli checks them against its inputs)
+OUTPUTS = {"output": "calibration"}
+
 
 @click.command("calibrate")
 @click.option("--rig", "rig_path", default="configs/rigs/sim.yaml", show_default=True,

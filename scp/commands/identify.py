@@ -41,6 +41,9 @@ from typing import Any
 
 import click
 
+#: the outputs this command writes, by parameter (scp.cli checks them against its inputs)
+OUTPUTS = {"output": "model"}
+
 
 def _parse_outputs(value: str | None) -> list[str] | None:
     if value is None:

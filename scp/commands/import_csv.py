@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import click
 
+#: the outputs this command writes, by parameter (scp.cli checks them against its inputs)
+OUTPUTS = {"output": "dataset"}
+
 
 @click.command("import-csv")
 @click.argument("csv_file", type=click.Path(dir_okay=False, path_type=str))

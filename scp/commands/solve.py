@@ -15,6 +15,9 @@ import numpy as np
 
 from scp.errors import InputError, Unreachable
 
+#: the outputs this command writes, by parameter (scp.cli checks them against its inputs)
+OUTPUTS = {"output": None}  # solution (YAML) or solutions (Parquet)
+
 
 def _fmt(v: float) -> str:
     return f"{v:.3f}"

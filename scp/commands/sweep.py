@@ -21,6 +21,9 @@ import numpy as np
 
 from scp.errors import InputError, RigFault
 
+#: the outputs this command writes, by parameter (scp.cli checks them against its inputs)
+OUTPUTS = {"output": "dataset", "transients": "transients"}
+
 #: seed offset per resumed run, so a resumed simulator draws fresh noise
 _RUN_SEED_STRIDE = 1_000_003
 

@@ -21,6 +21,9 @@ import numpy as np
 
 from scp.errors import InputError
 
+#: the outputs this command writes, by parameter (scp.cli checks them against its inputs)
+OUTPUTS = {"output": "validation"}
+
 
 def _siblings(output: str) -> tuple[Path, Path, Path]:
     out = Path(output)
