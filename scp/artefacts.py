@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import re
 from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -87,6 +88,14 @@ class PlainLoader(_Loader):
         first: [(tag, rx) for tag, rx in resolvers if tag not in _DROPPED_RESOLVERS]
         for first, resolvers in _Loader.yaml_implicit_resolvers.items()
     }
+
+
+# YAML 1.2 floats as well as YAML 1.1's: PyYAML reads ``2.5e6`` and ``1e-3`` (no dot, or
+# no exponent sign) as strings, which a reader of numbers would then refuse
+_FLOAT_12 = re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$")
+for _first in "-+0123456789.":
+    PlainLoader.yaml_implicit_resolvers.setdefault(_first, []).insert(
+        0, ("tag:yaml.org,2002:float", _FLOAT_12))
 
     def construct_document(self, node: Any) -> Any:
         _check_expansion(node)
@@ -202,30 +211,116 @@ def header(kind: str, inputs: Mapping[str, str | os.PathLike] | None = None) -> 
     }
 
 
+#: renames deferred by :func:`written_together` (None when no group is open)
+_GROUP: list[tuple[Path, Path, Any]] | None = None
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; rename it over ``path`` only on success."""
+    """Yield a temporary path ``.NAME.*.tmp`` beside ``path``; rename it over ``path`` only
+    on success (inside :func:`written_together`, when the whole group has succeeded).
+
+    The temporary file is flock'ed while it exists, so orphans that a killed writer left
+    (their lock died with it) are removed by the next write of ``path`` and a live
+    writer's file never is."""
     path = Path(path)
     parent = path.parent if str(path.parent) else Path(".")
     if not parent.exists():
         raise InputError(f"{path}: output folder {parent} does not exist")
     if not parent.is_dir():
         raise InputError(f"{path}: {parent} is a file, not a folder")
-    import tempfile
-
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=parent)
-    os.close(fd)
-    tmp_path = Path(tmp)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp_path, 0o666 & ~umask)  # mkstemp makes 0600; artefacts are ordinary files
+    clean_orphans(path)
+    tmp_path, lock = _locked_temp(path, parent)
     try:
         yield tmp_path
+        if _GROUP is not None:
+            _GROUP.append((tmp_path, path, lock))
+            return
         os.replace(tmp_path, path)
+        lock.close()
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
+        lock.close()
         raise
+
+
+def _locked_temp(path: Path, parent: Path) -> tuple[Path, Any]:
+    import fcntl
+    import tempfile
+
+    while True:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=parent)
+        lock = os.fdopen(fd, "rb")
+        fcntl.flock(lock.fileno(), fcntl.LOCK_EX)
+        if os.fstat(lock.fileno()).st_nlink:  # not removed as an orphan before the lock
+            break
+        lock.close()
+    os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; artefacts are ordinary files
+    return Path(tmp), lock
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def clean_orphans(path: str | os.PathLike) -> list[Path]:
+    """Remove the temporary files ``.NAME.*.tmp`` a killed writer of ``path`` left behind
+    (those no live writer holds locked); return them."""
+    import fcntl
+
+    path = Path(path)
+    parent = path.parent if str(path.parent) else Path(".")
+    removed = []
+    for tmp in parent.glob(f".{path.name}.*.tmp"):
+        if not tmp.is_file():
+            continue
+        try:
+            fh = open(tmp, "rb")  # noqa: SIM115
+        except OSError:
+            continue
+        with fh:
+            try:
+                fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                continue  # a live writer's
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
+                removed.append(tmp)
+    return removed
+
+
+@contextlib.contextmanager
+def written_together() -> Iterator[None]:
+    """Make the artefacts written inside appear together: each is written to its temporary
+    file as usual, and only when all have been written are they renamed into place (the
+    first written last, so it is there only if the others are). If any write fails (a full
+    disk) none appears; a kill can only fall between two renames."""
+    global _GROUP
+    if _GROUP is not None:  # nested: the outer group renames
+        yield
+        return
+    _GROUP = group = []
+    try:
+        yield
+    except BaseException:
+        _GROUP = None
+        for tmp, _, lock in group:
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
+            lock.close()
+        raise
+    _GROUP = None
+    try:
+        for tmp, path, _ in reversed(group):
+            os.replace(tmp, path)
+    finally:
+        for tmp, _, lock in group:
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
+            lock.close()
 
 
 def _plain(obj: Any) -> Any:

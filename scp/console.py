@@ -28,7 +28,9 @@ def info(message: str) -> None:
 
 
 def warn(message: str) -> None:
-    console().print(f"[yellow]warning:[/yellow] {message}")
+    """A warning; never word-wrapped (a command in it must stay pasteable), whatever the
+    width rich assumes when stderr is not a terminal."""
+    console().print(f"[yellow]warning:[/yellow] {message}", soft_wrap=True)
 
 
 def emit_json(obj: Any) -> None:

@@ -32,3 +32,9 @@ class Unreachable(ScpError):
     """A target the model cannot reach (reported as a fault only under --strict)."""
 
     exit_code = 3
+
+
+class StorageError(ScpError):
+    """An output could not be written (a full disk, a permission): exit status 1."""
+
+    exit_code = 1

@@ -19,7 +19,7 @@ from typing import Any
 import click
 import numpy as np
 
-from scp.errors import InputError, RigFault
+from scp.errors import InputError, RigFault, StorageError
 
 #: the outputs this command writes, by parameter (scp.cli checks them against its inputs)
 OUTPUTS = {"output": "dataset", "transients": "transients"}
@@ -42,7 +42,8 @@ def _resume_command(args: dict[str, Any]) -> str:
 def _check_header(jdir: Path, header: dict[str, Any], expect: dict[str, Any]) -> None:
     for key, label in (("plan_sha256", "plan"), ("rig_sha256", "rig config"),
                        ("calibration_sha256", "calibration"), ("seed", "seed"),
-                       ("schedule_sha256", "schedule"), ("transients", "--transients setting")):
+                       ("schedule_sha256", "schedule"), ("transients", "--transients setting"),
+                       ("configs", "set of configurations")):
         if header.get(key) != expect[key]:
             raise InputError(
                 f"{jdir}: this journal was made with a different {label} "
@@ -56,16 +57,11 @@ def run_sweep(rig: str, calibration: str | None, plan: str, output: str,
               rig_overrides: dict[str, Any] | None = None) -> dict[str, Any]:
     """The whole ``scp sweep`` (returns the JSON summary). See the module docstring."""
     from scp import console
+    from scp.acquire.aggregate import plan_summary
+    from scp.acquire.journal import Journal, journal_dir, schedule_hash
     from scp.acquire.plan import format_duration, load_plan, order_passes, schedule
-    from scp.acquire.sweep import (
-        Journal,
-        SweepRunner,
-        journal_dir,
-        plan_summary,
-        resolve_settle,
-        schedule_hash,
-    )
-    from scp.rig.config import load_rig_config, open_rig
+    from scp.acquire.runner import resolve_settle
+    from scp.rig.config import load_rig_config
 
     pl = load_plan(plan)
     cfg = load_rig_config(rig)
@@ -95,9 +91,8 @@ def run_sweep(rig: str, calibration: str | None, plan: str, output: str,
     if dry_run:
         done = 0
         if resume and (jdir / "header.json").exists():
-            j = Journal.open_existing(jdir)
+            j = _open_journal(jdir, read_only=True)   # --dry-run reads, never writes
             done = len(j.done_ids())
-            j.close()
         summary["trials_done"] = done
         con = console.console()
         from rich.table import Table
@@ -134,16 +129,26 @@ def run_sweep(rig: str, calibration: str | None, plan: str, output: str,
         if not tpath.parent.exists():
             raise InputError(f"{tpath}: output folder {tpath.parent} does not exist")
     assert cal is not None
+    from scp.artefacts import check_output
+
+    inputs = {"plan": plan, "rig": rig, "calibration": calibration}
+    check_output(out_path, "dataset", inputs)
+    if transients is not None:
+        check_output(transients, "transients", inputs)
     expect = {"plan_sha256": pl.sha256, "rig_sha256": cfg.sha256,
               "calibration_sha256": _sha(calibration), "seed": seed,
               "schedule_sha256": schedule_hash(configs, sched),
-              "transients": transients is not None}
+              "transients": transients is not None, "configs": configs.tolist()}
     if (jdir / "header.json").exists():
         if not resume:
             raise InputError(f"{jdir}: a sweep journal already exists; add --resume to continue "
                              "it, or delete it to start again")
-        journal = Journal.open_existing(jdir)
-        _check_header(jdir, journal.header, expect)
+        journal = _open_journal(jdir)
+        try:
+            _check_header(jdir, journal.header, expect)
+        except BaseException:
+            journal.close()
+            raise
     else:
         if jdir.exists():
             raise InputError(f"{jdir}: exists but is not a sweep journal; remove it")
@@ -152,12 +157,49 @@ def run_sweep(rig: str, calibration: str | None, plan: str, output: str,
                        "rig_identity": cfg.identity, "actuators": cfg.actuators,
                        "sensors": cfg.sensors, "repeats": pl.repeats,
                        "n_trials": total, "n_passes": len(sched),
-                       "settle": settle.__dict__,
-                       "configs": configs.tolist()})
+                       "settle": settle.__dict__})
         journal = Journal.create(jdir, header)
 
     args = {"rig": rig, "calibration": calibration, "plan": plan, "output": output,
             "transients": transients, "seed": seed if seed != pl.seed else None}
+    try:
+        return _run_and_write(journal, jdir, args, pl, cfg, cal, settle, configs, sched,
+                              summary, rig_overrides, show_progress)
+    except OSError as exc:  # a full disk, a permission: one line naming the file
+        where = exc.filename or jdir
+        raise StorageError(f"{where}: {(exc.strerror or str(exc)).lower()}; every finished "
+                           f"trial is in {jdir}; free space and resume with: "
+                           f"{_resume_command(args)}") from None
+    finally:
+        journal.close()
+
+
+def _open_journal(jdir: Path, read_only: bool = False) -> Any:
+    """Open a journal, saying what was repaired (a torn last line) as a warning."""
+    import warnings
+
+    from scp import console
+    from scp.acquire.journal import Journal
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        j = Journal.open_existing(jdir, read_only=read_only)
+    for w in caught:
+        console.warn(str(w.message))
+    return j
+
+
+def _run_and_write(journal: Any, jdir: Path, args: dict[str, Any], pl: Any, cfg: Any,
+                   cal: Any, settle: Any, configs: np.ndarray, sched: Any,
+                   summary: dict[str, Any], rig_overrides: dict[str, Any] | None,
+                   show_progress: bool | None) -> dict[str, Any]:
+    from scp import console
+    from scp.acquire.plan import format_duration
+    from scp.acquire.runner import SweepRunner
+    from scp.rig.config import open_rig
+
+    seed, total = summary["seed"], summary["trials"]
+    transients, out_path = args["transients"], Path(args["output"])
     done = journal.done_ids()
     run = journal.n_runs()
     trep = pl.transient_repeats
@@ -206,28 +248,27 @@ def run_sweep(rig: str, calibration: str | None, plan: str, output: str,
             interrupted = exc
         except RigFault as exc:
             interrupted = exc
-        finally:
-            journal.close()
         if interrupted is not None:
+            journal.close()
+            from rich.markup import escape
+
             n_done = len(journal.done_ids())
-            console.warn(f"stopped after {n_done} of {total} trials; the rig was vented and "
-                         f"every finished trial is in {jdir}. Resume with:\n  "
-                         f"{_resume_command(args)}")
+            console.warn(escape(f"stopped after {n_done} of {total} trials; the rig was vented "
+                                f"and every finished trial is in {jdir}. Resume with:\n  "
+                                f"{_resume_command(args)}"))
             raise interrupted
-    else:
-        journal.close()
 
     # ------------------------------------------------------------ aggregate
-    from scp.acquire.sweep import aggregate_trials, dataset_frame, transients_frame
-    from scp.artefacts import write_parquet
+    from scp.acquire.aggregate import aggregate_trials, dataset_frame, transients_frame
+    from scp.artefacts import write_parquet, written_together
 
-    journal = Journal.open_existing(jdir)
+    journal.sync()
     trials = journal.trials()
     agg = aggregate_trials(configs, trials, len(cfg.sensors), pl.outliers)
     frame = dataset_frame(agg, cfg.actuators, cfg.sensors)
     rig_time = float(sum(r["duration_s"] for r in journal.records
                          if r.get("type") in ("trial", "vent")))
-    inputs = {"plan": plan, "rig": rig, "calibration": calibration}
+    inputs = {"plan": args["plan"], "rig": args["rig"], "calibration": args["calibration"]}
     meta = {
         "inputs": [{"name": a, "unit": "kPa", "min": float(cfg.p_min[i]),
                     "max": float(cfg.p_max[i])} for i, a in enumerate(cfg.actuators)],
@@ -240,13 +281,13 @@ def run_sweep(rig: str, calibration: str | None, plan: str, output: str,
                   "rig_time_s": rig_time, "runs": journal.n_runs(),
                   "settle": settle.__dict__, "outliers": pl.outliers.__dict__},
     }
-    write_parquet(out_path, "dataset", frame, inputs=inputs, meta=meta)
-    if transients is not None:
-        tf = transients_frame(journal, cfg.actuators)
-        write_parquet(transients, "transients", tf, inputs=inputs,
-                      meta={"inputs": meta["inputs"], "tip_sensor": cfg.sensors[-1],
-                            "rig": cfg.identity})
-    journal.close()
+    with written_together():   # the dataset and its transients appear together, or neither
+        write_parquet(out_path, "dataset", frame, inputs=inputs, meta=meta)
+        if transients is not None:
+            tf = transients_frame(journal, cfg.actuators)
+            write_parquet(transients, "transients", tf, inputs=inputs,
+                          meta={"inputs": meta["inputs"], "tip_sensor": cfg.sensors[-1],
+                                "rig": cfg.identity})
     wall = time.perf_counter() - wall0
     summary.update({
         "output": str(out_path), "transients": transients, "journal": str(jdir),
