@@ -90,13 +90,6 @@ class PlainLoader(_Loader):
     }
 
 
-# YAML 1.2 floats as well as YAML 1.1's: PyYAML reads ``2.5e6`` and ``1e-3`` (no dot, or
-# no exponent sign) as strings, which a reader of numbers would then refuse
-_FLOAT_12 = re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$")
-for _first in "-+0123456789.":
-    PlainLoader.yaml_implicit_resolvers.setdefault(_first, []).insert(
-        0, ("tag:yaml.org,2002:float", _FLOAT_12))
-
     def construct_document(self, node: Any) -> Any:
         _check_expansion(node)
         return super().construct_document(node)
@@ -122,6 +115,14 @@ for _first in "-+0123456789.":
                                      f"{seen[key] + 1})", key_node.start_mark)
             seen[key] = key_node.start_mark.line
         return super().construct_mapping(node, deep=deep)
+
+
+# YAML 1.2 floats as well as YAML 1.1's: PyYAML reads ``2.5e6`` and ``1e-3`` (no dot, or
+# no exponent sign) as strings, which a reader of numbers would then refuse
+_FLOAT_12 = re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$")
+for _first in "-+0123456789.":
+    PlainLoader.yaml_implicit_resolvers.setdefault(_first, []).insert(
+        0, ("tag:yaml.org,2002:float", _FLOAT_12))
 
 
 def _check_expansion(root: Any) -> None:
@@ -459,6 +460,25 @@ def as_float(value: Any, path: str | os.PathLike, name: str, *, finite: bool = T
         raise InputError(f"{path}: field '{name}' must be within {_interval(lo, hi)}, "
                          f"got {_short(value)}")
     return out
+
+
+def as_numbers(value: Any, path: str | os.PathLike, name: str, *, finite: bool = True) -> Any:
+    """A (nested) list of numbers from a file as a float array, each element checked as
+    :func:`as_float` checks one (so ``true``, ``'550'`` and a 400-digit integer are refused,
+    naming the element); a ragged nesting is refused too."""
+    import numpy as np
+
+    def conv(v: Any, where: str) -> Any:
+        if isinstance(v, list):
+            return [conv(x, f"{where}[{i}]") for i, x in enumerate(v)]
+        return as_float(v, path, where, finite=finite)
+
+    data = conv(value, name)
+    try:
+        return np.array(data, dtype=float)
+    except ValueError:
+        raise InputError(f"{path}: field '{name}' is a ragged list (rows of different "
+                         "lengths)") from None
 
 
 def as_int(value: Any, path: str | os.PathLike, name: str, *, lo: int | None = None,

@@ -84,18 +84,21 @@ class Calibration:
                     value = [0.0] * 6
                 if not isinstance(value, list) or len(value) != 6:
                     raise InputError(f"{path}: field '{where}.{key}' must be a list of 6 numbers")
-                vecs.append([as_float(v, path, f"{where}.{key}[{i}]")
+                vecs.append([as_float(v, path, f"{where}.{key}[{i}]",
+                                      lo=0.0 if key == "std" else None)
                              for i, v in enumerate(value)])
             n = entry.get("samples")
-            if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n < 10 ** 12:
                 raise InputError(f"{path}: field '{where}.samples' must be a positive integer")
             names.append(str(name))
             mean.append(vecs[0])
             std.append(vecs[1])
             drift.append(vecs[2])
             count.append(n)
-        duration = as_float(doc.get("duration_s", math.nan), path, "duration_s")
-        rate = as_float(doc.get("rate_hz", math.nan), path, "rate_hz")
+        duration = as_float(doc.get("duration_s", math.nan), path, "duration_s", lo=0.0)
+        rate = as_float(doc.get("rate_hz", math.nan), path, "rate_hz", lo=0.0)
+        if rate <= 0:
+            raise InputError(f"{path}: field 'rate_hz' must be positive, got {rate:g}")
         return cls(rig=dict(rig), sensors=names, mean=np.array(mean), std=np.array(std),
                    drift_per_s=np.array(drift), samples=np.array(count), duration_s=duration,
                    rate_hz=rate, path=path, doc=doc)

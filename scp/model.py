@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from scp.artefacts import as_float, read_yaml, write_yaml
+from scp.artefacts import as_float, as_numbers, check_keys, read_yaml, write_yaml
 from scp.basis import Basis
 from scp.errors import InputError
 
@@ -139,6 +139,9 @@ class Model:
 
 _CORE_KEYS = {"schema", "scp_version", "created", "made_from", "inputs", "outputs", "gain",
               "offset", "kind", "basis"}
+#: the sections ``scp identify`` adds (kept verbatim in Model.extra), and a free-text note
+MODEL_SECTIONS = ("identification", "metrics", "position_error", "data", "warnings",
+                  "transfer_functions", "note")
 KINDS = ("affine", "basis")
 
 
@@ -181,10 +184,10 @@ def parse_channels(doc: Any, path: str | os.PathLike, key: str, bounds: bool,
 
 
 def _matrix(value: Any, shape: tuple[int, ...], path: Path, key: str) -> np.ndarray:
-    try:
-        arr = np.array(value, dtype=float)
-    except (TypeError, ValueError):
-        raise InputError(f"{path}: field '{key}' must be numbers") from None
+    if not isinstance(value, list):
+        raise InputError(f"{path}: field '{key}' must be a list of numbers, got "
+                         f"{type(value).__name__ if value is not None else 'nothing'}")
+    arr = as_numbers(value, path, key)
     if arr.shape != shape:
         raise InputError(f"{path}: field '{key}' has shape {list(arr.shape)}, "
                          f"expected {list(shape)} (outputs x inputs, or x features)"
@@ -197,6 +200,7 @@ def _matrix(value: Any, shape: tuple[int, ...], path: Path, key: str) -> np.ndar
 
 def model_from_doc(doc: dict[str, Any], path: str | os.PathLike = "<model>") -> Model:
     path = Path(path)
+    check_keys(doc, [*sorted(_CORE_KEYS), *MODEL_SECTIONS], path)
     kind = doc.get("kind", "affine")
     if kind not in KINDS:
         raise InputError(f"{path}: field 'kind' is {kind!r}; this scp reads "

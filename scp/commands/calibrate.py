@@ -26,7 +26,7 @@ from scp.rig.base import POSE_FIELDS
 from scp.rig.config import load_rig_config, open_rig
 
 #: the outputs this command writes, by parameter (scp.cli checks them against its inputs)
-OUTPUTS = {"output": "calibration"}
+OUTPUTS = {"out_path": "calibration"}
 
 
 @click.command("calibrate")

@@ -46,16 +46,31 @@ def command(path: str, as_json: bool) -> None:
     if as_json:
         from scp.console import emit_json
 
-        emit_json(info)
+        emit_json(_json_safe(info))
         return
     from scp.console import console
 
     con = console()
     con.print(f"[bold]{path}[/bold]: {info.get('schema')} (scp {info.get('scp_version')}, "
               f"created {info.get('created')})")
-    for role, src in (info.get("made_from") or {}).items():
+    made_from = info.get("made_from") or {}
+    for role, src in (made_from.items() if isinstance(made_from, dict) else []):
+        src = src if isinstance(src, dict) else {"path": src}
         con.print(f"  made from {role}: {src.get('path')} (sha256 {str(src.get('sha256'))[:12]}…)")
     if "rows" in info:
         con.print(f"  {info['rows']} rows; columns: {', '.join(info['columns'])}")
     else:
         con.print(f"  fields: {', '.join(info['fields'])}")
+
+
+def _json_safe(obj: Any) -> Any:
+    """Metadata as strict JSON: a non-finite number (JSON metadata may hold one) as text."""
+    import math
+
+    if isinstance(obj, dict):
+        return {str(k): _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return str(obj)
+    return obj

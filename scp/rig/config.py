@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from scp.artefacts import as_float, read_yaml, sha256_file
+from scp.artefacts import as_float, check_keys, read_yaml, sha256_file
 from scp.errors import InputError
 from scp.rig.guard import GuardedRig
 
@@ -64,15 +64,18 @@ def _per_actuator(value: Any, n: int, path: Path, name: str) -> np.ndarray:
 def load_rig_config(path: str | os.PathLike) -> RigConfig:
     path = Path(path)
     doc = read_yaml(path, "rig")
+    check_keys(doc, ["schema", "scp_version", "created", "made_from", "name", "kind",
+                     "actuators", "sensors", *RIG_KINDS], path)
     name = doc.get("name")
     if not isinstance(name, str) or not name:
         raise InputError(f"{path}: field 'name' must be a non-empty string")
     kind = doc.get("kind", "sim")
-    if kind not in RIG_KINDS:
+    if not isinstance(kind, str) or kind not in RIG_KINDS:
         raise InputError(f"{path}: field 'kind' is {kind!r}; known kinds: {', '.join(RIG_KINDS)}")
     act = doc.get("actuators")
     if not isinstance(act, dict):
         raise InputError(f"{path}: field 'actuators' must be a mapping with 'names'")
+    check_keys(act, ["names", "min_kpa", "max_kpa", "hardware_max_kpa"], path, "actuators.")
     names = act.get("names")
     if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
         raise InputError(f"{path}: field 'actuators.names' must be a list of names")
@@ -92,6 +95,8 @@ def load_rig_config(path: str | os.PathLike) -> RigConfig:
     sensors = doc.get("sensors", ["tip1", "tip2"])
     if not isinstance(sensors, list) or not sensors or not all(isinstance(s, str) for s in sensors):
         raise InputError(f"{path}: field 'sensors' must be a list of names")
+    if len(set(sensors)) != len(sensors):
+        raise InputError(f"{path}: field 'sensors' has duplicates")
     section = doc.get(kind) or {}
     if not isinstance(section, dict):
         raise InputError(f"{path}: field '{kind}' must be a mapping")
