@@ -59,20 +59,32 @@ def _column_for(columns: list[str], ch: Channel, path: Path) -> str:
 
 
 def _finite_matrix(rows: list[list[Any]], path: Path, outputs: list[Channel],
-                   label: str = "row") -> np.ndarray:
+                   label: str = "row", text: bool = False) -> np.ndarray:
+    """The targets as floats. Only CSV cells (``text``) may be strings; a boolean, a
+    string in YAML or Parquet, a number too large for a float, or a non-finite value is
+    refused naming the row and field."""
+    import numbers
+
+    from scp.artefacts import MAX_MAGNITUDE
+
     out = np.empty((len(rows), len(outputs)))
     for i, row in enumerate(rows):
         for j, (ch, v) in enumerate(zip(outputs, row, strict=True)):
-            if isinstance(v, bool):
-                v = None
+            where = f"{path}: {label} {i + 1}, field '{ch.name}'"
+            shown = repr(v) if len(repr(v)) <= 40 else repr(v)[:37] + "..."
+            if isinstance(v, bool) or not (isinstance(v, numbers.Real)
+                                           or (text and isinstance(v, str))):
+                raise InputError(f"{where}: {shown} is not a number")
             try:
                 f = float(v)
             except (TypeError, ValueError):
-                raise InputError(f"{path}: {label} {i + 1}, field '{ch.name}': {v!r} is not a "
-                                 "number") from None
+                raise InputError(f"{where}: {shown} is not a number") from None
+            except OverflowError:
+                raise InputError(f"{where}: {shown} is out of range") from None
             if not math.isfinite(f):
-                raise InputError(f"{path}: {label} {i + 1}, field '{ch.name}': {v!r} is not "
-                                 "finite")
+                raise InputError(f"{where}: {shown} is not finite")
+            if abs(f) > MAX_MAGNITUDE:
+                raise InputError(f"{where}: {shown} is out of range")
             out[i, j] = f
     return out
 
@@ -140,7 +152,7 @@ def _from_csv(path: Path, outputs: list[Channel]) -> tuple[np.ndarray, list[str]
         names.append(r[name_col].strip() if name_col is not None else f"t{i + 1}")
     if not rows:
         raise InputError(f"{path}: no targets (only a header)")
-    return _finite_matrix(rows, path, outputs, "line"), names
+    return _finite_matrix(rows, path, outputs, "line", text=True), names
 
 
 def _from_parquet(path: Path, outputs: list[Channel]) -> tuple[np.ndarray, list[str]]:

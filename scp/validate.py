@@ -155,10 +155,10 @@ def measure_targets(rig: Any, zero: Callable[[np.ndarray], np.ndarray], settle: 
 def error_stats(err: np.ndarray, axis_names: list[str]) -> dict[str, Any]:
     """mean, RMS, 95th percentile and max of |error| per axis and in 3-D, and the share of
     targets within 1 (output unit) in 3-D."""
-    err = np.asarray(err, dtype=float).reshape(len(err), -1)
     out: dict[str, Any] = {"count": int(len(err))}
     if len(err) == 0:
         return out
+    err = np.asarray(err, dtype=float).reshape(len(err), -1)
     mag = np.linalg.norm(err, axis=1)
 
     def stats(v: np.ndarray) -> dict[str, float]:
@@ -174,18 +174,24 @@ def error_stats(err: np.ndarray, axis_names: list[str]) -> dict[str, Any]:
 
 def summarise(target: np.ndarray, predicted: np.ndarray, measured: np.ndarray,
               truth: np.ndarray | None, reachable: np.ndarray, settled: np.ndarray,
-              axis_names: list[str]) -> dict[str, Any]:
-    """The validation summary: errors over reachable, settled targets; the rest counted."""
-    use = reachable & settled
+              axis_names: list[str], commanded: np.ndarray | None = None) -> dict[str, Any]:
+    """The validation summary: errors over reachable, settled targets; the rest counted.
+
+    commanded: the targets whose pressures were commanded (default all); an unreachable
+    target is commanded only on request (at its closest reachable point), and its error is
+    summarised apart."""
+    commanded = np.ones(len(target), bool) if commanded is None else np.asarray(commanded)
+    use = reachable & settled & commanded
     summary: dict[str, Any] = {
         "targets": int(len(target)),
         "reachable": int(reachable.sum()),
         "unreachable": int((~reachable).sum()),
-        "unsettled": int((~settled).sum()),
+        "unsettled": int((~settled & commanded).sum()),
         "error": error_stats(measured[use] - target[use], axis_names),
     }
     if (~reachable).any():
-        ur = ~reachable & settled
+        ur = ~reachable & settled & commanded
+        summary["unreachable_measured"] = int((~reachable & commanded).sum())
         summary["unreachable_error"] = error_stats(measured[ur] - target[ur], axis_names)
     if truth is not None:
         summary["truth_error"] = error_stats(truth[use] - target[use], axis_names)

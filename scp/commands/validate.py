@@ -31,7 +31,12 @@ def _siblings(output: str) -> tuple[Path, Path, Path]:
         raise InputError(f"-o {output}: the validation table is a .parquet file")
     if not out.parent.exists():
         raise InputError(f"-o {output}: folder {out.parent} does not exist")
-    return out, out.with_suffix(".yaml"), out.with_suffix(".png")
+    from scp.artefacts import check_output
+
+    yaml_path, png_path = out.with_suffix(".yaml"), out.with_suffix(".png")
+    check_output(yaml_path, "validation-summary")   # never over an input, checked up front
+    check_output(png_path, None)
+    return out, yaml_path, png_path
 
 
 def _print_summary(summary: dict[str, Any], title: str,
@@ -57,8 +62,10 @@ def _print_summary(summary: dict[str, Any], title: str,
     con.print(tab)
     extra = [f"{summary['targets']} targets"]
     if "reachable" in summary:
+        apart = ("counted apart" if summary.get("unreachable_measured", 0)
+                 or not summary["unreachable"] else "reported, not commanded")
         extra.append(f"{summary['reachable']} reachable, {summary['unreachable']} unreachable "
-                     "(counted apart)")
+                     f"({apart})")
     if summary.get("unsettled"):
         extra.append(f"{summary['unsettled']} never settled (left out)")
     con.print("; ".join(extra))
@@ -121,8 +128,13 @@ def run_validation(rig: str, calibration: str, model_path: str, output: str,
                    targets: str | None = None, random_n: int | None = None,
                    grid: str | None = None, grid_size: int = 7, at: float | None = None,
                    seed: int | None = None, mode: str = "least-norm", plan: str | None = None,
-                   plot: bool = True, show_progress: bool | None = None) -> dict[str, Any]:
-    """The whole ``scp validate`` on a rig; returns the summary."""
+                   plot: bool = True, show_progress: bool | None = None,
+                   closest: bool = False) -> dict[str, Any]:
+    """The whole ``scp validate`` on a rig; returns the summary.
+
+    A target the model cannot reach is reported and not commanded, unless ``closest``: then
+    it is measured at its closest reachable point (its error counted apart). With no
+    reachable target and no ``closest`` nothing moves: an InputError."""
     import pandas as pd
 
     from scp import console
@@ -166,6 +178,13 @@ def run_validation(rig: str, calibration: str, model_path: str, output: str,
     from scp.commands.solve import solve_many
 
     sol = solve_many(solver, T, mode, show_progress=not model.is_affine)
+    commanded = np.ones(len(T), bool) if closest else np.asarray(sol.reachable, bool)
+    if not commanded.any():
+        raise InputError(
+            f"{targets or 'targets'}: none of the {len(T)} targets is reachable by "
+            f"{model_path} (the nearest is {float(np.min(sol.residual)):.3g} mm from its "
+            "closest reachable point); nothing was commanded. Add --closest to measure each "
+            "at its closest reachable point")
     settle = load_plan(plan).settle if plan else SettleSpec()
     tip_only = None if settle.sensors == "all" else np.array([len(cfg.sensors) - 1])
     settle = resolve_settle(settle, cal.std, cal.rate_hz, tip_only)
@@ -178,25 +197,30 @@ def run_validation(rig: str, calibration: str, model_path: str, output: str,
     con = console.console()
     wall0 = time.perf_counter()
     with console.progress(show_progress) as prog:
-        task = prog.add_task("validating", total=len(T), status="")
+        which = np.flatnonzero(commanded)
+        task = prog.add_task("validating", total=len(which), status="")
 
         def on_target(i: int, res: Any) -> None:
             err = "" if res.measured is None else (
-                f"last error {np.linalg.norm(res.measured - T[i]):.2f} mm")
+                f"last error {np.linalg.norm(res.measured - T[which[i]]):.2f} mm")
             prog.update(task, advance=1, status=err)
 
         with open_rig(cfg, **overrides) as grig:
-            results = measure_targets(grig, cal.zero, settle, sol.pressures, out_idx, on_target)
+            results = measure_targets(grig, cal.zero, settle, sol.pressures[commanded],
+                                      out_idx, on_target)
+    results = _spread(results, commanded)
     wall = time.perf_counter() - wall0
 
     m = len(model.outputs)
     measured = np.array([r.measured if r.measured is not None else np.full(m, np.nan)
                          for r in results])
     settled = np.array([r.settled for r in results])
-    has_truth = all(r.truth is not None for r in results)
-    truth = np.array([r.truth for r in results]) if has_truth else None
+    has_truth = any(r.truth is not None for r in results)
+    truth = (np.array([r.truth if r.truth is not None else np.full(m, np.nan)
+                       for r in results]) if has_truth else None)
     axis = [ch.name for ch in model.outputs]
-    summary = summarise(T, sol.predicted, measured, truth, sol.reachable, settled, axis)
+    summary = summarise(T, sol.predicted, measured, truth, sol.reachable, settled, axis,
+                        commanded)
     summary.update({"kind": "rig", "rig": cfg.name, "mode": mode, "wall_s": round(wall, 2),
                     "grid_dropped_unreachable": dropped,
                     "targets_source": targets or (f"random {random_n} (seed {seed0})"
@@ -227,6 +251,15 @@ def run_validation(rig: str, calibration: str, model_path: str, output: str,
     return summary
 
 
+def _spread(results: list[Any], commanded: np.ndarray) -> list[Any]:
+    """Results of the commanded targets, back in target order (an uncommanded one: nothing
+    measured, not settled)."""
+    from scp.validate import TargetResult
+
+    it = iter(results)
+    return [next(it) if c else TargetResult(None, False, None, None) for c in commanded]
+
+
 @click.command("validate")
 @click.option("--rig", "rig", type=click.Path(dir_okay=False), help="Rig config YAML.")
 @click.option("--calibration", type=click.Path(dir_okay=False),
@@ -249,10 +282,12 @@ def run_validation(rig: str, calibration: str, model_path: str, output: str,
 @click.option("--seed", type=int, help="Seed of the simulated rig and of random targets.")
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False),
               help="validation.parquet (summary .yaml and report .png beside it).")
+@click.option("--closest", is_flag=True,
+              help="Also measure unreachable targets, at their closest reachable point.")
 @click.option("--no-plot", is_flag=True, help="Skip the PNG report.")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON on stdout.")
 def command(rig, calibration, model_path, targets, random_n, grid, grid_size, at, dataset, plan,
-            mode, seed, output, no_plot, as_json):
+            mode, seed, output, closest, no_plot, as_json):
     """Validate a model: solve, command, measure, and report the error per target."""
     if dataset is not None:
         if rig or calibration or targets or random_n or grid:
@@ -265,7 +300,7 @@ def command(rig, calibration, model_path, targets, random_n, grid, grid_size, at
                          "check)")
     summary = run_validation(rig, calibration, model_path, output, targets, random_n, grid,
                              grid_size, at, seed, mode, plan, not no_plot,
-                             None if not as_json else None)
+                             None if not as_json else None, closest)
     if as_json:
         from scp.console import emit_json
 
