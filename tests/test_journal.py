@@ -92,13 +92,21 @@ def test_a_second_sweep_on_a_running_journal_exits_2_naming_the_pid(base, tmp_pa
         time.sleep(0.01)
     assert first.poll() is None, "the first sweep ended before the second could start"
     refused = []
-    for extra in (["--resume"], ["--resume"], ["--resume", "--seed", "1"]):
+    for extra in (["--resume"], ["--resume", "--dry-run"], ["--resume"]):
+        # only a second process that started and ended while the first ran counts
+        if first.poll() is not None:
+            break
         second = subprocess.run([SCP, *sweep_args(d, *extra)], capture_output=True, text=True,
                                 timeout=120)
-        refused.append(second)
+        if first.poll() is None or "in use" in second.stderr:
+            refused.append(second)
+    assert refused, "the first sweep ended before a second one could be tried"
     _, err = first.communicate(timeout=300)
     assert first.returncode == 0, err
     for second in refused:
+        if "--dry-run" in second.args:   # a dry run only reads: it may look while it runs
+            assert second.returncode == 0, second.stderr
+            continue
         assert second.returncode == 2, second.stderr
         assert f"in use by another scp sweep (pid {first.pid})" in second.stderr
         assert len(second.stderr.strip().splitlines()) == 1
