@@ -33,13 +33,14 @@ $(OUT):
 $(OUT)/calibration.yaml: $(RIG) | setup $(OUT)
 	$(SCP) calibrate --rig $(RIG) --seed $(SEED) -o $@
 
-# an interrupted sweep leaves its journal: the next `make sweep` resumes it
-$(OUT)/dataset.parquet: $(OUT)/calibration.yaml $(PLAN) $(RIG)
+# an interrupted sweep leaves its journal: the next `make sweep` resumes it. The dataset and
+# its transients are one grouped target (made together; either missing reruns the sweep)
+$(OUT)/dataset.parquet $(OUT)/transients.parquet &: $(OUT)/calibration.yaml $(PLAN) $(RIG)
 	$(SCP) sweep --rig $(RIG) --calibration $(OUT)/calibration.yaml --plan $(PLAN) \
-		--seed $(SEED) --transients $(OUT)/transients.parquet -o $@ \
-		$$(test -d $@.journal && echo --resume)
+		--seed $(SEED) --transients $(OUT)/transients.parquet -o $(OUT)/dataset.parquet \
+		$$(test -d $(OUT)/dataset.parquet.journal && echo --resume)
 
-$(OUT)/model.yaml: $(OUT)/dataset.parquet
+$(OUT)/model.yaml: $(OUT)/dataset.parquet $(OUT)/transients.parquet
 	$(SCP) identify $(OUT)/dataset.parquet --basis $(BASIS) \
 		--transients $(OUT)/transients.parquet -o $@
 

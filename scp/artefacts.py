@@ -585,7 +585,36 @@ def read_parquet(path: str | os.PathLike, kind: str) -> tuple[Any, dict[str, Any
     except Exception as exc:
         raise InputError(f"{path}: cannot read table ({type(exc).__name__}: "
                          f"{_one_line(exc)})") from None
+    if kind in _NUMERIC_TABLES:
+        check_numeric_columns(frame, path, skip=_NUMERIC_TABLES[kind])
     return frame, meta
+
+
+#: kinds whose every column is a number (but those named), checked on reading
+_NUMERIC_TABLES: dict[str, tuple[str, ...]] = {"transients": ("settled",)}
+
+
+def check_numeric_columns(frame: Any, path: str | os.PathLike,
+                          skip: Iterable[str] = ()) -> None:
+    """Every column (but ``skip``) holds numbers (not booleans or text) whose finite values
+    are within :data:`MAX_MAGNITUDE`; else one line naming the column."""
+    import numpy as np
+
+    skip = set(skip)
+    for col in frame.columns:
+        if col in skip:
+            continue
+        kind = frame[col].dtype.kind
+        if kind not in "iuf":
+            what = {"b": "booleans", "O": "text", "U": "text", "S": "bytes"}.get(kind,
+                                                                                 "others")
+            raise InputError(f"{path}: column '{col}' must hold numbers, it holds {what}")
+        vals = frame[col].to_numpy(dtype=float)
+        big = np.isfinite(vals) & (np.abs(vals) > MAX_MAGNITUDE)
+        if big.any():
+            row = int(np.argmax(big))
+            raise InputError(f"{path}: column '{col}' row {row + 1}: {vals[row]:g} is out of "
+                             f"range (|value| above {MAX_MAGNITUDE:g})")
 
 
 def require_columns(frame: Any, columns: list[str], path: str | os.PathLike) -> None:
