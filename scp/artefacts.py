@@ -452,7 +452,7 @@ def as_float(value: Any, path: str | os.PathLike, name: str, *, finite: bool = T
     except (OverflowError, ValueError):
         raise InputError(f"{path}: field '{name}' is out of range, got {_short(value)}") from None
     if math.isnan(out) or (finite and not math.isfinite(out)):
-        raise InputError(f"{path}: field '{name}' must be finite, got {_short(value)}")
+        raise InputError(f"{path}: field '{name}' is not finite, got {_short(value)}")
     if math.isfinite(out) and abs(out) > MAX_MAGNITUDE:
         raise InputError(f"{path}: field '{name}' is out of range (|value| above "
                          f"{MAX_MAGNITUDE:g}), got {_short(value)}")

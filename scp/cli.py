@@ -103,6 +103,12 @@ def cli(ctx: click.Context, debug: bool) -> None:
     ctx.obj = {"debug": debug}
 
 
+def _one_line(message: object) -> str:
+    """Every error is one line: a library's multi-line message (pyarrow's run to 50 lines)
+    is joined."""
+    return " ".join(str(message).split())
+
+
 def _debug_requested(argv: list[str]) -> bool:
     return "--debug" in argv or os.environ.get("SCP_DEBUG", "") not in ("", "0")
 
@@ -118,7 +124,7 @@ def main(argv: list[str] | None = None) -> None:
     except ScpError as exc:
         if debug:
             raise
-        click.echo(f"scp: error: {exc}", err=True)
+        click.echo(f"scp: error: {_one_line(exc)}", err=True)
         sys.exit(exc.exit_code)
     except click.exceptions.Abort:
         click.echo("scp: interrupted", err=True)
@@ -135,12 +141,12 @@ def main(argv: list[str] | None = None) -> None:
         if debug:
             raise
         where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
-        click.echo(f"scp: error: {where}{exc.strerror or exc}", err=True)
+        click.echo(f"scp: error: {where}{_one_line(exc.strerror or exc)}", err=True)
         sys.exit(1)
     except Exception as exc:  # a bug: one line, the traceback on request
         if debug:
             raise
-        click.echo(f"scp: internal error: {type(exc).__name__}: {exc} "
+        click.echo(f"scp: internal error: {type(exc).__name__}: {_one_line(exc)} "
                    "(run with --debug for the traceback)", err=True)
         sys.exit(1)
     sys.exit(rc if isinstance(rc, int) else 0)

@@ -326,7 +326,8 @@ def test_on_the_simulated_rig_a_basis_model_validates_far_better_than_eq5(tmp_pa
     for name in ("affine", "basis"):
         out = d / f"v-{name}.parquet"
         r = scp("validate", "--rig", rig, "--calibration", d / "cal.yaml", "--model",
-                d / f"{name}.yaml", "--targets", d / "t.csv", "--seed", 2, "-o", out, "--json")
+                d / f"{name}.yaml", "--targets", d / "t.csv", "--seed", 2, "-o", out, "--json",
+                "--closest")  # the affine model cannot reach some: measure them too
         rms[name] = json.loads(r.stdout)["error"]["3d"]["rms"]
         frame = pd.read_parquet(out)
         assert frame["settled"].all()
