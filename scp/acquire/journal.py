@@ -45,7 +45,7 @@ import numpy as np
 from scp import __version__
 from scp.acquire.plan import ScheduledTrial
 from scp.artefacts import now_iso
-from scp.errors import InputError
+from scp.errors import InputError, ScpWarning
 
 JOURNAL_SCHEMA = "scp.journal/1"
 TR_COLS = 7  # t_s + six tip pose values
@@ -53,7 +53,7 @@ FSYNC_EVERY_S = 5.0
 LOCK_NAME = "lock"
 
 
-class JournalWarning(UserWarning):
+class JournalWarning(ScpWarning):
     """Something the journal repaired on opening (a torn last line)."""
 
 
