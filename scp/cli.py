@@ -69,9 +69,9 @@ def _guard_outputs(cmd: click.Command, outputs: dict[str, str | None]) -> click.
     def guarded(**kwargs: object) -> object:
         force = artefacts._POLICY["force"]
         inputs = {n.removesuffix("_path").replace("_", " "): kwargs[n] for n in files
-                  if n not in outputs and isinstance(kwargs.get(n), str)}
+                  if n not in outputs and isinstance(kwargs.get(n), (str, os.PathLike))}
         artefacts.reset_write_policy(inputs, force)
-        outs = {n: kwargs[n] for n in outputs if isinstance(kwargs.get(n), str)}
+        outs = {n: kwargs[n] for n in outputs if isinstance(kwargs.get(n), (str, os.PathLike))}
         for n, path in outs.items():
             artefacts.check_output(path, outputs[n])
             for m, other in outs.items():

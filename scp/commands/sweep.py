@@ -97,16 +97,13 @@ def _run(rig: str, calibration: str | None, plan: str, output: str, transients: 
     args = {"rig": rig, "calibration": calibration, "plan": plan, "output": output,
             "transients": transients,
             "seed": seed if seed is not None and seed != pl.seed else None}
+    notes: list[str] = []
     try:
         with flags(calibration="--calibration", dry_run="--dry-run", transients="--transients",
                    resume="--resume"), collect_warnings() as notes, \
                 console.progress_callback(f"sweep {pl.name}", transient=False) as bar:
-            try:
-                result = sweep(rig, calibration, pl, output, transients=transients or False,
-                               resume=resume, seed=seed, progress=bar)
-            finally:
-                for note in notes:   # e.g. a torn last journal line, discarded
-                    console.warn(escape(note))
+            result = sweep(rig, calibration, pl, output, transients=transients or False,
+                           resume=resume, seed=seed, progress=bar)
     except StorageError as exc:      # a full disk: the file, then how to resume
         raise StorageError(f"{exc}; free space and resume with: {_resume_command(args)}"
                            ) from None
@@ -118,6 +115,9 @@ def _run(rig: str, calibration: str | None, plan: str, output: str, transients: 
                                 f"the rig was vented and every finished trial is in {jdir}. "
                                 f"Resume with:\n  {_resume_command(args)}"))
         raise
+    finally:
+        for note in notes:   # e.g. a torn last journal line, discarded
+            console.warn(escape(note))
     return result.summary
 
 
