@@ -163,9 +163,10 @@ def test_cli_refusals_exit_1_and_write_nothing(tmp_path, tracker, message):
     assert not out.exists()
     assert leftovers(tmp_path) == []
     # an existing calibration is left untouched by a refused one
-    out.write_text("previous\n")
+    previous = "schema: scp.calibration/1\n# previous\n"  # (another kind needs --force)
+    out.write_text(previous)
     r = scp("calibrate", "--rig", str(cfg), "-o", str(out), "--duration", "2", cwd=tmp_path)
-    assert r.returncode == 1 and out.read_text() == "previous\n"
+    assert r.returncode == 1 and out.read_text() == previous
 
 
 def test_cli_bad_input_exits_2(tmp_path):
