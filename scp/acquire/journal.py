@@ -7,8 +7,11 @@
   ``{"type": "run", ...}`` at every start or resume, ``{"type": "vent", ...}`` per vent,
   ``{"type": "trial", "trial_id", "config_id", "pass_id", "repeat", "step", "run",
   "p", "p_prev", "t_command", "settled", "settle_time_s", "duration_s", "n_window",
-  "mean", "wstd", "tr_offset", "tr_rows"}`` per trial (``mean``/``wstd``: per sensor the
-  six window values relative to the calibration; null when unsettled).
+  "mean", "wstd", "tr_offset", "tr_rows", "tracker_fault"}`` per trial (``mean``/``wstd``:
+  per sensor the six window values relative to the calibration; null when unsettled;
+  ``tracker_fault``: the trial timed out starved of poses, see
+  :data:`scp.acquire.runner.MIN_POSE_COVERAGE`; such a record is kept but not done, the
+  sweep stops with a RigFault and resume re-runs it).
 - ``transients.bin`` -- float32 rows ``(t_s, x, y, z, roll, pitch, yaw)`` of the tip
   sensor, appended per trial before its line; the line's ``tr_offset``/``tr_rows`` say
   where its rows are.
@@ -21,7 +24,8 @@ A trial's line is its commit record: it is written with one ``write`` call after
 transient bytes, so a SIGKILL either leaves the trial complete or absent. On opening, only
 a torn *last* line (no newline: a write cut short) is discarded, and said so; any other
 line that is not a valid record (not JSON, a trial id or configuration outside the plan, a
-pressure that is not the configuration's, wrong shapes, strings for numbers, a trial twice)
+pressure that is not the configuration's, wrong shapes, strings for numbers, a trial twice
+that a tracker fault did not send back to be re-run)
 is an error naming the line. Transient bytes past the last committed trial are cut off.
 What ``write`` has handed to the kernel survives the death of the process; against power
 loss the files are fsync'd every :data:`FSYNC_EVERY_S` seconds and on exit. Opened
@@ -300,12 +304,13 @@ class Journal:
 
     # ------------------------------------------------------------ reading
     def trials(self) -> list[dict[str, Any]]:
-        """Committed trial records (each trial id once: a repeated one is refused on
-        opening)."""
-        return [r for r in self.records if r.get("type") == "trial"]
+        """Committed trial records, each trial id once; a trial a tracker fault left without
+        samples (``tracker_fault``) is not one: it is re-run on resume."""
+        return [r for r in self.records if r.get("type") == "trial"
+                and not r.get("tracker_fault")]
 
     def done_ids(self) -> set[int]:
-        return {r["trial_id"] for r in self.records if r.get("type") == "trial"}
+        return {r["trial_id"] for r in self.trials()}
 
     def n_runs(self) -> int:
         return sum(1 for r in self.records if r.get("type") == "run")
@@ -430,6 +435,9 @@ class _RecordCheck:
             return f"trial_id {tid} is beyond the plan's {self.n_trials} trials"
         if tid in self.seen:
             return f"trial {tid} is recorded twice"
+        fault = rec.get("tracker_fault", False)
+        if not isinstance(fault, bool):
+            return f"field 'tracker_fault' must be true or false, got {_short(fault)}"
         problem = (_flag(rec, "settled") or _num(rec, "duration_s", lo=0.0)
                    or _num(rec, "t_command") or _num(rec, "settle_time_s", lo=0.0,
                                                      null=not rec["settled"])
@@ -459,7 +467,8 @@ class _RecordCheck:
             problem = _matrix(value, key, self.n_sensors)
             if problem:
                 return f"trial {tid}: {problem}"
-        self.seen.add(tid)
+        if not fault:   # a tracker-fault record is re-run: its trial may come again
+            self.seen.add(tid)
         return ""
 
 

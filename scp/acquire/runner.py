@@ -25,6 +25,23 @@ import numpy as np
 from scp.acquire.journal import TR_COLS, Journal
 from scp.acquire.plan import ScheduledTrial, SettleSpec
 from scp.acquire.settle import SettleDetector, auto_derivative_window, jump_flags, window_mean
+from scp.errors import RigFault
+
+#: an unsettled trial whose poses cover less than this share of its duration was starved by
+#: the tracker, not unsettled by the arm: it is a tracker fault, and re-run on resume
+MIN_POSE_COVERAGE = 0.5
+
+
+def pose_coverage(t: np.ndarray, duration_s: float) -> float:
+    """The share of ``duration_s`` the sample times ``t`` cover at their own median spacing
+    (1 for an unbroken stream, 0.8 with a fifth of the samples lost, 0 with none)."""
+    t = np.asarray(t, dtype=float)
+    if duration_s <= 0:
+        return 1.0
+    if len(t) < 2:
+        return 0.0
+    dt = float(np.median(np.diff(t)))
+    return min(1.0, len(t) * dt / duration_s) if dt > 0 else 0.0
 
 
 @dataclass
@@ -165,8 +182,17 @@ class SweepRunner:
             "mean": None if out.mean is None else np.round(out.mean, 6).tolist(),
             "wstd": None if out.wstd is None else np.round(out.wstd, 6).tolist(),
             "tr_offset": None, "tr_rows": 0,
+            "tracker_fault": False,
         }
+        coverage = 1.0 if out.settled else pose_coverage(out.transient[:, 0], out.duration_s)
+        if coverage < MIN_POSE_COVERAGE:
+            rec["tracker_fault"] = True   # journaled (for the record), but not done
         self.journal.append(rec, out.transient if self.record_transient(tr) else None)
+        if rec["tracker_fault"]:
+            raise RigFault(
+                f"tracker fault: trial {tr.trial_id} timed out with poses for only "
+                f"{coverage:.0%} of its {out.duration_s:.1f} s; the trial will be re-run on "
+                "resume")
         st = self.stats
         st.trials_done += 1
         st.trials_unsettled += 0 if out.settled else 1

@@ -23,10 +23,18 @@ from scp.acquire.journal import (
     journal_dir,
     schedule_hash,
 )
-from scp.acquire.runner import SweepRunner, SweepStats, TrialOutcome, resolve_settle
+from scp.acquire.runner import (
+    MIN_POSE_COVERAGE,
+    SweepRunner,
+    SweepStats,
+    TrialOutcome,
+    pose_coverage,
+    resolve_settle,
+)
 
 __all__ = [
-    "FSYNC_EVERY_S", "JOURNAL_SCHEMA", "TR_COLS", "Aggregate", "Journal", "JournalWarning",
+    "FSYNC_EVERY_S", "JOURNAL_SCHEMA", "MIN_POSE_COVERAGE", "TR_COLS", "pose_coverage",
+    "Aggregate", "Journal", "JournalWarning",
     "SweepRunner", "SweepStats", "TrialOutcome", "aggregate_trials", "dataset_frame",
     "journal_dir", "plan_summary", "resolve_settle", "schedule_hash", "transients_frame",
 ]
