@@ -62,3 +62,9 @@ class DataWarning(ScpWarning):
 
 class FitWarning(ScpWarning):
     """A fit that converged poorly or chose a limit (e.g. transfer-function estimation)."""
+
+
+class StorageError(ScpError):
+    """An output could not be written (a full disk, a permission): exit status 1."""
+
+    exit_code = 1

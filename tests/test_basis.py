@@ -311,7 +311,8 @@ def test_on_the_simulated_rig_a_basis_model_validates_far_better_than_eq5(sim_de
         out = tmp_path / f"v-{name}.parquet"
         r = cli("validate", "--rig", sim_demo.rig, "--calibration", sim_demo.calibration,
                 "--model", d / f"{name}.yaml", "--targets", tmp_path / "t.csv", "--seed", 2,
-                "-o", out, "--json", check=0)
+                "-o", out, "--json", "--closest",  # the affine model cannot reach some
+                check=0)
         rms[name] = json.loads(r.stdout)["error"]["3d"]["rms"]
         frame = pd.read_parquet(out)
         assert frame["settled"].all()

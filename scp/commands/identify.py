@@ -13,6 +13,9 @@ import click
 
 from scp.basis import BASES
 
+#: the outputs this command writes, by parameter (scp.cli checks them against its inputs)
+OUTPUTS = {"output": "model"}
+
 
 def _parse_outputs(value: str | None) -> list[str] | None:
     if value is None:

@@ -20,6 +20,9 @@ import click
 from scp.commands import flags
 from scp.errors import InputError
 
+#: the outputs this command writes, by parameter (scp.cli checks them against its inputs)
+OUTPUTS = {"output": "validation"}
+
 
 def _siblings(output: str) -> tuple[Path, Path, Path]:
     out = Path(output)
@@ -27,7 +30,12 @@ def _siblings(output: str) -> tuple[Path, Path, Path]:
         raise InputError(f"-o {output}: the validation table is a .parquet file")
     if not out.parent.exists():
         raise InputError(f"-o {output}: folder {out.parent} does not exist")
-    return out, out.with_suffix(".yaml"), out.with_suffix(".png")
+    from scp.artefacts import check_output
+
+    yaml_path, png_path = out.with_suffix(".yaml"), out.with_suffix(".png")
+    check_output(yaml_path, "validation-summary")   # never over an input, checked up front
+    check_output(png_path, None)
+    return out, yaml_path, png_path
 
 
 def _print_summary(summary: dict[str, Any], title: str,
@@ -61,8 +69,10 @@ def _print_summary(summary: dict[str, Any], title: str,
     if summary.get("extrapolating"):
         extra.append(f"{summary['extrapolating']} extrapolating (outside the model's data)")
     if "reachable" in summary:
+        apart = ("counted apart" if summary.get("unreachable_measured", 0)
+                 or not summary["unreachable"] else "reported, not commanded")
         extra.append(f"{summary['reachable']} reachable, {summary['unreachable']} unreachable "
-                     "(counted apart)")
+                     f"({apart})")
     if summary.get("unsettled"):
         extra.append(f"{summary['unsettled']} never settled (left out)")
     con.print("; ".join(extra))
@@ -85,7 +95,8 @@ def _model_only(model_path: str, dataset: str, output: str, as_json: bool, plot:
 
 def _run(rig: str, calibration: str, model_path: str, output: str, targets: str | None,
          random_n: int | None, grid: str | None, grid_size: int, at: float | None,
-         seed: int | None, mode: str, plan: str | None, plot: bool) -> dict[str, Any]:
+         seed: int | None, mode: str, plan: str | None, plot: bool,
+         closest: bool = False) -> dict[str, Any]:
     from scp import console
     from scp.validate import GridTargets, RandomTargets, validate
 
@@ -98,11 +109,11 @@ def _run(rig: str, calibration: str, model_path: str, output: str, targets: str 
         RandomTargets(random_n, seed0) if random_n is not None
         else GridTargets(grid, grid_size, at, seed0))
     with flags(random="--random", grid="--grid", grid_size="--grid-size", at="--at",
-               seed="--seed"), \
+               seed="--seed", closest="--closest"), \
             console.progress_callback("solving") as solving, \
             console.progress_callback("validating", transient=False) as measuring:
         result = validate(rig, calibration, model_path, spec, mode=mode, plan=plan, seed=seed,
-                          progress=measuring, solve_progress=solving)
+                          progress=measuring, solve_progress=solving, closest=closest)
     result.save(out, yaml_path, png_path if plot else None)
     console.console().print(f"wrote {out}, {yaml_path}" + (f", {png_path}" if plot else ""))
     return result.summary
@@ -130,10 +141,12 @@ def _run(rig: str, calibration: str, model_path: str, output: str, targets: str 
 @click.option("--seed", type=int, help="Seed of the simulated rig and of random targets.")
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False),
               help="validation.parquet (summary .yaml and report .png beside it).")
+@click.option("--closest", is_flag=True,
+              help="Also measure unreachable targets, at their closest reachable point.")
 @click.option("--no-plot", is_flag=True, help="Skip the PNG report.")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON on stdout.")
 def command(rig, calibration, model_path, targets, random_n, grid, grid_size, at, dataset, plan,
-            mode, seed, output, no_plot, as_json):
+            mode, seed, output, closest, no_plot, as_json):
     """Validate a model: solve, command, measure, and report the error per target."""
     if dataset is not None:
         if rig or calibration or targets or random_n or grid:
@@ -145,7 +158,7 @@ def command(rig, calibration, model_path, targets, random_n, grid, grid_size, at
         raise InputError("--rig and --calibration are required (or --dataset for a model-only "
                          "check)")
     summary = _run(rig, calibration, model_path, output, targets, random_n, grid, grid_size, at,
-                   seed, mode, plan, not no_plot)
+                   seed, mode, plan, not no_plot, closest)
     if as_json:
         from scp.console import emit_json
 
