@@ -116,34 +116,19 @@ def measure_targets(rig: Any, zero: Callable[[np.ndarray], np.ndarray], settle: 
                     pressures: np.ndarray, out_idx: list[int],
                     on_target: Callable[[int, TargetResult], None] | None = None
                     ) -> list[TargetResult]:
-    """Command each pressure vector from a vented rig and measure the settled tip.
+    """Command each pressure vector from a vented rig and measure the settled tip
+    (:func:`scp.acquire.measure.approach`); the rig's ground truth, when it has one, beside.
 
     rig: a GuardedRig; zero: Calibration.zero; settle: a resolved SettleSpec."""
-    from scp.acquire.sweep import SweepRunner
+    from scp.acquire.measure import TruthReference, approach
 
-    # the sweep's runner, for its settle-and-average step only (no journal is written)
-    runner = SweepRunner(rig, zero, settle, pressures, journal=None)  # type: ignore[arg-type]
-    inner = rig.inner
-    truth_of = getattr(inner, "equilibrium", None)
+    truth_ref = TruthReference(rig, out_idx)
     tip = len(rig.sensors) - 1
-    zero_truth = None
-    if truth_of is not None:
-        zero_truth = np.asarray(truth_of(np.zeros(pressures.shape[1])))[tip]
     results = []
     for i, p in enumerate(pressures):
-        rig.vent()
-        t0 = rig.now()
-        runner.settle_after_command(t0, max(settle.vent_timeout_s, settle.chunk_s), 0.0)
-        rig.command(p)
-        t_cmd = rig.now()
-        out = runner.settle_after_command(t_cmd, settle.timeout_s, settle.window_s)
+        out, _ = approach(rig, zero, settle, p)
         measured = None if out.mean is None else out.mean[tip][out_idx]
-        truth = None
-        if truth_of is not None:
-            rel = np.asarray(truth_of(p))[tip] - zero_truth
-            rel[3:] = (rel[3:] + 180.0) % 360.0 - 180.0
-            truth = rel[out_idx]
-        res = TargetResult(measured, bool(out.settled), out.settle_time_s, truth)
+        res = TargetResult(measured, bool(out.settled), out.settle_time_s, truth_ref.at(p))
         results.append(res)
         if on_target is not None:
             on_target(i, res)

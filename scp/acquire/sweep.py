@@ -50,15 +50,15 @@ from typing import Any
 import numpy as np
 
 from scp import __version__
+from scp.acquire.measure import TR_COLS, Measurement, settle_and_measure
 from scp.acquire.outliers import kept_mean_std, outlier_mask
 from scp.acquire.plan import OutlierSpec, Plan, ScheduledTrial, SettleSpec
-from scp.acquire.settle import SettleDetector, auto_derivative_window, jump_flags, window_mean
+from scp.acquire.settle import auto_derivative_window
 from scp.artefacts import now_iso
 from scp.errors import InputError
 from scp.rig.base import POSE_FIELDS
 
 JOURNAL_SCHEMA = "scp.journal/1"
-TR_COLS = 7  # t_s + six tip pose values
 FSYNC_EVERY_S = 5.0
 
 
@@ -250,16 +250,8 @@ def _read_lines(path: Path) -> list[dict[str, Any]]:
 
 
 # ---------------------------------------------------------------- the runner
-@dataclass
-class TrialOutcome:
-    settled: bool
-    settle_time_s: float | None
-    duration_s: float
-    mean: np.ndarray | None          # (n_sensors, 6) zeroed
-    wstd: np.ndarray | None
-    n_window: int
-    transient: np.ndarray            # (k, 7): t since command, tip pose zeroed
-    window_jumps: int = 0            # tracker jumps in the still phase (see settle_after_command)
+#: a trial's outcome is one settle-and-measure (scp/acquire/measure.py)
+TrialOutcome = Measurement
 
 
 @dataclass
@@ -294,72 +286,14 @@ class SweepRunner:
         self.record_transient = record_transient or (lambda tr: True)
         self.on_trial = on_trial
         self.stats = SweepStats()
-        n_sensors = len(rig.sensors)
-        self.tip = n_sensors - 1
-        self.sensor_idx = None if settle.sensors == "all" else np.array([self.tip])
-
-    def _detector(self) -> SettleDetector:
-        s = self.spec
-        assert s.derivative_window_s is not None, "resolve the derivative window first"
-        return SettleDetector(s.speed_mm_s, s.rate_deg_s, s.hold_s, s.derivative_window_s,
-                              self.sensor_idx, s.jump_mm or None)
-
-    def _read(self, duration: float) -> tuple[np.ndarray, np.ndarray]:
-        blk = self.rig.read(duration)
-        self.stats.samples += len(blk)
-        return np.asarray(blk.t, dtype=float), self.zero(np.asarray(blk.pose, dtype=float))
 
     def settle_after_command(self, t_cmd: float, timeout_s: float, window_s: float
                              ) -> TrialOutcome:
-        """Read until settled (+ window) or timeout; the core of one trial (or a vent)."""
-        s = self.spec
-        det = self._detector()
-        first = min(timeout_s, max(s.chunk_s, s.derivative_window_s + s.hold_s))
-        t, z = self._read(first)
-        det.feed(t, z)
-        t_last = t[-1] if len(t) else t_cmd
-        while det.index is None and t_last - t_cmd < timeout_s:
-            t, z = self._read(min(s.chunk_s, max(timeout_s - (t_last - t_cmd), 1e-3)))
-            if len(t) == 0:
-                t_last = self.rig.now()
-                continue
-            det.feed(t, z)
-            t_last = t[-1]
-        tt, zz = det.arrays()
-        idx = det.index
-        if idx is not None and tt[idx] - t_cmd > timeout_s:
-            idx = None
-        if idx is not None and window_s > 0:
-            need = tt[idx] + window_s
-            while t_last < need - 1e-9:
-                t, z = self._read(max(need - t_last, 1e-3))
-                if len(t) == 0:
-                    break
-                det.feed(t, z)
-                t_last = t[-1]
-            tt, zz = det.arrays()
-        rel = tt - t_cmd
-        if idx is None:
-            end = len(tt)
-        else:
-            end = int(np.searchsorted(tt, tt[idx] + window_s + 1e-9, side="right"))
-        tr = np.empty((end, TR_COLS))
-        tr[:, 0] = rel[:end]
-        tr[:, 1:] = zz[:end, self.tip, :] if end else np.zeros((0, 6))
-        duration = float(t_last - t_cmd)
-        if idx is None:
-            return TrialOutcome(False, None, duration, None, None, 0, tr)
-        mean, wstd, nwin = window_mean(tt, zz, idx, window_s)
-        jumps = 0
-        if s.jump_mm:
-            # jumps anywhere in the still phase (the derivative window and hold that led to
-            # the settle point, and the averaging window): a jump episode that began before
-            # the window can last through it, with no jump step inside the window itself
-            lo = int(np.searchsorted(tt, tt[idx] - s.derivative_window_s - s.hold_s))
-            flags = jump_flags(zz[lo:end, :, 0:3], s.jump_mm)
-            jumps = int(flags[1:].any(axis=1).sum())
-        return TrialOutcome(True, float(tt[idx] - t_cmd), duration, mean, wstd, nwin, tr,
-                            jumps)
+        """Read until settled (+ window) or timeout; the core of one trial (or a vent):
+        :func:`scp.acquire.measure.settle_and_measure`."""
+        out = settle_and_measure(self.rig, self.zero, self.spec, t_cmd, timeout_s, window_s)
+        self.stats.samples += out.n_samples
+        return out
 
     def vent_and_wait(self, pass_id: int) -> None:
         s = self.spec

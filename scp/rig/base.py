@@ -1,7 +1,9 @@
 """The rig interface and the pose sample type.
 
 A rig commands N pressures, streams timestamped 6-DoF poses from each tracker sensor,
-vents, and keeps a clock (virtual for the simulator, real for hardware). Commands never
+vents, and keeps a clock (virtual for the simulator, real for hardware). A simulator also
+offers its noise-free ground truth (``Rig.ground_truth``, :class:`GroundTruth`), which
+validation and ``scp reach`` record beside the measurements. Commands never
 talk to a rig directly: they get a :class:`scp.rig.guard.GuardedRig` from
 :func:`scp.rig.config.open_rig`, which checks every pressure command.
 """
@@ -73,3 +75,26 @@ class Rig(Protocol):
 
     def close(self) -> None:
         ...
+
+    #: optional capability: the noise-free truth a simulator knows (:class:`GroundTruth`);
+    #: None, or absent, on hardware. Read it with :func:`ground_truth`, never by type.
+    ground_truth: GroundTruth | None
+
+
+class GroundTruth(Protocol):
+    """What a rig that knows its own noise-free state offers (the simulator does)."""
+
+    def equilibrium(self, pressures_kpa: Any) -> np.ndarray:
+        """Noise-free quasi-static pose on the loading branch, absolute like the tracker's
+        readings: (n_sensors, 6) for one pressure vector, (N, n_sensors, 6) for N."""
+        ...
+
+    def true_pose(self) -> np.ndarray:
+        """Noise-free pose (n_sensors, 6) now."""
+        ...
+
+
+def ground_truth(rig: Any) -> GroundTruth | None:
+    """The rig's ground truth, or None when it has none (hardware, or a rig kind that does
+    not declare it)."""
+    return getattr(rig, "ground_truth", None)

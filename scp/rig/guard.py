@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from scp.errors import InputError, RigFault, SafetyError
-from scp.rig.base import Rig, Samples
+from scp.rig.base import GroundTruth, Rig, Samples, ground_truth
 
 
 class Terminated(RigFault):
@@ -67,6 +67,11 @@ class GuardedRig:
     @property
     def identity(self) -> dict[str, Any]:
         return self._rig.identity
+
+    @property
+    def ground_truth(self) -> GroundTruth | None:
+        """The wrapped rig's ground truth (read-only; None on hardware)."""
+        return ground_truth(self._rig)
 
     @property
     def inner(self) -> Rig:

@@ -243,6 +243,12 @@ class SimRig:
 
     n_actuators = 6
 
+    @property
+    def ground_truth(self) -> SimRig:
+        """The simulator knows its noise-free state (the Rig protocol's optional
+        capability, scp/rig/base.py): :meth:`equilibrium` and :meth:`true_pose`."""
+        return self
+
     def __init__(self, params: SimParams | None = None, *, actuators: list[str] | None = None,
                  sensors: list[str] | None = None, identity: dict[str, Any] | None = None,
                  seed: int | None = None):

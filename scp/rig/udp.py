@@ -198,6 +198,9 @@ class UdpRig:
     """A rig reached over UDP (see the module docstring). Open with
     :func:`scp.rig.config.open_rig` so the guard checks commands and vents on exit."""
 
+    #: hardware knows no noise-free truth (the Rig protocol's optional capability)
+    ground_truth = None
+
     def __init__(self, cfg: Any, settings: UdpSettings):
         self.actuators = list(cfg.actuators)
         self.sensors = list(cfg.sensors)
