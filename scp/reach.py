@@ -1,0 +1,608 @@
+"""Closed-loop reach: put the tip at a target by correcting from the tracker.
+
+The paper's method is open loop (Eq. 7-16: solve the model for the pressures, command them);
+closing the loop is its stated future work. For each target:
+
+1. **Start** from the model's open-loop solution (``scp.solve.solver_for(model)``, any model
+   kind), reached hysteresis-safely (vent, wait until still, one monotone step up from zero:
+   :func:`scp.acquire.measure.approach`), settled with the sweep's detector and averaged.
+2. **Correct** from the measured error e = x* - x_measured, by one of two methods:
+
+   - ``broyden`` (default): a Gauss-Newton step in pressure space,
+     min ||J dp - e||^2 + lambda^2 ||dp||^2 subject to the pressure bounds and the trust
+     region |dp_i| <= r (scipy ``lsq_linear``), with J = dx/dp of the model at the current
+     pressures (central differences over +-``jacobian_kpa``: :func:`secant_jacobian`) plus a correction D learnt from the measured steps by a
+     secant (Broyden) update: after a step dp that moved the tip by dx while the model
+     predicted f(p + dp) - f(p), D <- D + (dx - (f(p + dp) - f(p)) - D dp) dp^T / dp^T dp,
+     so that J at the new point reproduces the measured step. The model keeps its curvature;
+     D absorbs its bias.
+   - ``shift``: the model solved for a shifted target, x_cmd <- x_cmd + (x* - x_measured),
+     the step to its solution clipped to the trust region.
+
+   A step that does not reduce the measured error is rejected: the loop continues from the
+   best point so far with the trust region half that step. After an accepted step the
+   trust region is three times the step the achieved gain (mm of error removed per kPa)
+   needs for the remaining error, so a Jacobian gone near-singular cannot ask for a wild
+   move. Both methods learn from a rejected step.
+3. **Approach** each corrected set-point hysteresis-safely. ``approach="monotone"`` (default)
+   moves straight to it when no pressure decreases from the current set-point (the arm then
+   stays on the loading branch: the play operator's output equals the pressure while it
+   rises) and vents and re-approaches from zero otherwise; ``approach="vent"`` vents before
+   every iteration. With ``monotone``, the Gauss-Newton step is first sought among the
+   monotone ones (dp >= current set-point - p); it is taken when it predicts an error within
+   half the tolerance of the unrestricted step, which saves the vent. docs/reach.md has the
+   simulator measurements behind these choices.
+4. **Measure** with :func:`scp.acquire.measure.settle_and_measure`; a window that is
+   unsettled or has a tracker jump in its still phase is measured again (up to
+   ``remeasure`` times) and never used to update.
+5. **Stop** when the measured error is within ``tol_mm``, when the loop makes no progress
+   (two rejected steps in a row, or a trust region below ``min_step_kpa``), or after
+   ``max_iter`` corrections. A target that is not converged is classified ``unreachable``
+   when the bound-constrained step (no trust region) from the best point predicts no useful
+   reduction with a pressure at a bound (the best point is the closest reachable one),
+   else ``stalled`` or ``max-iter``; ``unmeasurable`` when no clean window could be had.
+
+Safety: every command passes the GuardedRig (limits), every set-point is inside the
+model's and the rig's bounds (the solver's bounds, the step's box), every step is inside the
+trust region of at most ``step_kpa``; the rig is vented at the end (unless ``hold``) and on
+any exception (the guard's context manager, Ctrl-C and SIGTERM included).
+
+This module imports numpy only at module level (scipy inside the step solver); no click,
+no rich: progress goes through the ``on_progress`` callback.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from scp.errors import InputError
+
+__all__ = ["METHODS", "APPROACHES", "STATUSES", "ReachIteration", "TargetReach", "ReachResult",
+           "ReachProgress", "reach", "hold"]
+
+METHODS = ("broyden", "shift")
+APPROACHES = ("monotone", "vent")
+STATUSES = ("converged", "unreachable", "stalled", "max-iter", "unmeasurable")
+
+
+# ---------------------------------------------------------------- results
+@dataclass
+class ReachIteration:
+    """One measured set-point: iteration 0 is the open-loop solution, k >= 1 the corrections."""
+
+    target: int
+    name: str
+    iteration: int
+    pressures: np.ndarray            # the commanded set-point (kPa)
+    measured: np.ndarray | None      # the clean window mean (model outputs); None if none
+    error_mm: float                  # |measured - target| (NaN without a clean window)
+    truth: np.ndarray | None         # noise-free loading-branch position (simulator only)
+    truth_error_mm: float | None
+    rig_s: float                     # rig seconds of this iteration (vent, move, settle)
+    vented: bool                     # approached from a vent
+    remeasured: int                  # windows set aside (unsettled or a tracker jump)
+    clean: bool                      # a clean window was had (used to update)
+    accepted: bool                   # the new best point
+    step_kpa: float                  # max |p - p_best_before| (0 for the open-loop start)
+    trust_kpa: float                 # the trust region this step was limited to
+    predicted_mm: float | None       # the error the step's linear model predicted
+
+
+@dataclass
+class TargetReach:
+    """The outcome of one target: the best measured point and how the loop ended."""
+
+    index: int
+    name: str
+    target: np.ndarray
+    status: str                      # one of STATUSES
+    reason: str                      # one line: why the loop stopped
+    pressures: np.ndarray            # the best set-point
+    measured: np.ndarray | None
+    error_mm: float
+    truth: np.ndarray | None
+    truth_error_mm: float | None
+    open_loop_error_mm: float
+    iterations: int                  # corrections made (0: the open loop was within tol)
+    rig_s: float
+    model_reachable: bool            # the model's own verdict on the target
+
+    @property
+    def converged(self) -> bool:
+        return self.status == "converged"
+
+
+@dataclass
+class ReachProgress:
+    """What the progress callback receives after every measured set-point."""
+
+    target: int
+    n_targets: int
+    name: str
+    iteration: int
+    error_mm: float
+    done: bool                       # the target is finished (status set)
+    status: str | None = None
+
+
+@dataclass
+class ReachResult:
+    targets: list[TargetReach]
+    iterations: list[ReachIteration]
+    method: str
+    approach: str
+    tol_mm: float
+    max_iter: int
+    step_kpa: float
+    output_names: list[str]
+    input_names: list[str]
+    has_truth: bool
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def summary(self) -> dict[str, Any]:
+        """The summary (also the ``--json`` output): counts, final error statistics over the
+        targets that had a clean measurement, iterations, rig seconds, and the RMS error
+        after each iteration (a finished target counts with its final error)."""
+        fin = [t for t in self.targets if np.isfinite(t.error_mm)]
+        err = np.array([t.error_mm for t in fin])
+        its = np.array([t.iterations for t in self.targets])
+        per_it = []
+        n_it = max([r.iteration for r in self.iterations], default=0)
+        by_target: dict[int, list[ReachIteration]] = {}
+        for r in self.iterations:
+            by_target.setdefault(r.target, []).append(r)
+        for k in range(n_it + 1):
+            vals = []
+            for t in self.targets:
+                best = math.inf
+                for r in by_target.get(t.index, []):
+                    if r.iteration <= k and r.clean:
+                        best = min(best, r.error_mm)
+                if np.isfinite(best):
+                    vals.append(best)
+            per_it.append(_rms(vals))
+        truth = [t.truth_error_mm for t in fin if t.truth_error_mm is not None]
+        status = {s: sum(t.status == s for t in self.targets) for s in STATUSES}
+        out: dict[str, Any] = {
+            "targets": len(self.targets),
+            "converged": status["converged"],
+            "unreachable": status["unreachable"],
+            "status": status,
+            "method": self.method,
+            "approach": self.approach,
+            "tol_mm": self.tol_mm,
+            "max_iter": self.max_iter,
+            "step_kpa": self.step_kpa,
+            "rms_mm": _rms(err),
+            "median_mm": _stat(np.median, err),
+            "p95_mm": _stat(lambda a: np.percentile(a, 95), err),
+            "max_mm": _stat(np.max, err),
+            "open_loop_rms_mm": _rms([t.open_loop_error_mm for t in self.targets
+                                      if np.isfinite(t.open_loop_error_mm)]),
+            "median_iterations": float(np.median(its)) if len(its) else None,
+            "max_iterations": int(its.max()) if len(its) else None,
+            "truth_rms_mm": _rms(truth) if self.has_truth else None,
+            "truth_max_mm": _stat(np.max, np.array(truth)) if self.has_truth else None,
+            "rig_seconds_per_target": (float(np.mean([t.rig_s for t in self.targets]))
+                                       if self.targets else None),
+            "rig_seconds_total": float(sum(t.rig_s for t in self.targets)),
+            "vents": int(sum(r.vented for r in self.iterations)),
+            "windows_remeasured": int(sum(r.remeasured for r in self.iterations)),
+            "per_iteration_rms_mm": per_it,
+            "not_converged": [{"name": t.name, "status": t.status, "reason": t.reason,
+                               "error_mm": _num(t.error_mm)}
+                              for t in self.targets if not t.converged],
+        }
+        out.update(self.extra)
+        return out
+
+    def frame(self) -> Any:
+        """The ``scp.reach/1`` table: one row per target per iteration (pandas)."""
+        import pandas as pd
+
+        m, n = len(self.output_names), len(self.input_names)
+        fin = {t.index: t for t in self.targets}
+        rows = self.iterations
+        cols: dict[str, Any] = {
+            "name": [r.name for r in rows],
+            "target_index": np.array([r.target for r in rows], dtype=np.int64),
+            "iteration": np.array([r.iteration for r in rows], dtype=np.int64),
+        }
+        tgt = np.array([fin[r.target].target for r in rows]).reshape(len(rows), m)
+        P = np.array([r.pressures for r in rows]).reshape(len(rows), n)
+        meas = np.array([r.measured if r.measured is not None else np.full(m, np.nan)
+                         for r in rows]).reshape(len(rows), m)
+        for j, c in enumerate(self.output_names):
+            cols[f"target_{c}"] = tgt[:, j]
+        for j, c in enumerate(self.input_names):
+            cols[c] = P[:, j]
+        for j, c in enumerate(self.output_names):
+            cols[f"measured_{c}"] = meas[:, j]
+        for j, c in enumerate(self.output_names):
+            cols[f"error_{c}"] = meas[:, j] - tgt[:, j]
+        cols["error_3d_mm"] = np.array([r.error_mm for r in rows], dtype=float)
+        if self.has_truth:
+            tr = np.array([r.truth for r in rows]).reshape(len(rows), m)
+            for j, c in enumerate(self.output_names):
+                cols[f"truth_{c}"] = tr[:, j]
+            cols["truth_error_3d_mm"] = np.array([r.truth_error_mm for r in rows], dtype=float)
+        cols["rig_s"] = np.array([r.rig_s for r in rows], dtype=float)
+        cols["vented"] = np.array([r.vented for r in rows], dtype=bool)
+        cols["remeasured"] = np.array([r.remeasured for r in rows], dtype=np.int64)
+        cols["clean"] = np.array([r.clean for r in rows], dtype=bool)
+        cols["accepted"] = np.array([r.accepted for r in rows], dtype=bool)
+        cols["step_kpa"] = np.array([r.step_kpa for r in rows], dtype=float)
+        cols["trust_kpa"] = np.array([r.trust_kpa for r in rows], dtype=float)
+        cols["predicted_error_mm"] = np.array([np.nan if r.predicted_mm is None
+                                               else r.predicted_mm for r in rows], dtype=float)
+        cols["status"] = [fin[r.target].status for r in rows]
+        return pd.DataFrame(cols)
+
+
+def _rms(v: Any) -> float | None:
+    a = np.asarray(v, dtype=float)
+    return float(np.sqrt(np.mean(a * a))) if a.size else None
+
+
+def _stat(f: Callable[[np.ndarray], Any], a: np.ndarray) -> float | None:
+    return float(f(a)) if len(a) else None
+
+
+def _num(v: float | None) -> float | None:
+    return None if v is None or not np.isfinite(v) else float(v)
+
+
+# ---------------------------------------------------------------- the step
+def _box_step(J: np.ndarray, e: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+              damping: float) -> np.ndarray:
+    """argmin ||J dp - e||^2 + (damping ||J||)^2 ||dp||^2 over lo <= dp <= hi."""
+    from scipy.optimize import lsq_linear
+
+    n = J.shape[1]
+    if np.all(hi - lo <= 1e-9):
+        return np.clip(np.zeros(n), lo, hi)
+    free = hi - lo > 1e-9
+    lam = damping * max(float(np.linalg.norm(J)), 1e-12)
+    A = np.vstack([J[:, free], lam * np.eye(int(free.sum()))])
+    base = np.where(free, 0.0, lo)               # frozen coordinates sit at their bound
+    b = np.concatenate([e - J @ base, np.zeros(int(free.sum()))])
+    res = lsq_linear(A, b, bounds=(lo[free], hi[free]), method="bvls")
+    dp = base.copy()
+    dp[free] = np.clip(res.x, lo[free], hi[free])
+    return dp
+
+
+def secant_jacobian(model: Any, p: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                    h: float) -> np.ndarray:
+    """dx/dp of the model as central differences of ``model.predict`` over +-h (kPa), kept
+    inside the bounds (one-sided at a bound).
+
+    A basis model's Jacobian is exactly zero below its identified threshold and jumps at
+    it; the plant's threshold differs by tens of kPa, so the point Jacobian can call a muscle
+    dead that is not. Differences over the width of that uncertainty bridge the kink; an
+    affine model's Jacobian is returned exactly. Uses only ``predict`` (any model kind)."""
+    if model.is_affine:
+        return np.array(model.gain, dtype=float)
+    n = len(p)
+    up = np.minimum(p + h, hi)
+    dn = np.maximum(p - h, lo)
+    width = up - dn
+    P = np.repeat(p[None], 2 * n, axis=0)
+    idx = np.arange(n)
+    P[idx, idx] = up
+    P[n + idx, idx] = dn
+    X = np.asarray(model.predict(P), dtype=float)
+    J = (X[:n] - X[n:]).T / np.where(width > 0, width, 1.0)
+    J[:, width <= 0] = 0.0
+    return J
+
+
+def _model_step(model: Any, st: _Loop, x_star: np.ndarray, box_lo: np.ndarray,
+                box_hi: np.ndarray, lo: np.ndarray, hi: np.ndarray, h: float, damping: float,
+                inner: int) -> tuple[np.ndarray, float]:
+    """The Gauss-Newton step on the corrected model g(p) = f(p) + b + D (p - p_best), with
+    b = x_measured - f(p_best): the model's prediction shifted to pass through the measured
+    point and tilted by the learnt Jacobian correction D. ``inner`` Gauss-Newton iterations
+    on g (model evaluations only, no rig time) follow the model's curvature inside the box
+    ``box_lo <= dp <= box_hi``. Returns the step and the error g predicts after it."""
+    bias = st.x_best - np.asarray(model.predict(st.p_best), dtype=float)
+
+    def g(dp: np.ndarray) -> np.ndarray:
+        return np.asarray(model.predict(st.p_best + dp), dtype=float) + bias + st.D @ dp
+
+    dp = np.zeros_like(st.p_best)
+    for _ in range(max(int(inner), 1)):
+        r = x_star - g(dp)
+        Jk = secant_jacobian(model, st.p_best + dp, lo, hi, h) + st.D
+        ddp = _box_step(Jk, r, box_lo - dp, box_hi - dp, damping)
+        dp = np.clip(dp + ddp, box_lo, box_hi)
+        if float(np.max(np.abs(ddp))) < 1e-2:
+            break
+    return dp, float(np.linalg.norm(x_star - g(dp)))
+
+
+@dataclass
+class _Loop:
+    """The state of one target's loop."""
+
+    p_best: np.ndarray
+    x_best: np.ndarray
+    e_best: float
+    p_cur: np.ndarray                # the set-point the rig holds now
+    D: np.ndarray                    # Broyden correction of the model's Jacobian
+    x_cmd: np.ndarray                # the shifted target (method "shift")
+    trust: float
+
+
+# ---------------------------------------------------------------- the run
+def reach(rig: Any, calibration: Any, model: Any, targets: Any, *,
+          names: list[str] | None = None, tol_mm: float = 0.2, max_iter: int = 8,
+          mode: str = "least-norm", method: str = "broyden", approach: str = "monotone",
+          settle: Any = None, step_kpa: float = 100.0, min_step_kpa: float = 1.0,
+          damping: float = 1e-3, jacobian_kpa: float = 10.0, remeasure: int = 4,
+          restarts: int = 1, restart_floor: float = 0.2, inner: int = 1, hold: bool = False,
+          solutions: Any = None,
+          on_progress: Callable[[ReachProgress], None] | None = None) -> ReachResult:
+    """Reach each target in turn by closed-loop correction (module docstring).
+
+    rig: an open GuardedRig (``scp.rig.config.open_rig``); calibration: the rig's
+    ``scp.calibration.Calibration``; model: any ``scp.model.Model``; targets: (N, m) in the
+    model's outputs. settle: a SettleSpec (default: the sweep's, its derivative window from
+    the calibration's noise). solutions: the open-loop ``Solutions`` when already solved.
+    hold: leave the rig at the best pressures of the (last) target instead of venting.
+    Returns a :class:`ReachResult`; raises InputError for bad arguments before the rig moves.
+    """
+    from scp.acquire.measure import TruthReference, measure_until_clean
+    from scp.acquire.measure import approach as approach_point
+    from scp.acquire.plan import SettleSpec
+    from scp.acquire.sweep import resolve_settle
+    from scp.solve import solver_for
+    from scp.validate import check_model_fits_rig, output_pose_index
+
+    if method not in METHODS:
+        raise InputError(f"method {method!r}: one of {', '.join(METHODS)}")
+    if approach not in APPROACHES:
+        raise InputError(f"approach {approach!r}: one of {', '.join(APPROACHES)}")
+    for label, v in (("tol_mm", tol_mm), ("step_kpa", step_kpa), ("min_step_kpa", min_step_kpa)):
+        if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+            raise InputError(f"{label} {v!r}: must be a positive number")
+    if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 0:
+        raise InputError(f"max_iter {max_iter!r}: must be a non-negative integer")
+    if isinstance(remeasure, bool) or not isinstance(remeasure, int) or remeasure < 0:
+        raise InputError(f"remeasure {remeasure!r}: must be a non-negative integer")
+    T = np.atleast_2d(np.asarray(targets, dtype=float))
+    m = len(model.outputs)
+    if T.ndim != 2 or T.shape[1] != m:
+        raise InputError(f"targets: need {m} values each ({', '.join(model.output_names)}), "
+                         f"got shape {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise InputError("targets: values must be finite")
+    names = list(names) if names is not None else [f"t{i + 1}" for i in range(len(T))]
+    if len(names) != len(T):
+        raise InputError(f"names: {len(names)} names for {len(T)} targets")
+    calibration.check_rig(rig)
+    out_idx = output_pose_index(model)
+    lo, hi = check_model_fits_rig(model, rig.actuators, rig.p_min, rig.p_max)
+    bounds = ({c.name: float(v) for c, v in zip(model.inputs, lo, strict=True)},
+              {c.name: float(v) for c, v in zip(model.inputs, hi, strict=True)})
+    solver = solver_for(model, *bounds)
+    if settle is None:
+        settle = SettleSpec()
+    tip_only = None if settle.sensors == "all" else np.array([len(rig.sensors) - 1])
+    settle = resolve_settle(settle, calibration.std, calibration.rate_hz, tip_only)
+    sol = solutions if solutions is not None else solver.solve(T, mode)
+    truth_ref = TruthReference(rig, out_idx)
+    tip = len(rig.sensors) - 1
+    zero = calibration.zero
+    n = len(model.inputs)
+    rows: list[ReachIteration] = []
+    outcomes: list[TargetReach] = []
+
+    def measure(i: int, it: int, p: np.ndarray, vent: bool, step: float, trust: float,
+                predicted: float | None) -> ReachIteration:
+        m0, rig_s = approach_point(rig, zero, settle, p, vent=vent)
+        t0 = rig.now()
+        mm, dropped = measure_until_clean(rig, zero, settle, m0, remeasure)
+        rig_s += float(rig.now() - t0)
+        x = mm.mean[tip][out_idx] if mm.clean else None
+        err = float(np.linalg.norm(x - T[i])) if x is not None else math.nan
+        tr = truth_ref.at(p)
+        terr = None if tr is None else float(np.linalg.norm(tr - T[i]))
+        row = ReachIteration(i, names[i], it, p.copy(), x, err, tr, terr, rig_s, vent,
+                             dropped, mm.clean, False, step, trust, predicted)
+        rows.append(row)
+        return row
+
+    def progress(i: int, it: int, err: float, done: bool, status: str | None = None) -> None:
+        if on_progress is not None:
+            on_progress(ReachProgress(i, len(T), names[i], it, err, done, status))
+
+    floor_solver = None
+    if restarts:
+        floor = lo + restart_floor * (hi - lo)
+        floor_solver = solver_for(model, {c.name: float(v) for c, v in
+                                          zip(model.inputs, floor, strict=True)}, bounds[1])
+
+    for i in range(len(T)):
+        x_star = T[i]
+        p0 = np.clip(np.asarray(sol.pressures[i], dtype=float), lo, hi)
+        first = measure(i, 0, p0, True, 0.0, step_kpa, None)
+        progress(i, 0, first.error_mm, False)
+        rig_s = first.rig_s
+        if not first.clean:
+            outcomes.append(TargetReach(
+                i, names[i], x_star, "unmeasurable",
+                f"no clean window in {remeasure + 1} tries at the open-loop pressures", p0,
+                None, math.nan, first.truth, first.truth_error_mm, math.nan, 0, rig_s,
+                bool(sol.reachable[i])))
+            progress(i, 0, math.nan, True, "unmeasurable")
+            continue
+        first.accepted = True
+        st = _Loop(p0.copy(), first.measured.copy(), first.error_mm, p0.copy(),
+                   np.zeros((m, n)), x_star.copy(), float(step_kpa))
+        best = first                       # the best measured point over all starts
+        status, reason = "max-iter", f"{max_iter} corrections made"
+        rejected = 0
+        corrections = 0
+        restarts_left = restarts
+        restart_next = False
+        for it in range(1, max_iter + 1):
+            if best.error_mm <= tol_mm:
+                break
+            e = x_star - st.x_best
+            J = secant_jacobian(model, st.p_best, lo, hi, jacobian_kpa) + st.D
+            cand = st.x_cmd
+            if restart_next:
+                # a fresh start: the model's solution with every pressure above a floor (no
+                # muscle in its dead zone, so every Jacobian column is alive), from a vent
+                assert floor_solver is not None
+                p_new = np.clip(np.asarray(floor_solver.solve(x_star[None], mode).pressures[0],
+                                           dtype=float), lo, hi)
+                dp = p_new - st.p_best
+                pred, vent = None, True
+            else:
+                box_lo = np.maximum(lo - st.p_best, -st.trust)
+                box_hi = np.minimum(hi - st.p_best, st.trust)
+                if method == "broyden":
+                    dp, pred = _model_step(model, st, x_star, box_lo, box_hi, lo, hi,
+                                           jacobian_kpa, damping, inner)
+                    vent = bool(np.any(st.p_best + dp < st.p_cur - 1e-9))
+                    if approach == "monotone" and vent:
+                        mono_lo = np.maximum(box_lo, st.p_cur - st.p_best)
+                        if np.all(mono_lo <= box_hi + 1e-12):
+                            dpm, pm = _model_step(model, st, x_star, mono_lo,
+                                                  np.maximum(box_hi, mono_lo), lo, hi,
+                                                  jacobian_kpa, damping, inner)
+                            if pm <= pred + 0.5 * tol_mm:
+                                dp, pred, vent = dpm, pm, False
+                else:
+                    cand = st.x_cmd + e
+                    p_s = np.asarray(solver.solve(cand[None], mode).pressures[0], dtype=float)
+                    dp = np.clip(p_s - st.p_best, box_lo, box_hi)
+                    pred = float(np.linalg.norm(e - J @ dp))
+                    vent = bool(np.any(st.p_best + dp < st.p_cur - 1e-9))
+                if approach == "vent":
+                    vent = True
+                p_new = np.clip(st.p_best + dp, lo, hi)
+            step = float(np.max(np.abs(p_new - st.p_best))) if n else 0.0
+            if step < 1e-3 and not restart_next:
+                status, reason = _classify(J, e, st, lo, hi, damping, tol_mm,
+                                           "the step is blocked (no pressure can move)")
+                if restarts_left and status != "converged":
+                    restarts_left -= 1
+                    restart_next = True
+                    continue
+                break
+            row = measure(i, it, p_new, vent, 0.0 if restart_next else step, st.trust, pred)
+            corrections += 1
+            rig_s += row.rig_s
+            st.p_cur = p_new.copy()
+            progress(i, it, row.error_mm, False)
+            if restart_next:
+                restart_next = False
+                rejected = 0
+                if row.clean:
+                    st = _Loop(p_new.copy(), row.measured.copy(), row.error_mm, p_new.copy(),
+                               np.zeros((m, n)), x_star.copy(), float(step_kpa))
+                    if row.error_mm < best.error_mm:
+                        best, row.accepted = row, True
+                continue
+            if not row.clean:
+                # never used to update; try again from the best point with a smaller step
+                st.trust = max(st.trust * 0.5, min_step_kpa)
+                rejected += 1
+            else:
+                dpa = p_new - st.p_best
+                if float(dpa @ dpa) > 1.0:       # (1 kPa)^2: a step the noise cannot swamp
+                    dx = row.measured - st.x_best
+                    dfm = model.predict(p_new) - model.predict(st.p_best)
+                    st.D = st.D + np.outer(dx - dfm - st.D @ dpa, dpa) / float(dpa @ dpa)
+                if row.error_mm < st.e_best:
+                    if method == "shift":
+                        st.x_cmd = cand
+                    # the next step may be 3x what the achieved gain (mm per kPa) needs to
+                    # remove the remaining error: a Jacobian gone near-singular cannot ask
+                    # for a wild move (an adaptive Levenberg-Marquardt-like damping)
+                    gain = (st.e_best - row.error_mm) / max(step, 1e-9)
+                    st.trust = float(np.clip(3.0 * row.error_mm / max(gain, 1e-9),
+                                             min_step_kpa, step_kpa))
+                    st.p_best, st.x_best, st.e_best = p_new.copy(), row.measured.copy(), \
+                        row.error_mm
+                    rejected = 0
+                    if row.error_mm < best.error_mm:
+                        best, row.accepted = row, True
+                else:
+                    st.trust = max(0.5 * step, min_step_kpa)
+                    rejected += 1
+            if best.error_mm <= tol_mm:
+                break
+            if rejected >= 2:
+                J = secant_jacobian(model, st.p_best, lo, hi, jacobian_kpa) + st.D
+                status, reason = _classify(J, x_star - st.x_best, st, lo, hi, damping,
+                                           tol_mm, "no progress: two steps in a row did not "
+                                           "reduce the measured error")
+                if restarts_left:
+                    restarts_left -= 1
+                    restart_next = True
+                    status, reason = "max-iter", f"{max_iter} corrections made"
+                    continue
+                break
+        if best.error_mm <= tol_mm:
+            status, reason = "converged", f"within {tol_mm:g} mm"
+        elif status == "max-iter":
+            J = secant_jacobian(model, st.p_best, lo, hi, jacobian_kpa) + st.D
+            status, reason = _classify(J, x_star - st.x_best, st, lo, hi, damping, tol_mm,
+                                       f"{max_iter} corrections made", keep="max-iter")
+        last = i == len(T) - 1
+        if hold and last and np.any(st.p_cur != best.pressures):
+            # leave the rig at the best point: re-approach it (measured, logged)
+            row = measure(i, corrections + 1, best.pressures.copy(), True, 0.0, st.trust, None)
+            rig_s += row.rig_s
+        outcomes.append(TargetReach(
+            i, names[i], x_star, status, reason, best.pressures.copy(), best.measured.copy(),
+            best.error_mm, best.truth, best.truth_error_mm, first.error_mm, corrections,
+            rig_s, bool(sol.reachable[i])))
+        progress(i, corrections, best.error_mm, True, status)
+    if not hold:
+        rig.vent()
+    return ReachResult(outcomes, rows, method, approach, float(tol_mm), int(max_iter),
+                       float(step_kpa), [c.column for c in model.outputs],
+                       [c.column for c in model.inputs], truth_ref.available)
+
+
+def _classify(J: np.ndarray, e: np.ndarray, st: _Loop, lo: np.ndarray, hi: np.ndarray,
+              damping: float, tol_mm: float, why: str, keep: str = "stalled"
+              ) -> tuple[str, str]:
+    """Unreachable when even an unlimited step (the bounds only) from the best point is
+    predicted to leave most of the error, with a pressure at a bound; else ``keep``."""
+    dp = _box_step(J, e, lo - st.p_best, hi - st.p_best, damping)
+    left = float(np.linalg.norm(e - J @ dp))
+    at_bound = np.any((st.p_best + dp <= lo + 1e-6) | (st.p_best + dp >= hi - 1e-6))
+    err = float(np.linalg.norm(e))
+    if at_bound and left > max(tol_mm, 0.5 * err):
+        return "unreachable", (f"closest reachable point: the pressure bounds leave "
+                               f"{left:.2f} mm of the {err:.2f} mm error")
+    return keep, why
+
+
+def hold(rig: Any, pressures: np.ndarray, stop: Callable[[], bool] | None = None,
+         poll_s: float = 0.2) -> None:
+    """Keep ``pressures`` on the rig (commanded through the guard) until ``stop()`` is true
+    or the process is interrupted (Ctrl-C, SIGTERM); then vent. The tracker is read all the
+    while, so a rig that watches its link stays alive."""
+    import time
+
+    rig.command(np.asarray(pressures, dtype=float))
+    try:
+        while stop is None or not stop():
+            t0 = time.perf_counter()
+            rig.read(poll_s)
+            # a simulator's read returns at once: pace the loop in wall time
+            time.sleep(max(0.0, poll_s - (time.perf_counter() - t0)))
+    finally:
+        rig.vent()
