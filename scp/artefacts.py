@@ -37,6 +37,8 @@ SCHEMA_VERSIONS: dict[str, int] = {
     "solution": 1,
     "validation": 1,
     "validation-summary": 1,
+    "reach": 1,
+    "reach-summary": 1,
     "rig": 1,
     "plan": 1,
     "targets": 1,

@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "identify": ("scp.commands.identify", "Fit the pressure-to-position model to a dataset."),
     "solve": ("scp.commands.solve", "Solve for the pressures that put the tip at targets."),
     "validate": ("scp.commands.validate", "Command solved pressures and measure the error."),
+    "reach": ("scp.commands.reach", "Reach targets by closed-loop correction from the tracker."),
     "import-csv": ("scp.commands.import_csv", "Convert a CSV of equilibria to an scp dataset."),
     "serve": ("scp.commands.serve", "Serve the simulated rig over the UDP protocol."),
     "describe": ("scp.commands.describe", "Describe any scp artefact."),

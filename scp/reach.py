@@ -11,8 +11,9 @@ closing the loop is its stated future work. For each target:
    - ``broyden`` (default): a Gauss-Newton step in pressure space,
      min ||J dp - e||^2 + lambda^2 ||dp||^2 subject to the pressure bounds and the trust
      region |dp_i| <= r (scipy ``lsq_linear``), with J = dx/dp of the model at the current
-     pressures (central differences over +-``jacobian_kpa``: :func:`secant_jacobian`) plus a correction D learnt from the measured steps by a
-     secant (Broyden) update: after a step dp that moved the tip by dx while the model
+     pressures (central differences over +-``jacobian_kpa``: :func:`secant_jacobian`)
+     plus a correction D learnt from the measured steps by a secant (Broyden) update:
+     after a step dp that moved the tip by dx while the model
      predicted f(p + dp) - f(p), D <- D + (dx - (f(p + dp) - f(p)) - D dp) dp^T / dp^T dp,
      so that J at the new point reproduces the measured step. The model keeps its curvature;
      D absorbs its bias.

@@ -80,3 +80,69 @@ def validation_png(path: str | os.PathLike, target: np.ndarray, achieved: np.nda
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
+
+
+def reach_figure(path: str | os.PathLike, result: Any, title: str) -> None:
+    """The ``scp reach`` figure (atomically): the measured error against iteration, one line
+    per target, the median bold and the tolerance marked; and the final errors on a top
+    view (each target a circle, its final error by colour, not converged as crosses).
+
+    result: a :class:`scp.reach.ReachResult`."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax, top) = plt.subplots(1, 2, figsize=(12, 5.2), constrained_layout=True)
+    fig.suptitle(title)
+    by: dict[int, list[Any]] = {}
+    for r in result.iterations:
+        by.setdefault(r.target, []).append(r)
+    n_it = max([r.iteration for r in result.iterations], default=0)
+    curves = np.full((len(result.targets), n_it + 1), np.nan)
+    for k, t in enumerate(result.targets):
+        rows = sorted(by.get(t.index, []), key=lambda r: r.iteration)
+        best = np.inf
+        its, errs = [], []
+        for r in rows:
+            if r.clean:
+                best = min(best, r.error_mm)
+            if np.isfinite(best):
+                its.append(r.iteration)
+                errs.append(best)
+        if its:
+            ax.plot(its, errs, color="tab:red" if not t.converged else "0.55", lw=0.8,
+                    alpha=0.7)
+            curves[k, its[0]:] = np.interp(np.arange(its[0], n_it + 1), its, errs,
+                                           right=errs[-1])
+    with np.errstate(all="ignore"):
+        med = np.nanmedian(curves, axis=0) if len(result.targets) else np.zeros(0)
+    ax.plot(np.arange(n_it + 1), med, color="k", lw=2.5, label="median")
+    ax.axhline(result.tol_mm, color="tab:green", ls="--", lw=1.2,
+               label=f"tolerance {result.tol_mm:g} mm")
+    ax.set_yscale("log")
+    ax.set_xlabel("iteration (0: open loop)")
+    ax.set_ylabel("best measured 3-D error so far [mm]")
+    ax.set_title("error against iteration (red: not converged)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    T = np.array([t.target for t in result.targets]).reshape(len(result.targets), -1)
+    err = np.array([t.error_mm for t in result.targets], dtype=float)
+    conv = np.array([t.converged for t in result.targets], dtype=bool)
+    if T.shape[1] >= 2 and len(T):
+        sc = top.scatter(T[conv, 0], T[conv, 1], c=err[conv], cmap="viridis", s=30,
+                         vmin=0, vmax=max(result.tol_mm, float(np.nanmax(err[conv]))
+                                          if conv.any() else result.tol_mm))
+        fig.colorbar(sc, ax=top, label="final measured error [mm]")
+        if (~conv).any():
+            top.scatter(T[~conv, 0], T[~conv, 1], marker="x", color="tab:red", s=40,
+                        label="not converged")
+            top.legend(fontsize=8)
+        top.set_aspect("equal", adjustable="datalim")
+    top.set_xlabel("target x [mm]")
+    top.set_ylabel("target y [mm]")
+    top.set_title("final errors, top view")
+    top.grid(alpha=0.3)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
