@@ -14,8 +14,9 @@ BASIS  ?= auto
 SEED   ?= 1
 TARGET ?= 120,-30,55
 N_TARGETS ?= 40
+N_REACH ?= 5
 
-.PHONY: setup demo test test-fast bench lint calibrate sweep identify solve validate clean
+.PHONY: setup demo test test-fast bench lint calibrate sweep identify solve validate reach clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -50,15 +51,21 @@ $(OUT)/validation.parquet: $(OUT)/model.yaml $(OUT)/calibration.yaml
 	$(SCP) validate --rig $(RIG) --calibration $(OUT)/calibration.yaml \
 		--model $(OUT)/model.yaml --random $(N_TARGETS) --seed $(SEED) -o $@
 
+# closed loop after the open loop: a few targets corrected from the tracker (docs/reach.md)
+$(OUT)/reach.parquet: $(OUT)/model.yaml $(OUT)/calibration.yaml
+	$(SCP) reach --rig $(RIG) --calibration $(OUT)/calibration.yaml \
+		--model $(OUT)/model.yaml --random $(N_REACH) --seed $(SEED) -o $@
+
 calibrate: $(OUT)/calibration.yaml
 sweep: $(OUT)/dataset.parquet
 identify: $(OUT)/model.yaml
 solve: $(OUT)/solution.yaml
 validate: $(OUT)/validation.parquet
+reach: $(OUT)/reach.parquet
 
 demo: setup
-	$(MAKE) --no-print-directory solve validate OUT=$(OUT)
-	@echo "artefacts in $(OUT)/ (validation report: $(OUT)/validation.png)"
+	$(MAKE) --no-print-directory solve validate reach OUT=$(OUT)
+	@echo "artefacts in $(OUT)/ (validation report: $(OUT)/validation.png, closed loop: $(OUT)/reach.png)"
 
 test: setup
 	$(BIN)/python -m pytest
