@@ -345,7 +345,7 @@ def reach(rig: Any, calibration: Any, model: Any, targets: Any, *,
           names: list[str] | None = None, tol_mm: float = 0.2, max_iter: int = 8,
           mode: str = "least-norm", method: str = "broyden", approach: str = "monotone",
           settle: Any = None, step_kpa: float = 100.0, min_step_kpa: float = 1.0,
-          damping: float = 1e-3, jacobian_kpa: float = 10.0, remeasure: int = 4,
+          damping: float = 1e-3, jacobian_kpa: float = 10.0, remeasure: int = 10,
           restarts: int = 1, restart_floor: float = 0.2, inner: int = 1, hold: bool = False,
           solutions: Any = None,
           on_progress: Callable[[ReachProgress], None] | None = None) -> ReachResult:
@@ -452,7 +452,8 @@ def reach(rig: Any, calibration: Any, model: Any, targets: Any, *,
         corrections = 0
         restarts_left = restarts
         restart_next = False
-        for it in range(1, max_iter + 1):
+        while corrections < max_iter:
+            it = corrections + 1
             if best.error_mm <= tol_mm:
                 break
             e = x_star - st.x_best
@@ -491,9 +492,13 @@ def reach(rig: Any, calibration: Any, model: Any, targets: Any, *,
                     vent = True
                 p_new = np.clip(st.p_best + dp, lo, hi)
             step = float(np.max(np.abs(p_new - st.p_best))) if n else 0.0
-            if step < 1e-3 and not restart_next:
+            blocked = step < 1e-3 or (pred is not None and pred > 0.95 * st.e_best)
+            if blocked and not restart_next:
+                # the bounds (or the trust region at its floor) leave no step that the model
+                # expects to help: measuring it would spend rig time on no progress
                 status, reason = _classify(J, e, st, lo, hi, damping, tol_mm,
-                                           "the step is blocked (no pressure can move)")
+                                           "the step is blocked: no step within the bounds "
+                                           "is predicted to reduce the error")
                 if restarts_left and status != "converged":
                     restarts_left -= 1
                     restart_next = True
@@ -532,9 +537,11 @@ def reach(rig: Any, calibration: Any, model: Any, targets: Any, *,
                     gain = (st.e_best - row.error_mm) / max(step, 1e-9)
                     st.trust = float(np.clip(3.0 * row.error_mm / max(gain, 1e-9),
                                              min_step_kpa, step_kpa))
+                    # an improvement within the measurement noise is no progress
+                    small = st.e_best - row.error_mm < max(0.05 * st.e_best, 0.02)
                     st.p_best, st.x_best, st.e_best = p_new.copy(), row.measured.copy(), \
                         row.error_mm
-                    rejected = 0
+                    rejected = rejected + 1 if small else 0
                     if row.error_mm < best.error_mm:
                         best, row.accepted = row, True
                 else:
@@ -546,7 +553,7 @@ def reach(rig: Any, calibration: Any, model: Any, targets: Any, *,
                 J = secant_jacobian(model, st.p_best, lo, hi, jacobian_kpa) + st.D
                 status, reason = _classify(J, x_star - st.x_best, st, lo, hi, damping,
                                            tol_mm, "no progress: two steps in a row did not "
-                                           "reduce the measured error")
+                                           "reduce the measured error (by 5 % or 0.02 mm)")
                 if restarts_left:
                     restarts_left -= 1
                     restart_next = True
