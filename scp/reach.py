@@ -338,6 +338,26 @@ class _Loop:
     D: np.ndarray                    # Broyden correction of the model's Jacobian
     x_cmd: np.ndarray                # the shifted target (method "shift")
     trust: float
+    points: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)  # (p, x - f(p))
+
+
+def multi_secant(points: list[tuple[np.ndarray, np.ndarray]], p_ref: np.ndarray,
+                 r_ref: np.ndarray, mu: float) -> np.ndarray:
+    """The Jacobian correction D fitted to every measured step: the least-change solution of
+    the secant conditions D (p_k - p_ref) = r_k - r_ref (r = x_measured - f(p), the model's
+    residual), min sum_k ||D dp_k - dr_k||^2 + mu ||D||_F^2, i.e.
+    D = (sum dr dp^T) (mu I + sum dp dp^T)^-1. With one step this is Broyden's update from
+    D = 0; with more it honours all of them at once (a multi-secant Broyden update)."""
+    n = len(p_ref)
+    A = mu * np.eye(n)
+    B = np.zeros((len(r_ref), n))
+    for p, r in points:
+        dp = p - p_ref
+        if float(dp @ dp) < 1.0:          # the reference itself, or a step inside the noise
+            continue
+        A += np.outer(dp, dp)
+        B += np.outer(r - r_ref, dp)
+    return B @ np.linalg.inv(A)
 
 
 # ---------------------------------------------------------------- the run
@@ -346,7 +366,8 @@ def reach(rig: Any, calibration: Any, model: Any, targets: Any, *,
           mode: str = "least-norm", method: str = "broyden", approach: str = "monotone",
           settle: Any = None, step_kpa: float = 100.0, min_step_kpa: float = 1.0,
           damping: float = 1e-3, jacobian_kpa: float = 10.0, remeasure: int = 10,
-          restarts: int = 1, restart_floor: float = 0.2, inner: int = 1, hold: bool = False,
+          restarts: int = 1, restart_floor: float = 0.2, inner: int = 1, start_floor: bool = True,
+          update: str = "broyden", secant_mu: float = 25.0, hold: bool = False,
           solutions: Any = None,
           on_progress: Callable[[ReachProgress], None] | None = None) -> ReachResult:
     """Reach each target in turn by closed-loop correction (module docstring).
@@ -424,7 +445,7 @@ def reach(rig: Any, calibration: Any, model: Any, targets: Any, *,
             on_progress(ReachProgress(i, len(T), names[i], it, err, done, status))
 
     floor_solver = None
-    if restarts:
+    if restarts or start_floor:
         floor = lo + restart_floor * (hi - lo)
         floor_solver = solver_for(model, {c.name: float(v) for c, v in
                                           zip(model.inputs, floor, strict=True)}, bounds[1])
@@ -432,6 +453,9 @@ def reach(rig: Any, calibration: Any, model: Any, targets: Any, *,
     for i in range(len(T)):
         x_star = T[i]
         p0 = np.clip(np.asarray(sol.pressures[i], dtype=float), lo, hi)
+        if start_floor and floor_solver is not None:
+            p0 = np.clip(np.asarray(floor_solver.solve(x_star[None], mode).pressures[0],
+                                    dtype=float), lo, hi)
         first = measure(i, 0, p0, True, 0.0, step_kpa, None)
         progress(i, 0, first.error_mm, False)
         rig_s = first.rig_s
@@ -445,7 +469,8 @@ def reach(rig: Any, calibration: Any, model: Any, targets: Any, *,
             continue
         first.accepted = True
         st = _Loop(p0.copy(), first.measured.copy(), first.error_mm, p0.copy(),
-                   np.zeros((m, n)), x_star.copy(), float(step_kpa))
+                   np.zeros((m, n)), x_star.copy(), float(step_kpa),
+                   [(p0.copy(), first.measured - model.predict(p0))])
         best = first                       # the best measured point over all starts
         status, reason = "max-iter", f"{max_iter} corrections made"
         rejected = 0
@@ -514,7 +539,8 @@ def reach(rig: Any, calibration: Any, model: Any, targets: Any, *,
                 rejected = 0
                 if row.clean:
                     st = _Loop(p_new.copy(), row.measured.copy(), row.error_mm, p_new.copy(),
-                               np.zeros((m, n)), x_star.copy(), float(step_kpa))
+                               np.zeros((m, n)), x_star.copy(), float(step_kpa),
+                               [(p_new.copy(), row.measured - model.predict(p_new))])
                     if row.error_mm < best.error_mm:
                         best, row.accepted = row, True
                 continue
@@ -524,7 +550,9 @@ def reach(rig: Any, calibration: Any, model: Any, targets: Any, *,
                 rejected += 1
             else:
                 dpa = p_new - st.p_best
-                if float(dpa @ dpa) > 1.0:       # (1 kPa)^2: a step the noise cannot swamp
+                st.points.append((p_new.copy(), row.measured - model.predict(p_new)))
+                if update == "broyden" and float(dpa @ dpa) > 1.0:
+                    # (1 kPa)^2: a step the noise cannot swamp
                     dx = row.measured - st.x_best
                     dfm = model.predict(p_new) - model.predict(st.p_best)
                     st.D = st.D + np.outer(dx - dfm - st.D @ dpa, dpa) / float(dpa @ dpa)
@@ -547,6 +575,9 @@ def reach(rig: Any, calibration: Any, model: Any, targets: Any, *,
                 else:
                     st.trust = max(0.5 * step, min_step_kpa)
                     rejected += 1
+                if update == "multi":
+                    st.D = multi_secant(st.points, st.p_best,
+                                        st.x_best - model.predict(st.p_best), secant_mu)
             if best.error_mm <= tol_mm:
                 break
             if rejected >= 2:
