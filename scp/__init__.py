@@ -34,6 +34,7 @@ _API: dict[str, str] = {
     "solve": "scp.solve",                # callable: scp.solve.solve
     "validate": "scp.validate",          # callable: scp.validate.validate
     "validate_dataset": "scp.validate:validate_dataset",
+    "reach": "scp.reach",                # callable: scp.reach.reach (closed loop)
     # loading artefacts and opening rigs
     "open_rig": "scp.rig.config:open_rig",
     "load_rig_config": "scp.rig.config:load_rig_config",
@@ -52,6 +53,7 @@ _API: dict[str, str] = {
     "Validation": "scp.validate:Validation",
     "RandomTargets": "scp.validate:RandomTargets",
     "GridTargets": "scp.validate:GridTargets",
+    "ReachResult": "scp.reach:ReachResult",
     # errors and warnings
     "ScpError": "scp.errors:ScpError",
     "InputError": "scp.errors:InputError",

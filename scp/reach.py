@@ -61,6 +61,7 @@ from typing import Any
 
 import numpy as np
 
+from scp._stage import make_stage_module
 from scp.errors import InputError
 
 __all__ = ["METHODS", "APPROACHES", "STATUSES", "ReachIteration", "TargetReach", "ReachResult",
@@ -366,8 +367,9 @@ def reach(rig: Any, calibration: Any, model: Any, targets: Any, *,
           mode: str = "least-norm", method: str = "broyden", approach: str = "monotone",
           settle: Any = None, step_kpa: float = 100.0, min_step_kpa: float = 1.0,
           damping: float = 1e-3, jacobian_kpa: float = 10.0, remeasure: int = 10,
-          restarts: int = 1, restart_floor: float = 0.2, inner: int = 1, start_floor: bool = True,
-          update: str = "broyden", secant_mu: float = 25.0, hold: bool = False,
+          restarts: int = 1, restart_floor: float = 0.2, inner: int = 1,
+          start_floor: bool = True, update: str = "broyden", secant_mu: float = 25.0,
+          hold: bool = False,
           solutions: Any = None,
           on_progress: Callable[[ReachProgress], None] | None = None) -> ReachResult:
     """Reach each target in turn by closed-loop correction (module docstring).
@@ -387,23 +389,26 @@ def reach(rig: Any, calibration: Any, model: Any, targets: Any, *,
     from scp.validate import check_model_fits_rig, output_pose_index
 
     if method not in METHODS:
-        raise InputError(f"method {method!r}: one of {', '.join(METHODS)}")
+        raise InputError(f"method {method!r}: one of {', '.join(METHODS)}", argument="method")
     if approach not in APPROACHES:
-        raise InputError(f"approach {approach!r}: one of {', '.join(APPROACHES)}")
+        raise InputError(f"approach {approach!r}: one of {', '.join(APPROACHES)}",
+                         argument="approach")
     for label, v in (("tol_mm", tol_mm), ("step_kpa", step_kpa), ("min_step_kpa", min_step_kpa)):
         if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
-            raise InputError(f"{label} {v!r}: must be a positive number")
+            raise InputError(f"{label} {v!r}: must be a positive number", argument=label)
     if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 0:
-        raise InputError(f"max_iter {max_iter!r}: must be a non-negative integer")
+        raise InputError(f"max_iter {max_iter!r}: must be a non-negative integer",
+                         argument="max_iter")
     if isinstance(remeasure, bool) or not isinstance(remeasure, int) or remeasure < 0:
-        raise InputError(f"remeasure {remeasure!r}: must be a non-negative integer")
+        raise InputError(f"remeasure {remeasure!r}: must be a non-negative integer",
+                         argument="remeasure")
     T = np.atleast_2d(np.asarray(targets, dtype=float))
     m = len(model.outputs)
     if T.ndim != 2 or T.shape[1] != m:
         raise InputError(f"targets: need {m} values each ({', '.join(model.output_names)}), "
-                         f"got shape {T.shape}")
+                         f"got shape {T.shape}", argument="targets")
     if not np.all(np.isfinite(T)):
-        raise InputError("targets: values must be finite")
+        raise InputError("targets: values must be finite", argument="targets")
     names = list(names) if names is not None else [f"t{i + 1}" for i in range(len(T))]
     if len(names) != len(T):
         raise InputError(f"names: {len(names)} names for {len(T)} targets")
@@ -485,10 +490,11 @@ def reach(rig: Any, calibration: Any, model: Any, targets: Any, *,
             J = secant_jacobian(model, st.p_best, lo, hi, jacobian_kpa) + st.D
             cand = st.x_cmd
             if restart_next:
-                # a fresh start: the model's solution with every pressure above a floor (no
-                # muscle in its dead zone, so every Jacobian column is alive), from a vent
-                assert floor_solver is not None
-                p_new = np.clip(np.asarray(floor_solver.solve(x_star[None], mode).pressures[0],
+                # a fresh start from a vent: the other of the model's two solutions (with
+                # and without the pressure floor), the learnt correction dropped
+                other = solver if start_floor else floor_solver
+                assert other is not None
+                p_new = np.clip(np.asarray(other.solve(x_star[None], mode).pressures[0],
                                            dtype=float), lo, hi)
                 dp = p_new - st.p_best
                 pred, vent = None, True
@@ -645,3 +651,7 @@ def hold(rig: Any, pressures: np.ndarray, stop: Callable[[], bool] | None = None
             time.sleep(max(0.0, poll_s - (time.perf_counter() - t0)))
     finally:
         rig.vent()
+
+
+# ``scp.reach(rig, calibration, model, targets, ...)`` is this module's reach (scp/_stage.py)
+make_stage_module(__name__, "scp.reach:reach")

@@ -72,6 +72,7 @@ def run_reach(rig: str, calibration: str, model_path: str, output: str,
     from scp import console
     from scp.acquire.plan import SettleSpec, load_plan
     from scp.calibration import Calibration
+    from scp.commands import flags
     from scp.model import load_model
     from scp.reach import hold as hold_pressures
     from scp.reach import reach
@@ -121,7 +122,9 @@ def run_reach(rig: str, calibration: str, model_path: str, output: str,
             prog.update(task, advance=1 if ev.done else 0,
                         status=f"{ev.name} {what}: {err}")
 
-        with open_rig(cfg, **overrides) as grig:
+        with open_rig(cfg, **overrides) as grig, \
+                flags(tol_mm="--tol", max_iter="--max-iter", step_kpa="--step-kpa",
+                      method="--method", approach="--approach"):
             res = reach(grig, cal, model, T, names=names, tol_mm=tol, max_iter=max_iter,
                         mode=mode, method=method, approach=approach, settle=settle,
                         step_kpa=step_kpa, hold=hold, on_progress=on_progress)
