@@ -6,8 +6,9 @@ closing the loop is its stated future work. For each target:
 1. **Start** from the model's open-loop solution (``scp.solve.solver_for(model)``, any model
    kind), by default with every pressure at least ``restart_floor`` of its range
    (``start_floor``: no muscle in its dead zone, where the model's Jacobian is zero or
-   wrong; docs/reach.md has the measurements), reached hysteresis-safely (vent, wait until still, one monotone step up from zero:
-   :func:`scp.acquire.measure.approach`), settled with the sweep's detector and averaged.
+   wrong; docs/reach.md has the measurements), reached hysteresis-safely (vent, wait
+   until still, one monotone step up from zero: :func:`scp.acquire.measure.approach`),
+   settled with the sweep's detector and averaged.
 2. **Correct** from the measured error e = x* - x_measured, by one of two methods:
 
    - ``broyden`` (default): a Gauss-Newton step in pressure space,
@@ -39,9 +40,10 @@ closing the loop is its stated future work. For each target:
    unsettled or has a tracker jump in its still phase is measured again (up to
    ``remeasure`` times) and never used to update.
 5. **Stop** when the measured error is within ``tol_mm``, when the loop makes no progress
-   (two rejected steps in a row, or a trust region below ``min_step_kpa``), or after
-   ``max_iter`` corrections. Before giving up the loop restarts once (``restarts``) from
-   the other start (the plain solution after a floored one). A target that is not converged is classified ``unreachable``
+   (two steps in a row that reduce the error by less than 5 % or 0.02 mm, or no step in
+   the bounds predicted to help), or after ``max_iter`` corrections. Before giving up the
+   loop restarts once (``restarts``) from the other start (the plain solution after a
+   floored one). A target that is not converged is classified ``unreachable``
    when the bound-constrained step (no trust region) from the best point predicts no useful
    reduction with a pressure at a bound (the best point is the closest reachable one),
    else ``stalled`` or ``max-iter``; ``unmeasurable`` when no clean window could be had.

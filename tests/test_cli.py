@@ -22,8 +22,8 @@ def scp(*args):
 def test_help_lists_every_stage_and_bad_commands_exit_2():
     r = scp("--help")
     assert r.returncode == 0
-    for name in ("calibrate", "sweep", "identify", "solve", "validate", "import-csv", "serve",
-                 "describe"):
+    for name in ("calibrate", "sweep", "identify", "solve", "validate", "reach", "import-csv",
+                 "serve", "describe"):
         assert name in r.stdout
     r = scp("no-such-command")
     assert r.returncode == 2 and "No such command" in r.stderr
