@@ -151,7 +151,10 @@ def udp(model_path: Path, T: np.ndarray, cal: Path, work: Path) -> None:
         line = proc.stderr.readline()
         addr = line.split("listening on ")[1].split(",")[0]
         doc = yaml.safe_load(LOOPBACK.read_text())
-        doc["udp"].update(listen="127.0.0.1:0", gateway=addr, tracker_source=addr)
+        # wall-clock timeouts relaxed for a shared, loaded machine (the lab config's are for
+        # a dedicated one); the protocol and the commands are unchanged
+        doc["udp"].update(listen="127.0.0.1:0", gateway=addr, tracker_source=addr,
+                          ack_timeout_s=1.0, retries=6, watchdog_s=5.0)
         rig = work / "udp-loopback.yaml"
         rig.write_text(yaml.safe_dump(doc, sort_keys=False))
         scp("calibrate", "--rig", str(rig), "-o", str(work / "udp-cal.yaml"))
