@@ -145,7 +145,8 @@ def udp(model_path: Path, T: np.ndarray, cal: Path, work: Path) -> None:
                  "--no-plot", "--json", "--seed", str(RIG_SEED))
     wall_d = time.perf_counter() - t0
     proc = subprocess.Popen([sys.executable, "-m", "scp.cli", "serve", "--rig", str(SIM),
-                             "--listen", "127.0.0.1:0", "--speed", "fast"], cwd=ROOT,
+                             "--listen", "127.0.0.1:0", "--speed",
+                             os.environ.get("SCP_BENCH_SERVE_SPEED", "fast")], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
         line = proc.stderr.readline()
