@@ -47,12 +47,12 @@ from typing import Any
 import numpy as np
 
 from scp import __version__
+from scp.acquire.measure import TR_COLS
 from scp.acquire.plan import ScheduledTrial
 from scp.artefacts import now_iso
 from scp.errors import InputError, ScpWarning
 
 JOURNAL_SCHEMA = "scp.journal/1"
-TR_COLS = 7  # t_s + six tip pose values
 FSYNC_EVERY_S = 5.0
 LOCK_NAME = "lock"
 
