@@ -1,7 +1,7 @@
 # scp: make targets mirror the pipeline stages; each one sets up the environment first.
-#   make demo   calibrate -> sweep -> identify -> solve -> validate on the simulated rig
+#   make demo   calibrate -> sweep -> identify -> solve -> validate -> describe -> reach (sim rig)
 #   make test   the test suite
-# Variables: OUT (artefact folder), RIG, PLAN, BASIS, SEED, TARGET, N_TARGETS.
+# Variables: OUT (artefact folder), RIG, PLAN, KIND, BASIS, SEED, TARGET, N_TARGETS, N_REACH.
 
 PYTHON ?= python3
 VENV   ?= .venv
@@ -11,11 +11,13 @@ OUT    ?= out/demo
 RIG    ?= configs/rigs/sim.yaml
 PLAN   ?= configs/sweeps/demo.yaml
 BASIS  ?= auto
+KIND   ?= auto
 SEED   ?= 1
 TARGET ?= 120,-30,55
 N_TARGETS ?= 40
+N_REACH ?= 5
 
-.PHONY: setup demo test test-fast bench lint calibrate sweep identify solve validate clean
+.PHONY: setup demo test test-fast bench lint calibrate sweep identify solve validate reach clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -33,14 +35,15 @@ $(OUT):
 $(OUT)/calibration.yaml: $(RIG) | setup $(OUT)
 	$(SCP) calibrate --rig $(RIG) --seed $(SEED) -o $@
 
-# an interrupted sweep leaves its journal: the next `make sweep` resumes it
-$(OUT)/dataset.parquet: $(OUT)/calibration.yaml $(PLAN) $(RIG)
+# an interrupted sweep leaves its journal: the next `make sweep` resumes it. The dataset and
+# its transients are one grouped target (made together; either missing reruns the sweep)
+$(OUT)/dataset.parquet $(OUT)/transients.parquet &: $(OUT)/calibration.yaml $(PLAN) $(RIG)
 	$(SCP) sweep --rig $(RIG) --calibration $(OUT)/calibration.yaml --plan $(PLAN) \
-		--seed $(SEED) --transients $(OUT)/transients.parquet -o $@ \
-		$$(test -d $@.journal && echo --resume)
+		--seed $(SEED) --transients $(OUT)/transients.parquet -o $(OUT)/dataset.parquet \
+		$$(test -d $(OUT)/dataset.parquet.journal && echo --resume)
 
-$(OUT)/model.yaml: $(OUT)/dataset.parquet
-	$(SCP) identify $(OUT)/dataset.parquet --basis $(BASIS) \
+$(OUT)/model.yaml: $(OUT)/dataset.parquet $(OUT)/transients.parquet
+	$(SCP) identify $(OUT)/dataset.parquet --kind $(KIND) $(if $(filter basis,$(KIND)),--basis $(BASIS)) \
 		--transients $(OUT)/transients.parquet --report $(OUT)/fit.png -o $@
 
 $(OUT)/solution.yaml: $(OUT)/model.yaml
@@ -50,17 +53,24 @@ $(OUT)/validation.parquet: $(OUT)/model.yaml $(OUT)/calibration.yaml
 	$(SCP) validate --rig $(RIG) --calibration $(OUT)/calibration.yaml \
 		--model $(OUT)/model.yaml --random $(N_TARGETS) --seed $(SEED) -o $@
 
+# closed loop after the open loop: a few targets corrected from the tracker (docs/reach.md)
+$(OUT)/reach.parquet: $(OUT)/model.yaml $(OUT)/calibration.yaml
+	$(SCP) reach --rig $(RIG) --calibration $(OUT)/calibration.yaml \
+		--model $(OUT)/model.yaml --random $(N_REACH) --seed $(SEED) -o $@
+
 calibrate: $(OUT)/calibration.yaml
 sweep: $(OUT)/dataset.parquet
 identify: $(OUT)/model.yaml
 solve: $(OUT)/solution.yaml
 validate: $(OUT)/validation.parquet
+reach: $(OUT)/reach.parquet
 
 # the summary comes from the artefacts, so it is printed even when nothing had to be rebuilt
 demo: setup
 	$(MAKE) --no-print-directory solve validate OUT=$(OUT)
 	@$(SCP) describe $(OUT)/validation.parquet
-	@echo "artefacts in $(OUT)/ (fit: $(OUT)/fit.png, validation: $(OUT)/validation.png)"
+	$(MAKE) --no-print-directory reach OUT=$(OUT)
+	@echo "artefacts in $(OUT)/ (fit: $(OUT)/fit.png, validation: $(OUT)/validation.png, closed loop: $(OUT)/reach.png)"
 
 test: setup
 	$(BIN)/python -m pytest

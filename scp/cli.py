@@ -27,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "identify": ("scp.commands.identify", "Fit the pressure-to-position model to a dataset."),
     "solve": ("scp.commands.solve", "Solve for the pressures that put the tip at targets."),
     "validate": ("scp.commands.validate", "Command solved pressures and measure the error."),
+    "reach": ("scp.commands.reach", "Reach targets by closed-loop correction from the tracker."),
     "import-csv": ("scp.commands.import_csv", "Convert a CSV of equilibria to an scp dataset."),
     "serve": ("scp.commands.serve", "Serve the simulated rig over the UDP protocol."),
     "describe": ("scp.commands.describe", "Describe any scp artefact."),
@@ -40,13 +41,61 @@ class LazyGroup(click.Group):
     def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
         if name not in COMMANDS or not _module_exists(COMMANDS[name][0]):
             return None
-        return importlib.import_module(COMMANDS[name][0]).command
+        module = importlib.import_module(COMMANDS[name][0])
+        return _guard_outputs(module.command, getattr(module, "OUTPUTS", {"output": None}))
 
     def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
         rows = [(n, COMMANDS[n][1]) for n in self.list_commands(ctx)]
         if rows:
             with formatter.section("Commands"):
                 formatter.write_dl(rows)
+
+
+def _guard_outputs(cmd: click.Command, outputs: dict[str, str | None]) -> click.Command:
+    """One mechanism for every command that writes: before the command runs, its outputs
+    (the parameters named in the module's ``OUTPUTS``, kind or None; default ``output``)
+    are checked against every file parameter it reads (no output may be one of its inputs)
+    and against what already exists there (another kind of file is replaced only with
+    ``--force``); the inputs stay protected for every later write of the command
+    (scp.artefacts.check_output)."""
+    if getattr(cmd, "_scp_guarded", False) or not any(p.name in outputs for p in cmd.params):
+        return cmd
+    from scp import artefacts
+    from scp.commands import extension_problem
+
+    cmd.params.append(click.Option(
+        ["--force"], is_flag=True, expose_value=False, is_eager=True,
+        callback=lambda ctx, param, value: artefacts.set_force(value),
+        help="Replace an existing output file of another kind (never one of the inputs)."))
+    callback = cmd.callback
+    files = [p.name for p in cmd.params if isinstance(p.type, click.Path) and p.name]
+
+    def guarded(**kwargs: object) -> object:
+        force = artefacts._POLICY["force"]
+        inputs = {n.removesuffix("_path").replace("_", " "): kwargs[n] for n in files
+                  if n not in outputs and isinstance(kwargs.get(n), (str, os.PathLike))}
+        artefacts.reset_write_policy(inputs, force)
+        outs = {n: kwargs[n] for n in outputs if isinstance(kwargs.get(n), (str, os.PathLike))}
+        params = {p.name: p for p in cmd.params}
+        for n, path in outs.items():
+            artefacts.check_output(path, None)       # never over an input: said first
+            problem = extension_problem(params[n].type, path) if n in params else None
+            if problem:
+                raise click.BadParameter(problem, param=params[n])
+            artefacts.check_output(path, outputs[n])
+            for m, other in outs.items():
+                if m < n and os.path.abspath(other) == os.path.abspath(path):
+                    raise click.UsageError(f"--{n} and --{m} are the same file ({path})")
+        for p in cmd.params:   # an output_path option not in OUTPUTS: its extension still
+            if p.name not in outs and isinstance(kwargs.get(p.name or ""), str):
+                problem = extension_problem(p.type, kwargs[p.name or ""])
+                if problem:
+                    raise click.BadParameter(problem, param=p)
+        return callback(**kwargs) if callback is not None else None
+
+    cmd.callback = guarded
+    cmd._scp_guarded = True  # type: ignore[attr-defined]
+    return cmd
 
 
 def _module_exists(module: str) -> bool:
@@ -66,6 +115,12 @@ def cli(ctx: click.Context, debug: bool) -> None:
     3 unreachable target under --strict.
     """
     ctx.obj = {"debug": debug}
+
+
+def _one_line(message: object) -> str:
+    """Every error is one line: a library's multi-line message (pyarrow's run to 50 lines)
+    is joined."""
+    return " ".join(str(message).split())
 
 
 def _debug_requested(argv: list[str]) -> bool:
@@ -92,13 +147,15 @@ _python_show_warning = warnings.showwarning
 def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = _debug_requested(argv)
+    if "scp.artefacts" in sys.modules:   # a fresh write policy per run (in-process use)
+        sys.modules["scp.artefacts"].reset_write_policy()
     shown, warnings.showwarning = warnings.showwarning, _show_warning
     try:
         rc = cli.main(args=argv, prog_name="scp", standalone_mode=False)
     except ScpError as exc:
         if debug:
             raise
-        click.echo(f"scp: error: {exc}", err=True)
+        click.echo(f"scp: error: {_one_line(exc)}", err=True)
         sys.exit(exc.exit_code)
     except click.exceptions.Abort:
         click.echo("scp: interrupted", err=True)
@@ -115,16 +172,18 @@ def main(argv: list[str] | None = None) -> None:
         if debug:
             raise
         where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
-        click.echo(f"scp: error: {where}{exc.strerror or exc}", err=True)
+        click.echo(f"scp: error: {where}{_one_line(exc.strerror or exc)}", err=True)
         sys.exit(1)
     except Exception as exc:  # a bug: one line, the traceback on request
         if debug:
             raise
-        click.echo(f"scp: internal error: {type(exc).__name__}: {exc} "
+        click.echo(f"scp: internal error: {type(exc).__name__}: {_one_line(exc)} "
                    "(run with --debug for the traceback)", err=True)
         sys.exit(1)
     finally:
         warnings.showwarning = shown
+        if "scp.artefacts" in sys.modules:   # the command's inputs stop being protected
+            sys.modules["scp.artefacts"].reset_write_policy()   # after it (in-process use)
     sys.exit(rc if isinstance(rc, int) else 0)
 
 

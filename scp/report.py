@@ -35,6 +35,9 @@ def model_label(model: Any) -> str:
     if getattr(model, "is_affine", True):
         return "affine (Eq. 5)"
     b = model.basis
+    if getattr(model, "kind", None) == "gp":
+        mean = ("Eq. 5" if b is None or b.is_identity else f"basis degree {b.degree}")
+        return f"GP on the residuals of {mean}"
     th = sorted({f"{v:g}" for v in (b.threshold if b.threshold is not None else [])})
     return f"basis degree {b.degree}" + (f", threshold {'/'.join(th)} kPa" if th else "")
 
@@ -245,3 +248,60 @@ def identify_figure(model: Any, P: np.ndarray, Y: np.ndarray, predictions: np.nd
             else:
                 ax.set_visible(False)
     return fig
+
+
+# ---------------------------------------------------------------- reach report
+def reach_figure(path: str | os.PathLike, result: Any, title: str) -> None:
+    """The ``scp reach`` figure (atomically), in the shared look: the measured error against
+    iteration, one line per target, the median bold and the tolerance marked; and the final
+    errors on a top view (each target a circle, its final error by colour, not converged as
+    crosses).
+
+    result: a :class:`scp.reach.ReachResult`."""
+    by: dict[int, list[Any]] = {}
+    for r in result.iterations:
+        by.setdefault(r.target, []).append(r)
+    n_it = max([r.iteration for r in result.iterations], default=0)
+    n_conv = sum(bool(t.converged) for t in result.targets)
+    fig, axes = new_figure(1, 2, title, f"{n_conv} of {len(result.targets)} targets within "
+                           f"{result.tol_mm:g} mm", size=(12, 5.6))
+    ax, top = axes[0, 0], axes[0, 1]
+    curves = np.full((len(result.targets), n_it + 1), np.nan)
+    for k, t in enumerate(result.targets):
+        rows = sorted(by.get(t.index, []), key=lambda r: r.iteration)
+        best = np.inf
+        its, errs = [], []
+        for r in rows:
+            if r.clean:
+                best = min(best, r.error_mm)
+            if np.isfinite(best):
+                its.append(r.iteration)
+                errs.append(best)
+        if its:
+            ax.plot(its, errs, color=COLORS["bad"] if not t.converged else COLORS["link"],
+                    lw=0.8, alpha=0.7)
+            curves[k, its[0]:] = np.interp(np.arange(its[0], n_it + 1), its, errs,
+                                           right=errs[-1])
+    with np.errstate(all="ignore"):
+        med = np.nanmedian(curves, axis=0) if len(result.targets) else np.zeros(0)
+    ax.plot(np.arange(n_it + 1), med, color=COLORS["truth"], lw=2.5, label="median")
+    ax.axhline(result.tol_mm, color=COLORS["cv"], ls="--", lw=1.2,
+               label=f"tolerance {result.tol_mm:g} mm")
+    ax.set_yscale("log")
+    style_axes(ax, "error against iteration (red: not converged)",
+               "iteration (0: open loop)", "best measured 3-D error so far [mm]")
+    ax.grid(alpha=0.3, which="both")
+    T = np.array([t.target for t in result.targets]).reshape(len(result.targets), -1)
+    err = np.array([t.error_mm for t in result.targets], dtype=float)
+    conv = np.array([t.converged for t in result.targets], dtype=bool)
+    if T.shape[1] >= 2 and len(T):
+        sc = top.scatter(T[conv, 0], T[conv, 1], c=err[conv], cmap="viridis", s=30,
+                         vmin=0, vmax=max(result.tol_mm, float(np.nanmax(err[conv]))
+                                          if conv.any() else result.tol_mm))
+        fig.colorbar(sc, ax=top, label="final measured error [mm]")
+        if (~conv).any():
+            top.scatter(T[~conv, 0], T[~conv, 1], marker="x", color=COLORS["bad"], s=40,
+                        label="not converged")
+        top.set_aspect("equal", adjustable="datalim")
+    style_axes(top, "final errors, top view", "target x [mm]", "target y [mm]")
+    save(fig, path)

@@ -28,8 +28,9 @@ from scp.model import Model
 from scp.rig.base import POSE_FIELDS
 
 __all__ = ["Validation", "RandomTargets", "GridTargets", "validate", "validate_dataset",
-           "measure_targets", "summarise", "error_stats", "random_reachable_targets",
-           "plane_grid_targets", "check_model_fits_rig", "output_pose_index"]
+           "measure_targets", "summarise", "sigma_coverage", "error_stats",
+           "random_reachable_targets", "plane_grid_targets", "check_model_fits_rig",
+           "output_pose_index"]
 
 PLANES = {"xy": (0, 1, 2), "xz": (0, 2, 1), "yz": (1, 2, 0)}
 
@@ -128,34 +129,19 @@ def measure_targets(rig: Any, zero: Callable[[np.ndarray], np.ndarray], settle: 
                     pressures: np.ndarray, out_idx: list[int],
                     on_target: Callable[[int, TargetResult], None] | None = None
                     ) -> list[TargetResult]:
-    """Command each pressure vector from a vented rig and measure the settled tip.
+    """Command each pressure vector from a vented rig and measure the settled tip
+    (:func:`scp.acquire.measure.approach`); the rig's ground truth, when it has one, beside.
 
     rig: a GuardedRig; zero: Calibration.zero; settle: a resolved SettleSpec."""
-    from scp.acquire.sweep import SweepRunner
+    from scp.acquire.measure import TruthReference, approach
 
-    # the sweep's runner, for its settle-and-average step only (no journal is written)
-    runner = SweepRunner(rig, zero, settle, pressures, journal=None)  # type: ignore[arg-type]
-    inner = rig.inner
-    truth_of = getattr(inner, "equilibrium", None)
+    truth_ref = TruthReference(rig, out_idx)
     tip = len(rig.sensors) - 1
-    zero_truth = None
-    if truth_of is not None:
-        zero_truth = np.asarray(truth_of(np.zeros(pressures.shape[1])))[tip]
     results = []
     for i, p in enumerate(pressures):
-        rig.vent()
-        t0 = rig.now()
-        runner.settle_after_command(t0, max(settle.vent_timeout_s, settle.chunk_s), 0.0)
-        rig.command(p)
-        t_cmd = rig.now()
-        out = runner.settle_after_command(t_cmd, settle.timeout_s, settle.window_s)
+        out, _ = approach(rig, zero, settle, p)
         measured = None if out.mean is None else out.mean[tip][out_idx]
-        truth = None
-        if truth_of is not None:
-            rel = np.asarray(truth_of(p))[tip] - zero_truth
-            rel[3:] = (rel[3:] + 180.0) % 360.0 - 180.0
-            truth = rel[out_idx]
-        res = TargetResult(measured, bool(out.settled), out.settle_time_s, truth)
+        res = TargetResult(measured, bool(out.settled), out.settle_time_s, truth_ref.at(p))
         results.append(res)
         if on_target is not None:
             on_target(i, res)
@@ -167,10 +153,10 @@ def measure_targets(rig: Any, zero: Callable[[np.ndarray], np.ndarray], settle: 
 def error_stats(err: np.ndarray, axis_names: list[str]) -> dict[str, Any]:
     """mean, RMS, 95th percentile and max of |error| per axis and in 3-D, and the share of
     targets within 1 (output unit) in 3-D."""
-    err = np.asarray(err, dtype=float).reshape(len(err), -1)
     out: dict[str, Any] = {"count": int(len(err))}
     if len(err) == 0:
         return out
+    err = np.asarray(err, dtype=float).reshape(len(err), -1)
     mag = np.linalg.norm(err, axis=1)
 
     def stats(v: np.ndarray) -> dict[str, float]:
@@ -184,25 +170,66 @@ def error_stats(err: np.ndarray, axis_names: list[str]) -> dict[str, Any]:
     return out
 
 
+def sigma_coverage(error: np.ndarray, std: np.ndarray, axis_names: list[str]
+                   ) -> dict[str, Any] | None:
+    """How often |error| <= 2 predicted std: pooled over axes (about 95 % for a calibrated
+    Gaussian), per axis, and the share of targets with every axis within; the mean
+    predicted std per axis. None without a predicted std."""
+    error = np.asarray(error, dtype=float)
+    if error.size == 0:   # no target measured (e.g. --closest with none reachable)
+        return None
+    error = error.reshape(len(error), -1)
+    std = np.asarray(std, dtype=float).reshape(error.shape)
+    ok = np.all(np.isfinite(std), axis=1) & np.all(np.isfinite(error), axis=1)
+    if not ok.any():
+        return None
+    inside = np.abs(error[ok]) <= 2.0 * std[ok]
+    return {"count": int(ok.sum()), "within_2sigma": float(inside.mean()),
+            "per_axis": {n: float(inside[:, j].mean()) for j, n in enumerate(axis_names)},
+            "all_axes_within_2sigma": float(inside.all(axis=1).mean()),
+            "mean_predicted_std": {n: float(std[ok, j].mean())
+                                   for j, n in enumerate(axis_names)}}
+
+
 def summarise(target: np.ndarray, predicted: np.ndarray, measured: np.ndarray,
               truth: np.ndarray | None, reachable: np.ndarray, settled: np.ndarray,
-              axis_names: list[str]) -> dict[str, Any]:
-    """The validation summary: errors over reachable, settled targets; the rest counted."""
-    use = reachable & settled
+              axis_names: list[str], predicted_std: np.ndarray | None = None,
+              extrapolating: np.ndarray | None = None,
+              commanded: np.ndarray | None = None) -> dict[str, Any]:
+    """The validation summary: errors over reachable, settled targets; the rest counted.
+    With the model's predicted std, the share of errors (measured - predicted) within
+    2 std; with its extrapolation flags, how many solutions extrapolate.
+
+    commanded: the targets whose pressures were commanded (default all); an unreachable
+    target is commanded only on request (at its closest reachable point), and its error is
+    summarised apart."""
+    commanded = np.ones(len(target), bool) if commanded is None else np.asarray(commanded)
+    use = reachable & settled & commanded
     summary: dict[str, Any] = {
         "targets": int(len(target)),
         "reachable": int(reachable.sum()),
         "unreachable": int((~reachable).sum()),
-        "unsettled": int((~settled).sum()),
+        "unsettled": int((~settled & commanded).sum()),
         "error": error_stats(measured[use] - target[use], axis_names),
     }
     if (~reachable).any():
-        ur = ~reachable & settled
+        ur = ~reachable & settled & commanded
+        summary["unreachable_measured"] = int((~reachable & commanded).sum())
         summary["unreachable_error"] = error_stats(measured[ur] - target[ur], axis_names)
     if truth is not None:
         summary["truth_error"] = error_stats(truth[use] - target[use], axis_names)
         summary["model_error"] = error_stats(predicted[use] - truth[use], axis_names)
         summary["measurement_error"] = error_stats(measured[use] - truth[use], axis_names)
+    if predicted_std is not None:
+        cov = sigma_coverage(measured[use] - predicted[use], predicted_std[use], axis_names)
+        if cov is not None:
+            summary["uncertainty"] = cov
+    if extrapolating is not None:
+        ex = np.asarray(extrapolating, dtype=bool)
+        summary["extrapolating"] = int(ex.sum())
+        if ex.any() and (use & ex).any():
+            summary["extrapolating_error"] = error_stats(measured[use & ex] - target[use & ex],
+                                                         axis_names)
     return summary
 
 
@@ -283,7 +310,8 @@ def _resolve_targets(targets: Any, model: Model, lo: np.ndarray, hi: np.ndarray,
 def validate(rig: Any, calibration: Any, model: Model | str | os.PathLike, targets: Any, *,
              mode: str = "least-norm", plan: Any = None, seed: int | None = None,
              progress: Callable[[int, int, str], None] | None = None,
-             solve_progress: Callable[[int, int, str], None] | None = None) -> Validation:
+             solve_progress: Callable[[int, int, str], None] | None = None,
+             closest: bool = False) -> Validation:
     """Validate ``model`` on a rig without feedback: solve each target (Eq. 7-16), command the
     pressures from a vented rig, measure the settled tip, and summarise the errors.
 
@@ -291,12 +319,14 @@ def validate(rig: Any, calibration: Any, model: Model | str | os.PathLike, targe
     ``seed`` seeding a simulator). ``calibration``: a Calibration or its path. ``model``: a
     Model or its path. ``targets``: an (N, m) array of the model's outputs, a targets file
     (YAML, CSV, Parquet), :class:`RandomTargets` or :class:`GridTargets`. ``plan``: take the
-    settling thresholds from this sweep plan (a Plan or its path). Everything that can be
-    refused is refused before the rig moves."""
+    settling thresholds from this sweep plan (a Plan or its path). A target the model
+    cannot reach is reported and not commanded, unless ``closest``: then it is measured at
+    its closest reachable point (its error summarised apart). Everything that can be refused
+    is refused before the rig moves, no reachable target (without ``closest``) included."""
     import time
 
     from scp.acquire.plan import Plan, SettleSpec, load_plan
-    from scp.acquire.sweep import resolve_settle
+    from scp.acquire.runner import resolve_settle
     from scp.calibration import Calibration
     from scp.model import load_model
     from scp.rig.config import RigConfig, load_rig_config
@@ -316,6 +346,14 @@ def validate(rig: Any, calibration: Any, model: Model | str | os.PathLike, targe
     solver = solver_for(model, bounds["min"], bounds["max"])
     T, names, dropped, source = _resolve_targets(targets, model, lo, hi, solver)
     sol = solve_targets(solver, T, mode, None if model.is_affine else solve_progress)
+    commanded = np.ones(len(T), bool) if closest else np.asarray(sol.reachable, bool)
+    if not commanded.any():
+        raise InputError(
+            f"{source}: none of the {len(T)} targets is reachable by {where} (the nearest is "
+            f"{float(np.min(sol.residual)):.3g} mm from its closest reachable point); nothing "
+            "was commanded. closest=True measures each at its closest reachable point",
+            argument="closest")
+    which = np.flatnonzero(commanded)
     spec = plan if isinstance(plan, Plan) else (load_plan(plan) if plan else None)
     settle = spec.settle if spec is not None else SettleSpec()
     tip_only = None if settle.sensors == "all" else np.array([len(cfg.sensors) - 1])
@@ -331,24 +369,30 @@ def validate(rig: Any, calibration: Any, model: Model | str | os.PathLike, targe
 
     def on_target(i: int, res: TargetResult) -> None:
         if progress is not None:
-            progress(i + 1, len(T), "" if res.measured is None else
-                     f"last error {np.linalg.norm(res.measured - T[i]):.2f} mm")
+            progress(i + 1, len(which), "" if res.measured is None else
+                     f"last error {np.linalg.norm(res.measured - T[which[i]]):.2f} mm")
 
     if progress is not None:
-        progress(0, len(T), "")
+        progress(0, len(which), "")
     if hasattr(rig, "command"):  # an open GuardedRig
-        results = measure_targets(rig, cal.zero, settle, sol.pressures, out_idx, on_target)
+        results = measure_targets(rig, cal.zero, settle, sol.pressures[which], out_idx,
+                                  on_target)
     else:
         from scp.rig.config import open_rig
 
         with open_rig(cfg, **overrides) as grig:
-            results = measure_targets(grig, cal.zero, settle, sol.pressures, out_idx,
+            results = measure_targets(grig, cal.zero, settle, sol.pressures[which], out_idx,
                                       on_target)
+    it = iter(results)   # back in target order; an uncommanded target measured nothing
+    results = [next(it) if c else TargetResult(None, False, None, None) for c in commanded]
     wall = time.perf_counter() - wall0
 
     frame, measured, truth, settled = _rig_frame(model, sol, T, names, results)
+    from scp.solve import diagnostics
+
+    std, extrap, _dist = diagnostics(model, sol.pressures)
     summary = summarise(T, sol.predicted, measured, truth, sol.reachable, settled,
-                        [ch.name for ch in model.outputs])
+                        [ch.name for ch in model.outputs], std, extrap, commanded)
     summary.update({"kind": "rig", "rig": cfg.name, "mode": mode, "wall_s": round(wall, 2),
                     "grid_dropped_unreachable": dropped, "targets_source": source})
     made_from = {k: v for k, v in (("rig", cfg.path), ("calibration", cal.path),
@@ -375,8 +419,9 @@ def _rig_frame(model: Model, sol: Any, T: np.ndarray, names: list[str],
     measured = np.array([r.measured if r.measured is not None else np.full(m, np.nan)
                          for r in results])
     settled = np.array([r.settled for r in results])
-    has_truth = all(r.truth is not None for r in results)
-    truth = np.array([r.truth for r in results]) if has_truth else None
+    has_truth = any(r.truth is not None for r in results)
+    truth = (np.array([r.truth if r.truth is not None else np.full(m, np.nan)
+                       for r in results]) if has_truth else None)
     cols = solution_columns(model, sol, T, names)
     for j, ch in enumerate(model.outputs):
         cols[f"measured_{ch.column}"] = measured[:, j]
@@ -425,8 +470,19 @@ def validate_dataset(model: Model | str | os.PathLike, dataset: str | os.PathLik
         table[f"predicted_{c}"] = predicted[:, j]
         table[f"error_{c}"] = predicted[:, j] - measured[:, j]
     table["error_3d_mm"] = np.linalg.norm(predicted - measured, axis=1)
+    P_ds = frame[[ch.column for ch in model.inputs]].to_numpy(dtype=float)
+    out_pos = [[ch.column for ch in model.outputs].index(c) for c in cols]
+    std = model.predict_std(P_ds)[:, out_pos]
+    extrap = model.extrapolating(P_ds)[0]
+    for j, c in enumerate(cols):
+        table[f"predicted_std_{c}"] = std[:, j]
+    table["extrapolating"] = extrap
     summary = {"kind": "model-only", "targets": int(len(table)),
-               "error": error_stats(predicted - measured, names)}
+               "error": error_stats(predicted - measured, names),
+               "extrapolating": int(extrap.sum())}
+    cov = sigma_coverage(measured - predicted, std, names)
+    if cov is not None:
+        summary["uncertainty"] = cov
     made_from = {k: v for k, v in (("model", model_path), ("dataset", dataset))
                  if v is not None}
     name = Path(model_path).name if model_path is not None else "the model"

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_identify import _first_order_transients, make_dataset, run_cli
 
 from scp.artefacts import write_parquet
+from tests.test_identify import _first_order_transients, make_dataset, run_cli
 
 
 def _png_size(path):

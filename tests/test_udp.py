@@ -19,7 +19,12 @@ import pytest
 import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from udp_helpers import (
+
+from scp.errors import InputError, RigFault, SafetyError
+from scp.rig.serve import Faults, RigServer, parse_speed
+from scp.rig.udp import UdpRig, UdpSettings, parse_address
+from scp.rig.wire import CommandFormat, PoseFormat
+from tests.udp_helpers import (
     LOOPBACK_YAML,
     ROOT,
     SIM_YAML,
@@ -29,11 +34,6 @@ from udp_helpers import (
     udp_config,
     wait_for,
 )
-
-from scp.errors import InputError, RigFault, SafetyError
-from scp.rig.serve import Faults, RigServer, parse_speed
-from scp.rig.udp import UdpRig, UdpSettings, parse_address
-from scp.rig.wire import CommandFormat, PoseFormat
 
 P = np.array([250.0, 0.0, 0.0, 150.0, 0.0, 0.0])
 SCP = [sys.executable, "-m", "scp.cli"]
@@ -159,9 +159,9 @@ def test_garbage_lines_are_counted_and_dropped() -> None:
 def test_stalled_stream_trips_the_watchdog_and_vents() -> None:
     with served(Faults(stall_after_s=1.5)) as (server, rec):
         rig = open_udp(server, watchdog_s=0.3)
-        with pytest.raises(RigFault, match=r"tracker watchdog: no valid pose from 127\.0\.0\.1:"
-                                           r"\d+ for 0\.\d+ s \(limit 0\.3 s\); the rig was "
-                                           r"vented"):
+        with pytest.raises(RigFault, match=r"tracker watchdog: no fresh pose frame from "
+                                           r"127\.0\.0\.1:\d+ for 0\.\d+ s \(limit 0\.3 s\); "
+                                           r"the rig was vented"):
             with rig:
                 rig.command(P)
                 rig.read(0.5)

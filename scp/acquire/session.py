@@ -2,11 +2,14 @@
 
 :func:`prepare_sweep` resolves a plan on a rig (configurations, monotonic passes, schedule,
 settling thresholds from the calibration's noise) without moving anything: it is what a dry
-run shows. :func:`sweep` runs it: the journal (``<output>.journal/``, scp/acquire/sweep.py)
-is created, or checked against the plan, rig, calibration, seed and schedule on resume; the
+run shows. :func:`sweep` runs it: the journal (``<output>.journal/``, scp/acquire/journal.py;
+exclusive: a second sweep on it is refused naming the first one's pid) is created, or
+checked against the plan, rig, calibration, seed and schedule on resume; the
 rig is opened (or the open rig given is used), every trial not yet in the journal is run by
-:class:`scp.acquire.sweep.SweepRunner`, and the journal is aggregated into the dataset (and
-transients) frames. Everything that can be refused is refused before anything moves.
+:class:`scp.acquire.runner.SweepRunner`, and the journal is aggregated into the dataset (and
+transients) frames, which are written together (both or neither: a full disk is a
+StorageError naming the file). Everything that can be refused is refused before anything
+moves.
 Progress goes through a callback, ``progress(done, total, status)``; nothing here prints.
 """
 
@@ -22,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from scp.errors import InputError
+from scp.errors import InputError, StorageError
 
 __all__ = ["Sweep", "SweepSetup", "prepare_sweep", "sweep", "trials_in_journal"]
 
@@ -65,16 +68,18 @@ class Sweep:
 
     def save(self, path: str | os.PathLike, transients: str | os.PathLike | None = None
              ) -> None:
-        """Write the dataset (and the transients) artefacts atomically."""
-        from scp.artefacts import write_parquet
+        """Write the dataset (and the transients) artefacts atomically, and together: both
+        appear, or (a write failed) neither."""
+        from scp.artefacts import write_parquet, written_together
 
-        write_parquet(path, "dataset", self.frame, inputs=self.made_from, meta=self.meta)
+        if transients is not None and self.transients is None:
+            raise InputError(f"{transients}: this sweep recorded no transients")
+        with written_together():
+            write_parquet(path, "dataset", self.frame, inputs=self.made_from, meta=self.meta)
+            if transients is not None:
+                write_parquet(transients, "transients", self.transients,
+                              inputs=self.made_from, meta=self.transients_meta)
         self.path = Path(path)
-        if transients is not None:
-            if self.transients is None:
-                raise InputError(f"{transients}: this sweep recorded no transients")
-            write_parquet(transients, "transients", self.transients, inputs=self.made_from,
-                          meta=self.transients_meta)
 
 
 def _path_of(obj: Any) -> str | None:
@@ -88,8 +93,9 @@ def prepare_sweep(rig: Any, calibration: Any, plan: Any, seed: int | None = None
     """Resolve ``plan`` (a Plan or its path) on ``rig`` (a rig config, its path, or an open
     GuardedRig) with ``calibration`` (a Calibration or its path; only a dry run can do
     without). Refuses a plan beyond the rig's limits and a calibration from another rig."""
+    from scp.acquire.aggregate import plan_summary
     from scp.acquire.plan import Plan, load_plan, order_passes, schedule
-    from scp.acquire.sweep import plan_summary, resolve_settle
+    from scp.acquire.runner import resolve_settle
     from scp.calibration import Calibration
     from scp.rig.config import RigConfig, load_rig_config
 
@@ -119,22 +125,20 @@ def prepare_sweep(rig: Any, calibration: Any, plan: Any, seed: int | None = None
 
 
 def trials_in_journal(jdir: str | os.PathLike) -> int:
-    """How many trials the sweep journal in ``jdir`` holds (0 when there is none)."""
-    from scp.acquire.sweep import Journal
+    """How many trials the sweep journal in ``jdir`` holds (0 when there is none). Only
+    reads (never locks, repairs or writes: a dry run, or a look while a sweep runs)."""
+    from scp.acquire.journal import Journal
 
     if not (Path(jdir) / "header.json").exists():
         return 0
-    j = Journal.open_existing(Path(jdir))
-    try:
-        return len(j.done_ids())
-    finally:
-        j.close()
+    return len(Journal.open_existing(Path(jdir), read_only=True).done_ids())
 
 
 def _check_header(jdir: Path, header: dict[str, Any], expect: dict[str, Any]) -> None:
     for key, label in (("plan_sha256", "plan"), ("rig_sha256", "rig config"),
                        ("calibration_sha256", "calibration"), ("seed", "seed"),
-                       ("schedule_sha256", "schedule"), ("transients", "transients setting")):
+                       ("schedule_sha256", "schedule"), ("transients", "transients setting"),
+                       ("configs", "set of configurations")):
         if header.get(key) != expect[key]:
             raise InputError(
                 f"{jdir}: this journal was made with a different {label} "
@@ -146,7 +150,7 @@ def _check_header(jdir: Path, header: dict[str, Any], expect: dict[str, Any]) ->
 def _open_journal(setup: SweepSetup, jdir: Path, resume: bool, record: bool,
                   paths: dict[str, Any]) -> Any:
     """Create the journal, or open it for a resume after checking it is this sweep's."""
-    from scp.acquire.sweep import Journal, schedule_hash
+    from scp.acquire.journal import Journal, schedule_hash
     from scp.artefacts import sha256_file
 
     cfg, pl = setup.config, setup.plan
@@ -155,13 +159,17 @@ def _open_journal(setup: SweepSetup, jdir: Path, resume: bool, record: bool,
               "calibration_sha256": None if cal_path is None else sha256_file(cal_path),
               "seed": setup.seed,
               "schedule_sha256": schedule_hash(setup.configs, setup.schedule),
-              "transients": record}
+              "transients": record, "configs": setup.configs.tolist()}
     if (jdir / "header.json").exists():
         if not resume:
             raise InputError(f"{jdir}: a sweep journal already exists; add resume=True to continue "
                              "it, or delete it to start again", argument="resume")
-        journal = Journal.open_existing(jdir)
-        _check_header(jdir, journal.header, expect)
+        journal = Journal.open_existing(jdir)   # locked: a second sweep is refused
+        try:
+            _check_header(jdir, journal.header, expect)
+        except BaseException:
+            journal.close()
+            raise
         return journal
     if jdir.exists():
         raise InputError(f"{jdir}: exists but is not a sweep journal; remove it")
@@ -171,8 +179,7 @@ def _open_journal(setup: SweepSetup, jdir: Path, resume: bool, record: bool,
                    "rig_identity": cfg.identity, "actuators": cfg.actuators,
                    "sensors": cfg.sensors, "repeats": pl.repeats,
                    "n_trials": setup.summary["trials"], "n_passes": len(setup.schedule),
-                   "settle": setup.settle.__dict__,
-                   "configs": setup.configs.tolist()})
+                   "settle": setup.settle.__dict__})
     return Journal.create(jdir, header)
 
 
@@ -190,8 +197,7 @@ def sweep(rig: Any, calibration: Any, plan: Any, output: str | os.PathLike | Non
     ``output`` the journal is temporary and nothing is written. ``transients``: record the
     step transients (True or the path to write them to). A rig fault or Ctrl-C vents the
     rig, leaves every finished trial in the journal and is raised."""
-    from scp.acquire.plan import format_duration
-    from scp.acquire.sweep import SweepRunner, journal_dir
+    from scp.acquire.journal import journal_dir
 
     setup = prepare_sweep(rig, calibration, plan, seed)
     cfg, pl = setup.config, setup.plan
@@ -206,65 +212,90 @@ def sweep(rig: Any, calibration: Any, plan: Any, output: str | os.PathLike | Non
         jdir = journal_dir(out_path)
         paths = {"plan": _path_of(pl) if not isinstance(plan, (str, os.PathLike)) else plan,
                  "rig": _path_of(cfg) if not isinstance(rig, (str, os.PathLike)) else rig}
+        if output is not None:   # never over an input, nor another kind (up front)
+            from scp.artefacts import check_output
+
+            inputs = {"plan": paths["plan"], "rig": paths["rig"],
+                      "calibration": _path_of(setup.calibration)}
+            check_output(out_path, "dataset", inputs)
+            if tpath is not None:
+                check_output(tpath, "transients", inputs)
         journal = _open_journal(setup, jdir, resume, record, paths)
-        total = setup.summary["trials"]
-        done = journal.done_ids()
-        run = journal.n_runs()
-        trep = pl.transient_repeats
-        wall0 = time.perf_counter()
-        remaining = total - len(done)
-        stats = None
-        if remaining:
-            journal.append({"type": "run", "run": run, "started": time.time(),
-                            "done_before": len(done)})
-            pending_passes = sum(1 for p in setup.schedule
-                                 if any(t.trial_id not in done for t in p))
-            est_trial = pl.est_settle_s + pl.settle.window_s
-            state = {"n": 0, "passes_seen": set()}
-
-            def on_trial(rec: dict[str, Any], st: Any) -> None:
-                state["n"] += 1
-                state["passes_seen"].add(rec["pass_id"])
-                left = remaining - state["n"]
-                per = st.trial_rig_s / max(st.trials_done, 1) if st.trials_done else est_trial
-                vent = st.vent_rig_s / max(st.vents, 1) if st.vents else pl.est_vent_s
-                passes_left = max(pending_passes - len(state["passes_seen"]), 0)
-                eta = left * per + passes_left * vent
-                rig_s = st.trial_rig_s + st.vent_rig_s
-                if progress is not None:
-                    progress(len(done) + state["n"], total,
-                             f"rig {format_duration(rig_s)}, rig ETA {format_duration(eta)}, "
-                             f"unsettled {st.trials_unsettled}")
-
-            if progress is not None:
-                progress(len(done), total, "")
-            try:
-                with _rig_session(rig, cfg, setup.seed, run, rig_overrides) as grig:
-                    runner = SweepRunner(
-                        grig, setup.calibration.zero, setup.settle, setup.configs, journal,
-                        run=run,
-                        record_transient=(lambda tr: record
-                                          and (trep is None or tr.repeat < trep)),
-                        on_trial=on_trial)
-                    try:
-                        runner.run_schedule(setup.schedule, done)
-                    finally:
-                        stats = runner.stats
-            finally:
-                journal.close()
-        else:
+        try:
+            return _run(setup, journal, jdir, rig, out_path, output, tpath, transients,
+                        record, paths, rig_overrides, progress)
+        except OSError as exc:   # a full disk, a permission: one line naming the file
+            raise StorageError(f"{exc.filename or jdir}: "
+                               f"{(exc.strerror or str(exc)).lower()}; every finished trial "
+                               f"is in {jdir}") from None
+        finally:
             journal.close()
-        result, counts = _aggregate(setup, jdir, record, paths)
-        if output is not None:
-            result.save(out_path, tpath)
-        runs = counts.pop("runs")
-        result.summary.update({
-            "output": None if output is None else str(out_path),
-            "transients": None if tpath is None else str(transients),
-            "journal": None if output is None else str(jdir), **counts,
-            "wall_time_s": time.perf_counter() - wall0, "runs": runs})
-        if stats is not None:
-            result.summary["samples_read"] = stats.samples
+
+
+def _run(setup: SweepSetup, journal: Any, jdir: Path, rig: Any, out_path: Path, output: Any,
+         tpath: Path | None, transients: Any, record: bool, paths: dict[str, Any],
+         rig_overrides: dict[str, Any] | None,
+         progress: Callable[[int, int, str], None] | None) -> Sweep:
+    """Run what remains of the schedule and aggregate, the journal held open (and locked)
+    throughout, so no other sweep can slip in between."""
+    from scp.acquire.plan import format_duration
+    from scp.acquire.runner import SweepRunner
+
+    cfg, pl = setup.config, setup.plan
+    total = setup.summary["trials"]
+    done = journal.done_ids()
+    run = journal.n_runs()
+    trep = pl.transient_repeats
+    wall0 = time.perf_counter()
+    remaining = total - len(done)
+    stats = None
+    if remaining:
+        journal.append({"type": "run", "run": run, "started": time.time(),
+                        "done_before": len(done)})
+        pending_passes = sum(1 for p in setup.schedule
+                             if any(t.trial_id not in done for t in p))
+        est_trial = pl.est_settle_s + pl.settle.window_s
+        state = {"n": 0, "passes_seen": set()}
+
+        def on_trial(rec: dict[str, Any], st: Any) -> None:
+            state["n"] += 1
+            state["passes_seen"].add(rec["pass_id"])
+            left = remaining - state["n"]
+            per = st.trial_rig_s / max(st.trials_done, 1) if st.trials_done else est_trial
+            vent = st.vent_rig_s / max(st.vents, 1) if st.vents else pl.est_vent_s
+            passes_left = max(pending_passes - len(state["passes_seen"]), 0)
+            eta = left * per + passes_left * vent
+            rig_s = st.trial_rig_s + st.vent_rig_s
+            if progress is not None:
+                progress(len(done) + state["n"], total,
+                         f"rig {format_duration(rig_s)}, rig ETA {format_duration(eta)}, "
+                         f"unsettled {st.trials_unsettled}")
+
+        if progress is not None:
+            progress(len(done), total, "")
+        with _rig_session(rig, cfg, setup.seed, run, rig_overrides) as grig:
+            runner = SweepRunner(
+                grig, setup.calibration.zero, setup.settle, setup.configs, journal,
+                run=run,
+                record_transient=(lambda tr: record
+                                  and (trep is None or tr.repeat < trep)),
+                on_trial=on_trial)
+            try:
+                runner.run_schedule(setup.schedule, done)
+            finally:
+                stats = runner.stats
+    journal.sync()
+    result, counts = _aggregate(setup, journal, record, paths)
+    if output is not None:
+        result.save(out_path, tpath)
+    runs = counts.pop("runs")
+    result.summary.update({
+        "output": None if output is None else str(out_path),
+        "transients": None if tpath is None else str(transients),
+        "journal": None if output is None else str(jdir), **counts,
+        "wall_time_s": time.perf_counter() - wall0, "runs": runs})
+    if stats is not None:
+        result.summary["samples_read"] = stats.samples
     return result
 
 
@@ -292,40 +323,36 @@ class _rig_session:
             self.opened.__exit__(*exc)
 
 
-def _aggregate(setup: SweepSetup, jdir: Path, record: bool, paths: dict[str, Any]
+def _aggregate(setup: SweepSetup, journal: Any, record: bool, paths: dict[str, Any]
                ) -> tuple[Sweep, dict[str, Any]]:
     """The journal's trials as the dataset (and transients) frames with their metadata, and
     the trial counts."""
-    from scp.acquire.sweep import Journal, aggregate_trials, dataset_frame, transients_frame
+    from scp.acquire.aggregate import aggregate_trials, dataset_frame, transients_frame
 
     cfg, pl = setup.config, setup.plan
-    journal = Journal.open_existing(jdir)
-    try:
-        trials = journal.trials()
-        agg = aggregate_trials(setup.configs, trials, len(cfg.sensors), pl.outliers)
-        frame = dataset_frame(agg, cfg.actuators, cfg.sensors)
-        rig_time = float(sum(r["duration_s"] for r in journal.records
-                             if r.get("type") in ("trial", "vent")))
-        made_from = {k: v for k, v in (("plan", paths["plan"]), ("rig", paths["rig"]),
-                                       ("calibration", _path_of(setup.calibration)))
-                     if v is not None}
-        meta = {
-            "inputs": [{"name": a, "unit": "kPa", "min": float(cfg.p_min[i]),
-                        "max": float(cfg.p_max[i])} for i, a in enumerate(cfg.actuators)],
-            "outputs": [{"name": n.rsplit("_", 1)[0], "unit": n.rsplit("_", 1)[1]}
-                        for n in ("x_mm", "y_mm", "z_mm", "roll_deg", "pitch_deg", "yaw_deg")],
-            "tip_sensor": cfg.sensors[-1], "sensors": cfg.sensors, "rig": cfg.identity,
-            "sweep": {"plan": pl.name, "repeats": pl.repeats, "seed": setup.seed,
-                      "passes": len(setup.schedule), "trials": len(trials),
-                      "trials_unsettled": int(sum(1 for r in trials if not r["settled"])),
-                      "rig_time_s": rig_time, "runs": journal.n_runs(),
-                      "settle": setup.settle.__dict__, "outliers": pl.outliers.__dict__},
-        }
-        tframe = transients_frame(journal, cfg.actuators) if record else None
-        tmeta = {"inputs": meta["inputs"], "tip_sensor": cfg.sensors[-1], "rig": cfg.identity}
-        runs = journal.n_runs()
-    finally:
-        journal.close()
+    trials = journal.trials()
+    agg = aggregate_trials(setup.configs, trials, len(cfg.sensors), pl.outliers)
+    frame = dataset_frame(agg, cfg.actuators, cfg.sensors)
+    rig_time = float(sum(r["duration_s"] for r in journal.records
+                         if r.get("type") in ("trial", "vent")))
+    made_from = {k: v for k, v in (("plan", paths["plan"]), ("rig", paths["rig"]),
+                                   ("calibration", _path_of(setup.calibration)))
+                 if v is not None}
+    meta = {
+        "inputs": [{"name": a, "unit": "kPa", "min": float(cfg.p_min[i]),
+                    "max": float(cfg.p_max[i])} for i, a in enumerate(cfg.actuators)],
+        "outputs": [{"name": n.rsplit("_", 1)[0], "unit": n.rsplit("_", 1)[1]}
+                    for n in ("x_mm", "y_mm", "z_mm", "roll_deg", "pitch_deg", "yaw_deg")],
+        "tip_sensor": cfg.sensors[-1], "sensors": cfg.sensors, "rig": cfg.identity,
+        "sweep": {"plan": pl.name, "repeats": pl.repeats, "seed": setup.seed,
+                  "passes": len(setup.schedule), "trials": len(trials),
+                  "trials_unsettled": int(sum(1 for r in trials if not r["settled"])),
+                  "rig_time_s": rig_time, "runs": journal.n_runs(),
+                  "settle": setup.settle.__dict__, "outliers": pl.outliers.__dict__},
+    }
+    tframe = transients_frame(journal, cfg.actuators) if record else None
+    tmeta = {"inputs": meta["inputs"], "tip_sensor": cfg.sensors[-1], "rig": cfg.identity}
+    runs = journal.n_runs()
     counts = {
         "trials_done": len(trials), "trials_unsettled": meta["sweep"]["trials_unsettled"],
         "trials_kept": int(agg.n_kept.sum()), "trials_dropped": int(agg.n_dropped.sum()),

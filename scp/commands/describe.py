@@ -150,7 +150,7 @@ def command(path: str, as_json: bool, check: bool) -> None:
     if as_json:
         from scp.console import emit_json
 
-        emit_json(info)
+        emit_json(_json_safe(info))
     else:
         _render(info)
     bad = [s for s in info["provenance"] if s["status"] != "ok"]
@@ -158,3 +158,16 @@ def command(path: str, as_json: bool, check: bool) -> None:
         raise InputError(f"{path}: made_from {bad[0]['role']} ({bad[0]['path']}) is "
                          f"{bad[0]['status']}" + (f" (and {len(bad) - 1} more)"
                                                   if len(bad) > 1 else ""))
+
+
+def _json_safe(obj: Any) -> Any:
+    """Metadata as strict JSON: a non-finite number (JSON metadata may hold one) as text."""
+    import math
+
+    if isinstance(obj, dict):
+        return {str(k): _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return str(obj)
+    return obj

@@ -11,6 +11,9 @@ import click
 
 from scp.commands import epilog, output_path
 
+#: the outputs this command writes, by parameter (scp.cli checks them against its inputs)
+OUTPUTS = {"output": "dataset"}
+
 
 @click.command("import-csv", epilog=epilog(
     "scp import-csv trunk.csv --map datasets/asl-trunk/map.yaml -o trunk.parquet",

@@ -15,6 +15,9 @@ import numpy as np
 
 from scp.errors import InputError, Unreachable
 
+#: the outputs this command writes, by parameter (scp.cli checks them against its inputs)
+OUTPUTS = {"output": None}  # solution (YAML) or solutions (Parquet)
+
 
 def _fmt(v: float) -> str:
     return f"{v:.3f}"
@@ -44,11 +47,19 @@ def _print_one(model, rec: dict, target: np.ndarray) -> None:
         pv = rec["predicted"][ch.name]
         rows.append([f"{ch.name} [{ch.unit}]" if ch.unit else ch.name, _fmt(tv), _fmt(pv),
                      _fmt(pv - tv)])
-    out += _table(["output", "target", "predicted", "error"], rows, {1, 2, 3})
+    out += _table(["output", "target", "predicted", "error", "predicted std"],
+                  [r + ["-" if rec["predicted_std"][ch.name] is None
+                        else _fmt(rec["predicted_std"][ch.name])]
+                   for r, ch in zip(rows, model.outputs, strict=True)], {1, 2, 3, 4})
     kkt = rec["kkt"]
     out.append(f"residual {rec['residual_mm']:.6g} mm; KKT stationarity "
                f"{kkt['stationarity']:.2e}, complementarity {kkt['complementarity']:.2e}; "
                f"{rec['energised']} of {len(model.inputs)} inputs energised")
+    if rec["extrapolating"]:
+        out.append(f"extrapolating: true (the pressures are outside the data the model was "
+                   f"identified on; distance to the nearest measured configuration "
+                   f"{rec['distance_to_data']:.3g}, data radius "
+                   f"{model.region.radius:.3g}): the prediction is not backed by data")
     if not rec["reachable"]:
         closest = ", ".join(f"{k}={v:.3f}" for k, v in rec["predicted"].items())
         out.append(f"unreachable: the closest reachable point is ({closest}), "
@@ -105,8 +116,8 @@ def _write_rows(model, sol, names: list[str], sep: str) -> None:
 def command(model_path, target, targets_path, output, mode, min_spec, max_spec, weights, tol,
             strict, fmt, as_json):
     """Solve min ||h(p) - x*||^2 subject to the input bounds (Eq. 7-16): h(p) = K p + c for
-    an affine model (exact active-set solver), K phi(p) + c for a basis model (local least
-    squares from several starts)."""
+    an affine model (exact active-set solver), any other model (a basis model K phi(p) + c)
+    by batched projected Gauss-Newton from a table of warm starts (local, several starts)."""
     from scp.commands import flags
     from scp.model import load_model
     from scp.solve import parse_channel_values, solver_for
@@ -183,6 +194,9 @@ def _solve_many(model, solver, targets_path: str, mode: str, tol: float, output:
     with progress_callback("solving", False if (as_json or sep) else None) as progress:
         sol = solve_targets(solver, T, mode, None if model.is_affine else progress)
     n_unreach = int(np.sum(~sol.reachable))
+    from scp.solve import diagnostics
+
+    n_extrap = int(np.sum(diagnostics(model, sol.pressures)[1]))
     if output is not None:
         import pandas as pd
 
@@ -198,6 +212,7 @@ def _solve_many(model, solver, targets_path: str, mode: str, tol: float, output:
         "targets": len(T),
         "reachable": len(T) - n_unreach,
         "unreachable": n_unreach,
+        "extrapolating": n_extrap,
         "max_residual_mm": float(sol.residual.max()),
         "max_kkt_stationarity": float(sol.stationarity.max()),
         "mode": mode,
@@ -219,6 +234,7 @@ def _solve_many(model, solver, targets_path: str, mode: str, tol: float, output:
         con = console()
         con.print(f"solved {len(T)} targets ({mode}): {len(T) - n_unreach} reachable, "
                   f"{n_unreach} unreachable (max residual {summary['max_residual_mm']:.3g} mm)"
+                  + (f", {n_extrap} extrapolating" if n_extrap else "")
                   + (f"; wrote {output}" if output else ""))
         if output is None and len(T) <= 50:
             for i in range(len(T)):

@@ -18,8 +18,11 @@ from typing import Any
 import click
 import numpy as np
 
-from scp.commands import epilog, flags, output_path, rig_option
-from scp.errors import RigFault
+from scp.commands import collect_warnings, epilog, flags, output_path, rig_option
+from scp.errors import RigFault, StorageError
+
+#: the outputs this command writes, by parameter (scp.cli checks them against its inputs)
+OUTPUTS = {"output": "dataset", "transients": "transients"}
 
 
 def _resume_command(args: dict[str, Any]) -> str:
@@ -39,15 +42,18 @@ def _dry_run(rig: str, calibration: str | None, plan: str, output: str, resume: 
     from rich.table import Table
 
     from scp import console
+    from scp.acquire.journal import journal_dir
     from scp.acquire.plan import format_duration
     from scp.acquire.session import prepare_sweep, trials_in_journal
-    from scp.acquire.sweep import journal_dir
 
     with flags(calibration="--calibration"):
         setup = prepare_sweep(rig, calibration, plan, seed, dry_run=True)
     pl, cfg, summary, configs, passes = (setup.plan, setup.config, setup.summary,
                                          setup.configs, setup.passes)
-    done = trials_in_journal(journal_dir(output)) if resume else 0
+    with collect_warnings() as notes:   # --dry-run only reads the journal
+        done = trials_in_journal(journal_dir(output)) if resume else 0
+    for note in notes:
+        console.warn(note)
     summary["trials_done"] = done
     if quiet:  # --json: the summary goes to stdout, nothing to stderr
         return summary
@@ -82,30 +88,39 @@ def _dry_run(rig: str, calibration: str | None, plan: str, output: str, resume: 
 def _run(rig: str, calibration: str | None, plan: str, output: str, transients: str | None,
          resume: bool, seed: int | None, quiet: bool = False) -> dict[str, Any]:
     """Run the sweep with a progress bar; on Ctrl-C or a rig fault, say how to resume."""
+    from rich.markup import escape
+
     from scp import console
+    from scp.acquire.journal import journal_dir
     from scp.acquire.plan import load_plan
     from scp.acquire.session import sweep, trials_in_journal
-    from scp.acquire.sweep import journal_dir
 
     pl = load_plan(plan)
+    args = {"rig": rig, "calibration": calibration, "plan": plan, "output": output,
+            "transients": transients,
+            "seed": seed if seed is not None and seed != pl.seed else None}
+    notes: list[str] = []
     try:
         with flags(calibration="--calibration", dry_run="--dry-run", transients="--transients",
-                   resume="--resume"), \
+                   resume="--resume"), collect_warnings() as notes, \
                 console.progress_callback(f"sweep {pl.name}", False if quiet else None,
                                           transient=False) as bar:
             result = sweep(rig, calibration, pl, output, transients=transients or False,
                            resume=resume, seed=seed, progress=bar)
+    except StorageError as exc:      # a full disk: the file, then how to resume
+        raise StorageError(f"{exc}; free space and resume with: {_resume_command(args)}"
+                           ) from None
     except (KeyboardInterrupt, RigFault):
         jdir = journal_dir(output)
         if (jdir / "header.json").exists():
-            args = {"rig": rig, "calibration": calibration, "plan": plan, "output": output,
-                    "transients": transients,
-                    "seed": seed if seed is not None and seed != pl.seed else None}
             total = json.loads((jdir / "header.json").read_text())["n_trials"]
-            console.warn(f"stopped after {trials_in_journal(jdir)} of {total} trials; the rig "
-                         f"was vented and every finished trial is in {jdir}. Resume with:\n  "
-                         f"{_resume_command(args)}")
+            console.warn(escape(f"stopped after {trials_in_journal(jdir)} of {total} trials; "
+                                f"the rig was vented and every finished trial is in {jdir}. "
+                                f"Resume with:\n  {_resume_command(args)}"))
         raise
+    finally:
+        for note in notes:   # e.g. a torn last journal line, discarded
+            console.warn(escape(note))
     return result.summary
 
 

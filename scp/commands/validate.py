@@ -20,6 +20,9 @@ import click
 from scp.commands import epilog, flags, output_path, rig_option
 from scp.errors import InputError
 
+#: the outputs this command writes, by parameter (scp.cli checks them against its inputs)
+OUTPUTS = {"output": "validation"}
+
 
 def _siblings(output: str) -> tuple[Path, Path, Path]:
     out = Path(output)
@@ -27,7 +30,12 @@ def _siblings(output: str) -> tuple[Path, Path, Path]:
         raise InputError(f"-o {output}: the validation table is a .parquet file")
     if not out.parent.exists():
         raise InputError(f"-o {output}: folder {out.parent} does not exist")
-    return out, out.with_suffix(".yaml"), out.with_suffix(".png")
+    from scp.artefacts import check_output
+
+    yaml_path, png_path = out.with_suffix(".yaml"), out.with_suffix(".png")
+    check_output(yaml_path, "validation-summary")   # never over an input, checked up front
+    check_output(png_path, None)
+    return out, yaml_path, png_path
 
 
 def _print_summary(summary: dict[str, Any], title: str,
@@ -51,10 +59,20 @@ def _print_summary(summary: dict[str, Any], title: str,
                     f"{d['max']:.3f}", f"{100 * st['within_1mm']:.0f} %")
     con = console()
     con.print(tab)
+    unc = summary.get("uncertainty")
+    if unc:
+        con.print(f"errors within 2 predicted sigma: {100 * unc['within_2sigma']:.1f} % of "
+                  f"{unc['count']} x {len(unc['per_axis'])} axis values (" + ", ".join(
+                      f"{k} {100 * v:.0f} %" for k, v in unc["per_axis"].items())
+                  + f"); every axis within: {100 * unc['all_axes_within_2sigma']:.0f} %")
     extra = [f"{summary['targets']} targets"]
+    if summary.get("extrapolating"):
+        extra.append(f"{summary['extrapolating']} extrapolating (outside the model's data)")
     if "reachable" in summary:
+        apart = ("counted apart" if summary.get("unreachable_measured", 0)
+                 or not summary["unreachable"] else "reported, not commanded")
         extra.append(f"{summary['reachable']} reachable, {summary['unreachable']} unreachable "
-                     "(counted apart)")
+                     f"({apart})")
     if summary.get("unsettled"):
         extra.append(f"{summary['unsettled']} never settled (left out)")
     con.print("; ".join(extra))
@@ -78,7 +96,7 @@ def _model_only(model_path: str, dataset: str, output: str, as_json: bool, plot:
 def _run(rig: str, calibration: str, model_path: str, output: str, targets: str | None,
          random_n: int | None, grid: str | None, grid_size: int, at: float | None,
          seed: int | None, mode: str, plan: str | None, plot: bool,
-         quiet: bool = False) -> dict[str, Any]:
+         closest: bool = False, quiet: bool = False) -> dict[str, Any]:
     from scp import console
     from scp.validate import GridTargets, RandomTargets, validate
 
@@ -91,12 +109,12 @@ def _run(rig: str, calibration: str, model_path: str, output: str, targets: str 
         RandomTargets(random_n, seed0) if random_n is not None
         else GridTargets(grid, grid_size, at, seed0))
     with flags(random="--random", grid="--grid", grid_size="--grid-size", at="--at",
-               seed="--seed"), \
+               seed="--seed", closest="--closest"), \
             console.progress_callback("solving", False if quiet else None) as solving, \
             console.progress_callback("validating", False if quiet else None,
                                       transient=False) as measuring:
         result = validate(rig, calibration, model_path, spec, mode=mode, plan=plan, seed=seed,
-                          progress=measuring, solve_progress=solving)
+                          progress=measuring, solve_progress=solving, closest=closest)
     result.save(out, yaml_path, png_path if plot else None)
     if not quiet:
         console.console().print(f"wrote {out}, {yaml_path}" + (f", {png_path}" if plot else ""))
@@ -132,10 +150,12 @@ def _run(rig: str, calibration: str, model_path: str, output: str, targets: str 
 @click.option("-o", "--output", required=True,
               type=output_path(".parquet", what="the validation table"),
               help="validation.parquet (summary .yaml and report .png beside it).")
+@click.option("--closest", is_flag=True,
+              help="Also measure unreachable targets, at their closest reachable point.")
 @click.option("--no-plot", is_flag=True, help="Skip the PNG report.")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON on stdout.")
 def command(rig, calibration, model_path, targets, random_n, grid, grid_size, at, dataset, plan,
-            mode, seed, output, no_plot, as_json):
+            mode, seed, output, closest, no_plot, as_json):
     """Validate a model: solve, command, measure, and report the error per target."""
     if dataset is not None:
         if rig or calibration or targets or random_n or grid:
@@ -147,7 +167,7 @@ def command(rig, calibration, model_path, targets, random_n, grid, grid_size, at
         raise InputError("--rig and --calibration are required (or --dataset for a model-only "
                          "check)")
     summary = _run(rig, calibration, model_path, output, targets, random_n, grid, grid_size, at,
-                   seed, mode, plan, not no_plot, quiet=as_json)
+                   seed, mode, plan, not no_plot, closest, quiet=as_json)
     if as_json:
         from scp.console import emit_json
 

@@ -1,0 +1,301 @@
+"""Issue 11, item 2: stale and jumping tracker times.
+
+Only a fresh, accepted pose frame feeds the watchdog; a time that steps back or ahead of its
+sensor's stream by more than ``udp.max_time_jump_s`` is a tracker fault (RigFault, vented);
+a trial a faulty tracker left without samples is marked in the journal and re-run on resume.
+A hand-driven relay on 127.0.0.1 plays the tracker and the gateway (no acks).
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from scp.errors import RigFault
+from scp.rig.config import open_rig
+from scp.rig.wire import PoseFormat
+from tests.udp_helpers import udp_config, wait_for
+
+POSE = np.array([[1.0, 1, 200, 0, 0, 0], [2, 3, 150, 0, 1, 0]])
+
+
+class Relay:
+    """Tracker relay + blind gateway on one socket."""
+
+    def __init__(self) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.address = self.sock.getsockname()
+        self.fmt = PoseFormat(sensors=("tip1", "tip2"))
+        self.client = None
+        self.received: list[bytes] = []
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+
+    def send(self, t: float, sensors=("tip1", "tip2")) -> None:
+        lines = [self.fmt.format(s, t, POSE[i]) for i, s in enumerate(("tip1", "tip2"))
+                 if s in sensors]
+        self.sock.sendto(("\n".join(lines) + "\n").encode(), self.client)
+
+    def _listen(self) -> None:
+        self.sock.settimeout(0.05)
+        while not self._stop.is_set():
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (TimeoutError, OSError):
+                continue
+            with self._lock:
+                if self.client is None:
+                    self.client = addr
+                self.received.extend(data.splitlines())
+
+    def commands(self) -> list[list[float]]:
+        """The pressure command lines received (session hello/bye lines left out)."""
+        with self._lock:
+            lines = [ln.split() for ln in self.received]
+        return [[float(v) for v in tok[1:]] for tok in lines
+                if len(tok) == 7 and b"hello" not in tok and b"bye" not in tok]
+
+    def vents(self) -> int:
+        return sum(1 for p in self.commands() if not any(p))
+
+    def stream(self, times, period: float = 0.005) -> threading.Thread:
+        def run() -> None:
+            for t in times:
+                if self._stop.is_set():
+                    return
+                self.send(t)
+                time.sleep(period)
+        th = threading.Thread(target=run, daemon=True)
+        th.start()
+        return th
+
+    def __enter__(self) -> Relay:
+        threading.Thread(target=self._listen, daemon=True).start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        time.sleep(0.06)
+        self.sock.close()
+
+
+def open_relay_rig(relay: Relay, **kw):
+    kw.setdefault("watchdog_s", 0.4)
+    opener = threading.Thread(target=lambda: (wait_for(lambda: relay.client is not None),
+                                              relay.send(0.01)), daemon=True)
+    opener.start()
+    rig = open_rig(udp_config({"ack": False}), listen=("127.0.0.1", 0), gateway=relay.address,
+                   tracker_source=relay.address, max_age_s=5.0, **kw)
+    opener.join()
+    return rig
+
+
+def _healthy_start(relay: Relay, rig) -> None:
+    relay.stream([k / 100 for k in range(2, 40)], period=0.001).join()
+    s = rig.read(0.3)
+    assert len(s) >= 25
+
+
+def test_a_relay_restarting_its_clock_is_a_fault_not_a_quiet_watchdog() -> None:
+    """Before: the restarted (stale) times fed the watchdog, so the read hung for as long
+    as they came (here 3 s) and then faulted as a silence, not as a clock jump."""
+    with Relay() as relay:
+        rig = open_relay_rig(relay)
+        with pytest.raises(RigFault, match=r"tracker time jump: a pose line of tip\d from "
+                                           r"127\.0\.0\.1:\d+ has t = 0\.0\d+ s, -2\.9\d+ s"):
+            with rig:
+                _healthy_start(relay, rig)
+                relay.stream([k / 100 for k in range(40, 300)], period=0.001).join()
+                assert len(rig.read(2.5)) > 200       # the real stream, delivered; it stalls
+                # and the relay restarts its clock: times from 0 again, for 3 s
+                feeder = relay.stream([k / 100 for k in range(1, 600)], period=0.005)
+                t0 = time.monotonic()
+                try:
+                    rig.read(1.0)
+                finally:
+                    elapsed = time.monotonic() - t0
+                    relay._stop.set()
+                    feeder.join()
+        assert elapsed < 1.0
+        assert rig.inner.stats()["time_jumps"] >= 1
+        assert wait_for(lambda: relay.vents() >= 2)      # the read vented, and the guard
+
+
+def test_stale_times_within_the_bound_do_not_feed_the_watchdog() -> None:
+    """A relay repeating an already delivered time: before, every line counted as 'heard'
+    and the watchdog stayed quiet for as long as they came."""
+    with Relay() as relay:
+        rig = open_relay_rig(relay)
+        with pytest.raises(RigFault, match=r"tracker watchdog: no fresh pose frame from "
+                                           r"127\.0\.0\.1:\d+ for 0\.\d+ s \(limit 0\.4 s\); "
+                                           r"the rig was vented \(\d+ valid pose lines, "
+                                           r"[1-9]\d* stale"):
+            with rig:
+                _healthy_start(relay, rig)
+                feeder = relay.stream([0.2] * 600, period=0.005)   # 3 s of one stale time
+                t0 = time.monotonic()
+                try:
+                    rig.read(1.0)
+                finally:
+                    elapsed = time.monotonic() - t0
+                    relay._stop.set()
+                    feeder.join()
+        assert 0.35 < elapsed < 1.5
+        assert rig.inner.stats()["watchdog_faults"] == 1
+        assert wait_for(lambda: relay.vents() >= 2)
+
+
+def test_one_sensor_alone_does_not_feed_the_watchdog() -> None:
+    """Lines of one sensor never make a frame: the watchdog fires (before, they fed it)."""
+    with Relay() as relay:
+        rig = open_relay_rig(relay)
+        with pytest.raises(RigFault, match="tracker watchdog: no fresh pose frame"):
+            with rig:
+                _healthy_start(relay, rig)
+                stop = threading.Event()
+
+                def tip1_only() -> None:
+                    for k in range(40, 800):
+                        if stop.is_set():
+                            return
+                        relay.send(k / 100, sensors=("tip1",))
+                        time.sleep(0.004)
+                th = threading.Thread(target=tip1_only, daemon=True)
+                th.start()
+                t0 = time.monotonic()
+                try:
+                    rig.read(1.0)
+                finally:
+                    elapsed = time.monotonic() - t0
+                    stop.set()
+                    th.join()
+        assert elapsed < 1.5
+
+
+def test_one_far_future_line_is_a_fault_and_commands_are_refused() -> None:
+    """Before: one line at t + 1000 s made every read return at once with nothing in it,
+    so the following trials timed out 'unsettled' and were journaled as done."""
+    with Relay() as relay:
+        rig = open_relay_rig(relay)
+        inner = rig.inner
+        with pytest.raises(RigFault, match=r"tracker time jump: a pose line of tip1 .* "
+                                           r"\+1000\.\d+ s from that sensor's stream \(limit "
+                                           r"1 s, udp\.max_time_jump_s\); the rig was vented"):
+            with rig:
+                _healthy_start(relay, rig)
+                relay.send(1000.4, sensors=("tip1",))
+                assert wait_for(lambda: inner.stats().get("time_jumps", 0) == 1)
+                n_vents = relay.vents()
+                relay.stream([k / 100 for k in range(40, 200)])
+                try:
+                    rig.command([100, 0, 0, 0, 0, 0])
+                finally:
+                    assert wait_for(lambda: relay.vents() > n_vents)
+        # the refused command never went out: the only lines are vents
+        assert relay.commands() and not any(any(p) for p in relay.commands())
+
+
+def test_normal_jitter_lost_and_reordered_lines_are_not_jumps() -> None:
+    with Relay() as relay:
+        with open_relay_rig(relay) as rig:
+            _healthy_start(relay, rig)
+            ts = [k / 100 for k in range(40, 140) if k % 7]     # lost frames
+            ts[10], ts[11] = ts[11], ts[10]                      # one reordered pair
+            ts.insert(30, ts[29] + 0.9)                          # a gap just inside the bound
+            relay.stream(ts, period=0.002).join()
+            s = rig.read(0.5)
+            assert len(s) > 30
+            assert rig.inner.stats().get("time_jumps", 0) == 0
+
+
+# ---------------------------------------------------------------- the sweep journal
+class StarvedRig:
+    """The sweep's fake rig (tests/test_sweep.py) whose tracker goes quiet for the trials
+    in ``starve`` (numbered by command): reads advance the clock and return nothing, as the
+    udp rig did after a far-future pose time."""
+
+    def __init__(self, starve, **kw):
+        from test_sweep import FakeRig
+
+        self.rig = FakeRig(**kw)
+        self.starve = set(starve)
+        self.actuators, self.sensors, self.identity = (self.rig.actuators, self.rig.sensors,
+                                                       self.rig.identity)
+
+    def __getattr__(self, name):
+        return getattr(self.rig, name)
+
+    def command(self, p):
+        self.rig.command(p)
+
+    def vent(self):
+        self.rig.vent()
+
+    def read(self, d):
+        s = self.rig.read(d)
+        if self.rig.n_commands - 1 in self.starve and self.rig.history[-1][0] == "command":
+            return type(s).empty(len(self.sensors))
+        return s
+
+
+def test_a_trial_starved_by_the_tracker_is_a_fault_and_is_rerun_on_resume(tmp_path) -> None:
+    """Before: the starved trials were journaled as unsettled and counted done, so resume
+    never re-ran them and the dataset lost their configurations."""
+    from test_sweep import CONFIGS, run
+
+    from scp.acquire.sweep import Journal
+
+    with pytest.raises(RigFault, match=r"tracker fault: trial \d+ timed out with poses for "
+                                       r"only 0% of its 6\.\d s; the trial will be re-run on "
+                                       r"resume"):
+        run(tmp_path, StarvedRig({7}), repeats=2)
+    jdir = tmp_path / "ds.parquet.journal"
+    j = Journal.open_existing(jdir)
+    faulty = [r for r in j.records if r.get("tracker_fault")]
+    assert len(faulty) == 1 and not faulty[0]["settled"]
+    assert faulty[0]["trial_id"] not in j.done_ids()
+    assert len(j.done_ids()) == 7
+    j.close()
+    run(tmp_path, StarvedRig(set()), repeats=2)        # resume on a healthy tracker
+    j = Journal.open_existing(jdir)
+    trials = j.trials()
+    assert sorted(r["trial_id"] for r in trials) == list(range(2 * len(CONFIGS)))
+    assert all(r["settled"] and not r["tracker_fault"] for r in trials)
+    assert faulty[0]["trial_id"] in {r["trial_id"] for r in trials}
+    j.close()
+
+
+def test_pose_coverage_of_unbroken_lossy_and_empty_streams() -> None:
+    from scp.acquire.sweep import pose_coverage
+
+    t = np.arange(0, 6, 0.01)
+    assert pose_coverage(t, 6.0) == pytest.approx(1.0, abs=0.01)
+    assert pose_coverage(t[np.arange(len(t)) % 5 != 0], 6.0) == pytest.approx(0.8, abs=0.01)
+    assert pose_coverage(t[:2], 6.0) < 0.01 and pose_coverage(t[:0], 6.0) == 0.0
+
+
+# ---------------------------------------------------------------- through scp serve
+@pytest.mark.parametrize(("faults", "fragment"), [
+    ({"jump_after_s": 1.0, "jump_s": 1000.0}, r"tip1 .* \+1000\.\d+ s from"),
+    ({"jump_after_s": 1.0, "jump_s": -50.0, "jump_once": False}, r"tip\d .* -49\.9\d+ s from"),
+])
+def test_served_time_jumps_fault_and_vent(faults, fragment) -> None:
+    from udp_helpers import open_udp, served
+
+    from scp.rig.serve import Faults
+
+    with served(Faults(**faults)) as (server, rec):
+        rig = open_udp(server, watchdog_s=2.0)
+        with pytest.raises(RigFault, match=r"tracker time jump: a pose line of " + fragment):
+            with rig:
+                rig.command([200.0, 0, 0, 0, 0, 0])
+                for _ in range(40):
+                    rig.read(0.25)
+        assert wait_for(rec.vented)
+        assert not np.any(rec.inner.setpoint)
+        assert rig.inner.stats()["time_jumps"] >= 1
