@@ -455,9 +455,9 @@ def test_cli_calibrate_exits_1_when_the_served_stream_stalls(tmp_path: Path) -> 
 
 def test_cli_serve_bad_usage_is_exit_2(tmp_path: Path) -> None:
     for args, fragment in ((["--rig", str(LOOPBACK_YAML)], "serves a simulated rig"),
-                           (["--speed", "warp"], "--speed"),
-                           (["--loss", "2"], "--loss"),
-                           (["--listen", "nowhere"], "--listen")):
+                           (["--rig", str(SIM_YAML), "--speed", "warp"], "--speed"),
+                           (["--rig", str(SIM_YAML), "--loss", "2"], "--loss"),
+                           (["--rig", str(SIM_YAML), "--listen", "nowhere"], "--listen")):
         res = subprocess.run([*SCP, "serve", *args], cwd=ROOT, capture_output=True, text=True,
                              timeout=30, env={**os.environ, "PYTHONPATH": str(ROOT)})
         assert res.returncode == 2, (args, res.stderr)
