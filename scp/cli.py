@@ -80,7 +80,10 @@ def _guard_outputs(cmd: click.Command, outputs: dict[str, str | None]) -> click.
             for m, other in outs.items():
                 if m < n and os.path.abspath(other) == os.path.abspath(path):
                     raise click.UsageError(f"--{n} and --{m} are the same file ({path})")
-        return callback(**kwargs) if callback is not None else None
+        try:
+            return callback(**kwargs) if callback is not None else None
+        finally:  # the policy is the running command's only (scp.cli.main may run again)
+            artefacts.reset_write_policy()
 
     cmd.callback = guarded
     cmd._scp_guarded = True  # type: ignore[attr-defined]

@@ -175,7 +175,7 @@ def sigma_coverage(error: np.ndarray, std: np.ndarray, axis_names: list[str]
     """How often |error| <= 2 predicted std: pooled over axes (about 95 % for a calibrated
     Gaussian), per axis, and the share of targets with every axis within; the mean
     predicted std per axis. None without a predicted std."""
-    error = np.asarray(error, dtype=float).reshape(len(error), -1)
+    error = np.asarray(error, dtype=float).reshape(len(error), len(axis_names))
     std = np.asarray(std, dtype=float).reshape(error.shape)
     ok = np.all(np.isfinite(std), axis=1) & np.all(np.isfinite(error), axis=1)
     if not ok.any():

@@ -67,7 +67,7 @@ def segments_from_transients(
         change[1:] |= k[rows][1:] != k[rows][:-1]
     starts = np.flatnonzero(change)
     segs: list[Segment] = []
-    for a, b in zip(starts, [*starts[1:], rows.size], strict=True):
+    for a, b in zip(starts, [*starts[1:], rows.size][:starts.size], strict=True):
         if b - a < 2:
             continue
         r = rows[a:b]
