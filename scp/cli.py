@@ -91,7 +91,10 @@ def _guard_outputs(cmd: click.Command, outputs: dict[str, str | None]) -> click.
                 problem = extension_problem(p.type, kwargs[p.name or ""])
                 if problem:
                     raise click.BadParameter(problem, param=p)
-        return callback(**kwargs) if callback is not None else None
+        try:
+            return callback(**kwargs) if callback is not None else None
+        finally:  # the policy is the running command's only (scp.cli.main may run again)
+            artefacts.reset_write_policy()
 
     cmd.callback = guarded
     cmd._scp_guarded = True  # type: ignore[attr-defined]
@@ -182,8 +185,6 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(1)
     finally:
         warnings.showwarning = shown
-        if "scp.artefacts" in sys.modules:   # the command's inputs stop being protected
-            sys.modules["scp.artefacts"].reset_write_policy()   # after it (in-process use)
     sys.exit(rc if isinstance(rc, int) else 0)
 
 

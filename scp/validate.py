@@ -175,10 +175,7 @@ def sigma_coverage(error: np.ndarray, std: np.ndarray, axis_names: list[str]
     """How often |error| <= 2 predicted std: pooled over axes (about 95 % for a calibrated
     Gaussian), per axis, and the share of targets with every axis within; the mean
     predicted std per axis. None without a predicted std."""
-    error = np.asarray(error, dtype=float)
-    if error.size == 0:   # no target measured (e.g. --closest with none reachable)
-        return None
-    error = error.reshape(len(error), -1)
+    error = np.asarray(error, dtype=float).reshape(len(error), len(axis_names))
     std = np.asarray(std, dtype=float).reshape(error.shape)
     ok = np.all(np.isfinite(std), axis=1) & np.all(np.isfinite(error), axis=1)
     if not ok.any():
@@ -402,8 +399,7 @@ def validate(rig: Any, calibration: Any, model: Model | str | os.PathLike, targe
     name = Path(model_path).name if model_path is not None else "the model"
     report = dict(target=T, achieved=measured, truth=truth, reachable=sol.reachable,
                   summary=summary,
-                  title=f"validation of {name} on {cfg.name} ({len(T)} targets)",
-                  model_kind=model_label(model))
+                  title=f"validation of {name} on {cfg.name} ({len(T)} targets)")
     return Validation(frame, summary, made_from, report)
 
 
@@ -436,13 +432,6 @@ def _rig_frame(model: Model, sol: Any, T: np.ndarray, names: list[str],
     cols["settle_time_s"] = [np.nan if r.settle_time_s is None else r.settle_time_s
                              for r in results]
     return pd.DataFrame(cols), measured, truth, settled
-
-
-def model_label(model: Model) -> str:
-    """The model kind as the report's title states it (scp.report.model_label)."""
-    from scp.report import model_label as label
-
-    return label(model)
 
 
 def validate_dataset(model: Model | str | os.PathLike, dataset: str | os.PathLike
@@ -488,8 +477,7 @@ def validate_dataset(model: Model | str | os.PathLike, dataset: str | os.PathLik
     name = Path(model_path).name if model_path is not None else "the model"
     report = dict(target=measured, achieved=predicted, truth=None,
                   reachable=np.ones(len(table), dtype=bool), summary=summary,
-                  title=f"model {name} on {Path(dataset).name}", achieved_label="predicted",
-                  model_kind=model_label(model))
+                  title=f"model {name} on {Path(dataset).name}", achieved_label="predicted")
     return Validation(table, summary, made_from, report)
 
 
