@@ -1,7 +1,7 @@
 # scp: make targets mirror the pipeline stages; each one sets up the environment first.
-#   make demo   calibrate -> sweep -> identify -> solve -> validate on the simulated rig
+#   make demo   calibrate -> sweep -> identify -> solve -> validate -> describe -> reach (sim rig)
 #   make test   the test suite
-# Variables: OUT (artefact folder), RIG, PLAN, KIND, BASIS, SEED, TARGET, N_TARGETS.
+# Variables: OUT (artefact folder), RIG, PLAN, KIND, BASIS, SEED, TARGET, N_TARGETS, N_REACH.
 
 PYTHON ?= python3
 VENV   ?= .venv
@@ -44,7 +44,7 @@ $(OUT)/dataset.parquet $(OUT)/transients.parquet &: $(OUT)/calibration.yaml $(PL
 
 $(OUT)/model.yaml: $(OUT)/dataset.parquet $(OUT)/transients.parquet
 	$(SCP) identify $(OUT)/dataset.parquet --kind $(KIND) $(if $(filter basis,$(KIND)),--basis $(BASIS)) \
-		--transients $(OUT)/transients.parquet -o $@
+		--transients $(OUT)/transients.parquet --report $(OUT)/fit.png -o $@
 
 $(OUT)/solution.yaml: $(OUT)/model.yaml
 	$(SCP) solve --model $(OUT)/model.yaml --target $(TARGET) -o $@
@@ -65,9 +65,12 @@ solve: $(OUT)/solution.yaml
 validate: $(OUT)/validation.parquet
 reach: $(OUT)/reach.parquet
 
+# the summary comes from the artefacts, so it is printed even when nothing had to be rebuilt
 demo: setup
-	$(MAKE) --no-print-directory solve validate reach OUT=$(OUT)
-	@echo "artefacts in $(OUT)/ (validation report: $(OUT)/validation.png, closed loop: $(OUT)/reach.png)"
+	$(MAKE) --no-print-directory solve validate OUT=$(OUT)
+	@$(SCP) describe $(OUT)/validation.parquet
+	$(MAKE) --no-print-directory reach OUT=$(OUT)
+	@echo "artefacts in $(OUT)/ (fit: $(OUT)/fit.png, validation: $(OUT)/validation.png, closed loop: $(OUT)/reach.png)"
 
 test: setup
 	$(BIN)/python -m pytest

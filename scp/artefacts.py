@@ -362,9 +362,37 @@ def write_yaml(
     return doc
 
 
-def load_yaml_file(path: str | os.PathLike) -> Any:
-    """Parse a YAML file; any problem is one line naming the file."""
+PARQUET_MAGIC = b"PAR1"
+
+
+def sniff(path: str | os.PathLike) -> str:
+    """``'parquet'`` when the file starts with the Parquet magic bytes, else ``'yaml'``
+    (text: YAML or CSV). Readers decide by content, not by the file name."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(4)
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise InputError(f"{path}: is a folder, not a file") from None
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    return "parquet" if head == PARQUET_MAGIC else "yaml"
+
+
+def load_yaml_file(path: str | os.PathLike, expected: str | None = None) -> Any:
+    """Parse a YAML file; any problem is one line naming the file. ``expected`` names what
+    the caller wanted (e.g. ``'scp.model/1'``) when the file turns out to be Parquet."""
     path = Path(path)
+    if sniff(path) == "parquet":
+        what = f"'{expected}'" if expected else "YAML"
+        hint = ""
+        try:
+            found = read_parquet_meta(path).get("schema")
+            hint = f" (a '{found}' artefact)" if found else ""
+        except InputError:
+            pass
+        raise InputError(f"{path}: is a Parquet file{hint}, expected {what} (YAML text)")
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
@@ -425,7 +453,7 @@ def check_schema(path: str | os.PathLike, found: Any, kind: str) -> int:
 
 def read_yaml(path: str | os.PathLike, kind: str) -> dict[str, Any]:
     """Read a YAML artefact of ``kind`` and check its schema header."""
-    doc = load_yaml_file(path)
+    doc = load_yaml_file(path, schema_tag(kind))
     if not isinstance(doc, dict):
         raise InputError(f"{path}: expected a mapping with 'schema: {schema_tag(kind)}'")
     check_schema(path, doc.get("schema"), kind)
@@ -433,10 +461,28 @@ def read_yaml(path: str | os.PathLike, kind: str) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------- field helpers
+def closest(key: str, candidates: Iterable[Any], cutoff: float = 0.6) -> str | None:
+    """The candidate nearest ``key`` (difflib), or None: the one did-you-mean mechanism of
+    every reader (a missing key's near miss, an unknown key's nearest known key)."""
+    import difflib
+
+    close = difflib.get_close_matches(str(key), [str(k) for k in candidates if k != key],
+                                      n=1, cutoff=cutoff)
+    return close[0] if close else None
+
+
+def near_miss(key: str, present: Any) -> str:
+    """' (found 'gian': misspelt?)' when a present key is a near miss of ``key``, else ''."""
+    close = closest(key, present, cutoff=0.7) if isinstance(present, Mapping) else None
+    return f" (found '{close}': misspelt?)" if close else ""
+
+
 def field(doc: Mapping[str, Any], key: str, path: str | os.PathLike, where: str = "") -> Any:
-    """Return ``doc[key]`` or fail naming the file and field."""
+    """Return ``doc[key]`` or fail naming the file and field: "field 'gain' is missing",
+    with the near miss when there is one ("(found 'gian': misspelt?)")."""
     if not isinstance(doc, Mapping) or key not in doc:
-        raise InputError(f"{path}: field '{where}{key}' is missing")
+        hint = near_miss(key, doc) if isinstance(doc, Mapping) else ""
+        raise InputError(f"{path}: field '{where}{key}' is missing{hint}")
     return doc[key]
 
 
@@ -510,15 +556,20 @@ def _short(value: Any, limit: int = 40) -> str:
 
 
 def check_keys(doc: Mapping[str, Any], known: Iterable[str], path: str | os.PathLike,
-               where: str = "") -> None:
-    """Refuse a key of ``doc`` not in ``known``, naming the nearest known key."""
-    import difflib
-
+               where: str = "", required: Iterable[str] = ()) -> None:
+    """Refuse a key of ``doc`` not in ``known``, naming the nearest known key; when that
+    nearest key is a ``required`` one the file lacks, the required key is what is wrong:
+    "field 'gain' is missing (found 'gian': misspelt?)" (as :func:`field` says it)."""
     known = list(known)
+    required = [k for k in required if k not in doc]
+    for key in required:
+        hint = near_miss(key, doc)
+        if hint:
+            raise InputError(f"{path}: field '{where}{key}' is missing{hint}")
     for key in doc:
         if key not in known:
-            close = difflib.get_close_matches(str(key), known, n=1, cutoff=0.6)
-            hint = f" (did you mean '{where}{close[0]}'?)" if close else (
+            close = closest(str(key), known)
+            hint = f" (did you mean '{where}{close}'?)" if close else (
                 f" (known: {', '.join(known)})" if len(known) <= 12 else "")
             raise InputError(f"{path}: field '{where}{key}' is unknown{hint}")
 
@@ -550,7 +601,7 @@ def write_parquet(
     return doc
 
 
-def read_parquet_meta(path: str | os.PathLike) -> dict[str, Any]:
+def read_parquet_meta(path: str | os.PathLike, expected: str | None = None) -> dict[str, Any]:
     import json
 
     import pyarrow.parquet as pq
@@ -558,6 +609,9 @@ def read_parquet_meta(path: str | os.PathLike) -> dict[str, Any]:
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: no such file")
+    if sniff(path) != "parquet":
+        what = f"'{expected}'" if expected else "a Parquet artefact"
+        raise InputError(f"{path}: is a text file (YAML or CSV), not Parquet; expected {what}")
     try:
         schema = pq.read_schema(path)
     except Exception as exc:  # pyarrow raises several types for a bad file
@@ -580,7 +634,7 @@ def read_parquet(path: str | os.PathLike, kind: str) -> tuple[Any, dict[str, Any
     """Read a Parquet artefact of ``kind``: (DataFrame, header metadata)."""
     import pyarrow.parquet as pq
 
-    meta = read_parquet_meta(path)
+    meta = read_parquet_meta(path, schema_tag(kind))
     check_schema(path, meta.get("schema"), kind)
     try:
         frame = pq.read_table(path).to_pandas()
@@ -629,7 +683,7 @@ def require_columns(frame: Any, columns: list[str], path: str | os.PathLike) -> 
 def artefact_kind(path: str | os.PathLike) -> str:
     """Return the ``schema`` tag of any scp artefact (YAML or Parquet)."""
     path = Path(path)
-    if path.suffix.lower() == ".parquet":
+    if sniff(path) == "parquet":
         return str(read_parquet_meta(path).get("schema"))
     doc = load_yaml_file(path)
     if not isinstance(doc, dict) or "schema" not in doc:

@@ -61,6 +61,7 @@ def _guard_outputs(cmd: click.Command, outputs: dict[str, str | None]) -> click.
     if getattr(cmd, "_scp_guarded", False) or not any(p.name in outputs for p in cmd.params):
         return cmd
     from scp import artefacts
+    from scp.commands import extension_problem
 
     cmd.params.append(click.Option(
         ["--force"], is_flag=True, expose_value=False, is_eager=True,
@@ -75,11 +76,21 @@ def _guard_outputs(cmd: click.Command, outputs: dict[str, str | None]) -> click.
                   if n not in outputs and isinstance(kwargs.get(n), (str, os.PathLike))}
         artefacts.reset_write_policy(inputs, force)
         outs = {n: kwargs[n] for n in outputs if isinstance(kwargs.get(n), (str, os.PathLike))}
+        params = {p.name: p for p in cmd.params}
         for n, path in outs.items():
+            artefacts.check_output(path, None)       # never over an input: said first
+            problem = extension_problem(params[n].type, path) if n in params else None
+            if problem:
+                raise click.BadParameter(problem, param=params[n])
             artefacts.check_output(path, outputs[n])
             for m, other in outs.items():
                 if m < n and os.path.abspath(other) == os.path.abspath(path):
                     raise click.UsageError(f"--{n} and --{m} are the same file ({path})")
+        for p in cmd.params:   # an output_path option not in OUTPUTS: its extension still
+            if p.name not in outs and isinstance(kwargs.get(p.name or ""), str):
+                problem = extension_problem(p.type, kwargs[p.name or ""])
+                if problem:
+                    raise click.BadParameter(problem, param=p)
         try:
             return callback(**kwargs) if callback is not None else None
         finally:  # the policy is the running command's only (scp.cli.main may run again)

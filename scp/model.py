@@ -34,7 +34,8 @@ from typing import Any
 
 import numpy as np
 
-from scp.artefacts import as_float, as_numbers, check_keys, read_yaml, write_yaml
+from scp.artefacts import as_float, as_numbers, check_keys, near_miss, read_yaml, write_yaml
+from scp.artefacts import field as field_
 from scp.basis import Basis
 from scp.errors import InputError
 from scp.gp import ResidualGP
@@ -228,7 +229,7 @@ def parse_channels(doc: Any, path: str | os.PathLike, key: str, bounds: bool,
     metadata (label 'metadata field'): names, units and, with ``bounds``, min and max."""
     items = doc.get(key)
     if items is None:
-        raise InputError(f"{path}: {label} '{key}' is missing")
+        raise InputError(f"{path}: {label} '{key}' is missing{near_miss(key, doc)}")
     if not isinstance(items, list) or not items:
         raise InputError(f"{path}: {label} '{key}' must be a non-empty list")
     out: list[Channel] = []
@@ -277,7 +278,8 @@ def _matrix(value: Any, shape: tuple[int, ...], path: Path, key: str) -> np.ndar
 
 def model_from_doc(doc: dict[str, Any], path: str | os.PathLike = "<model>") -> Model:
     path = Path(path)
-    check_keys(doc, [*sorted(_CORE_KEYS), *MODEL_SECTIONS], path)
+    check_keys(doc, [*sorted(_CORE_KEYS), *MODEL_SECTIONS], path,
+               required=("inputs", "outputs", "gain", "offset"))
     kind = doc.get("kind", "affine")
     if kind not in KINDS:
         raise InputError(f"{path}: field 'kind' is {kind!r}; this scp reads "
@@ -299,8 +301,8 @@ def model_from_doc(doc: dict[str, Any], path: str | os.PathLike = "<model>") -> 
     elif "gp" in doc:
         raise InputError(f"{path}: field 'gp' is only read with kind: gp")
     n_cols = len(inputs) if basis is None else basis.n_features
-    gain = _matrix(doc.get("gain"), (len(outputs), n_cols), path, "gain")
-    offset = _matrix(doc.get("offset"), (len(outputs),), path, "offset")
+    gain = _matrix(field_(doc, "gain", path), (len(outputs), n_cols), path, "gain")
+    offset = _matrix(field_(doc, "offset", path), (len(outputs),), path, "offset")
     unc = None
     if doc.get("uncertainty") is not None:
         unc = LinearStd.from_doc(doc["uncertainty"], n_cols, len(outputs), path)

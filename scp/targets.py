@@ -61,18 +61,21 @@ def _column_for(columns: list[str], ch: Channel, path: Path) -> str:
 
 
 def _finite_matrix(rows: list[list[Any]], path: Path, outputs: list[Channel],
-                   label: str = "row", text: bool = False) -> np.ndarray:
+                   label: str = "row", text: bool = False,
+                   line_numbers: list[int] | None = None) -> np.ndarray:
     """The targets as floats. Only CSV cells (``text``) may be strings; a boolean, a
     string in YAML or Parquet, a number too large for a float, or a non-finite value is
-    refused naming the row and field."""
+    refused naming the row (``line_numbers``: what to call each row in messages, a CSV's
+    line numbers; default 1..) and field."""
     import numbers
 
     from scp.artefacts import MAX_MAGNITUDE
 
     out = np.empty((len(rows), len(outputs)))
     for i, row in enumerate(rows):
+        n = line_numbers[i] if line_numbers is not None else i + 1
         for j, (ch, v) in enumerate(zip(outputs, row, strict=True)):
-            where = f"{path}: {label} {i + 1}, field '{ch.name}'"
+            where = f"{path}: {label} {n}, field '{ch.name}'"
             shown = repr(v) if len(repr(v)) <= 40 else repr(v)[:37] + "..."
             if isinstance(v, bool) or not (isinstance(v, numbers.Real)
                                            or (text and isinstance(v, str))):
@@ -92,7 +95,7 @@ def _finite_matrix(rows: list[list[Any]], path: Path, outputs: list[Channel],
 
 
 def _from_yaml(path: Path, outputs: list[Channel]) -> tuple[np.ndarray, list[str]]:
-    doc = load_yaml_file(path)
+    doc = load_yaml_file(path, "scp.targets/1")
     if isinstance(doc, dict):
         if "schema" in doc:
             check_schema(path, doc["schema"], "targets")
@@ -131,12 +134,29 @@ def _from_yaml(path: Path, outputs: list[Channel]) -> tuple[np.ndarray, list[str
     return _finite_matrix(rows, path, outputs, "target"), names
 
 
+def _delimiter(header_line: str) -> str:
+    """The CSV's separator: ',' unless the header has none and ';' or a tab instead (a
+    spreadsheet's "CSV" in a locale with a decimal comma)."""
+    counts = {d: header_line.count(d) for d in (",", ";", "\t")}
+    best = max(counts, key=lambda d: counts[d])
+    return best if counts[best] and counts[","] == 0 else ","
+
+
 def _from_csv(path: Path, outputs: list[Channel]) -> tuple[np.ndarray, list[str]]:
+    from scp.artefacts import sniff
+
+    if sniff(path) == "parquet":
+        raise InputError(f"{path}: is a Parquet file, expected CSV targets (text)")
     try:
         with open(path, newline="", encoding="utf-8") as fh:
-            reader = csv.reader(fh)
+            first = fh.readline()
+            fh.seek(0)
+            reader = csv.reader(fh, delimiter=_delimiter(first))
             header = next(reader, None)
-            body = [r for r in reader if any(s.strip() for s in r)]
+            body = []  # (the file's line number, fields): the header is line 1
+            for r in reader:
+                if any(s.strip() for s in r):
+                    body.append((reader.line_num, r))
     except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise InputError(f"{path}: cannot read CSV: {exc}") from None
     if not header:
@@ -145,21 +165,33 @@ def _from_csv(path: Path, outputs: list[Channel]) -> tuple[np.ndarray, list[str]
     header = [h.strip() for h in header]
     cols = [header.index(_column_for(header, ch, path)) for ch in outputs]
     name_col = header.index("name") if "name" in header else None
-    rows, names = [], []
-    for i, r in enumerate(body):
+    rows, names, lines = [], [], []
+    for line, r in body:
         if len(r) != len(header):
-            raise InputError(f"{path}: line {i + 2} has {len(r)} fields, header has "
+            raise InputError(f"{path}: line {line} has {len(r)} fields, header has "
                              f"{len(header)}")
         rows.append([r[c].strip() for c in cols])
-        names.append(r[name_col].strip() if name_col is not None else f"t{i + 1}")
+        names.append(r[name_col].strip() if name_col is not None else f"t{len(rows)}")
+        lines.append(line)
     if not rows:
         raise InputError(f"{path}: no targets (only a header)")
-    return _finite_matrix(rows, path, outputs, "line", text=True), names
+    return _finite_matrix(rows, path, outputs, "line", text=True, line_numbers=lines), names
 
 
 def _from_parquet(path: Path, outputs: list[Channel]) -> tuple[np.ndarray, list[str]]:
     import pyarrow.parquet as pq
 
+    from scp.artefacts import read_parquet_meta
+
+    try:
+        found = read_parquet_meta(path, "targets").get("schema")
+    except InputError as exc:
+        if "no scp metadata" not in str(exc):
+            raise
+        found = None  # a plain Parquet table of targets
+    if found is not None and not str(found).startswith("scp.targets/"):
+        raise InputError(f"{path}: is a '{found}' artefact, not targets (give a table with "
+                         f"columns {', '.join(c.column for c in outputs)}, or scp.targets/1)")
     try:
         frame = pq.read_table(path).to_pandas()
     except Exception as exc:

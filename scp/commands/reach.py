@@ -22,7 +22,11 @@ from typing import Any
 import click
 import numpy as np
 
+from scp.commands import epilog, output_path, rig_option
 from scp.errors import InputError, Unreachable
+
+#: the outputs this command writes, by parameter (scp.cli checks them against its inputs)
+OUTPUTS = {"output": "reach"}
 
 
 def _siblings(output: str) -> tuple[Path, Path, Path]:
@@ -163,9 +167,11 @@ def _write(res: Any, summary: dict[str, Any], out: Path, yaml_path: Path, png_pa
     write_yaml(yaml_path, "reach-summary", {"summary": summary}, inputs=inputs)
 
 
-@click.command("reach")
-@click.option("--rig", "rig", required=True, type=click.Path(dir_okay=False),
-              help="Rig config YAML.")
+@click.command("reach", epilog=epilog(
+    "scp reach --rig configs/rigs/sim.yaml --calibration out/demo/calibration.yaml \\",
+    "    --model out/demo/model.yaml --random 5 --seed 1 -o out/demo/reach.parquet",
+    "scp reach --rig R --calibration C --model M --target 120,-30,55 --hold -o one.parquet"))
+@rig_option()
 @click.option("--calibration", required=True, type=click.Path(dir_okay=False),
               help="Calibration from `scp calibrate` on this rig.")
 @click.option("--model", "model_path", required=True, type=click.Path(dir_okay=False),
@@ -194,7 +200,8 @@ def _write(res: Any, summary: dict[str, Any], out: Path, yaml_path: Path, png_pa
               help="Take the settling thresholds from this sweep plan.")
 @click.option("--hold", is_flag=True, help="One target: keep its pressures until Ctrl-C.")
 @click.option("--strict", is_flag=True, help="Exit with status 3 if a target is unreachable.")
-@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False),
+@click.option("-o", "--output", required=True,
+              type=output_path(".parquet", what="the reach table"),
               help="reach.parquet (summary .yaml and figure .png beside it).")
 @click.option("--no-plot", is_flag=True, help="Skip the PNG.")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON on stdout.")
@@ -203,7 +210,7 @@ def command(rig, calibration, model_path, target, targets, random_n, seed, tol, 
     """Reach targets by closed-loop correction from the tracker."""
     summary, res = run_reach(rig, calibration, model_path, output, target, targets, random_n,
                              seed, tol, max_iter, mode, method, approach, step_kpa, plan,
-                             hold, not no_plot)
+                             hold, not no_plot, show_progress=False if as_json else None)
     if as_json:
         from scp.console import emit_json
 

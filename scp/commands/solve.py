@@ -67,7 +67,29 @@ def _print_one(model, rec: dict, target: np.ndarray) -> None:
     sys.stderr.write("\n".join(out) + "\n")
 
 
-@click.command("solve")
+EPILOG = """\b
+Examples:
+  scp solve --model configs/models/example-affine.yaml --target 30,20,-25
+  scp solve --model out/demo/model.yaml --target 120,-30,55 --json | jq .pressures
+  scp solve --model out/demo/model.yaml --targets configs/targets/demo.csv -o sol.parquet
+  scp solve --model out/demo/model.yaml --targets configs/targets/demo.csv --format csv \\
+      | cut -d, -f1-7          # name and pressures, one row per target
+"""
+
+
+def _write_rows(model, sol, names: list[str], sep: str) -> None:
+    """One row per target on stdout: name, the pressures, residual, reachable."""
+    head = ["name", *[ch.column for ch in model.inputs], "residual_mm", "reachable"]
+    lines = [sep.join(head)]
+    for i, name in enumerate(names):
+        cells = [name.replace(sep, "_"), *[f"{v:.6g}" for v in sol.pressures[i]],
+                 f"{sol.residual[i]:.6g}", "true" if sol.reachable[i] else "false"]
+        lines.append(sep.join(cells))
+    sys.stdout.write("\n".join(lines) + "\n")
+    sys.stdout.flush()
+
+
+@click.command("solve", epilog=EPILOG)
 @click.option("--model", "model_path", required=True, type=click.Path(dir_okay=False),
               help="Model artefact (scp.model/1 YAML).")
 @click.option("--target", help="One target, one value per model output: x,y,z.")
@@ -85,9 +107,14 @@ def _print_one(model, rec: dict, target: np.ndarray) -> None:
 @click.option("--tol", type=float, default=1e-6, show_default=True,
               help="Residual (output units) under which a target counts as reachable.")
 @click.option("--strict", is_flag=True, help="Exit with status 3 if any target is unreachable.")
-@click.option("--json", "as_json", is_flag=True, help="Print JSON on stdout.")
+@click.option("--format", "fmt", type=click.Choice(["table", "csv", "tsv"]), default="table",
+              show_default=True,
+              help="csv/tsv: one row per target on stdout (name, pressures, residual, "
+                   "reachable) for a shell pipeline; nothing on stderr.")
+@click.option("--json", "as_json", is_flag=True,
+              help="Print JSON on stdout (nothing on stderr but errors).")
 def command(model_path, target, targets_path, output, mode, min_spec, max_spec, weights, tol,
-            strict, as_json):
+            strict, fmt, as_json):
     """Solve min ||h(p) - x*||^2 subject to the input bounds (Eq. 7-16): h(p) = K p + c for
     an affine model (exact active-set solver), any other model (a basis model K phi(p) + c)
     by batched projected Gauss-Newton from a table of warm starts (local, several starts)."""
@@ -99,6 +126,9 @@ def command(model_path, target, targets_path, output, mode, min_spec, max_spec, 
         raise InputError("give exactly one of --target x,y,z or --targets FILE")
     if not tol >= 0:
         raise InputError(f"--tol {tol}: must be a non-negative number")
+    if as_json and fmt != "table":
+        raise InputError(f"give --json or --format {fmt}, not both")
+    sep = {"csv": ",", "tsv": "\t"}.get(fmt)
     model = load_model(model_path)
     names_in = model.input_names
     with flags(p_min="--min", p_max="--max", weights="--weights"):
@@ -117,13 +147,14 @@ def command(model_path, target, targets_path, output, mode, min_spec, max_spec, 
                              f"{'one target' if target is not None else 'many targets'}")
     inputs = {"model": model_path}
     if target is not None:
-        _solve_one(model, solver, target, mode, output, inputs, strict, as_json)
+        _solve_one(model, solver, target, mode, output, inputs, strict, as_json, sep)
     else:
-        _solve_many(model, solver, targets_path, mode, tol, output, inputs, strict, as_json)
+        _solve_many(model, solver, targets_path, mode, tol, output, inputs, strict, as_json,
+                    sep)
 
 
 def _solve_one(model, solver, target: str, mode: str, output: str | None, inputs: dict,
-               strict: bool, as_json: bool) -> None:
+               strict: bool, as_json: bool, sep: str | None = None) -> None:
     """One target from the command line: solve, print (plain text or JSON), write YAML."""
     from scp.commands import flags
     from scp.solve import solution_record
@@ -142,14 +173,17 @@ def _solve_one(model, solver, target: str, mode: str, output: str | None, inputs
 
         emit_json(rec)
     else:
-        _print_one(model, rec, t)
+        if sep is not None:
+            _write_rows(model, sol, ["t1"], sep)
+        else:
+            _print_one(model, rec, t)
     if strict and not rec["reachable"]:
         raise Unreachable(f"target {target} is unreachable: closest reachable point is "
                           f"{rec['residual_mm']:.3f} mm away")
 
 
 def _solve_many(model, solver, targets_path: str, mode: str, tol: float, output: str | None,
-                inputs: dict, strict: bool, as_json: bool) -> None:
+                inputs: dict, strict: bool, as_json: bool, sep: str | None = None) -> None:
     """Targets from a file: solve (a progress bar for a slow solver), write Parquet, print."""
     from scp.console import progress_callback
     from scp.solve import solve_targets
@@ -157,7 +191,7 @@ def _solve_many(model, solver, targets_path: str, mode: str, tol: float, output:
 
     T, names = load_targets(targets_path, model.outputs)
     inputs["targets"] = targets_path
-    with progress_callback("solving") as progress:
+    with progress_callback("solving", False if (as_json or sep) else None) as progress:
         sol = solve_targets(solver, T, mode, None if model.is_affine else progress)
     n_unreach = int(np.sum(~sol.reachable))
     from scp.solve import diagnostics
@@ -188,9 +222,12 @@ def _solve_many(model, solver, targets_path: str, mode: str, tol: float, output:
         from scp.console import emit_json
         from scp.solve import solution_record
 
-        emit_json(summary | {"solutions": [solution_record(model, sol, i, T[i])
+        emit_json(summary | {"solutions": [{"name": names[i],
+                                            **solution_record(model, sol, i, T[i])}
                                            for i in range(min(len(T), 1000))]}
                   if output is None else summary)
+    elif sep is not None:
+        _write_rows(model, sol, names, sep)
     else:
         from scp.console import console
 

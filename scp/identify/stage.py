@@ -68,6 +68,9 @@ class Identification:
     data: IdentificationData      # the dataset it was fitted to
     fit: Any                      # the least-squares fit (scp.identify.affine.AffineFit)
     warnings: list[str] = field(default_factory=list)  # scp's warnings issued on the way
+    #: per output, the held-out step with the largest excursion and the transfer function's
+    #: simulation of it: (t, measured, simulated, label); for the identify report
+    step_examples: dict[str, Any] = field(default_factory=dict)
 
     @property
     def metrics(self) -> dict[str, Any]:
@@ -154,10 +157,12 @@ def _identify_any(data: Any, basis: str, outputs: list[str] | None, threshold: s
     else:
         data = load_dataset(data, outputs)
     fit, model = _identify(data, folds, seed, basis, threshold, kind)
+    examples: dict[str, Any] = {}
     if transients is not None:
         model.extra["transfer_functions"] = transfer_functions(transients, model,
-                                                               max_transients, progress)
-    return Identification(model=model, data=data, fit=fit)
+                                                               max_transients, progress,
+                                                               examples)
+    return Identification(model=model, data=data, fit=fit, step_examples=examples)
 
 
 def _input_box(data: Any) -> tuple[Any, Any]:
@@ -326,7 +331,8 @@ def _identify(data: Any, folds: int, seed: int, basis: str, threshold: str | flo
 
 def transfer_functions(transients: str | os.PathLike, model: Model,
                        max_transients: int | None = None,
-                       progress: Progress | None = None) -> dict[str, Any]:
+                       progress: Progress | None = None,
+                       examples: dict[str, Any] | None = None) -> dict[str, Any]:
     """Per output, the MISO transfer functions of Eq. 6, X(s) = sum_j G_xj(s) P_j(s), fitted
     by output-error minimisation (scp.identify.tfest) on alternate step transients and scored
     on the others; order 1..3 chosen by held-out fit. Each G_xj's DC gain G_xj(0) is set
@@ -346,7 +352,7 @@ def transfer_functions(transients: str | os.PathLike, model: Model,
         if progress is not None:
             progress(i, len(model.outputs), ch.name)
         outputs[ch.name] = _output_transfer_functions(tfest, frame, path, model, i,
-                                                      max_transients)
+                                                      max_transients, examples)
     if progress is not None:
         progress(len(model.outputs), len(model.outputs), "")
     return {
@@ -361,8 +367,10 @@ def transfer_functions(transients: str | os.PathLike, model: Model,
 
 
 def _output_transfer_functions(tfest: Any, frame: Any, path: str, model: Model, i: int,
-                               max_transients: int | None = None) -> dict[str, Any]:
-    """One output's section: order, held-out fit, and per input G_xj with its DC gain."""
+                               max_transients: int | None = None,
+                               examples: dict[str, Any] | None = None) -> dict[str, Any]:
+    """One output's section: order, held-out fit, and per input G_xj with its DC gain
+    (and in ``examples`` the held-out step drawn by the identify report)."""
     ch = model.outputs[i]
     in_cols = [c.column for c in model.inputs]
     names = model.feature_names
@@ -401,6 +409,12 @@ def _output_transfer_functions(tfest: Any, frame: Any, path: str, model: Model, 
                                       denominator="auto" if model.is_affine else "shared")
     for w in caught:  # said again with the output's name
         warnings.warn(f"transfer function {ch.name}: {w.message}", FitWarning, stacklevel=3)
+    if examples is not None and val:
+        # the held-out step with the largest excursion, for the identify report
+        big = max(val, key=lambda sg: float(np.max(np.abs(sg.y - sg.y0))))
+        sim = tf.simulate(big)
+        examples[ch.name] = (big.t, big.y, sim,
+                             f"(fit {tfest.fit_percent(big.y, sim):.0f} %)")
     dc = tf.dc_gains
     per_input: dict[str, Any] = {}
     for j, name in enumerate(names):
