@@ -1,6 +1,6 @@
 """The sweep runner: a schedule of trials on a GuardedRig, each journaled as it ends.
 
-Procedure (paper section 2.2, DESIGN.md section 2). For each pass of the schedule
+Procedure (paper section 2.2; docs/ARCHITECTURE.md). For each pass of the schedule
 (:func:`scp.acquire.plan.schedule`): vent the rig and wait until it is still (or
 ``settle.vent_timeout_s``); then for each configuration of the pass, in order (no
 pressure ever decreases): command it through the GuardedRig, read the tracker in chunks

@@ -3,7 +3,7 @@
 Pure functions on numpy arrays, vectorised over a batch of configurations; no files, no
 clock, no noise (those live in :mod:`scp.rig.sim`).
 
-Model (DESIGN.md section 5):
+Model (docs/simulator.md):
 
 * Piecewise constant curvature kinematics (Webster & Jones 2010). A segment's configuration
   is ``q = (l, ux, uy)``: the backbone arc length ``l`` (mm) and the curvature vector
@@ -13,7 +13,7 @@ Model (DESIGN.md section 5):
   of the bend angle ``t = kappa l`` so that it is smooth through ``kappa = 0`` (series used
   for small ``t``). A muscle at radius ``d`` and angle ``theta_i`` has length
   ``l_i = l (1 - d kappa cos(theta_i - phi))``; the inverse map (:func:`pcc_from_lengths`)
-  is DESIGN.md's ``phi = atan2(-Ss, -Sc)``, ``kappa = 2 sqrt(Sc^2+Ss^2) / (3 l d)``.
+  is docs/simulator.md's ``phi = atan2(-Ss, -Sc)``, ``kappa = 2 sqrt(Sc^2+Ss^2) / (3 l d)``.
   Segments chain by matrix product; segment 2's muscles mount on segment 1's tip plate.
 * Muscle force: the measured DMSP-10 force map of Martens & Boblan (2017, Actuators 6(4):33),
   force (N) against contraction at five pressures, interpolated (see :class:`ForceMap`).
@@ -38,7 +38,7 @@ import numpy as np
 
 # ---------------------------------------------------------------- DMSP-10 force map
 #: Martens & Boblan 2017 (Actuators 6(4):33), DMSP-10: force (N) at contraction
-#: 0 / 6.4 / 12.4 / 18.4 / 20.8 % for the pressures below (DESIGN.md section 5).
+#: 0 / 6.4 / 12.4 / 18.4 / 20.8 % for the pressures below (docs/simulator.md).
 DMSP10_PRESSURES_KPA = (260.0, 360.0, 441.0, 529.0, 650.0)
 DMSP10_CONTRACTION_PCT = (0.0, 6.4, 12.4, 18.4, 20.8)
 DMSP10_FORCE_N = (
@@ -260,7 +260,7 @@ def _segment(q: np.ndarray, jacobian: bool = False):
 
 
 def segment_transform(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """PCC tip transform of one segment (DESIGN.md section 5, Webster & Jones 2010).
+    """PCC tip transform of one segment (docs/simulator.md, Webster & Jones 2010).
 
     q: (..., 3) = (l, ux, uy). Returns (R, p): (..., 3, 3) rotation Rz(phi) Ry(kappa l)
     Rz(-phi) and (..., 3) translation ((1-cos kl)/k cos phi, (1-cos kl)/k sin phi, sin(kl)/k).
@@ -272,7 +272,7 @@ def segment_transform(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def pcc_from_lengths(lengths: np.ndarray, d: float, angles_deg=(0.0, 120.0, 240.0)) -> np.ndarray:
-    """Segment configuration from three muscle lengths (DESIGN.md section 5).
+    """Segment configuration from three muscle lengths (docs/simulator.md).
 
     l = (l1+l2+l3)/3, Sc = sum l_i cos theta_i, Ss = sum l_i sin theta_i,
     phi = atan2(-Ss, -Sc), kappa = 2 sqrt(Sc^2+Ss^2) / (3 l d). Returns (..., 3) = (l, ux, uy).

@@ -6,7 +6,7 @@ give the same samples. Everything it does is set in the ``sim:`` section of the 
 (``configs/rigs/sim.yaml`` documents every parameter and its source); see
 :func:`SimParams.from_section`.
 
-Signal chain (DESIGN.md section 5), per muscle and per sample:
+Signal chain (docs/simulator.md), per muscle and per sample:
 
 1. regulator: the set-point takes effect after a dead time (about 44 ms), then the muscle
    pressure follows it as a first-order lag (about 50 ms inflating, slower deflating),
@@ -52,7 +52,7 @@ from scp.rig.physics import ArmParams, ForceMap
 @dataclass(frozen=True)
 class RegulatorParams:
     """Proportional pressure regulators (FESTO VEAB class, < 20 ms response; the pneumatic
-    line and muscle volume add a dead time and lag: DESIGN.md section 5)."""
+    line and muscle volume add a dead time and lag: docs/simulator.md)."""
 
     dead_time_s: float = 0.044
     tau_inflate_s: float = 0.05
