@@ -190,6 +190,7 @@ def _hammerstein_transients(model: Model, T: float, n_steps: int, seed: int = 0)
     return pd.concat(parts, ignore_index=True)
 
 
+@pytest.mark.slow
 def test_identify_fits_hammerstein_transfer_functions_on_the_basis(tmp_path, capsys):
     pytest.importorskip("scp.identify.tfest")
     truth = _true_model(degree=2, theta=40.0, seed=5)
@@ -293,6 +294,7 @@ def test_solve_many_targets_on_a_basis_model_in_chunks_equals_one_batch(tmp_path
                                                           <= 500)).all().all()
 
 
+@pytest.mark.slow
 def test_on_the_simulated_rig_a_basis_model_validates_far_better_than_eq5(sim_demo, tmp_path):
     """The whole path on the simulator: sweep the demo plan, identify Eq. 5 and the
     CV-chosen basis (the session's ``sim_demo``), validate both on the same targets; the basis

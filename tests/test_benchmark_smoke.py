@@ -8,9 +8,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 def test_solver_benchmark_prints_the_three_ratios():
     r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "solve.py"), "--quick",
                         "--n", "20000"], capture_output=True, text=True, timeout=300)
@@ -23,6 +26,7 @@ def test_solver_benchmark_prints_the_three_ratios():
     assert stat < 1e-8
 
 
+@pytest.mark.slow
 def test_basis_solver_benchmark_prints_its_ratios():
     r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "solve_basis.py"),
                         "--targets", "40", "--sample", "3", "--scipy-sample", "2",

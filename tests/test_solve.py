@@ -74,6 +74,7 @@ def kkt_ok(K, c, t, lo, hi, p, tol):
     return np.abs(pg).max(initial=0.0) <= tol
 
 
+@pytest.mark.slow
 def test_ten_thousand_random_problems_match_lsq_linear_and_kkt():
     rng = np.random.default_rng(20251213)
     worst = 0.0
@@ -137,6 +138,7 @@ def minimisers_by_enumeration(K, c, t, lo, hi):
     return out
 
 
+@pytest.mark.slow
 def test_least_norm_is_the_smallest_minimiser_and_matches_the_paper_reference():
     rng = np.random.default_rng(11)
     for i in range(400):
@@ -157,6 +159,7 @@ def test_least_norm_is_the_smallest_minimiser_and_matches_the_paper_reference():
         assert float(p @ p) <= min(norms) * (1 + 1e-7) + 1e-9, (kind, i)
 
 
+@pytest.mark.slow
 def test_sparse_mode_energises_fewest_actuators():
     rng = np.random.default_rng(5)
     for _ in range(150):

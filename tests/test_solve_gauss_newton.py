@@ -139,6 +139,7 @@ def test_unreachable_targets_end_at_the_closest_point_scipy_finds(degree, seed):
     assert not sol.reachable[np.argmax(sol.residual)]
 
 
+@pytest.mark.slow
 def test_a_non_polynomial_model_is_solved_through_the_interface_alone():
     model = TanhModel(3)
     rng = np.random.default_rng(3)

@@ -118,6 +118,7 @@ def _reference_residual(model, t, rng, starts=30):
 @pytest.mark.parametrize("degree,seed,quad", [
     (1, 4, 0.0), (2, 5, 20.0), pytest.param(2, 6, 60.0, marks=pytest.mark.slow),
     pytest.param(3, 7, 20.0, marks=pytest.mark.slow)])
+@pytest.mark.slow
 def test_residual_is_no_worse_than_thirty_random_starts(degree, seed, quad):
     model = basis_model(degree, seed, quad)
     rng = np.random.default_rng(seed + 100)
@@ -181,6 +182,7 @@ def _random_minimisers(model, t, rng, tol):
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("degree,seed,quad", [(1, 10, 0.0), (1, 12, 0.0), (2, 10, 20.0)])
 def test_least_norm_no_random_minimiser_is_smaller(degree, seed, quad):
     # (the degree-1 seeds are ones where SLSQP alone stops above a threshold: an input that

@@ -116,6 +116,7 @@ def over_udp(tmp_path_factory, direct: Path):
             proc.wait()
 
 
+@pytest.mark.slow
 def test_pipeline_over_udp_matches_the_direct_sim_rig(direct: Path, over_udp) -> None:
     import pandas as pd
 
@@ -182,6 +183,7 @@ def test_pipeline_over_udp_matches_the_direct_sim_rig(direct: Path, over_udp) ->
 
 
 
+@pytest.mark.slow
 def test_sweep_over_a_lossy_reordering_noisy_link_gives_the_same_dataset(
         direct: Path, tmp_path: Path) -> None:
     """20 % loss, 10 % reordering, garbage and intruder frames: the udp rig drops what it
