@@ -299,7 +299,8 @@ def test_on_the_simulated_rig_a_basis_model_validates_far_better_than_eq5(sim_de
     """The whole path on the simulator: sweep the demo plan, identify Eq. 5 and the
     CV-chosen basis (the session's ``sim_demo``), validate both on the same targets; the basis
     model's measured error is well under half of Eq. 5's, with every command inside the rig's
-    limits."""
+    limits. (No validation picture: drawing it is most of a validate's CPU and not checked
+    here.)"""
     import json
 
     d = sim_demo.folder
@@ -314,6 +315,7 @@ def test_on_the_simulated_rig_a_basis_model_validates_far_better_than_eq5(sim_de
         r = cli("validate", "--rig", sim_demo.rig, "--calibration", sim_demo.calibration,
                 "--model", d / f"{name}.yaml", "--targets", tmp_path / "t.csv", "--seed", 2,
                 "-o", out, "--json", "--closest",  # the affine model cannot reach some
+                "--no-plot",  # the picture is test_validate.py's
                 check=0)
         rms[name] = json.loads(r.stdout)["error"]["3d"]["rms"]
         frame = pd.read_parquet(out)

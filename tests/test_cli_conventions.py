@@ -1,5 +1,9 @@
 """One set of conventions across the commands (issue 16): help examples, --json, -o
-extensions, --rig, CSV/TSV output, target files, missing fields, no wrapping, progress."""
+extensions, --rig, CSV/TSV output, target files, missing fields, no wrapping, progress.
+
+The conventions are policy and run in-process (:func:`tests.conftest.run_cli`); what is
+about a separate program's stdio (JSON alone on stdout with stderr quiet, no wrapping on a
+piped stderr) runs ``scp`` as a subprocess."""
 
 from __future__ import annotations
 
@@ -11,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from scp.cli import COMMANDS
+from tests.conftest import run_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 ASL = ROOT / "datasets" / "asl-trunk" / "dataset.parquet"
@@ -19,13 +24,26 @@ AFFINE = ROOT / "configs" / "models" / "example-affine.yaml"
 
 
 def scp(*args, cwd=None):
+    """``scp ARGS`` as a separate process (stdio of its own)."""
     return subprocess.run([sys.executable, "-m", "scp.cli", *map(str, args)],
                           capture_output=True, text=True, cwd=cwd or ROOT)
 
 
+def cli(*args, cwd=None):
+    """``scp ARGS`` in-process, from the repository root (relative config paths)."""
+    return run_cli(*args, cwd=cwd or ROOT)
+
+
+@pytest.fixture(autouse=True)
+def _help_width(monkeypatch):
+    """click wraps help to the terminal (at most 80 columns): pin it to what a process with
+    a piped stdout sees, whatever terminal pytest runs in."""
+    monkeypatch.setenv("COLUMNS", "80")
+
+
 @pytest.mark.parametrize("name", sorted(COMMANDS))
 def test_every_help_has_an_example(name):
-    r = scp(name, "--help")
+    r = cli(name, "--help")
     assert r.returncode == 0
     assert "Examples:" in r.stdout and f"scp {name}" in r.stdout.split("Examples:")[1]
 
@@ -42,7 +60,7 @@ def test_every_help_has_an_example(name):
     ["solve", "--model", AFFINE, "--target", "1,2,3", "-o", "{t}/s.parquet"],
 ])
 def test_outputs_with_the_wrong_extension_are_refused_before_anything_runs(tmp_path, args):
-    r = scp(*[str(a).format(t=tmp_path) for a in args])
+    r = cli(*[str(a).format(t=tmp_path) for a in args])
     assert r.returncode == 2, r.stderr
     assert "Traceback" not in r.stderr
     assert list(tmp_path.iterdir()) == []
@@ -52,12 +70,12 @@ def test_rig_is_required_alike(tmp_path):
     for args in (["calibrate", "-o", tmp_path / "c.yaml"],
                  ["sweep", "--plan", "configs/sweeps/small.yaml", "-o", tmp_path / "d.parquet"],
                  ["serve", "--duration", "1"]):
-        r = scp(*args)
+        r = cli(*args)
         assert r.returncode == 2 and "--rig" in r.stderr, (args, r.stderr)
-    helps = {n: scp(n, "--help").stdout for n in ("calibrate", "sweep", "validate", "serve")}
+    helps = {n: cli(n, "--help").stdout for n in ("calibrate", "sweep", "validate", "serve")}
     texts = {h.split("--rig")[1].split("--")[0].split()[1] for h in helps.values()}
     assert len(texts) == 1  # one wording
-    assert "Which minimiser" in scp("validate", "--help").stdout  # --mode is described
+    assert "Which minimiser" in cli("validate", "--help").stdout  # --mode is described
 
 
 def _json_only(r):
@@ -87,7 +105,7 @@ def test_json_is_stdout_only_with_stderr_quiet(tmp_path):
 
 @pytest.mark.parametrize("fmt,sep", [("csv", ","), ("tsv", "\t")])
 def test_solve_format_prints_one_row_per_target_on_stdout(fmt, sep):
-    r = scp("solve", "--model", AFFINE, "--targets", "configs/targets/demo.csv", "--format", fmt)
+    r = cli("solve", "--model", AFFINE, "--targets", "configs/targets/demo.csv", "--format", fmt)
     assert r.returncode == 0 and r.stderr == ""
     rows = [line.split(sep) for line in r.stdout.strip().splitlines()]
     assert rows[0][:2] == ["name", "p1_kpa"] and rows[0][-2:] == ["residual_mm", "reachable"]
@@ -95,33 +113,33 @@ def test_solve_format_prints_one_row_per_target_on_stdout(fmt, sep):
     assert len(rows) == len(targets)  # header + one per target
     assert all(len(r_) == len(rows[0]) for r_ in rows)
     assert all(0 <= float(v) <= 500 for r_ in rows[1:] for v in r_[1:7])
-    one = scp("solve", "--model", AFFINE, "--target", "30,20,-25", "--format", fmt)
+    one = cli("solve", "--model", AFFINE, "--target", "30,20,-25", "--format", fmt)
     assert len(one.stdout.strip().splitlines()) == 2
-    assert scp("solve", "--model", AFFINE, "--target", "1,2,3", "--format", fmt,
+    assert cli("solve", "--model", AFFINE, "--target", "1,2,3", "--format", fmt,
                "--json").returncode == 2
 
 
 def test_targets_must_be_targets_not_a_dataset():
-    r = scp("solve", "--model", AFFINE, "--targets", ASL)
+    r = cli("solve", "--model", AFFINE, "--targets", ASL)
     assert r.returncode == 2 and "scp.dataset/1" in r.stderr and "not targets" in r.stderr
 
 
 def test_semicolon_csv_is_read_and_errors_name_the_files_line(tmp_path):
     good = tmp_path / "t.csv"
     good.write_text("x_mm;y_mm;z_mm\n30;20;-25\n10;0;-5\n")
-    r = scp("solve", "--model", AFFINE, "--targets", good, "--format", "csv")
+    r = cli("solve", "--model", AFFINE, "--targets", good, "--format", "csv")
     assert r.returncode == 0, r.stderr
     assert len(r.stdout.splitlines()) == 3
     bad = tmp_path / "bad.csv"
     bad.write_text("x_mm,y_mm,z_mm\n30,20,-25\n\n10,zero,-5\n")
-    r = scp("solve", "--model", AFFINE, "--targets", bad)
+    r = cli("solve", "--model", AFFINE, "--targets", bad)
     assert r.returncode == 2 and "line 4" in r.stderr  # the file's line, not the data row
 
 
 def test_a_misspelt_required_key_is_missing_with_the_near_miss(tmp_path):
     m = tmp_path / "m.yaml"
     m.write_text(AFFINE.read_text().replace("\ngain:", "\ngian:"))
-    r = scp("solve", "--model", m, "--target", "1,2,3")
+    r = cli("solve", "--model", m, "--target", "1,2,3")
     assert r.returncode == 2
     assert "field 'gain' is missing (found 'gian'" in r.stderr
 

@@ -17,6 +17,7 @@ from scp.cli import main as cli_main
 from scp.errors import DataWarning, InputError
 from scp.identify.dataset import load_dataset
 from scp.identify.importer import convert_csv, import_csv, load_import_map, parse_import_map
+from tests.conftest import run_cli as conftest_run_cli
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -215,9 +216,8 @@ def test_import_then_identify_from_the_command_line(tmp_path):
     assert r.returncode == 0, r.stderr
     summary = json.loads(r.stdout)
     assert summary["configurations"] == 30 and summary["rows_read"] == 30
-    r = subprocess.run([sys.executable, "-m", "scp.cli", "identify", str(ds), "-o",
-                        str(tmp_path / "m.yaml"), "--json"],
-                       capture_output=True, text=True, cwd=REPO, timeout=60)
+    # identify's own subprocess test is in test_identify.py: this step runs in-process
+    r = conftest_run_cli("identify", ds, "-o", tmp_path / "m.yaml", "--json", cwd=REPO)
     assert r.returncode == 0, r.stderr
     model = json.loads(r.stdout)
     np.testing.assert_allclose(model["gain"][0], [1.0, -0.2], atol=1e-9)

@@ -19,6 +19,7 @@ import pytest
 
 from scp.artefacts import read_parquet
 from scp.cli import main as cli_main
+from tests.conftest import run_cli as conftest_run_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 SCP = str(ROOT / ".venv" / "bin" / "scp")
@@ -67,9 +68,9 @@ def base(tmp_path_factory):
     """A calibration of a private sim rig copy and one complete small sweep's journal."""
     d = tmp_path_factory.mktemp("base")
     shutil.copy(SIM, d / "rig.yaml")
-    subprocess.run([SCP, "calibrate", "--rig", str(d / "rig.yaml"), "-o", str(d / "cal.yaml")],
-                   check=True, capture_output=True)
-    subprocess.run([SCP, *sweep_args(d)], check=True, capture_output=True)
+    # in-process: the lock tests below run their sweeps as processes
+    conftest_run_cli("calibrate", "--rig", d / "rig.yaml", "-o", d / "cal.yaml", check=0)
+    conftest_run_cli(*sweep_args(d), check=0)
     return d
 
 

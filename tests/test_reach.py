@@ -26,6 +26,7 @@ from scp.rig.config import load_rig_config, open_rig
 from scp.rig.guard import GuardedRig
 from scp.rig.sim import SimRig
 from scp.rig.udp import UdpRig
+from tests.conftest import run_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = ROOT / "configs" / "rigs" / "sim.yaml"
@@ -33,11 +34,17 @@ SEED = 5
 
 
 def scp(*args, check=True):
+    """``scp ARGS`` as a separate process: the command's end-to-end test."""
     r = subprocess.run([sys.executable, "-m", "scp.cli", *map(str, args)], capture_output=True,
                        text=True, cwd=ROOT)
     if check:
         assert r.returncode == 0, r.stderr
     return r
+
+
+def cli(*args, check=True):
+    """``scp ARGS`` in-process (policy: exit statuses, refusals, the calibration)."""
+    return run_cli(*args, cwd=ROOT, check=0 if check else None)
 
 
 def _model_doc(kind: str, gain: np.ndarray, offset: np.ndarray, basis: Basis | None) -> dict:
@@ -57,7 +64,7 @@ def setup(tmp_path_factory):
     from scp.model import model_from_doc
 
     d = tmp_path_factory.mktemp("reach")
-    scp("calibrate", "--rig", SIM, "--seed", SEED, "-o", d / "cal.yaml")
+    cli("calibrate", "--rig", SIM, "--seed", SEED, "-o", d / "cal.yaml")
     sim = SimRig.from_config(load_rig_config(SIM))
     P = np.random.default_rng(0).uniform(0, 500, size=(300, 6))
     X = sim.equilibrium(P)[:, -1, :3] - sim.equilibrium(np.zeros(6))[-1, :3]
@@ -331,7 +338,7 @@ def test_command_writes_table_summary_figure_and_json(setup, tmp_path):
 def test_command_strict_exits_3_on_an_unreachable_target(setup, tmp_path):
     d, *_ = setup
     out = tmp_path / "far.parquet"
-    r = scp("reach", "--rig", SIM, "--calibration", d / "cal.yaml", "--model", d / "quad.yaml",
+    r = cli("reach", "--rig", SIM, "--calibration", d / "cal.yaml", "--model", d / "quad.yaml",
             "--target", "0,0,-400", "--seed", SEED, "--max-iter", "3", "-o", out, "--no-plot",
             "--strict", check=False)
     assert r.returncode == 3, r.stderr
@@ -348,7 +355,7 @@ def test_command_strict_exits_3_on_an_unreachable_target(setup, tmp_path):
 def test_command_refuses_bad_input_before_the_rig_moves(setup, tmp_path, args, needle):
     d, *_ = setup
     out = tmp_path / "bad.parquet"
-    r = scp("reach", "--rig", SIM, "--calibration", d / "cal.yaml", "--model", d / "quad.yaml",
+    r = cli("reach", "--rig", SIM, "--calibration", d / "cal.yaml", "--model", d / "quad.yaml",
             *args, "-o", out, check=False)
     assert r.returncode == 2, r.stderr
     assert needle in r.stderr
@@ -358,6 +365,6 @@ def test_command_refuses_bad_input_before_the_rig_moves(setup, tmp_path, args, n
 
 def test_command_refuses_a_non_parquet_output(setup, tmp_path):
     d, *_ = setup
-    r = scp("reach", "--rig", SIM, "--calibration", d / "cal.yaml", "--model", d / "quad.yaml",
+    r = cli("reach", "--rig", SIM, "--calibration", d / "cal.yaml", "--model", d / "quad.yaml",
             "--random", "1", "-o", tmp_path / "x.csv", check=False)
     assert r.returncode == 2 and ".parquet" in r.stderr

@@ -25,6 +25,7 @@ from scp.acquire.sweep import (
 from scp.artefacts import read_parquet
 from scp.rig.base import POSE_FIELDS, Samples
 from scp.rig.guard import GuardedRig
+from tests.conftest import run_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 SCP = str(ROOT / ".venv" / "bin" / "scp")
@@ -254,11 +255,11 @@ def test_interrupted_run_resumes_with_every_trial_exactly_once(tmp_path):
 
 
 # ---------------------------------------------------------------- the command line
-def scp(*args, cwd, timeout=120, check=None):
-    proc = subprocess.run([SCP, *args], cwd=cwd, capture_output=True, text=True, timeout=timeout)
-    if check is not None:
-        assert proc.returncode == check, proc.stderr
-    return proc
+# Policy (refusals, exit statuses, what is written) runs in-process (tests.conftest.run_cli);
+# the signal tests (SIGKILL, Ctrl-C) run `scp sweep` as a real process.
+def scp(*args, cwd, check=None):
+    """``scp ARGS`` in-process, in ``cwd``."""
+    return run_cli(*args, cwd=cwd, check=check)
 
 
 @pytest.fixture(scope="module")

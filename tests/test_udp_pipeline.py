@@ -1,7 +1,9 @@
 """End to end over loopback: calibrate, sweep, identify and validate through the udp rig
 against `scp serve`, with real sockets, compared with the same pipeline on the direct sim rig.
 
-The served simulator and each command run as separate processes, as a lab would run them.
+Over UDP, the served simulator and each command run as separate processes, as a lab would
+run them; the direct reference runs the same commands in-process (tests.conftest.run_cli),
+which changes nothing it computes and spares four interpreter start-ups.
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ import numpy as np
 import pytest
 import yaml
 
+from tests.conftest import run_cli
+
 ROOT = Path(__file__).resolve().parents[1]
 SIM_YAML = ROOT / "configs" / "rigs" / "sim.yaml"
 LOOPBACK_YAML = ROOT / "configs" / "rigs" / "udp-loopback.yaml"
@@ -25,9 +29,13 @@ ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 POSE = ["x_mm", "y_mm", "z_mm", "roll_deg", "pitch_deg", "yaw_deg"]
 
 
-def scp(*args: str, timeout: float = 180) -> dict:
-    res = subprocess.run([sys.executable, "-m", "scp.cli", *args, "--json"], cwd=ROOT,
-                         capture_output=True, text=True, timeout=timeout, env=ENV)
+def scp(*args: str, timeout: float = 180, in_process: bool = False) -> dict:
+    """``scp ARGS --json`` as a separate process (in this one with ``in_process``); its JSON."""
+    if in_process:
+        res = run_cli(*args, "--json", cwd=ROOT)
+    else:
+        res = subprocess.run([sys.executable, "-m", "scp.cli", *args, "--json"], cwd=ROOT,
+                             capture_output=True, text=True, timeout=timeout, env=ENV)
     assert res.returncode == 0, f"scp {' '.join(args)} -> {res.returncode}\n{res.stderr}"
     return json.loads(res.stdout.strip().splitlines()[-1])
 
@@ -37,21 +45,23 @@ TARGET_PRESSURES = [[150, 0, 0, 0, 0, 0], [0, 150, 0, 100, 0, 0], [0, 0, 200, 0,
                     [100, 100, 0, 0, 0, 200]]
 
 
-def pipeline(rig: Path, out: Path) -> dict:
-    res = {"calibrate": scp("calibrate", "--rig", str(rig), "-o", str(out / "cal.yaml"))}
+def pipeline(rig: Path, out: Path, in_process: bool = False) -> dict:
+    res = {"calibrate": scp("calibrate", "--rig", str(rig), "-o", str(out / "cal.yaml"),
+                            in_process=in_process)}
     res["sweep"] = scp("sweep", "--rig", str(rig), "--calibration", str(out / "cal.yaml"),
                        "--plan", str(PLAN), "-o", str(out / "ds.parquet"),
-                       "--transients", str(out / "tr.parquet"))
+                       "--transients", str(out / "tr.parquet"), in_process=in_process)
     # static identification only: the transfer-function fit costs ~30 s of CPU per dataset;
     # the transients themselves are compared below
-    res["identify"] = scp("identify", str(out / "ds.parquet"), "-o", str(out / "model.yaml"))
+    res["identify"] = scp("identify", str(out / "ds.parquet"), "-o", str(out / "model.yaml"),
+                          in_process=in_process)
     return res
 
 
-def validate(rig: Path, out: Path, targets: Path) -> dict:
+def validate(rig: Path, out: Path, targets: Path, in_process: bool = False) -> dict:
     return scp("validate", "--rig", str(rig), "--calibration", str(out / "cal.yaml"),
                "--model", str(out / "model.yaml"), "--targets", str(targets),
-               "-o", str(out / "val.parquet"), "--no-plot")
+               "-o", str(out / "val.parquet"), "--no-plot", in_process=in_process)
 
 
 def step_timing(path: Path) -> np.ndarray:
@@ -78,13 +88,13 @@ def direct(tmp_path_factory) -> Path:
     from scp.model import load_model
 
     out = tmp_path_factory.mktemp("direct")
-    pipeline(SIM_YAML, out)
+    pipeline(SIM_YAML, out, in_process=True)
     model = load_model(out / "model.yaml")
     targets = [model.gain @ np.array(p, dtype=float) + model.offset for p in TARGET_PRESSURES]
     (out / "targets.yaml").write_text(yaml.safe_dump(
         {"schema": "scp.targets/1", "unit": "mm",
          "targets": [[round(float(v), 3) for v in t] for t in targets]}))
-    validate(SIM_YAML, out, out / "targets.yaml")
+    validate(SIM_YAML, out, out / "targets.yaml", in_process=True)
     return out
 
 
@@ -203,9 +213,11 @@ def test_sweep_over_a_lossy_reordering_noisy_link_gives_the_same_dataset(
         doc["udp"].update(listen="127.0.0.1:0", gateway=addr, tracker_source=addr)
         rig = tmp_path / "udp-lossy.yaml"
         rig.write_text(yaml.safe_dump(doc, sort_keys=False))
-        scp("calibrate", "--rig", str(rig), "-o", str(tmp_path / "cal.yaml"))
+        # the link is the point here, not the client's process: the commands run in-process
+        # (the pipeline test above runs them as processes)
+        scp("calibrate", "--rig", str(rig), "-o", str(tmp_path / "cal.yaml"), in_process=True)
         sw = scp("sweep", "--rig", str(rig), "--calibration", str(tmp_path / "cal.yaml"),
-                 "--plan", str(PLAN), "-o", str(tmp_path / "ds.parquet"))
+                 "--plan", str(PLAN), "-o", str(tmp_path / "ds.parquet"), in_process=True)
         proc.send_signal(signal.SIGTERM)
         stdout, stderr = proc.communicate(timeout=20)
     finally:
