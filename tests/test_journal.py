@@ -143,8 +143,8 @@ def test_the_lock_dies_with_a_killed_sweep(base, tmp_path):
         time.sleep(0.01)
     first.send_signal(signal.SIGKILL)
     first.wait(timeout=60)
-    p = subprocess.run([SCP, *sweep_args(d, "--resume")], capture_output=True, text=True,
-                       timeout=300)
+    # the resume only has to take the dead process's lock: in-process is enough
+    p = conftest_run_cli(*sweep_args(d, "--resume"))
     assert p.returncode == 0, p.stderr
     assert sorted(trial_ids(jdir)) == list(range(N_TRIALS))
 

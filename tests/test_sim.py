@@ -97,8 +97,12 @@ def test_a_command_changes_nothing_within_the_dead_time_even_mid_transient():
 
 
 def test_equilibrium_after_a_step_takes_the_dmsp10_settling_time():
-    """DESIGN.md 5: DMSP-10 step settling median 0.67-1.0 s."""
-    rig = make(tracker=QUIET)
+    """DMSP-10 step settling median 0.67-1.0 s (docs/simulator.md), on the true tip path.
+
+    The tracker has every artefact off (no noise, drift, jumps or distortion), so each
+    sample of one 3 s read is the true pose at that sample (checked against ``true_pose``
+    at the last one), the same path as ``true_pose`` after each of 300 one-sample reads."""
+    rig = make(tracker={**QUIET, "distortion_mm": 0.0})
     rng = np.random.default_rng(0)
     t2, t5 = [], []
     for _ in range(12):
@@ -110,12 +114,11 @@ def test_equilibrium_after_a_step_takes_the_dmsp10_settling_time():
         start = rig.true_pose()[1, :3]
         p1 = p0 + rng.uniform(0, 250, 6)
         rig.command(p1)
-        traj = []
-        for _ in range(300):
-            rig.read(0.01)
-            traj.append(rig.true_pose()[1, :3])
+        samples = rig.read(3.0)
+        assert len(samples) == 300
+        traj = samples.pose[:, 1, :3]
+        np.testing.assert_allclose(traj[-1], rig.true_pose()[1, :3], rtol=0, atol=1e-9)
         final = rig.equilibrium(p1)[1, :3]
-        traj = np.array(traj)
         t2.append(settle_time(traj, start, final, 0.01, 0.02))
         t5.append(settle_time(traj, start, final, 0.01, 0.05))
     assert 0.67 <= np.median(t5) <= 1.0
