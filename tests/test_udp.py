@@ -21,16 +21,20 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from scp.errors import InputError, RigFault, SafetyError
+from scp.rig.guard import GuardedRig
 from scp.rig.serve import Faults, RigServer, parse_speed
+from scp.rig.sim import SimRig
 from scp.rig.udp import UdpRig, UdpSettings, parse_address
 from scp.rig.wire import CommandFormat, PoseFormat
 from tests.udp_helpers import (
     LOOPBACK_YAML,
     ROOT,
     SIM_YAML,
+    Recorder,
     check_against_truth,
     open_udp,
     served,
+    sim_config,
     udp_config,
     wait_for,
 )
@@ -270,6 +274,49 @@ def test_lost_acks_are_retried_without_reapplying() -> None:
             assert len(applied) == 8
             np.testing.assert_allclose(applied[-1], P)
         ends_vented(server, rec)
+
+
+class SlowSim:
+    """The simulator at ``wall_per_rig_s`` wall seconds per rig second (a loaded machine)."""
+
+    def __init__(self, rig, wall_per_rig_s: float):
+        self.inner, self.wall_per_rig_s = rig, wall_per_rig_s
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def read(self, duration_s: float):
+        time.sleep(duration_s * self.wall_per_rig_s)
+        return self.inner.read(duration_s)
+
+
+def test_a_slow_simulator_at_high_speed_still_answers_every_command_promptly() -> None:
+    """The server reads commands between blocks no longer than BLOCK_WALL_S of wall time,
+    whatever the speed: at speed 200 a block used to be 3.2 rig s (1.6 s of wall here),
+    past the client's 4 x 0.25 s of tries."""
+    from scp.rig.serve import BLOCK_WALL_S
+
+    cfg = sim_config()
+    rec = Recorder(SimRig.from_config(cfg, seed=1))
+    slow = SlowSim(rec, wall_per_rig_s=0.5)
+    server = RigServer(GuardedRig(slow, cfg.p_min, cfg.p_max, cfg.hardware_max),
+                       listen=("127.0.0.1", 0), speed=200.0, seed=1).start()
+    try:
+        with open_udp(server, retries=0, ack_timeout_s=0.3) as rig:
+            rig.read(0.5)
+            waits = []
+            for k in range(6):
+                t0 = time.monotonic()
+                rig.command(P * (k + 1) / 6)
+                waits.append(time.monotonic() - t0)
+                rig.read(0.2)
+            assert rig.inner.stats().get("retries", 0) == 0
+        assert max(waits) < 0.3, waits
+        assert server._max_step(200.0) * 0.5 <= BLOCK_WALL_S * 1.01
+    finally:
+        server.close()
+    assert server.error is None
+    assert [p for _, p in rec.commands][-1].sum() == 0     # vented on exit
 
 
 def test_gateway_that_never_acks_is_a_fault() -> None:

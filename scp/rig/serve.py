@@ -42,6 +42,11 @@ from scp.rig.wire import CommandFormat, CommandStats, PoseFormat, is_session_id,
 
 #: with ``speed="fast"`` the server picks the speed that streams about this many lines/s
 FAST_LINES_PER_S = 8000.0
+#: wall seconds one simulated block may take before the server reads commands again (a
+#: client waits ``ack_timeout_s``, 0.25 s by default, per try)
+BLOCK_WALL_S = 0.04
+#: the shortest block of rig time simulated at once (below it the stream slips)
+MIN_BLOCK_RIG_S = 0.004
 
 _GARBAGE = [
     b"tip1,1.0,2.0",                                  # too few fields
@@ -141,6 +146,7 @@ class RigServer:
         self._last_seq: int | None = None
         self._last_reply = b""
         self._held: bytes | None = None
+        self._wall_per_rig_s = 0.0   # measured simulation cost (see _max_step)
         self.error: BaseException | None = None
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -235,7 +241,7 @@ class RigServer:
                 continue
             target = virt0 + (now - wall0) * speed
             step = target - float(self.rig.now())
-            max_step = max(0.05, 4 * self.tick_s * speed)  # keep command latency bounded
+            max_step = self._max_step(speed)
             if step > max_step:  # the simulator cannot keep up: slip, do not jump
                 step = max_step
                 wall0 = now - (float(self.rig.now()) + step - virt0) / speed
@@ -243,11 +249,32 @@ class RigServer:
                 continue
             if self.duration_s is not None:
                 step = min(step, self.v0 + self.duration_s - float(self.rig.now()))
+            started = time.monotonic()
             block = self.rig.read(step) if step > 0 else None
+            self._note_cost(step, time.monotonic() - started)
             if block is not None:
                 self._stream(block)
             if self.duration_s is not None and self.rig_time >= self.duration_s - 1e-9:
                 break
+
+    def _max_step(self, speed: float) -> float:
+        """The longest block of rig time to simulate before reading commands again: at most
+        4 ticks of rig time (command latency), and no longer than :data:`BLOCK_WALL_S` of wall
+        time at the simulator's measured cost, so a command is answered well within a
+        client's ack timeout however slow the machine (the stream slips instead)."""
+        cap = max(0.05, 4 * self.tick_s * speed)
+        if self._wall_per_rig_s > 0:
+            cap = min(cap, max(MIN_BLOCK_RIG_S, BLOCK_WALL_S / self._wall_per_rig_s))
+        return cap
+
+    def _note_cost(self, rig_s: float, wall_s: float) -> None:
+        """Track the wall seconds one rig second costs to simulate (the slowest of recent
+        blocks weighs most: a loaded machine must not stall the command socket)."""
+        if rig_s <= 1e-6:
+            return
+        cost = wall_s / rig_s
+        old = self._wall_per_rig_s
+        self._wall_per_rig_s = cost if old <= 0 or cost > old else 0.8 * old + 0.2 * cost
 
     def _fast_speed(self) -> float:
         block = self.rig.read(0.1)
