@@ -1,7 +1,8 @@
 # scp: make targets mirror the pipeline stages; each one sets up the environment first.
 #   make demo   calibrate -> sweep -> identify -> solve -> validate -> describe -> reach (sim rig)
 #   make test   the test suite
-# Variables: OUT (artefact folder), RIG, PLAN, KIND, BASIS, SEED, TARGET, N_TARGETS, N_REACH.
+# Variables: OUT (artefact folder), RIG, PLAN, KIND, BASIS, SEED, TARGET, N_TARGETS, N_REACH,
+#   WORKERS (test processes: auto = one per core, 0 = serial).
 
 PYTHON ?= python3
 VENV   ?= .venv
@@ -16,6 +17,7 @@ SEED   ?= 1
 TARGET ?= 120,-30,55
 N_TARGETS ?= 40
 N_REACH ?= 5
+WORKERS ?= auto
 
 .PHONY: setup demo test test-fast bench lint calibrate sweep identify solve validate reach clean
 
@@ -72,11 +74,13 @@ demo: setup
 	$(MAKE) --no-print-directory reach OUT=$(OUT)
 	@echo "artefacts in $(OUT)/ (fit: $(OUT)/fit.png, validation: $(OUT)/validation.png, closed loop: $(OUT)/reach.png)"
 
+# the suite on one pytest-xdist worker per core (WORKERS=0: in this process, serially); tests
+# sharing a module-scoped fixture stay on one worker (tests/conftest.py)
 test: setup
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n $(WORKERS) --dist loadgroup
 
 test-fast: setup
-	$(BIN)/python -m pytest -m "not slow"
+	$(BIN)/python -m pytest -n $(WORKERS) --dist loadgroup -m "not slow"
 
 bench: setup
 	for b in benchmarks/*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done

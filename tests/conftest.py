@@ -7,10 +7,11 @@
 - :func:`run_cli` / fixture ``cli``: the same command line in-process (``scp.cli.main``), with
   stdout and stderr captured; the result has ``returncode``, ``stdout`` and ``stderr`` like a
   ``subprocess.CompletedProcess``, so policy tests run without an interpreter start-up.
-- ``sim_small`` (session): calibration, dataset, transients and model of the simulated rig on
-  the small plan (``configs/sweeps/small.yaml``), built once per session.
-- ``sim_demo`` (session): the same on the demo plan (``configs/sweeps/demo.yaml``, 243
-  configurations x 3 repeats, no transients) with the affine and the CV-chosen basis model.
+- ``sim_small``: calibration, dataset, transients and model of the simulated rig on the
+  small plan (``configs/sweeps/small.yaml``).
+- ``sim_demo``: the same on the demo plan (``configs/sweeps/demo.yaml``, 243 configurations
+  x 3 repeats, no transients) with the affine and the CV-chosen basis model.
+- Both are built once per test run, shared by the xdist workers (:func:`built_once`).
 
 The UDP helpers are in :mod:`tests.udp_helpers` (``tests`` is a package, so test modules
 import shared helpers by name, no ``sys.path`` edits).
@@ -119,29 +120,76 @@ class SimRun:
     model: Path
 
 
-@pytest.fixture(scope="session")
-def sim_small(tmp_path_factory) -> SimRun:
-    """calibrate -> sweep (small plan, with transients) -> identify, once per session
-    (seed 3). Read-only for the tests: copy a file before changing it."""
-    d = tmp_path_factory.mktemp("sim_small")
+def built_once(tmp_path_factory, name: str, build: Callable[[Path], None]) -> Path:
+    """A folder of artefacts that ``build(folder)`` makes once per test run.
+
+    Alone, that is once per session. Under pytest-xdist (``make test`` runs 2 workers) the
+    workers share the run's base temporary folder: the first to ask builds under a file lock,
+    the others wait and reuse it, so each simulated run is paid once, not once per worker.
+    The folder is read-only for the tests: copy a file before changing it."""
+    if not os.environ.get("PYTEST_XDIST_WORKER"):   # not under xdist
+        d = tmp_path_factory.mktemp(name)
+        build(d)
+        return d
+    from filelock import FileLock
+
+    root = tmp_path_factory.getbasetemp().parent
+    d, done = root / name, root / f"{name}.done"
+    with FileLock(str(root / f"{name}.lock")):
+        if not done.exists():
+            if d.exists():            # a worker died mid-build: start again
+                import shutil
+
+                shutil.rmtree(d)
+            d.mkdir()
+            build(d)
+            done.touch()
+    return d
+
+
+def _build_sim_small(d: Path) -> None:
     run_cli("calibrate", "--rig", SIM_YAML, "--seed", 3, "-o", d / "calibration.yaml", check=0)
     run_cli("sweep", "--rig", SIM_YAML, "--calibration", d / "calibration.yaml", "--plan",
             SMALL_PLAN, "--seed", 3, "--transients", d / "transients.parquet", "-o",
             d / "dataset.parquet", check=0)
     run_cli("identify", d / "dataset.parquet", "-o", d / "model.yaml", check=0)
+
+
+@pytest.fixture(scope="session")
+def sim_small(tmp_path_factory) -> SimRun:
+    """calibrate -> sweep (small plan, with transients) -> identify, once per run (seed 3).
+    Read-only for the tests: copy a file before changing it."""
+    d = built_once(tmp_path_factory, "sim_small", _build_sim_small)
     return SimRun(d, SIM_YAML, SMALL_PLAN, d / "calibration.yaml", d / "dataset.parquet",
                   d / "transients.parquet", d / "model.yaml")
 
 
-@pytest.fixture(scope="session")
-def sim_demo(tmp_path_factory) -> SimRun:
-    """calibrate -> sweep (demo plan, no transients) -> identify (affine ``model`` and the
-    CV-chosen basis, ``folder / "basis.yaml"``), once per session (seed 2)."""
-    d = tmp_path_factory.mktemp("sim_demo")
+def _build_sim_demo(d: Path) -> None:
     run_cli("calibrate", "--rig", SIM_YAML, "--seed", 2, "-o", d / "cal.yaml", check=0)
     run_cli("sweep", "--rig", SIM_YAML, "--calibration", d / "cal.yaml", "--plan", DEMO_PLAN,
             "--seed", 2, "-o", d / "ds.parquet", check=0)
     run_cli("identify", d / "ds.parquet", "-o", d / "affine.yaml", check=0)
     run_cli("identify", d / "ds.parquet", "--basis", "auto", "-o", d / "basis.yaml", check=0)
+
+
+@pytest.fixture(scope="session")
+def sim_demo(tmp_path_factory) -> SimRun:
+    """calibrate -> sweep (demo plan, no transients) -> identify (affine ``model`` and the
+    CV-chosen basis, ``folder / "basis.yaml"``), once per run (seed 2)."""
+    d = built_once(tmp_path_factory, "sim_demo", _build_sim_demo)
     return SimRun(d, SIM_YAML, DEMO_PLAN, d / "cal.yaml", d / "ds.parquet", None,
                   d / "affine.yaml")
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    """Under ``--dist loadgroup`` (``make test``), the tests of a module that share a
+    module-scoped fixture run on one xdist worker, so the fixture (a simulated sweep, a served
+    pipeline) is built once; every other test is scheduled on its own."""
+    for item in items:
+        info = getattr(item, "_fixtureinfo", None)
+        if info is None:
+            continue
+        shared = any(d.scope == "module" for defs in info.name2fixturedefs.values()
+                     for d in defs)
+        if shared and not item.get_closest_marker("xdist_group"):
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
