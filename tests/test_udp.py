@@ -399,11 +399,15 @@ def test_listen_defaults_to_loopback() -> None:
 
 def test_speed_parsing() -> None:
     assert parse_speed("fast") == float("inf") and parse_speed("2.5") == 2.5
+    # the core names its arguments, never a flag (the command adds the flag)
     for bad in ("0", "-1", "nan", "quick"):
-        with pytest.raises(InputError, match="--speed"):
+        with pytest.raises(InputError, match="^serve: speed must") as info:
             parse_speed(bad)
-    with pytest.raises(InputError, match="--loss"):
-        Faults(loss=1.5)
+        assert info.value.argument == "speed"
+    for kw in ({"loss": 1.5}, {"ack_loss": -0.1}, {"stall_after_s": -1.0}):
+        with pytest.raises(InputError, match=f"^serve: {next(iter(kw))} must") as info:
+            Faults(**kw)
+        assert info.value.argument == next(iter(kw)) and "--" not in str(info.value)
 
 
 # ---------------------------------------------------------------- the command line
@@ -500,15 +504,22 @@ def test_cli_calibrate_exits_1_when_the_served_stream_stalls(tmp_path: Path) -> 
         ends_vented(server, rec)
 
 
-def test_cli_serve_bad_usage_is_exit_2(tmp_path: Path) -> None:
-    for args, fragment in ((["--rig", str(LOOPBACK_YAML)], "serves a simulated rig"),
-                           (["--rig", str(SIM_YAML), "--speed", "warp"], "--speed"),
-                           (["--rig", str(SIM_YAML), "--loss", "2"], "--loss"),
-                           (["--rig", str(SIM_YAML), "--listen", "nowhere"], "--listen")):
-        res = subprocess.run([*SCP, "serve", *args], cwd=ROOT, capture_output=True, text=True,
-                             timeout=30, env={**os.environ, "PYTHONPATH": str(ROOT)})
+def test_cli_serve_bad_usage_is_exit_2(cli) -> None:
+    """Bad usage is one line naming the flag, exit 2, before anything is served."""
+    for args, line in (
+            (["--rig", str(LOOPBACK_YAML)], "serves a simulated rig"),
+            (["--rig", str(SIM_YAML), "--speed", "warp"],
+             "serve: --speed must be a number or 'fast', got 'warp'"),
+            (["--rig", str(SIM_YAML), "--loss", "2"],
+             "serve: --loss must be a fraction in [0, 1], got 2.0"),
+            (["--rig", str(SIM_YAML), "--ack-loss", "-1"],
+             "serve: --ack-loss must be a fraction in [0, 1], got -1.0"),
+            (["--rig", str(SIM_YAML), "--stall-after", "-1"],
+             "serve: --stall-after must be >= 0, got -1.0"),
+            (["--rig", str(SIM_YAML), "--listen", "nowhere"], "--listen")):
+        res = cli("serve", *args)
         assert res.returncode == 2, (args, res.stderr)
-        assert fragment in res.stderr
+        assert line in res.stderr and len(res.stderr.strip().splitlines()) == 1, res.stderr
 
 
 def test_server_format_objects_round_trip() -> None:

@@ -22,7 +22,7 @@ from pathlib import Path
 import click
 
 from scp import console
-from scp.commands import epilog, rig_option
+from scp.commands import epilog, flags, rig_option
 from scp.errors import InputError, RigFault
 from scp.rig.config import load_rig_config, open_rig
 from scp.rig.guard import Terminated
@@ -82,11 +82,13 @@ def command(rig: str, listen: str, send_to: str | None, session: str | None, spe
     if session is not None and not is_session_id(session):
         raise InputError(f"--session must be 1-64 letters, digits, '.', '_' or '-', "
                          f"got {session!r}")
-    speed_v = parse_speed(speed)
     if duration is not None and not duration > 0:
         raise InputError(f"--duration must be positive, got {duration:g}")
-    faults = Faults(loss=loss, reorder=reorder, garbage=garbage, stall_after_s=stall_after,
-                    other_port=other_port, intruder=intruder, ack_loss=ack_loss)
+    with flags(speed="--speed", loss="--loss", reorder="--reorder", garbage="--garbage",
+               stall_after_s="--stall-after", intruder="--intruder", ack_loss="--ack-loss"):
+        speed_v = parse_speed(speed)
+        faults = Faults(loss=loss, reorder=reorder, garbage=garbage, stall_after_s=stall_after,
+                        other_port=other_port, intruder=intruder, ack_loss=ack_loss)
     cfg = load_rig_config(rig_path)
     if cfg.kind == "udp":
         raise InputError(f"{rig_path}: field 'kind' is 'udp'; scp serve serves a simulated rig")

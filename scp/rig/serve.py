@@ -81,13 +81,12 @@ class Faults:
         for name in ("loss", "reorder", "garbage", "intruder", "ack_loss"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
-                flag = name.replace("_", "-")
-                raise InputError(f"serve: --{flag} must be a fraction in [0, 1], got {v!r}")
+                raise InputError(f"serve: {name} must be a fraction in [0, 1], got {v!r}",
+                                 argument=name)
         for name in ("stall_after_s", "jump_after_s"):
             v = getattr(self, name)
             if v is not None and not v >= 0:
-                flag = name[:-2].replace("_", "-")
-                raise InputError(f"serve: --{flag} must be >= 0, got {v!r}")
+                raise InputError(f"serve: {name} must be >= 0, got {v!r}", argument=name)
 
 
 def parse_speed(value: Any) -> float:
@@ -97,9 +96,10 @@ def parse_speed(value: Any) -> float:
     try:
         v = float(value)
     except (TypeError, ValueError):
-        raise InputError(f"serve: --speed must be a number or 'fast', got {value!r}") from None
+        raise InputError(f"serve: speed must be a number or 'fast', got {value!r}",
+                         argument="speed") from None
     if not (math.isfinite(v) and v > 0):
-        raise InputError(f"serve: --speed must be positive, got {value!r}")
+        raise InputError(f"serve: speed must be positive, got {value!r}", argument="speed")
     return v
 
 
@@ -122,8 +122,8 @@ class RigServer:
                  tick_s: float = 0.004, duration_s: float | None = None,
                  session: str | None = None):
         if session is not None and not is_session_id(session):
-            raise InputError(f"serve: --session must be 1-64 letters, digits, '.', '_' or '-', "
-                             f"got {session!r}")
+            raise InputError(f"serve: session must be 1-64 letters, digits, '.', '_' or '-', "
+                             f"got {session!r}", argument="session")
         self.rig = rig
         self.pose_format = pose_format or PoseFormat(sensors=tuple(rig.sensors))
         self.command_format = command_format or CommandFormat(n=len(rig.actuators))
