@@ -94,18 +94,18 @@ def test_a_second_sweep_on_a_running_journal_exits_2_naming_the_pid(base, tmp_pa
     assert first.poll() is None, "the first sweep ended before the second could start"
     refused = []
     for extra in (["--resume"], ["--resume", "--dry-run"], ["--resume"]):
-        # only a second process that started and ended while the first ran counts
+        # only a second sweep that started and ended while the first ran counts; it runs in
+        # this process (another process than the first's: the lock is between the two)
         if first.poll() is not None:
             break
-        second = subprocess.run([SCP, *sweep_args(d, *extra)], capture_output=True, text=True,
-                                timeout=120)
+        second = conftest_run_cli(*sweep_args(d, *extra))
         if first.poll() is None or "in use" in second.stderr:
-            refused.append(second)
+            refused.append((extra, second))
     assert refused, "the first sweep ended before a second one could be tried"
     _, err = first.communicate(timeout=300)
     assert first.returncode == 0, err
-    for second in refused:
-        if "--dry-run" in second.args:   # a dry run only reads: it may look while it runs
+    for extra, second in refused:
+        if "--dry-run" in extra:   # a dry run only reads: it may look while it runs
             assert second.returncode == 0, second.stderr
             continue
         assert second.returncode == 2, second.stderr
