@@ -210,8 +210,9 @@ def test_session_settings_are_checked() -> None:
     with pytest.raises(InputError, match=r"udp-loopback\.yaml: field 'udp\.session' must be "
                                          r"1-64 letters"):
         UdpSettings.from_section(cfg.section, cfg.sensors, 6, cfg.path)
-    with pytest.raises(InputError, match="--session"):
+    with pytest.raises(InputError, match="^serve: session must be") as info:
         RigServer(None, session="x y")   # refused before anything is opened
+    assert info.value.argument == "session"   # the command names the flag
     fmt = CommandFormat(n=6, separator=",")
     assert fmt.format_session(3, "hello", "a-1") == b"3,hello,a-1\n"
     assert fmt.parse_session(b"3,hello,a-1") == (3, "hello", "a-1")
