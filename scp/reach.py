@@ -69,8 +69,8 @@ import numpy as np
 from scp._stage import make_stage_module
 from scp.errors import InputError
 
-__all__ = ["METHODS", "APPROACHES", "STATUSES", "ReachIteration", "TargetReach", "ReachResult",
-           "ReachProgress", "reach", "hold"]
+__all__ = ["METHODS", "APPROACHES", "STATUSES", "ReachOptions", "ReachIteration", "TargetReach",
+           "ReachResult", "ReachProgress", "reach", "hold"]
 
 METHODS = ("broyden", "shift")
 APPROACHES = ("monotone", "vent")
@@ -366,47 +366,51 @@ def multi_secant(points: list[tuple[np.ndarray, np.ndarray]], p_ref: np.ndarray,
     return B @ np.linalg.inv(A)
 
 
-# ---------------------------------------------------------------- the run
-def reach(rig: Any, calibration: Any, model: Any, targets: Any, *,
-          names: list[str] | None = None, tol_mm: float = 0.2, max_iter: int = 8,
-          mode: str = "least-norm", method: str = "broyden", approach: str = "monotone",
-          settle: Any = None, step_kpa: float = 100.0, min_step_kpa: float = 1.0,
-          damping: float = 1e-3, jacobian_kpa: float = 10.0, remeasure: int = 10,
-          restarts: int = 1, restart_floor: float = 0.2, inner: int = 1,
-          start_floor: bool = True, update: str = "broyden", secant_mu: float = 25.0,
-          hold: bool = False,
-          solutions: Any = None,
-          on_progress: Callable[[ReachProgress], None] | None = None) -> ReachResult:
-    """Reach each target in turn by closed-loop correction (module docstring).
+# ---------------------------------------------------------------- the options
+@dataclass(frozen=True)
+class ReachOptions:
+    """The loop's tuning (the keyword arguments of :func:`reach`, module docstring)."""
 
-    rig: an open GuardedRig (``scp.rig.config.open_rig``); calibration: the rig's
-    ``scp.calibration.Calibration``; model: any ``scp.model.Model``; targets: (N, m) in the
-    model's outputs. settle: a SettleSpec (default: the sweep's, its derivative window from
-    the calibration's noise). solutions: the open-loop ``Solutions`` when already solved.
-    hold: leave the rig at the best pressures of the (last) target instead of venting.
-    Returns a :class:`ReachResult`; raises InputError for bad arguments before the rig moves.
-    """
-    from scp.acquire.measure import TruthReference, measure_until_clean
-    from scp.acquire.measure import approach as approach_point
-    from scp.acquire.plan import SettleSpec
-    from scp.acquire.sweep import resolve_settle
-    from scp.solve import solver_for
-    from scp.validate import check_model_fits_rig, output_pose_index
+    tol_mm: float = 0.2              # converged when the measured 3-D error is within this
+    max_iter: int = 8                # at most this many corrections per target
+    mode: str = "least-norm"         # which open-loop solution (scp.solve) to start from
+    method: str = "broyden"          # one of METHODS
+    approach: str = "monotone"       # one of APPROACHES
+    step_kpa: float = 100.0          # the trust region's largest radius (kPa)
+    min_step_kpa: float = 1.0        # ... and its smallest
+    damping: float = 1e-3            # Levenberg-Marquardt damping of the step (relative to J)
+    jacobian_kpa: float = 10.0       # half-width of the model's central differences
+    remeasure: int = 10              # windows measured again when unsettled or jumpy
+    restarts: int = 1                # restarts from the other start before giving up
+    restart_floor: float = 0.2       # the floored start: this fraction of each range
+    inner: int = 1                   # Gauss-Newton iterations on the corrected model per step
+    start_floor: bool = True         # start from the floored solution (else the plain one)
+    update: str = "broyden"          # Jacobian correction: "broyden", "multi" (multi-secant)
+    secant_mu: float = 25.0          # regularisation of the multi-secant fit
+    hold: bool = False               # leave the rig at the last target's best pressures
 
-    if method not in METHODS:
-        raise InputError(f"method {method!r}: one of {', '.join(METHODS)}", argument="method")
-    if approach not in APPROACHES:
-        raise InputError(f"approach {approach!r}: one of {', '.join(APPROACHES)}",
-                         argument="approach")
-    for label, v in (("tol_mm", tol_mm), ("step_kpa", step_kpa), ("min_step_kpa", min_step_kpa)):
-        if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
-            raise InputError(f"{label} {v!r}: must be a positive number", argument=label)
-    if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 0:
-        raise InputError(f"max_iter {max_iter!r}: must be a non-negative integer",
-                         argument="max_iter")
-    if isinstance(remeasure, bool) or not isinstance(remeasure, int) or remeasure < 0:
-        raise InputError(f"remeasure {remeasure!r}: must be a non-negative integer",
-                         argument="remeasure")
+    def check(self) -> None:
+        """Raise InputError, naming the argument, for a value the loop cannot use."""
+        if self.method not in METHODS:
+            raise InputError(f"method {self.method!r}: one of {', '.join(METHODS)}",
+                             argument="method")
+        if self.approach not in APPROACHES:
+            raise InputError(f"approach {self.approach!r}: one of {', '.join(APPROACHES)}",
+                             argument="approach")
+        for label in ("tol_mm", "step_kpa", "min_step_kpa"):
+            v = getattr(self, label)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise InputError(f"{label} {v!r}: must be a positive number", argument=label)
+        for label in ("max_iter", "remeasure"):
+            v = getattr(self, label)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise InputError(f"{label} {v!r}: must be a non-negative integer",
+                                 argument=label)
+
+
+def _check_targets(model: Any, targets: Any, names: list[str] | None
+                   ) -> tuple[np.ndarray, list[str]]:
+    """The targets as an (N, m) array in the model's outputs, and their names."""
     T = np.atleast_2d(np.asarray(targets, dtype=float))
     m = len(model.outputs)
     if T.ndim != 2 or T.shape[1] != m:
@@ -417,212 +421,410 @@ def reach(rig: Any, calibration: Any, model: Any, targets: Any, *,
     names = list(names) if names is not None else [f"t{i + 1}" for i in range(len(T))]
     if len(names) != len(T):
         raise InputError(f"names: {len(names)} names for {len(T)} targets")
-    calibration.check_rig(rig)
-    out_idx = output_pose_index(model)
-    lo, hi = check_model_fits_rig(model, rig.actuators, rig.p_min, rig.p_max)
-    bounds = ({c.name: float(v) for c, v in zip(model.inputs, lo, strict=True)},
-              {c.name: float(v) for c, v in zip(model.inputs, hi, strict=True)})
-    solver = solver_for(model, *bounds)
-    if settle is None:
-        settle = SettleSpec()
-    tip_only = None if settle.sensors == "all" else np.array([len(rig.sensors) - 1])
-    settle = resolve_settle(settle, calibration.std, calibration.rate_hz, tip_only)
-    sol = solutions if solutions is not None else solver.solve(T, mode)
-    truth_ref = TruthReference(rig, out_idx)
-    tip = len(rig.sensors) - 1
-    zero = calibration.zero
-    n = len(model.inputs)
-    rows: list[ReachIteration] = []
-    outcomes: list[TargetReach] = []
+    return T, names
 
-    def measure(i: int, it: int, p: np.ndarray, vent: bool, step: float, trust: float,
+
+# ---------------------------------------------------------------- the run
+class _Run:
+    """What every target's loop shares, resolved before the rig moves: the bounds, the
+    solvers, the settle spec, the open-loop solutions; and the log of measured set-points."""
+
+    def __init__(self, rig: Any, calibration: Any, model: Any, T: np.ndarray,
+                 names: list[str], opts: ReachOptions, settle: Any, solutions: Any,
+                 on_progress: Callable[[ReachProgress], None] | None) -> None:
+        from scp.acquire.measure import TruthReference
+        from scp.validate import check_model_fits_rig, output_pose_index
+
+        self.rig, self.model, self.T, self.names, self.opts = rig, model, T, names, opts
+        self.on_progress = on_progress
+        calibration.check_rig(rig)
+        self.out_idx = output_pose_index(model)
+        self.lo, self.hi = check_model_fits_rig(model, rig.actuators, rig.p_min, rig.p_max)
+        self.solver = self._solver(self.lo)
+        self.settle = self._resolve_settle(settle, calibration)
+        self.sol = solutions if solutions is not None else self.solver.solve(T, opts.mode)
+        self.truth_ref = TruthReference(rig, self.out_idx)
+        self.tip = len(rig.sensors) - 1
+        self.zero = calibration.zero
+        self.m, self.n = len(model.outputs), len(model.inputs)
+        self.rows: list[ReachIteration] = []
+        self.floor_solver = None
+        if opts.restarts or opts.start_floor:
+            self.floor_solver = self._solver(self.lo + opts.restart_floor
+                                             * (self.hi - self.lo))
+
+    def _solver(self, lo: np.ndarray) -> Any:
+        """The model's open-loop solver with lower bounds ``lo`` (upper: the rig's)."""
+        from scp.solve import solver_for
+
+        def by_name(v: np.ndarray) -> dict[str, float]:
+            return {c.name: float(x) for c, x in zip(self.model.inputs, v, strict=True)}
+
+        return solver_for(self.model, by_name(lo), by_name(self.hi))
+
+    def _resolve_settle(self, settle: Any, calibration: Any) -> Any:
+        from scp.acquire.plan import SettleSpec
+        from scp.acquire.sweep import resolve_settle
+
+        if settle is None:
+            settle = SettleSpec()
+        tip_only = None if settle.sensors == "all" else np.array([len(self.rig.sensors) - 1])
+        return resolve_settle(settle, calibration.std, calibration.rate_hz, tip_only)
+
+    @property
+    def other_solver(self) -> Any:
+        """The solver a restart starts from: the other of the two."""
+        other = self.solver if self.opts.start_floor else self.floor_solver
+        assert other is not None
+        return other
+
+    def solve(self, solver: Any, x: np.ndarray) -> np.ndarray:
+        """``solver``'s pressures for the target ``x``, inside the bounds."""
+        p = solver.solve(x[None], self.opts.mode).pressures[0]
+        return np.clip(np.asarray(p, dtype=float), self.lo, self.hi)
+
+    def jacobian(self, p: np.ndarray, D: np.ndarray) -> np.ndarray:
+        """The model's Jacobian at ``p`` plus the learnt correction ``D``."""
+        return secant_jacobian(self.model, p, self.lo, self.hi, self.opts.jacobian_kpa) + D
+
+    def measure(self, i: int, it: int, p: np.ndarray, vent: bool, step: float, trust: float,
                 predicted: float | None) -> ReachIteration:
-        m0, rig_s = approach_point(rig, zero, settle, p, vent=vent)
+        """Approach ``p``, settle, measure until clean; log and return the row."""
+        from scp.acquire.measure import approach, measure_until_clean
+
+        rig = self.rig
+        m0, rig_s = approach(rig, self.zero, self.settle, p, vent=vent)
         t0 = rig.now()
-        mm, dropped = measure_until_clean(rig, zero, settle, m0, remeasure)
+        mm, dropped = measure_until_clean(rig, self.zero, self.settle, m0, self.opts.remeasure)
         rig_s += float(rig.now() - t0)
-        x = mm.mean[tip][out_idx] if mm.clean else None
-        err = float(np.linalg.norm(x - T[i])) if x is not None else math.nan
-        tr = truth_ref.at(p)
-        terr = None if tr is None else float(np.linalg.norm(tr - T[i]))
-        row = ReachIteration(i, names[i], it, p.copy(), x, err, tr, terr, rig_s, vent,
+        x = mm.mean[self.tip][self.out_idx] if mm.clean else None
+        err = float(np.linalg.norm(x - self.T[i])) if x is not None else math.nan
+        tr = self.truth_ref.at(p)
+        terr = None if tr is None else float(np.linalg.norm(tr - self.T[i]))
+        row = ReachIteration(i, self.names[i], it, p.copy(), x, err, tr, terr, rig_s, vent,
                              dropped, mm.clean, False, step, trust, predicted)
-        rows.append(row)
+        self.rows.append(row)
         return row
 
-    def progress(i: int, it: int, err: float, done: bool, status: str | None = None) -> None:
-        if on_progress is not None:
-            on_progress(ReachProgress(i, len(T), names[i], it, err, done, status))
+    def progress(self, i: int, it: int, err: float, done: bool,
+                 status: str | None = None) -> None:
+        if self.on_progress is not None:
+            self.on_progress(ReachProgress(i, len(self.T), self.names[i], it, err, done,
+                                           status))
 
-    floor_solver = None
-    if restarts or start_floor:
-        floor = lo + restart_floor * (hi - lo)
-        floor_solver = solver_for(model, {c.name: float(v) for c, v in
-                                          zip(model.inputs, floor, strict=True)}, bounds[1])
+    def result(self, outcomes: list[TargetReach]) -> ReachResult:
+        o = self.opts
+        return ReachResult(outcomes, self.rows, o.method, o.approach, float(o.tol_mm),
+                           int(o.max_iter), float(o.step_kpa),
+                           [c.column for c in self.model.outputs],
+                           [c.column for c in self.model.inputs], self.truth_ref.available)
 
-    for i in range(len(T)):
-        x_star = T[i]
-        p0 = np.clip(np.asarray(sol.pressures[i], dtype=float), lo, hi)
-        if start_floor and floor_solver is not None:
-            p0 = np.clip(np.asarray(floor_solver.solve(x_star[None], mode).pressures[0],
-                                    dtype=float), lo, hi)
-        first = measure(i, 0, p0, True, 0.0, step_kpa, None)
-        progress(i, 0, first.error_mm, False)
-        rig_s = first.rig_s
+
+@dataclass
+class _Step:
+    """A proposed set-point: the step to it from the best point and what it predicts."""
+
+    p_new: np.ndarray
+    step: float                      # max |p_new - p_best|
+    predicted: float | None          # the error the step's model predicts (None: a restart)
+    vent: bool                       # approach it from a vent
+    x_cmd: np.ndarray                # the shifted target it was solved for (method shift)
+    J: np.ndarray                    # the corrected Jacobian at the best point
+    e: np.ndarray                    # the error at the best point, x* - x_best
+    e_best: float                    # its norm as measured
+
+    @property
+    def blocked(self) -> bool:
+        """No step, or none the model expects to help."""
+        return self.step < 1e-3 or (self.predicted is not None
+                                    and self.predicted > 0.95 * self.e_best)
+
+
+_BLOCKED = "the step is blocked: no step within the bounds is predicted to reduce the error"
+_NO_PROGRESS = ("no progress: two steps in a row did not reduce the measured error "
+                "(by 5 % or 0.02 mm)")
+
+
+class _Target:
+    """One target's loop: start, correct, restart, classify (module docstring)."""
+
+    first: ReachIteration            # the open-loop start's measurement
+    best: ReachIteration             # the best measured point over all starts
+    st: _Loop                        # the state of the current start's loop
+
+    def __init__(self, run: _Run, i: int) -> None:
+        self.run, self.i, self.opts = run, i, run.opts
+        self.x_star = run.T[i]
+        self.status, self.reason = self._max_iter()
+        self.rejected = 0                # steps in a row without progress
+        self.corrections = 0
+        self.restarts_left = self.opts.restarts
+        self.restart_next = False
+        self.rig_s = 0.0
+
+    def _max_iter(self) -> tuple[str, str]:
+        return "max-iter", f"{self.opts.max_iter} corrections made"
+
+    def reach(self) -> TargetReach:
+        """The whole loop of this target; its outcome."""
+        run, i = self.run, self.i
+        p0 = np.clip(np.asarray(run.sol.pressures[i], dtype=float), run.lo, run.hi)
+        if self.opts.start_floor and run.floor_solver is not None:
+            p0 = run.solve(run.floor_solver, self.x_star)
+        first = run.measure(i, 0, p0, True, 0.0, self.opts.step_kpa, None)
+        run.progress(i, 0, first.error_mm, False)
+        self.rig_s = first.rig_s
         if not first.clean:
-            outcomes.append(TargetReach(
-                i, names[i], x_star, "unmeasurable",
-                f"no clean window in {remeasure + 1} tries at the open-loop pressures", p0,
-                None, math.nan, first.truth, first.truth_error_mm, math.nan, 0, rig_s,
-                bool(sol.reachable[i])))
-            progress(i, 0, math.nan, True, "unmeasurable")
-            continue
+            return self._unmeasurable(first, p0)
         first.accepted = True
-        st = _Loop(p0.copy(), first.measured.copy(), first.error_mm, p0.copy(),
-                   np.zeros((m, n)), x_star.copy(), float(step_kpa),
-                   [(p0.copy(), first.measured - model.predict(p0))])
-        best = first                       # the best measured point over all starts
-        status, reason = "max-iter", f"{max_iter} corrections made"
-        rejected = 0
-        corrections = 0
-        restarts_left = restarts
-        restart_next = False
-        while corrections < max_iter:
-            it = corrections + 1
-            if best.error_mm <= tol_mm:
+        self.first = self.best = first
+        self.st = self._fresh(p0, first)
+        while self.corrections < self.opts.max_iter and self.best.error_mm > self.opts.tol_mm:
+            if not self._iteration():
                 break
-            e = x_star - st.x_best
-            J = secant_jacobian(model, st.p_best, lo, hi, jacobian_kpa) + st.D
-            cand = st.x_cmd
-            if restart_next:
-                # a fresh start from a vent: the other of the model's two solutions (with
-                # and without the pressure floor), the learnt correction dropped
-                other = solver if start_floor else floor_solver
-                assert other is not None
-                p_new = np.clip(np.asarray(other.solve(x_star[None], mode).pressures[0],
-                                           dtype=float), lo, hi)
-                dp = p_new - st.p_best
-                pred, vent = None, True
-            else:
-                box_lo = np.maximum(lo - st.p_best, -st.trust)
-                box_hi = np.minimum(hi - st.p_best, st.trust)
-                if method == "broyden":
-                    dp, pred = _model_step(model, st, x_star, box_lo, box_hi, lo, hi,
-                                           jacobian_kpa, damping, inner)
-                    vent = bool(np.any(st.p_best + dp < st.p_cur - 1e-9))
-                    if approach == "monotone" and vent:
-                        mono_lo = np.maximum(box_lo, st.p_cur - st.p_best)
-                        if np.all(mono_lo <= box_hi + 1e-12):
-                            dpm, pm = _model_step(model, st, x_star, mono_lo,
-                                                  np.maximum(box_hi, mono_lo), lo, hi,
-                                                  jacobian_kpa, damping, inner)
-                            if pm <= pred + 0.5 * tol_mm:
-                                dp, pred, vent = dpm, pm, False
-                else:
-                    cand = st.x_cmd + e
-                    p_s = np.asarray(solver.solve(cand[None], mode).pressures[0], dtype=float)
-                    dp = np.clip(p_s - st.p_best, box_lo, box_hi)
-                    pred = float(np.linalg.norm(e - J @ dp))
-                    vent = bool(np.any(st.p_best + dp < st.p_cur - 1e-9))
-                if approach == "vent":
-                    vent = True
-                p_new = np.clip(st.p_best + dp, lo, hi)
-            step = float(np.max(np.abs(p_new - st.p_best))) if n else 0.0
-            blocked = step < 1e-3 or (pred is not None and pred > 0.95 * st.e_best)
-            if blocked and not restart_next:
-                # the bounds (or the trust region at its floor) leave no step that the model
-                # expects to help: measuring it would spend rig time on no progress
-                status, reason = _classify(J, e, st, lo, hi, damping, tol_mm,
-                                           "the step is blocked: no step within the bounds "
-                                           "is predicted to reduce the error")
-                if restarts_left and status != "converged":
-                    restarts_left -= 1
-                    restart_next = True
-                    continue
-                break
-            row = measure(i, it, p_new, vent, 0.0 if restart_next else step, st.trust, pred)
-            corrections += 1
-            rig_s += row.rig_s
-            st.p_cur = p_new.copy()
-            progress(i, it, row.error_mm, False)
-            if restart_next:
-                restart_next = False
-                rejected = 0
-                if row.clean:
-                    st = _Loop(p_new.copy(), row.measured.copy(), row.error_mm, p_new.copy(),
-                               np.zeros((m, n)), x_star.copy(), float(step_kpa),
-                               [(p_new.copy(), row.measured - model.predict(p_new))])
-                    if row.error_mm < best.error_mm:
-                        best, row.accepted = row, True
-                continue
-            if not row.clean:
-                # never used to update; try again from the best point with a smaller step
-                st.trust = max(st.trust * 0.5, min_step_kpa)
-                rejected += 1
-            else:
-                dpa = p_new - st.p_best
-                st.points.append((p_new.copy(), row.measured - model.predict(p_new)))
-                if update == "broyden" and float(dpa @ dpa) > 1.0:
-                    # (1 kPa)^2: a step the noise cannot swamp
-                    dx = row.measured - st.x_best
-                    dfm = model.predict(p_new) - model.predict(st.p_best)
-                    st.D = st.D + np.outer(dx - dfm - st.D @ dpa, dpa) / float(dpa @ dpa)
-                if row.error_mm < st.e_best:
-                    if method == "shift":
-                        st.x_cmd = cand
-                    # the next step may be 3x what the achieved gain (mm per kPa) needs to
-                    # remove the remaining error: a Jacobian gone near-singular cannot ask
-                    # for a wild move (an adaptive Levenberg-Marquardt-like damping)
-                    gain = (st.e_best - row.error_mm) / max(step, 1e-9)
-                    st.trust = float(np.clip(3.0 * row.error_mm / max(gain, 1e-9),
-                                             min_step_kpa, step_kpa))
-                    # an improvement within the measurement noise is no progress
-                    small = st.e_best - row.error_mm < max(0.05 * st.e_best, 0.02)
-                    st.p_best, st.x_best, st.e_best = p_new.copy(), row.measured.copy(), \
-                        row.error_mm
-                    rejected = rejected + 1 if small else 0
-                    if row.error_mm < best.error_mm:
-                        best, row.accepted = row, True
-                else:
-                    st.trust = max(0.5 * step, min_step_kpa)
-                    rejected += 1
-                if update == "multi":
-                    st.D = multi_secant(st.points, st.p_best,
-                                        st.x_best - model.predict(st.p_best), secant_mu)
-            if best.error_mm <= tol_mm:
-                break
-            if rejected >= 2:
-                J = secant_jacobian(model, st.p_best, lo, hi, jacobian_kpa) + st.D
-                status, reason = _classify(J, x_star - st.x_best, st, lo, hi, damping,
-                                           tol_mm, "no progress: two steps in a row did not "
-                                           "reduce the measured error (by 5 % or 0.02 mm)")
-                if restarts_left:
-                    restarts_left -= 1
-                    restart_next = True
-                    status, reason = "max-iter", f"{max_iter} corrections made"
-                    continue
-                break
-        if best.error_mm <= tol_mm:
-            status, reason = "converged", f"within {tol_mm:g} mm"
-        elif status == "max-iter":
-            J = secant_jacobian(model, st.p_best, lo, hi, jacobian_kpa) + st.D
-            status, reason = _classify(J, x_star - st.x_best, st, lo, hi, damping, tol_mm,
-                                       f"{max_iter} corrections made", keep="max-iter")
-        last = i == len(T) - 1
-        if hold and last and np.any(st.p_cur != best.pressures):
+        return self._finish()
+
+    def _fresh(self, p: np.ndarray, row: ReachIteration) -> _Loop:
+        """A loop state starting at the measured point ``row`` (no learnt correction)."""
+        model, x = self.run.model, row.measured
+        return _Loop(p.copy(), x.copy(), row.error_mm, p.copy(),
+                     np.zeros((self.run.m, self.run.n)), self.x_star.copy(),
+                     float(self.opts.step_kpa), [(p.copy(), x - model.predict(p))])
+
+    def _unmeasurable(self, first: ReachIteration, p0: np.ndarray) -> TargetReach:
+        run, i = self.run, self.i
+        out = TargetReach(
+            i, run.names[i], self.x_star, "unmeasurable",
+            f"no clean window in {self.opts.remeasure + 1} tries at the open-loop pressures",
+            p0, None, math.nan, first.truth, first.truth_error_mm, math.nan, 0, self.rig_s,
+            bool(run.sol.reachable[i]))
+        run.progress(i, 0, math.nan, True, "unmeasurable")
+        return out
+
+    # ---------------------------------------------------------------- one iteration
+    def _iteration(self) -> bool:
+        """One correction: propose a step, measure it, learn from it. False: stop."""
+        step = self._propose()
+        if step.blocked and not self.restart_next:
+            # the bounds (or the trust region at its floor) leave no step that the model
+            # expects to help: measuring it would spend rig time on no progress
+            self.status, self.reason = self._classify(step.J, step.e, _BLOCKED)
+            return self._restart()
+        row = self._measure(step)
+        if self.restart_next:
+            self._restarted(row, step.p_new)
+            return True
+        self._learn(row, step)
+        if self.best.error_mm <= self.opts.tol_mm:
+            return False
+        if self.rejected >= 2:
+            J = self.run.jacobian(self.st.p_best, self.st.D)
+            self.status, self.reason = self._classify(J, self.x_star - self.st.x_best,
+                                                      _NO_PROGRESS)
+            if self._restart():
+                self.status, self.reason = self._max_iter()
+                return True
+            return False
+        return True
+
+    def _propose(self) -> _Step:
+        """The next set-point: a restart's start, or a correction from the best point."""
+        run, st = self.run, self.st
+        e = self.x_star - st.x_best
+        J = run.jacobian(st.p_best, st.D)
+        if self.restart_next:
+            # a fresh start from a vent: the other of the model's two solutions (with and
+            # without the pressure floor), the learnt correction dropped
+            p_new = run.solve(run.other_solver, self.x_star)
+            pred, vent, x_cmd = None, True, st.x_cmd
+        else:
+            dp, pred, vent, x_cmd = self._correction(e, J)
+            p_new = np.clip(st.p_best + dp, run.lo, run.hi)
+        step = float(np.max(np.abs(p_new - st.p_best))) if run.n else 0.0
+        return _Step(p_new, step, pred, vent, x_cmd, J, e, st.e_best)
+
+    def _correction(self, e: np.ndarray, J: np.ndarray
+                    ) -> tuple[np.ndarray, float, bool, np.ndarray]:
+        """The step dp inside the bounds and the trust region, its predicted error, whether
+        it vents, and the target it was solved for."""
+        run, st, o = self.run, self.st, self.opts
+        box_lo = np.maximum(run.lo - st.p_best, -st.trust)
+        box_hi = np.minimum(run.hi - st.p_best, st.trust)
+        x_cmd = st.x_cmd
+        if o.method == "broyden":
+            dp, pred, vent = self._broyden_step(box_lo, box_hi)
+        else:
+            x_cmd = st.x_cmd + e
+            p_s = np.asarray(run.solver.solve(x_cmd[None], o.mode).pressures[0], dtype=float)
+            dp = np.clip(p_s - st.p_best, box_lo, box_hi)
+            pred = float(np.linalg.norm(e - J @ dp))
+            vent = bool(np.any(st.p_best + dp < st.p_cur - 1e-9))
+        if o.approach == "vent":
+            vent = True
+        return dp, pred, vent, x_cmd
+
+    def _broyden_step(self, box_lo: np.ndarray, box_hi: np.ndarray
+                      ) -> tuple[np.ndarray, float, bool]:
+        """The Gauss-Newton step on the corrected model; with ``approach="monotone"`` the
+        best monotone step instead when it predicts nearly as well (it saves the vent)."""
+        st, o = self.st, self.opts
+        dp, pred = self._model_step(box_lo, box_hi)
+        vent = bool(np.any(st.p_best + dp < st.p_cur - 1e-9))
+        if o.approach == "monotone" and vent:
+            mono_lo = np.maximum(box_lo, st.p_cur - st.p_best)
+            if np.all(mono_lo <= box_hi + 1e-12):
+                dpm, pm = self._model_step(mono_lo, np.maximum(box_hi, mono_lo))
+                if pm <= pred + 0.5 * o.tol_mm:
+                    dp, pred, vent = dpm, pm, False
+        return dp, pred, vent
+
+    def _model_step(self, box_lo: np.ndarray, box_hi: np.ndarray
+                    ) -> tuple[np.ndarray, float]:
+        run, o = self.run, self.opts
+        return _model_step(run.model, self.st, self.x_star, box_lo, box_hi, run.lo, run.hi,
+                           o.jacobian_kpa, o.damping, o.inner)
+
+    def _measure(self, step: _Step) -> ReachIteration:
+        """Command the step's set-point and measure it (one correction)."""
+        it = self.corrections + 1
+        row = self.run.measure(self.i, it, step.p_new, step.vent,
+                               0.0 if self.restart_next else step.step, self.st.trust,
+                               step.predicted)
+        self.corrections += 1
+        self.rig_s += row.rig_s
+        self.st.p_cur = step.p_new.copy()
+        self.run.progress(self.i, it, row.error_mm, False)
+        return row
+
+    # ---------------------------------------------------------------- learning
+    def _learn(self, row: ReachIteration, step: _Step) -> None:
+        """Update the trust region, the best point and the Jacobian correction from a
+        measured correction (an unclean window only shrinks the trust region)."""
+        st, o, model = self.st, self.opts, self.run.model
+        if not row.clean:
+            # never used to update; try again from the best point with a smaller step
+            st.trust = max(st.trust * 0.5, o.min_step_kpa)
+            self.rejected += 1
+            return
+        p_new = step.p_new
+        dpa = p_new - st.p_best
+        st.points.append((p_new.copy(), row.measured - model.predict(p_new)))
+        if o.update == "broyden" and float(dpa @ dpa) > 1.0:
+            # (1 kPa)^2: a step the noise cannot swamp
+            dx = row.measured - st.x_best
+            dfm = model.predict(p_new) - model.predict(st.p_best)
+            st.D = st.D + np.outer(dx - dfm - st.D @ dpa, dpa) / float(dpa @ dpa)
+        if row.error_mm < st.e_best:
+            self._accept(row, step)
+        else:
+            st.trust = max(0.5 * step.step, o.min_step_kpa)
+            self.rejected += 1
+        if o.update == "multi":
+            st.D = multi_secant(st.points, st.p_best, st.x_best - model.predict(st.p_best),
+                                o.secant_mu)
+
+    def _accept(self, row: ReachIteration, step: _Step) -> None:
+        """The measured point is the loop's new best."""
+        st, o = self.st, self.opts
+        if o.method == "shift":
+            st.x_cmd = step.x_cmd
+        # the next step may be 3x what the achieved gain (mm per kPa) needs to remove the
+        # remaining error: a Jacobian gone near-singular cannot ask for a wild move (an
+        # adaptive Levenberg-Marquardt-like damping)
+        gain = (st.e_best - row.error_mm) / max(step.step, 1e-9)
+        st.trust = float(np.clip(3.0 * row.error_mm / max(gain, 1e-9), o.min_step_kpa,
+                                 o.step_kpa))
+        # an improvement within the measurement noise is no progress
+        small = st.e_best - row.error_mm < max(0.05 * st.e_best, 0.02)
+        st.p_best, st.x_best, st.e_best = step.p_new.copy(), row.measured.copy(), row.error_mm
+        self.rejected = self.rejected + 1 if small else 0
+        self._offer_best(row)
+
+    def _offer_best(self, row: ReachIteration) -> None:
+        if row.error_mm < self.best.error_mm:
+            self.best, row.accepted = row, True
+
+    # ---------------------------------------------------------------- restarts, the end
+    def _restart(self) -> bool:
+        """Restart from the other start next, if a restart is left."""
+        if not self.restarts_left:
+            return False
+        self.restarts_left -= 1
+        self.restart_next = True
+        return True
+
+    def _restarted(self, row: ReachIteration, p_new: np.ndarray) -> None:
+        """A restart was measured: its point starts a fresh loop."""
+        self.restart_next = False
+        self.rejected = 0
+        if row.clean:
+            self.st = self._fresh(p_new, row)
+            self._offer_best(row)
+
+    def _classify(self, J: np.ndarray, e: np.ndarray, why: str,
+                  keep: str = "stalled") -> tuple[str, str]:
+        run, o = self.run, self.opts
+        return _classify(J, e, self.st, run.lo, run.hi, o.damping, o.tol_mm, why, keep=keep)
+
+    def _finish(self) -> TargetReach:
+        """Classify how the loop ended; with ``hold`` re-approach the best point."""
+        run, st, best, o = self.run, self.st, self.best, self.opts
+        if best.error_mm <= o.tol_mm:
+            self.status, self.reason = "converged", f"within {o.tol_mm:g} mm"
+        elif self.status == "max-iter":
+            J = run.jacobian(st.p_best, st.D)
+            self.status, self.reason = self._classify(J, self.x_star - st.x_best,
+                                                      self._max_iter()[1], keep="max-iter")
+        last = self.i == len(run.T) - 1
+        if o.hold and last and np.any(st.p_cur != best.pressures):
             # leave the rig at the best point: re-approach it (measured, logged)
-            row = measure(i, corrections + 1, best.pressures.copy(), True, 0.0, st.trust, None)
-            rig_s += row.rig_s
-        outcomes.append(TargetReach(
-            i, names[i], x_star, status, reason, best.pressures.copy(), best.measured.copy(),
-            best.error_mm, best.truth, best.truth_error_mm, first.error_mm, corrections,
-            rig_s, bool(sol.reachable[i])))
-        progress(i, corrections, best.error_mm, True, status)
-    if not hold:
+            row = run.measure(self.i, self.corrections + 1, best.pressures.copy(), True, 0.0,
+                              st.trust, None)
+            self.rig_s += row.rig_s
+        out = TargetReach(
+            self.i, run.names[self.i], self.x_star, self.status, self.reason,
+            best.pressures.copy(), best.measured.copy(), best.error_mm, best.truth,
+            best.truth_error_mm, self.first.error_mm, self.corrections, self.rig_s,
+            bool(run.sol.reachable[self.i]))
+        run.progress(self.i, self.corrections, best.error_mm, True, self.status)
+        return out
+
+
+def reach(rig: Any, calibration: Any, model: Any, targets: Any, *,
+          names: list[str] | None = None, tol_mm: float = 0.2, max_iter: int = 8,
+          mode: str = "least-norm", method: str = "broyden", approach: str = "monotone",
+          settle: Any = None, step_kpa: float = 100.0, min_step_kpa: float = 1.0,
+          damping: float = 1e-3, jacobian_kpa: float = 10.0, remeasure: int = 10,
+          restarts: int = 1, restart_floor: float = 0.2, inner: int = 1,
+          start_floor: bool = True, update: str = "broyden", secant_mu: float = 25.0,
+          hold: bool = False,
+          solutions: Any = None,
+          on_progress: Callable[[ReachProgress], None] | None = None,
+          options: ReachOptions | None = None) -> ReachResult:
+    """Reach each target in turn by closed-loop correction (module docstring).
+
+    rig: an open GuardedRig (``scp.rig.config.open_rig``); calibration: the rig's
+    ``scp.calibration.Calibration``; model: any ``scp.model.Model``; targets: (N, m) in the
+    model's outputs. settle: a SettleSpec (default: the sweep's, its derivative window from
+    the calibration's noise). solutions: the open-loop ``Solutions`` when already solved.
+    hold: leave the rig at the best pressures of the (last) target instead of venting.
+    The tuning keywords are the fields of :class:`ReachOptions`; ``options``, when given,
+    replaces them all. Returns a :class:`ReachResult`; raises InputError for bad arguments
+    before the rig moves.
+    """
+    opts = options if options is not None else ReachOptions(
+        tol_mm=tol_mm, max_iter=max_iter, mode=mode, method=method, approach=approach,
+        step_kpa=step_kpa, min_step_kpa=min_step_kpa, damping=damping,
+        jacobian_kpa=jacobian_kpa, remeasure=remeasure, restarts=restarts,
+        restart_floor=restart_floor, inner=inner, start_floor=start_floor, update=update,
+        secant_mu=secant_mu, hold=hold)
+    opts.check()
+    T, names = _check_targets(model, targets, names)
+    run = _Run(rig, calibration, model, T, names, opts, settle, solutions, on_progress)
+    outcomes = [_Target(run, i).reach() for i in range(len(T))]
+    if not opts.hold:
         rig.vent()
-    return ReachResult(outcomes, rows, method, approach, float(tol_mm), int(max_iter),
-                       float(step_kpa), [c.column for c in model.outputs],
-                       [c.column for c in model.inputs], truth_ref.available)
+    return run.result(outcomes)
 
 
 def _classify(J: np.ndarray, e: np.ndarray, st: _Loop, lo: np.ndarray, hi: np.ndarray,
