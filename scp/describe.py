@@ -15,17 +15,20 @@ plain dict:
   calibration's per-sensor noise and drift; a dataset's configurations, trials, drops
   and coverage; a validation's (or reach's) summary; for other kinds the fields.
 
-Pure: no click, no rich (the command renders it).
+:func:`sections` decides what of it ``scp describe`` shows, per kind, as data (lines of
+styled text and tables of text cells). Pure: no click, no rich (the command renders it).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from scp.errors import InputError
 
-__all__ = ["describe", "check_provenance"]
+__all__ = ["describe", "check_provenance", "sections", "Line", "Table", "Section", "fmt"]
 
 
 def check_provenance(made_from: Any, artefact: str | Path) -> list[dict[str, Any]]:
@@ -255,3 +258,174 @@ def _dataset(path: Path, meta: dict[str, Any]) -> dict[str, Any]:
     if meta.get("tip_sensor"):
         out["tip_sensor"] = meta["tip_sensor"]
     return out
+
+
+# ---------------------------------------------------------------- what to show
+@dataclass(frozen=True)
+class Line:
+    """One line of the description: text segments, each with a style name or None
+    (``path``, the three provenance statuses ``ok``/``changed``/``missing``, ``warning``);
+    the renderer decides what a style looks like."""
+
+    parts: tuple[tuple[str, str | None], ...]
+
+    @classmethod
+    def plain(cls, text: str) -> Line:
+        return cls(((text, None),))
+
+
+@dataclass(frozen=True)
+class Table:
+    """A titled table of text cells; ``right`` says which columns are right-aligned."""
+
+    title: str
+    columns: tuple[str, ...]
+    right: tuple[bool, ...]
+    rows: tuple[tuple[str, ...], ...]
+
+
+Section = Line | Table
+
+
+def fmt(v: Any, nd: int = 2) -> str:
+    """A value as the description shows it: floats to ``nd`` places, a list of numbers
+    as one number when they all round alike, else each."""
+    if isinstance(v, float):
+        return f"{v:.{nd}f}"
+    if isinstance(v, list) and v and all(isinstance(x, (int, float)) for x in v):
+        vals = {round(float(x), nd) for x in v}
+        return fmt(float(v[0]), nd) if len(vals) == 1 else "[" + ", ".join(
+            fmt(float(x), nd) for x in v) + "]"
+    return str(v)
+
+
+def sections(info: dict[str, Any]) -> list[Section]:
+    """What ``scp describe`` shows of :func:`describe`'s result, in order: the header, the
+    provenance, the kind's lines and tables, the table's columns or the fields."""
+    out: list[Section] = [Line(((info["path"], "path"),
+                                (f": {info.get('schema')} (scp {info.get('scp_version')}, "
+                                 f"created {info.get('created')})", None)))]
+    for src in info["provenance"]:
+        st = src["status"]
+        where = "" if src["checked"] in (None, src["path"]) else f" (checked {src['checked']})"
+        out.append(Line(((f"  made from {src['role']}: {src['path']} sha256 "
+                          f"{str(src['sha256'])[:12]} ", None), (st, st), (where, None))))
+    c = info.get("contents") or {}
+    kind = info.get("kind")
+    for kinds, show in _SHOW:
+        if kind in kinds:
+            out.extend(show(c))
+            break
+    out.extend(_shape(info, c))
+    return out
+
+
+def _shape(info: dict[str, Any], c: dict[str, Any]) -> list[Section]:
+    if "rows" in info:
+        cols = info["columns"]
+        shown = ", ".join(cols[:16]) + (f", ... ({len(cols)} in all)" if len(cols) > 16 else "")
+        return [Line.plain(f"  {info['rows']} rows; columns: {shown}")]
+    if c.get("fields"):
+        return [Line.plain(f"  fields: {', '.join(c['fields'])}")]
+    return []
+
+
+def _table(title: str, columns: tuple[str, ...], left: tuple[str, ...],
+           rows: list[tuple[str, ...]]) -> Table:
+    return Table(title, columns, tuple(col not in left for col in columns), tuple(rows))
+
+
+def _show_model(c: dict[str, Any]) -> list[Section]:
+    basis = c.get("basis")
+    extra = (f", degree {basis['degree']}, threshold {fmt(basis['threshold'], 0)} kPa, "
+             f"{basis['features']} features") if basis else ""
+    out: list[Section] = [
+        Line.plain(f"  model kind {c.get('kind')}{extra}"),
+        Line.plain("  inputs: " + ", ".join(
+            f"{i['name']} [{fmt(i.get('min'), 0)}, {fmt(i.get('max'), 0)}] {i.get('unit')}"
+            for i in c.get("inputs", []))),
+        Line.plain("  outputs: " + ", ".join(f"{o['name']} ({o.get('unit')})"
+                                             for o in c.get("outputs", [])))]
+    if c.get("metrics"):
+        out.append(_table("fit", ("output", "fit %", "RMSE", "max", "R^2", "CV RMSE",
+                                  "CV fit %"), ("output",),
+                          [(f"{name} [{m.get('unit', '')}]", fmt(m.get("fit_percent"), 1),
+                            fmt(m.get("rmse")), fmt(m.get("max_abs_error")),
+                            fmt(m.get("r_squared"), 4), fmt(m.get("cv_rmse")),
+                            fmt(m.get("cv_fit_percent"), 1))
+                           for name, m in c["metrics"].items()]))
+    pe = c.get("position_error") or {}
+    if pe.get("fit"):
+        cv = pe.get("cross_validated") or {}
+        out.append(Line.plain(f"  3-D position error RMS {fmt(pe['fit'].get('rms'))} "
+                              f"{pe.get('unit', 'mm')} (cross-validated {fmt(cv.get('rms'))})"))
+    sel = c.get("selection")
+    if sel:
+        out.append(_table(f"basis selection ({sel['requested']}, {sel['candidates']} "
+                          "candidates, best threshold per degree)",
+                          ("degree", "threshold kPa", "CV fit %", "note"), ("note",),
+                          [(str(b["degree"]), fmt(b.get("threshold"), 0),
+                            fmt(b.get("cv_fit_percent"), 1), str(b.get("excluded", "")))
+                           for b in sel["best_per_degree"]]))
+    for name, tf in (c.get("transfer_functions") or {}).items():
+        out.append(Line.plain(f"  transfer function {name}: " + ", ".join(
+            f"{k} {fmt(v, 1)}" for k, v in (tf.items() if isinstance(tf, dict) else []))))
+    for w in c.get("warnings") or []:
+        out.append(Line((("  ", None), ("warning:", "warning"), (f" {w}", None))))
+    return out
+
+
+def _show_calibration(c: dict[str, Any]) -> list[Section]:
+    return [Line.plain(f"  {fmt(c.get('duration_s'), 1)} s at {fmt(c.get('rate_hz'), 0)} Hz "
+                       f"on rig {c.get('rig')}"),
+            _table("per sensor (largest axis)",
+                   ("sensor", "samples", "noise mm", "noise deg", "drift mm/s", "drift deg/s"),
+                   ("sensor",),
+                   [(name, str(s.get("samples")), fmt(s.get("noise_mm"), 3),
+                     fmt(s.get("noise_deg"), 3), fmt(s.get("drift_mm_per_s"), 4),
+                     fmt(s.get("drift_deg_per_s"), 4))
+                    for name, s in c.get("sensors", {}).items()])]
+
+
+def _show_dataset(c: dict[str, Any]) -> list[Section]:
+    line = f"  {c.get('configurations')} configurations"
+    if "trials" in c:
+        line += (f" ({c['configurations_measured']} measured), {c['trials']} trials, "
+                 f"{c['kept']} kept, {c['dropped']} dropped")
+    out = [Line.plain(line)]
+    if c.get("sweep"):
+        out.append(Line.plain("  sweep: " + ", ".join(f"{k} {v}"
+                                                      for k, v in c["sweep"].items())))
+    out.append(Line.plain("  coverage: " + ", ".join(
+        f"{v['name']} {fmt(v['data_min'], 0)}-{fmt(v['data_max'], 0)} {v.get('unit')} "
+        f"({v['distinct']} levels)" for v in c.get("coverage", []))))
+    out.append(Line.plain(f"  outputs: {', '.join(c.get('outputs', []))}"))
+    return out
+
+
+def _show_summary(c: dict[str, Any]) -> list[Section]:
+    s = c.get("summary") or {}
+    err = (s.get("error") or {}).get("3d") or {}
+    out = []
+    if err:
+        out.append(Line.plain(
+            f"  {s.get('targets')} targets ({s.get('kind')}, mode {s.get('mode')}): "
+            f"3-D error mean {fmt(err.get('mean'))}, RMS {fmt(err.get('rms'))}, "
+            f"95 % {fmt(err.get('p95'))}, max {fmt(err.get('max'))} mm"))
+    out.extend(Line.plain(f"  {k}: {s[k]}")
+               for k in ("reachable", "unreachable", "unsettled", "wall_s") if k in s)
+    return out
+
+
+def _show_transients(c: dict[str, Any]) -> list[Section]:
+    return [Line.plain(f"  {c.get('steps')} steps, {c.get('samples')} samples")]
+
+
+#: per artefact kind, what its contents show
+_SHOW: tuple[tuple[tuple[str, ...], Callable[[dict[str, Any]], list[Section]]], ...] = (
+    (("model",), _show_model),
+    (("calibration",), _show_calibration),
+    (("dataset",), _show_dataset),
+    (("validation", "reach", "validation-summary", "reach-summary"), _show_summary),
+    (("transients",), _show_transients),
+)
