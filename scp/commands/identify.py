@@ -44,101 +44,148 @@ def _parse_threshold(value: str) -> str | float:
     return v
 
 
-def _summary_tables(data: Any, fit: Any, model: Any) -> None:
-    from rich.markup import escape
+def _f(v: float | None, fmt: str = ".3g") -> str:
+    return "-" if v is None else format(v, fmt)
+
+
+def _table(title: str, columns: tuple[str, ...], left: tuple[str, ...]) -> Any:
     from rich.table import Table
+
+    t = Table(title=title, title_justify="left")
+    for col in columns:
+        t.add_column(col, justify="left" if col in left else "right")
+    return t
+
+
+def _summary_tables(data: Any, fit: Any, model: Any) -> None:
+    """The fit, the model selection, the basis, the gains (affine), the regression's
+    condition and the transfer functions, on stderr."""
+    from rich.markup import escape
 
     from scp import console
 
     con = console.console()
-    t = Table(title=f"Eq. 5 least squares{'' if model.is_affine else ' on the basis'}: "
-                    f"{data.n_configurations} configurations, {len(data.inputs)} inputs",
-              title_justify="left")
-    for col in ("output", "unit", "fit %", "RMSE", "max |err|", "R²", "CV RMSE", "CV fit %"):
-        t.add_column(col, justify="left" if col in ("output", "unit") else "right")
-
-    def f(v: float | None, fmt: str = ".3g") -> str:
-        return "-" if v is None else format(v, fmt)
-
-    for ch in data.outputs:
-        m = model.extra["metrics"][ch.name]
-        t.add_row(ch.name, ch.unit, f(m["fit_percent"], ".1f"), f(m["rmse"]),
-                  f(m["max_abs_error"]), f(m["r_squared"], ".3f"), f(m["cv_rmse"]),
-                  f(m["cv_fit_percent"], ".1f"))
-    con.print(t)
+    con.print(_fit_table(data, model))
     sel = model.extra["identification"].get("selection")
     if sel:
-        st = Table(title=f"model selection ({sel['folds']}-fold CV, the same folds for every "
-                         f"kind): {sel['criterion']}", title_justify="left")
-        for col in ("kind", "model", "CV RMS", "CV median", "s", "chosen"):
-            st.add_column(col, justify="left" if col in ("kind", "model") else "right")
-        for c in sel["candidates"]:
-            b_ = c.get("basis")
-            desc = ("Eq. 5 (the paper's model)" if c["kind"] == "affine" else
-                    ("mean Eq. 5" if b_ == "affine" else
-                     f"degree {b_['degree']}, threshold "
-                     f"{'/'.join(sorted({f'{v:g}' for v in b_['threshold']}))}"))
-            if c.get("kernel"):
-                desc += f" + GP {c['kernel']}"
-            st.add_row(c["kind"], desc, f(c["cv_rms"]), f(c["cv_median"]),
-                       f(c["seconds"], ".1f"), "*" if c["chosen"] else "")
-        con.print(st)
+        con.print(_selection_table(sel))
     if not model.basis.is_identity:
-        b = model.basis
-        th = "none" if b.threshold is None else \
-            f"{', '.join(sorted({f'{v:g}' for v in b.threshold}))} {data.inputs[0].unit}"
-        con.print(f"basis: degree {b.degree}, threshold {th}, {b.n_features} features "
-                  "(the gains per feature are in the model file)")
+        con.print(_basis_line(model.basis, data.inputs[0].unit))
+    if model.kind == "affine":
+        con.print(_gains_table(data, fit))
+    con.print(escape(_condition_line(model, fit)))
+    tfs = model.extra.get("transfer_functions")
+    if tfs:
+        con.print(_tf_table(tfs, model.is_affine))
+
+
+def _fit_table(data: Any, model: Any) -> Any:
+    t = _table(f"Eq. 5 least squares{'' if model.is_affine else ' on the basis'}: "
+               f"{data.n_configurations} configurations, {len(data.inputs)} inputs",
+               ("output", "unit", "fit %", "RMSE", "max |err|", "R²", "CV RMSE", "CV fit %"),
+               ("output", "unit"))
+    for ch in data.outputs:
+        m = model.extra["metrics"][ch.name]
+        t.add_row(ch.name, ch.unit, _f(m["fit_percent"], ".1f"), _f(m["rmse"]),
+                  _f(m["max_abs_error"]), _f(m["r_squared"], ".3f"), _f(m["cv_rmse"]),
+                  _f(m["cv_fit_percent"], ".1f"))
+    return t
+
+
+def _thresholds(values: Any) -> list[str]:
+    """The distinct thresholds, as text, sorted."""
+    return sorted({f"{v:g}" for v in values})
+
+
+def _candidate(c: dict[str, Any]) -> str:
+    """One line for a model-selection candidate."""
+    b_ = c.get("basis")
+    desc = ("Eq. 5 (the paper's model)" if c["kind"] == "affine" else
+            ("mean Eq. 5" if b_ == "affine" else
+             f"degree {b_['degree']}, threshold {'/'.join(_thresholds(b_['threshold']))}"))
+    if c.get("kernel"):
+        desc += f" + GP {c['kernel']}"
+    return desc
+
+
+def _selection_table(sel: dict[str, Any]) -> Any:
+    st = _table(f"model selection ({sel['folds']}-fold CV, the same folds for every "
+                f"kind): {sel['criterion']}",
+                ("kind", "model", "CV RMS", "CV median", "s", "chosen"), ("kind", "model"))
+    for c in sel["candidates"]:
+        st.add_row(c["kind"], _candidate(c), _f(c["cv_rms"]), _f(c["cv_median"]),
+                   _f(c["seconds"], ".1f"), "*" if c["chosen"] else "")
+    return st
+
+
+def _basis_line(b: Any, unit: str) -> str:
+    th = "none" if b.threshold is None else f"{', '.join(_thresholds(b.threshold))} {unit}"
+    return (f"basis: degree {b.degree}, threshold {th}, {b.n_features} features "
+            "(the gains per feature are in the model file)")
+
+
+def _gains_table(data: Any, fit: Any) -> Any:
+    from rich.table import Table
+
     g = Table(title="gains ± standard error (output unit per input unit)", title_justify="left")
     g.add_column("input", no_wrap=True)
     for ch in data.outputs:
         g.add_column(f"{ch.name} ({ch.unit})" if ch.unit else ch.name, justify="right",
                      no_wrap=True)
+    n_out = len(data.outputs)
     for j, inp in enumerate(data.inputs):
         g.add_row(f"{inp.name} ({inp.unit})" if inp.unit else inp.name,
-                  *[f"{fit.gain[i, j]:.4g} ± {f(fit.metrics[i].gain_stderr[j], '.2g')}"
-                    for i in range(len(data.outputs))])
-    g.add_row("offset", *[f"{fit.offset[i]:.4g} ± {f(fit.metrics[i].offset_stderr, '.2g')}"
-                          for i in range(len(data.outputs))])
-    if model.kind == "affine":
-        con.print(g)
+                  *[f"{fit.gain[i, j]:.4g} ± {_f(fit.metrics[i].gain_stderr[j], '.2g')}"
+                    for i in range(n_out)])
+    g.add_row("offset", *[f"{fit.offset[i]:.4g} ± {_f(fit.metrics[i].offset_stderr, '.2g')}"
+                          for i in range(n_out)])
+    return g
+
+
+def _condition_line(model: Any, fit: Any) -> str:
     ident = model.extra["identification"]
     line = (f"condition of [{'P' if model.is_affine else 'phi(P)'}, 1]: "
-            f"{f(ident['condition'])} "
-            f"(columns scaled: {f(ident['condition_scaled'])})")
+            f"{_f(ident['condition'])} "
+            f"(columns scaled: {_f(ident['condition_scaled'])})")
     pe = model.extra.get("position_error")
     if pe:
         line += f"; median 3-D error {pe['fit']['median']:.3g} {pe['unit']}"
         if "cross_validated" in pe:
             line += (f", {fit.folds}-fold cross-validated "
                      f"{pe['cross_validated']['median']:.3g} {pe['unit']}")
-    con.print(escape(line))
-    tfs = model.extra.get("transfer_functions")
-    if tfs:
-        tt = Table(title="transfer functions (Eq. 4/6): DC gain vs static gain",
-                   title_justify="left")
-        for col in ("output", "input", "order", "DC gain", "static gain", "difference",
-                    "held-out fit %"):
-            tt.add_column(col, justify="left" if col in ("output", "input") else "right")
-        for out_name, sec in tfs.get("outputs", {}).items():
-            if not model.is_affine:  # one row per output: the worst feature's difference
-                pairs = [(abs(g_["difference"]), abs(g_["static_gain"]))
-                         for g_ in sec.get("inputs", {}).values()
-                         if g_.get("difference") is not None]
-                worst = max((d for d, _ in pairs), default=None)
-                top = max((k for _, k in pairs), default=0.0)
-                tt.add_row(out_name, f"{len(sec.get('inputs', {}))} features",
-                           str(sec.get("order", "")), "-", f"max {top:.3g}",
-                           "-" if worst is None else
-                           f"max {worst:.3g}" + (f" ({100 * worst / top:.0f} %)" if top else ""),
-                           f(sec.get("validation_fit_percent"), ".1f"))
-                continue
-            for in_name, g_ in sec.get("inputs", {}).items():
-                tt.add_row(out_name, in_name, str(sec.get("order", "")),
-                           f(g_.get("dc_gain"), ".4g"), f(g_.get("static_gain"), ".4g"),
-                           f(g_.get("difference"), ".3g"), f(sec.get("validation_fit_percent"),
-                                                             ".1f"))
-        con.print(tt)
+    return line
+
+
+def _tf_table(tfs: dict[str, Any], affine: bool) -> Any:
+    tt = _table("transfer functions (Eq. 4/6): DC gain vs static gain",
+                ("output", "input", "order", "DC gain", "static gain", "difference",
+                 "held-out fit %"), ("output", "input"))
+    for out_name, sec in tfs.get("outputs", {}).items():
+        rows = _tf_rows(out_name, sec) if affine else [_tf_feature_row(out_name, sec)]
+        for row in rows:
+            tt.add_row(*row)
+    return tt
+
+
+def _tf_rows(out_name: str, sec: dict[str, Any]) -> list[tuple[str, ...]]:
+    """One row per input of an affine model's output."""
+    return [(out_name, in_name, str(sec.get("order", "")), _f(g_.get("dc_gain"), ".4g"),
+             _f(g_.get("static_gain"), ".4g"), _f(g_.get("difference"), ".3g"),
+             _f(sec.get("validation_fit_percent"), ".1f"))
+            for in_name, g_ in sec.get("inputs", {}).items()]
+
+
+def _tf_feature_row(out_name: str, sec: dict[str, Any]) -> tuple[str, ...]:
+    """A basis model's output in one row: the worst feature's difference."""
+    pairs = [(abs(g_["difference"]), abs(g_["static_gain"]))
+             for g_ in sec.get("inputs", {}).values() if g_.get("difference") is not None]
+    worst = max((d for d, _ in pairs), default=None)
+    top = max((k for _, k in pairs), default=0.0)
+    return (out_name, f"{len(sec.get('inputs', {}))} features", str(sec.get("order", "")),
+            "-", f"max {top:.3g}",
+            "-" if worst is None else
+            f"max {worst:.3g}" + (f" ({100 * worst / top:.0f} %)" if top else ""),
+            _f(sec.get("validation_fit_percent"), ".1f"))
 
 
 @click.command("identify", epilog=epilog(

@@ -75,68 +75,36 @@ def run_reach(rig: str, calibration: str, model_path: str, output: str,
     """The whole ``scp reach``: load, check, run the loop, write; returns (summary, result)."""
     from scp import console
     from scp.acquire.plan import SettleSpec, load_plan
-    from scp.calibration import Calibration
     from scp.commands import flags
-    from scp.model import load_model
     from scp.reach import hold as hold_pressures
     from scp.reach import reach
-    from scp.rig.config import load_rig_config, open_rig
-    from scp.targets import load_targets, parse_target
-    from scp.validate import check_model_fits_rig, output_pose_index, random_reachable_targets
+    from scp.rig.config import open_rig
 
     out, yaml_path, png_path = _siblings(output)
-    if sum(x is not None for x in (target, targets, random_n)) != 1:
-        raise InputError("give exactly one of --target x,y,z, --targets FILE or --random N")
-    if not tol > 0:
-        raise InputError(f"--tol {tol:g}: must be positive")
-    if max_iter < 0:
-        raise InputError(f"--max-iter {max_iter}: must not be negative")
-    if not step_kpa > 0:
-        raise InputError(f"--step-kpa {step_kpa:g}: must be positive")
-    cfg = load_rig_config(rig)
-    cal = Calibration.load(calibration)
-    cal.check_rig(cfg)
-    model = load_model(model_path)
-    output_pose_index(model, str(model_path))
-    lo, hi = check_model_fits_rig(model, cfg.actuators, cfg.p_min, cfg.p_max, str(model_path))
+    _check_options(target, targets, random_n, tol, max_iter, step_kpa)
+    cfg, cal, model, lo, hi = _load(rig, calibration, model_path)
     seed0 = 0 if seed is None else int(seed)
-    if target is not None:
-        T, names = parse_target(target, model.outputs)[None, :], ["target"]
-    elif targets is not None:
-        T, names = load_targets(targets, model.outputs)
-    else:
-        T, names = random_reachable_targets(model, lo, hi, int(random_n), seed0)
+    T, names = _targets(model, lo, hi, target, targets, random_n, seed0)
     if hold and len(T) != 1:
         raise InputError(f"--hold keeps one target; got {len(T)}")
     settle = load_plan(plan).settle if plan else SettleSpec()
-    overrides: dict[str, Any] = {}
-    if seed is not None:
-        if cfg.kind != "sim":
-            raise InputError(f"--seed applies to the sim rig only; {rig} is kind {cfg.kind!r}")
-        overrides["seed"] = int(seed)
+    overrides = _sim_overrides(cfg, rig, seed)
 
     con = console.console()
     wall0 = time.perf_counter()
     with console.progress(show_progress) as prog:
         task = prog.add_task("reaching", total=len(T), status="")
-
-        def on_progress(ev: Any) -> None:
-            err = "no clean window" if not np.isfinite(ev.error_mm) else f"{ev.error_mm:.3f} mm"
-            what = ev.status if ev.done else f"iteration {ev.iteration}"
-            prog.update(task, advance=1 if ev.done else 0,
-                        status=f"{ev.name} {what}: {err}")
-
         with open_rig(cfg, **overrides) as grig, \
                 flags(tol_mm="--tol", max_iter="--max-iter", step_kpa="--step-kpa",
                       method="--method", approach="--approach"):
             res = reach(grig, cal, model, T, names=names, tol_mm=tol, max_iter=max_iter,
                         mode=mode, method=method, approach=approach, settle=settle,
-                        step_kpa=step_kpa, hold=hold, on_progress=on_progress)
+                        step_kpa=step_kpa, hold=hold, on_progress=_on_progress(prog, task))
             summary = res.summary()
             summary.update({"rig": cfg.name, "mode": mode,
                             "wall_s": round(time.perf_counter() - wall0, 2),
-                            "targets_source": target and f"--target {target}" or targets
-                            or f"random {random_n} (seed {seed0})"})
+                            "targets_source": _targets_source(target, targets, random_n,
+                                                              seed0)})
             _write(res, summary, out, yaml_path, png_path, rig, calibration, model_path,
                    targets, plot, f"reach with {Path(model_path).name} on {cfg.name}")
             if show_progress is not False:
@@ -147,6 +115,70 @@ def run_reach(rig: str, calibration: str, model_path: str, output: str,
                           "Ctrl-C vents and exits")
                 hold_pressures(grig, t.pressures)
     return summary, res
+
+
+def _check_options(target: str | None, targets: str | None, random_n: int | None,
+                   tol: float, max_iter: int, step_kpa: float) -> None:
+    if sum(x is not None for x in (target, targets, random_n)) != 1:
+        raise InputError("give exactly one of --target x,y,z, --targets FILE or --random N")
+    if not tol > 0:
+        raise InputError(f"--tol {tol:g}: must be positive")
+    if max_iter < 0:
+        raise InputError(f"--max-iter {max_iter}: must not be negative")
+    if not step_kpa > 0:
+        raise InputError(f"--step-kpa {step_kpa:g}: must be positive")
+
+
+def _load(rig: str, calibration: str, model_path: str) -> tuple[Any, Any, Any, Any, Any]:
+    """The rig config, the calibration (checked against it), the model (checked to fit
+    it) and the model's pressure bounds on the rig."""
+    from scp.calibration import Calibration
+    from scp.model import load_model
+    from scp.rig.config import load_rig_config
+    from scp.validate import check_model_fits_rig, output_pose_index
+
+    cfg = load_rig_config(rig)
+    cal = Calibration.load(calibration)
+    cal.check_rig(cfg)
+    model = load_model(model_path)
+    output_pose_index(model, str(model_path))
+    lo, hi = check_model_fits_rig(model, cfg.actuators, cfg.p_min, cfg.p_max, str(model_path))
+    return cfg, cal, model, lo, hi
+
+
+def _targets(model: Any, lo: Any, hi: Any, target: str | None, targets: str | None,
+             random_n: int | None, seed0: int) -> tuple[Any, list[str]]:
+    from scp.targets import load_targets, parse_target
+    from scp.validate import random_reachable_targets
+
+    if target is not None:
+        return parse_target(target, model.outputs)[None, :], ["target"]
+    if targets is not None:
+        return load_targets(targets, model.outputs)
+    return random_reachable_targets(model, lo, hi, int(random_n), seed0)
+
+
+def _targets_source(target: str | None, targets: str | None, random_n: int | None,
+                    seed0: int) -> str:
+    return target and f"--target {target}" or targets or f"random {random_n} (seed {seed0})"
+
+
+def _sim_overrides(cfg: Any, rig: str, seed: int | None) -> dict[str, Any]:
+    if seed is None:
+        return {}
+    if cfg.kind != "sim":
+        raise InputError(f"--seed applies to the sim rig only; {rig} is kind {cfg.kind!r}")
+    return {"seed": int(seed)}
+
+
+def _on_progress(prog: Any, task: Any) -> Any:
+    """The loop's progress callback: one bar step per finished target."""
+    def on_progress(ev: Any) -> None:
+        err = "no clean window" if not np.isfinite(ev.error_mm) else f"{ev.error_mm:.3f} mm"
+        what = ev.status if ev.done else f"iteration {ev.iteration}"
+        prog.update(task, advance=1 if ev.done else 0, status=f"{ev.name} {what}: {err}")
+
+    return on_progress
 
 
 def _write(res: Any, summary: dict[str, Any], out: Path, yaml_path: Path, png_path: Path,

@@ -18,6 +18,7 @@ Fault-injection options exist for tests.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import click
 
@@ -28,7 +29,7 @@ from scp.rig.config import load_rig_config, open_rig
 from scp.rig.guard import Terminated
 from scp.rig.serve import Faults, RigServer, parse_speed
 from scp.rig.udp import UdpSettings, format_address, parse_address
-from scp.rig.wire import is_session_id
+from scp.rig.wire import CommandFormat, PoseFormat, is_session_id
 
 
 @click.command("serve", epilog=epilog(
@@ -75,15 +76,8 @@ def command(rig: str, listen: str, send_to: str | None, session: str | None, spe
             intruder: float, ack_loss: float, as_json: bool) -> None:
     """Serve the simulated rig over the UDP protocol."""
     rig_path = Path(rig)
-    listen_addr = parse_address(listen, "--listen")
-    dest = parse_address(send_to, "--send-to") if send_to else None
-    if dest is not None and dest[1] == 0:
-        raise InputError("--send-to: port 0 is not a destination")
-    if session is not None and not is_session_id(session):
-        raise InputError(f"--session must be 1-64 letters, digits, '.', '_' or '-', "
-                         f"got {session!r}")
-    if duration is not None and not duration > 0:
-        raise InputError(f"--duration must be positive, got {duration:g}")
+    listen_addr, dest = _endpoints(listen, send_to)
+    _check_session_duration(session, duration)
     with flags(speed="--speed", loss="--loss", reorder="--reorder", garbage="--garbage",
                stall_after_s="--stall-after", intruder="--intruder", ack_loss="--ack-loss"):
         speed_v = parse_speed(speed)
@@ -92,31 +86,15 @@ def command(rig: str, listen: str, send_to: str | None, session: str | None, spe
     cfg = load_rig_config(rig_path)
     if cfg.kind == "udp":
         raise InputError(f"{rig_path}: field 'kind' is 'udp'; scp serve serves a simulated rig")
-    pose_fmt = command_fmt = None
-    if wire_path is not None:
-        wcfg = load_rig_config(wire_path)
-        if wcfg.kind != "udp":
-            raise InputError(f"{wire_path}: field 'kind' must be 'udp' for --wire")
-        if list(wcfg.sensors) != list(cfg.sensors) or len(wcfg.actuators) != len(cfg.actuators):
-            raise InputError(f"{wire_path}: sensors/actuators differ from {rig_path}")
-        settings = UdpSettings.from_section(wcfg.section, list(wcfg.sensors),
-                                            len(wcfg.actuators), wire_path)
-        if not settings.pose.has_time:
-            raise InputError(f"{wire_path}: field 'udp.pose.fields' needs 't' to be served")
-        pose_fmt, command_fmt = settings.pose, settings.command
+    pose_fmt, command_fmt = _wire_formats(wire_path, cfg, rig_path)
     overrides = {"seed": seed} if seed is not None else {}
     with open_rig(cfg, **overrides) as rig:
         server = RigServer(rig, listen=listen_addr, send_to=dest, speed=speed_v,
                            pose_format=pose_fmt, command_format=command_fmt, faults=faults,
                            seed=seed, duration_s=duration, session=session)
         try:
-            where = format_address(dest) if dest else "the first client"
-            if session is not None:
-                where += f" of session {session}"
-            shown = "fast" if speed_v == float("inf") else f"{speed_v:g}x"
             # plain echo (not rich): scripts wait for this exact line to learn the port
-            click.echo(f"scp serve: {cfg.name} listening on {format_address(server.address)}, "
-                       f"poses to {where}, speed {shown}", err=True)
+            click.echo(_banner(cfg.name, server.address, dest, session, speed_v), err=True)
             try:
                 server.serve_forever()
             except (KeyboardInterrupt, Terminated):
@@ -131,3 +109,50 @@ def command(rig: str, listen: str, send_to: str | None, session: str | None, spe
         console.emit_json(summary)
     if server.error is not None:  # pragma: no cover - serve_forever raises directly
         raise RigFault(f"scp serve: {server.error}")
+
+
+def _endpoints(listen: str, send_to: str | None
+               ) -> tuple[tuple[str, int], tuple[str, int] | None]:
+    """The address to listen on and the one client's, if given."""
+    listen_addr = parse_address(listen, "--listen")
+    dest = parse_address(send_to, "--send-to") if send_to else None
+    if dest is not None and dest[1] == 0:
+        raise InputError("--send-to: port 0 is not a destination")
+    return listen_addr, dest
+
+
+def _check_session_duration(session: str | None, duration: float | None) -> None:
+    if session is not None and not is_session_id(session):
+        raise InputError(f"--session must be 1-64 letters, digits, '.', '_' or '-', "
+                         f"got {session!r}")
+    if duration is not None and not duration > 0:
+        raise InputError(f"--duration must be positive, got {duration:g}")
+
+
+def _wire_formats(wire_path: Path | None, cfg: Any, rig_path: Path
+                  ) -> tuple[PoseFormat | None, CommandFormat | None]:
+    """The pose and command formats of the ``--wire`` udp rig config (None: the
+    server's defaults)."""
+    if wire_path is None:
+        return None, None
+    wcfg = load_rig_config(wire_path)
+    if wcfg.kind != "udp":
+        raise InputError(f"{wire_path}: field 'kind' must be 'udp' for --wire")
+    if list(wcfg.sensors) != list(cfg.sensors) or len(wcfg.actuators) != len(cfg.actuators):
+        raise InputError(f"{wire_path}: sensors/actuators differ from {rig_path}")
+    settings = UdpSettings.from_section(wcfg.section, list(wcfg.sensors),
+                                        len(wcfg.actuators), wire_path)
+    if not settings.pose.has_time:
+        raise InputError(f"{wire_path}: field 'udp.pose.fields' needs 't' to be served")
+    return settings.pose, settings.command
+
+
+def _banner(name: str, address: tuple[str, int], dest: tuple[str, int] | None,
+            session: str | None, speed: float) -> str:
+    """The line saying where the server listens (scripts read the port from it)."""
+    where = format_address(dest) if dest else "the first client"
+    if session is not None:
+        where += f" of session {session}"
+    shown = "fast" if speed == float("inf") else f"{speed:g}x"
+    return (f"scp serve: {name} listening on {format_address(address)}, "
+            f"poses to {where}, speed {shown}")
