@@ -175,144 +175,215 @@ def _input_box(data: Any) -> tuple[Any, Any]:
     return lo, hi
 
 
+@dataclass
+class _Fitted:
+    """The least-squares fit and how its model was chosen."""
+
+    fit: Any                         # scp.identify.affine.AffineFit (the mean model's)
+    chosen: Any = None               # the basis (None: Eq. 5 on the pressures)
+    selection: list[dict[str, Any]] | None = None   # the basis candidates
+    model_selection: Any = None      # kinds gp/auto: scp.identify.selection.ModelSelection
+    gp: Any = None                   # the residual GP, when chosen
+
+
 def _identify(data: Any, folds: int, seed: int, basis: str, threshold: str | float,
               kind: str) -> tuple[Any, Any]:
+    """Fit the model of ``kind`` and assemble its sections (module docstring)."""
     import time
 
-    import numpy as np
+    from scp.identify.selection import data_region
 
-    from scp.errors import InputError
+    lo, hi = _input_box(data)
+    t_start = time.perf_counter()
+    if kind == "affine":  # Eq. 5 itself
+        f = _Fitted(_fit_eq5(data, folds, seed))
+    elif kind == "basis":
+        f = _fit_basis_kind(data, folds, seed, basis, threshold, lo, hi)
+    else:  # gp or auto: every kind on the same folds
+        f = _fit_selected(data, folds, seed, kind, lo, hi)
+    fit, chosen = f.fit, f.chosen
+    metrics = {ch.name: fit.metrics[i].to_doc(ch.unit) for i, ch in enumerate(data.outputs)}
+    ident = _identification(data, f, seed, basis, threshold, kind, folds)
+    unc = _uncertainty(data, f)
+    if f.gp is not None:
+        from scp.identify.gp import gp_section_fit
+
+        ident["gp"] = gp_section_fit(f.model_selection.chosen.hyper, f.gp.n_train,
+                                     data.n_configurations)
+    extra: dict[str, Any] = {"identification": ident, "metrics": metrics}
+    pe = _position_error(data, fit)
+    if pe is not None:
+        extra["position_error"] = pe
+    extra["data"] = _data_section(data)
+    extra["warnings"] = []  # filled by identify with the warnings issued on the way
+    ident["seconds"] = round(time.perf_counter() - t_start, 2)
+    model = Model(data.inputs, data.outputs, fit.gain, fit.offset, extra, chosen, f.gp, unc,
+                  data_region(data.P))
+    return fit, model
+
+
+def _fit_eq5(data: Any, folds: int, seed: int) -> Any:
+    from scp.identify.affine import fit_affine
+
+    return fit_affine(data.P, data.Y, folds=folds, seed=seed,
+                      input_names=[c.name for c in data.inputs])
+
+
+def _fit_mean(data: Any, chosen: Any, folds: int, seed: int) -> Any:
+    """Eq. 5 on the pressures (``chosen`` None) or on the basis ``chosen``."""
+    from scp.identify.affine import fit_basis
+
+    return (_fit_eq5(data, folds, seed) if chosen is None
+            else fit_basis(data.P, data.Y, chosen, folds=folds, seed=seed))
+
+
+def _is_eq5(chosen: Any, lo: np.ndarray) -> bool:
+    """A degree-1 basis with no input ever below its threshold is Eq. 5 itself, which the
+    exact affine solver inverts."""
+    return chosen.degree == 1 and bool(np.all(np.asarray(chosen.threshold) <= lo))
+
+
+def _fit_basis_kind(data: Any, folds: int, seed: int, basis: str, threshold: str | float,
+                    lo: np.ndarray, hi: np.ndarray) -> _Fitted:
+    """Kind ``basis``: the basis (threshold, and with ``auto`` degree) chosen by CV."""
+    from scp.identify.selection import select_basis
+
+    if threshold != "auto" and np.any(threshold >= hi):
+        raise InputError(f"threshold: {threshold:g} is not below every input's "
+                         f"maximum ({np.min(hi):g})", argument="threshold")
+    chosen, selection = select_basis(data.P, data.Y, [c.name for c in data.inputs], lo, hi,
+                                     degrees=BASIS_DEGREES[basis], thresholds=threshold,
+                                     folds=folds, seed=seed)
+    if _is_eq5(chosen, lo):
+        chosen = None
+    return _Fitted(_fit_mean(data, chosen, folds, seed), chosen, selection)
+
+
+def _fit_selected(data: Any, folds: int, seed: int, kind: str, lo: np.ndarray,
+                  hi: np.ndarray) -> _Fitted:
+    """Kinds ``gp`` and ``auto``: every candidate kind on the same folds, the best kept;
+    a chosen GP's metrics are those of the mean plus the GP."""
+    from scp.identify.selection import final_gp, select_model
+
+    model_selection = select_model(data.P, data.Y, [c.name for c in data.inputs],
+                                   [ch.name for ch in data.outputs],
+                                   [c.unit for c in data.outputs], lo, hi, kind=kind,
+                                   folds=folds, seed=seed)
+    best = model_selection.chosen
+    chosen = best.basis
+    if chosen is not None and _is_eq5(chosen, lo):
+        chosen = None
+    fit = _fit_mean(data, chosen, folds, seed)
+    gp = None
+    if best.kind == "gp":
+        _theta, gp = final_gp(data.P, data.Y, best, lo, hi)
+        _gp_metrics(data, fit, chosen, gp, best.cv)
+    return _Fitted(fit, chosen, model_selection.basis_table, model_selection, gp)
+
+
+def _gp_metrics(data: Any, fit: Any, chosen: Any, gp: Any, cv: np.ndarray) -> None:
+    """Replace ``fit``'s metrics and predictions by those of the mean plus the GP (the
+    gains' standard errors stay the mean's)."""
     from scp.identify.affine import (
         OutputMetrics,
-        fit_affine,
-        fit_basis,
         fit_percent,
         max_abs_error,
-        position_error_summary,
         r_squared,
         rmse,
     )
-    from scp.identify.selection import (
-        data_region,
-        final_gp,
-        linear_std,
-        lsq_fit,
-        select_basis,
-        select_model,
-        single_threaded_blas,
-    )
-    from scp.model import Model
 
-    names_in = [c.name for c in data.inputs]
-    names = [ch.name for ch in data.outputs]
-    lo, hi = _input_box(data)
-    t_start = time.perf_counter()
-    selection = None
-    model_selection = None
-    gp = None
-    if kind == "affine":  # Eq. 5 itself
-        chosen = None
-        fit = fit_affine(data.P, data.Y, folds=folds, seed=seed, input_names=names_in)
-    elif kind == "basis":
-        if threshold != "auto" and np.any(threshold >= hi):
-            raise InputError(f"threshold: {threshold:g} is not below every input's "
-                             f"maximum ({np.min(hi):g})", argument="threshold")
-        chosen, selection = select_basis(data.P, data.Y, names_in, lo, hi,
-                                         degrees=BASIS_DEGREES[basis], thresholds=threshold,
-                                         folds=folds, seed=seed)
-        if chosen.degree == 1 and np.all(np.asarray(chosen.threshold) <= lo):
-            # no input ever below its threshold: the candidate is Eq. 5 itself, which the
-            # exact affine solver inverts
-            chosen = None
-            fit = fit_affine(data.P, data.Y, folds=folds, seed=seed, input_names=names_in)
-        else:
-            fit = fit_basis(data.P, data.Y, chosen, folds=folds, seed=seed)
-    else:  # gp or auto: every kind on the same folds
-        model_selection = select_model(data.P, data.Y, names_in, names,
-                                       [c.unit for c in data.outputs], lo, hi, kind=kind,
-                                       folds=folds, seed=seed)
-        best = model_selection.chosen
-        selection = model_selection.basis_table
-        chosen = best.basis
-        if chosen is not None and chosen.degree == 1 and np.all(
-                np.asarray(chosen.threshold) <= lo):
-            chosen = None
-        fit = (fit_affine(data.P, data.Y, folds=folds, seed=seed, input_names=names_in)
-               if chosen is None else fit_basis(data.P, data.Y, chosen, folds=folds, seed=seed))
-        if best.kind == "gp":
-            _theta, gp = final_gp(data.P, data.Y, best, lo, hi)
-            pred = fit.predict(data.P if chosen is None else chosen.features(data.P)) \
-                + gp.predict(data.P)
-            cv = best.cv
-            fit.metrics = [OutputMetrics(
-                fit_percent=fit_percent(data.Y[:, i], pred[:, i]),
-                rmse=rmse(data.Y[:, i], pred[:, i]),
-                max_abs_error=max_abs_error(data.Y[:, i], pred[:, i]),
-                r_squared=r_squared(data.Y[:, i], pred[:, i]),
-                cv_rmse=rmse(data.Y[:, i], cv[:, i]),
-                cv_fit_percent=fit_percent(data.Y[:, i], cv[:, i]),
-                gain_stderr=fit.metrics[i].gain_stderr,
-                offset_stderr=fit.metrics[i].offset_stderr) for i in range(len(names))]
-            fit.predictions, fit.cv_predictions = pred, cv
-    metrics = {ch.name: fit.metrics[i].to_doc(ch.unit) for i, ch in enumerate(data.outputs)}
-    n_coef = len(data.inputs) if chosen is None else chosen.n_features
+    pred = fit.predict(data.P if chosen is None else chosen.features(data.P)) \
+        + gp.predict(data.P)
+    Y = data.Y
+    fit.metrics = [OutputMetrics(
+        fit_percent=fit_percent(Y[:, i], pred[:, i]),
+        rmse=rmse(Y[:, i], pred[:, i]),
+        max_abs_error=max_abs_error(Y[:, i], pred[:, i]),
+        r_squared=r_squared(Y[:, i], pred[:, i]),
+        cv_rmse=rmse(Y[:, i], cv[:, i]),
+        cv_fit_percent=fit_percent(Y[:, i], cv[:, i]),
+        gain_stderr=fit.metrics[i].gain_stderr,
+        offset_stderr=fit.metrics[i].offset_stderr) for i in range(len(data.outputs))]
+    fit.predictions, fit.cv_predictions = pred, cv
+
+
+def _method(chosen: Any, gp: Any) -> str:
+    """The ``identification.method`` text."""
     if gp is not None:
-        method = (f"Gaussian process ({gp.kernel}, ARD, shared by the outputs) on the "
-                  f"residuals of " + ("Eq. 5" if chosen is None else
-                                      f"a degree-{chosen.degree} basis model"))
-    elif chosen is None:
-        method = "ordinary least squares with an intercept (Eq. 5)"
-    else:
-        method = (f"ordinary least squares with an intercept on a degree-{chosen.degree} "
-                  f"basis of effective pressures (Eq. 5 with phi(p) for p)")
+        return (f"Gaussian process ({gp.kernel}, ARD, shared by the outputs) on the "
+                f"residuals of " + ("Eq. 5" if chosen is None else
+                                    f"a degree-{chosen.degree} basis model"))
+    if chosen is None:
+        return "ordinary least squares with an intercept (Eq. 5)"
+    return (f"ordinary least squares with an intercept on a degree-{chosen.degree} "
+            f"basis of effective pressures (Eq. 5 with phi(p) for p)")
+
+
+def _identification(data: Any, f: _Fitted, seed: int, basis: str, threshold: str | float,
+                    kind: str, folds: int) -> dict[str, Any]:
+    """The ``identification`` section (without ``gp`` and ``seconds``)."""
+    fit = f.fit
+    n_coef = len(data.inputs) if f.chosen is None else f.chosen.n_features
     ident: dict[str, Any] = {
-        "method": method,
+        "method": _method(f.chosen, f.gp),
         "condition": _finite_or_none(fit.condition),
         "condition_scaled": _finite_or_none(fit.condition_scaled),
         "residual_dof": int(data.n_configurations - n_coef - 1),
         "folds": fit.folds,
         "seed": seed,
     }
-    if selection is not None:
+    if f.selection is not None:
         ident["basis_selection"] = {
             "requested": basis if kind == "basis" else "auto", "threshold": threshold,
             "criterion": "mean normalised cross-validated squared error over outputs",
-            "candidates": selection}
-    if model_selection is not None:
+            "candidates": f.selection}
+    ms = f.model_selection
+    if ms is not None:
         ident["selection"] = {
-            "requested": kind, "chosen": model_selection.chosen.kind,
-            "criterion": model_selection.criterion,
+            "requested": kind, "chosen": ms.chosen.kind,
+            "criterion": ms.criterion,
             "folds": folds, "seed": seed,
             "note": "every candidate on the same folds; the basis candidate's degree and "
                     "thresholds and the GP's hyperparameters were chosen on all folds, so "
                     "their CV errors are slightly optimistic",
-            "candidates": model_selection.table()}
-    # the predictive std of an affine/basis model, calibrated on its held-out residuals
-    unc = None
-    if fit.cv_predictions is not None:
-        F = data.P if chosen is None else chosen.features(data.P)
-        with single_threaded_blas():
-            if gp is None:
-                unc = linear_std(F, data.Y, lsq_fit(F, data.Y), fit.cv_predictions)
-            else:  # the mean's coefficient std (the GP's std is calibrated on its own)
-                unc = linear_std(F, data.Y, lsq_fit(F, data.Y), None)
-    if gp is not None:
-        from scp.identify.gp import gp_section_fit
+            "candidates": ms.table()}
+    return ident
 
-        ident["gp"] = gp_section_fit(model_selection.chosen.hyper, gp.n_train,
-                                     data.n_configurations)
-    extra: dict[str, Any] = {"identification": ident, "metrics": metrics}
+
+def _uncertainty(data: Any, f: _Fitted) -> Any:
+    """The predictive std of an affine/basis model, calibrated on its held-out residuals
+    (with a GP: the mean's coefficient std; the GP's std is calibrated on its own)."""
+    from scp.identify.selection import linear_std, lsq_fit, single_threaded_blas
+
+    if f.fit.cv_predictions is None:
+        return None
+    F = data.P if f.chosen is None else f.chosen.features(data.P)
+    with single_threaded_blas():
+        if f.gp is None:
+            return linear_std(F, data.Y, lsq_fit(F, data.Y), f.fit.cv_predictions)
+        return linear_std(F, data.Y, lsq_fit(F, data.Y), None)
+
+
+def _position_error(data: Any, fit: Any) -> dict[str, Any] | None:
+    """The 3-D tip error section, when x, y, z are outputs with one unit."""
+    from scp.identify.affine import position_error_summary
+
+    names = [ch.name for ch in data.outputs]
     pos_idx = [names.index(n) for n in ("x", "y", "z") if n in names]
-    if len(pos_idx) == 3 and len({data.outputs[i].unit for i in pos_idx}) == 1:
-        unit = data.outputs[pos_idx[0]].unit
-        resid = fit.predictions[:, pos_idx] - data.Y[:, pos_idx]
-        pe: dict[str, Any] = {"unit": unit,
-                              "fit": position_error_summary(np.linalg.norm(resid, axis=1))}
-        if fit.cv_predictions is not None:
-            cv_resid = fit.cv_predictions[:, pos_idx] - data.Y[:, pos_idx]
-            pe["cross_validated"] = position_error_summary(np.linalg.norm(cv_resid, axis=1))
-        extra["position_error"] = pe
-    extra["data"] = {
+    if len(pos_idx) != 3 or len({data.outputs[i].unit for i in pos_idx}) != 1:
+        return None
+    resid = fit.predictions[:, pos_idx] - data.Y[:, pos_idx]
+    pe: dict[str, Any] = {"unit": data.outputs[pos_idx[0]].unit,
+                          "fit": position_error_summary(np.linalg.norm(resid, axis=1))}
+    if fit.cv_predictions is not None:
+        cv_resid = fit.cv_predictions[:, pos_idx] - data.Y[:, pos_idx]
+        pe["cross_validated"] = position_error_summary(np.linalg.norm(cv_resid, axis=1))
+    return pe
+
+
+def _data_section(data: Any) -> dict[str, Any]:
+    """The ``data`` section: the dataset it came from and its inputs' ranges."""
+    out: dict[str, Any] = {
         "dataset": {"path": str(data.path), "sha256": data.sha256},
         "n_configurations": data.n_configurations,
         "excluded_configurations": data.excluded,
@@ -321,12 +392,8 @@ def _identify(data: Any, folds: int, seed: int, basis: str, threshold: str | flo
     }
     for key in ("rig", "tip_sensor"):
         if data.meta.get(key) is not None:
-            extra["data"][key] = data.meta[key]
-    extra["warnings"] = []  # filled by identify with the warnings issued on the way
-    ident["seconds"] = round(time.perf_counter() - t_start, 2)
-    model = Model(data.inputs, data.outputs, fit.gain, fit.offset, extra, chosen, gp, unc,
-                  data_region(data.P))
-    return fit, model
+            out[key] = data.meta[key]
+    return out
 
 
 def transfer_functions(transients: str | os.PathLike, model: Model,
