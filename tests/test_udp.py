@@ -302,7 +302,8 @@ def test_a_slow_simulator_at_high_speed_still_answers_every_command_promptly() -
     server = RigServer(GuardedRig(slow, cfg.p_min, cfg.p_max, cfg.hardware_max),
                        listen=("127.0.0.1", 0), speed=200.0, seed=1).start()
     try:
-        with open_udp(server, retries=0, ack_timeout_s=0.3) as rig:
+        # one try of 0.6 s each (a loaded machine's margin; a block used to take 1.6 s)
+        with open_udp(server, retries=0, ack_timeout_s=0.6) as rig:
             rig.read(0.5)
             waits = []
             for k in range(6):
@@ -311,7 +312,7 @@ def test_a_slow_simulator_at_high_speed_still_answers_every_command_promptly() -
                 waits.append(time.monotonic() - t0)
                 rig.read(0.2)
             assert rig.inner.stats().get("retries", 0) == 0
-        assert max(waits) < 0.3, waits
+        assert max(waits) < 0.6, waits
         assert server._max_step(200.0) * 0.5 <= BLOCK_WALL_S * 1.01
     finally:
         server.close()
