@@ -11,7 +11,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.optimize import lsq_linear
 
-from scp.solve.boxlsq import FREE, LOWER, UPPER, BoxLSQ, solve_box_lsq
+from scp.solve.boxlsq import UPPER, BoxLSQ, solve_box_lsq
 from scp.solve.reference import gaussian_elimination, qp_matrices, solve_reference
 
 
@@ -122,19 +122,27 @@ def test_batch_equals_one_by_one_and_is_deterministic():
 
 
 def minimisers_by_enumeration(K, c, t, lo, hi):
-    """Every pattern's reduced least-norm candidate that is feasible, with its cost/norm."""
+    """Every pattern's reduced least-norm candidate that is feasible, with its cost/norm.
+
+    All 3^n patterns (each actuator free, at its lower or at its upper bound), grouped by
+    free set: one pseudo-inverse per free set, applied to all 2^(n - |free|) bound patterns
+    of the others at once (the same candidates as one pinv per pattern, at numpy speed)."""
     n = K.shape[1]
     out = []
-    for h in itertools.product((FREE, LOWER, UPPER), repeat=n):
-        h = np.array(h)
-        p = np.where(h == UPPER, hi, lo).astype(float)
-        F = h == FREE
+    for F in itertools.product((True, False), repeat=n):
+        F = np.array(F)
+        A = ~F
+        at_upper = np.array(list(itertools.product((False, True), repeat=int(A.sum()))),
+                            dtype=bool)  # (2^|A|, |A|), one row when all are free
+        P = np.empty((len(at_upper), n))
+        P[:, A] = np.where(at_upper, hi[A], lo[A])
         if F.any():
-            p[F] = np.linalg.pinv(K[:, F]) @ (t - c - K[:, ~F] @ p[~F])
-        if np.any(p < lo - 1e-10) or np.any(p > hi + 1e-10):
-            continue
-        p = np.clip(p, lo, hi)
-        out.append((cost(K, c, t, p), p))
+            rhs = t - c - P[:, A] @ K[:, A].T
+            P[:, F] = rhs @ np.linalg.pinv(K[:, F]).T
+        ok = np.all((P >= lo - 1e-10) & (P <= hi + 1e-10), axis=1)
+        P = np.clip(P[ok], lo, hi)
+        R = P @ K.T + c - t
+        out.extend(zip(np.einsum("ij,ij->i", R, R).tolist(), P, strict=True))
     return out
 
 
