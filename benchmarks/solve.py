@@ -9,7 +9,7 @@
 Targets are the rig's model image of uniform random pressures plus 5 mm noise, so nearly
 all are reachable and some are just outside: what a user asks for.
 
-    python benchmarks/solve.py [--n 1000000] [--quick]
+    python benchmarks/solve.py [--n 1000000] [--quick] [--sample N] [--process-runs R]
 """
 
 from __future__ import annotations
@@ -52,13 +52,18 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=1_000_000)
     ap.add_argument("--quick", action="store_true", help="smaller samples (for CI smoke runs)")
+    ap.add_argument("--sample", type=int, default=None,
+                    help="targets of the loops in (a) and (b) (default 2000, --quick 300)")
+    ap.add_argument("--process-runs", type=int, default=None,
+                    help="runs of each process in (c) (default 15, --quick 5)")
     args = ap.parse_args()
     from scipy.optimize import lsq_linear
 
     model = load_model(MODEL)
     K, c, lo, hi = model.gain, model.offset, model.p_min, model.p_max
     solver = solver_for(model)
-    sub = 300 if args.quick else 2000
+    sub = args.sample or (300 if args.quick else 2000)
+    runs = args.process_runs or (5 if args.quick else 15)
 
     # (a) batch
     T = targets(model, args.n)
@@ -104,7 +109,7 @@ def main() -> None:
                "30,20,-25"]
     np_cmd = [sys.executable, "-c", "import numpy"]
     times = {"scp": [], "numpy": []}
-    for _ in range(5 if args.quick else 15):
+    for _ in range(runs):
         for name, cmd in (("scp", scp_cmd), ("numpy", np_cmd)):
             t0 = time.perf_counter()
             subprocess.run(cmd, check=True, capture_output=True)

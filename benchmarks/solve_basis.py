@@ -17,8 +17,8 @@ one thread (threadpoolctl). Solvers:
 * scp BasisLSQ (scipy least squares + SLSQP from fixed starts), on a subsample
   (``--sample``, default 200: it takes ~20 ms or more a target);
 * scipy ``least_squares`` (trf, bounds, analytic Jacobian) from the box centre and 10
-  random starts, the best kept, on the first ``--scipy-sample`` (default 50) targets of the
-  subsample (seconds a target on a busy machine).
+  random starts (``--scipy-starts``), the best kept, on the first ``--scipy-sample``
+  (default 50) targets of the subsample (seconds a target on a busy machine).
 
 "Best known" residual of a target = the minimum over every solver run on it (and, for a
 reachable target, the residual of the pressures that made it). Printed per model: time
@@ -132,7 +132,7 @@ def bench_model(name: str, path: Path, args) -> None:
     t0 = clock()
     ref = basis.solve(T[idx])
     w_ref, c_ref = since(t0)
-    starts = np.vstack([0.5 * (lo + hi), rng.uniform(lo, hi, (10, n))])
+    starts = np.vstack([0.5 * (lo + hi), rng.uniform(lo, hi, (args.scipy_starts, n))])
     S2 = min(args.scipy_sample, S)  # the first S2 of the subsample
     t0 = clock()
     P_sc = np.array([scipy_multistart(model, T[i], starts, lo, hi) for i in idx[:S2]])
@@ -141,7 +141,7 @@ def bench_model(name: str, path: Path, args) -> None:
     r_sc = np.full(S, np.inf)
     r_sc[:S2] = residuals(model, P_sc, T[idx[:S2]])
     per = {"BasisLSQ": (w_ref / S, c_ref / S),
-           f"scipy multistart (11 starts, {S2})": (w_sc / S2, c_sc / S2)}
+           f"scipy multistart ({len(starts)} starts, {S2})": (w_sc / S2, c_sc / S2)}
     for k, (w, c) in per.items():
         print(f"{k:32s}: {1e3 * w:8.2f} ms/target wall, {1e3 * c:8.2f} ms CPU;"
               f" ratio to GaussNewtonLSQ: {w / (w_ours / args.targets):.0f}x wall, "
@@ -207,6 +207,8 @@ def main() -> None:
     ap.add_argument("--sample", type=int, default=200)
     ap.add_argument("--scipy-sample", type=int, default=50,
                     help="targets of the subsample scipy multistart solves (slow: seconds each)")
+    ap.add_argument("--scipy-starts", type=int, default=10,
+                    help="random starts of scipy multistart, besides the box centre")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--startup-runs", type=int, default=10)
     ap.add_argument("--models", default="all", help="'all', 'demo' or 'lhs'")

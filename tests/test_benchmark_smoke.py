@@ -1,5 +1,9 @@
 """The solver benchmark runs and prints its three ratios (no timing is asserted: these
-machines are noisy; the figures are read from the printed ratios)."""
+machines are noisy; the figures are read from the printed ratios).
+
+The sizes are the smallest that print every line: the point is that the scripts run and
+report, not the figures (a sample of 100 targets, one process run each, one target for
+scipy multistart from two starts)."""
 
 from __future__ import annotations
 
@@ -16,7 +20,8 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.mark.slow
 def test_solver_benchmark_prints_the_three_ratios():
     r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "solve.py"), "--quick",
-                        "--n", "20000"], capture_output=True, text=True, timeout=300)
+                        "--n", "20000", "--sample", "100", "--process-runs", "1"],
+                       capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     out = r.stdout
     assert re.search(r"ratio loop / batch: \d+x", out)
@@ -29,8 +34,8 @@ def test_solver_benchmark_prints_the_three_ratios():
 @pytest.mark.slow
 def test_basis_solver_benchmark_prints_its_ratios():
     r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "solve_basis.py"),
-                        "--targets", "40", "--sample", "3", "--scipy-sample", "2",
-                        "--startup-runs", "1", "--models", "demo"],
+                        "--targets", "20", "--sample", "2", "--scipy-sample", "1",
+                        "--scipy-starts", "1", "--startup-runs", "1", "--models", "demo"],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     out = r.stdout
