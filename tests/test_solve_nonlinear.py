@@ -161,7 +161,16 @@ def _random_minimisers(model, t, rng, tol):
     """Norms of minimisers found independently: least_squares from random starts, and
     SLSQP least norm subject to h(p) = t from random starts (on the solver's fast
     evaluation, checked equal to the model's above, for speed)."""
-    h = _Map(model)
+    h_map = _Map(model)
+    last: dict = {}
+
+    def h(p):  # SLSQP asks for the constraint and its Jacobian at the same point: map once
+        key = p.tobytes()
+        if key not in last:
+            last.clear()
+            last[key] = h_map(p)
+        return last[key]
+
     out = []
     for _ in range(12):
         r = least_squares(lambda p: model.predict(p) - t, rng.uniform(LO, HI),
