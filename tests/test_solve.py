@@ -115,10 +115,11 @@ def test_batch_equals_one_by_one_and_is_deterministic():
             warm = solver.solve(T)
             np.testing.assert_allclose(warm.pressures, batch.pressures, rtol=0,
                                        atol=1e-7 * (1 + np.abs(hi).max()))
-            for j in range(len(T)):  # the one-target path (explicit regions after the first)
-                one = solver.solve(T[j])
-                np.testing.assert_allclose(one.pressures[0], batch.pressures[j], rtol=0,
-                                           atol=1e-7 * (1 + np.abs(hi).max()))
+            # the one-target path (explicit regions after the first), target by target in
+            # order, compared in one call
+            one = np.array([solver.solve(T[j]).pressures[0] for j in range(len(T))])
+            np.testing.assert_allclose(one, batch.pressures, rtol=0,
+                                       atol=1e-7 * (1 + np.abs(hi).max()))
 
 
 def minimisers_by_enumeration(K, c, t, lo, hi):
