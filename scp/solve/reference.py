@@ -85,16 +85,27 @@ def solve_reference(K: np.ndarray, c: np.ndarray, target: np.ndarray, p_min: np.
 
     best_p = np.clip(np.zeros(n), p_min, p_max)
     best_cost = cost(best_p)
+    # the reduced matrices depend only on which actuators are free, and so does a zero
+    # pivot (pivoting looks at Q_rr alone): both are found once per free set
+    reduced: dict[tuple[bool, ...], list | None] = {}
     for hypothesis in itertools.product((FREE, LOWER, UPPER), repeat=n):  # Eq. 12
         h = np.array(hypothesis)
         p = np.where(h == UPPER, p_max, p_min).astype(float)
-        free = np.flatnonzero(h == FREE)
-        fixed = np.flatnonzero(h != FREE)
+        key = tuple(v == FREE for v in hypothesis)
+        if key not in reduced:
+            free = np.flatnonzero(h == FREE)
+            fixed = np.flatnonzero(h != FREE)
+            # the reduced system (Eq. 13): Q_rr, Q_ra; None once Q_rr is found singular
+            reduced[key] = [free, fixed, Q[np.ix_(free, free)], Q[np.ix_(free, fixed)]]
+        entry = reduced[key]
+        if entry is None:
+            continue
+        free, fixed, Q_rr, Q_ra = entry
         if free.size:
-            Q_rr = Q[np.ix_(free, free)]  # the reduced system (Eq. 13)
-            f_r = f[free] + Q[np.ix_(free, fixed)] @ p[fixed]
+            f_r = f[free] + Q_ra @ p[fixed]
             p_r = gaussian_elimination(Q_rr, -f_r)  # Eq. 14-15
             if p_r is None:
+                reduced[key] = None
                 continue
             p[free] = np.clip(p_r, p_min[free], p_max[free])  # projection (Eq. 16)
         value = cost(p)  # the rebuilt full vector
