@@ -21,16 +21,20 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from scp.errors import InputError, RigFault, SafetyError
+from scp.rig.guard import GuardedRig
 from scp.rig.serve import Faults, RigServer, parse_speed
+from scp.rig.sim import SimRig
 from scp.rig.udp import UdpRig, UdpSettings, parse_address
 from scp.rig.wire import CommandFormat, PoseFormat
 from tests.udp_helpers import (
     LOOPBACK_YAML,
     ROOT,
     SIM_YAML,
+    Recorder,
     check_against_truth,
     open_udp,
     served,
+    sim_config,
     udp_config,
     wait_for,
 )
@@ -272,6 +276,49 @@ def test_lost_acks_are_retried_without_reapplying() -> None:
         ends_vented(server, rec)
 
 
+class SlowSim:
+    """The simulator at ``wall_per_rig_s`` wall seconds per rig second (a loaded machine)."""
+
+    def __init__(self, rig, wall_per_rig_s: float):
+        self.inner, self.wall_per_rig_s = rig, wall_per_rig_s
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def read(self, duration_s: float):
+        time.sleep(duration_s * self.wall_per_rig_s)
+        return self.inner.read(duration_s)
+
+
+def test_a_slow_simulator_at_high_speed_still_answers_every_command_promptly() -> None:
+    """The server reads commands between blocks no longer than BLOCK_WALL_S of wall time,
+    whatever the speed: at speed 200 a block used to be 3.2 rig s (1.6 s of wall here),
+    past the client's 4 x 0.25 s of tries."""
+    from scp.rig.serve import BLOCK_WALL_S
+
+    cfg = sim_config()
+    rec = Recorder(SimRig.from_config(cfg, seed=1))
+    slow = SlowSim(rec, wall_per_rig_s=0.5)
+    server = RigServer(GuardedRig(slow, cfg.p_min, cfg.p_max, cfg.hardware_max),
+                       listen=("127.0.0.1", 0), speed=200.0, seed=1).start()
+    try:
+        with open_udp(server, retries=0, ack_timeout_s=0.3) as rig:
+            rig.read(0.5)
+            waits = []
+            for k in range(6):
+                t0 = time.monotonic()
+                rig.command(P * (k + 1) / 6)
+                waits.append(time.monotonic() - t0)
+                rig.read(0.2)
+            assert rig.inner.stats().get("retries", 0) == 0
+        assert max(waits) < 0.3, waits
+        assert server._max_step(200.0) * 0.5 <= BLOCK_WALL_S * 1.01
+    finally:
+        server.close()
+    assert server.error is None
+    assert [p for _, p in rec.commands][-1].sum() == 0     # vented on exit
+
+
 def test_gateway_that_never_acks_is_a_fault() -> None:
     with served(Faults(ack_loss=1.0)) as (server, rec):
         rig = open_udp(server, retries=2, ack_timeout_s=0.05, vent_repeats=3)
@@ -352,11 +399,15 @@ def test_listen_defaults_to_loopback() -> None:
 
 def test_speed_parsing() -> None:
     assert parse_speed("fast") == float("inf") and parse_speed("2.5") == 2.5
+    # the core names its arguments, never a flag (the command adds the flag)
     for bad in ("0", "-1", "nan", "quick"):
-        with pytest.raises(InputError, match="--speed"):
+        with pytest.raises(InputError, match="^serve: speed must") as info:
             parse_speed(bad)
-    with pytest.raises(InputError, match="--loss"):
-        Faults(loss=1.5)
+        assert info.value.argument == "speed"
+    for kw in ({"loss": 1.5}, {"ack_loss": -0.1}, {"stall_after_s": -1.0}):
+        with pytest.raises(InputError, match=f"^serve: {next(iter(kw))} must") as info:
+            Faults(**kw)
+        assert info.value.argument == next(iter(kw)) and "--" not in str(info.value)
 
 
 # ---------------------------------------------------------------- the command line
@@ -453,15 +504,22 @@ def test_cli_calibrate_exits_1_when_the_served_stream_stalls(tmp_path: Path) -> 
         ends_vented(server, rec)
 
 
-def test_cli_serve_bad_usage_is_exit_2(tmp_path: Path) -> None:
-    for args, fragment in ((["--rig", str(LOOPBACK_YAML)], "serves a simulated rig"),
-                           (["--rig", str(SIM_YAML), "--speed", "warp"], "--speed"),
-                           (["--rig", str(SIM_YAML), "--loss", "2"], "--loss"),
-                           (["--rig", str(SIM_YAML), "--listen", "nowhere"], "--listen")):
-        res = subprocess.run([*SCP, "serve", *args], cwd=ROOT, capture_output=True, text=True,
-                             timeout=30, env={**os.environ, "PYTHONPATH": str(ROOT)})
+def test_cli_serve_bad_usage_is_exit_2(cli) -> None:
+    """Bad usage is one line naming the flag, exit 2, before anything is served."""
+    for args, line in (
+            (["--rig", str(LOOPBACK_YAML)], "serves a simulated rig"),
+            (["--rig", str(SIM_YAML), "--speed", "warp"],
+             "serve: --speed must be a number or 'fast', got 'warp'"),
+            (["--rig", str(SIM_YAML), "--loss", "2"],
+             "serve: --loss must be a fraction in [0, 1], got 2.0"),
+            (["--rig", str(SIM_YAML), "--ack-loss", "-1"],
+             "serve: --ack-loss must be a fraction in [0, 1], got -1.0"),
+            (["--rig", str(SIM_YAML), "--stall-after", "-1"],
+             "serve: --stall-after must be >= 0, got -1.0"),
+            (["--rig", str(SIM_YAML), "--listen", "nowhere"], "--listen")):
+        res = cli("serve", *args)
         assert res.returncode == 2, (args, res.stderr)
-        assert fragment in res.stderr
+        assert line in res.stderr and len(res.stderr.strip().splitlines()) == 1, res.stderr
 
 
 def test_server_format_objects_round_trip() -> None:
