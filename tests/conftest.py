@@ -9,8 +9,9 @@
   ``subprocess.CompletedProcess``, so policy tests run without an interpreter start-up.
 - ``sim_small``: calibration, dataset, transients and model of the simulated rig on the
   small plan (``configs/sweeps/small.yaml``).
-- ``sim_demo``: the same on the demo plan (``configs/sweeps/demo.yaml``, 243 configurations
-  x 3 repeats, no transients) with the affine and the CV-chosen basis model.
+- ``sim_demo``: the same on the demo plan's design (``configs/sweeps/demo.yaml``, 243
+  configurations, here 1 repeat each, no transients) with the affine and the CV-chosen basis
+  model.
 - Both are built once per test run, shared by the xdist workers (:func:`built_once`).
 
 The UDP helpers are in :mod:`tests.udp_helpers` (``tests`` is a package, so test modules
@@ -165,8 +166,14 @@ def sim_small(tmp_path_factory) -> SimRun:
 
 
 def _build_sim_demo(d: Path) -> None:
+    # one repeat of each configuration: repeats average ~0.2 mm of tracker noise, which no
+    # test of this fixture resolves, and cost two thirds of the sweep
+    plan = d / "demo-1-repeat.yaml"
+    text = DEMO_PLAN.read_text()
+    assert "\nrepeats: 3\n" in text
+    plan.write_text(text.replace("\nrepeats: 3\n", "\nrepeats: 1\n"))
     run_cli("calibrate", "--rig", SIM_YAML, "--seed", 2, "-o", d / "cal.yaml", check=0)
-    run_cli("sweep", "--rig", SIM_YAML, "--calibration", d / "cal.yaml", "--plan", DEMO_PLAN,
+    run_cli("sweep", "--rig", SIM_YAML, "--calibration", d / "cal.yaml", "--plan", plan,
             "--seed", 2, "-o", d / "ds.parquet", check=0)
     run_cli("identify", d / "ds.parquet", "-o", d / "affine.yaml", check=0)
     run_cli("identify", d / "ds.parquet", "--basis", "auto", "-o", d / "basis.yaml", check=0)
@@ -174,10 +181,11 @@ def _build_sim_demo(d: Path) -> None:
 
 @pytest.fixture(scope="session")
 def sim_demo(tmp_path_factory) -> SimRun:
-    """calibrate -> sweep (demo plan, no transients) -> identify (affine ``model`` and the
-    CV-chosen basis, ``folder / "basis.yaml"``), once per run (seed 2)."""
+    """calibrate -> sweep (the demo plan's 243 configurations, 1 repeat each, no
+    transients) -> identify (affine ``model`` and the CV-chosen basis,
+    ``folder / "basis.yaml"``), once per run (seed 2)."""
     d = built_once(tmp_path_factory, "sim_demo", _build_sim_demo)
-    return SimRun(d, SIM_YAML, DEMO_PLAN, d / "cal.yaml", d / "ds.parquet", None,
+    return SimRun(d, SIM_YAML, d / "demo-1-repeat.yaml", d / "cal.yaml", d / "ds.parquet", None,
                   d / "affine.yaml")
 
 
