@@ -14,9 +14,7 @@ import pytest
 import yaml
 
 from scp.model import load_model
-
-sys.path.insert(0, str(Path(__file__).parent))
-from test_identify import make_dataset, run_cli  # noqa: E402
+from tests.test_identify import make_dataset, run_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -243,10 +243,9 @@ def test_numpy_and_python_reals_are_accepted():
 @pytest.mark.parametrize("exc", [RuntimeError("wire"), OSError("sendto"), KeyboardInterrupt(),
                                  SafetyError("gateway")])
 def test_every_exception_on_the_command_path_vents(exc):
-    from udp_helpers import sim_config
-
     from scp.rig.guard import GuardedRig
     from scp.rig.sim import SimRig
+    from tests.udp_helpers import sim_config
 
     cfg = sim_config()
     sim = SimRig.from_config(cfg, seed=0)

@@ -220,7 +220,7 @@ class StarvedRig:
     udp rig did after a far-future pose time."""
 
     def __init__(self, starve, **kw):
-        from test_sweep import FakeRig
+        from tests.test_sweep import FakeRig
 
         self.rig = FakeRig(**kw)
         self.starve = set(starve)
@@ -246,9 +246,8 @@ class StarvedRig:
 def test_a_trial_starved_by_the_tracker_is_a_fault_and_is_rerun_on_resume(tmp_path) -> None:
     """Before: the starved trials were journaled as unsettled and counted done, so resume
     never re-ran them and the dataset lost their configurations."""
-    from test_sweep import CONFIGS, run
-
     from scp.acquire.sweep import Journal
+    from tests.test_sweep import CONFIGS, run
 
     with pytest.raises(RigFault, match=r"tracker fault: trial \d+ timed out with poses for "
                                        r"only 0% of its 6\.\d s; the trial will be re-run on "
@@ -285,9 +284,8 @@ def test_pose_coverage_of_unbroken_lossy_and_empty_streams() -> None:
     ({"jump_after_s": 1.0, "jump_s": -50.0, "jump_once": False}, r"tip\d .* -49\.9\d+ s from"),
 ])
 def test_served_time_jumps_fault_and_vent(faults, fragment) -> None:
-    from udp_helpers import open_udp, served
-
     from scp.rig.serve import Faults
+    from tests.udp_helpers import open_udp, served
 
     with served(Faults(**faults)) as (server, rec):
         rig = open_udp(server, watchdog_s=2.0)

@@ -10,6 +10,8 @@
 # --speed correctly: settling windows, transients and timestamps are in rig seconds, while
 # the watchdog and the ack timeouts are wall-clock seconds. The gateway's ack carries the
 # rig time at which the command took effect, so frames older than a command are never used.
+# At --speed N one rig second is 1/N s of wall: for a fast rehearsal on a busy machine,
+# raise max_time_jump_s (rig seconds) so that a brief stall of this process is not a jump.
 schema: scp.rig/1
 name: udp-loopback
 kind: udp

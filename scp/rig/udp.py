@@ -56,6 +56,7 @@ import contextlib
 import ipaddress
 import math
 import secrets
+import select
 import socket
 import threading
 import time
@@ -80,6 +81,9 @@ Address = tuple[str, int]
 
 #: frame times within this of a window edge count as on it (sums of read durations drift)
 _EPS_T = 1e-9
+#: how many ack timeouts a reply is waited for at most while this process's receiver works
+#: through a backlog of datagrams that arrived in time (UdpRig._wait_reply)
+BACKLOG_WAIT = 8
 
 
 def parse_address(value: Any, where: str, *, port_optional: bool = False) -> tuple[str, Any]:
@@ -247,6 +251,7 @@ class UdpRig:
         self._sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
         self._closed = threading.Event()
+        self._drained_at = 0.0   # when the receiver last found the socket empty
         self._wall0 = time.monotonic()
         self._frames: collections.deque[tuple[float, float, np.ndarray]] = collections.deque()
         self._partial: dict[float, tuple[float, dict[str, tuple[float, ...]]]] = {}
@@ -335,8 +340,15 @@ class UdpRig:
         assert sock is not None
         while not self._closed.is_set():
             try:
+                if not select.select([sock], [], [], 0)[0]:   # all caught up (_wait_reply)
+                    with self._cv:
+                        self._drained_at = time.monotonic()
+                        self._cv.notify_all()
                 data, addr = sock.recvfrom(65535)
             except TimeoutError:
+                with self._cv:
+                    self._drained_at = time.monotonic()
+                    self._cv.notify_all()
                 continue
             except OSError:  # ICMP port unreachable from an earlier send, or closed
                 if self._closed.is_set():
@@ -604,13 +616,21 @@ class UdpRig:
                 self._fresh_after = t
 
     def _wait_reply(self, seq: int, timeout: float) -> Reply | None:
-        deadline = time.monotonic() + timeout
+        """The reply to ``seq`` within ``timeout`` wall seconds of the wire, or None.
+
+        The timeout counts the gateway's time, not this process's: a reply that arrived in
+        time but waits behind a backlog of pose datagrams (a dense sped-up stream, a process
+        descheduled on a loaded machine) is still read. So past the deadline, the wait goes
+        on until the receiver has drained the socket once (every datagram that arrived by
+        the deadline has then been seen), up to :data:`BACKLOG_WAIT` timeouts in all."""
+        start = time.monotonic()
+        deadline, last = start + timeout, start + timeout * BACKLOG_WAIT
         with self._cv:
             while seq not in self._replies:
-                left = deadline - time.monotonic()
-                if left <= 0:
+                now = time.monotonic()
+                if now >= last or (now >= deadline and self._drained_at >= deadline):
                     return None
-                self._cv.wait(left)
+                self._cv.wait(deadline - now if now < deadline else min(0.05, last - now))
             return self._replies.pop(seq)
 
     def stats(self) -> dict[str, int]:
