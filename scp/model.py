@@ -30,7 +30,7 @@ import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -38,8 +38,10 @@ from scp.artefacts import as_float, as_numbers, check_keys, near_miss, read_yaml
 from scp.artefacts import field as field_
 from scp.basis import Basis
 from scp.errors import InputError
-from scp.gp import ResidualGP
-from scp.uncertainty import DataRegion, LinearStd
+
+if TYPE_CHECKING:   # read only from files that have them (import cost off `scp solve`)
+    from scp.gp import ResidualGP
+    from scp.uncertainty import DataRegion, LinearStd
 
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
@@ -297,6 +299,8 @@ def model_from_doc(doc: dict[str, Any], path: str | os.PathLike = "<model>") -> 
     if kind == "gp":
         if "gp" not in doc:
             raise InputError(f"{path}: field 'gp' is missing (kind: gp)")
+        from scp.gp import ResidualGP
+
         gp = ResidualGP.from_doc(doc["gp"], len(inputs), len(outputs), path)
     elif "gp" in doc:
         raise InputError(f"{path}: field 'gp' is only read with kind: gp")
@@ -305,9 +309,13 @@ def model_from_doc(doc: dict[str, Any], path: str | os.PathLike = "<model>") -> 
     offset = _matrix(field_(doc, "offset", path), (len(outputs),), path, "offset")
     unc = None
     if doc.get("uncertainty") is not None:
+        from scp.uncertainty import LinearStd
+
         unc = LinearStd.from_doc(doc["uncertainty"], n_cols, len(outputs), path)
     region = None
     if doc.get("data_region") is not None:
+        from scp.uncertainty import DataRegion
+
         region = DataRegion.from_doc(doc["data_region"], len(inputs), path)
     extra = {k: v for k, v in doc.items() if k not in _CORE_KEYS}
     return Model(inputs, outputs, gain, offset, extra, basis, gp, unc, region)
