@@ -321,12 +321,12 @@ def test_a_slow_simulator_at_high_speed_still_answers_every_command_promptly() -
 
 
 def test_an_ack_behind_this_processs_own_backlog_is_still_read() -> None:
-    """The receiver slows to 1 ms a datagram for 1 s (a process starved on a busy machine),
-    and a command goes out 0.4 s into it: the ack arrives in time but waits behind a backlog
-    of dense pose datagrams. The 0.25 s timeout is the gateway's, so the try lasts until the
-    socket is drained (before: 'did not acknowledge ... after 1 tries of 0.25 s')."""
+    """The receiver slows to 1 ms a datagram for 1.6 s (a process starved on a busy
+    machine), and a command goes out 0.6 s into it: the ack arrives in time but waits behind
+    a backlog of dense pose datagrams. The 0.4 s timeout is the gateway's, so the try lasts
+    until the socket is drained (before: 'did not acknowledge ... after 1 tries of 0.4 s')."""
     with served(speed=40.0) as (server, rec):
-        with open_udp(server, retries=0, ack_timeout_s=0.25) as rig:
+        with open_udp(server, retries=0, ack_timeout_s=0.4) as rig:
             inner: UdpRig = rig.inner
             rig.read(0.5)
             on_datagram = inner._on_datagram
@@ -338,8 +338,8 @@ def test_an_ack_behind_this_processs_own_backlog_is_still_read() -> None:
                 return on_datagram(*args)
 
             inner._on_datagram = starved
-            slow_until[0] = time.monotonic() + 1.0
-            time.sleep(0.4)                # a backlog builds up, then the command goes out
+            slow_until[0] = time.monotonic() + 1.6
+            time.sleep(0.6)                # a backlog builds up, then the command goes out
             rig.command(P)
             st = inner.stats()
             assert st["acks"] == 2 and st.get("retries", 0) == 0 and not st.get("ack_timeouts")

@@ -263,9 +263,9 @@ class RigServer:
         time at the simulator's measured cost, so a command is answered well within a
         client's ack timeout however slow the machine (the stream slips instead)."""
         cap = max(0.05, 4 * self.tick_s * speed)
-        if self._wall_per_rig_s > 0:
-            cap = min(cap, max(MIN_BLOCK_RIG_S, BLOCK_WALL_S / self._wall_per_rig_s))
-        return cap
+        if self._wall_per_rig_s <= 0:   # the cost is not known yet: measure it on 0.05 s
+            return min(cap, 0.05)
+        return min(cap, max(MIN_BLOCK_RIG_S, BLOCK_WALL_S / self._wall_per_rig_s))
 
     def _note_cost(self, rig_s: float, wall_s: float) -> None:
         """Track the wall seconds one rig second costs to simulate (the slowest of recent
