@@ -27,8 +27,8 @@ UNITS = sorted(PRESSURE_UNITS)
 
 class FakeGateway:
     """A pressure gateway and tracker relay on one loopback socket: records every line it
-    receives, acks every line that starts with a sequence number, and sends one pose frame
-    to each new sender (so a udp rig can open)."""
+    receives, acks every line that starts with a sequence number, and answers every datagram
+    with one pose frame (so a udp rig can open)."""
 
     def __init__(self) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -36,7 +36,6 @@ class FakeGateway:
         self.sock.settimeout(0.1)
         self.address = self.sock.getsockname()
         self.lines: list[bytes] = []
-        self._seen: set[tuple[str, int]] = set()
         self._stop = threading.Event()
         self._fmt = PoseFormat(sensors=("tip1", "tip2"))
         self._thread = threading.Thread(target=self._run, daemon=True)
@@ -53,11 +52,11 @@ class FakeGateway:
                 head = line.split()[0] if line.split() else b""
                 if head.isdigit():
                     self.sock.sendto(b"ack " + head + b"\n", addr)
-            if addr not in self._seen:
-                self._seen.add(addr)
-                frame = "\n".join(self._fmt.format(s, 1.0, [0, 0, 100, 0, 0, 0])
-                                  for s in ("tip1", "tip2"))
-                self.sock.sendto((frame + "\n").encode(), addr)
+            # a pose frame for every datagram, not only a new sender's: a rig opened later
+            # may get a port an earlier one had (ephemeral ports are reused)
+            frame = "\n".join(self._fmt.format(s, 1.0, [0, 0, 100, 0, 0, 0])
+                              for s in ("tip1", "tip2"))
+            self.sock.sendto((frame + "\n").encode(), addr)
 
     def close(self) -> None:
         self._stop.set()
