@@ -487,26 +487,26 @@ def _is_num(v: Any) -> bool:
     return abs(v) < 1e300 if isinstance(v, int) else math.isfinite(v)
 
 
-def _int(rec: dict[str, Any], key: str, lo: int | None = None, null: bool = False) -> str:
+def _bounded(rec: dict[str, Any], key: str, ok: Any, what: str, lo: float | None,
+             null: bool) -> str:
+    """'' when ``rec[key]`` passes ``ok`` (and is at least ``lo``; None too if ``null``),
+    else the message naming the field."""
     v = rec.get(key)
     if v is None and null:
         return ""
-    if not _is_int(v):
-        return f"field '{key}' must be an integer, got {_short(v)}"
-    if lo is not None and v < lo:
-        return f"field '{key}' must be at least {lo}, got {v}"
-    return ""
-
-
-def _num(rec: dict[str, Any], key: str, lo: float | None = None, null: bool = False) -> str:
-    v = rec.get(key)
-    if v is None and null:
-        return ""
-    if not _is_num(v):
-        return f"field '{key}' must be a finite number, got {_short(v)}"
+    if not ok(v):
+        return f"field '{key}' must be {what}, got {_short(v)}"
     if lo is not None and v < lo:
         return f"field '{key}' must be at least {lo:g}, got {v}"
     return ""
+
+
+def _int(rec: dict[str, Any], key: str, lo: int | None = None, null: bool = False) -> str:
+    return _bounded(rec, key, _is_int, "an integer", lo, null)
+
+
+def _num(rec: dict[str, Any], key: str, lo: float | None = None, null: bool = False) -> str:
+    return _bounded(rec, key, _is_num, "a finite number", lo, null)
 
 
 def _flag(rec: dict[str, Any], key: str) -> str:
