@@ -5,7 +5,7 @@ them)::
 
     import scp
     ds = scp.load_dataset("datasets/asl-trunk/dataset.parquet")
-    fit = scp.identify(ds, basis="affine")       # Identification: .model, .metrics, ...
+    fit = scp.identify(ds)                       # Identification (Eq. 5): .model, .metrics, ...
     sol = scp.solve(fit.model, [[30, 20, -25]])  # Solutions: .pressures (n, m), ...
     with scp.open_rig("configs/rigs/sim.yaml") as rig:
         cal = scp.calibrate(rig)
@@ -38,6 +38,8 @@ _API: dict[str, str] = {
     "load_plan": "scp.acquire.plan:load_plan",
     "load_dataset": "scp.identify.dataset:load_dataset",
     "load_model": "scp.model:load_model",
+    # the model kinds: kinds() lists them (built-in and plug-ins, docs/plugins.md)
+    "models": "scp.models",
     # what they return
     "Calibration": "scp.calibration:Calibration",
     "Plan": "scp.acquire.plan:Plan",

@@ -20,12 +20,15 @@ import os
 import re
 from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import yaml
 
 from scp import __version__
 from scp.errors import InputError
+
+if TYPE_CHECKING:
+    import numpy as np
 
 #: the largest magnitude of any number read from a file (far beyond any physical quantity
 #: scp reads in its units: kPa, mm, s, Hz; keeps arithmetic away from overflow)
@@ -762,3 +765,44 @@ def check_output(path: str | os.PathLike, kind: str | None,
         what = f"a {found} artefact" if found else "a file that is not an scp artefact"
         raise InputError(f"{path}: exists and is {what}, not scp.{kind}; add {flag} to "
                          "replace it")
+
+
+# ---------------------------------------------------------------- arrays in YAML
+def encode_array(a: np.ndarray) -> dict[str, Any]:
+    """A float array as ``{shape, base64}`` (little-endian float64): how a model file
+    stores large arrays (a GP's training inputs and factors)."""
+    import base64
+
+    import numpy as np
+
+    a = np.ascontiguousarray(np.asarray(a, dtype="<f8"))
+    return {"shape": list(a.shape), "base64": base64.b64encode(a.tobytes()).decode("ascii")}
+
+
+def decode_array(doc: Any, path: str | os.PathLike, key: str,
+                 shape: tuple[int | None, ...] | None = None) -> np.ndarray:
+    """The array of :func:`encode_array`; errors name the file and the field."""
+    import base64
+
+    import numpy as np
+
+    if not isinstance(doc, dict) or "base64" not in doc or "shape" not in doc:
+        raise InputError(f"{path}: field '{key}' must be a mapping with 'shape' and 'base64'")
+    sh = doc["shape"]
+    if not isinstance(sh, list) or not all(isinstance(v, int) and not isinstance(v, bool)
+                                           and v >= 0 for v in sh):
+        raise InputError(f"{path}: field '{key}.shape' must be a list of sizes")
+    try:
+        raw = base64.b64decode(str(doc["base64"]), validate=True)
+    except (ValueError, TypeError):
+        raise InputError(f"{path}: field '{key}.base64' is not base64") from None
+    if len(raw) != 8 * int(np.prod(sh, dtype=np.int64)):
+        raise InputError(f"{path}: field '{key}' holds {len(raw) // 8} values for shape {sh}")
+    a = np.frombuffer(raw, dtype="<f8").reshape(sh).astype(float)
+    if shape is not None and (len(shape) != a.ndim or any(
+            s is not None and s != v for s, v in zip(shape, a.shape, strict=False))):
+        want = ["*" if s is None else s for s in shape]
+        raise InputError(f"{path}: field '{key}' has shape {list(a.shape)}, expected {want}")
+    if not np.all(np.isfinite(a)):
+        raise InputError(f"{path}: field '{key}' has a value that is not finite")
+    return a

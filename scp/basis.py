@@ -33,10 +33,6 @@ from scp.errors import InputError
 
 DEGREES = (1, 2, 3)
 
-#: the bases ``scp identify --basis`` and :func:`scp.identify` accept, and the degrees each
-#: lets the cross-validated selection choose from (``affine`` is Eq. 5 itself)
-BASES = ("affine", "quadratic", "cubic", "auto")
-BASIS_DEGREES = {"affine": (1,), "quadratic": (2,), "cubic": (3,), "auto": (1, 2, 3)}
 
 
 @dataclass(frozen=True)
@@ -160,8 +156,10 @@ class Basis:
 
     @classmethod
     def from_doc(cls, doc: Any, input_names: list[str], path: str | os.PathLike,
-                 key: str = "basis") -> Basis:
-        """Read a basis mapping (``{degree, threshold, scale}``); errors name file and field."""
+                 key: str | None = None) -> Basis:
+        """Read a basis mapping (``{degree, threshold, scale}``); errors name file and field
+        (``key``, by default the model file's field, named after the class)."""
+        key = key or cls.__name__.lower()
         if not isinstance(doc, dict):
             raise InputError(f"{path}: field '{key}' must be a mapping with 'degree'")
         unknown = sorted(set(doc) - {"degree", "threshold", "scale", "features"})

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from scp import models
 from scp.errors import InputError
 
 __all__ = ["describe", "check_provenance", "sections", "Line", "Table", "Section", "fmt"]
@@ -108,12 +109,10 @@ def _yaml_contents(kind: str, doc: dict[str, Any]) -> dict[str, Any]:
 
 
 def _model(doc: dict[str, Any]) -> dict[str, Any]:
-    out: dict[str, Any] = {"kind": doc.get("kind", "affine")}
-    basis = doc.get("basis")
-    if isinstance(basis, dict):
-        feats = basis.get("features") or []
-        out["basis"] = {"degree": basis.get("degree"), "threshold": basis.get("threshold"),
-                        "features": len(feats)}
+    out: dict[str, Any] = {"kind": doc.get("kind", models.DEFAULT)}
+    kind = _kind(out["kind"])
+    if kind is not None:  # what the kind says of itself (a basis's degree and thresholds)
+        out.update(kind.describe(doc))
     out["inputs"] = [{k: c.get(k) for k in ("name", "unit", "min", "max")}
                      for c in doc.get("inputs") or [] if isinstance(c, dict)]
     out["outputs"] = [{k: c.get(k) for k in ("name", "unit")}
@@ -335,10 +334,18 @@ def _table(title: str, columns: tuple[str, ...], left: tuple[str, ...],
     return Table(title, columns, tuple(col not in left for col in columns), tuple(rows))
 
 
+def _kind(name: Any) -> Any:
+    """The model kind of that name, or None (a file of a kind this scp does not know is
+    still described)."""
+    try:
+        return models.get(name)
+    except InputError:
+        return None
+
+
 def _show_model(c: dict[str, Any]) -> list[Section]:
-    basis = c.get("basis")
-    extra = (f", degree {basis['degree']}, threshold {fmt(basis['threshold'], 0)} kPa, "
-             f"{basis['features']} features") if basis else ""
+    kind = _kind(c.get("kind"))
+    extra = kind.describe_line(c) if kind is not None else ""
     out: list[Section] = [
         Line.plain(f"  model kind {c.get('kind')}{extra}"),
         Line.plain("  inputs: " + ", ".join(

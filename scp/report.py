@@ -31,15 +31,9 @@ DPI = 110
 
 
 def model_label(model: Any) -> str:
-    """'affine (Eq. 5)' or 'basis degree 2 (...)': the model kind in a picture's title."""
-    if getattr(model, "is_affine", True):
-        return "affine (Eq. 5)"
-    b = model.basis
-    if getattr(model, "kind", None) == "gp":
-        mean = ("Eq. 5" if b is None or b.is_identity else f"basis degree {b.degree}")
-        return f"GP on the residuals of {mean}"
-    th = sorted({f"{v:g}" for v in (b.threshold if b.threshold is not None else [])})
-    return f"basis degree {b.degree}" + (f", threshold {'/'.join(th)} kPa" if th else "")
+    """'affine (Eq. 5)' or 'basis degree 2 (...)': the model in a picture's title (the
+    model's own ``label``)."""
+    return getattr(model, "label", None) or "affine (Eq. 5)"
 
 
 def new_figure(nrows: int, ncols: int, title: str, subtitle: str | None = None,

@@ -8,7 +8,7 @@ Eq. 5, or Eq. 5 on a basis phi(p)) for a new measurement at p:
 (the classical OLS prediction interval; X = [phi(P), 1] the regression matrix of the fit,
 s_i the residual standard deviation of output i, q_i a calibration factor chosen by
 cross-validation so that 95.4 % of held-out errors fall within 2 std). The GP kind has its
-own (scp/gp.py).
+own (scp/models/gp.py).
 
 :class:`DataRegion` is where the data were measured: the input box actually covered and a
 distance-to-data measure, the Euclidean distance from p (inputs scaled by the box's size) to
@@ -27,8 +27,8 @@ from typing import Any
 
 import numpy as np
 
+from scp.artefacts import decode_array, encode_array
 from scp.errors import InputError
-from scp.gp import decode_array, encode_array
 
 #: Most configurations a model's data region keeps (a farthest-point subset beyond it).
 MAX_REGION_POINTS = 2048

@@ -24,7 +24,7 @@ import numpy as np
 
 from scp._stage import make_stage_module
 from scp.errors import InputError
-from scp.model import Model
+from scp.models.protocol import ModelBase
 from scp.rig.base import POSE_FIELDS
 
 __all__ = ["Validation", "RandomTargets", "GridTargets", "validate", "validate_dataset",
@@ -36,7 +36,7 @@ PLANES = {"xy": (0, 1, 2), "xz": (0, 2, 1), "yz": (1, 2, 0)}
 
 
 # ---------------------------------------------------------------- model vs rig
-def output_pose_index(model: Model, source: str = "model") -> list[int]:
+def output_pose_index(model: ModelBase, source: str = "model") -> list[int]:
     """Index into the pose (POSE_FIELDS) of every model output; refuse other outputs."""
     idx = []
     for ch in model.outputs:
@@ -48,7 +48,7 @@ def output_pose_index(model: Model, source: str = "model") -> list[int]:
     return idx
 
 
-def check_model_fits_rig(model: Model, actuators: list[str], p_min: np.ndarray,
+def check_model_fits_rig(model: ModelBase, actuators: list[str], p_min: np.ndarray,
                          p_max: np.ndarray, source: str = "model") -> tuple[np.ndarray, np.ndarray]:
     """The model's inputs must be the rig's actuators, in order; returns the solver bounds:
     the model's, tightened to the rig's configured limits."""
@@ -70,7 +70,7 @@ def check_model_fits_rig(model: Model, actuators: list[str], p_min: np.ndarray,
 
 
 # ---------------------------------------------------------------- targets
-def random_reachable_targets(model: Model, lo: np.ndarray, hi: np.ndarray, n: int,
+def random_reachable_targets(model: ModelBase, lo: np.ndarray, hi: np.ndarray, n: int,
                              seed: int = 0) -> tuple[np.ndarray, list[str]]:
     """N targets the model says are reachable: the model's image of uniform random
     pressures in the box (so each has an exact solution)."""
@@ -81,7 +81,7 @@ def random_reachable_targets(model: Model, lo: np.ndarray, hi: np.ndarray, n: in
     return model.predict(P), [f"r{i + 1}" for i in range(n)]
 
 
-def plane_grid_targets(model: Model, lo: np.ndarray, hi: np.ndarray, plane: str,
+def plane_grid_targets(model: ModelBase, lo: np.ndarray, hi: np.ndarray, plane: str,
                        n_side: int, at: float | None, solver: Any,
                        seed: int = 0) -> tuple[np.ndarray, list[str], int]:
     """A grid of targets over a plane of the model's workspace, reachable ones only.
@@ -280,7 +280,7 @@ def _path(obj: Any) -> Any:
     return getattr(obj, "path", obj)
 
 
-def _resolve_targets(targets: Any, model: Model, lo: np.ndarray, hi: np.ndarray,
+def _resolve_targets(targets: Any, model: ModelBase, lo: np.ndarray, hi: np.ndarray,
                      solver: Any) -> tuple[np.ndarray, list[str], int, str]:
     """(targets, names, grid points dropped, description) of any accepted ``targets``."""
     if isinstance(targets, RandomTargets):
@@ -304,7 +304,7 @@ def _resolve_targets(targets: Any, model: Model, lo: np.ndarray, hi: np.ndarray,
     return T, [f"t{i + 1}" for i in range(len(T))], 0, "array"
 
 
-def validate(rig: Any, calibration: Any, model: Model | str | os.PathLike, targets: Any, *,
+def validate(rig: Any, calibration: Any, model: ModelBase | str | os.PathLike, targets: Any, *,
              mode: str = "least-norm", plan: Any = None, seed: int | None = None,
              progress: Callable[[int, int, str], None] | None = None,
              solve_progress: Callable[[int, int, str], None] | None = None,
@@ -314,7 +314,7 @@ def validate(rig: Any, calibration: Any, model: Model | str | os.PathLike, targe
 
     ``rig``: an open GuardedRig or a rig config (or its path; opened here after every check,
     ``seed`` seeding a simulator). ``calibration``: a Calibration or its path. ``model``: a
-    Model or its path. ``targets``: an (N, m) array of the model's outputs, a targets file
+    ModelBase or its path. ``targets``: an (N, m) array of the model's outputs, a targets file
     (YAML, CSV, Parquet), :class:`RandomTargets` or :class:`GridTargets`. ``plan``: take the
     settling thresholds from this sweep plan (a Plan or its path). A target the model
     cannot reach is reported and not commanded, unless ``closest``: then it is measured at
@@ -333,8 +333,8 @@ def validate(rig: Any, calibration: Any, model: Model | str | os.PathLike, targe
     cfg = cfg if isinstance(cfg, RigConfig) else load_rig_config(cfg)
     cal = calibration if isinstance(calibration, Calibration) else Calibration.load(calibration)
     cal.check_rig(cfg)
-    model_path = _path(model) if not isinstance(model, Model) else None
-    model = model if isinstance(model, Model) else load_model(model)
+    model_path = _path(model) if not isinstance(model, ModelBase) else None
+    model = model if isinstance(model, ModelBase) else load_model(model)
     where = str(model_path) if model_path is not None else "model"
     out_idx = output_pose_index(model, where)
     lo, hi = check_model_fits_rig(model, cfg.actuators, cfg.p_min, cfg.p_max, where)
@@ -403,7 +403,7 @@ def validate(rig: Any, calibration: Any, model: Model | str | os.PathLike, targe
     return Validation(frame, summary, made_from, report)
 
 
-def _rig_frame(model: Model, sol: Any, T: np.ndarray, names: list[str],
+def _rig_frame(model: ModelBase, sol: Any, T: np.ndarray, names: list[str],
                results: list[TargetResult]) -> tuple[Any, np.ndarray, np.ndarray | None,
                                                      np.ndarray]:
     """The per-target table (scp.validation/1) and the measured, truth and settled arrays."""
@@ -434,16 +434,16 @@ def _rig_frame(model: Model, sol: Any, T: np.ndarray, names: list[str],
     return pd.DataFrame(cols), measured, truth, settled
 
 
-def validate_dataset(model: Model | str | os.PathLike, dataset: str | os.PathLike
+def validate_dataset(model: ModelBase | str | os.PathLike, dataset: str | os.PathLike
                      ) -> Validation:
-    """Model-only validation on a (held-out) dataset: the model's prediction at each measured
+    """ModelBase-only validation on a (held-out) dataset: the model's prediction at each measured
     configuration against the measured pose; no rig."""
     from scp.artefacts import read_parquet
     from scp.identify.affine import point_errors, predict_dataset
     from scp.model import load_model
 
-    model_path = _path(model) if not isinstance(model, Model) else None
-    model = model if isinstance(model, Model) else load_model(model)
+    model_path = _path(model) if not isinstance(model, ModelBase) else None
+    model = model if isinstance(model, ModelBase) else load_model(model)
     frame, _ = read_parquet(dataset, "dataset")
     if "n_kept" in frame.columns:
         frame = frame.loc[frame["n_kept"].to_numpy() > 0]

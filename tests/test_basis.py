@@ -17,8 +17,9 @@ from hypothesis import strategies as st
 from scp.artefacts import write_parquet
 from scp.basis import Basis
 from scp.errors import InputError
-from scp.identify.affine import fit_basis, select_basis
+from scp.identify.affine import fit_basis
 from scp.model import Channel, Model, load_model, model_from_doc, save_model
+from scp.models.basis import select_basis
 from tests.conftest import run_cli as cli
 from tests.test_identify import make_dataset, run_cli, transient_rows
 

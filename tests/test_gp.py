@@ -1,4 +1,4 @@
-"""The gp model kind (scp/gp.py, scp/identify/gp.py), model selection on common folds
+"""The gp model kind (scp/models/gp.py), model selection on common folds
 (scp/identify/selection.py), predictive std and the extrapolation flag, through
 ``scp identify --kind``, ``scp solve`` and the model file."""
 
@@ -225,7 +225,7 @@ def test_solve_of_a_gp_model_imports_no_sklearn(gp_model):
 
 def test_per_input_thresholds_are_chosen_where_the_plan_identifies_them():
     from scp.basis import Basis
-    from scp.identify.selection import select_basis
+    from scp.models.basis import select_basis
 
     rng = np.random.default_rng(7)
     P = np.round(rng.uniform(0, 500, (400, 3)) / 5) * 5

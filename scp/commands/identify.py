@@ -1,8 +1,9 @@
 """``scp identify dataset.parquet -o model.yaml``: fit the quasi-static model.
 
-Parses the options, calls :func:`scp.identify.stage.identify` (Eq. 5, or Eq. 5 on a feature
-basis, and with ``--transients`` the transfer functions of Eq. 4/6; the model's sections are
-documented there), prints the tables and writes the ``scp.model/1`` artefact.
+Parses the options, calls :func:`scp.identify.stage.identify` (a model of a registered kind,
+scp/models/, and with ``--transients`` the transfer functions of Eq. 4/6; the model's sections
+are documented there), prints the tables and writes the ``scp.model/1`` artefact. ``--kind``
+and each kind's own options come from the registry.
 """
 
 from __future__ import annotations
@@ -11,8 +12,9 @@ from typing import Any
 
 import click
 
-from scp.basis import BASES
+from scp import models
 from scp.commands import epilog, output_path
+from scp.identify.selection import choices as kind_choices
 
 #: the outputs this command writes, by parameter (scp.cli checks them against its inputs)
 OUTPUTS = {"output": "model", "report": None}
@@ -30,20 +32,6 @@ def _parse_outputs(value: str | None) -> list[str] | None:
     return names
 
 
-def _parse_threshold(value: str) -> str | float:
-    from scp.errors import InputError
-
-    if value.strip().lower() == "auto":
-        return "auto"
-    try:
-        v = float(value)
-    except ValueError:
-        raise InputError(f"option '--threshold': {value!r} is not 'auto' or a number") from None
-    if not v == v or v in (float("inf"), float("-inf")):
-        raise InputError(f"option '--threshold': {value!r} is not finite")
-    return v
-
-
 def _f(v: float | None, fmt: str = ".3g") -> str:
     return "-" if v is None else format(v, fmt)
 
@@ -58,8 +46,8 @@ def _table(title: str, columns: tuple[str, ...], left: tuple[str, ...]) -> Any:
 
 
 def _summary_tables(data: Any, fit: Any, model: Any) -> None:
-    """The fit, the model selection, the basis, the gains (affine), the regression's
-    condition and the transfer functions, on stderr."""
+    """The fit, the model selection, the kind's own lines (a basis's thresholds), the gains
+    (Eq. 5), the regression's condition and the transfer functions, on stderr."""
     from rich.markup import escape
 
     from scp import console
@@ -69,19 +57,21 @@ def _summary_tables(data: Any, fit: Any, model: Any) -> None:
     sel = model.extra["identification"].get("selection")
     if sel:
         con.print(_selection_table(sel))
-    if not model.basis.is_identity:
-        con.print(_basis_line(model.basis, data.inputs[0].unit))
-    if model.kind == "affine":
-        con.print(_gains_table(data, fit))
-    con.print(escape(_condition_line(model, fit)))
+    for line in model.summary_lines(data.inputs[0].unit):
+        con.print(line)
+    if model.affine_part() is not None:
+        con.print(_gains_table(data, model))
+    line = _condition_line(model)
+    if line:
+        con.print(escape(line))
     tfs = model.extra.get("transfer_functions")
     if tfs:
         con.print(_tf_table(tfs, model.is_affine))
 
 
 def _fit_table(data: Any, model: Any) -> Any:
-    t = _table(f"Eq. 5 least squares{'' if model.is_affine else ' on the basis'}: "
-               f"{data.n_configurations} configurations, {len(data.inputs)} inputs",
+    title = getattr(model, "fit_title", None) or model.label
+    t = _table(f"{title}: {data.n_configurations} configurations, {len(data.inputs)} inputs",
                ("output", "unit", "fit %", "RMSE", "max |err|", "R²", "CV RMSE", "CV fit %"),
                ("output", "unit"))
     for ch in data.outputs:
@@ -92,20 +82,9 @@ def _fit_table(data: Any, model: Any) -> Any:
     return t
 
 
-def _thresholds(values: Any) -> list[str]:
-    """The distinct thresholds, as text, sorted."""
-    return sorted({f"{v:g}" for v in values})
-
-
 def _candidate(c: dict[str, Any]) -> str:
-    """One line for a model-selection candidate."""
-    b_ = c.get("basis")
-    desc = ("Eq. 5 (the paper's model)" if c["kind"] == "affine" else
-            ("mean Eq. 5" if b_ == "affine" else
-             f"degree {b_['degree']}, threshold {'/'.join(_thresholds(b_['threshold']))}"))
-    if c.get("kernel"):
-        desc += f" + GP {c['kernel']}"
-    return desc
+    """One line for a model-selection candidate (its kind says what it is)."""
+    return models.get(c["kind"]).describe_candidate(c)
 
 
 def _selection_table(sel: dict[str, Any]) -> Any:
@@ -118,42 +97,41 @@ def _selection_table(sel: dict[str, Any]) -> Any:
     return st
 
 
-def _basis_line(b: Any, unit: str) -> str:
-    th = "none" if b.threshold is None else f"{', '.join(_thresholds(b.threshold))} {unit}"
-    return (f"basis: degree {b.degree}, threshold {th}, {b.n_features} features "
-            "(the gains per feature are in the model file)")
-
-
-def _gains_table(data: Any, fit: Any) -> Any:
+def _gains_table(data: Any, model: Any) -> Any:
     from rich.table import Table
 
+    gain, offset = model.affine_part()
+    metrics = model.extra["metrics"]
     g = Table(title="gains ± standard error (output unit per input unit)", title_justify="left")
     g.add_column("input", no_wrap=True)
     for ch in data.outputs:
         g.add_column(f"{ch.name} ({ch.unit})" if ch.unit else ch.name, justify="right",
                      no_wrap=True)
-    n_out = len(data.outputs)
+    outs = [metrics[ch.name] for ch in data.outputs]
     for j, inp in enumerate(data.inputs):
         g.add_row(f"{inp.name} ({inp.unit})" if inp.unit else inp.name,
-                  *[f"{fit.gain[i, j]:.4g} ± {_f(fit.metrics[i].gain_stderr[j], '.2g')}"
-                    for i in range(n_out)])
-    g.add_row("offset", *[f"{fit.offset[i]:.4g} ± {_f(fit.metrics[i].offset_stderr, '.2g')}"
-                          for i in range(n_out)])
+                  *[f"{gain[i, j]:.4g} ± {_f(m['gain_stderr'][j], '.2g')}"
+                    for i, m in enumerate(outs)])
+    g.add_row("offset", *[f"{offset[i]:.4g} ± {_f(m['offset_stderr'], '.2g')}"
+                          for i, m in enumerate(outs)])
     return g
 
 
-def _condition_line(model: Any, fit: Any) -> str:
+def _condition_line(model: Any) -> str:
+    """The regression's condition (kinds fitted by least squares) and the median 3-D error."""
     ident = model.extra["identification"]
-    line = (f"condition of [{'P' if model.is_affine else 'phi(P)'}, 1]: "
-            f"{_f(ident['condition'])} "
-            f"(columns scaled: {_f(ident['condition_scaled'])})")
+    parts = []
+    if ident.get("condition", False) is not False:
+        parts.append(f"condition of [{model.regressors}, 1]: {_f(ident['condition'])} "
+                     f"(columns scaled: {_f(ident['condition_scaled'])})")
     pe = model.extra.get("position_error")
     if pe:
-        line += f"; median 3-D error {pe['fit']['median']:.3g} {pe['unit']}"
+        text = f"median 3-D error {pe['fit']['median']:.3g} {pe['unit']}"
         if "cross_validated" in pe:
-            line += (f", {fit.folds}-fold cross-validated "
+            text += (f", {ident['folds']}-fold cross-validated "
                      f"{pe['cross_validated']['median']:.3g} {pe['unit']}")
-    return line
+        parts.append(text)
+    return "; ".join(parts)
 
 
 def _tf_table(tfs: dict[str, Any], affine: bool) -> Any:
@@ -188,6 +166,29 @@ def _tf_feature_row(out_name: str, sec: dict[str, Any]) -> tuple[str, ...]:
             _f(sec.get("validation_fit_percent"), ".1f"))
 
 
+def _all_options() -> list[Any]:
+    """Every kind's identify options (the first kind declaring a name owns it)."""
+    seen: dict[str, Any] = {}
+    for name in models.kinds():
+        for opt in models.get(name).options:
+            seen.setdefault(opt.name, (name, opt))
+    return [opt for _, opt in seen.values()]
+
+
+def _kind_options(f: Any) -> Any:
+    """The ``--NAME`` options the registered kinds declare (scp/models/protocol.py)."""
+    owners = {}
+    for name in models.kinds():
+        for opt in models.get(name).options:
+            owners.setdefault(opt.name, name)
+    for opt in reversed(_all_options()):
+        default = opt.default if not isinstance(opt.default, tuple) else ",".join(opt.default)
+        f = click.option(opt.flag, opt.name, default=None, metavar=opt.metavar,
+                         type=click.Choice(opt.choices) if opt.choices else None,
+                         help=f"[{owners[opt.name]}] {opt.help} Default: {default}.")(f)
+    return f
+
+
 @click.command("identify", epilog=epilog(
     "scp identify out/dataset.parquet -o out/model.yaml --report out/fit.png",
     "scp identify out/dataset.parquet --basis auto --transients out/transients.parquet \\",
@@ -203,22 +204,14 @@ def _tf_feature_row(out_name: str, sec: dict[str, Any]) -> tuple[str, ...]:
               help="Folds of the cross-validated RMSE.")
 @click.option("--seed", default=0, show_default=True, type=int,
               help="Seed of the cross-validation shuffle.")
-@click.option("--kind", "kind", default=None,
-              type=click.Choice(("affine", "basis", "gp", "auto")),
-              help="affine: the paper's model, Eq. 5 (the default unless --basis or "
-                   "--threshold asks for a basis). basis: Eq. 5 on a feature basis (see "
-                   "--basis). gp: a Gaussian process on the residuals of the better of the "
-                   "two. auto: all of them on the same cross-validation folds, the best by "
-                   "3-D tip error kept.")
-@click.option("--basis", default="affine", show_default=True,
-              type=click.Choice(BASES),
-              help="affine: Eq. 5 on the pressures (the paper's model). quadratic/cubic: "
-                   "Eq. 5 on effective pressures above a threshold and their products; auto: "
-                   "the degree (1-3) chosen by cross-validation.")
-@click.option("--threshold", default="auto", show_default=True, metavar="auto|VALUE",
-              help="Threshold of the effective pressures (input units): auto = chosen by "
-                   "cross-validation (none for --basis affine, which is Eq. 5 itself); a "
-                   "value with --basis affine gives Eq. 5 on the effective pressures.")
+@click.option("--kind", "kind", default=None, type=click.Choice(kind_choices()),
+              help="The model kind (scp/models/): affine: the paper's model, Eq. 5 (the "
+                   "default unless --basis or --threshold asks for a basis). basis: Eq. 5 on "
+                   "a feature basis (see --basis). gp: a Gaussian process on the residuals "
+                   "of the better of the two. auto: every kind on the same cross-validation "
+                   "folds, the best by 3-D tip error kept. Plug-in kinds (docs/plugins.md) "
+                   "are listed too; each kind's options are marked [kind].")
+@_kind_options
 @click.option("--transients", default=None, type=click.Path(dir_okay=False, path_type=str),
               help="Transients (scp.transients/1) to fit the transfer functions of Eq. 4/6.")
 @click.option("--max-transients", default=None, type=click.IntRange(min=2), metavar="N",
@@ -230,28 +223,26 @@ def _tf_feature_row(out_name: str, sec: dict[str, Any]) -> tuple[str, ...]:
                    "residuals against each input, held-out step responses (--transients).")
 @click.option("--json", "as_json", is_flag=True, help="Print the fit as JSON on stdout.")
 def command(dataset: str, output: str, outputs: str | None, folds: int, seed: int,
-            kind: str | None, basis: str, threshold: str, transients: str | None,
-            max_transients: int | None, report: str | None, as_json: bool) -> None:
-    """Fit the quasi-static model (Eq. 5) to DATASET and write it to --output."""
+            kind: str | None, transients: str | None, max_transients: int | None,
+            report: str | None, as_json: bool, **kind_options: Any) -> None:
+    """Fit the quasi-static model (Eq. 5, or a kind of --kind) to DATASET and write it to
+    --output."""
     from rich.markup import escape
 
     from scp import console
     from scp.commands import collect_warnings, flags
-    from scp.errors import InputError
     from scp.identify.stage import identify
     from scp.model import save_model
 
-    if folds < 2:
-        raise InputError(f"option '--folds': must be at least 2, got {folds}")
-    with flags(outputs="option '--outputs'", folds="option '--folds'", basis="option '--basis'",
-               threshold="option '--threshold'", kind="option '--kind'"), \
+    given = {k: v for k, v in kind_options.items() if v is not None}
+    with flags(outputs="option '--outputs'", folds="option '--folds'", kind="option '--kind'",
+               **{o.name: f"option '{o.flag}'" for o in _all_options()}), \
             collect_warnings() as notes, \
             console.progress_callback("transfer functions",
                                       False if as_json else None) as progress:
-        fitted = identify(dataset, basis, outputs=_parse_outputs(outputs), folds=folds,
-                          seed=seed, threshold=_parse_threshold(threshold),
+        fitted = identify(dataset, outputs=_parse_outputs(outputs), folds=folds, seed=seed,
                           transients=transients, max_transients=max_transients,
-                          progress=progress, kind=kind)
+                          progress=progress, kind=kind, options=given)
     data, fit, model = fitted.data, fitted.fit, fitted.model
     made_from: dict[str, Any] = {"dataset": dataset}
     if transients is not None:
@@ -262,7 +253,7 @@ def command(dataset: str, output: str, outputs: str | None, folds: int, seed: in
 
         from scp.report import identify_png
 
-        identify_png(report, model, data.P, data.Y, fit.predictions, fit.cv_predictions,
+        identify_png(report, model, data.P, data.Y, fit.predictions, fit.cv,
                      f"identification of {Path(output).name} from {Path(dataset).name}",
                      fitted.step_examples)
     if not as_json:  # --json: warnings and tables are in the JSON; stderr stays quiet
@@ -271,7 +262,8 @@ def command(dataset: str, output: str, outputs: str | None, folds: int, seed: in
         _summary_tables(data, fit, model)
         console.info(f"wrote {output}")
     if as_json:
-        keys = ("schema", "made_from", "kind", "basis", "inputs", "outputs", "gain", "offset",
+        head, body = model.json_keys()
+        keys = ("schema", "made_from", "kind", *head, "inputs", "outputs", *body,
                 "identification",
                 "metrics", "position_error", "data", "transfer_functions", "warnings")
         console.emit_json({"model": output, **{k: doc[k] for k in keys if k in doc}})

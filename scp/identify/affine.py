@@ -36,6 +36,8 @@ import numpy as np
 
 from scp.errors import DataWarning, InputError
 from scp.identify.metrics import fit_percent
+from scp.models.lsq import as_arrays as _as_arrays
+from scp.models.lsq import kfold_indices, regression_matrix
 
 #: Relative spread below which an input is taken as never varied.
 _CONSTANT_RTOL = 1e-9
@@ -50,27 +52,6 @@ def min_configurations(n_inputs: int) -> int:
     """Fewest configurations Eq. 5 is fitted on: n + 1 coefficients per output plus one
     residual degree of freedom (without it neither standard errors nor fit are honest)."""
     return n_inputs + 2
-
-
-def _as_arrays(P: Any, Y: Any) -> tuple[np.ndarray, np.ndarray]:
-    P = np.asarray(P, dtype=float)
-    Y = np.asarray(Y, dtype=float)
-    if P.ndim != 2:
-        raise InputError(f"inputs: expected an (N, n) array, got shape {list(P.shape)}")
-    if Y.ndim == 1:
-        Y = Y[:, None]
-    if Y.ndim != 2 or Y.shape[0] != P.shape[0]:
-        raise InputError(f"outputs: expected ({P.shape[0]}, m) rows matching the inputs, "
-                         f"got shape {list(Y.shape)}")
-    if not (np.all(np.isfinite(P)) and np.all(np.isfinite(Y))):
-        raise InputError("inputs/outputs: values must be finite (found NaN or infinity)")
-    return P, Y
-
-
-def regression_matrix(P: np.ndarray) -> np.ndarray:
-    """X = [P, 1]: the regressors of Eq. 5 with the intercept column last."""
-    P = np.asarray(P, dtype=float)
-    return np.hstack([P, np.ones((P.shape[0], 1))])
 
 
 def least_squares_affine(P: Any, Y: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -103,18 +84,6 @@ def r_squared(y: Any, yhat: Any) -> float:
     if ss_tot == 0.0:
         return float("nan")
     return 1.0 - float(np.sum((y - yhat) ** 2)) / ss_tot
-
-
-def kfold_indices(n_rows: int, folds: int, seed: int = 0) -> list[np.ndarray]:
-    """Deterministic shuffled k-fold split: a list of ``folds`` disjoint index arrays that
-    together cover ``range(n_rows)`` exactly once; sizes differ by at most one."""
-    if folds < 2:
-        raise InputError(f"folds: must be at least 2, got {folds}", argument="folds")
-    if folds > n_rows:
-        raise InputError(f"folds: {folds} folds need at least {folds} "
-                         f"configurations, the data has {n_rows}", argument="folds")
-    order = np.random.default_rng(seed).permutation(n_rows)
-    return [np.sort(part) for part in np.array_split(order, folds)]
 
 
 def cross_validated_predictions(P: Any, Y: Any, folds: int = 5, seed: int = 0) -> np.ndarray:
@@ -228,14 +197,14 @@ class OutputMetrics:
     r_squared: float
     cv_rmse: float | None
     cv_fit_percent: float | None
-    gain_stderr: list[float]
-    offset_stderr: float
+    gain_stderr: list[float] | None     # None: a kind without coefficient standard errors
+    offset_stderr: float | None
 
     def to_doc(self, unit: str = "") -> dict[str, Any]:
         def num(v: float | None) -> float | None:
             return None if v is None or not np.isfinite(v) else float(v)
 
-        return {
+        doc = {
             "unit": unit,
             "fit_percent": num(self.fit_percent),
             "rmse": num(self.rmse),
@@ -243,9 +212,11 @@ class OutputMetrics:
             "r_squared": num(self.r_squared),
             "cv_rmse": num(self.cv_rmse),
             "cv_fit_percent": num(self.cv_fit_percent),
-            "gain_stderr": [num(v) for v in self.gain_stderr],
-            "offset_stderr": num(self.offset_stderr),
         }
+        if self.gain_stderr is not None:
+            doc["gain_stderr"] = [num(v) for v in self.gain_stderr]
+            doc["offset_stderr"] = num(self.offset_stderr)
+        return doc
 
 
 @dataclass
@@ -330,13 +301,6 @@ def fit_basis(P: Any, Y: Any, basis: Any, *, folds: int | None = 5, seed: int = 
     (gains, standard errors and warnings are per feature)."""
     P, Y = _as_arrays(P, Y)
     return fit_affine(basis.features(P), Y, folds=folds, seed=seed, input_names=basis.names)
-
-
-def select_basis(*args: Any, **kwargs: Any) -> Any:
-    """Moved to :func:`scp.identify.selection.select_basis` (kept here for callers)."""
-    from scp.identify.selection import select_basis as _select
-
-    return _select(*args, **kwargs)
 
 
 def position_error_summary(errors: Any) -> dict[str, float]:

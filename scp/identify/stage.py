@@ -46,15 +46,11 @@ from typing import Any
 
 import numpy as np
 
-from scp.basis import BASES, BASIS_DEGREES
 from scp.errors import FitWarning, InputError, ScpWarning
 from scp.identify.dataset import IdentificationData, load_dataset
-from scp.model import Model
+from scp.models.protocol import Built, ModelBase
 
-__all__ = ["Identification", "KINDS", "identify", "transfer_functions"]
-
-#: The model kinds ``identify`` fits (``auto``: all of them, the best by CV kept).
-KINDS = ("affine", "basis", "gp", "auto")
+__all__ = ["Identification", "identify", "transfer_functions"]
 
 #: progress(done, total, what): called before each unit of work and once at the end
 Progress = Callable[[int, int, str], None]
@@ -64,9 +60,9 @@ Progress = Callable[[int, int, str], None]
 class Identification:
     """What :func:`identify` returns: the model and how well it fits."""
 
-    model: Model                  # the scp.model/1 model; .save(path) writes it
+    model: ModelBase              # the scp.model/1 model; .save(path) writes it
     data: IdentificationData      # the dataset it was fitted to
-    fit: Any                      # the least-squares fit (scp.identify.affine.AffineFit)
+    fit: Built                    # its fit: .predictions, .cv (held out), .identification
     warnings: list[str] = field(default_factory=list)  # scp's warnings issued on the way
     #: per output, the held-out step with the largest excursion and the transfer function's
     #: simulation of it: (t, measured, simulated, label); for the identify report
@@ -96,34 +92,33 @@ class Identification:
         return self.model.extra.get("transfer_functions")
 
 
-def _finite_or_none(v: float) -> float | None:
-    return float(v) if math.isfinite(v) else None
-
-
-def identify(data: IdentificationData | Any | str | os.PathLike, basis: str = "affine", *,
-             outputs: list[str] | None = None, threshold: str | float = "auto",
+def identify(data: IdentificationData | Any | str | os.PathLike, basis: str | None = None, *,
+             outputs: list[str] | None = None, threshold: str | float | None = None,
              folds: int = 5, seed: int = 0, transients: str | os.PathLike | None = None,
-             max_transients: int | None = None,
-             progress: Progress | None = None, kind: str | None = None) -> Identification:
-    """Fit Eq. 5, or Eq. 5 on a feature basis, to a dataset; with ``transients`` also the
-    transfer functions of Eq. 4/6.
+             max_transients: int | None = None, progress: Progress | None = None,
+             kind: str | None = None, options: dict[str, Any] | None = None
+             ) -> Identification:
+    """Fit a model of a registered kind (scp/models/) to a dataset; with ``transients``
+    also the transfer functions of Eq. 4/6.
 
     ``data`` is a dataset from :func:`scp.load_dataset`, its path, or a sweep from
-    :func:`scp.sweep` (``outputs`` picks the outputs to model, default x, y, z). ``basis``
-    ``affine`` is the paper's Eq. 5 on the pressures themselves; ``quadratic`` / ``cubic``
-    fit the same least squares on the effective pressures above a threshold and their
-    products (scp.basis), the threshold chosen by cross-validation (``auto``) or given;
-    ``auto`` also chooses the degree (1-3) by cross-validation. ``folds``/``seed``: the
-    k-fold cross-validation.
+    :func:`scp.sweep` (``outputs`` picks the outputs to model, default x, y, z).
+    ``folds``/``seed``: the k-fold cross-validation every kind is scored on.
 
-    ``kind`` ``affine`` is Eq. 5, ``basis`` the basis model of ``basis``, ``gp`` a Gaussian
-    process on the residuals of the better of the two (scp/identify/gp.py), ``auto`` all of
-    them compared on the same folds, the best by 3-D tip error kept
-    (scp/identify/selection.py). Without ``kind``: basis when ``basis`` or ``threshold``
-    asks for one, else affine (Eq. 5)."""
+    ``kind``: one of :func:`scp.models.kinds` (``affine`` is Eq. 5, ``basis`` Eq. 5 on a
+    feature basis, ``gp`` a Gaussian process on the residuals of the better of the two), or
+    ``auto``: every kind compared on the same folds, the best by 3-D tip error kept
+    (scp/identify/selection.py). ``options`` are the kinds' own options by name (a kind's
+    ``options``); ``basis`` and ``threshold`` are the basis kind's (``affine``, ``quadratic``,
+    ``cubic`` or ``auto`` for the degrees the selection may choose; ``auto`` or a value for
+    the effective pressures' threshold). Without ``kind``: basis when ``basis`` or
+    ``threshold`` asks for one, else affine (Eq. 5). An option of a kind that is not fitted
+    is an error."""
+    given = {k: v for k, v in dict(basis=basis, threshold=threshold).items() if v is not None}
+    given.update(options or {})
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ScpWarning)
-        result = _identify_any(data, basis, outputs, threshold, folds, seed, transients,
+        result = _identify_any(data, given, outputs, folds, seed, transients,
                                max_transients, progress, kind)
     notes: list[str] = []
     for w in caught:  # the model records scp's warnings (once each); the caller sees them
@@ -137,18 +132,15 @@ def identify(data: IdentificationData | Any | str | os.PathLike, basis: str = "a
     return result
 
 
-def _identify_any(data: Any, basis: str, outputs: list[str] | None, threshold: str | float,
-                  folds: int, seed: int, transients: str | os.PathLike | None,
+def _identify_any(data: Any, given: dict[str, Any], outputs: list[str] | None, folds: int,
+                  seed: int, transients: str | os.PathLike | None,
                   max_transients: int | None, progress: Progress | None,
                   kind: str | None) -> Identification:
-    if basis not in BASES:
-        raise InputError(f"basis: {basis!r} is not one of {', '.join(BASES)}",
-                         argument="basis")
-    if kind is None or (kind == "affine" and (basis != "affine" or threshold != "auto")):
-        # --basis/--threshold keep their meaning: a basis was asked for
-        kind = "affine" if basis == "affine" and threshold == "auto" else "basis"
-    if kind not in KINDS:
-        raise InputError(f"kind: {kind!r} is not one of {', '.join(KINDS)}", argument="kind")
+    from scp.identify.selection import resolve
+
+    kind, options = resolve(kind, given)
+    if folds < 2:
+        raise InputError(f"folds: must be at least 2, got {folds}", argument="folds")
     if isinstance(data, IdentificationData):
         if outputs is not None:
             data = data.with_outputs(outputs)
@@ -156,18 +148,19 @@ def _identify_any(data: Any, basis: str, outputs: list[str] | None, threshold: s
         data = data.dataset(outputs)
     else:
         data = load_dataset(data, outputs)
-    fit, model = _identify(data, folds, seed, basis, threshold, kind)
+    built = _identify(data, folds, seed, kind, options)
     examples: dict[str, Any] = {}
     if transients is not None:
-        model.extra["transfer_functions"] = transfer_functions(transients, model,
-                                                               max_transients, progress,
-                                                               examples)
-    return Identification(model=model, data=data, fit=fit, step_examples=examples)
+        built.model.extra["transfer_functions"] = transfer_functions(
+            transients, built.model, max_transients, progress, examples)
+    return Identification(model=built.model, data=data, fit=built, step_examples=examples)
+
+
+def _finite_or_none(v: float) -> float | None:
+    return float(v) if math.isfinite(v) else None
 
 
 def _input_box(data: Any) -> tuple[Any, Any]:
-    import numpy as np
-
     lo = np.array([c.min for c in data.inputs])
     hi = np.array([c.max for c in data.inputs])
     if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
@@ -175,196 +168,73 @@ def _input_box(data: Any) -> tuple[Any, Any]:
     return lo, hi
 
 
-@dataclass
-class _Fitted:
-    """The least-squares fit and how its model was chosen."""
-
-    fit: Any                         # scp.identify.affine.AffineFit (the mean model's)
-    chosen: Any = None               # the basis (None: Eq. 5 on the pressures)
-    selection: list[dict[str, Any]] | None = None   # the basis candidates
-    model_selection: Any = None      # kinds gp/auto: scp.identify.selection.ModelSelection
-    gp: Any = None                   # the residual GP, when chosen
-
-
-def _identify(data: Any, folds: int, seed: int, basis: str, threshold: str | float,
-              kind: str) -> tuple[Any, Any]:
-    """Fit the model of ``kind`` and assemble its sections (module docstring)."""
+def _identify(data: Any, folds: int, seed: int, kind: str,
+              options: dict[str, dict[str, Any]]) -> Built:
+    """Fit ``kind`` (every kind for ``auto``) on one set of folds, build the chosen
+    candidate on all data and assemble the model's sections (module docstring)."""
     import time
 
-    from scp.identify.selection import data_region
+    from scp import models
+    from scp.identify.selection import AUTO, FitContext, select
+    from scp.uncertainty import DataRegion
 
     lo, hi = _input_box(data)
     t_start = time.perf_counter()
-    if kind == "affine":  # Eq. 5 itself
-        f = _Fitted(_fit_eq5(data, folds, seed))
-    elif kind == "basis":
-        f = _fit_basis_kind(data, folds, seed, basis, threshold, lo, hi)
-    else:  # gp or auto: every kind on the same folds
-        f = _fit_selected(data, folds, seed, kind, lo, hi)
-    fit, chosen = f.fit, f.chosen
-    metrics = {ch.name: fit.metrics[i].to_doc(ch.unit) for i, ch in enumerate(data.outputs)}
-    ident = _identification(data, f, seed, basis, threshold, kind, folds)
-    unc = _uncertainty(data, f)
-    if f.gp is not None:
-        from scp.identify.gp import gp_section_fit
-
-        ident["gp"] = gp_section_fit(f.model_selection.chosen.hyper, f.gp.n_train,
-                                     data.n_configurations)
-    extra: dict[str, Any] = {"identification": ident, "metrics": metrics}
-    pe = _position_error(data, fit)
+    ctx = FitContext(data, folds, seed, lo, hi, options)
+    sel = select(ctx, kind)
+    best = sel.chosen
+    built = models.get(best.kind).build(ctx.for_kind(best.kind), best)
+    ident = {k: v for k, v in built.identification.items()
+             if k not in built.after_selection}
+    ident["seed"] = seed
+    ident.update(ctx.records)
+    if kind == AUTO or len(sel.candidates) > 1:
+        ident["selection"] = {
+            "requested": kind, "chosen": best.kind,
+            "criterion": sel.criterion,
+            "folds": folds, "seed": seed,
+            "note": "every candidate on the same folds; the basis candidate's degree and "
+                    "thresholds and the GP's hyperparameters were chosen on all folds, so "
+                    "their CV errors are slightly optimistic",
+            "candidates": sel.table()}
+        if sel.left_out:
+            ident["selection"]["left_out"] = sel.left_out
+    ident.update({k: built.identification[k] for k in built.after_selection})
+    extra: dict[str, Any] = {"identification": ident, "metrics": _metrics(data, built)}
+    pe = _position_error(data, built)
     if pe is not None:
         extra["position_error"] = pe
     extra["data"] = _data_section(data)
     extra["warnings"] = []  # filled by identify with the warnings issued on the way
     ident["seconds"] = round(time.perf_counter() - t_start, 2)
-    model = Model(data.inputs, data.outputs, fit.gain, fit.offset, extra, chosen, f.gp, unc,
-                  data_region(data.P))
-    return fit, model
+    built.model.extra = extra
+    built.model.region = DataRegion.from_data(data.P)
+    return built
 
 
-def _fit_eq5(data: Any, folds: int, seed: int) -> Any:
-    from scp.identify.affine import fit_affine
+def _metrics(data: Any, built: Built) -> dict[str, Any]:
+    """Per output, from (measured, predicted, held out) whatever the kind: fit %, RMSE,
+    max error, R^2, CV RMSE and fit %, and the coefficients' standard errors if it has
+    them."""
+    from scp.identify.affine import OutputMetrics, max_abs_error, r_squared, rmse
+    from scp.identify.metrics import fit_percent
 
-    return fit_affine(data.P, data.Y, folds=folds, seed=seed,
-                      input_names=[c.name for c in data.inputs])
-
-
-def _fit_mean(data: Any, chosen: Any, folds: int, seed: int) -> Any:
-    """Eq. 5 on the pressures (``chosen`` None) or on the basis ``chosen``."""
-    from scp.identify.affine import fit_basis
-
-    return (_fit_eq5(data, folds, seed) if chosen is None
-            else fit_basis(data.P, data.Y, chosen, folds=folds, seed=seed))
-
-
-def _is_eq5(chosen: Any, lo: np.ndarray) -> bool:
-    """A degree-1 basis with no input ever below its threshold is Eq. 5 itself, which the
-    exact affine solver inverts."""
-    return chosen.degree == 1 and bool(np.all(np.asarray(chosen.threshold) <= lo))
-
-
-def _fit_basis_kind(data: Any, folds: int, seed: int, basis: str, threshold: str | float,
-                    lo: np.ndarray, hi: np.ndarray) -> _Fitted:
-    """Kind ``basis``: the basis (threshold, and with ``auto`` degree) chosen by CV."""
-    from scp.identify.selection import select_basis
-
-    if threshold != "auto" and np.any(threshold >= hi):
-        raise InputError(f"threshold: {threshold:g} is not below every input's "
-                         f"maximum ({np.min(hi):g})", argument="threshold")
-    chosen, selection = select_basis(data.P, data.Y, [c.name for c in data.inputs], lo, hi,
-                                     degrees=BASIS_DEGREES[basis], thresholds=threshold,
-                                     folds=folds, seed=seed)
-    if _is_eq5(chosen, lo):
-        chosen = None
-    return _Fitted(_fit_mean(data, chosen, folds, seed), chosen, selection)
+    Y, pred, cv = data.Y, built.predictions, built.cv
+    out = {}
+    for i, ch in enumerate(data.outputs):
+        se = built.stderr[i] if built.stderr is not None else (None, None)
+        out[ch.name] = OutputMetrics(
+            fit_percent=fit_percent(Y[:, i], pred[:, i]),
+            rmse=rmse(Y[:, i], pred[:, i]),
+            max_abs_error=max_abs_error(Y[:, i], pred[:, i]),
+            r_squared=r_squared(Y[:, i], pred[:, i]),
+            cv_rmse=None if cv is None else rmse(Y[:, i], cv[:, i]),
+            cv_fit_percent=None if cv is None else fit_percent(Y[:, i], cv[:, i]),
+            gain_stderr=se[0], offset_stderr=se[1]).to_doc(ch.unit)
+    return out
 
 
-def _fit_selected(data: Any, folds: int, seed: int, kind: str, lo: np.ndarray,
-                  hi: np.ndarray) -> _Fitted:
-    """Kinds ``gp`` and ``auto``: every candidate kind on the same folds, the best kept;
-    a chosen GP's metrics are those of the mean plus the GP."""
-    from scp.identify.selection import final_gp, select_model
-
-    model_selection = select_model(data.P, data.Y, [c.name for c in data.inputs],
-                                   [ch.name for ch in data.outputs],
-                                   [c.unit for c in data.outputs], lo, hi, kind=kind,
-                                   folds=folds, seed=seed)
-    best = model_selection.chosen
-    chosen = best.basis
-    if chosen is not None and _is_eq5(chosen, lo):
-        chosen = None
-    fit = _fit_mean(data, chosen, folds, seed)
-    gp = None
-    if best.kind == "gp":
-        _theta, gp = final_gp(data.P, data.Y, best, lo, hi)
-        _gp_metrics(data, fit, chosen, gp, best.cv)
-    return _Fitted(fit, chosen, model_selection.basis_table, model_selection, gp)
-
-
-def _gp_metrics(data: Any, fit: Any, chosen: Any, gp: Any, cv: np.ndarray) -> None:
-    """Replace ``fit``'s metrics and predictions by those of the mean plus the GP (the
-    gains' standard errors stay the mean's)."""
-    from scp.identify.affine import (
-        OutputMetrics,
-        fit_percent,
-        max_abs_error,
-        r_squared,
-        rmse,
-    )
-
-    pred = fit.predict(data.P if chosen is None else chosen.features(data.P)) \
-        + gp.predict(data.P)
-    Y = data.Y
-    fit.metrics = [OutputMetrics(
-        fit_percent=fit_percent(Y[:, i], pred[:, i]),
-        rmse=rmse(Y[:, i], pred[:, i]),
-        max_abs_error=max_abs_error(Y[:, i], pred[:, i]),
-        r_squared=r_squared(Y[:, i], pred[:, i]),
-        cv_rmse=rmse(Y[:, i], cv[:, i]),
-        cv_fit_percent=fit_percent(Y[:, i], cv[:, i]),
-        gain_stderr=fit.metrics[i].gain_stderr,
-        offset_stderr=fit.metrics[i].offset_stderr) for i in range(len(data.outputs))]
-    fit.predictions, fit.cv_predictions = pred, cv
-
-
-def _method(chosen: Any, gp: Any) -> str:
-    """The ``identification.method`` text."""
-    if gp is not None:
-        return (f"Gaussian process ({gp.kernel}, ARD, shared by the outputs) on the "
-                f"residuals of " + ("Eq. 5" if chosen is None else
-                                    f"a degree-{chosen.degree} basis model"))
-    if chosen is None:
-        return "ordinary least squares with an intercept (Eq. 5)"
-    return (f"ordinary least squares with an intercept on a degree-{chosen.degree} "
-            f"basis of effective pressures (Eq. 5 with phi(p) for p)")
-
-
-def _identification(data: Any, f: _Fitted, seed: int, basis: str, threshold: str | float,
-                    kind: str, folds: int) -> dict[str, Any]:
-    """The ``identification`` section (without ``gp`` and ``seconds``)."""
-    fit = f.fit
-    n_coef = len(data.inputs) if f.chosen is None else f.chosen.n_features
-    ident: dict[str, Any] = {
-        "method": _method(f.chosen, f.gp),
-        "condition": _finite_or_none(fit.condition),
-        "condition_scaled": _finite_or_none(fit.condition_scaled),
-        "residual_dof": int(data.n_configurations - n_coef - 1),
-        "folds": fit.folds,
-        "seed": seed,
-    }
-    if f.selection is not None:
-        ident["basis_selection"] = {
-            "requested": basis if kind == "basis" else "auto", "threshold": threshold,
-            "criterion": "mean normalised cross-validated squared error over outputs",
-            "candidates": f.selection}
-    ms = f.model_selection
-    if ms is not None:
-        ident["selection"] = {
-            "requested": kind, "chosen": ms.chosen.kind,
-            "criterion": ms.criterion,
-            "folds": folds, "seed": seed,
-            "note": "every candidate on the same folds; the basis candidate's degree and "
-                    "thresholds and the GP's hyperparameters were chosen on all folds, so "
-                    "their CV errors are slightly optimistic",
-            "candidates": ms.table()}
-    return ident
-
-
-def _uncertainty(data: Any, f: _Fitted) -> Any:
-    """The predictive std of an affine/basis model, calibrated on its held-out residuals
-    (with a GP: the mean's coefficient std; the GP's std is calibrated on its own)."""
-    from scp.identify.selection import linear_std, lsq_fit, single_threaded_blas
-
-    if f.fit.cv_predictions is None:
-        return None
-    F = data.P if f.chosen is None else f.chosen.features(data.P)
-    with single_threaded_blas():
-        if f.gp is None:
-            return linear_std(F, data.Y, lsq_fit(F, data.Y), f.fit.cv_predictions)
-        return linear_std(F, data.Y, lsq_fit(F, data.Y), None)
-
-
-def _position_error(data: Any, fit: Any) -> dict[str, Any] | None:
+def _position_error(data: Any, fit: Built) -> dict[str, Any] | None:
     """The 3-D tip error section, when x, y, z are outputs with one unit."""
     from scp.identify.affine import position_error_summary
 
@@ -375,8 +245,8 @@ def _position_error(data: Any, fit: Any) -> dict[str, Any] | None:
     resid = fit.predictions[:, pos_idx] - data.Y[:, pos_idx]
     pe: dict[str, Any] = {"unit": data.outputs[pos_idx[0]].unit,
                           "fit": position_error_summary(np.linalg.norm(resid, axis=1))}
-    if fit.cv_predictions is not None:
-        cv_resid = fit.cv_predictions[:, pos_idx] - data.Y[:, pos_idx]
+    if fit.cv is not None:
+        cv_resid = fit.cv[:, pos_idx] - data.Y[:, pos_idx]
         pe["cross_validated"] = position_error_summary(np.linalg.norm(cv_resid, axis=1))
     return pe
 
@@ -396,7 +266,7 @@ def _data_section(data: Any) -> dict[str, Any]:
     return out
 
 
-def transfer_functions(transients: str | os.PathLike, model: Model,
+def transfer_functions(transients: str | os.PathLike, model: ModelBase,
                        max_transients: int | None = None,
                        progress: Progress | None = None,
                        examples: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -413,6 +283,9 @@ def transfer_functions(transients: str | os.PathLike, model: Model,
     from scp.artefacts import read_parquet, sha256_file
 
     path = str(transients)
+    if model.linear_part() is None:
+        raise InputError(f"{path}: the transfer functions are compared with static gains; "
+                         f"a {model.kind} model has none")
     frame, _meta = read_parquet(path, "transients")
     outputs: dict[str, Any] = {}
     for i, ch in enumerate(model.outputs):
@@ -433,20 +306,21 @@ def transfer_functions(transients: str | os.PathLike, model: Model,
     }
 
 
-def _output_transfer_functions(tfest: Any, frame: Any, path: str, model: Model, i: int,
+def _output_transfer_functions(tfest: Any, frame: Any, path: str, model: ModelBase, i: int,
                                max_transients: int | None = None,
                                examples: dict[str, Any] | None = None) -> dict[str, Any]:
     """One output's section: order, held-out fit, and per input G_xj with its DC gain
     (and in ``examples`` the held-out step drawn by the identify report)."""
     ch = model.outputs[i]
     in_cols = [c.column for c in model.inputs]
-    names = model.feature_names
+    lin = model.linear_part()   # the x = K phi(p) + c part: its gains and features
+    names = lin.feature_names
     segs = tfest.segments_from_transients(frame, ch.column, in_cols, where=str(path))
     if not model.is_affine:
         # Hammerstein form: the commanded pressures pass through the model's basis phi, and
         # each feature gets its G (piecewise-constant set-points stay piecewise constant)
-        segs = [tfest.Segment(t=sg.t, u=model.basis.features(sg.u), y=sg.y,
-                              u0=model.basis.features(sg.u0)[0], y0=sg.y0, name=sg.name,
+        segs = [tfest.Segment(t=sg.t, u=lin.basis.features(sg.u), y=sg.y,
+                              u0=lin.basis.features(sg.u0)[0], y0=sg.y0, name=sg.name,
                               t_step=sg.t_step) for sg in segs]
     # A transient whose set-point did not change (e.g. a zero vector commanded from vented)
     # has no step to identify a G_xj from; it is left out of both fit and validation.
@@ -485,7 +359,7 @@ def _output_transfer_functions(tfest: Any, frame: Any, path: str, model: Model, 
     dc = tf.dc_gains
     per_input: dict[str, Any] = {}
     for j, name in enumerate(names):
-        static = float(model.gain[i, j])
+        static = float(lin.gain[i, j])
         entry: dict[str, Any] = {
             "numerator": [float(v) for v in tf.numerators[j]],
             "denominator": [float(v) for v in tf.denominators[j]],

@@ -20,7 +20,7 @@ import numpy as np
 
 from scp._stage import make_stage_module
 from scp.errors import InputError
-from scp.model import Model
+from scp.models.protocol import ModelBase as Model
 from scp.solve.boxlsq import ACTIVE_NAMES, MODES, BoxLSQ, Solutions
 
 if TYPE_CHECKING:
@@ -104,8 +104,8 @@ def solver_for(model: Model, p_min: dict[str, float] | None = None,
             w[j] = weights[ch.name]
     if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
         raise InputError("model inputs need finite min and max bounds to be solved")
-    if model.is_affine:
-        return BoxLSQ(model.gain, model.offset, lo, hi, w, reach_tol)
+    if model.is_affine:   # Eq. 5 itself (the model's affine_part): the exact QP solver
+        return BoxLSQ(*model.affine_part(), lo, hi, w, reach_tol)
     from scp.solve.gauss_newton import GaussNewtonLSQ
 
     return GaussNewtonLSQ(model, lo, hi, w, reach_tol)

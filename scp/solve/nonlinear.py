@@ -70,7 +70,7 @@ import itertools
 
 import numpy as np
 
-from scp.model import Model
+from scp.models.protocol import ModelBase as Model
 from scp.solve.boxlsq import FREE, LOWER, MODES, UPPER, BoxLSQ, Solutions, checked_targets
 
 N_QUASI_RANDOM = 4      # quasi-random starts of stage 1, besides the centre and the linearisation
@@ -104,18 +104,20 @@ class _Map:
     it) without their per-feature Python loop, which dominates a solve."""
 
     def __init__(self, model: Model):
+        self.affine = model.is_affine
+        # a model that is not x = K phi(p) + c itself (a GP on a mean, a plug-in kind): its
+        # own predict and jacobian (NumPy only)
+        self.general = model if model.linear_part() is not model else None
+        if self.general is not None:  # no flat region below a threshold to rely on
+            self.th = np.full(len(model.inputs), -np.inf)
+            return
         basis = model.basis
         n, d = basis.n_inputs, basis.degree
-        self.affine = model.is_affine
-        # any other kind (gp): the model's own predict and jacobian (NumPy only)
-        self.general = model if model.kind not in ("affine", "basis") else None
         self.K, self.c = model.gain, model.offset
         # no threshold (None): e = p / s, linear; stored as -inf so that no input is
         # ever "under its threshold"
         self.linear_e = basis.threshold is None
         self.th = np.full(n, -np.inf) if self.linear_e else np.asarray(basis.threshold)
-        if self.general is not None:  # no flat region below a threshold to rely on
-            self.th = np.full(n, -np.inf)
         self.s = np.asarray(basis.scale)
         terms = basis.terms
         F = len(terms)
@@ -160,7 +162,9 @@ class BasisLSQ:
         lo = np.asarray(p_min, dtype=float).reshape(n)
         hi = np.asarray(p_max, dtype=float).reshape(n)
         w = np.ones(m) if weights is None else np.asarray(weights, dtype=float).reshape(m)
-        if not (np.all(np.isfinite(model.gain)) and np.all(np.isfinite(model.offset))):
+        lin = model.linear_part()
+        if lin is not None and not (np.all(np.isfinite(lin.gain))
+                                    and np.all(np.isfinite(lin.offset))):
             raise ValueError("the model's gain and offset must be finite")
         if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))) or np.any(lo > hi):
             raise ValueError("bounds must be finite with p_min <= p_max")
