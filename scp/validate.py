@@ -151,8 +151,8 @@ def measure_targets(rig: Any, zero: Callable[[np.ndarray], np.ndarray], settle: 
 
 # ---------------------------------------------------------------- summaries
 def error_stats(err: np.ndarray, axis_names: list[str]) -> dict[str, Any]:
-    """mean, RMS, 95th percentile and max of |error| per axis and in 3-D, and the share of
-    targets within 1 (output unit) in 3-D."""
+    """mean, median, RMS, 95th percentile and max of |error| per axis and in 3-D, and the
+    share of targets within 1 (output unit) in 3-D."""
     out: dict[str, Any] = {"count": int(len(err))}
     if len(err) == 0:
         return out
@@ -161,7 +161,8 @@ def error_stats(err: np.ndarray, axis_names: list[str]) -> dict[str, Any]:
 
     def stats(v: np.ndarray) -> dict[str, float]:
         a = np.abs(v)
-        return {"mean": float(a.mean()), "rms": float(np.sqrt(np.mean(v * v))),
+        return {"mean": float(a.mean()), "median": float(np.median(a)),
+                "rms": float(np.sqrt(np.mean(v * v))),
                 "p95": float(np.percentile(a, 95)), "max": float(a.max())}
 
     out["per_axis"] = {n: stats(err[:, j]) for j, n in enumerate(axis_names)}
@@ -356,10 +357,7 @@ def validate(rig: Any, calibration: Any, model: ModelBase | str | os.PathLike, t
     tip_only = None if settle.sensors == "all" else np.array([len(cfg.sensors) - 1])
     settle = resolve_settle(settle, cal.std, cal.rate_hz, tip_only)
     overrides: dict[str, Any] = {}
-    if seed is not None:
-        if cfg.kind != "sim":
-            raise InputError(f"seed applies to the sim rig only; {cfg.path} is kind "
-                             f"{cfg.kind!r}", argument="seed")
+    if seed is not None:  # open_rig refuses it for a rig kind without a seed
         overrides["seed"] = int(seed)
 
     wall0 = time.perf_counter()

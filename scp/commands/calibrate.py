@@ -67,16 +67,15 @@ def command(rig: str, out_path: str, duration: float, settle: float, seed: int |
             raise InputError(f"{name} must be positive, got {value:g}")
     cfg = load_rig_config(rig_path)
     overrides = {}
-    if seed is not None:
-        if cfg.kind != "sim":
-            raise InputError(f"--seed applies to the sim rig only; {rig_path} is kind "
-                             f"'{cfg.kind}'")
+    if seed is not None:  # open_rig refuses it for a rig kind without a seed
         overrides["seed"] = seed
     parent = out_path.parent if str(out_path.parent) else Path(".")
     if not parent.is_dir():
         raise InputError(f"{out_path}: output folder {parent} does not exist")
 
-    with open_rig(cfg, **overrides) as rig:
+    with flags(seed="--seed"):
+        opened = open_rig(cfg, **overrides)
+    with opened as rig:
         with console.progress(False if as_json else None, transient=True) as prog:
             task = prog.add_task(f"calibrating {cfg.name}", total=duration, status="vented")
 

@@ -94,9 +94,9 @@ def run_reach(rig: str, calibration: str, model_path: str, output: str,
     wall0 = time.perf_counter()
     with console.progress(show_progress) as prog:
         task = prog.add_task("reaching", total=len(T), status="")
-        with open_rig(cfg, **overrides) as grig, \
-                flags(tol_mm="--tol", max_iter="--max-iter", step_kpa="--step-kpa",
-                      method="--method", approach="--approach"):
+        with flags(tol_mm="--tol", max_iter="--max-iter", step_kpa="--step-kpa",
+                   method="--method", approach="--approach", seed="--seed"), \
+                open_rig(cfg, **overrides) as grig:
             res = reach(grig, cal, model, T, names=names, tol_mm=tol, max_iter=max_iter,
                         mode=mode, method=method, approach=approach, settle=settle,
                         step_kpa=step_kpa, hold=hold, on_progress=_on_progress(prog, task))
@@ -166,9 +166,7 @@ def _targets_source(target: str | None, targets: str | None, random_n: int | Non
 def _sim_overrides(cfg: Any, rig: str, seed: int | None) -> dict[str, Any]:
     if seed is None:
         return {}
-    if cfg.kind != "sim":
-        raise InputError(f"--seed applies to the sim rig only; {rig} is kind {cfg.kind!r}")
-    return {"seed": int(seed)}
+    return {"seed": int(seed)}   # open_rig refuses it for a rig kind without a seed
 
 
 def _on_progress(prog: Any, task: Any) -> Any:

@@ -61,7 +61,12 @@ def get(name: str, *, what: str = "kind") -> Any:
     if isinstance(name, str) and name in BUILTIN:
         kind = importlib.import_module(BUILTIN[name][0]).KIND
     elif isinstance(name, str) and name in _entry_points():
-        obj = _entry_points()[name].load()
+        ep = _entry_points()[name]
+        try:
+            obj = ep.load()
+        except Exception as exc:  # a broken plug-in: one line, not a traceback
+            raise InputError(f"model kind plug-in {name!r} ({ep.value}) does not load: "
+                             f"{type(exc).__name__}: {exc}") from None
         kind = getattr(obj, "KIND", obj)
         if getattr(kind, "name", None) != name:
             raise InputError(f"model kind plug-in {name!r}: its KIND is named "

@@ -2,7 +2,7 @@
 
     schema: scp.rig/1
     name: sim-default            # identity recorded in every artefact made on this rig
-    kind: sim                    # sim | udp
+    kind: sim                    # sim | udp | a plug-in's (entry-point group scp.rigs)
     actuators:
       names: [p1, p2, p3, p4, p5, p6]
       min_kpa: 0                 # a number, or one per actuator
@@ -27,11 +27,31 @@ from scp.artefacts import field as field_
 from scp.errors import InputError
 from scp.rig.guard import GuardedRig
 
-#: rig kind -> "module:factory"; the factory takes (RigConfig) and returns a Rig
+#: rig kind -> "module:factory"; the factory takes (RigConfig, **overrides) and returns a
+#: Rig. A factory (or the class it is a method of) that declares ``accepts_seed = True``
+#: takes ``seed`` (the simulator's noise); for any other kind a seed is refused here, once.
 RIG_KINDS = {
     "sim": "scp.rig.sim:SimRig.from_config",
     "udp": "scp.rig.udp:UdpRig.from_config",
 }
+#: the entry-point group of plug-in rig kinds (docs/plugins.md): name -> "module:factory"
+ENTRY_POINT_GROUP = "scp.rigs"
+_plugins: dict[str, Any] | None = None
+
+
+def rig_kinds() -> list[str]:
+    """The rig kinds this scp opens: built-in, then installed plug-ins."""
+    return [*RIG_KINDS, *sorted(_plugin_kinds())]
+
+
+def _plugin_kinds() -> dict[str, Any]:
+    global _plugins
+    if _plugins is None:
+        from importlib.metadata import entry_points
+
+        _plugins = {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)
+                    if ep.name not in RIG_KINDS}
+    return _plugins
 
 
 @dataclass
@@ -65,15 +85,18 @@ def _per_actuator(value: Any, n: int, path: Path, name: str) -> np.ndarray:
 def load_rig_config(path: str | os.PathLike) -> RigConfig:
     path = Path(path)
     doc = read_yaml(path, "rig")
+    kind = doc.get("kind", "sim")
+    sections = [*RIG_KINDS, kind] if isinstance(kind, str) and kind in rig_kinds() \
+        else list(RIG_KINDS)
     check_keys(doc, ["schema", "scp_version", "created", "made_from", "name", "kind",
-                     "actuators", "sensors", *RIG_KINDS], path,
+                     "actuators", "sensors", *sections], path,
                required=("name", "actuators"))
     name = field_(doc, "name", path)
     if not isinstance(name, str) or not name:
         raise InputError(f"{path}: field 'name' must be a non-empty string")
-    kind = doc.get("kind", "sim")
-    if not isinstance(kind, str) or kind not in RIG_KINDS:
-        raise InputError(f"{path}: field 'kind' is {kind!r}; known kinds: {', '.join(RIG_KINDS)}")
+    if not isinstance(kind, str) or kind not in rig_kinds():
+        raise InputError(f"{path}: field 'kind' is {kind!r}; known kinds: "
+                         f"{', '.join(rig_kinds())}")
     act = field_(doc, "actuators", path)
     if not isinstance(act, dict):
         raise InputError(f"{path}: field 'actuators' must be a mapping with 'names'")
@@ -109,11 +132,19 @@ def load_rig_config(path: str | os.PathLike) -> RigConfig:
 
 
 def _factory(kind: str) -> Any:
+    if kind not in RIG_KINDS:
+        return _plugin_kinds()[kind].load()
     module, _, attr = RIG_KINDS[kind].partition(":")
     obj: Any = importlib.import_module(module)
     for part in attr.split("."):
         obj = getattr(obj, part)
     return obj
+
+
+def accepts_seed(factory: Any) -> bool:
+    """Whether a rig kind's factory declares that it takes a ``seed``."""
+    owner = getattr(factory, "__self__", None)
+    return bool(getattr(factory, "accepts_seed", getattr(owner, "accepts_seed", False)))
 
 
 def open_rig(config: str | os.PathLike | RigConfig, **overrides: Any) -> GuardedRig:
@@ -125,7 +156,9 @@ def open_rig(config: str | os.PathLike | RigConfig, **overrides: Any) -> Guarded
             rig.command([100, 0, 0, 0, 0, 0])
     """
     cfg = config if isinstance(config, RigConfig) else load_rig_config(config)
-    rig = _factory(cfg.kind)(cfg, **overrides)
-    guarded = GuardedRig(rig, cfg.p_min, cfg.p_max, cfg.hardware_max)
-    guarded.config = cfg  # type: ignore[attr-defined]
-    return guarded
+    factory = _factory(cfg.kind)
+    if overrides.get("seed") is not None and not accepts_seed(factory):
+        raise InputError(f"seed applies to a simulated rig only; {cfg.path} is kind "
+                         f"{cfg.kind!r}", argument="seed")
+    rig = factory(cfg, **overrides)
+    return GuardedRig(rig, cfg.p_min, cfg.p_max, cfg.hardware_max, cfg)

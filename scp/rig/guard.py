@@ -75,7 +75,8 @@ class Terminated(RigFault):
 class GuardedRig:
     """Wraps a rig; checks every command against limits; vents on any exit."""
 
-    def __init__(self, rig: Rig, p_min: np.ndarray, p_max: np.ndarray, hardware_max: np.ndarray):
+    def __init__(self, rig: Rig, p_min: np.ndarray, p_max: np.ndarray, hardware_max: np.ndarray,
+                 config: Any = None):
         p_min = np.asarray(p_min, dtype=float)
         p_max = np.asarray(p_max, dtype=float)
         hw = np.broadcast_to(np.asarray(hardware_max, dtype=float), p_max.shape)
@@ -96,6 +97,7 @@ class GuardedRig:
                 f"maximum {hw[i]:g} kPa"
             )
         self._rig = rig
+        self.config = config  # the RigConfig it was opened from (scp.rig.config.open_rig)
         self.p_min = p_min
         self.p_max = p_max
         self.hardware_max = np.array(hw)

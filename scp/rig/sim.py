@@ -241,6 +241,9 @@ LOOKAHEAD_S = 3.0
 class SimRig:
     """A seeded simulated two-segment pneumatic arm on a virtual clock (Rig protocol)."""
 
+    #: the seed of its noise may be given when it is opened (scp.rig.config.open_rig)
+    accepts_seed = True
+
     n_actuators = 6
 
     @property
