@@ -7,12 +7,14 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
 
+from scp.errors import InputError
 from scp.model import load_model
 from tests.test_identify import make_dataset, run_cli
 
@@ -240,3 +242,73 @@ def test_per_input_thresholds_are_chosen_where_the_plan_identifies_them():
     b, table = select_basis(G, truth.features(G) @ K.T, ["p1", "p2", "p3"], 0.0, 500.0,
                             degrees=(2,))
     assert len(set(b.threshold)) == 1 and not any("step" in r for r in table)
+
+
+def _edited_gp(path, tmp_path, edit):
+    """A copy of the gp model file with ``edit(doc)`` applied to its ``gp`` section."""
+    from scp.artefacts import decode_array, encode_array
+
+    doc = yaml.safe_load(Path(path).read_text())
+    edit(doc["gp"], decode_array, encode_array)
+    out = tmp_path / "edited.yaml"
+    out.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return out
+
+
+def _factor(g, decode_array):
+    n = g["n_train"]
+    return decode_array(g["inverse_cholesky"], "f", "k", (n * (n + 1) // 2,)), n
+
+
+@pytest.mark.parametrize("how", ["zero", "negated", "x100"])
+def test_an_edited_inverse_cholesky_factor_is_refused(gp_model, tmp_path, capsys, how):
+    """The factor is checked against the kernel matrix it implies: a zero or negated
+    diagonal, or the factor scaled x100, would silently change every predicted std."""
+    def edit(g, decode_array, encode_array):
+        packed, n = _factor(g, decode_array)
+        diag = np.cumsum(np.arange(1, n + 1)) - 1      # the diagonal in the packed triangle
+        if how == "zero":
+            packed[diag[3]] = 0.0
+        elif how == "negated":
+            packed[diag[0]] = -packed[diag[0]]
+        else:
+            packed = packed * 100.0
+        g["inverse_cholesky"] = encode_array(packed)
+
+    bad = _edited_gp(gp_model[0], tmp_path, edit)
+    with pytest.raises(InputError, match=r"field 'gp\.inverse_cholesky'"):
+        load_model(bad)
+    rc, out, err = run_cli(["solve", "--model", str(bad), "--target", "1,2,3", "--json"], capsys)
+    assert rc == 2 and out == "" and len(err.strip().splitlines()) == 1
+    assert "gp.inverse_cholesky" in err
+
+
+def test_non_representable_training_inputs_are_refused(gp_model, tmp_path, capsys):
+    """1e308 in train_inputs was an internal IndexError in the solver's stage 2."""
+    def edit(g, decode_array, encode_array):
+        Z = decode_array(g["train_inputs"], "f", "k", (None, 3))
+        Z[5, 1] = 1e308
+        g["train_inputs"] = encode_array(Z)
+
+    bad = _edited_gp(gp_model[0], tmp_path, edit)
+    rc, out, err = run_cli(["solve", "--model", str(bad), "--target", "1,2,3", "--json"], capsys)
+    assert rc == 2 and out == ""
+    assert err.strip().splitlines() == [
+        f"scp: error: {bad}: field 'gp.train_inputs' has the value 1e+308: training inputs "
+        "are in length scales of the input range (at most 1e+06 is representable)"]
+
+
+def test_a_signal_variance_that_overflows_is_refused_without_warnings(gp_model, tmp_path,
+                                                                      capsys):
+    """signal_variance 1e308 printed RuntimeWarnings despite --json and a null std."""
+    def edit(g, decode_array, encode_array):
+        g["signal_variance"] = 1e308
+
+    bad = _edited_gp(gp_model[0], tmp_path, edit)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        rc, out, err = run_cli(["solve", "--model", str(bad), "--target", "1,2,3", "--json"],
+                               capsys)
+    assert rc == 2 and out == ""
+    assert "field 'gp.signal_variance' must be a positive number up to 1e+06" in err
+    assert "RuntimeWarning" not in err and len(err.strip().splitlines()) == 1

@@ -34,10 +34,9 @@ def _entry_points() -> dict[str, Any]:
     """Plug-in kinds by name (entry points, loaded lazily; a built-in name wins)."""
     global _plugins
     if _plugins is None:
-        from importlib.metadata import entry_points
+        from scp.plugins import entry_points
 
-        _plugins = {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)
-                    if ep.name not in BUILTIN}
+        _plugins = entry_points(ENTRY_POINT_GROUP, BUILTIN)
     return _plugins
 
 

@@ -47,10 +47,9 @@ def rig_kinds() -> list[str]:
 def _plugin_kinds() -> dict[str, Any]:
     global _plugins
     if _plugins is None:
-        from importlib.metadata import entry_points
+        from scp.plugins import entry_points
 
-        _plugins = {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)
-                    if ep.name not in RIG_KINDS}
+        _plugins = entry_points(ENTRY_POINT_GROUP, RIG_KINDS)
     return _plugins
 
 
