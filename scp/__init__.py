@@ -47,10 +47,10 @@ _API: dict[str, str] = {
     "Dataset": "scp.identify.dataset:IdentificationData",
     "Identification": "scp.identify.stage:Identification",
     "Model": "scp.model:Model",
-    "Solutions": "scp.solve.boxlsq:Solutions",
+    "Solutions": "scp.solve.solutions:Solutions",
     "Validation": "scp.validate:Validation",
-    "RandomTargets": "scp.validate:RandomTargets",
-    "GridTargets": "scp.validate:GridTargets",
+    "RandomTargets": "scp.targets:RandomTargets",
+    "GridTargets": "scp.targets:GridTargets",
     "ReachResult": "scp.reach:ReachResult",
     # errors and warnings
     "ScpError": "scp.errors:ScpError",

@@ -10,6 +10,10 @@ Accepted forms, for a model whose outputs are e.g. x, y, z in mm:
 
 A column or unit that does not match the model is refused (``x_cm`` for a model in mm),
 never silently converted.
+
+And targets made from the model (validate and reach): :class:`RandomTargets` (its image of
+uniform random pressures, :func:`random_reachable_targets`) and :class:`GridTargets` (a
+grid over a plane of its workspace, :func:`plane_grid_targets`).
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ from __future__ import annotations
 import csv
 import math
 import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -218,3 +223,75 @@ def load_targets(path: str | os.PathLike, outputs: list[Channel]) -> tuple[np.nd
     if suffix == ".parquet":
         return _from_parquet(path, outputs)
     raise InputError(f"{path}: unknown targets format {suffix!r} (use .yaml, .csv or .parquet)")
+
+
+PLANES = {"xy": (0, 1, 2), "xz": (0, 2, 1), "yz": (1, 2, 0)}
+
+
+# ---------------------------------------------------------------- generated targets
+def random_reachable_targets(model: Any, lo: np.ndarray, hi: np.ndarray, n: int,
+                             seed: int = 0) -> tuple[np.ndarray, list[str]]:
+    """N targets the model says are reachable: the model's image of uniform random
+    pressures in the box (so each has an exact solution)."""
+    if n < 1:
+        raise InputError(f"random {n}: need at least one target", argument="random")
+    rng = np.random.default_rng(seed)
+    P = rng.uniform(lo, hi, size=(n, len(lo)))
+    return model.predict(P), [f"r{i + 1}" for i in range(n)]
+
+
+def plane_grid_targets(model: Any, lo: np.ndarray, hi: np.ndarray, plane: str,
+                       n_side: int, at: float | None, solver: Any,
+                       seed: int = 0) -> tuple[np.ndarray, list[str], int]:
+    """A grid of targets over a plane of the model's workspace, reachable ones only.
+
+    The grid spans the workspace's extent in the plane's two coordinates; the third is
+    fixed at ``at`` (default: the workspace's mean). Returns targets, names and the number
+    of grid points dropped as unreachable."""
+    if plane not in PLANES:
+        raise InputError(f"grid {plane!r}: plane must be one of {', '.join(PLANES)}",
+                         argument="grid")
+    names = [ch.name for ch in model.outputs]
+    if names[:3] != ["x", "y", "z"]:
+        raise InputError("grid needs a model whose outputs are x, y, z", argument="grid")
+    if n_side < 2:
+        raise InputError(f"grid_size {n_side}: need at least 2 points per side",
+                         argument="grid_size")
+    a, b, c = PLANES[plane]
+    rng = np.random.default_rng(seed)
+    cloud = model.predict(rng.uniform(lo, hi, size=(4000, len(lo))))
+    ga = np.linspace(cloud[:, a].min(), cloud[:, a].max(), n_side)
+    gb = np.linspace(cloud[:, b].min(), cloud[:, b].max(), n_side)
+    A, B = np.meshgrid(ga, gb, indexing="ij")
+    T = np.zeros((A.size, 3))
+    T[:, a], T[:, b] = A.ravel(), B.ravel()
+    T[:, c] = float(cloud[:, c].mean()) if at is None else float(at)
+    sol = solver.solve(T)
+    keep = sol.reachable
+    T = T[keep]
+    if len(T) == 0:
+        raise InputError(f"grid {plane}: no reachable grid point (try another at)",
+                         argument=("grid", "at"))
+    return T, [f"g{i + 1}" for i in range(len(T))], int((~keep).sum())
+
+
+# ---------------------------------------------------------------- the run
+
+
+@dataclass
+class RandomTargets:
+    """``n`` random targets the model can reach (its image of uniform random pressures)."""
+
+    n: int
+    seed: int = 0
+
+
+@dataclass
+class GridTargets:
+    """A grid of ``n_side`` x ``n_side`` targets over a plane (xy, xz, yz) of the model's
+    workspace at ``at`` (default: its mean); the unreachable points are dropped."""
+
+    plane: str
+    n_side: int = 7
+    at: float | None = None
+    seed: int = 0

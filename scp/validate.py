@@ -26,13 +26,19 @@ from scp._stage import make_stage_module
 from scp.errors import InputError
 from scp.models.protocol import ModelBase
 from scp.rig.base import POSE_FIELDS
+from scp.targets import (  # noqa: F401 - the generators validate resolves (and callers import)
+    PLANES,
+    GridTargets,
+    RandomTargets,
+    plane_grid_targets,
+    random_reachable_targets,
+)
 
 __all__ = ["Validation", "RandomTargets", "GridTargets", "validate", "validate_dataset",
            "measure_targets", "summarise", "sigma_coverage", "error_stats",
            "random_reachable_targets", "plane_grid_targets", "check_model_fits_rig",
            "output_pose_index"]
 
-PLANES = {"xy": (0, 1, 2), "xz": (0, 2, 1), "yz": (1, 2, 0)}
 
 
 # ---------------------------------------------------------------- model vs rig
@@ -69,54 +75,6 @@ def check_model_fits_rig(model: ModelBase, actuators: list[str], p_min: np.ndarr
     return lo, hi
 
 
-# ---------------------------------------------------------------- targets
-def random_reachable_targets(model: ModelBase, lo: np.ndarray, hi: np.ndarray, n: int,
-                             seed: int = 0) -> tuple[np.ndarray, list[str]]:
-    """N targets the model says are reachable: the model's image of uniform random
-    pressures in the box (so each has an exact solution)."""
-    if n < 1:
-        raise InputError(f"random {n}: need at least one target", argument="random")
-    rng = np.random.default_rng(seed)
-    P = rng.uniform(lo, hi, size=(n, len(lo)))
-    return model.predict(P), [f"r{i + 1}" for i in range(n)]
-
-
-def plane_grid_targets(model: ModelBase, lo: np.ndarray, hi: np.ndarray, plane: str,
-                       n_side: int, at: float | None, solver: Any,
-                       seed: int = 0) -> tuple[np.ndarray, list[str], int]:
-    """A grid of targets over a plane of the model's workspace, reachable ones only.
-
-    The grid spans the workspace's extent in the plane's two coordinates; the third is
-    fixed at ``at`` (default: the workspace's mean). Returns targets, names and the number
-    of grid points dropped as unreachable."""
-    if plane not in PLANES:
-        raise InputError(f"grid {plane!r}: plane must be one of {', '.join(PLANES)}",
-                         argument="grid")
-    names = [ch.name for ch in model.outputs]
-    if names[:3] != ["x", "y", "z"]:
-        raise InputError("grid needs a model whose outputs are x, y, z", argument="grid")
-    if n_side < 2:
-        raise InputError(f"grid_size {n_side}: need at least 2 points per side",
-                         argument="grid_size")
-    a, b, c = PLANES[plane]
-    rng = np.random.default_rng(seed)
-    cloud = model.predict(rng.uniform(lo, hi, size=(4000, len(lo))))
-    ga = np.linspace(cloud[:, a].min(), cloud[:, a].max(), n_side)
-    gb = np.linspace(cloud[:, b].min(), cloud[:, b].max(), n_side)
-    A, B = np.meshgrid(ga, gb, indexing="ij")
-    T = np.zeros((A.size, 3))
-    T[:, a], T[:, b] = A.ravel(), B.ravel()
-    T[:, c] = float(cloud[:, c].mean()) if at is None else float(at)
-    sol = solver.solve(T)
-    keep = sol.reachable
-    T = T[keep]
-    if len(T) == 0:
-        raise InputError(f"grid {plane}: no reachable grid point (try another at)",
-                         argument=("grid", "at"))
-    return T, [f"g{i + 1}" for i in range(len(T))], int((~keep).sum())
-
-
-# ---------------------------------------------------------------- the run
 @dataclass
 class TargetResult:
     measured: np.ndarray | None     # tip pose values of the model outputs, zeroed
@@ -233,25 +191,6 @@ def summarise(target: np.ndarray, predicted: np.ndarray, measured: np.ndarray,
 
 # ---------------------------------------------------------------- the stage
 @dataclass
-class RandomTargets:
-    """``n`` random targets the model can reach (its image of uniform random pressures)."""
-
-    n: int
-    seed: int = 0
-
-
-@dataclass
-class GridTargets:
-    """A grid of ``n_side`` x ``n_side`` targets over a plane (xy, xz, yz) of the model's
-    workspace at ``at`` (default: its mean); the unreachable points are dropped."""
-
-    plane: str
-    n_side: int = 7
-    at: float | None = None
-    seed: int = 0
-
-
-@dataclass
 class Validation:
     """What :func:`validate` and :func:`validate_dataset` return."""
 
@@ -296,7 +235,7 @@ def _resolve_targets(targets: Any, model: ModelBase, lo: np.ndarray, hi: np.ndar
 
         T, names = load_targets(targets, model.outputs)
         return T, names, 0, str(targets)
-    from scp.solve.boxlsq import checked_targets
+    from scp.solve.solutions import checked_targets
 
     try:
         T = checked_targets(np.asarray(targets, dtype=float), len(model.outputs))

@@ -148,8 +148,7 @@ def _load(rig: str, calibration: str, model_path: str) -> tuple[Any, Any, Any, A
 
 def _targets(model: Any, lo: Any, hi: Any, target: str | None, targets: str | None,
              random_n: int | None, seed0: int) -> tuple[Any, list[str]]:
-    from scp.targets import load_targets, parse_target
-    from scp.validate import random_reachable_targets
+    from scp.targets import load_targets, parse_target, random_reachable_targets
 
     if target is not None:
         return parse_target(target, model.outputs)[None, :], ["target"]

@@ -98,7 +98,8 @@ def _run(rig: str, calibration: str, model_path: str, output: str, targets: str 
          seed: int | None, mode: str, plan: str | None, plot: bool,
          closest: bool = False, quiet: bool = False) -> dict[str, Any]:
     from scp import console
-    from scp.validate import GridTargets, RandomTargets, validate
+    from scp.targets import GridTargets, RandomTargets
+    from scp.validate import validate
 
     out, yaml_path, png_path = _siblings(output)
     chosen = [x is not None for x in (targets, random_n, grid)]

@@ -21,7 +21,8 @@ import numpy as np
 from scp._stage import make_stage_module
 from scp.errors import InputError
 from scp.models.protocol import ModelBase as Model
-from scp.solve.boxlsq import ACTIVE_NAMES, MODES, BoxLSQ, Solutions
+from scp.solve.boxlsq import BoxLSQ
+from scp.solve.solutions import ACTIVE_NAMES, MODES, Solutions
 
 if TYPE_CHECKING:
     from scp.solve.gauss_newton import GaussNewtonLSQ
@@ -208,7 +209,7 @@ def solve(model: Model, targets: Any, mode: str = "least-norm", *,
     Returns :class:`Solutions` (``.pressures`` (N, n), ``.predicted``, ``.residual``,
     ``.reachable``, ``.active``, KKT residuals)."""
     solver = solver_for(model, p_min, p_max, weights, reach_tol=reach_tol)
-    from scp.solve.boxlsq import checked_targets
+    from scp.solve.solutions import checked_targets
 
     try:
         t = checked_targets(np.asarray(targets, dtype=float), len(model.outputs))

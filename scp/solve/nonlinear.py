@@ -71,7 +71,8 @@ import itertools
 import numpy as np
 
 from scp.models.protocol import ModelBase as Model
-from scp.solve.boxlsq import FREE, LOWER, MODES, UPPER, BoxLSQ, Solutions, checked_targets
+from scp.solve.boxlsq import BoxLSQ
+from scp.solve.solutions import FREE, LOWER, MODES, UPPER, Solutions, checked_targets
 
 N_QUASI_RANDOM = 4      # quasi-random starts of stage 1, besides the centre and the linearisation
 _PRIMES = (2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37, 41, 43, 47, 53, 59, 61, 67, 71, 73, 79,
