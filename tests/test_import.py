@@ -12,11 +12,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from scp.acquire.importer import convert_csv, import_csv, load_import_map, parse_import_map
 from scp.artefacts import read_parquet, sha256_file, write_yaml
 from scp.cli import main as cli_main
 from scp.errors import DataWarning, InputError
 from scp.identify.dataset import load_dataset
-from scp.identify.importer import convert_csv, import_csv, load_import_map, parse_import_map
 from tests.conftest import run_cli as conftest_run_cli
 
 REPO = Path(__file__).resolve().parents[1]

@@ -1,7 +1,7 @@
 """``scp import-csv data.csv --map map.yaml -o dataset.parquet``.
 
 Converts a CSV of measured equilibria into an ``scp.dataset/1`` artefact using a column
-mapping (``scp.import-map/1``; see :mod:`scp.identify.importer`), so identification can run
+mapping (``scp.import-map/1``; see :mod:`scp.acquire.importer`), so identification can run
 on data a lab already has.
 """
 
@@ -29,8 +29,8 @@ def command(csv_file: str, map_file: str, output: str, as_json: bool) -> None:
     from rich.markup import escape
 
     from scp import console
+    from scp.acquire.importer import convert_csv
     from scp.commands import collect_warnings
-    from scp.identify.importer import convert_csv
 
     with collect_warnings() as notes:
         result = convert_csv(csv_file, map_file, output)
