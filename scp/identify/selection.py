@@ -50,6 +50,15 @@ def _uses(name: str, seen: set[str]) -> set[str]:
     return seen
 
 
+def _owners() -> dict[str, str]:
+    """Option name -> the kind declaring it (the first, in registry order)."""
+    owners: dict[str, str] = {}
+    for name in models.kinds():
+        for opt in models.get(name).options:
+            owners.setdefault(opt.name, name)
+    return owners
+
+
 def resolve(kind: str | None, given: dict[str, Any]) -> tuple[str, dict[str, dict[str, Any]]]:
     """The kind to fit (``auto`` included) and the options of every kind it evaluates.
 
@@ -57,19 +66,15 @@ def resolve(kind: str | None, given: dict[str, Any]) -> tuple[str, dict[str, dic
     :data:`scp.models.DEFAULT` (options that ask for nothing, e.g. ``--basis affine``, then
     mean Eq. 5 itself and are dropped). An option of a kind that is not evaluated is an
     error naming both."""
-    owners: dict[str, str] = {}
-    for name in models.kinds():
-        for opt in models.get(name).options:
-            owners.setdefault(opt.name, name)
-    for key in given:
-        if key not in owners:
-            raise InputError(f"option {key!r} is not an option of any model kind "
-                             f"({', '.join(sorted(owners))})")
+    owners = _owners()
+    unknown = sorted(set(given) - set(owners))
+    if unknown:
+        raise InputError(f"option {unknown[0]!r} is not an option of any model kind "
+                         f"({', '.join(sorted(owners))})")
     if kind is None:
         implied = [n for n in models.kinds() if models.get(n).implied_by(given)]
         kind = implied[0] if implied else models.DEFAULT
-        if not implied:
-            given = {}
+        given = given if implied else {}
     if kind not in choices():
         raise InputError(f"kind: {kind!r} is not one of {', '.join(choices())}",
                          argument="kind")
@@ -80,16 +85,16 @@ def resolve(kind: str | None, given: dict[str, Any]) -> tuple[str, dict[str, dic
             raise InputError(f"option '{flag}' is an option of kind {owners[key]}; "
                              f"--kind {kind} does not read it (use --kind {owners[key]} "
                              f"or leave it out)")
-    options: dict[str, dict[str, Any]] = {}
-    for name in evaluated:
-        opts = {}
-        for opt in models.get(name).options:
-            value = given.get(opt.name, opt.default)
-            if opt.name in given and opt.parse is not None:
-                value = opt.parse(value)
-            opts[opt.name] = value
-        options[name] = opts
-    return kind, options
+    return kind, {name: _options(name, given) for name in evaluated}
+
+
+def _options(name: str, given: dict[str, Any]) -> dict[str, Any]:
+    """Kind ``name``'s options: the given ones parsed, the others their defaults."""
+    out = {}
+    for opt in models.get(name).options:
+        value = given.get(opt.name, opt.default)
+        out[opt.name] = opt.parse(value) if opt.name in given and opt.parse else value
+    return out
 
 
 @dataclass
@@ -140,7 +145,7 @@ class FitContext:
         """The candidates of kind ``name`` on these folds, scored (computed once)."""
         if name not in self._shared.cache:
             if name not in self.all_options:  # a kind used by another with defaults
-                self.all_options[name] = {o.name: o.default for o in models.get(name).options}
+                self.all_options[name] = _options(name, {})
             cands = models.get(name).candidates(self.for_kind(name))
             for c in cands:
                 c.scores = cv_scores(self.data.Y, c.cv, self.pos)

@@ -262,11 +262,6 @@ class ResidualGP:
         n = Z.shape[0]
         if n < 1:
             raise InputError(f"{path}: field 'gp.train_inputs' has no rows")
-        big = float(np.max(np.abs(Z)))
-        if big > MAX_TRAIN_INPUT:
-            raise InputError(f"{path}: field 'gp.train_inputs' has the value {big:g}: "
-                             f"training inputs are in length scales of the input range "
-                             f"(at most {MAX_TRAIN_INPUT:g} is representable)")
         alpha = decode_array(doc.get("dual_coefficients"), path, "gp.dual_coefficients",
                              (n, n_outputs))
         packed = decode_array(doc.get("inverse_cholesky"), path, "gp.inverse_cholesky",
@@ -290,6 +285,11 @@ class ResidualGP:
         (checked on four probe vectors, O(n^2)), and the posterior mean at the training
         inputs must be finite."""
         n = self.n_train
+        big = float(np.max(np.abs(self.Z)))
+        if big > MAX_TRAIN_INPUT:
+            raise InputError(f"{path}: field 'gp.train_inputs' has the value {big:g}: "
+                             f"training inputs are in length scales of the input range "
+                             f"(at most {MAX_TRAIN_INPUT:g} is representable)")
         diag = np.diag(self.Linv)
         if np.any(diag <= 0):
             j = int(np.flatnonzero(diag <= 0)[0])
