@@ -353,6 +353,9 @@ def _show_model(c: dict[str, Any]) -> list[Section]:
             for i in c.get("inputs", []))),
         Line.plain("  outputs: " + ", ".join(f"{o['name']} ({o.get('unit')})"
                                              for o in c.get("outputs", [])))]
+    # the kind's own lines (e.g. a physical model's fitted lengths), if it has any
+    out.extend(Line.plain(f"  {line}") for line in
+               getattr(kind, "describe_lines", lambda _c: [])(c))
     if c.get("metrics"):
         out.append(_table("fit", ("output", "fit %", "RMSE", "max", "R^2", "CV RMSE",
                                   "CV fit %"), ("output",),

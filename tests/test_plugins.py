@@ -136,7 +136,9 @@ def test_a_plugin_model_solves_validates_reaches_and_is_described_on_the_simulat
     assert r.returncode == 0, r.stderr
     r = run_cli("describe", model)
     assert r.returncode == 0
-    assert "model kind poly2, 28 coefficients per output" in r.stderr + r.stdout
+    shown = r.stderr + r.stdout
+    assert "model kind poly2, 28 coefficients per output" in shown
+    assert "u = p / scale, scale [500.0, 500.0, 500.0, 500.0, 500.0, 500.0]" in shown
     r = run_cli("solve", "--model", model, "--target", "120,-30,55", "--json")
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["reachable"] is True

@@ -47,8 +47,11 @@ A *model kind* is one module (or an installed plug-in, entry-point group
     ``doc_keys`` lists the top-level fields it reads.
 ``describe(doc: dict) -> dict`` / ``describe_line(contents: dict) -> str``
     What ``scp describe`` shows of the kind (from the file, not a loaded model: describe
-    also reads files that do not load); ``describe_candidate(row: dict) -> str`` one line
-    for the kind's row in the selection table.
+    also reads files that do not load): ``describe`` adds to the JSON contents,
+    ``describe_line`` ends the "model kind" line, and an optional
+    ``describe_lines(contents) -> list[str]`` adds lines of its own (a physical model's
+    fitted segment lengths); ``describe_candidate(row: dict) -> str`` one line for the
+    kind's row in the selection table.
 
 The model object a kind builds is a :class:`ModelBase`: ``predict(P)`` (N, m),
 ``jacobian(P)`` (N, m, n), ``predict_std(P)`` (N, m), ``doc_body()`` (its fields of the
