@@ -24,19 +24,25 @@ import numpy as np
 
 from scp._stage import make_stage_module
 from scp.errors import InputError
-from scp.model import Model
+from scp.models.protocol import ModelBase
 from scp.rig.base import POSE_FIELDS
+from scp.targets import (  # noqa: F401 - the generators validate resolves (and callers import)
+    PLANES,
+    GridTargets,
+    RandomTargets,
+    plane_grid_targets,
+    random_reachable_targets,
+)
 
 __all__ = ["Validation", "RandomTargets", "GridTargets", "validate", "validate_dataset",
            "measure_targets", "summarise", "sigma_coverage", "error_stats",
            "random_reachable_targets", "plane_grid_targets", "check_model_fits_rig",
            "output_pose_index"]
 
-PLANES = {"xy": (0, 1, 2), "xz": (0, 2, 1), "yz": (1, 2, 0)}
 
 
 # ---------------------------------------------------------------- model vs rig
-def output_pose_index(model: Model, source: str = "model") -> list[int]:
+def output_pose_index(model: ModelBase, source: str = "model") -> list[int]:
     """Index into the pose (POSE_FIELDS) of every model output; refuse other outputs."""
     idx = []
     for ch in model.outputs:
@@ -48,7 +54,7 @@ def output_pose_index(model: Model, source: str = "model") -> list[int]:
     return idx
 
 
-def check_model_fits_rig(model: Model, actuators: list[str], p_min: np.ndarray,
+def check_model_fits_rig(model: ModelBase, actuators: list[str], p_min: np.ndarray,
                          p_max: np.ndarray, source: str = "model") -> tuple[np.ndarray, np.ndarray]:
     """The model's inputs must be the rig's actuators, in order; returns the solver bounds:
     the model's, tightened to the rig's configured limits."""
@@ -69,54 +75,6 @@ def check_model_fits_rig(model: Model, actuators: list[str], p_min: np.ndarray,
     return lo, hi
 
 
-# ---------------------------------------------------------------- targets
-def random_reachable_targets(model: Model, lo: np.ndarray, hi: np.ndarray, n: int,
-                             seed: int = 0) -> tuple[np.ndarray, list[str]]:
-    """N targets the model says are reachable: the model's image of uniform random
-    pressures in the box (so each has an exact solution)."""
-    if n < 1:
-        raise InputError(f"random {n}: need at least one target", argument="random")
-    rng = np.random.default_rng(seed)
-    P = rng.uniform(lo, hi, size=(n, len(lo)))
-    return model.predict(P), [f"r{i + 1}" for i in range(n)]
-
-
-def plane_grid_targets(model: Model, lo: np.ndarray, hi: np.ndarray, plane: str,
-                       n_side: int, at: float | None, solver: Any,
-                       seed: int = 0) -> tuple[np.ndarray, list[str], int]:
-    """A grid of targets over a plane of the model's workspace, reachable ones only.
-
-    The grid spans the workspace's extent in the plane's two coordinates; the third is
-    fixed at ``at`` (default: the workspace's mean). Returns targets, names and the number
-    of grid points dropped as unreachable."""
-    if plane not in PLANES:
-        raise InputError(f"grid {plane!r}: plane must be one of {', '.join(PLANES)}",
-                         argument="grid")
-    names = [ch.name for ch in model.outputs]
-    if names[:3] != ["x", "y", "z"]:
-        raise InputError("grid needs a model whose outputs are x, y, z", argument="grid")
-    if n_side < 2:
-        raise InputError(f"grid_size {n_side}: need at least 2 points per side",
-                         argument="grid_size")
-    a, b, c = PLANES[plane]
-    rng = np.random.default_rng(seed)
-    cloud = model.predict(rng.uniform(lo, hi, size=(4000, len(lo))))
-    ga = np.linspace(cloud[:, a].min(), cloud[:, a].max(), n_side)
-    gb = np.linspace(cloud[:, b].min(), cloud[:, b].max(), n_side)
-    A, B = np.meshgrid(ga, gb, indexing="ij")
-    T = np.zeros((A.size, 3))
-    T[:, a], T[:, b] = A.ravel(), B.ravel()
-    T[:, c] = float(cloud[:, c].mean()) if at is None else float(at)
-    sol = solver.solve(T)
-    keep = sol.reachable
-    T = T[keep]
-    if len(T) == 0:
-        raise InputError(f"grid {plane}: no reachable grid point (try another at)",
-                         argument=("grid", "at"))
-    return T, [f"g{i + 1}" for i in range(len(T))], int((~keep).sum())
-
-
-# ---------------------------------------------------------------- the run
 @dataclass
 class TargetResult:
     measured: np.ndarray | None     # tip pose values of the model outputs, zeroed
@@ -151,8 +109,8 @@ def measure_targets(rig: Any, zero: Callable[[np.ndarray], np.ndarray], settle: 
 
 # ---------------------------------------------------------------- summaries
 def error_stats(err: np.ndarray, axis_names: list[str]) -> dict[str, Any]:
-    """mean, RMS, 95th percentile and max of |error| per axis and in 3-D, and the share of
-    targets within 1 (output unit) in 3-D."""
+    """mean, median, RMS, 95th percentile and max of |error| per axis and in 3-D, and the
+    share of targets within 1 (output unit) in 3-D."""
     out: dict[str, Any] = {"count": int(len(err))}
     if len(err) == 0:
         return out
@@ -161,7 +119,8 @@ def error_stats(err: np.ndarray, axis_names: list[str]) -> dict[str, Any]:
 
     def stats(v: np.ndarray) -> dict[str, float]:
         a = np.abs(v)
-        return {"mean": float(a.mean()), "rms": float(np.sqrt(np.mean(v * v))),
+        return {"mean": float(a.mean()), "median": float(np.median(a)),
+                "rms": float(np.sqrt(np.mean(v * v))),
                 "p95": float(np.percentile(a, 95)), "max": float(a.max())}
 
     out["per_axis"] = {n: stats(err[:, j]) for j, n in enumerate(axis_names)}
@@ -232,25 +191,6 @@ def summarise(target: np.ndarray, predicted: np.ndarray, measured: np.ndarray,
 
 # ---------------------------------------------------------------- the stage
 @dataclass
-class RandomTargets:
-    """``n`` random targets the model can reach (its image of uniform random pressures)."""
-
-    n: int
-    seed: int = 0
-
-
-@dataclass
-class GridTargets:
-    """A grid of ``n_side`` x ``n_side`` targets over a plane (xy, xz, yz) of the model's
-    workspace at ``at`` (default: its mean); the unreachable points are dropped."""
-
-    plane: str
-    n_side: int = 7
-    at: float | None = None
-    seed: int = 0
-
-
-@dataclass
 class Validation:
     """What :func:`validate` and :func:`validate_dataset` return."""
 
@@ -280,7 +220,7 @@ def _path(obj: Any) -> Any:
     return getattr(obj, "path", obj)
 
 
-def _resolve_targets(targets: Any, model: Model, lo: np.ndarray, hi: np.ndarray,
+def _resolve_targets(targets: Any, model: ModelBase, lo: np.ndarray, hi: np.ndarray,
                      solver: Any) -> tuple[np.ndarray, list[str], int, str]:
     """(targets, names, grid points dropped, description) of any accepted ``targets``."""
     if isinstance(targets, RandomTargets):
@@ -295,7 +235,7 @@ def _resolve_targets(targets: Any, model: Model, lo: np.ndarray, hi: np.ndarray,
 
         T, names = load_targets(targets, model.outputs)
         return T, names, 0, str(targets)
-    from scp.solve.boxlsq import checked_targets
+    from scp.solve.solutions import checked_targets
 
     try:
         T = checked_targets(np.asarray(targets, dtype=float), len(model.outputs))
@@ -304,7 +244,7 @@ def _resolve_targets(targets: Any, model: Model, lo: np.ndarray, hi: np.ndarray,
     return T, [f"t{i + 1}" for i in range(len(T))], 0, "array"
 
 
-def validate(rig: Any, calibration: Any, model: Model | str | os.PathLike, targets: Any, *,
+def validate(rig: Any, calibration: Any, model: ModelBase | str | os.PathLike, targets: Any, *,
              mode: str = "least-norm", plan: Any = None, seed: int | None = None,
              progress: Callable[[int, int, str], None] | None = None,
              solve_progress: Callable[[int, int, str], None] | None = None,
@@ -314,7 +254,7 @@ def validate(rig: Any, calibration: Any, model: Model | str | os.PathLike, targe
 
     ``rig``: an open GuardedRig or a rig config (or its path; opened here after every check,
     ``seed`` seeding a simulator). ``calibration``: a Calibration or its path. ``model``: a
-    Model or its path. ``targets``: an (N, m) array of the model's outputs, a targets file
+    ModelBase or its path. ``targets``: an (N, m) array of the model's outputs, a targets file
     (YAML, CSV, Parquet), :class:`RandomTargets` or :class:`GridTargets`. ``plan``: take the
     settling thresholds from this sweep plan (a Plan or its path). A target the model
     cannot reach is reported and not commanded, unless ``closest``: then it is measured at
@@ -333,8 +273,8 @@ def validate(rig: Any, calibration: Any, model: Model | str | os.PathLike, targe
     cfg = cfg if isinstance(cfg, RigConfig) else load_rig_config(cfg)
     cal = calibration if isinstance(calibration, Calibration) else Calibration.load(calibration)
     cal.check_rig(cfg)
-    model_path = _path(model) if not isinstance(model, Model) else None
-    model = model if isinstance(model, Model) else load_model(model)
+    model_path = _path(model) if not isinstance(model, ModelBase) else None
+    model = model if isinstance(model, ModelBase) else load_model(model)
     where = str(model_path) if model_path is not None else "model"
     out_idx = output_pose_index(model, where)
     lo, hi = check_model_fits_rig(model, cfg.actuators, cfg.p_min, cfg.p_max, where)
@@ -356,10 +296,7 @@ def validate(rig: Any, calibration: Any, model: Model | str | os.PathLike, targe
     tip_only = None if settle.sensors == "all" else np.array([len(cfg.sensors) - 1])
     settle = resolve_settle(settle, cal.std, cal.rate_hz, tip_only)
     overrides: dict[str, Any] = {}
-    if seed is not None:
-        if cfg.kind != "sim":
-            raise InputError(f"seed applies to the sim rig only; {cfg.path} is kind "
-                             f"{cfg.kind!r}", argument="seed")
+    if seed is not None:  # open_rig refuses it for a rig kind without a seed
         overrides["seed"] = int(seed)
 
     wall0 = time.perf_counter()
@@ -403,7 +340,7 @@ def validate(rig: Any, calibration: Any, model: Model | str | os.PathLike, targe
     return Validation(frame, summary, made_from, report)
 
 
-def _rig_frame(model: Model, sol: Any, T: np.ndarray, names: list[str],
+def _rig_frame(model: ModelBase, sol: Any, T: np.ndarray, names: list[str],
                results: list[TargetResult]) -> tuple[Any, np.ndarray, np.ndarray | None,
                                                      np.ndarray]:
     """The per-target table (scp.validation/1) and the measured, truth and settled arrays."""
@@ -434,16 +371,16 @@ def _rig_frame(model: Model, sol: Any, T: np.ndarray, names: list[str],
     return pd.DataFrame(cols), measured, truth, settled
 
 
-def validate_dataset(model: Model | str | os.PathLike, dataset: str | os.PathLike
+def validate_dataset(model: ModelBase | str | os.PathLike, dataset: str | os.PathLike
                      ) -> Validation:
-    """Model-only validation on a (held-out) dataset: the model's prediction at each measured
+    """ModelBase-only validation on a (held-out) dataset: the model's prediction at each measured
     configuration against the measured pose; no rig."""
     from scp.artefacts import read_parquet
     from scp.identify.affine import point_errors, predict_dataset
     from scp.model import load_model
 
-    model_path = _path(model) if not isinstance(model, Model) else None
-    model = model if isinstance(model, Model) else load_model(model)
+    model_path = _path(model) if not isinstance(model, ModelBase) else None
+    model = model if isinstance(model, ModelBase) else load_model(model)
     frame, _ = read_parquet(dataset, "dataset")
     if "n_kept" in frame.columns:
         frame = frame.loc[frame["n_kept"].to_numpy() > 0]

@@ -20,8 +20,9 @@ import numpy as np
 
 from scp._stage import make_stage_module
 from scp.errors import InputError
-from scp.model import Model
-from scp.solve.boxlsq import ACTIVE_NAMES, MODES, BoxLSQ, Solutions
+from scp.models.protocol import ModelBase as Model
+from scp.solve.boxlsq import BoxLSQ
+from scp.solve.solutions import ACTIVE_NAMES, MODES, Solutions
 
 if TYPE_CHECKING:
     from scp.solve.gauss_newton import GaussNewtonLSQ
@@ -104,8 +105,8 @@ def solver_for(model: Model, p_min: dict[str, float] | None = None,
             w[j] = weights[ch.name]
     if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
         raise InputError("model inputs need finite min and max bounds to be solved")
-    if model.is_affine:
-        return BoxLSQ(model.gain, model.offset, lo, hi, w, reach_tol)
+    if model.is_affine:   # Eq. 5 itself (the model's affine_part): the exact QP solver
+        return BoxLSQ(*model.affine_part(), lo, hi, w, reach_tol)
     from scp.solve.gauss_newton import GaussNewtonLSQ
 
     return GaussNewtonLSQ(model, lo, hi, w, reach_tol)
@@ -208,7 +209,7 @@ def solve(model: Model, targets: Any, mode: str = "least-norm", *,
     Returns :class:`Solutions` (``.pressures`` (N, n), ``.predicted``, ``.residual``,
     ``.reachable``, ``.active``, KKT residuals)."""
     solver = solver_for(model, p_min, p_max, weights, reach_tol=reach_tol)
-    from scp.solve.boxlsq import checked_targets
+    from scp.solve.solutions import checked_targets
 
     try:
         t = checked_targets(np.asarray(targets, dtype=float), len(model.outputs))
