@@ -236,8 +236,9 @@ def test_numpy_and_python_reals_are_accepted():
         rig.command([np.float32(1.5), np.int64(2), 3, 4.0, np.uint8(5), np.float64(6)])
         np.testing.assert_array_equal(rig.inner.setpoint, [1.5, 2, 3, 4, 5, 6])
         rig.command(np.arange(6, dtype=np.int16))
-        rig.command(np.array([1.0, 2, 3, 4, 5, 6], dtype=object))
-        assert rig.commands_sent == 3
+        assert rig.commands_sent == 2
+        with pytest.raises(SafetyError, match="dtype object"):  # issue 20: plain arrays only
+            rig.command(np.array([1.0, 2, 3, 4, 5, 6], dtype=object))
 
 
 @pytest.mark.parametrize("exc", [RuntimeError("wire"), OSError("sendto"), KeyboardInterrupt(),
@@ -256,3 +257,96 @@ def test_every_exception_on_the_command_path_vents(exc):
     assert rig.inner.vents == 1
     np.testing.assert_array_equal(sim.setpoint, np.zeros(6))
     assert rig.commands_sent == 0
+
+
+# ---------------------------------------------------------------- issue 20, part 3: array kinds
+class _Sub(np.ndarray):
+    """An ndarray subclass (it could override comparisons, ufuncs or conversion)."""
+
+
+_VALUE = st.one_of(st.floats(-1e6, 1e6), st.sampled_from([0.0, 500.0, 600.0, 1e5, -1.0]),
+                   st.sampled_from([float("nan"), float("inf"), -float("inf")]))
+_REFUSED_KINDS = ["masked", "object-array", "subclass", "matrix", "complex", "bool",
+                  "str", "2-d", "nested-list", "wrong-length"]
+
+
+def _shaped(kind: str, values: list[float], mask: list[bool]):
+    """``values`` (6 of them) dressed as a command of the given kind."""
+    if kind == "list":
+        return list(values)
+    if kind == "tuple":
+        return tuple(values)
+    if kind in ("float64", "float32", "int64"):
+        return np.array(values).astype(kind) if kind != "int64" else \
+            np.nan_to_num(np.array(values), posinf=1e6, neginf=-1e6).astype(np.int64)
+    if kind == "masked":
+        return np.ma.array(values, mask=mask)
+    if kind == "object-array":
+        return np.array(values, dtype=object)
+    if kind == "subclass":
+        return np.array(values).view(_Sub)
+    if kind == "matrix":
+        return np.asmatrix(values)
+    if kind == "complex":
+        return np.array(values, dtype=complex)
+    if kind == "bool":
+        return np.array(values, dtype=bool)
+    if kind == "str":
+        return np.array([str(v) for v in values])
+    if kind == "2-d":
+        return np.array([values])
+    if kind == "nested-list":
+        return [[v] for v in values]
+    if kind == "wrong-length":
+        return list(values) + [0.0]
+    raise AssertionError(kind)
+
+
+@settings(max_examples=300, deadline=None)
+@given(values=st.lists(_VALUE, min_size=6, max_size=6),
+       mask=st.lists(st.booleans(), min_size=6, max_size=6),
+       kind=st.sampled_from(["list", "tuple", "float64", "float32", "int64", *_REFUSED_KINDS]))
+def test_nothing_outside_the_limits_ever_reaches_the_rig_backend(values, mask, kind):
+    """Before (issue 20): ``np.ma.array([600, 0, 0, 0, 0, 0], mask=[1, 0, 0, 0, 0, 0])`` passed
+    the guard (the comparison skips masked entries) and the simulator was set to 600 kPa.
+    Whatever the command, the backend only ever gets a plain finite float64 vector of six
+    values within the limits, and exactly the values checked; masked arrays, object arrays,
+    subclasses, complex, bool, string, 2-D and nested commands are refused whatever they hold."""
+    with open_rig(SIM_YAML) as rig:
+        sim = rig.inner
+        sent: list = []
+        real_command = sim.command
+
+        def recording(p):
+            sent.append(p)
+            real_command(p)
+
+        sim.command = recording
+        command = _shaped(kind, values, mask)
+        try:
+            rig.command(command)
+            accepted = True
+        except SafetyError as e:
+            assert str(e).startswith("refused pressure command")
+            accepted = False
+        for p in sent:
+            assert type(p) is np.ndarray and p.dtype == np.float64 and p.shape == (6,)
+            assert np.all(np.isfinite(p)) and np.all(p >= rig.p_min) and np.all(p <= rig.p_max)
+        if kind in _REFUSED_KINDS:
+            assert not accepted
+        if accepted:
+            np.testing.assert_array_equal(sent[0], np.asarray(command, dtype=float))
+            np.testing.assert_array_equal(sim.setpoint, np.asarray(command, dtype=float))
+        else:
+            assert all(not p.any() for p in sent)  # only the vent went out
+            np.testing.assert_array_equal(sim.setpoint, np.zeros(6))
+
+
+def test_the_masked_array_of_the_report_is_refused():
+    with open_rig(SIM_YAML) as rig:
+        with pytest.raises(SafetyError, match="MaskedArray"):
+            rig.command(np.ma.array([600, 0, 0, 0, 0, 0], mask=[1, 0, 0, 0, 0, 0]))
+        with pytest.raises(SafetyError, match="MaskedArray"):
+            rig.command(np.ma.array([100, 0, 0, 0, 0, 0], mask=False))
+        np.testing.assert_array_equal(rig.inner.setpoint, np.zeros(6))
+        assert rig.commands_sent == 0

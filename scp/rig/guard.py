@@ -19,8 +19,6 @@ import numpy as np
 from scp.errors import InputError, RigFault, SafetyError
 from scp.rig.base import GroundTruth, Rig, Samples, ground_truth
 
-_REAL_TYPES = (int, float, np.integer, np.floating)
-
 
 def _short(value: Any, limit: int = 60) -> str:
     try:
@@ -31,41 +29,49 @@ def _short(value: Any, limit: int = 60) -> str:
 
 
 def _as_pressures(value: Any, n: int) -> np.ndarray:
-    """One float per actuator from a list/tuple/1-D array of real numbers, or SafetyError."""
+    """A fresh plain float64 vector of ``n`` values from a list/tuple of real numbers or a
+    plain 1-D integer/float ndarray, or SafetyError.
+
+    ndarray subclasses (a masked array, whose masked entries a comparison skips while the
+    backend still reads their data; ``np.matrix``; anything with its own ufuncs) and object
+    arrays are refused, not converted: what is checked is exactly what the rig is sent."""
     if isinstance(value, np.ndarray):
+        if type(value) is not np.ndarray:
+            raise SafetyError(f"refused pressure command: a {type(value).__name__} is not a "
+                              f"plain array of {n} numbers")
         if value.ndim != 1:
             raise SafetyError(f"refused pressure command of shape {value.shape}: "
                               f"need {n} values")
-        if value.dtype.kind in "iuf":
-            items: list[Any] | None = None
-            arr = value.astype(float)
-        elif value.dtype.kind == "O":
-            items = list(value)
-        else:
+        if value.dtype.kind not in "iuf":
             raise SafetyError(f"refused pressure command {_short(value)}: "
-                              f"not numbers (dtype {value.dtype})")
+                              f"not a number array (dtype {value.dtype})")
+        arr = np.array(value, dtype=np.float64, subok=False)
     elif isinstance(value, (list, tuple)):
         items = list(value)
-    else:
-        raise SafetyError(f"refused pressure command {_short(value)}: "
-                          f"need a list of {n} numbers")
-    if items is not None:
         if len(items) != n:
             raise SafetyError(f"refused pressure command of {len(items)} values: need {n}")
-        out = np.empty(n)
+        arr = np.empty(n, dtype=np.float64)
         for i, v in enumerate(items):
-            if isinstance(v, (bool, np.bool_)) or not isinstance(v, _REAL_TYPES):
+            if not _is_real(v):
                 raise SafetyError(f"refused pressure command: value {i + 1} is "
                                   f"{_short(v)}, not a number")
             try:
-                out[i] = float(v)
+                arr[i] = float(v)
             except (OverflowError, ValueError, TypeError):
                 raise SafetyError(f"refused pressure command: value {i + 1} "
                                   f"({_short(v)}) is too large for a pressure") from None
-        arr = out
+    else:
+        raise SafetyError(f"refused pressure command {_short(value)}: "
+                          f"need a list of {n} numbers")
     if arr.shape != (n,):
         raise SafetyError(f"refused pressure command of shape {arr.shape}: need {n} values")
     return arr
+
+
+def _is_real(v: Any) -> bool:
+    """A Python int (not bool) or float, or a numpy integer or float scalar; not a subclass
+    of int or float with its own conversions (bool, an IntEnum, a float that is not one)."""
+    return type(v) in (int, float) or isinstance(v, (np.integer, np.floating))
 
 
 class Terminated(RigFault):
@@ -136,10 +142,11 @@ class GuardedRig:
     def check(self, pressures_kpa: Any) -> np.ndarray:
         """Return the command as a float array, or raise SafetyError. Sends nothing.
 
-        A command is a list, tuple or 1-D array of exactly one real number per actuator:
-        Python ``int`` (not ``bool``) or ``float``, or a numpy integer or float. Anything
-        else (booleans, strings, nested lists, complex numbers, ints too large for a float)
-        is refused, never converted.
+        A command is a list or tuple of exactly one real number per actuator (Python ``int``,
+        not ``bool``, or ``float``, or a numpy integer or float scalar), or a plain 1-D
+        integer or float ndarray of that length. Anything else (booleans, strings, nested
+        lists, complex numbers, ints too large for a float, object arrays, masked arrays and
+        other ndarray subclasses) is refused, never converted.
         """
         n = len(self.actuators)
         p = _as_pressures(pressures_kpa, n)
