@@ -1,5 +1,10 @@
 """Output for people (rich, on stderr) and for scripts (JSON, on stdout).
 
+A command's result goes to stdout: JSON, or, when the report IS the result (``scp
+describe``, ``scp solve`` without ``-o``, ``scp sweep --dry-run``), the report itself
+(:func:`report_console`), so ``scp describe X | grep`` works. Everything about the run
+(progress, "wrote X", warnings, errors) goes to stderr (:func:`console`).
+
 rich is imported on first use. Progress bars are turned off when stderr is not a
 terminal, so logs and CI output stay clean.
 """
@@ -31,6 +36,19 @@ def console() -> Any:
             con = Console(stderr=True, highlight=False, soft_wrap=True, width=200)
         _console = con
     return _console
+
+
+def report_console() -> Any:
+    """A rich Console writing to stdout, for a report that is the command's result.
+
+    Made afresh on each call (it follows ``sys.stdout`` as it is now); when stdout is not a
+    terminal nothing is word-wrapped, as :func:`console` does for stderr."""
+    from rich.console import Console
+
+    con = Console(file=sys.stdout, highlight=False)
+    if not con.is_terminal:
+        con = Console(file=sys.stdout, highlight=False, soft_wrap=True, width=200)
+    return con
 
 
 def info(message: str) -> None:

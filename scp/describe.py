@@ -9,7 +9,9 @@ plain dict:
   ``status``: ``ok`` (the file is there and hashes the same), ``changed`` (it is there
   and hashes differently: the artefact was made from another version of it) or
   ``missing``. A relative recorded path is looked up from the working directory, then
-  beside the artefact (the artefacts of one pipeline sit in one folder);
+  beside the artefact (the artefacts of one pipeline sit in one folder). A ``made_from``
+  that is not such a mapping, or an entry without a path and a sha256, is ``malformed``
+  (with ``problem``, a line naming the field);
 * ``contents``: a kind-specific summary: a model's kind, basis, inputs with bounds,
   outputs, fit metrics, cross-validation, basis selection and transfer functions; a
   calibration's per-sensor noise and drift; a dataset's configurations, trials, drops
@@ -32,23 +34,34 @@ __all__ = ["describe", "check_provenance", "sections", "Line", "Table", "Section
 
 
 def check_provenance(made_from: Any, artefact: str | Path) -> list[dict[str, Any]]:
-    """``[{role, path, sha256, status, checked}]`` for a ``made_from`` mapping."""
+    """``[{role, path, sha256, status, checked}]`` for a ``made_from`` mapping.
+
+    No ``made_from`` at all (a hand-written file) is no entry. A ``made_from`` that is not a
+    mapping, or an entry that is not ``{path: non-empty text, sha256: 64 hex digits}``, is
+    one entry of status ``malformed`` with ``problem``: a line naming the field."""
     from scp.artefacts import sha256_file
 
-    out: list[dict[str, Any]] = []
+    if made_from is None:
+        return []
     if not isinstance(made_from, dict):
-        return out
+        return [{"role": None, "path": None, "sha256": None, "status": "malformed",
+                 "checked": None, "problem": f"made_from is {_what(made_from)}, not a mapping "
+                                             "of role: {path, sha256}"}]
+    out: list[dict[str, Any]] = []
     here = Path(artefact).parent
     for role, src in made_from.items():
-        src = src if isinstance(src, dict) else {}
-        rec = str(src.get("path", ""))
-        want = src.get("sha256")
+        problem = _entry_problem(role, src)
+        if problem is not None:
+            out.append({"role": str(role), "path": None, "sha256": None,
+                        "status": "malformed", "checked": None, "problem": problem})
+            continue
+        rec, want = src["path"], src["sha256"]
         entry: dict[str, Any] = {"role": str(role), "path": rec, "sha256": want,
                                  "status": "missing", "checked": None}
         p = Path(rec)
         candidates = [p] if p.is_absolute() else [p, here / p, here / p.name]
         for cand in candidates:
-            if rec and cand.is_file():
+            if cand.is_file():
                 got = sha256_file(cand)
                 entry["checked"] = str(cand)
                 entry["status"] = "ok" if got == want else "changed"
@@ -56,6 +69,34 @@ def check_provenance(made_from: Any, artefact: str | Path) -> list[dict[str, Any
                     break
         out.append(entry)
     return out
+
+
+def _what(value: Any) -> str:
+    """``a str ('2026-01-01')``: a value's type and a short repr, for a problem line."""
+    text = " ".join(repr(value).split())
+    text = text if len(text) <= 40 else text[:37] + "..."
+    return f"{'a' if type(value).__name__[0] not in 'aeiou' else 'an'} " \
+           f"{type(value).__name__} ({text})"
+
+
+def _entry_problem(role: Any, src: Any) -> str | None:
+    """What is wrong with one ``made_from`` entry, naming the field, or None."""
+    import re
+
+    if not isinstance(role, str) or not role:
+        return f"made_from has a role {_what(role)} that is not a name"
+    if not isinstance(src, dict):
+        return f"made_from.{role} is {_what(src)}, not {{path, sha256}}"
+    path, sha = src.get("path"), src.get("sha256")
+    if "path" not in src:
+        return f"made_from.{role}.path is missing"
+    if not isinstance(path, str) or not path or "\0" in path:
+        return f"made_from.{role}.path is {_what(path)}, not a file path"
+    if "sha256" not in src:
+        return f"made_from.{role}.sha256 is missing"
+    if not isinstance(sha, str) or re.fullmatch("[0-9a-f]{64}", sha) is None:
+        return f"made_from.{role}.sha256 is {_what(sha)}, not 64 hex digits"
+    return None
 
 
 def describe(path: str | Path) -> dict[str, Any]:
@@ -264,7 +305,8 @@ def _dataset(path: Path, meta: dict[str, Any]) -> dict[str, Any]:
 @dataclass(frozen=True)
 class Line:
     """One line of the description: text segments, each with a style name or None
-    (``path``, the three provenance statuses ``ok``/``changed``/``missing``, ``warning``);
+    (``path``, the provenance statuses ``ok``/``changed``/``missing``/``malformed``,
+    ``warning``);
     the renderer decides what a style looks like."""
 
     parts: tuple[tuple[str, str | None], ...]
@@ -307,6 +349,9 @@ def sections(info: dict[str, Any]) -> list[Section]:
                                  f"created {info.get('created')})", None)))]
     for src in info["provenance"]:
         st = src["status"]
+        if st == "malformed":
+            out.append(Line((("  ", None), ("malformed:", st), (f" {src['problem']}", None))))
+            continue
         where = "" if src["checked"] in (None, src["path"]) else f" (checked {src['checked']})"
         out.append(Line(((f"  made from {src['role']}: {src['path']} sha256 "
                           f"{str(src['sha256'])[:12]} ", None), (st, st), (where, None))))

@@ -42,7 +42,7 @@ def test_describe_reports_schema_and_provenance_of_yaml_and_parquet(tmp_path):
     info = json.loads(scp("describe", p, "--json").stdout)
     assert info["rows"] == 3 and info["columns"] == ["p1_kpa"]
     r = scp("describe", p)
-    assert "scp.dataset/1" in r.stderr and "3 rows" in r.stderr
+    assert "scp.dataset/1" in r.stdout and "3 rows" in r.stdout and r.stderr == ""
 
 
 def test_describe_refuses_files_that_are_not_artefacts(tmp_path):

@@ -144,11 +144,11 @@ def test_a_misspelt_required_key_is_missing_with_the_near_miss(tmp_path):
     assert "field 'gain' is missing (found 'gian'" in r.stderr
 
 
-def test_nothing_wraps_when_stderr_is_piped():
+def test_nothing_wraps_when_the_report_is_piped():
     r = scp("describe", ASL)
     assert r.returncode == 0
-    assert max(len(line) for line in r.stderr.splitlines()) > 100
-    assert "columns:" in r.stderr and "configurations" in r.stderr
+    assert max(len(line) for line in r.stdout.splitlines()) > 100
+    assert "columns:" in r.stdout and "configurations" in r.stdout
 
 
 def test_plain_progress_lines_carry_counts_and_eta():

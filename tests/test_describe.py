@@ -49,7 +49,7 @@ def test_model_shows_kind_bounds_metrics_and_cv(arts):
     m = c["metrics"][out]
     assert 0 < m["fit_percent"] <= 100 and m["cv_rmse"] >= m["rmse"] > 0
     r = scp("describe", arts / "model.yaml")
-    assert "fit %" in r.stderr and "CV RMSE" in r.stderr and "model kind affine" in r.stderr
+    assert "fit %" in r.stdout and "CV RMSE" in r.stdout and "model kind affine" in r.stdout
 
 
 def test_calibration_shows_noise_and_drift_per_sensor(arts):

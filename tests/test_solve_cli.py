@@ -41,11 +41,13 @@ def test_one_target_json_has_the_documented_keys_and_reproduces_the_target():
                                atol=1e-6)
 
 
-def test_table_output_goes_to_stderr_and_names_the_inputs():
+def test_table_output_goes_to_stdout_and_names_the_inputs():
+    """The solution is the command's result: stdout (issue 20; it was on stderr, so
+    ``scp solve ... | grep p1`` found nothing). Nothing on stderr."""
     r = scp("solve", "--model", MODEL, "--target", "30,20,-25")
     assert r.returncode == 0
-    assert r.stdout == ""
-    assert "p1" in r.stderr and "residual" in r.stderr
+    assert r.stderr == ""
+    assert "p1" in r.stdout and "residual" in r.stdout
 
 
 def test_unreachable_target_reports_closest_point_and_strict_exits_3():
@@ -54,7 +56,7 @@ def test_unreachable_target_reports_closest_point_and_strict_exits_3():
     out = json.loads(r.stdout)
     assert out["reachable"] is False and out["residual_mm"] > 1
     r = scp("solve", "--model", MODEL, "--target", "400,0,0")
-    assert "unreachable" in r.stderr and "closest reachable point" in r.stderr
+    assert "unreachable" in r.stdout and "closest reachable point" in r.stdout
     r = scp("solve", "--model", MODEL, "--target", "400,0,0", "--strict")
     assert r.returncode == 3
     assert "unreachable" in r.stderr

@@ -285,7 +285,8 @@ def test_cli_dry_run_reports_passes_trials_and_rig_time(tmp_path, cal):
     assert s["estimated_rig_time_s"] > 33 * 0.7
     assert not (tmp_path / "ds.parquet.journal").exists()
     p = scp(*sweep_args(cal, extra=["--dry-run"]), cwd=tmp_path, check=0)
-    assert "passes" in p.stderr and "estimated rig time" in p.stderr
+    assert "passes" in p.stdout and "estimated rig time" in p.stdout  # the result: stdout
+    assert "estimated rig time" not in p.stderr
 
 
 def test_cli_plan_beyond_limits_is_refused_before_anything_moves(tmp_path, cal):

@@ -64,7 +64,8 @@ def _print_one(model, rec: dict, target: np.ndarray) -> None:
         closest = ", ".join(f"{k}={v:.3f}" for k, v in rec["predicted"].items())
         out.append(f"unreachable: the closest reachable point is ({closest}), "
                    f"{rec['residual_mm']:.3f} mm from the target")
-    sys.stderr.write("\n".join(out) + "\n")
+    sys.stdout.write("\n".join(out) + "\n")  # the solution is the result: stdout
+    sys.stdout.flush()
 
 
 EPILOG = """\b
@@ -229,9 +230,9 @@ def _solve_many(model, solver, targets_path: str, mode: str, tol: float, output:
     elif sep is not None:
         _write_rows(model, sol, names, sep)
     else:
-        from scp.console import console
+        from scp.console import report_console
 
-        con = console()
+        con = report_console()  # the solutions are the result: stdout (progress: stderr)
         con.print(f"solved {len(T)} targets ({mode}): {len(T) - n_unreach} reachable, "
                   f"{n_unreach} unreachable (max residual {summary['max_residual_mm']:.3g} mm)"
                   + (f", {n_extrap} extrapolating" if n_extrap else "")

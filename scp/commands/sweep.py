@@ -72,7 +72,7 @@ def _dry_run(rig: str, calibration: str | None, plan: str, output: str, resume: 
     tab.add_row("estimated rig time", format_duration(summary["estimated_rig_time_s"]))
     if setup.settle.derivative_window_s is not None:
         tab.add_row("speed regression window", f"{setup.settle.derivative_window_s:g} s")
-    con = console.console()
+    con = console.report_console()  # the schedule is --dry-run's result: stdout
     con.print(tab)
     show = min(len(passes), 5)
     for k in range(show):
