@@ -13,6 +13,8 @@ import sys
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from scp.cli import COMMANDS
 from tests.conftest import run_cli
@@ -117,6 +119,39 @@ def test_solve_format_prints_one_row_per_target_on_stdout(fmt, sep):
     assert len(one.stdout.strip().splitlines()) == 2
     assert cli("solve", "--model", AFFINE, "--target", "1,2,3", "--format", fmt,
                "--json").returncode == 2
+
+
+_FORMULA = ("=", "+", "-", "@", "\t", "\r")
+
+
+@settings(max_examples=80, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(names=st.lists(st.text(st.characters(blacklist_categories=("Cs",)), max_size=12)
+                      | st.sampled_from(["=1+2", "+cmd|' /C calc'!A0", "-2", "@SUM(A1)",
+                                         "a,b", 'say "hi"', "two\nlines", "cr\rlf\n",
+                                         "\tx", "x\ty", ""]),
+                      min_size=1, max_size=4),
+       fmt=st.sampled_from(["csv", "tsv"]))
+def test_solve_format_quotes_any_name_and_neutralises_formulas(tmp_path, names, fmt):
+    """Before (issue 20): a name with a newline was written raw (the row split), a comma became
+    ``_`` and a leading ``=`` passed (spreadsheet formula injection). Now every name survives
+    csv.reader, with a ``'`` before one that starts like a formula."""
+    import csv
+    import io
+
+    import pandas as pd
+
+    targets = tmp_path / "t.parquet"
+    pd.DataFrame({"name": names, "x_mm": [30.0] * len(names), "y_mm": [20.0] * len(names),
+                  "z_mm": [-25.0] * len(names)}).to_parquet(targets)
+    r = cli("solve", "--model", AFFINE, "--targets", targets, "--format", fmt)
+    assert r.returncode == 0 and r.stderr == "", r.stderr
+    rows = list(csv.reader(io.StringIO(r.stdout, newline=""),
+                           delimiter={"csv": ",", "tsv": "\t"}[fmt]))
+    assert len(rows) == 1 + len(names) and all(len(row) == len(rows[0]) for row in rows)
+    assert [row[0] for row in rows[1:]] == [("'" + n) if n.startswith(_FORMULA) else n
+                                            for n in names]
+    assert all(not row[0].startswith(_FORMULA) for row in rows[1:])
 
 
 def test_targets_must_be_targets_not_a_dataset():

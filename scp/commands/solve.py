@@ -78,15 +78,28 @@ Examples:
 """
 
 
+#: how a cell a spreadsheet would run as a formula starts (OWASP, "CSV injection")
+FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
+
+
+def spreadsheet_safe(text: str) -> str:
+    """``text`` with a leading ``'`` when a spreadsheet would read it as a formula."""
+    return "'" + text if text.startswith(FORMULA_START) else text
+
+
 def _write_rows(model, sol, names: list[str], sep: str) -> None:
-    """One row per target on stdout: name, the pressures, residual, reachable."""
-    head = ["name", *[ch.column for ch in model.inputs], "residual_mm", "reachable"]
-    lines = [sep.join(head)]
+    """One row per target on stdout: name, the pressures, residual, reachable.
+
+    Quoted per RFC 4180 by the csv module (a name with the separator, a quote or a line
+    break is one quoted field), lines ending in ``\n``; a name that starts like a formula
+    gets a leading ``'`` (:func:`spreadsheet_safe`)."""
+    import csv
+
+    writer = csv.writer(sys.stdout, delimiter=sep, lineterminator="\n")
+    writer.writerow(["name", *[ch.column for ch in model.inputs], "residual_mm", "reachable"])
     for i, name in enumerate(names):
-        cells = [name.replace(sep, "_"), *[f"{v:.6g}" for v in sol.pressures[i]],
-                 f"{sol.residual[i]:.6g}", "true" if sol.reachable[i] else "false"]
-        lines.append(sep.join(cells))
-    sys.stdout.write("\n".join(lines) + "\n")
+        writer.writerow([spreadsheet_safe(name), *[f"{v:.6g}" for v in sol.pressures[i]],
+                         f"{sol.residual[i]:.6g}", "true" if sol.reachable[i] else "false"])
     sys.stdout.flush()
 
 
@@ -111,7 +124,9 @@ def _write_rows(model, sol, names: list[str], sep: str) -> None:
 @click.option("--format", "fmt", type=click.Choice(["table", "csv", "tsv"]), default="table",
               show_default=True,
               help="csv/tsv: one row per target on stdout (name, pressures, residual, "
-                   "reachable) for a shell pipeline; nothing on stderr.")
+                   "reachable) for a shell pipeline; nothing on stderr. Fields are quoted per "
+                   "RFC 4180; a name starting with = + - @, a tab or CR gets a leading ' so "
+                   "a spreadsheet does not run it as a formula (OWASP CSV injection).")
 @click.option("--json", "as_json", is_flag=True,
               help="Print JSON on stdout (nothing on stderr but errors).")
 def command(model_path, target, targets_path, output, mode, min_spec, max_spec, weights, tol,
