@@ -11,6 +11,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from scp.artefacts import read_parquet, sha256_file, write_yaml
 from scp.cli import main as cli_main
@@ -246,3 +248,49 @@ def test_shipped_asl_dataset_is_the_documented_conversion(tmp_path):
     raw = pd.read_csv(SRC)
     np.testing.assert_allclose(frame["u3_pct"], raw["u3"] * 100)
     np.testing.assert_allclose(frame["y_mm"], raw["y3"] * 1000)
+
+
+# ---------------------------------------------------------------- issue 20, part 3
+def _import_fails(tmp_path, text: str, message: str) -> None:
+    """``scp import-csv`` of CSV ``text``: exit 2, one line matching ``message``, no dataset."""
+    import re
+
+    (tmp_path / "data.csv").write_text(text)
+    mp = write_map(tmp_path / "map.yaml", BASIC_MAP)
+    r = conftest_run_cli("import-csv", tmp_path / "data.csv", "--map", mp,
+                         "-o", tmp_path / "d.parquet")
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and re.search(message, lines[0]), r.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["data.csv", "map.yaml"]
+
+
+def test_a_row_with_one_field_more_than_the_header_is_refused(tmp_path):
+    """Before (issue 20): every row one field longer than the header was imported with exit
+    0, its columns shifted (pandas took the first field as the index: cmd_a got cmd_b's
+    values ... the last column the extra field)."""
+    make_csv(tmp_path / "data.csv")
+    text = (tmp_path / "data.csv").read_text().splitlines()
+    shifted = "\n".join([text[0]] + [line + ",9" for line in text[1:]]) + "\n"
+    _import_fails(tmp_path, shifted, r"data\.csv: line 2 has 9 fields, the header has 8")
+
+
+def test_a_column_named_twice_in_the_header_is_refused(tmp_path):
+    """Before (issue 20): the first of two 'tip_x' columns was used silently."""
+    df = make_csv(tmp_path / "data.csv")
+    text = df.rename(columns={"unused": "tip_x"}).to_csv(index=False)
+    _import_fails(tmp_path, text, r"data\.csv: column 'tip_x' appears twice in the header "
+                                  r"\(fields 4 and 8\)")
+
+
+@settings(max_examples=40, deadline=None)
+@given(row=st.integers(0, 11), delta=st.sampled_from([-2, -1, 1, 3]))
+def test_any_row_of_the_wrong_length_is_refused_naming_its_line(tmp_path_factory, row, delta):
+    tmp_path = tmp_path_factory.mktemp("rows")
+    make_csv(tmp_path / "data.csv")
+    lines = (tmp_path / "data.csv").read_text().splitlines()
+    fields = lines[1 + row].split(",")
+    fields = fields[:delta] if delta < 0 else fields + ["1"] * delta
+    lines[1 + row] = ",".join(fields)
+    _import_fails(tmp_path, "\n".join(lines) + "\n",
+                  rf"data\.csv: line {row + 2} has {8 + delta} fields, the header has 8")

@@ -215,6 +215,14 @@ def load_import_map(path: str | os.PathLike) -> ImportMap:
 
 
 def _read_csv(path: Path, delimiter: str) -> Any:
+    """The CSV as a frame of text cells, or InputError.
+
+    Every row must have as many fields as the header (a row with one more would shift every
+    column one place: pandas takes the extra first field as the index), and no column name
+    may appear twice (pandas renames the second ``x.1`` and the first would be used
+    silently); the error names the line or the column. Blank lines are skipped."""
+    import csv
+
     import pandas as pd
 
     if not path.exists():
@@ -222,13 +230,32 @@ def _read_csv(path: Path, delimiter: str) -> Any:
     if path.is_dir():
         raise InputError(f"{path}: is a folder, not a file")
     try:
-        # Read as text: numbers are parsed per column below so a bad cell can be named.
-        return pd.read_csv(path, sep=delimiter, dtype=str, keep_default_na=False)
-    except pd.errors.EmptyDataError:
-        raise InputError(f"{path}: the CSV file is empty") from None
-    except (pd.errors.ParserError, UnicodeDecodeError) as exc:
+        with open(path, newline="", encoding="utf-8-sig") as fh:
+            reader = csv.reader(fh, delimiter=delimiter, strict=True)
+            header = next(reader, None)
+            if header is None:
+                raise InputError(f"{path}: the CSV file is empty")
+            seen: dict[str, int] = {}
+            for i, name in enumerate(header):
+                if name and name in seen:
+                    raise InputError(f"{path}: column '{name}' appears twice in the header "
+                                     f"(fields {seen[name] + 1} and {i + 1}): which one is "
+                                     "meant is ambiguous")
+                seen.setdefault(name, i)
+            rows = []
+            for fields in reader:
+                if len(fields) <= 1 and not "".join(fields).strip():
+                    continue  # a blank line
+                if len(fields) != len(header):
+                    raise InputError(f"{path}: line {reader.line_num} has {len(fields)} "
+                                     f"fields, the header has {len(header)} (a row's values "
+                                     "would be taken for the wrong columns)")
+                rows.append(fields)
+    except (csv.Error, UnicodeDecodeError) as exc:
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise InputError(f"{path}: not a readable CSV file: {msg}") from None
+    # Text cells: numbers are parsed per column below so a bad cell can be named.
+    return pd.DataFrame(rows, columns=header, dtype=str)
 
 
 _MISSING = {"", "nan", "NaN", "NA", "N/A", "null", "NULL", "None"}
