@@ -26,6 +26,20 @@ from scp.artefacts import check_schema, load_yaml_file
 from scp.errors import InputError
 from scp.model import Channel
 
+#: The most targets one run takes (``--random N``, a grid's N x N points). Each is a rig
+#: measurement of seconds (10^5 are days of rig time); ``scp reach --random 100000000``
+#: grew until the kernel killed it, before the first target ran.
+MAX_TARGETS = 100_000
+
+
+def check_target_count(n: int, what: str, argument: str | None = None) -> None:
+    """InputError naming ``what`` (e.g. ``random 100000000``) unless 1 <= n <= MAX_TARGETS."""
+    if n < 1:
+        raise InputError(f"{what}: need at least one target", argument=argument)
+    if n > MAX_TARGETS:
+        raise InputError(f"{what}: at most {MAX_TARGETS} targets can run in one go",
+                         argument=argument)
+
 
 def parse_target(text: str, outputs: list[Channel]) -> np.ndarray:
     """Parse ``x,y,z`` (one number per output) from the command line."""

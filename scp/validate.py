@@ -74,8 +74,9 @@ def random_reachable_targets(model: Model, lo: np.ndarray, hi: np.ndarray, n: in
                              seed: int = 0) -> tuple[np.ndarray, list[str]]:
     """N targets the model says are reachable: the model's image of uniform random
     pressures in the box (so each has an exact solution)."""
-    if n < 1:
-        raise InputError(f"random {n}: need at least one target", argument="random")
+    from scp.targets import check_target_count
+
+    check_target_count(n, f"random {n}", argument="random")
     rng = np.random.default_rng(seed)
     P = rng.uniform(lo, hi, size=(n, len(lo)))
     return model.predict(P), [f"r{i + 1}" for i in range(n)]
@@ -98,6 +99,10 @@ def plane_grid_targets(model: Model, lo: np.ndarray, hi: np.ndarray, plane: str,
     if n_side < 2:
         raise InputError(f"grid_size {n_side}: need at least 2 points per side",
                          argument="grid_size")
+    from scp.targets import check_target_count
+
+    check_target_count(n_side * n_side, f"grid_size {n_side} ({n_side} x {n_side} points)",
+                       argument="grid_size")
     a, b, c = PLANES[plane]
     rng = np.random.default_rng(seed)
     cloud = model.predict(rng.uniform(lo, hi, size=(4000, len(lo))))

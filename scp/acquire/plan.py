@@ -84,6 +84,15 @@ from scp.errors import InputError
 #: above this many configurations the exact (matching) cover is replaced by the greedy one
 EXACT_LIMIT = 8192
 
+#: The largest sweep a plan may ask for; beyond these it cannot run and is refused when the
+#: plan is read, before anything is built (a plan with ``repeats: 100000000`` made the
+#: schedule of ``--dry-run`` grow to 5.6 GB). 10^6 trials are about 17 rig days at 1.5 s a
+#: trial; ordering 5 x 10^4 scattered configurations into passes takes minutes (greedy cover,
+#: about O(N x passes)); a tracker read (``settle.window_s``/``chunk_s``) is at most an hour.
+MAX_CONFIGURATIONS = 50_000
+MAX_TRIALS = 1_000_000
+MAX_READ_S = 3600.0
+
 
 @dataclass(frozen=True)
 class SettleSpec:
@@ -143,7 +152,15 @@ class Plan:
             blocks.append(block)
         allc = np.concatenate(blocks, axis=0)
         _, first = np.unique(allc, axis=0, return_index=True)
-        return allc[np.sort(first)]
+        out = allc[np.sort(first)]
+        if len(out) > MAX_CONFIGURATIONS:
+            raise InputError(f"{self.path}: field 'design' gives {len(out)} configurations: "
+                             f"at most {MAX_CONFIGURATIONS} can run")
+        if len(out) * self.repeats > MAX_TRIALS:
+            raise InputError(f"{self.path}: field 'repeats' is {self.repeats}: {self.repeats} x "
+                             f"{len(out)} configurations = {self.repeats * len(out)} trials, "
+                             f"at most {MAX_TRIALS} can run")
+        return out
 
 
 def _design_configs(d: dict[str, Any], actuators: list[str], p_min: np.ndarray,
@@ -152,11 +169,18 @@ def _design_configs(d: dict[str, Any], actuators: list[str], p_min: np.ndarray,
     kind = d.get("kind")
     if kind == "factorial":
         levels = _factorial_levels(d, actuators, p_min, path, where)
-        grids = np.meshgrid(*levels, indexing="ij")
-        out = np.stack([g.ravel() for g in grids], axis=1)
         frac = d.get("fraction", False)
         if not isinstance(frac, bool):
             raise InputError(f"{path}: field '{where}.fraction' must be true or false")
+        full = math.prod(len(lv) for lv in levels)   # a Python int: no overflow
+        count = full // max(len(lv) for lv in levels) if frac else full
+        if count > MAX_CONFIGURATIONS or full > 20 * MAX_CONFIGURATIONS:
+            raise InputError(f"{path}: field '{where}.levels' gives {count} configurations "
+                             f"({' x '.join(str(len(lv)) for lv in levels)}"
+                             f"{' / fraction' if frac else ''}): at most "
+                             f"{MAX_CONFIGURATIONS} can run")
+        grids = np.meshgrid(*levels, indexing="ij")
+        out = np.stack([g.ravel() for g in grids], axis=1)
         if frac:
             # regular L^(n-1) fraction, defining relation: level indices sum to 0 mod L
             # (for 3^(6-1) resolution VI: main effects and two-factor interactions clear)
@@ -187,6 +211,9 @@ def _design_configs(d: dict[str, Any], actuators: list[str], p_min: np.ndarray,
         count = d.get("n")
         if isinstance(count, bool) or not isinstance(count, int) or count < 1:
             raise InputError(f"{path}: field '{where}.n' must be a positive integer, got {count!r}")
+        if count > MAX_CONFIGURATIONS:
+            raise InputError(f"{path}: field '{where}.n' is {count}: at most "
+                             f"{MAX_CONFIGURATIONS} configurations can run")
         lo = _vector(d.get("min_kpa", p_min), n, path, f"{where}.min_kpa")
         hi = _vector(d.get("max_kpa", p_max), n, path, f"{where}.max_kpa")
         if np.any(hi < lo):
@@ -285,12 +312,15 @@ def _section(doc: dict[str, Any], key: str, path: Path) -> dict[str, Any]:
 
 
 def _positive(sec: dict[str, Any], key: str, default: float, path: Path, prefix: str,
-              allow_zero: bool = False) -> float:
+              allow_zero: bool = False, maximum: float = math.inf) -> float:
     if key not in sec or sec[key] is None:
         return default
     v = as_float(sec[key], path, f"{prefix}.{key}")
     if v < 0 or (v == 0 and not allow_zero):
         raise InputError(f"{path}: field '{prefix}.{key}' must be positive, got {sec[key]!r}")
+    if v > maximum:
+        raise InputError(f"{path}: field '{prefix}.{key}' is {sec[key]!r}: at most "
+                         f"{maximum:g} s (one tracker read)")
     return v
 
 
@@ -312,6 +342,9 @@ def load_plan(path: str | os.PathLike) -> Plan:
     repeats = doc.get("repeats", 20)
     if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
         raise InputError(f"{path}: field 'repeats' must be a positive integer, got {repeats!r}")
+    if repeats > MAX_TRIALS:
+        raise InputError(f"{path}: field 'repeats' is {repeats}: at most {MAX_TRIALS} trials "
+                         "(configurations x repeats) can run")
     seed = doc.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise InputError(f"{path}: field 'seed' must be a non-negative integer, got {seed!r}")
@@ -328,13 +361,14 @@ def load_plan(path: str | os.PathLike) -> Plan:
         speed_mm_s=_positive(s, "speed_mm_s", d.speed_mm_s, path, "settle"),
         rate_deg_s=_positive(s, "rate_deg_s", d.rate_deg_s, path, "settle"),
         hold_s=_positive(s, "hold_s", d.hold_s, path, "settle", allow_zero=True),
-        window_s=_positive(s, "window_s", d.window_s, path, "settle"),
+        window_s=_positive(s, "window_s", d.window_s, path, "settle", maximum=MAX_READ_S),
         timeout_s=_positive(s, "timeout_s", d.timeout_s, path, "settle"),
         derivative_window_s=(None if s.get("derivative_window_s", "auto") in ("auto", None)
-                             else _positive(s, "derivative_window_s", 1.0, path, "settle")),
+                             else _positive(s, "derivative_window_s", 1.0, path, "settle",
+                                            maximum=MAX_READ_S)),
         jump_mm=_positive(s, "jump_mm", d.jump_mm, path, "settle", allow_zero=True),
         sensors=sensors,
-        chunk_s=_positive(s, "chunk_s", d.chunk_s, path, "settle"),
+        chunk_s=_positive(s, "chunk_s", d.chunk_s, path, "settle", maximum=MAX_READ_S),
         vent_timeout_s=_positive(s, "vent_timeout_s", d.vent_timeout_s, path, "settle",
                                  allow_zero=True),
     )

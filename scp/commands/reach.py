@@ -121,6 +121,10 @@ def _check_options(target: str | None, targets: str | None, random_n: int | None
                    tol: float, max_iter: int, step_kpa: float) -> None:
     if sum(x is not None for x in (target, targets, random_n)) != 1:
         raise InputError("give exactly one of --target x,y,z, --targets FILE or --random N")
+    if random_n is not None:
+        from scp.targets import check_target_count
+
+        check_target_count(random_n, f"--random {random_n}")
     if not tol > 0:
         raise InputError(f"--tol {tol:g}: must be positive")
     if max_iter < 0:
