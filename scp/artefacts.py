@@ -227,11 +227,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     (their lock died with it) are removed by the next write of ``path`` and a live
     writer's file never is."""
     path = Path(path)
-    parent = path.parent if str(path.parent) else Path(".")
-    if not parent.exists():
-        raise InputError(f"{path}: output folder {parent} does not exist")
-    if not parent.is_dir():
-        raise InputError(f"{path}: {parent} is a file, not a folder")
+    parent = check_output_folder(path)
     clean_orphans(path)
     tmp_path, lock = _locked_temp(path, parent)
     try:
@@ -736,6 +732,18 @@ def existing_kind(path: str | os.PathLike) -> str | None:
         m = re.search(rb"^schema:\s*['\"]?(scp\.[A-Za-z0-9_.-]+)/", head, re.MULTILINE)
         found = m.group(1).decode() + "/" if m else None
     return str(found).partition("/")[0] if found else None
+
+
+def check_output_folder(path: str | os.PathLike) -> Path:
+    """The folder ``path`` is to be written in, or InputError: it must exist and be a
+    folder (not a regular file: ``afile/out.parquet``)."""
+    path = Path(path)
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.exists():
+        raise InputError(f"{path}: output folder {parent} does not exist")
+    if not parent.is_dir():
+        raise InputError(f"{path}: {parent} is a file, not a folder")
+    return parent
 
 
 def check_output(path: str | os.PathLike, kind: str | None,

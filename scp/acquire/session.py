@@ -27,7 +27,8 @@ import numpy as np
 
 from scp.errors import InputError, StorageError
 
-__all__ = ["Sweep", "SweepSetup", "prepare_sweep", "sweep", "trials_in_journal"]
+__all__ = ["Sweep", "SweepSetup", "prepare_sweep", "sweep", "trials_in_journal",
+           "transients_pairing_problem", "check_transients_pair"]
 
 #: seed offset per resumed run, so a resumed simulator draws fresh noise
 RUN_SEED_STRIDE = 1_000_003
@@ -124,6 +125,72 @@ def prepare_sweep(rig: Any, calibration: Any, plan: Any, seed: int | None = None
     return SweepSetup(pl, cfg, cal, seed, configs, passes, sched, settle, summary)
 
 
+def _sweep_id(meta: dict[str, Any]) -> str | None:
+    sweep = meta.get("sweep")
+    found = sweep.get("id") if isinstance(sweep, dict) else None
+    return found if isinstance(found, str) else None
+
+
+def _made_from_sha(meta: dict[str, Any], role: str) -> str | None:
+    made_from = meta.get("made_from")
+    entry = made_from.get(role) if isinstance(made_from, dict) else None
+    return entry.get("sha256") if isinstance(entry, dict) else None
+
+
+def transients_pairing_problem(dataset_meta: dict[str, Any],
+                               transients_meta: dict[str, Any]) -> str | None:
+    """Why a dataset and a transients artefact are not the two outputs of one sweep, or None.
+
+    Both carry the sweep's id (``sweep.id``, made when its journal was created, kept on
+    resume): the ids must match. Without an id on either (written before ids), their
+    ``made_from`` plan, rig and calibration must hash the same."""
+    d_id, t_id = _sweep_id(dataset_meta), _sweep_id(transients_meta)
+    if d_id is not None and t_id is not None:
+        return None if d_id == t_id else f"they are from different sweeps (id {t_id[:12]} " \
+                                         f"vs the dataset's {d_id[:12]})"
+    for role in ("plan", "rig", "calibration"):
+        d_sha, t_sha = _made_from_sha(dataset_meta, role), _made_from_sha(transients_meta, role)
+        if d_sha != t_sha:
+            return (f"they were made from different {role}s (sha256 {str(t_sha)[:12]} vs the "
+                    f"dataset's {str(d_sha)[:12]})")
+    return None
+
+
+def check_transients_pair(dataset_meta: dict[str, Any], dataset: str | os.PathLike,
+                          transients: str | os.PathLike) -> None:
+    """InputError unless ``transients`` were recorded by the sweep that made the dataset
+    (its metadata ``dataset_meta``, read from ``dataset``)."""
+    from scp.artefacts import read_parquet_meta
+
+    problem = transients_pairing_problem(dataset_meta, read_parquet_meta(transients,
+                                                                         "transients"))
+    if problem is not None:
+        raise InputError(f"{transients}: not the transients of the sweep that made "
+                         f"{dataset}: {problem}")
+
+
+def _check_transients_free(tpath: Path, out_path: Path) -> None:
+    """Refuse to overwrite the transients of another sweep: an existing transients file
+    may be replaced only by a sweep writing the dataset path they record (``sweep.dataset``)
+    or over the dataset they pair with (the pair was moved, or written before that field)."""
+    from scp.artefacts import existing_kind, read_parquet_meta
+
+    if not tpath.is_file() or existing_kind(tpath) != "scp.transients":
+        return   # nothing there, or another kind (check_output has decided)
+    t_meta = read_parquet_meta(tpath, "transients")
+    sweep = t_meta.get("sweep") if isinstance(t_meta.get("sweep"), dict) else {}
+    recorded = sweep.get("dataset") if isinstance(sweep.get("dataset"), str) else None
+    if recorded is not None and os.path.realpath(recorded) == os.path.realpath(out_path):
+        return
+    if out_path.is_file() and existing_kind(out_path) == "scp.dataset" and \
+            transients_pairing_problem(read_parquet_meta(out_path, "dataset"), t_meta) is None:
+        return   # the pair moved together (or written before sweep.dataset)
+    other = f"of {recorded}" if recorded is not None else f"not of {out_path}"
+    raise InputError(f"{tpath}: holds the transients of another sweep ({other}); this "
+                     "sweep would overwrite them: give another transients path, or delete "
+                     "the file first")
+
+
 def trials_in_journal(jdir: str | os.PathLike) -> int:
     """How many trials the sweep journal in ``jdir`` holds (0 when there is none). Only
     reads (never locks, repairs or writes: a dry run, or a look while a sweep runs)."""
@@ -173,8 +240,11 @@ def _open_journal(setup: SweepSetup, jdir: Path, resume: bool, record: bool,
         return journal
     if jdir.exists():
         raise InputError(f"{jdir}: exists but is not a sweep journal; remove it")
+    import uuid
+
     header = dict(expect)
-    header.update({"plan": str(paths["plan"]), "rig": str(paths["rig"]),
+    header.update({"sweep_id": uuid.uuid4().hex,   # pairs the dataset with its transients
+                   "plan": str(paths["plan"]), "rig": str(paths["rig"]),
                    "calibration": cal_path,
                    "rig_identity": cfg.identity, "actuators": cfg.actuators,
                    "sensors": cfg.sensors, "repeats": pl.repeats,
@@ -204,14 +274,19 @@ def sweep(rig: Any, calibration: Any, plan: Any, output: str | os.PathLike | Non
     record = transients is not False and transients is not None
     tpath = None if isinstance(transients, bool) or transients is None else Path(transients)
     with tempfile.TemporaryDirectory(prefix="scp-sweep-") as tmp:
+        from scp.artefacts import check_output_folder
+
         out_path = Path(output) if output is not None else Path(tmp) / "dataset.parquet"
-        if not out_path.parent.exists():
-            raise InputError(f"{out_path}: output folder {out_path.parent} does not exist")
-        if tpath is not None and not tpath.parent.exists():
-            raise InputError(f"{tpath}: output folder {tpath.parent} does not exist")
+        check_output_folder(out_path)   # every output path, before anything is written
+        if tpath is not None:
+            check_output_folder(tpath)
+            if os.path.abspath(tpath) == os.path.abspath(out_path):
+                raise InputError(f"{tpath}: is also the dataset's path; write the transients "
+                                 "to another file")
         jdir = journal_dir(out_path)
         paths = {"plan": _path_of(pl) if not isinstance(plan, (str, os.PathLike)) else plan,
-                 "rig": _path_of(cfg) if not isinstance(rig, (str, os.PathLike)) else rig}
+                 "rig": _path_of(cfg) if not isinstance(rig, (str, os.PathLike)) else rig,
+                 "output": None if output is None else out_path}
         if output is not None:   # never over an input, nor another kind (up front)
             from scp.artefacts import check_output
 
@@ -220,6 +295,7 @@ def sweep(rig: Any, calibration: Any, plan: Any, output: str | os.PathLike | Non
             check_output(out_path, "dataset", inputs)
             if tpath is not None:
                 check_output(tpath, "transients", inputs)
+                _check_transients_free(tpath, out_path)
         journal = _open_journal(setup, jdir, resume, record, paths)
         try:
             return _run(setup, journal, jdir, rig, out_path, output, tpath, transients,
@@ -344,14 +420,18 @@ def _aggregate(setup: SweepSetup, journal: Any, record: bool, paths: dict[str, A
         "outputs": [{"name": n.rsplit("_", 1)[0], "unit": n.rsplit("_", 1)[1]}
                     for n in ("x_mm", "y_mm", "z_mm", "roll_deg", "pitch_deg", "yaw_deg")],
         "tip_sensor": cfg.sensors[-1], "sensors": cfg.sensors, "rig": cfg.identity,
-        "sweep": {"plan": pl.name, "repeats": pl.repeats, "seed": setup.seed,
+        "sweep": {"id": journal.header.get("sweep_id"),
+                  "plan": pl.name, "repeats": pl.repeats, "seed": setup.seed,
                   "passes": len(setup.schedule), "trials": len(trials),
                   "trials_unsettled": int(sum(1 for r in trials if not r["settled"])),
                   "rig_time_s": rig_time, "runs": journal.n_runs(),
                   "settle": setup.settle.__dict__, "outliers": pl.outliers.__dict__},
     }
     tframe = transients_frame(journal, cfg.actuators) if record else None
-    tmeta = {"inputs": meta["inputs"], "tip_sensor": cfg.sensors[-1], "rig": cfg.identity}
+    tmeta = {"inputs": meta["inputs"], "tip_sensor": cfg.sensors[-1], "rig": cfg.identity,
+             "sweep": {"id": meta["sweep"]["id"], "plan": pl.name,
+                       "dataset": None if paths.get("output") is None
+                       else os.path.realpath(paths["output"])}}
     runs = journal.n_runs()
     counts = {
         "trials_done": len(trials), "trials_unsettled": meta["sweep"]["trials_unsettled"],

@@ -156,6 +156,10 @@ def _identify_any(data: Any, basis: str, outputs: list[str] | None, threshold: s
         data = data.dataset(outputs)
     else:
         data = load_dataset(data, outputs)
+    if transients is not None:   # the pair of one sweep, checked before any fit
+        from scp.acquire.session import check_transients_pair
+
+        check_transients_pair(data.meta, data.path, transients)
     fit, model = _identify(data, folds, seed, basis, threshold, kind)
     examples: dict[str, Any] = {}
     if transients is not None:
