@@ -223,6 +223,25 @@ def summarise_samples(samples: Samples) -> dict[str, np.ndarray]:
             "samples": count}
 
 
+#: the longest calibration recording or settling wait (s): its samples are held in memory
+#: (``--duration 100000000`` grew until killed)
+MAX_DURATION_S = 3600.0
+
+
+def check_durations(duration_s: float, settle_s: float) -> None:
+    """InputError naming the argument unless 0 < duration_s <= MAX_DURATION_S and
+    0 <= settle_s <= MAX_DURATION_S."""
+    if not (duration_s > 0 and math.isfinite(duration_s)):
+        raise InputError(f"duration_s must be a positive number of seconds, got {duration_s}",
+                         argument="duration_s")
+    for name, value in (("duration_s", duration_s), ("settle_s", settle_s)):
+        if not value >= 0:
+            raise InputError(f"{name} {value:g}: must not be negative", argument=name)
+        if value > MAX_DURATION_S:
+            raise InputError(f"{name} {value:g}: at most {MAX_DURATION_S:g} s (the samples "
+                             "are held in memory)", argument=name)
+
+
 def calibrate_rig(
     rig: Any,
     duration_s: float = 5.0,
@@ -243,9 +262,7 @@ def calibrate_rig(
     (or exactly zero: a frozen reading), or when its drift is significant and above
     ``max_drift_*``. ``progress(done_s, total_s)`` is called while recording.
     """
-    if not (duration_s > 0 and math.isfinite(duration_s)):
-        raise InputError(f"duration_s must be a positive number of seconds, got {duration_s}",
-                         argument="duration_s")
+    check_durations(duration_s, settle_s)
     sensors = list(rig.sensors)
     rig.vent()
     blocks: list[Samples] = []

@@ -111,3 +111,15 @@ def test_the_api_refuses_too_many_random_targets(sim_small):
     with pytest.raises(scp.InputError, match=f"random {10 ** 9}: at most {MAX_TARGETS}"):
         scp.validate(SIM_YAML, sim_small.calibration, sim_small.model,
                      scp.RandomTargets(10 ** 9))
+
+
+@pytest.mark.parametrize("args, pattern", [
+    (["--duration", "1e8"], r"--duration 1e\+08: at most 3600 s"),
+    (["--settle", "1e9"], r"--settle 1e\+09: at most 3600 s"),
+])
+def test_calibrate_durations_beyond_the_limit_are_refused(tmp_path, args, pattern):
+    """Before: the recording is held in memory, and ``--duration 100000000`` grew until
+    killed."""
+    r = run_cli("calibrate", "--rig", SIM_YAML, *args, "-o", tmp_path / "cal.yaml")
+    _refused(r, pattern)
+    assert list(tmp_path.iterdir()) == []

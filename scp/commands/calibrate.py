@@ -20,6 +20,7 @@ from scp.calibration import (
     MAX_STD_DEG,
     MAX_STD_MM,
     calibrate,
+    check_durations,
 )
 from scp.commands import epilog, flags, output_path, rig_option
 from scp.errors import InputError
@@ -65,6 +66,8 @@ def command(rig: str, out_path: str, duration: float, settle: float, seed: int |
                         ("--max-drift-deg-per-s", max_drift_deg_per_s)):
         if not value > 0:
             raise InputError(f"{name} must be positive, got {value:g}")
+    with flags(duration_s="--duration", settle_s="--settle"):
+        check_durations(duration, settle)   # before the rig is opened
     cfg = load_rig_config(rig_path)
     overrides = {}
     if seed is not None:
