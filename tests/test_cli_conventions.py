@@ -129,7 +129,7 @@ _FORMULA = ("=", "+", "-", "@", "\t", "\r")
 @given(names=st.lists(st.text(st.characters(blacklist_categories=("Cs",)), max_size=12)
                       | st.sampled_from(["=1+2", "+cmd|' /C calc'!A0", "-2", "@SUM(A1)",
                                          "a,b", 'say "hi"', "two\nlines", "cr\rlf\n",
-                                         "\tx", "x\ty", ""]),
+                                         "\tx", "x\ty", "", "\r", "a\rb", "a\r\nb"]),
                       min_size=1, max_size=4),
        fmt=st.sampled_from(["csv", "tsv"]))
 def test_solve_format_quotes_any_name_and_neutralises_formulas(tmp_path, names, fmt):

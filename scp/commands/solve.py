@@ -90,16 +90,27 @@ def spreadsheet_safe(text: str) -> str:
 def _write_rows(model, sol, names: list[str], sep: str) -> None:
     """One row per target on stdout: name, the pressures, residual, reachable.
 
-    Quoted per RFC 4180 by the csv module (a name with the separator, a quote or a line
-    break is one quoted field), lines ending in ``\n``; a name that starts like a formula
-    gets a leading ``'`` (:func:`spreadsheet_safe`)."""
+    Quoted per RFC 4180 by the csv module (a name with the separator, a quote, a CR or a LF
+    is one quoted field), rows ending in ``\n`` for a shell pipeline; a name that starts
+    like a formula gets a leading ``'`` (:func:`spreadsheet_safe`)."""
     import csv
+    import io
 
-    writer = csv.writer(sys.stdout, delimiter=sep, lineterminator="\n")
-    writer.writerow(["name", *[ch.column for ch in model.inputs], "residual_mm", "reachable"])
+    buf = io.StringIO()
+    # the dialect's line terminator is what makes the writer quote a CR or LF in a field:
+    # CRLF quotes both; each row's own CRLF is then written as LF
+    writer = csv.writer(buf, delimiter=sep, lineterminator="\r\n")
+
+    def row(cells: list[str]) -> None:
+        writer.writerow(cells)
+        sys.stdout.write(buf.getvalue()[:-2] + "\n")
+        buf.seek(0)
+        buf.truncate()
+
+    row(["name", *[ch.column for ch in model.inputs], "residual_mm", "reachable"])
     for i, name in enumerate(names):
-        writer.writerow([spreadsheet_safe(name), *[f"{v:.6g}" for v in sol.pressures[i]],
-                         f"{sol.residual[i]:.6g}", "true" if sol.reachable[i] else "false"])
+        row([spreadsheet_safe(name), *[f"{v:.6g}" for v in sol.pressures[i]],
+             f"{sol.residual[i]:.6g}", "true" if sol.reachable[i] else "false"])
     sys.stdout.flush()
 
 
