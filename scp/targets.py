@@ -31,6 +31,20 @@ from scp.artefacts import check_schema, load_yaml_file
 from scp.errors import InputError
 from scp.model import Channel
 
+#: The most targets one run takes (``--random N``, a grid's N x N points). Each is a rig
+#: measurement of seconds (10^5 are days of rig time); ``scp reach --random 100000000``
+#: grew until the kernel killed it, before the first target ran.
+MAX_TARGETS = 100_000
+
+
+def check_target_count(n: int, what: str, argument: str | None = None) -> None:
+    """InputError naming ``what`` (e.g. ``random 100000000``) unless 1 <= n <= MAX_TARGETS."""
+    if n < 1:
+        raise InputError(f"{what}: need at least one target", argument=argument)
+    if n > MAX_TARGETS:
+        raise InputError(f"{what}: at most {MAX_TARGETS} targets can run in one go",
+                         argument=argument)
+
 
 def parse_target(text: str, outputs: list[Channel]) -> np.ndarray:
     """Parse ``x,y,z`` (one number per output) from the command line."""
@@ -233,8 +247,7 @@ def random_reachable_targets(model: Any, lo: np.ndarray, hi: np.ndarray, n: int,
                              seed: int = 0) -> tuple[np.ndarray, list[str]]:
     """N targets the model says are reachable: the model's image of uniform random
     pressures in the box (so each has an exact solution)."""
-    if n < 1:
-        raise InputError(f"random {n}: need at least one target", argument="random")
+    check_target_count(n, f"random {n}", argument="random")
     rng = np.random.default_rng(seed)
     P = rng.uniform(lo, hi, size=(n, len(lo)))
     return model.predict(P), [f"r{i + 1}" for i in range(n)]
@@ -257,6 +270,8 @@ def plane_grid_targets(model: Any, lo: np.ndarray, hi: np.ndarray, plane: str,
     if n_side < 2:
         raise InputError(f"grid_size {n_side}: need at least 2 points per side",
                          argument="grid_size")
+    check_target_count(n_side * n_side, f"grid_size {n_side} ({n_side} x {n_side} points)",
+                       argument="grid_size")
     a, b, c = PLANES[plane]
     rng = np.random.default_rng(seed)
     cloud = model.predict(rng.uniform(lo, hi, size=(4000, len(lo))))

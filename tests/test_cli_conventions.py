@@ -13,6 +13,8 @@ import sys
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from scp.cli import COMMANDS
 from tests.conftest import run_cli
@@ -119,6 +121,39 @@ def test_solve_format_prints_one_row_per_target_on_stdout(fmt, sep):
                "--json").returncode == 2
 
 
+_FORMULA = ("=", "+", "-", "@", "\t", "\r")
+
+
+@settings(max_examples=80, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(names=st.lists(st.text(st.characters(blacklist_categories=("Cs",)), max_size=12)
+                      | st.sampled_from(["=1+2", "+cmd|' /C calc'!A0", "-2", "@SUM(A1)",
+                                         "a,b", 'say "hi"', "two\nlines", "cr\rlf\n",
+                                         "\tx", "x\ty", "", "\r", "a\rb", "a\r\nb"]),
+                      min_size=1, max_size=4),
+       fmt=st.sampled_from(["csv", "tsv"]))
+def test_solve_format_quotes_any_name_and_neutralises_formulas(tmp_path, names, fmt):
+    """Before (issue 20): a name with a newline was written raw (the row split), a comma became
+    ``_`` and a leading ``=`` passed (spreadsheet formula injection). Now every name survives
+    csv.reader, with a ``'`` before one that starts like a formula."""
+    import csv
+    import io
+
+    import pandas as pd
+
+    targets = tmp_path / "t.parquet"
+    pd.DataFrame({"name": names, "x_mm": [30.0] * len(names), "y_mm": [20.0] * len(names),
+                  "z_mm": [-25.0] * len(names)}).to_parquet(targets)
+    r = cli("solve", "--model", AFFINE, "--targets", targets, "--format", fmt)
+    assert r.returncode == 0 and r.stderr == "", r.stderr
+    rows = list(csv.reader(io.StringIO(r.stdout, newline=""),
+                           delimiter={"csv": ",", "tsv": "\t"}[fmt]))
+    assert len(rows) == 1 + len(names) and all(len(row) == len(rows[0]) for row in rows)
+    assert [row[0] for row in rows[1:]] == [("'" + n) if n.startswith(_FORMULA) else n
+                                            for n in names]
+    assert all(not row[0].startswith(_FORMULA) for row in rows[1:])
+
+
 def test_targets_must_be_targets_not_a_dataset():
     r = cli("solve", "--model", AFFINE, "--targets", ASL)
     assert r.returncode == 2 and "scp.dataset/1" in r.stderr and "not targets" in r.stderr
@@ -144,11 +179,11 @@ def test_a_misspelt_required_key_is_missing_with_the_near_miss(tmp_path):
     assert "field 'gain' is missing (found 'gian'" in r.stderr
 
 
-def test_nothing_wraps_when_stderr_is_piped():
+def test_nothing_wraps_when_the_report_is_piped():
     r = scp("describe", ASL)
     assert r.returncode == 0
-    assert max(len(line) for line in r.stderr.splitlines()) > 100
-    assert "columns:" in r.stderr and "configurations" in r.stderr
+    assert max(len(line) for line in r.stdout.splitlines()) > 100
+    assert "columns:" in r.stdout and "configurations" in r.stdout
 
 
 def test_plain_progress_lines_carry_counts_and_eta():

@@ -64,7 +64,8 @@ def _print_one(model, rec: dict, target: np.ndarray) -> None:
         closest = ", ".join(f"{k}={v:.3f}" for k, v in rec["predicted"].items())
         out.append(f"unreachable: the closest reachable point is ({closest}), "
                    f"{rec['residual_mm']:.3f} mm from the target")
-    sys.stderr.write("\n".join(out) + "\n")
+    sys.stdout.write("\n".join(out) + "\n")  # the solution is the result: stdout
+    sys.stdout.flush()
 
 
 EPILOG = """\b
@@ -77,15 +78,39 @@ Examples:
 """
 
 
+#: how a cell a spreadsheet would run as a formula starts (OWASP, "CSV injection")
+FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
+
+
+def spreadsheet_safe(text: str) -> str:
+    """``text`` with a leading ``'`` when a spreadsheet would read it as a formula."""
+    return "'" + text if text.startswith(FORMULA_START) else text
+
+
 def _write_rows(model, sol, names: list[str], sep: str) -> None:
-    """One row per target on stdout: name, the pressures, residual, reachable."""
-    head = ["name", *[ch.column for ch in model.inputs], "residual_mm", "reachable"]
-    lines = [sep.join(head)]
+    """One row per target on stdout: name, the pressures, residual, reachable.
+
+    Quoted per RFC 4180 by the csv module (a name with the separator, a quote, a CR or a LF
+    is one quoted field), rows ending in ``\n`` for a shell pipeline; a name that starts
+    like a formula gets a leading ``'`` (:func:`spreadsheet_safe`)."""
+    import csv
+    import io
+
+    buf = io.StringIO()
+    # the dialect's line terminator is what makes the writer quote a CR or LF in a field:
+    # CRLF quotes both; each row's own CRLF is then written as LF
+    writer = csv.writer(buf, delimiter=sep, lineterminator="\r\n")
+
+    def row(cells: list[str]) -> None:
+        writer.writerow(cells)
+        sys.stdout.write(buf.getvalue()[:-2] + "\n")
+        buf.seek(0)
+        buf.truncate()
+
+    row(["name", *[ch.column for ch in model.inputs], "residual_mm", "reachable"])
     for i, name in enumerate(names):
-        cells = [name.replace(sep, "_"), *[f"{v:.6g}" for v in sol.pressures[i]],
-                 f"{sol.residual[i]:.6g}", "true" if sol.reachable[i] else "false"]
-        lines.append(sep.join(cells))
-    sys.stdout.write("\n".join(lines) + "\n")
+        row([spreadsheet_safe(name), *[f"{v:.6g}" for v in sol.pressures[i]],
+             f"{sol.residual[i]:.6g}", "true" if sol.reachable[i] else "false"])
     sys.stdout.flush()
 
 
@@ -110,7 +135,9 @@ def _write_rows(model, sol, names: list[str], sep: str) -> None:
 @click.option("--format", "fmt", type=click.Choice(["table", "csv", "tsv"]), default="table",
               show_default=True,
               help="csv/tsv: one row per target on stdout (name, pressures, residual, "
-                   "reachable) for a shell pipeline; nothing on stderr.")
+                   "reachable) for a shell pipeline; nothing on stderr. Fields are quoted per "
+                   "RFC 4180; a name starting with = + - @, a tab or CR gets a leading ' so "
+                   "a spreadsheet does not run it as a formula (OWASP CSV injection).")
 @click.option("--json", "as_json", is_flag=True,
               help="Print JSON on stdout (nothing on stderr but errors).")
 def command(model_path, target, targets_path, output, mode, min_spec, max_spec, weights, tol,
@@ -229,9 +256,9 @@ def _solve_many(model, solver, targets_path: str, mode: str, tol: float, output:
     elif sep is not None:
         _write_rows(model, sol, names, sep)
     else:
-        from scp.console import console
+        from scp.console import report_console
 
-        con = console()
+        con = report_console()  # the solutions are the result: stdout (progress: stderr)
         con.print(f"solved {len(T)} targets ({mode}): {len(T) - n_unreach} reachable, "
                   f"{n_unreach} unreachable (max residual {summary['max_residual_mm']:.3g} mm)"
                   + (f", {n_extrap} extrapolating" if n_extrap else "")

@@ -148,6 +148,10 @@ def _identify_any(data: Any, given: dict[str, Any], outputs: list[str] | None, f
         data = data.dataset(outputs)
     else:
         data = load_dataset(data, outputs)
+    if transients is not None:   # the pair of one sweep, checked before any fit
+        from scp.acquire.session import check_transients_pair
+
+        check_transients_pair(data.meta, data.path, transients)
     built = _identify(data, folds, seed, kind, options)
     examples: dict[str, Any] = {}
     if transients is not None:
