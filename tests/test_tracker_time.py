@@ -150,6 +150,50 @@ def test_stale_times_within_the_bound_do_not_feed_the_watchdog() -> None:
         assert wait_for(lambda: relay.vents() >= 2)
 
 
+def _replaying_relay_vents_the_rig(times) -> None:
+    """A relay sends ``times`` (cycled) as fast as a real one would, for up to 60 s: the read
+    must fault as a watchdog silence and the rig be vented while the relay is still at it."""
+    with Relay() as relay:
+        rig = open_relay_rig(relay)
+        stop = threading.Event()
+
+        def replay() -> None:
+            end = time.monotonic() + 60.0
+            while not stop.is_set() and time.monotonic() < end:
+                for t in times:
+                    relay.send(t)
+                    time.sleep(0.002)
+        th = threading.Thread(target=replay, daemon=True)
+        with pytest.raises(RigFault, match=r"tracker watchdog: no fresh pose frame from "
+                                           r"127\.0\.0\.1:\d+ for \d+\.\d+ s \(limit 0\.4 s\); "
+                                           r"the rig was vented \(.* [1-9]\d* frames with no "
+                                           r"new time"):
+            with rig:
+                _healthy_start(relay, rig)
+                th.start()
+                try:
+                    rig.read(5.0)
+                finally:
+                    replaying = th.is_alive()
+                    stop.set()
+                    th.join()
+        assert replaying       # vented because of the replay, not because the relay stopped
+        assert rig.inner.stats()["watchdog_faults"] == 1
+        assert wait_for(lambda: relay.vents() >= 2)      # the read vented, and the guard
+
+
+def test_a_relay_freezing_one_time_ahead_of_the_reader_vents_the_rig() -> None:
+    """Issue 20: a relay repeating one pose time not yet delivered. Before, each repeat
+    completed a frame anew and reset the watchdog: the read blocked for as long as the relay
+    repeated (72 s in the report), the gateway left at pressure."""
+    _replaying_relay_vents_the_rig([0.5])
+
+
+def test_a_relay_replaying_its_last_times_vents_the_rig() -> None:
+    """Issue 20: a relay replaying the last 0.3 s of times, over and over."""
+    _replaying_relay_vents_the_rig([k / 100 for k in range(40, 70)])
+
+
 def test_one_sensor_alone_does_not_feed_the_watchdog() -> None:
     """Lines of one sensor never make a frame: the watchdog fires (before, they fed it)."""
     with Relay() as relay:

@@ -438,15 +438,22 @@ class UdpRig:
                 f"{s.max_time_jump_s:g} s, udp.max_time_jump_s); the rig was vented")
 
     def _push_frame(self, t: float, wall: float, by_sensor: dict[str, tuple[float, ...]]) -> None:
-        """A fresh complete frame: the only thing that feeds the watchdog."""
-        self._last_frame_wall = wall
+        """A complete frame, kept for delivery unless its time is already waiting there. Only
+        a frame whose time is later than every complete frame before it feeds the watchdog:
+        a relay that freezes its time, or replays its last times, sends lines that complete
+        frames again and again, and none of them is news from the tracker."""
+        if t <= self._complete_t:
+            self.counters["not_advancing"] += 1
+            if any(f[0] == t for f in self._frames):
+                return   # completed before and not delivered yet: the same frame again
+        else:
+            self._complete_t = t
+            self._last_frame_wall = wall
         pose = np.empty((len(self.sensors), 6))
         for name, p in by_sensor.items():
             pose[self._sensor_index[name]] = p
         self._frames.append((t, wall, pose))
         self.counters["frames"] += 1
-        if t > self._complete_t:
-            self._complete_t = t
         if len(self._frames) > 200_000:  # nobody is reading; keep memory bounded
             self._frames.popleft()
             self.counters["stale"] += 1
@@ -480,7 +487,8 @@ class UdpRig:
 
     def _ignored_summary(self) -> str:
         c, w = self.counters, self.wire
-        return (f"{w.valid} valid pose lines, {c['stale']} stale, {w.rejected} rejected, "
+        return (f"{w.valid} valid pose lines, {c['stale']} stale, {c['not_advancing']} "
+                f"frames with no new time, {w.rejected} rejected, "
                 f"{c['foreign_datagrams']} datagrams from other senders ignored")
 
     def read(self, duration_s: float) -> Samples:
