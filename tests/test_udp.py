@@ -22,7 +22,7 @@ from hypothesis import strategies as st
 
 from scp.errors import InputError, RigFault, SafetyError
 from scp.rig.guard import GuardedRig
-from scp.rig.serve import Faults, RigServer, parse_speed
+from scp.rig.serve import PACE_LEAD_S, Faults, RigServer, parse_speed
 from scp.rig.sim import SimRig
 from scp.rig.udp import UdpRig, UdpSettings, parse_address
 from scp.rig.wire import CommandFormat, PoseFormat
@@ -100,6 +100,39 @@ def test_now_is_where_the_next_read_starts_even_when_the_caller_lags() -> None:
         ends_vented(server, rec)
 
 
+def test_a_reader_slower_than_a_fast_stream_loses_no_pose() -> None:
+    """Issue 20, the cause of the starved sweeps: at speed 40 a reader that is away 0.6 s of
+    wall between reads of 0.25 rig s (a process descheduled on a busy machine) fell 24 rig s
+    behind the stream each time; frames that waited past max_age_s were skipped, and a dense
+    stream overflows the socket buffer (a gap the sweep calls a time jump, or a trial with
+    poses for 4 % of its time). Paced (udp.pace in the loopback config), the server runs at
+    most PACE_LEAD_S ahead of the reader: every frame of every read, back to back."""
+    with served(speed=40.0) as (server, rec):
+        with open_udp(server) as rig:
+            rig.command(P)
+            parts = []
+            for _ in range(6):
+                parts.append(rig.read(0.25))
+                time.sleep(0.6)        # the reader is away (the stream would run 24 rig s)
+                assert float(rec.now()) <= rig.now() + PACE_LEAD_S + 1e-6
+            t = np.concatenate([p.t for p in parts])
+            np.testing.assert_allclose(np.diff(t), 0.01, atol=1e-6)   # no gap, no skip
+            check_against_truth(parts[-1], rec)
+            assert rig.inner.stats()["read_lines"] >= 1
+        ends_vented(server, rec)
+        assert server.counters["read_lines"] >= 1
+
+
+def test_a_client_that_does_not_pace_gets_the_free_running_stream() -> None:
+    """A controller written for a real rig (no 'read' lines) is streamed to at speed."""
+    with served(speed=40.0) as (server, rec):
+        with open_udp(server, pace=False) as rig:
+            rig.read(0.25)
+            assert wait_for(lambda: float(rec.now()) > rig.now() + 10 * PACE_LEAD_S)
+            assert not rig.inner.stats().get("read_lines")
+        assert not server.counters.get("read_lines")
+
+
 def test_formats_are_configurable_end_to_end() -> None:
     """cm, whitespace, numeric sensor ids, reordered fields and quaternions on the wire."""
     section = {"pose": {"fields": ["t", "sensor", "qw", "qx", "qy", "qz", "x", "y", "z"],
@@ -160,15 +193,20 @@ def test_garbage_lines_are_counted_and_dropped() -> None:
         ends_vented(server, rec)
 
 
-def test_stalled_stream_trips_the_watchdog_and_vents() -> None:
+@pytest.mark.parametrize("pace", [True, False])
+def test_stalled_stream_trips_the_watchdog_and_vents(pace: bool) -> None:
+    """A tracker that goes quiet vents the rig within the watchdog's timeout, paced or not
+    (paced, the silence counts from the start of the read at the latest: the stall here
+    begins while the reader is away)."""
     with served(Faults(stall_after_s=1.5)) as (server, rec):
-        rig = open_udp(server, watchdog_s=0.3)
+        rig = open_udp(server, watchdog_s=0.3, pace=pace)
         with pytest.raises(RigFault, match=r"tracker watchdog: no fresh pose frame from "
                                            r"127\.0\.0\.1:\d+ for 0\.\d+ s \(limit 0\.3 s\); "
                                            r"the rig was vented"):
             with rig:
                 rig.command(P)
                 rig.read(0.5)
+                assert wait_for(lambda: server.counters["frames_stalled"] > 0, 10.0) or pace
                 rig.read(5.0)
         assert rig.inner.stats()["watchdog_faults"] == 1
         ends_vented(server, rec)
@@ -359,7 +397,7 @@ def test_gateway_that_never_acks_is_a_fault() -> None:
 
 
 def test_local_clock_without_times_on_the_wire() -> None:
-    section = {"clock": "local", "time_scale": 4.0,
+    section = {"clock": "local", "time_scale": 4.0, "pace": False,
                "pose": {"fields": ["sensor", "x", "y", "z", "roll", "pitch", "yaw"]}}
     cfg = udp_config(section)
     settings = UdpSettings.from_section(cfg.section, cfg.sensors, 6, cfg.path)

@@ -10,8 +10,8 @@
 # --speed correctly: settling windows, transients and timestamps are in rig seconds, while
 # the watchdog and the ack timeouts are wall-clock seconds. The gateway's ack carries the
 # rig time at which the command took effect, so frames older than a command are never used.
-# At --speed N one rig second is 1/N s of wall: for a fast rehearsal on a busy machine,
-# raise max_time_jump_s (rig seconds) so that a brief stall of this process is not a jump.
+# At --speed N one rig second is 1/N s of wall; with pace: true the server waits for this
+# reader, so even --speed fast on a busy machine loses no pose to a stalled process.
 schema: scp.rig/1
 name: udp-loopback
 kind: udp
@@ -34,6 +34,9 @@ udp:
   ack_timeout_s: 0.25           # wall seconds per try
   retries: 3                    # re-sends (same sequence number) before a fault
   vent_repeats: 5
+  pace: true                    # say how far each read goes ('read <t>'): scp serve never
+                                # streams more than 0.5 rig s ahead of this reader, so a busy
+                                # machine slows the rehearsal instead of losing poses
   pose:                         # tip1,12.340000,120.512,-0.204,150.006,0.013,-0.052,0.031
     fields: [sensor, t, x, y, z, roll, pitch, yaw]
     separator: ","

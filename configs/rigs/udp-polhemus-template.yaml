@@ -40,6 +40,8 @@ udp:
   retries: 3
   command_latency_s: 0.02       # network + gateway; regulator dead time is part of the arm
   vent_repeats: 5
+  pace: false                   # a real tracker does not wait for scp ('read <t>' lines are
+                                # for scp serve: docs/wire-format.md, Pacing)
   pose:
     # The relay prints, per receiver and frame:  <id>,<time ms>,<x>,<y>,<z>,<az>,<el>,<roll>
     # e.g.  1,123456.000,12.345,-3.210,40.120,30.10,-1.20,0.50

@@ -8,6 +8,14 @@ advanced in small ticks), so a lab can rehearse an experiment in real time and t
 run the UDP path quickly; pose lines carry the rig time, so the controller reads the
 simulator on its own clock (``clock: source`` in the udp rig config).
 
+Pacing. A client with ``pace: true`` in its udp rig config says how far each of its reads
+goes (``read <t>``, docs/wire-format.md); from its first such line on, rig time runs at most
+``lead_s`` (:data:`PACE_LEAD_S`) beyond the latest one, and otherwise at ``speed``. So a
+reader that falls behind (descheduled on a busy machine, slower than a ``fast`` stream)
+finds every frame waiting in its socket instead of a kernel buffer that overflowed behind a
+dense stream; rig time stands still while nobody reads, as on the direct simulator. A client
+that never sends one (a controller written for a real rig) gets the free-running stream.
+
 One client. The server obeys one controller at a time and streams poses to it only: the
 configured ``send_to`` address, or else the first sender; with ``session`` set, only a
 client whose ``hello`` names that session (docs/wire-format.md, section 2). Commands and
@@ -47,6 +55,8 @@ FAST_LINES_PER_S = 8000.0
 BLOCK_WALL_S = 0.04
 #: the shortest block of rig time simulated at once (below it the stream slips)
 MIN_BLOCK_RIG_S = 0.004
+#: rig seconds the stream may run ahead of a pacing client's latest ``read <t>``
+PACE_LEAD_S = 0.5
 
 _GARBAGE = [
     b"tip1,1.0,2.0",                                  # too few fields
@@ -120,7 +130,7 @@ class RigServer:
                  command_format: CommandFormat | None = None,
                  faults: Faults | None = None, seed: int | None = None,
                  tick_s: float = 0.004, duration_s: float | None = None,
-                 session: str | None = None):
+                 session: str | None = None, lead_s: float = PACE_LEAD_S):
         if session is not None and not is_session_id(session):
             raise InputError(f"serve: session must be 1-64 letters, digits, '.', '_' or '-', "
                              f"got {session!r}", argument="session")
@@ -130,6 +140,8 @@ class RigServer:
         self.faults = faults or Faults()
         self.speed = float(speed)
         self.tick_s = float(tick_s)
+        self.lead_s = float(lead_s)
+        self._paced_to = -math.inf    # the client's latest 'read <t>' (-inf: not pacing)
         self.duration_s = duration_s
         self.send_to = send_to
         self.session = session
@@ -240,6 +252,10 @@ class RigServer:
                 wall0, virt0 = time.monotonic(), float(self.rig.now())
                 continue
             target = virt0 + (now - wall0) * speed
+            cap = self._paced_to + self.lead_s   # -inf: a client that does not pace
+            if cap > -math.inf and target > cap:  # never run ahead of the reader
+                target = cap
+                wall0 = now - (target - virt0) / speed    # and do not race to catch up
             step = target - float(self.rig.now())
             max_step = self._max_step(speed)
             if step > max_step:  # the simulator cannot keep up: slip, do not jump
@@ -318,6 +334,7 @@ class RigServer:
             self._release()                          # a takeover: vent first
         self.client, self.client_session = tuple(addr), session
         self._last_seq, self._last_reply = None, b""
+        self._paced_to = -math.inf
         self.counters["clients"] += 1
 
     def _release(self) -> None:
@@ -326,6 +343,7 @@ class RigServer:
         self.last_applied = np.zeros(len(self.rig.actuators))
         self.client = self.client_session = None
         self._last_seq, self._last_reply = None, b""
+        self._paced_to = -math.inf
         self.counters["releases"] += 1
 
     def _not_for_us(self, addr: tuple[str, int]) -> str | None:
@@ -373,6 +391,15 @@ class RigServer:
     def _on_command(self, line: bytes, addr: tuple[str, int]) -> None:
         c = self.counters
         c["command_lines"] += 1
+        paced_to = self.command_format.parse_read(line)
+        if paced_to is not None:
+            if tuple(addr) == self.client or (self.send_to is not None
+                                              and tuple(addr) == tuple(self.send_to)):
+                c["read_lines"] += 1
+                self._paced_to = max(self._paced_to, paced_to)
+            else:
+                c["foreign_read_lines"] += 1
+            return
         sess = self.command_format.parse_session(line)
         if sess is not None:
             self._on_session(*sess, addr)

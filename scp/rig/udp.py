@@ -27,6 +27,9 @@ Rig config (``kind: udp``)::
                                       # set: the gateway must accept it (scp serve --session);
                                       # absent: a fresh id per run, and a gateway that does
                                       # not answer hellos is still used
+      pace: false                     # true: tell the gateway how far each read goes
+                                      # ('read <t>'), so a served simulator never streams
+                                      # more than a bounded lead ahead of this reader
       pose: {fields: [...], separator: ',', sensor_ids: {...}, position_unit: mm, ...}
       command: {separator: ' ', decimals: 2, pressure_unit: kpa}
 
@@ -40,7 +43,12 @@ timeouts are always wall-clock. Only a fresh, complete frame (every sensor at on
 later than anything already delivered) feeds the watchdog; a pose time that steps back or
 ahead of its sensor's stream by more than ``max_time_jump_s`` (a relay that restarted its
 clock, a corrupted time) is a tracker fault: the next ``read`` or ``command`` vents and
-raises RigFault. ``now()`` is where the next read starts (the end of the
+raises RigFault. With ``pace: true`` each read tells the gateway the rig time it reads up
+to (``read <t>``, docs/wire-format.md): ``scp serve`` then streams at most a bounded lead
+beyond it and waits for a reader that fell behind (a busy machine) instead of overflowing
+its socket; frames are then never skipped for their age, and the watchdog counts silence
+from the later of the last fresh frame and the start of the read (the server is quiet
+while nobody reads). ``now()`` is where the next read starts (the end of the
 last read, or the moment the last command took effect), as on the simulator, so
 ``command(p); t0 = now(); read(d)`` yields frames after ``t0`` only. Stale frames are
 never returned: frames older than the moment the last command took effect (the ack's
@@ -84,6 +92,8 @@ _EPS_T = 1e-9
 #: how many ack timeouts a reply is waited for at most while this process's receiver works
 #: through a backlog of datagrams that arrived in time (UdpRig._wait_reply)
 BACKLOG_WAIT = 8
+#: wall seconds between re-sends of a ``read <t>`` line while a paced read waits
+PACE_RESEND_S = 0.05
 
 
 def parse_address(value: Any, where: str, *, port_optional: bool = False) -> tuple[str, Any]:
@@ -152,6 +162,7 @@ class UdpSettings:
     vent_repeats: int = 5
     recv_buffer_bytes: int = 4 << 20
     session: str | None = None
+    pace: bool = False
 
     @property
     def source(self) -> tuple[str, int | None]:
@@ -193,7 +204,7 @@ class UdpSettings:
                         or not math.isfinite(v) or v < 0 or (v == 0 and key != "command_latency_s"):
                     raise InputError(f"{w}.{key}' must be a positive number, got {v!r}")
                 kw[key] = float(v)
-        for key in ("ack", "ack_carries_rig_time"):
+        for key in ("ack", "ack_carries_rig_time", "pace"):
             if key in sec:
                 if not isinstance(sec[key], bool):
                     raise InputError(f"{w}.{key}' must be true or false, got {sec[key]!r}")
@@ -214,6 +225,9 @@ class UdpSettings:
         if out.clock == "source" and not pose.has_time:
             raise InputError(f"{w}.clock' is 'source' but udp.pose.fields has no 't'; "
                              "use clock: local")
+        if out.pace and out.clock != "source":
+            raise InputError(f"{w}.pace' needs clock: source (the pace is in the pose "
+                             "lines' rig time)")
         return out
 
 
@@ -476,8 +490,19 @@ class UdpRig:
         with self._lock:
             return max(self._heard_t, self._cursor, self._fresh_after)
 
-    def _silence(self) -> float:
-        return time.monotonic() - self._last_frame_wall
+    def _silence(self, since: float = -math.inf) -> float:
+        return time.monotonic() - max(self._last_frame_wall, since)
+
+    def _ask(self, t: float) -> None:
+        """``read <t>`` to the gateway (pace: true); unanswered, re-sent while waiting."""
+        sock = self._sock
+        if sock is None:
+            return
+        try:
+            sock.sendto(self.settings.command.format_read(t), self.settings.gateway)
+            self.counters["read_lines"] += 1
+        except OSError:
+            self.counters["send_errors"] += 1
 
     def _watchdog_message(self, silent: float) -> str:
         s = self.settings
@@ -500,14 +525,21 @@ class UdpRig:
         n = len(self.sensors)
         call_wall = time.monotonic()
         fault = None
+        pace = s.pace
         with self._cv:
             start = max(self._cursor, self._fresh_after)
-            # frames that waited too long in the buffer: the caller fell behind
-            for t, wall, _ in self._frames:
+            # frames that waited too long in the buffer: the caller fell behind (a paced
+            # stream waits for the caller instead, so nothing in it is old)
+            for t, wall, _ in self._frames if not pace else ():
                 if wall < call_wall - s.max_age_s and t > start:
                     start = t
             end = start + duration_s
+            asked = -math.inf
             while True:
+                if pace and time.monotonic() - asked > PACE_RESEND_S \
+                        and self._complete_t < end - _EPS_T:
+                    self._ask(end)
+                    asked = time.monotonic()
                 if self._fault is not None:
                     fault = self._fault
                     break
@@ -516,7 +548,7 @@ class UdpRig:
                         break
                 elif self._complete_t >= end - _EPS_T or self._heard_t > end + _EPS_T:
                     break
-                silent = self._silence()
+                silent = self._silence(since=call_wall if pace else -math.inf)
                 if silent > s.watchdog_s:
                     fault = self._watchdog_message(silent)
                     self.counters["watchdog_faults"] += 1

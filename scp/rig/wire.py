@@ -537,6 +537,24 @@ class CommandFormat:
             return None
         return int(tokens[0]), tokens[1].lower(), tokens[2]
 
+    # ------------------------------------------------------------ pacing
+    def format_read(self, t: float) -> bytes:
+        """``read <t>``: this client is reading the pose stream up to rig time ``t`` (the
+        end of its current read); a gateway that paces its stream (``scp serve``) runs at
+        most a bounded lead beyond it. Unanswered; other gateways ignore it as malformed."""
+        return (self._sep.join(["read", f"{float(t):.6f}"]) + "\n").encode("ascii")
+
+    def parse_read(self, line: bytes | str) -> float | None:
+        """Gateway side: the rig time of a ``read <t>`` line, or None if it is not one."""
+        text = _decode(line)
+        if text is None:
+            return None
+        tokens = _split(text.strip(), self.separator)
+        if len(tokens) != 2 or tokens[0].lower() != "read":
+            return None
+        t = _number(tokens[1])
+        return t if t is not None and math.isfinite(t) else None
+
     # ------------------------------------------------------------ replies
     @staticmethod
     def format_ack(seq: int, t: float | None = None) -> bytes:
