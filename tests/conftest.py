@@ -60,6 +60,31 @@ class CliResult:
     stderr: str
 
 
+def interruptible() -> None:
+    """``preexec_fn`` of a child a test will send SIGINT: SIGINT at its default action. A
+    suite started in the background by a non-interactive shell (``make test &``, a CI
+    step) inherits SIGINT ignored, and so does every child; Python then installs no
+    KeyboardInterrupt handler and the child never sees the Ctrl-C."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def wait_until_ready(proc: subprocess.Popen, ready: Callable[[], bool]) -> None:
+    """Poll until the child says it is ready (``ready()``: something it wrote, such as
+    journal lines). A child that exits first fails the test with its stderr; the 300 s
+    bound only keeps a hung child from hanging the suite, it is not a timing margin."""
+    import time
+
+    end = time.monotonic() + 300
+    while not ready():
+        if proc.poll() is not None or time.monotonic() > end:
+            err = proc.stderr.read() if proc.stderr else ""
+            pytest.fail(f"the child exited ({proc.returncode}) or hung before it was ready; "
+                        f"stderr: {err}")
+        time.sleep(0.01)
+
+
 def run_cli(*args: Any, cwd: Path | str | None = None, check: int | None = None) -> CliResult:
     """Run ``scp ARGS`` in this process through :func:`scp.cli.main`.
 

@@ -17,6 +17,7 @@ import yaml
 from scp.artefacts import parse_yaml_text, read_parquet, write_parquet
 from scp.cli import main as cli_main
 from scp.errors import InputError
+from tests.conftest import interruptible, wait_until_ready
 
 ROOT = Path(__file__).resolve().parents[1]
 SCP = str(ROOT / ".venv" / "bin" / "scp")
@@ -277,16 +278,13 @@ def test_the_resume_command_printed_on_ctrl_c_is_never_wrapped(tmp_path):
                     "-o", str(deep / "cal.yaml")], check=True, capture_output=True)
     args = [SCP, "sweep", "--rig", str(deep / "rig.yaml"), "--calibration",
             str(deep / "cal.yaml"), "--plan", str(SMALL), "-o", str(deep / "ds.parquet")]
-    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=interruptible)
     jdir = deep / "ds.parquet.journal"
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and proc.poll() is None:
-        if (jdir / "trials.jsonl").exists() and (jdir / "trials.jsonl").read_bytes().count(
-                b'"type":"trial"') >= 2:
-            proc.send_signal(signal.SIGINT)
-            break
-        time.sleep(0.01)
-    _, err = proc.communicate(timeout=120)
+    wait_until_ready(proc, lambda: (jdir / "trials.jsonl").exists() and (
+        jdir / "trials.jsonl").read_bytes().count(b'"type":"trial"') >= 2)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=300)
     assert proc.returncode == 130, err
     resume = [ln.strip() for ln in err.splitlines() if ln.strip().startswith("scp sweep")]
     assert len(resume) == 1 and len(resume[0]) > 200, err

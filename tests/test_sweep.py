@@ -25,7 +25,7 @@ from scp.acquire.sweep import (
 from scp.artefacts import read_parquet
 from scp.rig.base import POSE_FIELDS, Samples
 from scp.rig.guard import GuardedRig
-from tests.conftest import run_cli
+from tests.conftest import interruptible, run_cli, wait_until_ready
 
 ROOT = Path(__file__).resolve().parents[1]
 SCP = str(ROOT / ".venv" / "bin" / "scp")
@@ -386,15 +386,12 @@ def test_cli_sigkill_at_random_points_then_resume_gives_every_trial_once(tmp_pat
 def test_cli_ctrl_c_vents_and_says_how_to_resume(tmp_path, cal):
     args = sweep_args(cal)
     proc = subprocess.Popen([SCP, *args], cwd=tmp_path, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=interruptible)
     jdir = tmp_path / "ds.parquet.journal"
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and proc.poll() is None:
-        if len(read_journal_ids(jdir)) >= 3:
-            proc.send_signal(signal.SIGINT)
-            break
-        time.sleep(0.005)
-    _, err = proc.communicate(timeout=60)
+    # ready: the sweep has journaled trials (its rig is open, its handlers installed)
+    wait_until_ready(proc, lambda: len(read_journal_ids(jdir)) >= 3)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=300)
     assert proc.returncode == 130, err
     assert "the rig was vented" in err and "--resume" in err
     # running again without --resume is refused; with it, the sweep completes

@@ -83,12 +83,6 @@ def step_timing(path: Path) -> np.ndarray:
     return np.array(out)
 
 
-#: at --speed fast (~40x) one rig second is 25 ms of wall: a loaded machine descheduling the
-#: client that long drops a second of stream, which the default 1 s limit would call a time
-#: jump. 30 rig s (0.75 s of wall) still catches a restarted clock or a far-future time.
-FAST_JUMP_LIMIT = {"max_time_jump_s": 30.0}
-
-
 @pytest.fixture(scope="module")
 def direct(tmp_path_factory) -> Path:
     from scp.model import load_model
@@ -117,8 +111,7 @@ def over_udp(tmp_path_factory, direct: Path):
         assert "listening on 127.0.0.1:" in line, line
         addr = line.split("listening on ")[1].split(",")[0]
         doc = yaml.safe_load(LOOPBACK_YAML.read_text())
-        doc["udp"].update(listen="127.0.0.1:0", gateway=addr, tracker_source=addr,
-                          **FAST_JUMP_LIMIT)
+        doc["udp"].update(listen="127.0.0.1:0", gateway=addr, tracker_source=addr)
         rig = out / "udp-loopback.yaml"
         rig.write_text(yaml.safe_dump(doc, sort_keys=False))
         results = pipeline(rig, out)
@@ -217,8 +210,7 @@ def test_sweep_over_a_lossy_reordering_noisy_link_gives_the_same_dataset(
         line = proc.stderr.readline()
         addr = line.split("listening on ")[1].split(",")[0]
         doc = yaml.safe_load(LOOPBACK_YAML.read_text())
-        doc["udp"].update(listen="127.0.0.1:0", gateway=addr, tracker_source=addr,
-                          **FAST_JUMP_LIMIT)
+        doc["udp"].update(listen="127.0.0.1:0", gateway=addr, tracker_source=addr)
         rig = tmp_path / "udp-lossy.yaml"
         rig.write_text(yaml.safe_dump(doc, sort_keys=False))
         # the link is the point here, not the client's process: the commands run in-process

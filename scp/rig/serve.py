@@ -224,10 +224,14 @@ class RigServer:
 
     # ------------------------------------------------------------ the loop
     def serve_forever(self) -> None:
-        """Run until :meth:`stop` or ``duration_s`` of rig time; vents the rig on leaving."""
+        """Run until :meth:`stop` or ``duration_s`` of rig time; vents the rig on leaving,
+        after handling the commands that arrived before the stop (a client's last vents,
+        which a gateway without acks never confirms)."""
         try:
             self._loop()
         finally:
+            with contextlib.suppress(Exception):
+                self._drain_commands()
             with contextlib.suppress(Exception):
                 self.rig.vent()
                 self.last_applied = np.zeros(len(self.rig.actuators))
