@@ -71,8 +71,13 @@ def gateway():
     gw.close()
 
 
-def open_fake(gw: FakeGateway, unit: str, decimals: int, lo: float, hi: float):
-    cfg = udp_config({"command": {"pressure_unit": unit, "decimals": decimals}},
+def open_fake(gw: FakeGateway, unit: str, decimals: int, lo: float, hi: float,
+              tolerance_kpa: float = 1000.0):
+    """A udp rig of this wire format to the fake gateway. The limits are the point here, so
+    the tolerance defaults to accept any resolution (the default, 1 kPa, refuses coarse
+    ones: test_a_wire_coarser_than_the_tolerance_is_refused_when_the_rig_opens)."""
+    cfg = udp_config({"command": {"pressure_unit": unit, "decimals": decimals,
+                                  "tolerance_kpa": tolerance_kpa}},
                      p_min=np.full(6, lo), p_max=np.full(6, hi))
     return open_rig(cfg, listen=("127.0.0.1", 0), gateway=gw.address,
                     tracker_source=gw.address)
@@ -214,3 +219,87 @@ def test_inexpressible_limits_are_a_config_error_naming_the_file() -> None:
                                          r"0-decimal value in mpa lies within \[10, 500\] kPa"):
         open_rig(cfg, listen=("127.0.0.1", 0), gateway=("127.0.0.1", 9),
                  tracker_source=("127.0.0.1", 9))
+
+
+# ---------------------------------------------------------------- issue 20: what is applied
+@pytest.mark.parametrize(("unit", "decimals", "hi", "step"), [
+    ("mpa", 1, 500.0, "100"),      # 149 kPa went out as 0.1 (100 kPa), [351, 49] as 0.4 0.0
+    ("mpa", 0, 499.99, "1000"),    # every command was 0, silently
+    ("bar", 1, 500.0, "10"),
+    ("psi", 0, 500.0, "6.89476"),
+])
+def test_a_wire_coarser_than_the_tolerance_is_refused_when_the_rig_opens(unit, decimals, hi,
+                                                                          step) -> None:
+    cfg = udp_config({"command": {"pressure_unit": unit, "decimals": decimals}},
+                     p_max=np.full(6, hi))
+    with pytest.raises(InputError) as err:
+        open_rig(cfg, listen=("127.0.0.1", 0), gateway=("127.0.0.1", 9),
+                 tracker_source=("127.0.0.1", 9))
+    msg = str(err.value)
+    assert "\n" not in msg
+    assert msg.startswith(f"{cfg.path}: field 'udp.command.decimals': {decimals} decimal")
+    assert f"a step of {step} kPa on the wire, coarser than the tolerance of 1 kPa " \
+           "(udp.command.tolerance_kpa)" in msg
+
+
+def test_the_finest_accepted_wires_and_an_explicit_tolerance(gateway) -> None:
+    """kPa with 0 decimals, bar with 2 and MPa with 3 are 1 kPa steps: accepted by the
+    default tolerance; a coarser wire is accepted when the config says so explicitly."""
+    for unit, decimals in (("kpa", 0), ("bar", 2), ("mpa", 3), ("psi", 1)):
+        CommandFormat(n=6, pressure_unit=unit, decimals=decimals).check_resolution("rig")
+    with open_fake(gateway, "mpa", 2, 0.0, 500.0, tolerance_kpa=10):
+        pass
+    for bad in (0, -1, "1", float("nan"), True):
+        with pytest.raises(InputError, match=r"udp-loopback\.yaml: field udp\.command\."
+                                             r"tolerance_kpa: must be a positive number"):
+            open_fake(gateway, "kpa", 2, 0.0, 500.0, tolerance_kpa=bad)
+
+
+def test_the_cli_refuses_a_coarse_wire_in_one_line(tmp_path, cli) -> None:
+    import yaml
+
+    from tests.udp_helpers import LOOPBACK_YAML
+
+    doc = yaml.safe_load(LOOPBACK_YAML.read_text())
+    doc["udp"]["command"].update(pressure_unit="mpa", decimals=1)
+    rig = tmp_path / "coarse.yaml"
+    rig.write_text(yaml.safe_dump(doc))
+    res = cli("calibrate", "--rig", str(rig), "-o", str(tmp_path / "cal.yaml"))
+    assert res.returncode == 2
+    assert res.stderr.strip().count("\n") == 0 and "udp.command.decimals" in res.stderr
+    assert not (tmp_path / "cal.yaml").exists()
+
+
+def test_the_dataset_and_journal_record_the_pressure_actually_sent(tmp_path) -> None:
+    """MPa with 2 decimals, accepted explicitly (tolerance_kpa: 10): 149 kPa goes out as
+    0.15 MPa (150 kPa), 351 as 0.35 and 49 as 0.05. Before, the journal and the dataset
+    recorded the planned 149/351/49 while the rig was given 150/350/50."""
+    import yaml
+
+    import scp
+    from scp.acquire.journal import Journal
+    from tests.udp_helpers import open_udp, served
+
+    section = {"command": {"pressure_unit": "mpa", "decimals": 2, "tolerance_kpa": 10}}
+    cfg = udp_config(section)
+    plan = tmp_path / "plan.yaml"
+    plan.write_text(yaml.safe_dump({
+        "schema": "scp.plan/1", "name": "odd", "seed": 0, "repeats": 1,
+        "design": [{"kind": "list", "configs": [[149, 0, 0, 0, 0, 0], [351, 49, 0, 0, 0, 0]]}],
+        "settle": {"timeout_s": 6.0, "vent_timeout_s": 4.0}}))
+    fmt = CommandFormat(n=6, pressure_unit="mpa", decimals=2, tolerance_kpa=10)
+    with served(speed=20.0, command_format=fmt) as (server, rec):
+        with open_udp(server, cfg=cfg) as rig:
+            cal = scp.calibrate(rig, duration_s=1.0, settle_s=1.0)
+            data = scp.sweep(rig, cal, scp.load_plan(plan), tmp_path / "ds.parquet")
+    applied = {tuple(p) for _, p in rec.commands if np.any(p)}
+    assert applied == {(150.0, 0, 0, 0, 0, 0), (350.0, 50.0, 0, 0, 0, 0)}
+    got = {tuple(r) for r in data.frame[[f"p{i}_kpa" for i in range(1, 7)]].to_numpy()}
+    assert got == applied
+    j = Journal.open_existing(tmp_path / "ds.parquet.journal")
+    try:
+        sent = {(tuple(r["p"]), tuple(r["p_sent"])) for r in j.trials()}
+    finally:
+        j.close()
+    assert sent == {((149.0, 0, 0, 0, 0, 0), (150.0, 0, 0, 0, 0, 0)),
+                    ((351.0, 49.0, 0, 0, 0, 0), (350.0, 50.0, 0, 0, 0, 0))}

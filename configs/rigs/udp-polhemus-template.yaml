@@ -59,3 +59,5 @@ udp:
     separator: " "
     decimals: 2
     pressure_unit: kpa          # kpa | bar | mpa | psi (the gateway scales to 0-10 V)
+    tolerance_kpa: 1.0          # a wire step (one unit of the last decimal) coarser than this
+                                # is refused when the rig opens: bar needs 2 decimals, MPa 3

@@ -35,12 +35,16 @@ def aggregate_trials(configs: np.ndarray, trials: list[dict[str, Any]], n_sensor
     (:func:`scp.acquire.outliers.outlier_mask`), mean and std of the kept ones, counts,
     and the median settle time of the kept trials. Trials with no tracker jump in their
     still phase (the regression window and hold before the settle point, and the averaging
-    window) are the trusted ones: when there are any, the test is centred on them."""
-    configs = np.asarray(configs, dtype=float)
+    window) are the trusted ones: when there are any, the test is centred on them.
+    A configuration's pressures are those its trials applied (``p_sent``, after a wire's
+    quantisation) when the journal records them, else the planned ones."""
+    configs = np.array(configs, dtype=float)
     c = len(configs)
     by_cfg: list[list[dict[str, Any]]] = [[] for _ in range(c)]
     for r in trials:
         by_cfg[int(r["config_id"])].append(r)
+        if r.get("p_sent") is not None:
+            configs[int(r["config_id"])] = r["p_sent"]
     mean = np.full((c, n_sensors, 6), np.nan)
     std = np.full((c, n_sensors, 6), np.nan)
     n_kept = np.zeros(c, int)

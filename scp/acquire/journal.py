@@ -450,7 +450,7 @@ class _RecordCheck:
             if cid >= len(self.configs):
                 return f"config_id {cid} is beyond the plan's {len(self.configs)} configurations"
             n_act = self.configs.shape[1]
-        for key in ("p", "p_prev"):
+        for key in ("p", "p_prev", "p_sent") if "p_sent" in rec else ("p", "p_prev"):
             problem = _vector(rec, key, n_act)
             if problem:
                 return problem

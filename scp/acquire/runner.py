@@ -45,6 +45,14 @@ def pose_coverage(t: np.ndarray, duration_s: float) -> float:
     return min(1.0, len(t) * dt / duration_s) if dt > 0 else 0.0
 
 
+def sent_pressures(rig: Any, commanded: np.ndarray) -> np.ndarray:
+    """The pressures (kPa) the last command actually applied: a rig that quantises them on
+    a wire says so in ``last_sent`` (scp/rig/udp.py); any other applies them as given."""
+    inner = getattr(rig, "inner", rig)   # a GuardedRig's rig
+    sent = getattr(inner, "last_sent", None)
+    return np.asarray(commanded if sent is None else sent, dtype=float)
+
+
 #: a trial's outcome is one settle-and-measure (scp/acquire/measure.py)
 TrialOutcome = Measurement
 
@@ -105,12 +113,14 @@ class SweepRunner:
         s = self.spec
         p = self.configs[tr.config_id]
         self.rig.command(p)
+        sent = sent_pressures(self.rig, p)
         t_cmd = self.rig.now()
         out = self.settle_after_command(t_cmd, s.timeout_s, s.window_s)
         rec: dict[str, Any] = {
             "type": "trial", "trial_id": tr.trial_id, "config_id": tr.config_id,
             "pass_id": tr.pass_id, "repeat": tr.repeat, "step": tr.step, "run": self.run,
             "p": p.tolist(), "p_prev": np.asarray(prev, dtype=float).tolist(),
+            **({} if np.array_equal(sent, p) else {"p_sent": sent.tolist()}),
             "t_command": float(t_cmd), "settled": out.settled,
             "settle_time_s": out.settle_time_s, "duration_s": out.duration_s,
             "n_window": out.n_window, "jumps": out.window_jumps,

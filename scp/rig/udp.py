@@ -31,7 +31,8 @@ Rig config (``kind: udp``)::
                                       # ('read <t>'), so a served simulator never streams
                                       # more than a bounded lead ahead of this reader
       pose: {fields: [...], separator: ',', sensor_ids: {...}, position_unit: mm, ...}
-      command: {separator: ' ', decimals: 2, pressure_unit: kpa}
+      command: {separator: ' ', decimals: 2, pressure_unit: kpa, tolerance_kpa: 1.0}
+                                      # a wire step coarser than tolerance_kpa is refused
 
 The wire format is documented in docs/wire-format.md and implemented in :mod:`scp.rig.wire`.
 
@@ -257,6 +258,7 @@ class UdpRig:
                     f"{self._name}: field 'udp.command': no {c.decimals}-decimal value in "
                     f"{c.pressure_unit} lies within [{self._p_min[i]:g}, {self._p_max[i]:g}] "
                     f"kPa of actuator {name}; use more decimals") from None
+        settings.command.check_resolution(self._name)   # what is sent is what is meant
         self.wire = WireStats()
         self.counters: collections.Counter[str] = collections.Counter()
         self._lock = threading.Lock()
@@ -281,6 +283,8 @@ class UdpRig:
         #: the session id of this client's hello/bye (docs/wire-format.md, section 2)
         self.session = settings.session or secrets.token_hex(6)
         self._said_hello = False
+        #: the last command as the gateway reads it (kPa, after the wire's quantisation):
+        #: what a sweep records as applied (scp.acquire.runner)
         self.last_sent: list[float] = [0.0] * len(self.actuators)
 
     # ------------------------------------------------------------ opening

@@ -378,12 +378,15 @@ class CommandStats:
 @dataclass(frozen=True)
 class CommandFormat:
     """How a pressure command is written (the ``udp.command`` section of a rig config):
-    ``<seq><sep><v1><sep>...<vN>`` with ``decimals`` digits, values in ``pressure_unit``."""
+    ``<seq><sep><v1><sep>...<vN>`` with ``decimals`` digits, values in ``pressure_unit``.
+    ``tolerance_kpa``: the coarsest wire resolution (:attr:`step_kpa`) a udp rig accepts
+    (:meth:`check_resolution`)."""
 
     n: int
     separator: str | None = " "
     decimals: int = 2
     pressure_unit: str = "kpa"
+    tolerance_kpa: float = 1.0
 
     def __post_init__(self) -> None:
         if self.pressure_unit not in PRESSURE_UNITS:
@@ -391,6 +394,30 @@ class CommandFormat:
                              f"{', '.join(PRESSURE_UNITS)}")
         if not 0 <= self.decimals <= 6:
             raise InputError(f"udp.command.decimals: must be 0-6, got {self.decimals!r}")
+        t = self.tolerance_kpa
+        if isinstance(t, bool) or not isinstance(t, (int, float)) or not (
+                math.isfinite(t) and t > 0):
+            raise InputError(f"udp.command.tolerance_kpa: must be a positive number of kPa, "
+                             f"got {t!r}")
+
+    @property
+    def step_kpa(self) -> float:
+        """One step of the last decimal on the wire, in kPa: a set-point goes out within
+        half of it (within one step when rounded toward the inside of the limits)."""
+        return PRESSURE_UNITS[self.pressure_unit] / 10 ** self.decimals
+
+    def check_resolution(self, where: str) -> None:
+        """InputError naming ``udp.command.decimals`` when the wire is coarser than
+        ``tolerance_kpa``: 1 decimal of MPa sends 149 kPa as 0.1 (100 kPa), 0 decimals
+        every command of 0-499 kPa as 0."""
+        if self.step_kpa > self.tolerance_kpa * (1 + 1e-9):
+            unit = {"kpa": "kPa", "mpa": "MPa"}.get(self.pressure_unit, self.pressure_unit)
+            raise InputError(
+                f"{where}: field 'udp.command.decimals': {self.decimals} decimal"
+                f"{'' if self.decimals == 1 else 's'} of {unit} is a step of "
+                f"{self.step_kpa:g} kPa on the wire, coarser than the tolerance of "
+                f"{self.tolerance_kpa:g} kPa (udp.command.tolerance_kpa); use more decimals "
+                f"or a finer pressure_unit, or raise tolerance_kpa to accept it")
 
     @classmethod
     def from_section(cls, section: Mapping[str, Any] | None, n: int,
@@ -406,6 +433,8 @@ class CommandFormat:
             kw["decimals"] = d
         if "pressure_unit" in sec:
             kw["pressure_unit"] = str(sec["pressure_unit"]).lower()
+        if "tolerance_kpa" in sec:
+            kw["tolerance_kpa"] = sec["tolerance_kpa"]
         return cls(**kw)
 
     @property
