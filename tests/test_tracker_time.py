@@ -310,6 +310,40 @@ def test_a_trial_starved_by_the_tracker_is_a_fault_and_is_rerun_on_resume(tmp_pa
     j.close()
 
 
+class LateReaderRig(StarvedRig):
+    """As StarvedRig, but the poses of the starved trials came and this process read them
+    too late: the rig says so in ``reader_losses`` (as UdpRig does)."""
+
+    def __init__(self, starve, **kw):
+        super().__init__(starve, **kw)
+        self.lost = 0
+
+    def read(self, d):
+        s = super().read(d)
+        if len(s) == 0:
+            self.lost += max(1, int(d * 100))
+        return s
+
+    def reader_losses(self) -> int:
+        return self.lost
+
+
+def test_a_starved_reader_is_told_from_a_silent_tracker(tmp_path) -> None:
+    """Issue 20: the same starved trial, but the rig lost the poses by reading late (a busy
+    machine): the fault says so, and the trial is still re-run on resume."""
+    from scp.acquire.sweep import Journal
+    from tests.test_sweep import run
+
+    with pytest.raises(RigFault, match=r"^reader starved: trial \d+ timed out with poses for "
+                                       r"only 0% of its 6\.\d s, and this process lost \d+ "
+                                       r"poses the tracker sent by reading them too late"):
+        run(tmp_path, LateReaderRig({3}), repeats=1)
+    j = Journal.open_existing(tmp_path / "ds.parquet.journal")
+    faulty = [r for r in j.records if r.get("tracker_fault")]
+    j.close()
+    assert len(faulty) == 1 and faulty[0]["trial_id"] not in j.done_ids()
+
+
 def test_pose_coverage_of_unbroken_lossy_and_empty_streams() -> None:
     from scp.acquire.sweep import pose_coverage
 

@@ -119,8 +119,20 @@ def test_a_reader_slower_than_a_fast_stream_loses_no_pose() -> None:
             np.testing.assert_allclose(np.diff(t), 0.01, atol=1e-6)   # no gap, no skip
             check_against_truth(parts[-1], rec)
             assert rig.inner.stats()["read_lines"] >= 1
+            assert rig.inner.reader_losses() == 0
         ends_vented(server, rec)
         assert server.counters["read_lines"] >= 1
+
+
+def test_a_reader_that_comes_late_to_a_free_running_stream_counts_what_it_lost() -> None:
+    """Unpaced (a real tracker does not wait), the frames that waited past max_age_s are
+    skipped, and counted as this process's losses, not the tracker's silence."""
+    with served(speed=40.0) as (server, rec):
+        with open_udp(server, pace=False, max_age_s=0.2) as rig:
+            rig.read(0.25)
+            time.sleep(0.6)            # the reader is away; the stream runs on
+            rig.read(0.25)
+            assert rig.inner.reader_losses() >= rig.inner.stats()["late"] > 0
 
 
 def test_a_client_that_does_not_pace_gets_the_free_running_stream() -> None:

@@ -28,8 +28,9 @@ from scp.acquire.plan import ScheduledTrial, SettleSpec
 from scp.acquire.settle import auto_derivative_window
 from scp.errors import RigFault
 
-#: an unsettled trial whose poses cover less than this share of its duration was starved by
-#: the tracker, not unsettled by the arm: it is a tracker fault, and re-run on resume
+#: an unsettled trial whose poses cover less than this share of its duration was starved of
+#: poses, not unsettled by the arm: a fault, re-run on resume. A silent tracker if the rig lost
+#: none by reading late (:func:`reader_losses`), else a starved reader
 MIN_POSE_COVERAGE = 0.5
 
 
@@ -48,9 +49,16 @@ def pose_coverage(t: np.ndarray, duration_s: float) -> float:
 def sent_pressures(rig: Any, commanded: np.ndarray) -> np.ndarray:
     """The pressures (kPa) the last command actually applied: a rig that quantises them on
     a wire says so in ``last_sent`` (scp/rig/udp.py); any other applies them as given."""
-    inner = getattr(rig, "inner", rig)   # a GuardedRig's rig
-    sent = getattr(inner, "last_sent", None)
+    sent = getattr(getattr(rig, "inner", rig), "last_sent", None)   # a GuardedRig's rig
     return np.asarray(commanded if sent is None else sent, dtype=float)
+
+
+def reader_losses(rig: Any) -> int:
+    """Poses the reading process lost so far by reading too late (``UdpRig.reader_losses``:
+    skipped after waiting unread, or dropped by a full socket buffer); 0 for a rig that
+    cannot lose any (the simulator waits for its reader)."""
+    count = getattr(getattr(rig, "inner", rig), "reader_losses", None)
+    return int(count()) if callable(count) else 0
 
 
 #: a trial's outcome is one settle-and-measure (scp/acquire/measure.py)
@@ -112,6 +120,7 @@ class SweepRunner:
     def run_trial(self, tr: ScheduledTrial, prev: np.ndarray) -> dict[str, Any]:
         s = self.spec
         p = self.configs[tr.config_id]
+        lost_before = reader_losses(self.rig)
         self.rig.command(p)
         sent = sent_pressures(self.rig, p)
         t_cmd = self.rig.now()
@@ -134,6 +143,14 @@ class SweepRunner:
             rec["tracker_fault"] = True   # journaled (for the record), but not done
         self.journal.append(rec, out.transient if self.record_transient(tr) else None)
         if rec["tracker_fault"]:
+            lost = reader_losses(self.rig) - lost_before
+            if lost:   # the poses came, this process had no time to read them
+                raise RigFault(
+                    f"reader starved: trial {tr.trial_id} timed out with poses for only "
+                    f"{coverage:.0%} of its {out.duration_s:.1f} s, and this process lost "
+                    f"{lost} poses the tracker sent by reading them too late (a busy machine; "
+                    "a served simulator waits for a reader with udp.pace: true); the trial "
+                    "will be re-run on resume")
             raise RigFault(
                 f"tracker fault: trial {tr.trial_id} timed out with poses for only "
                 f"{coverage:.0%} of its {out.duration_s:.1f} s; the trial will be re-run on "

@@ -67,6 +67,7 @@ import math
 import secrets
 import select
 import socket
+import sys
 import threading
 import time
 from dataclasses import dataclass, fields
@@ -95,6 +96,9 @@ _EPS_T = 1e-9
 BACKLOG_WAIT = 8
 #: wall seconds between re-sends of a ``read <t>`` line while a paced read waits
 PACE_RESEND_S = 0.05
+#: Linux's socket option for the count of datagrams dropped on a full receive buffer
+#: (ancillary data of each datagram received after a drop); None elsewhere
+SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40 if sys.platform.startswith("linux") else None)
 
 
 def parse_address(value: Any, where: str, *, port_optional: bool = False) -> tuple[str, Any]:
@@ -268,6 +272,8 @@ class UdpRig:
         self._thread: threading.Thread | None = None
         self._closed = threading.Event()
         self._drained_at = 0.0   # when the receiver last found the socket empty
+        self._count_overflows = False
+        self._overflowed = 0      # datagrams the kernel dropped on a full receive buffer
         self._wall0 = time.monotonic()
         self._frames: collections.deque[tuple[float, float, np.ndarray]] = collections.deque()
         self._partial: dict[float, tuple[float, dict[str, tuple[float, ...]]]] = {}
@@ -306,6 +312,12 @@ class UdpRig:
         try:
             with contextlib.suppress(OSError):
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, s.recv_buffer_bytes)
+            if SO_RXQ_OVFL is not None:
+                try:
+                    sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
+                    self._count_overflows = True
+                except OSError:
+                    pass
             try:
                 sock.bind(s.listen)
             except OSError as exc:
@@ -362,7 +374,13 @@ class UdpRig:
                     with self._cv:
                         self._drained_at = time.monotonic()
                         self._cv.notify_all()
-                data, addr = sock.recvfrom(65535)
+                if self._count_overflows:
+                    data, anc, _, addr = sock.recvmsg(65535, socket.CMSG_SPACE(4))
+                    for level, kind, value in anc:
+                        if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL:
+                            self._overflowed = int.from_bytes(value[:4], sys.byteorder)
+                else:
+                    data, addr = sock.recvfrom(65535)
             except TimeoutError:
                 with self._cv:
                     self._drained_at = time.monotonic()
@@ -534,9 +552,13 @@ class UdpRig:
             start = max(self._cursor, self._fresh_after)
             # frames that waited too long in the buffer: the caller fell behind (a paced
             # stream waits for the caller instead, so nothing in it is old)
+            skipped_from = start
             for t, wall, _ in self._frames if not pace else ():
                 if wall < call_wall - s.max_age_s and t > start:
                     start = t
+            if start > skipped_from:   # this process read too late: not the tracker's doing
+                self.counters["late"] += sum(1 for f in self._frames
+                                             if skipped_from + _EPS_T < f[0] <= start + _EPS_T)
             end = start + duration_s
             asked = -math.inf
             while True:
@@ -677,14 +699,24 @@ class UdpRig:
                 self._cv.wait(deadline - now if now < deadline else min(0.05, last - now))
             return self._replies.pop(seq)
 
+    def reader_losses(self) -> int:
+        """Poses this process lost by reading too late, so far: frames skipped after waiting
+        longer than ``max_age_s`` unread (``late``) and datagrams the kernel dropped on a
+        full receive buffer (``overflowed``, Linux). A sweep tells a starved reader from a
+        silent tracker by them (scp.acquire.runner)."""
+        with self._lock:
+            return self.counters["late"] + self._overflowed
+
     def stats(self) -> dict[str, int]:
         """All counters: wire (lines, valid, malformed, out_of_range, unknown_sensor) and
         rig (datagrams, foreign_datagrams, frames, stale, incomplete, duplicates,
         commands_sent, acks, naks, retries, ack_timeouts, vents, vent_unconfirmed,
-        watchdog_faults, time_jumps, send_errors...)."""
+        watchdog_faults, time_jumps, send_errors, not_advancing, late, overflowed,
+        read_lines...)."""
         with self._lock:
             out = dict(self.counters)
             out.update(self.wire.as_dict())
+            out["overflowed"] = self._overflowed
         return out
 
     def _session_line(self, kind: str, tries: int) -> Reply | None:
