@@ -109,6 +109,8 @@ def test_a_reader_slower_than_a_fast_stream_loses_no_pose() -> None:
     most PACE_LEAD_S ahead of the reader: every frame of every read, back to back."""
     with served(speed=40.0) as (server, rec):
         with open_udp(server) as rig:
+            time.sleep(0.6)            # slow to start: paced from the opening on
+            assert float(rec.now()) <= rig.now() + PACE_LEAD_S + 1e-6
             rig.command(P)
             parts = []
             for _ in range(6):

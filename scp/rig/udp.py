@@ -345,6 +345,8 @@ class UdpRig:
                 got = self._complete_t != -math.inf
                 if got:
                     self._cursor = self._complete_t
+                    if s.pace:   # from now on the stream waits for this reader
+                        self._ask(self._cursor)
                 fault = self._fault
             if fault is not None:
                 raise RigFault(fault)
