@@ -220,7 +220,7 @@ def test_stalled_stream_trips_the_watchdog_and_vents(pace: bool) -> None:
             with rig:
                 rig.command(P)
                 rig.read(0.5)
-                assert wait_for(lambda: server.counters["frames_stalled"] > 0, 10.0) or pace
+                assert pace or wait_for(lambda: server.counters["frames_stalled"] > 0)
                 rig.read(5.0)
         assert rig.inner.stats()["watchdog_faults"] == 1
         ends_vented(server, rec)

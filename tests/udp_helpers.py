@@ -106,7 +106,10 @@ def open_udp(server: RigServer, section: dict | None = None, cfg: RigConfig | No
     return open_rig(cfg, **overrides)
 
 
-def wait_for(cond: Callable[[], bool], timeout: float = 3.0) -> bool:
+def wait_for(cond: Callable[[], bool], timeout: float = 120.0) -> bool:
+    """Poll until ``cond()`` holds (True) or ``timeout`` wall seconds pass (its last value).
+    Only for conditions that must come true: the bound keeps a broken test from hanging,
+    it is no margin a loaded machine could miss (it used to be 3 s)."""
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         if cond():
