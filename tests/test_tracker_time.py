@@ -8,6 +8,7 @@ A hand-driven relay on 127.0.0.1 plays the tracker and the gateway (no acks).
 
 from __future__ import annotations
 
+import select
 import socket
 import threading
 import time
@@ -15,6 +16,7 @@ import time
 import numpy as np
 import pytest
 
+import scp.rig.udp as udp_module
 from scp.errors import RigFault
 from scp.rig.config import open_rig
 from scp.rig.wire import PoseFormat
@@ -178,6 +180,38 @@ def _replaying_relay_vents_the_rig(times) -> None:
         assert replaying       # vented because of the replay, not because the relay stopped
         assert rig.inner.stats()["watchdog_faults"] == 1
         assert wait_for(lambda: relay.vents() >= 2)      # the read vented, and the guard
+
+
+def test_poses_waiting_in_a_descheduled_readers_socket_are_no_silence(monkeypatch) -> None:
+    """Issue 20: the receiver thread gets no CPU for longer than the watchdog (a busy
+    machine) while the tracker streams on; then the read runs. Before, it saw the silence
+    since the last frame it had parsed and vented at once, with the poses queued in its own
+    socket: a starved reader taken for a silent tracker."""
+    with Relay() as relay:
+        rig = open_relay_rig(relay, pace=False)
+        with rig:
+            _healthy_start(relay, rig)
+            inner = rig.inner
+            gate = threading.Event()
+
+            class Descheduled:   # the receiver thread stops before its next recvfrom
+                @staticmethod
+                def select(*args):
+                    if threading.current_thread() is inner._thread:
+                        gate.wait()
+                    return select.select(*args)
+
+            monkeypatch.setattr(udp_module, "select", Descheduled)
+            feeder = relay.stream([k / 100 for k in range(40, 6000)], period=0.005)
+            assert wait_for(lambda: inner._silence() > 2 * inner.settings.watchdog_s)
+            threading.Timer(0.5, gate.set).start()    # the receiver gets the CPU back
+            try:
+                s = rig.read(1.0)
+            finally:
+                gate.set()
+                relay._stop.set()
+                feeder.join()
+            assert len(s) > 50 and inner.stats().get("watchdog_faults", 0) == 0
 
 
 def test_a_relay_freezing_one_time_ahead_of_the_reader_vents_the_rig() -> None:

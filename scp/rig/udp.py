@@ -517,6 +517,16 @@ class UdpRig:
     def _silence(self, since: float = -math.inf) -> float:
         return time.monotonic() - max(self._last_frame_wall, since)
 
+    def _silence_is_the_trackers(self, silent: float, call_wall: float, pace: bool) -> bool:
+        """A silence past the watchdog's limit is the tracker's only once the receiver has
+        found the socket empty after the limit was passed: poses queued in this process's
+        own socket, which a descheduled process (a busy machine) has not read yet, are no
+        silence. A socket that never empties (a flood) still trips it after
+        :data:`BACKLOG_WAIT` limits."""
+        limit = self.settings.watchdog_s
+        since = max(self._last_frame_wall, call_wall if pace else -math.inf)
+        return self._drained_at > since + limit or silent > limit * BACKLOG_WAIT
+
     def _ask(self, t: float) -> None:
         """``read <t>`` to the gateway (pace: true); unanswered, re-sent while waiting."""
         sock = self._sock
@@ -577,7 +587,8 @@ class UdpRig:
                 elif self._complete_t >= end - _EPS_T or self._heard_t > end + _EPS_T:
                     break
                 silent = self._silence(since=call_wall if pace else -math.inf)
-                if silent > s.watchdog_s:
+                if silent > s.watchdog_s and self._silence_is_the_trackers(silent, call_wall,
+                                                                           pace):
                     fault = self._watchdog_message(silent)
                     self.counters["watchdog_faults"] += 1
                     break
