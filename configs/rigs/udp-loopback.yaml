@@ -35,7 +35,7 @@ udp:
   retries: 3                    # re-sends (same sequence number) before a fault
   vent_repeats: 5
   pace: true                    # say how far each read goes ('read <t>'): scp serve never
-                                # streams more than 0.5 rig s ahead of this reader, so a busy
+                                # streams more than 2 rig s ahead of this reader, so a busy
                                 # machine slows the rehearsal instead of losing poses
   pose:                         # tip1,12.340000,120.512,-0.204,150.006,0.013,-0.052,0.031
     fields: [sensor, t, x, y, z, roll, pitch, yaw]

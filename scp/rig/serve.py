@@ -55,8 +55,10 @@ FAST_LINES_PER_S = 8000.0
 BLOCK_WALL_S = 0.04
 #: the shortest block of rig time simulated at once (below it the stream slips)
 MIN_BLOCK_RIG_S = 0.004
-#: rig seconds the stream may run ahead of a pacing client's latest ``read <t>``
-PACE_LEAD_S = 0.5
+#: rig seconds the stream may run ahead of a pacing client's latest ``read <t>``: 200 frames
+#: at 100 Hz, well inside a default 212992-byte receive buffer (it holds ~500 frames), and
+#: long enough that the server streams on while the client works (0.5 s ran 3x slower)
+PACE_LEAD_S = 2.0
 
 _GARBAGE = [
     b"tip1,1.0,2.0",                                  # too few fields

@@ -41,7 +41,9 @@ next ``d`` seconds of rig time, waiting in real time for them. With ``clock: sou
 rig clock is the time carried in the pose lines, so a served simulator running faster than
 real time (``scp serve --speed``) is read on its own virtual clock; the watchdog and ack
 timeouts are always wall-clock. Only a fresh, complete frame (every sensor at one time,
-later than anything already delivered) feeds the watchdog; a pose time that steps back or
+later than every complete frame before it) feeds the watchdog, and a silence is the
+tracker's only once the receiver has found the socket empty past the limit (poses queued
+unread in a descheduled process's own socket are not); a pose time that steps back or
 ahead of its sensor's stream by more than ``max_time_jump_s`` (a relay that restarted its
 clock, a corrupted time) is a tracker fault: the next ``read`` or ``command`` vents and
 raises RigFault. With ``pace: true`` each read tells the gateway the rig time it reads up
