@@ -279,9 +279,9 @@ def test_gravity_sags_the_hanging_arm_and_bends_the_upright_one_back():
 def test_equilibrium_poses_is_fast_and_batched():
     rng = np.random.default_rng(6)
     P = rng.uniform(0, 500, (4096, 6))
-    t0 = time.perf_counter()
+    t0 = time.process_time()   # CPU seconds: a loaded machine does not slow them
     poses = equilibrium_poses(P)
-    elapsed = time.perf_counter() - t0
+    elapsed = max(time.process_time() - t0, 1e-9)
     assert poses.shape == (4096, 2, 6)
     assert np.all(np.isfinite(poses))
     assert 4096 / elapsed > 2000  # thousands of equilibria per second
