@@ -184,5 +184,9 @@ def test_plain_progress_heartbeat_prints_during_one_long_step():
     buf = io.StringIO()
     with PlainProgress(Console(file=buf, width=200), interval=0.05) as bar:
         bar.add_task("transfer functions", total=3, status="x")
-        time.sleep(0.3)  # no update at all: the heartbeat still says it is alive
+        # no update at all: the heartbeat still says it is alive (waited for, not timed:
+        # a loaded machine may run the heartbeat thread late)
+        end = time.monotonic() + 60
+        while buf.getvalue().count("transfer functions: 0/3") < 2 and time.monotonic() < end:
+            time.sleep(0.01)
     assert buf.getvalue().count("transfer functions: 0/3") >= 2
