@@ -118,7 +118,8 @@ def test_issue_cases_never_exceed_the_limits_on_the_wire(gateway, unit, decimals
     with open_fake(gateway, unit, decimals, lo, hi) as rig:
         n0 = len(gateway.lines)
         rig.command([cmd] * 6)
-        line = gateway.lines[n0]
+        # the command's line (a paced rig's 'read' lines may come before it)
+        line = next(ln for ln in gateway.lines[n0:] if command_values(ln) is not None)
     tokens = command_values(line)
     assert tokens is not None, line
     assert outside(tokens, unit, lo, hi) == 0, line
