@@ -313,6 +313,19 @@ def test_gateway_limits_protect_a_misconfigured_rig() -> None:
         assert server.counters["refused"] == 1
 
 
+def test_a_datagram_held_back_for_reordering_never_reaches_the_next_client() -> None:
+    """Issue 20, found under load: a paced server stopped with a reordered datagram held
+    back, its client said bye, and the held frame went to the next client after its first
+    frames: 'tracker time jump ... -7.240 s from that sensor's stream'."""
+    with served(Faults(reorder=1.0), speed=40.0) as (server, rec):
+        for _ in range(4):
+            with open_udp(server) as rig:
+                rig.read(1.0)
+            assert wait_for(lambda: server.client is None)
+            assert server._held is None
+            assert rig.inner.stats().get("time_jumps", 0) == 0
+
+
 def test_lost_acks_are_retried_without_reapplying() -> None:
     with served(Faults(ack_loss=0.5), seed=3) as (server, rec):
         with open_udp(server, retries=10, ack_timeout_s=0.05) as rig:

@@ -341,6 +341,7 @@ class RigServer:
         self.client, self.client_session = tuple(addr), session
         self._last_seq, self._last_reply = None, b""
         self._paced_to = -math.inf
+        self._drop_held()
         self.counters["clients"] += 1
 
     def _release(self) -> None:
@@ -350,7 +351,15 @@ class RigServer:
         self.client = self.client_session = None
         self._last_seq, self._last_reply = None, b""
         self._paced_to = -math.inf
+        self._drop_held()
         self.counters["releases"] += 1
+
+    def _drop_held(self) -> None:
+        """A datagram held back for reordering belongs to the client it was streamed for:
+        sent to the next one, it is a time from before that client's stream (a jump)."""
+        if self._held is not None:
+            self._held = None
+            self.counters["lost"] += 1
 
     def _not_for_us(self, addr: tuple[str, int]) -> str | None:
         """Why a command from ``addr`` is not obeyed (None: it is, binding a first client)."""
