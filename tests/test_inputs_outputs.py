@@ -17,6 +17,7 @@ import yaml
 from scp.artefacts import parse_yaml_text, read_parquet, write_parquet
 from scp.cli import main as cli_main
 from scp.errors import InputError
+from tests.conftest import interruptible, wait_until_ready
 
 ROOT = Path(__file__).resolve().parents[1]
 SCP = str(ROOT / ".venv" / "bin" / "scp")
@@ -61,11 +62,11 @@ BOMB = ("a: &a [x, x, x, x, x, x, x, x, x]\nb: &b [*a, *a, *a, *a, *a, *a, *a, *
     ("[" * 20000 + "]" * 20000, "not valid YAML"),
 ])
 def test_the_plain_loader_refuses_what_is_not_plain_data_in_one_line(text, message):
-    t0 = time.perf_counter()
+    t0 = time.process_time()   # CPU seconds: other processes on the machine do not count
     with pytest.raises(InputError, match="^f.yaml: ") as exc:
         parse_yaml_text(text, "f.yaml")
     assert message in str(exc.value) and "\n" not in str(exc.value)
-    assert time.perf_counter() - t0 < 5.0    # no hang (generous: a shared machine)
+    assert time.process_time() - t0 < 5.0    # no hang
 
 
 def test_the_plain_loader_reads_dates_as_text_and_yaml_1_2_floats_as_numbers():
@@ -76,10 +77,10 @@ def test_the_plain_loader_reads_dates_as_text_and_yaml_1_2_floats_as_numbers():
 def test_an_alias_bomb_model_is_refused_by_solve_without_a_hang(tmp_path, capsys):
     f = tmp_path / "bomb.yaml"                     # a 416-byte bomb at the end of a model
     f.write_text(MODEL.read_text() + "".join(f"bomb_{ln}\n" for ln in BOMB.splitlines()))
-    t0 = time.perf_counter()
+    t0 = time.process_time()   # CPU seconds: other processes on the machine do not count
     code, err = run_cli(["solve", "--model", f, "--target", "30,20,-25"], capsys)
     assert code == 2 and "aliases expand" in one_error(err)
-    assert time.perf_counter() - t0 < 10.0   # no hang (before: > 30 s and 950 MB)
+    assert time.process_time() - t0 < 10.0   # no hang (before: > 30 s and 950 MB)
 
 
 @pytest.mark.parametrize("meta", [b"[]", b"null", b"3", b'"x"', b"{"])
@@ -277,16 +278,13 @@ def test_the_resume_command_printed_on_ctrl_c_is_never_wrapped(tmp_path):
                     "-o", str(deep / "cal.yaml")], check=True, capture_output=True)
     args = [SCP, "sweep", "--rig", str(deep / "rig.yaml"), "--calibration",
             str(deep / "cal.yaml"), "--plan", str(SMALL), "-o", str(deep / "ds.parquet")]
-    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=interruptible)
     jdir = deep / "ds.parquet.journal"
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and proc.poll() is None:
-        if (jdir / "trials.jsonl").exists() and (jdir / "trials.jsonl").read_bytes().count(
-                b'"type":"trial"') >= 2:
-            proc.send_signal(signal.SIGINT)
-            break
-        time.sleep(0.01)
-    _, err = proc.communicate(timeout=120)
+    wait_until_ready(proc, lambda: (jdir / "trials.jsonl").exists() and (
+        jdir / "trials.jsonl").read_bytes().count(b'"type":"trial"') >= 2)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=300)
     assert proc.returncode == 130, err
     resume = [ln.strip() for ln in err.splitlines() if ln.strip().startswith("scp sweep")]
     assert len(resume) == 1 and len(resume[0]) > 200, err

@@ -8,6 +8,7 @@ A hand-driven relay on 127.0.0.1 plays the tracker and the gateway (no acks).
 
 from __future__ import annotations
 
+import select
 import socket
 import threading
 import time
@@ -15,6 +16,7 @@ import time
 import numpy as np
 import pytest
 
+import scp.rig.udp as udp_module
 from scp.errors import RigFault
 from scp.rig.config import open_rig
 from scp.rig.wire import PoseFormat
@@ -112,16 +114,15 @@ def test_a_relay_restarting_its_clock_is_a_fault_not_a_quiet_watchdog() -> None:
                 _healthy_start(relay, rig)
                 relay.stream([k / 100 for k in range(40, 300)], period=0.001).join()
                 assert len(rig.read(2.5)) > 200       # the real stream, delivered; it stalls
-                # and the relay restarts its clock: times from 0 again, for 3 s
-                feeder = relay.stream([k / 100 for k in range(1, 600)], period=0.005)
-                t0 = time.monotonic()
+                # and the relay restarts its clock: times from 0 again, for up to 60 s
+                feeder = relay.stream([k / 100 for k in range(1, 12000)], period=0.005)
                 try:
                     rig.read(1.0)
                 finally:
-                    elapsed = time.monotonic() - t0
+                    restarting = feeder.is_alive()
                     relay._stop.set()
                     feeder.join()
-        assert elapsed < 1.0
+        assert restarting     # the fault came from the restarted clock, not from a silence
         assert rig.inner.stats()["time_jumps"] >= 1
         assert wait_for(lambda: relay.vents() >= 2)      # the read vented, and the guard
 
@@ -137,17 +138,92 @@ def test_stale_times_within_the_bound_do_not_feed_the_watchdog() -> None:
                                            r"[1-9]\d* stale"):
             with rig:
                 _healthy_start(relay, rig)
-                feeder = relay.stream([0.2] * 600, period=0.005)   # 3 s of one stale time
-                t0 = time.monotonic()
+                feeder = relay.stream([0.2] * 12000, period=0.005)  # up to 60 s of one time
                 try:
                     rig.read(1.0)
                 finally:
-                    elapsed = time.monotonic() - t0
+                    repeating = feeder.is_alive()
                     relay._stop.set()
                     feeder.join()
-        assert 0.35 < elapsed < 1.5
+        assert repeating      # it fired while the stale time still came
         assert rig.inner.stats()["watchdog_faults"] == 1
         assert wait_for(lambda: relay.vents() >= 2)
+
+
+def _replaying_relay_vents_the_rig(times) -> None:
+    """A relay sends ``times`` (cycled) as fast as a real one would, for up to 60 s: the read
+    must fault as a watchdog silence and the rig be vented while the relay is still at it."""
+    with Relay() as relay:
+        rig = open_relay_rig(relay)
+        stop = threading.Event()
+
+        def replay() -> None:
+            end = time.monotonic() + 60.0
+            while not stop.is_set() and time.monotonic() < end:
+                for t in times:
+                    relay.send(t)
+                    time.sleep(0.002)
+        th = threading.Thread(target=replay, daemon=True)
+        with pytest.raises(RigFault, match=r"tracker watchdog: no fresh pose frame from "
+                                           r"127\.0\.0\.1:\d+ for \d+\.\d+ s \(limit 0\.4 s\); "
+                                           r"the rig was vented \(.* [1-9]\d* frames with no "
+                                           r"new time"):
+            with rig:
+                _healthy_start(relay, rig)
+                th.start()
+                try:
+                    rig.read(5.0)
+                finally:
+                    replaying = th.is_alive()
+                    stop.set()
+                    th.join()
+        assert replaying       # vented because of the replay, not because the relay stopped
+        assert rig.inner.stats()["watchdog_faults"] == 1
+        assert wait_for(lambda: relay.vents() >= 2)      # the read vented, and the guard
+
+
+def test_poses_waiting_in_a_descheduled_readers_socket_are_no_silence(monkeypatch) -> None:
+    """Issue 20: the receiver thread gets no CPU for longer than the watchdog (a busy
+    machine) while the tracker streams on; then the read runs. Before, it saw the silence
+    since the last frame it had parsed and vented at once, with the poses queued in its own
+    socket: a starved reader taken for a silent tracker."""
+    with Relay() as relay:
+        rig = open_relay_rig(relay, pace=False)
+        with rig:
+            _healthy_start(relay, rig)
+            inner = rig.inner
+            gate = threading.Event()
+
+            class Descheduled:   # the receiver thread stops before its next recvfrom
+                @staticmethod
+                def select(*args):
+                    if threading.current_thread() is inner._thread:
+                        gate.wait()
+                    return select.select(*args)
+
+            monkeypatch.setattr(udp_module, "select", Descheduled)
+            feeder = relay.stream([k / 100 for k in range(40, 6000)], period=0.005)
+            assert wait_for(lambda: inner._silence() > 2 * inner.settings.watchdog_s)
+            threading.Timer(0.5, gate.set).start()    # the receiver gets the CPU back
+            try:
+                s = rig.read(1.0)
+            finally:
+                gate.set()
+                relay._stop.set()
+                feeder.join()
+            assert len(s) > 50 and inner.stats().get("watchdog_faults", 0) == 0
+
+
+def test_a_relay_freezing_one_time_ahead_of_the_reader_vents_the_rig() -> None:
+    """Issue 20: a relay repeating one pose time not yet delivered. Before, each repeat
+    completed a frame anew and reset the watchdog: the read blocked for as long as the relay
+    repeated (72 s in the report), the gateway left at pressure."""
+    _replaying_relay_vents_the_rig([0.5])
+
+
+def test_a_relay_replaying_its_last_times_vents_the_rig() -> None:
+    """Issue 20: a relay replaying the last 0.3 s of times, over and over."""
+    _replaying_relay_vents_the_rig([k / 100 for k in range(40, 70)])
 
 
 def test_one_sensor_alone_does_not_feed_the_watchdog() -> None:
@@ -160,21 +236,20 @@ def test_one_sensor_alone_does_not_feed_the_watchdog() -> None:
                 stop = threading.Event()
 
                 def tip1_only() -> None:
-                    for k in range(40, 800):
+                    for k in range(40, 15000):
                         if stop.is_set():
                             return
                         relay.send(k / 100, sensors=("tip1",))
                         time.sleep(0.004)
                 th = threading.Thread(target=tip1_only, daemon=True)
                 th.start()
-                t0 = time.monotonic()
                 try:
                     rig.read(1.0)
                 finally:
-                    elapsed = time.monotonic() - t0
+                    talking = th.is_alive()
                     stop.set()
                     th.join()
-        assert elapsed < 1.5
+        assert talking        # it fired while tip1 still talked
 
 
 def test_one_far_future_line_is_a_fault_and_commands_are_refused() -> None:
@@ -267,6 +342,40 @@ def test_a_trial_starved_by_the_tracker_is_a_fault_and_is_rerun_on_resume(tmp_pa
     assert all(r["settled"] and not r["tracker_fault"] for r in trials)
     assert faulty[0]["trial_id"] in {r["trial_id"] for r in trials}
     j.close()
+
+
+class LateReaderRig(StarvedRig):
+    """As StarvedRig, but the poses of the starved trials came and this process read them
+    too late: the rig says so in ``reader_losses`` (as UdpRig does)."""
+
+    def __init__(self, starve, **kw):
+        super().__init__(starve, **kw)
+        self.lost = 0
+
+    def read(self, d):
+        s = super().read(d)
+        if len(s) == 0:
+            self.lost += max(1, int(d * 100))
+        return s
+
+    def reader_losses(self) -> int:
+        return self.lost
+
+
+def test_a_starved_reader_is_told_from_a_silent_tracker(tmp_path) -> None:
+    """Issue 20: the same starved trial, but the rig lost the poses by reading late (a busy
+    machine): the fault says so, and the trial is still re-run on resume."""
+    from scp.acquire.sweep import Journal
+    from tests.test_sweep import run
+
+    with pytest.raises(RigFault, match=r"^reader starved: trial \d+ timed out with poses for "
+                                       r"only 0% of its 6\.\d s, and this process lost \d+ "
+                                       r"poses the tracker sent by reading them too late"):
+        run(tmp_path, LateReaderRig({3}), repeats=1)
+    j = Journal.open_existing(tmp_path / "ds.parquet.journal")
+    faulty = [r for r in j.records if r.get("tracker_fault")]
+    j.close()
+    assert len(faulty) == 1 and faulty[0]["trial_id"] not in j.done_ids()
 
 
 def test_pose_coverage_of_unbroken_lossy_and_empty_streams() -> None:

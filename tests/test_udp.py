@@ -22,7 +22,7 @@ from hypothesis import strategies as st
 
 from scp.errors import InputError, RigFault, SafetyError
 from scp.rig.guard import GuardedRig
-from scp.rig.serve import Faults, RigServer, parse_speed
+from scp.rig.serve import PACE_LEAD_S, Faults, RigServer, parse_speed
 from scp.rig.sim import SimRig
 from scp.rig.udp import UdpRig, UdpSettings, parse_address
 from scp.rig.wire import CommandFormat, PoseFormat
@@ -100,6 +100,53 @@ def test_now_is_where_the_next_read_starts_even_when_the_caller_lags() -> None:
         ends_vented(server, rec)
 
 
+def test_a_reader_slower_than_a_fast_stream_loses_no_pose() -> None:
+    """Issue 20, the cause of the starved sweeps: at speed 40 a reader that is away 0.6 s of
+    wall between reads of 0.25 rig s (a process descheduled on a busy machine) fell 24 rig s
+    behind the stream each time; frames that waited past max_age_s were skipped, and a dense
+    stream overflows the socket buffer (a gap the sweep calls a time jump, or a trial with
+    poses for 4 % of its time). Paced (udp.pace in the loopback config), the server runs at
+    most PACE_LEAD_S ahead of the reader: every frame of every read, back to back."""
+    with served(speed=40.0) as (server, rec):
+        with open_udp(server) as rig:
+            time.sleep(0.6)            # slow to start: paced from the opening on
+            assert float(rec.now()) <= rig.now() + PACE_LEAD_S + 1e-6
+            rig.command(P)
+            parts = []
+            for _ in range(6):
+                parts.append(rig.read(0.25))
+                time.sleep(0.6)        # the reader is away (the stream would run 24 rig s)
+                assert float(rec.now()) <= rig.now() + PACE_LEAD_S + 1e-6
+            t = np.concatenate([p.t for p in parts])
+            np.testing.assert_allclose(np.diff(t), 0.01, atol=1e-6)   # no gap, no skip
+            check_against_truth(parts[-1], rec)
+            assert rig.inner.stats()["read_lines"] >= 1
+            assert rig.inner.reader_losses() == 0
+        ends_vented(server, rec)
+        assert server.counters["read_lines"] >= 1
+
+
+def test_a_reader_that_comes_late_to_a_free_running_stream_counts_what_it_lost() -> None:
+    """Unpaced (a real tracker does not wait), the frames that waited past max_age_s are
+    skipped, and counted as this process's losses, not the tracker's silence."""
+    with served(speed=40.0) as (server, rec):
+        with open_udp(server, pace=False, max_age_s=0.2) as rig:
+            rig.read(0.25)
+            time.sleep(0.6)            # the reader is away; the stream runs on
+            rig.read(0.25)
+            assert rig.inner.reader_losses() >= rig.inner.stats()["late"] > 0
+
+
+def test_a_client_that_does_not_pace_gets_the_free_running_stream() -> None:
+    """A controller written for a real rig (no 'read' lines) is streamed to at speed."""
+    with served(speed=40.0) as (server, rec):
+        with open_udp(server, pace=False) as rig:
+            rig.read(0.25)
+            assert wait_for(lambda: float(rec.now()) > rig.now() + 10 * PACE_LEAD_S)
+            assert not rig.inner.stats().get("read_lines")
+        assert not server.counters.get("read_lines")
+
+
 def test_formats_are_configurable_end_to_end() -> None:
     """cm, whitespace, numeric sensor ids, reordered fields and quaternions on the wire."""
     section = {"pose": {"fields": ["t", "sensor", "qw", "qx", "qy", "qz", "x", "y", "z"],
@@ -160,15 +207,20 @@ def test_garbage_lines_are_counted_and_dropped() -> None:
         ends_vented(server, rec)
 
 
-def test_stalled_stream_trips_the_watchdog_and_vents() -> None:
+@pytest.mark.parametrize("pace", [True, False])
+def test_stalled_stream_trips_the_watchdog_and_vents(pace: bool) -> None:
+    """A tracker that goes quiet vents the rig within the watchdog's timeout, paced or not
+    (paced, the silence counts from the start of the read at the latest: the stall here
+    begins while the reader is away)."""
     with served(Faults(stall_after_s=1.5)) as (server, rec):
-        rig = open_udp(server, watchdog_s=0.3)
+        rig = open_udp(server, watchdog_s=0.3, pace=pace)
         with pytest.raises(RigFault, match=r"tracker watchdog: no fresh pose frame from "
                                            r"127\.0\.0\.1:\d+ for 0\.\d+ s \(limit 0\.3 s\); "
                                            r"the rig was vented"):
             with rig:
                 rig.command(P)
                 rig.read(0.5)
+                assert pace or wait_for(lambda: server.counters["frames_stalled"] > 0)
                 rig.read(5.0)
         assert rig.inner.stats()["watchdog_faults"] == 1
         ends_vented(server, rec)
@@ -261,6 +313,19 @@ def test_gateway_limits_protect_a_misconfigured_rig() -> None:
         assert server.counters["refused"] == 1
 
 
+def test_a_datagram_held_back_for_reordering_never_reaches_the_next_client() -> None:
+    """Issue 20, found under load: a paced server stopped with a reordered datagram held
+    back, its client said bye, and the held frame went to the next client after its first
+    frames: 'tracker time jump ... -7.240 s from that sensor's stream'."""
+    with served(Faults(reorder=1.0), speed=40.0) as (server, rec):
+        for _ in range(4):
+            with open_udp(server) as rig:
+                rig.read(1.0)
+            assert wait_for(lambda: server.client is None)
+            assert server._held is None
+            assert rig.inner.stats().get("time_jumps", 0) == 0
+
+
 def test_lost_acks_are_retried_without_reapplying() -> None:
     with served(Faults(ack_loss=0.5), seed=3) as (server, rec):
         with open_udp(server, retries=10, ack_timeout_s=0.05) as rig:
@@ -281,11 +346,13 @@ class SlowSim:
 
     def __init__(self, rig, wall_per_rig_s: float):
         self.inner, self.wall_per_rig_s = rig, wall_per_rig_s
+        self.blocks: list[float] = []
 
     def __getattr__(self, name):
         return getattr(self.inner, name)
 
     def read(self, duration_s: float):
+        self.blocks.append(duration_s)
         time.sleep(duration_s * self.wall_per_rig_s)
         return self.inner.read(duration_s)
 
@@ -293,7 +360,8 @@ class SlowSim:
 def test_a_slow_simulator_at_high_speed_still_answers_every_command_promptly() -> None:
     """The server reads commands between blocks no longer than BLOCK_WALL_S of wall time,
     whatever the speed: at speed 200 a block used to be 3.2 rig s (1.6 s of wall here),
-    past the client's 4 x 0.25 s of tries."""
+    past the client's 4 x 0.25 s of tries. Checked on the blocks the server simulated (rig
+    seconds), not on a wall-clock margin."""
     from scp.rig.serve import BLOCK_WALL_S
 
     cfg = sim_config()
@@ -302,18 +370,15 @@ def test_a_slow_simulator_at_high_speed_still_answers_every_command_promptly() -
     server = RigServer(GuardedRig(slow, cfg.p_min, cfg.p_max, cfg.hardware_max),
                        listen=("127.0.0.1", 0), speed=200.0, seed=1).start()
     try:
-        # one try of 0.6 s each (a loaded machine's margin; a block used to take 1.6 s)
-        with open_udp(server, retries=0, ack_timeout_s=0.6) as rig:
+        with open_udp(server) as rig:
             rig.read(0.5)
-            waits = []
             for k in range(6):
-                t0 = time.monotonic()
                 rig.command(P * (k + 1) / 6)
-                waits.append(time.monotonic() - t0)
                 rig.read(0.2)
-            assert rig.inner.stats().get("retries", 0) == 0
-        assert max(waits) < 0.6, waits
-        assert server._max_step(200.0) * 0.5 <= BLOCK_WALL_S * 1.01
+        # after the first block (0.05 rig s, the cost is not known before it), none is
+        # longer than BLOCK_WALL_S of wall at the measured 0.5 wall s per rig s
+        assert len(slow.blocks) > 10
+        assert max(slow.blocks[1:]) * 0.5 <= BLOCK_WALL_S * 1.01, max(slow.blocks)
     finally:
         server.close()
     assert server.error is None
@@ -326,7 +391,8 @@ def test_an_ack_behind_this_processs_own_backlog_is_still_read() -> None:
     a backlog of dense pose datagrams. The 0.4 s timeout is the gateway's, so the try lasts
     until the socket is drained (before: 'did not acknowledge ... after 1 tries of 0.4 s')."""
     with served(speed=40.0) as (server, rec):
-        with open_udp(server, retries=0, ack_timeout_s=0.4) as rig:
+        # not paced: the stream runs on while this process is slow (a real tracker's does)
+        with open_udp(server, retries=0, ack_timeout_s=0.4, pace=False) as rig:
             inner: UdpRig = rig.inner
             rig.read(0.5)
             on_datagram = inner._on_datagram
@@ -359,16 +425,16 @@ def test_gateway_that_never_acks_is_a_fault() -> None:
 
 
 def test_local_clock_without_times_on_the_wire() -> None:
-    section = {"clock": "local", "time_scale": 4.0,
+    section = {"clock": "local", "time_scale": 4.0, "pace": False,
                "pose": {"fields": ["sensor", "x", "y", "z", "roll", "pitch", "yaw"]}}
     cfg = udp_config(section)
     settings = UdpSettings.from_section(cfg.section, cfg.sensors, 6, cfg.path)
     with served(pose_format=settings.pose, speed=4.0) as (server, rec):
         with open_udp(server, cfg=cfg) as rig:
-            t0 = time.monotonic()
+            t0 = rig.now()
             s = rig.read(2.0)                  # 2 rig s = 0.5 wall s at time_scale 4
-            assert 0.4 < time.monotonic() - t0 < 1.5
-            assert 60 <= len(s) <= 260     # 200 if the server keeps up with its speed
+            assert rig.now() == pytest.approx(t0 + 2.0)
+            assert len(s) > 0 and t0 < s.t[0] and s.t[-1] <= t0 + 2.0 + 1e-9
             truth = np.array(list(rec.emitted.values()))
             assert np.abs(s.pose.mean(axis=0) - truth.mean(axis=0))[:, :3].max() < 1.0
         ends_vented(server, rec)
@@ -492,7 +558,8 @@ def test_cli_serve_speaks_the_polhemus_template_format_without_acks() -> None:
             assert np.linalg.norm(s1.pose[-1, 1, :3] - s0.pose[-1, 1, :3]) > 5.0
             st = rig.inner.stats()
             assert st.get("acks", 0) == 0 and st["commands_sent"] == 5 + 1
-        time.sleep(1.0)   # nothing confirms blind commands: let the last vent land
+        # nothing confirms blind commands, but they are in the server's socket: a stopping
+        # server handles what arrived before it stopped
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=10)
     finally:

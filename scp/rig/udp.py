@@ -27,8 +27,12 @@ Rig config (``kind: udp``)::
                                       # set: the gateway must accept it (scp serve --session);
                                       # absent: a fresh id per run, and a gateway that does
                                       # not answer hellos is still used
+      pace: false                     # true: tell the gateway how far each read goes
+                                      # ('read <t>'), so a served simulator never streams
+                                      # more than a bounded lead ahead of this reader
       pose: {fields: [...], separator: ',', sensor_ids: {...}, position_unit: mm, ...}
-      command: {separator: ' ', decimals: 2, pressure_unit: kpa}
+      command: {separator: ' ', decimals: 2, pressure_unit: kpa, tolerance_kpa: 1.0}
+                                      # a wire step coarser than tolerance_kpa is refused
 
 The wire format is documented in docs/wire-format.md and implemented in :mod:`scp.rig.wire`.
 
@@ -37,10 +41,17 @@ next ``d`` seconds of rig time, waiting in real time for them. With ``clock: sou
 rig clock is the time carried in the pose lines, so a served simulator running faster than
 real time (``scp serve --speed``) is read on its own virtual clock; the watchdog and ack
 timeouts are always wall-clock. Only a fresh, complete frame (every sensor at one time,
-later than anything already delivered) feeds the watchdog; a pose time that steps back or
+later than every complete frame before it) feeds the watchdog, and a silence is the
+tracker's only once the receiver has found the socket empty past the limit (poses queued
+unread in a descheduled process's own socket are not); a pose time that steps back or
 ahead of its sensor's stream by more than ``max_time_jump_s`` (a relay that restarted its
 clock, a corrupted time) is a tracker fault: the next ``read`` or ``command`` vents and
-raises RigFault. ``now()`` is where the next read starts (the end of the
+raises RigFault. With ``pace: true`` each read tells the gateway the rig time it reads up
+to (``read <t>``, docs/wire-format.md): ``scp serve`` then streams at most a bounded lead
+beyond it and waits for a reader that fell behind (a busy machine) instead of overflowing
+its socket; frames are then never skipped for their age, and the watchdog counts silence
+from the later of the last fresh frame and the start of the read (the server is quiet
+while nobody reads). ``now()`` is where the next read starts (the end of the
 last read, or the moment the last command took effect), as on the simulator, so
 ``command(p); t0 = now(); read(d)`` yields frames after ``t0`` only. Stale frames are
 never returned: frames older than the moment the last command took effect (the ack's
@@ -58,6 +69,7 @@ import math
 import secrets
 import select
 import socket
+import sys
 import threading
 import time
 from dataclasses import dataclass, fields
@@ -84,6 +96,11 @@ _EPS_T = 1e-9
 #: how many ack timeouts a reply is waited for at most while this process's receiver works
 #: through a backlog of datagrams that arrived in time (UdpRig._wait_reply)
 BACKLOG_WAIT = 8
+#: wall seconds between re-sends of a ``read <t>`` line while a paced read waits
+PACE_RESEND_S = 0.05
+#: Linux's socket option for the count of datagrams dropped on a full receive buffer
+#: (ancillary data of each datagram received after a drop); None elsewhere
+SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40 if sys.platform.startswith("linux") else None)
 
 
 def parse_address(value: Any, where: str, *, port_optional: bool = False) -> tuple[str, Any]:
@@ -152,6 +169,7 @@ class UdpSettings:
     vent_repeats: int = 5
     recv_buffer_bytes: int = 4 << 20
     session: str | None = None
+    pace: bool = False
 
     @property
     def source(self) -> tuple[str, int | None]:
@@ -193,7 +211,7 @@ class UdpSettings:
                         or not math.isfinite(v) or v < 0 or (v == 0 and key != "command_latency_s"):
                     raise InputError(f"{w}.{key}' must be a positive number, got {v!r}")
                 kw[key] = float(v)
-        for key in ("ack", "ack_carries_rig_time"):
+        for key in ("ack", "ack_carries_rig_time", "pace"):
             if key in sec:
                 if not isinstance(sec[key], bool):
                     raise InputError(f"{w}.{key}' must be true or false, got {sec[key]!r}")
@@ -214,6 +232,9 @@ class UdpSettings:
         if out.clock == "source" and not pose.has_time:
             raise InputError(f"{w}.clock' is 'source' but udp.pose.fields has no 't'; "
                              "use clock: local")
+        if out.pace and out.clock != "source":
+            raise InputError(f"{w}.pace' needs clock: source (the pace is in the pose "
+                             "lines' rig time)")
         return out
 
 
@@ -243,6 +264,7 @@ class UdpRig:
                     f"{self._name}: field 'udp.command': no {c.decimals}-decimal value in "
                     f"{c.pressure_unit} lies within [{self._p_min[i]:g}, {self._p_max[i]:g}] "
                     f"kPa of actuator {name}; use more decimals") from None
+        settings.command.check_resolution(self._name)   # what is sent is what is meant
         self.wire = WireStats()
         self.counters: collections.Counter[str] = collections.Counter()
         self._lock = threading.Lock()
@@ -252,6 +274,8 @@ class UdpRig:
         self._thread: threading.Thread | None = None
         self._closed = threading.Event()
         self._drained_at = 0.0   # when the receiver last found the socket empty
+        self._count_overflows = False
+        self._overflowed = 0      # datagrams the kernel dropped on a full receive buffer
         self._wall0 = time.monotonic()
         self._frames: collections.deque[tuple[float, float, np.ndarray]] = collections.deque()
         self._partial: dict[float, tuple[float, dict[str, tuple[float, ...]]]] = {}
@@ -267,6 +291,8 @@ class UdpRig:
         #: the session id of this client's hello/bye (docs/wire-format.md, section 2)
         self.session = settings.session or secrets.token_hex(6)
         self._said_hello = False
+        #: the last command as the gateway reads it (kPa, after the wire's quantisation):
+        #: what a sweep records as applied (scp.acquire.runner)
         self.last_sent: list[float] = [0.0] * len(self.actuators)
 
     # ------------------------------------------------------------ opening
@@ -288,6 +314,12 @@ class UdpRig:
         try:
             with contextlib.suppress(OSError):
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, s.recv_buffer_bytes)
+            if SO_RXQ_OVFL is not None:
+                try:
+                    sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
+                    self._count_overflows = True
+                except OSError:
+                    pass
             try:
                 sock.bind(s.listen)
             except OSError as exc:
@@ -315,6 +347,8 @@ class UdpRig:
                 got = self._complete_t != -math.inf
                 if got:
                     self._cursor = self._complete_t
+                    if s.pace:   # from now on the stream waits for this reader
+                        self._ask(self._cursor)
                 fault = self._fault
             if fault is not None:
                 raise RigFault(fault)
@@ -344,7 +378,13 @@ class UdpRig:
                     with self._cv:
                         self._drained_at = time.monotonic()
                         self._cv.notify_all()
-                data, addr = sock.recvfrom(65535)
+                if self._count_overflows:
+                    data, anc, _, addr = sock.recvmsg(65535, socket.CMSG_SPACE(4))
+                    for level, kind, value in anc:
+                        if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL:
+                            self._overflowed = int.from_bytes(value[:4], sys.byteorder)
+                else:
+                    data, addr = sock.recvfrom(65535)
             except TimeoutError:
                 with self._cv:
                     self._drained_at = time.monotonic()
@@ -438,15 +478,22 @@ class UdpRig:
                 f"{s.max_time_jump_s:g} s, udp.max_time_jump_s); the rig was vented")
 
     def _push_frame(self, t: float, wall: float, by_sensor: dict[str, tuple[float, ...]]) -> None:
-        """A fresh complete frame: the only thing that feeds the watchdog."""
-        self._last_frame_wall = wall
+        """A complete frame, kept for delivery unless its time is already waiting there. Only
+        a frame whose time is later than every complete frame before it feeds the watchdog:
+        a relay that freezes its time, or replays its last times, sends lines that complete
+        frames again and again, and none of them is news from the tracker."""
+        if t <= self._complete_t:
+            self.counters["not_advancing"] += 1
+            if any(f[0] == t for f in self._frames):
+                return   # completed before and not delivered yet: the same frame again
+        else:
+            self._complete_t = t
+            self._last_frame_wall = wall
         pose = np.empty((len(self.sensors), 6))
         for name, p in by_sensor.items():
             pose[self._sensor_index[name]] = p
         self._frames.append((t, wall, pose))
         self.counters["frames"] += 1
-        if t > self._complete_t:
-            self._complete_t = t
         if len(self._frames) > 200_000:  # nobody is reading; keep memory bounded
             self._frames.popleft()
             self.counters["stale"] += 1
@@ -469,8 +516,29 @@ class UdpRig:
         with self._lock:
             return max(self._heard_t, self._cursor, self._fresh_after)
 
-    def _silence(self) -> float:
-        return time.monotonic() - self._last_frame_wall
+    def _silence(self, since: float = -math.inf) -> float:
+        return time.monotonic() - max(self._last_frame_wall, since)
+
+    def _silence_is_the_trackers(self, silent: float, call_wall: float, pace: bool) -> bool:
+        """A silence past the watchdog's limit is the tracker's only once the receiver has
+        found the socket empty after the limit was passed: poses queued in this process's
+        own socket, which a descheduled process (a busy machine) has not read yet, are no
+        silence. A socket that never empties (a flood) still trips it after
+        :data:`BACKLOG_WAIT` limits."""
+        limit = self.settings.watchdog_s
+        since = max(self._last_frame_wall, call_wall if pace else -math.inf)
+        return self._drained_at > since + limit or silent > limit * BACKLOG_WAIT
+
+    def _ask(self, t: float) -> None:
+        """``read <t>`` to the gateway (pace: true); unanswered, re-sent while waiting."""
+        sock = self._sock
+        if sock is None:
+            return
+        try:
+            sock.sendto(self.settings.command.format_read(t), self.settings.gateway)
+            self.counters["read_lines"] += 1
+        except OSError:
+            self.counters["send_errors"] += 1
 
     def _watchdog_message(self, silent: float) -> str:
         s = self.settings
@@ -480,7 +548,8 @@ class UdpRig:
 
     def _ignored_summary(self) -> str:
         c, w = self.counters, self.wire
-        return (f"{w.valid} valid pose lines, {c['stale']} stale, {w.rejected} rejected, "
+        return (f"{w.valid} valid pose lines, {c['stale']} stale, {c['not_advancing']} "
+                f"frames with no new time, {w.rejected} rejected, "
                 f"{c['foreign_datagrams']} datagrams from other senders ignored")
 
     def read(self, duration_s: float) -> Samples:
@@ -492,14 +561,25 @@ class UdpRig:
         n = len(self.sensors)
         call_wall = time.monotonic()
         fault = None
+        pace = s.pace
         with self._cv:
             start = max(self._cursor, self._fresh_after)
-            # frames that waited too long in the buffer: the caller fell behind
-            for t, wall, _ in self._frames:
+            # frames that waited too long in the buffer: the caller fell behind (a paced
+            # stream waits for the caller instead, so nothing in it is old)
+            skipped_from = start
+            for t, wall, _ in self._frames if not pace else ():
                 if wall < call_wall - s.max_age_s and t > start:
                     start = t
+            if start > skipped_from:   # this process read too late: not the tracker's doing
+                self.counters["late"] += sum(1 for f in self._frames
+                                             if skipped_from + _EPS_T < f[0] <= start + _EPS_T)
             end = start + duration_s
+            asked = -math.inf
             while True:
+                if pace and time.monotonic() - asked > PACE_RESEND_S \
+                        and self._complete_t < end - _EPS_T:
+                    self._ask(end)
+                    asked = time.monotonic()
                 if self._fault is not None:
                     fault = self._fault
                     break
@@ -508,8 +588,9 @@ class UdpRig:
                         break
                 elif self._complete_t >= end - _EPS_T or self._heard_t > end + _EPS_T:
                     break
-                silent = self._silence()
-                if silent > s.watchdog_s:
+                silent = self._silence(since=call_wall if pace else -math.inf)
+                if silent > s.watchdog_s and self._silence_is_the_trackers(silent, call_wall,
+                                                                           pace):
                     fault = self._watchdog_message(silent)
                     self.counters["watchdog_faults"] += 1
                     break
@@ -633,14 +714,24 @@ class UdpRig:
                 self._cv.wait(deadline - now if now < deadline else min(0.05, last - now))
             return self._replies.pop(seq)
 
+    def reader_losses(self) -> int:
+        """Poses this process lost by reading too late, so far: frames skipped after waiting
+        longer than ``max_age_s`` unread (``late``) and datagrams the kernel dropped on a
+        full receive buffer (``overflowed``, Linux). A sweep tells a starved reader from a
+        silent tracker by them (scp.acquire.runner)."""
+        with self._lock:
+            return self.counters["late"] + self._overflowed
+
     def stats(self) -> dict[str, int]:
         """All counters: wire (lines, valid, malformed, out_of_range, unknown_sensor) and
         rig (datagrams, foreign_datagrams, frames, stale, incomplete, duplicates,
         commands_sent, acks, naks, retries, ack_timeouts, vents, vent_unconfirmed,
-        watchdog_faults, time_jumps, send_errors...)."""
+        watchdog_faults, time_jumps, send_errors, not_advancing, late, overflowed,
+        read_lines...)."""
         with self._lock:
             out = dict(self.counters)
             out.update(self.wire.as_dict())
+            out["overflowed"] = self._overflowed
         return out
 
     def _session_line(self, kind: str, tries: int) -> Reply | None:
