@@ -144,7 +144,7 @@ class Calibration:
         if not isinstance(identity, dict):
             raise TypeError("check_rig needs a rig, a RigConfig or an identity mapping")
         where = self.path if self.path is not None else "calibration"
-        for key in sorted(set(self.rig) | set(identity)):
+        for key in ("name", "kind", "actuators", "sensors"):  # not annotations (segments)
             mine, theirs = self.rig.get(key), identity.get(key)
             if mine != theirs:
                 raise InputError(

@@ -7,6 +7,7 @@ name: sim-default
 kind: sim
 actuators:
   names: [p1, p2, p3, p4, p5, p6]   # p1-p3 segment 1 (base), p4-p6 segment 2 (tip)
+  segments: [[p1, p2, p3], [p4, p5, p6]]   # base first (the pcc model kind reads them)
   min_kpa: 0
   max_kpa: 500                      # the method's cap, protects the muscles (paper 2.1)
   hardware_max_kpa: 600             # FESTO VEAB regulators: 0-600 kPa full scale

@@ -17,6 +17,7 @@ name: udp-loopback
 kind: udp
 actuators:
   names: [p1, p2, p3, p4, p5, p6]
+  segments: [[p1, p2, p3], [p4, p5, p6]]   # base first (the pcc model kind reads them)
   min_kpa: 0
   max_kpa: 500                  # scp's guard refuses anything above this before sending
   hardware_max_kpa: 600

@@ -14,6 +14,7 @@ name: lab-arm-1                 # CHANGE: identity written into every artefact; 
 kind: udp
 actuators:
   names: [p1, p2, p3, p4, p5, p6]   # p1-p3 segment 1, p4-p6 segment 2, in gateway order
+  segments: [[p1, p2, p3], [p4, p5, p6]]   # base first: the pcc model kind (scp identify --kind pcc) reads them
   min_kpa: 0
   max_kpa: 500                  # the method's cap (protects the DMSP-10 muscles)
   hardware_max_kpa: 600         # the regulators' full scale (0-10 V = 0-600 kPa)

@@ -19,6 +19,7 @@ from scp.errors import InputError
 BUILTIN = {
     "affine": ("scp.models.affine", ("gain", "offset", "uncertainty")),
     "basis": ("scp.models.basis", ("basis", "gain", "offset", "uncertainty")),
+    "pcc": ("scp.models.pcc", ("pcc",)),
     "gp": ("scp.models.gp", ("basis", "gain", "offset", "uncertainty", "mean", "gp")),
 }
 #: the kind of a model file without ``kind:``, and of ``scp identify`` without options

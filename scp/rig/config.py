@@ -47,11 +47,17 @@ class RigConfig:
     section: dict[str, Any] = field(default_factory=dict)  # the kind-specific section
     sha256: str = ""
     doc: dict[str, Any] = field(default_factory=dict)
+    #: the arm's segments, base first, each the names of its actuators (optional: the pcc
+    #: model kind reads them from the data's rig metadata)
+    segments: list[list[str]] | None = None
 
     @property
     def identity(self) -> dict[str, Any]:
-        return {"name": self.name, "kind": self.kind, "actuators": list(self.actuators),
-                "sensors": list(self.sensors)}
+        out = {"name": self.name, "kind": self.kind, "actuators": list(self.actuators),
+               "sensors": list(self.sensors)}
+        if self.segments is not None:
+            out["segments"] = [list(s) for s in self.segments]
+        return out
 
 
 def _per_actuator(value: Any, n: int, path: Path, name: str) -> np.ndarray:
@@ -77,8 +83,8 @@ def load_rig_config(path: str | os.PathLike) -> RigConfig:
     act = field_(doc, "actuators", path)
     if not isinstance(act, dict):
         raise InputError(f"{path}: field 'actuators' must be a mapping with 'names'")
-    check_keys(act, ["names", "min_kpa", "max_kpa", "hardware_max_kpa"], path, "actuators.",
-               required=("names",))
+    check_keys(act, ["names", "min_kpa", "max_kpa", "hardware_max_kpa", "segments"], path,
+               "actuators.", required=("names",))
     names = field_(act, "names", path, "actuators.")
     if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
         raise InputError(f"{path}: field 'actuators.names' must be a list of names")
@@ -95,6 +101,7 @@ def load_rig_config(path: str | os.PathLike) -> RigConfig:
     if np.any(p_max > hw):
         raise InputError(f"{path}: field 'actuators.max_kpa' ({p_max.max():g}) is above "
                          f"'hardware_max_kpa' ({hw.min():g})")
+    segments = _segments(act.get("segments"), names, path)
     sensors = doc.get("sensors", ["tip1", "tip2"])
     if not isinstance(sensors, list) or not sensors or not all(isinstance(s, str) for s in sensors):
         raise InputError(f"{path}: field 'sensors' must be a list of names")
@@ -105,7 +112,27 @@ def load_rig_config(path: str | os.PathLike) -> RigConfig:
         raise InputError(f"{path}: field '{kind}' must be a mapping")
     return RigConfig(path=path, name=name, kind=kind, actuators=list(names), p_min=p_min,
                      p_max=p_max, hardware_max=hw, sensors=list(sensors), section=section,
-                     sha256=sha256_file(path), doc=doc)
+                     sha256=sha256_file(path), doc=doc, segments=segments)
+
+
+def _segments(value: Any, names: list[str], path: Path) -> list[list[str]] | None:
+    """``actuators.segments``: every actuator in exactly one segment, base first."""
+    if value is None:
+        return None
+    where = f"{path}: field 'actuators.segments'"
+    if not isinstance(value, list) or not value or not all(
+            isinstance(g, list) and g and all(isinstance(n, str) for n in g) for g in value):
+        raise InputError(f"{where} must be a list of lists of actuator names")
+    flat = [n for g in value for n in g]
+    for n in flat:
+        if n not in names:
+            raise InputError(f"{where} names {n!r}, which is not an actuator")
+        if flat.count(n) > 1:
+            raise InputError(f"{where} names {n!r} twice")
+    if len(flat) != len(names):
+        missing = next(n for n in names if n not in flat)
+        raise InputError(f"{where} leaves actuator {missing!r} out")
+    return [list(g) for g in value]
 
 
 def _factory(kind: str) -> Any:

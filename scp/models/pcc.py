@@ -1,0 +1,556 @@
+"""The pcc kind: constant-curvature segments chained base to tip, actuated by fitted springs.
+
+The arm is S segments, each an arc whose configuration (bend vector and length) is the
+equilibrium of its actuators against its backbone (scp/models/pcc_actuation.py), chained by
+the arcs' transforms to the tip (scp/models/pcc_kinematics.py, Webster & Jones 2010), with a
+fitted base pose and tip offset. The user states the segments (``scp identify --kind pcc
+--segments "p1,p2,p3;p4,p5,p6"``, base first, inputs by name), or the dataset's rig metadata
+declares them (``rig.segments``: the simulated rig does); without segments the kind is not
+applicable (``auto`` leaves it out and says why).
+
+Fitted by bounded nonlinear least squares (scipy ``least_squares``, trust-region reflective,
+the analytic Jacobian) with weak priors that keep a fit from few configurations a sane arm,
+from a few starts; cross-validated on the given folds by refitting from the chosen start.
+The predictive std is the linearised one, s_m sqrt(1 + j' Cov j) per output (j the
+prediction's gradient in the parameters), scaled by a factor calibrated on the held-out
+residuals (scp/uncertainty.py). Prediction and Jacobian are NumPy only, so the
+Gauss-Newton solver, validate and reach use the model unchanged. See docs/pcc.md.
+
+The file's fields::
+
+    kind: pcc
+    inputs, outputs              # three position outputs in one length unit
+    pcc:
+      segments: [[p1, p2, p3], [p4, p5, p6]]
+      one_sided: [true, ...]     # per input: a hinge over a fitted threshold (else signed)
+      coupling: true             # distal drives load each segment
+      slack_width: 1.6           # tension-only actuators, smoothed over this length
+      base_rotation: [[...], [...], [...]]   # the fixed part of the base rotation
+      parameters: [...]          # the flat parameter vector (layout in pcc_actuation.py)
+      residual_std: [...]        # per output
+      std_scale: [...]           # per output, calibrated by cross-validation
+      covariance: {encoded}      # of the parameters, for the predictive std
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from scp.errors import InputError
+from scp.models import pcc_actuation as act
+from scp.models.protocol import Built, Candidate, KindOption, ModelBase
+
+if TYPE_CHECKING:
+    from scp.model import Channel
+    from scp.uncertainty import DataRegion
+
+#: starts of the fit: (total length as a multiple of the data's estimate, turn of the
+#: actuators' initial directions, rad)
+STARTS = ((1.0, 0.0), (1.0, np.pi / 3), (0.7, 0.0))
+#: function evaluations per start
+MAX_NFEV = 200
+#: the actuators' slack smoothing width as a share of the arm's estimated length
+SLACK_SHARE = 0.002
+#: the fewest configurations, and distinct values per input, the kind is fitted to: an
+#: actuator's stiffness and rest-length curves (with its threshold, six numbers) are not
+#: identified by fewer levels (a 3-level grid fits them at the levels, and between them
+#: the model is free)
+MIN_CONFIGURATIONS = 20
+MIN_LEVELS = 6
+
+
+def parse_segments(value: Any) -> list[list[str]]:
+    """``"p1,p2,p3;p4,p5,p6"`` -> [["p1", "p2", "p3"], ["p4", "p5", "p6"]] (base first)."""
+    if isinstance(value, list | tuple):
+        groups = [list(map(str, g)) for g in value]
+    else:
+        groups = [[n.strip() for n in part.split(",") if n.strip()]
+                  for part in str(value).split(";")]
+    if not groups or any(not g for g in groups):
+        raise InputError(f"segments: {value!r} has an empty segment; write the inputs of "
+                         f"each segment base first, e.g. 'p1,p2,p3;p4,p5,p6'",
+                         argument="segments")
+    return groups
+
+
+def segment_indices(groups: list[list[str]], names: list[str], where: str
+                    ) -> tuple[tuple[int, ...], ...]:
+    """The input indices of each segment; every input in exactly one segment."""
+    seen: set[str] = set()
+    out = []
+    for g in groups:
+        idx = []
+        for n in g:
+            if n not in names:
+                raise InputError(f"{where}: input {n!r} is not one of the data's inputs "
+                                 f"({', '.join(names)})", argument="segments")
+            if n in seen:
+                raise InputError(f"{where}: input {n!r} is in two segments",
+                                 argument="segments")
+            seen.add(n)
+            idx.append(names.index(n))
+        out.append(tuple(idx))
+    missing = [n for n in names if n not in seen]
+    if missing:
+        raise InputError(f"{where}: input {missing[0]!r} is in no segment",
+                         argument="segments")
+    return tuple(out)
+
+
+def _declared_segments(meta: dict[str, Any]) -> Any:
+    rig = meta.get("rig") if isinstance(meta, dict) else None
+    return rig.get("segments") if isinstance(rig, dict) else None
+
+
+# ---------------------------------------------------------------- the model
+@dataclass
+class PCCModel(ModelBase):
+    """Tip position = chain of fitted constant-curvature segments (module docstring)."""
+
+    inputs: list[Channel]
+    outputs: list[Channel]
+    structure: act.SpringStructure
+    theta: np.ndarray
+    base_R: np.ndarray
+    residual_std: np.ndarray | None = None
+    std_scale: np.ndarray | None = None
+    covariance: np.ndarray | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+    region: DataRegion | None = None
+    kind = "pcc"
+    regressors = "the segments' configurations"
+
+    def __post_init__(self) -> None:
+        self.arm = act.SpringLayout(self.structure)
+
+    @property
+    def label(self) -> str:  # type: ignore[override]
+        return f"pcc, {self.structure.n_segments} segments"
+
+    @property
+    def fit_title(self) -> str:
+        return "constant-curvature segments, nonlinear least squares"
+
+    def predict(self, pressures: np.ndarray) -> np.ndarray:
+        p = np.asarray(pressures, dtype=float)
+        out = act.predict(self.arm, self.theta, np.atleast_2d(p), self.base_R)
+        return out[0] if p.ndim == 1 else out
+
+    def jacobian(self, pressures: np.ndarray) -> np.ndarray:
+        p = np.asarray(pressures, dtype=float)
+        _, J = act.input_jacobian(self.arm, self.theta, np.atleast_2d(p), self.base_R)
+        return J[0] if p.ndim == 1 else J
+
+    def coefficient_std(self, P: np.ndarray) -> np.ndarray | None:
+        """The std of the prediction from the parameters' uncertainty alone, (N, m)."""
+        if self.covariance is None:
+            return None
+        _, J = act.parameter_jacobian(self.arm, self.theta, np.atleast_2d(P), self.base_R)
+        var = np.einsum("nmp,pq,nmq->nm", J, self.covariance, J)
+        return np.sqrt(np.maximum(var, 0.0)) * self.std_scale
+
+    def predict_std(self, pressures: np.ndarray) -> np.ndarray:
+        """s_m sqrt(1 + j' Cov j) q_m per output (the module docstring); NaN without one."""
+        if self.covariance is None or self.residual_std is None:
+            return super().predict_std(pressures)
+        p = np.asarray(pressures, dtype=float)
+        par = self.coefficient_std(np.atleast_2d(p))
+        out = np.hypot(self.residual_std * self.std_scale, par)
+        return out[0] if p.ndim == 1 else out
+
+    # ------------------------------------------------------------ describe
+    def parameters(self) -> dict[str, Any]:
+        """The fitted arm in words: per segment its inputs, rest length and thresholds;
+        the base position and axis; the tip offset."""
+        return summarise(self.structure, self.theta, self.base_R,
+                         [c.name for c in self.inputs])
+
+    def summary_lines(self, unit: str) -> list[str]:
+        s = self.parameters()
+        out = []
+        for i, seg in enumerate(s["segments"]):
+            th = ", ".join(f"{k} {v:g}" for k, v in seg["threshold"].items())
+            out.append(f"segment {i + 1} ({', '.join(seg['inputs'])}): rest length "
+                       f"{seg['rest_length']:.1f} {s['length_unit']}"
+                       + (f", threshold {th} {unit}" if th else ""))
+        out.append(f"base at {_fmt(s['base_position'])} {s['length_unit']}, axis "
+                   f"{_fmt(s['base_axis'], 3)}; tip offset {_fmt(s['tip_offset'])} "
+                   f"{s['length_unit']}")
+        return out
+
+    # ------------------------------------------------------------ files
+    def doc_body(self) -> dict[str, Any]:
+        from scp.artefacts import encode_array
+
+        st = self.structure
+        names = [c.name for c in self.inputs]
+        body: dict[str, Any] = {
+            "segments": [[names[j] for j in seg] for seg in st.segments],
+            "one_sided": [bool(v) for v in st.one_sided],
+            "coupling": bool(st.coupling),
+            "slack_width": float(st.slack_width),
+            "base_rotation": self.base_R.tolist(),
+            "parameters": [float(v) for v in self.theta],
+        }
+        if self.covariance is not None:
+            body["residual_std"] = [float(v) for v in self.residual_std]
+            body["std_scale"] = [float(v) for v in self.std_scale]
+            body["covariance"] = encode_array(self.covariance)
+        body["summary"] = _plain(self.parameters())
+        return {"pcc": body}
+
+    def json_keys(self) -> tuple[tuple[str, ...], tuple[str, ...]]:
+        return (), ("pcc",)
+
+
+def _fmt(v: Any, nd: int = 1) -> str:
+    return "(" + ", ".join(f"{x:.{nd}f}" for x in v) + ")"
+
+
+def _plain(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {k: _plain(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple | np.ndarray):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
+def summarise(st: act.SpringStructure, theta: np.ndarray, base_R: np.ndarray,
+              names: list[str]) -> dict[str, Any]:
+    layout = act.SpringLayout(st)
+    prm = layout.unpack(theta)
+    from scp.models.pcc_kinematics import arc_transform
+
+    Rb0, _ = arc_transform(np.asarray(prm["base_u"], dtype=float)[None], np.zeros(1))
+    Rb = base_R @ Rb0[0]
+    segs = []
+    for s, own in enumerate(st.segments):
+        segs.append({
+            "inputs": [names[j] for j in own],
+            "rest_length": float(prm[f"bb{s}"][3]),
+            "threshold": {names[j]: round(float(prm["tau"][j]), 3) for j in own
+                          if st.one_sided[j]},
+        })
+    return {"length_unit": "mm", "segments": segs,
+            "base_position": [float(v) for v in prm["base_t"]],
+            "base_axis": [float(v) for v in Rb[:, 2]],
+            "tip_offset": [float(v) for v in prm["tip"]],
+            "n_parameters": int(layout.size)}
+
+
+# ---------------------------------------------------------------- fitting
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(v)
+    return v / n if n > 0 else np.array([0.0, 0.0, 1.0])
+
+
+def rotation_to(axis: np.ndarray) -> np.ndarray:
+    """A rotation taking e_z to ``axis`` (its twist about the axis is absorbed)."""
+    z = _unit(axis)
+    ref = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = _unit(ref - z * (ref @ z))
+    return np.stack([x, np.cross(z, x), z], axis=1)
+
+
+def initial_geometry(st: act.SpringStructure, U: np.ndarray, Y: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, float]:
+    """(rest tip, arm axis, total length) estimated from the data.
+
+    The rest tip is an affine fit at the neutral inputs (one-sided at their minimum, signed
+    at mid-range); bending moves the tip toward the base, so the axis (base to tip) points
+    from the data's mean to the rest tip; for a small bend theta of an arc of length L the tip
+    moves L theta / 2 sideways and L theta^2 / 6 toward the base, so axial ~ (2 / 3L)
+    lateral^2 gives L."""
+    X = np.hstack([U, np.ones((U.shape[0], 1))])
+    coef, *_ = np.linalg.lstsq(X, Y, rcond=None)
+    lo, hi = np.asarray(st.lo), np.asarray(st.hi)
+    neutral = np.where(np.asarray(st.one_sided), lo, (lo + hi) / 2)
+    rest = np.append(neutral, 1.0) @ coef
+    d = Y - rest
+    axis = _unit(-d.mean(axis=0))
+    axial = -(d @ axis)
+    lateral2 = np.sum(d * d, axis=1) - axial**2
+    beta = np.sum(np.maximum(axial, 0) * lateral2) / max(np.sum(lateral2**2), 1e-300)
+    spread = float(np.sqrt(np.mean(np.sum((Y - Y.mean(0)) ** 2, axis=1)))) + 1e-9
+    length = 2.0 / (3.0 * beta) if beta > 0 else 4.0 * spread
+    return rest, axis, float(np.clip(length, 0.5 * spread, 20.0 * spread))
+
+
+@dataclass
+class Fit:
+    """One fitted arm: structure, parameters, base rotation, and the fit's by-products."""
+
+    structure: act.SpringStructure
+    theta: np.ndarray
+    base_R: np.ndarray
+    start: tuple[float, float]
+    noise: float
+    jac: np.ndarray            # (3N + priors, P) normalised, at the solution
+    residuals: np.ndarray      # (N, 3) measured - predicted
+    nfev: int
+
+    def predict(self, U: np.ndarray) -> np.ndarray:
+        return act.predict(act.SpringLayout(self.structure), self.theta, np.atleast_2d(U),
+                           self.base_R)
+
+
+def structure_for(segments: tuple[tuple[int, ...], ...], lo: np.ndarray, hi: np.ndarray,
+                  length: float, coupling: bool = True) -> act.SpringStructure:
+    """One-sided inputs are those that never go below zero (a pressure, a tendon's pull);
+    the others are signed (a motor winding an antagonistic pair)."""
+    return act.SpringStructure(segments, tuple(float(v) for v in lo),
+                               tuple(float(v) for v in hi),
+                               tuple(bool(v) for v in (np.asarray(lo) >= 0)), coupling,
+                               SLACK_SHARE * length)
+
+
+def fit(U: np.ndarray, Y: np.ndarray, segments: tuple[tuple[int, ...], ...],
+        lo: np.ndarray, hi: np.ndarray, *, starts: tuple[tuple[float, float], ...] = STARTS,
+        max_nfev: int = MAX_NFEV, prior: float = 1.0, geometry: Any = None) -> Fit:
+    """Fit the arm to inputs U (N, n) and tip positions Y (N, 3): the best of ``starts``
+    by the penalised cost. ``geometry`` (rest, axis, length) fixes the data's estimates
+    (a cross-validation fold uses the full data's, so every fold starts alike)."""
+    from scipy.optimize import least_squares
+
+    from scp.models.lsq import single_threaded_blas
+
+    U = np.asarray(U, dtype=float)
+    Y = np.asarray(Y, dtype=float)
+    with single_threaded_blas():   # small dense problems: threads only contend
+        rest, axis, length = geometry or initial_geometry(
+            structure_for(segments, lo, hi, 1.0), U, Y)
+        st = structure_for(segments, lo, hi, length)
+        layout = act.SpringLayout(st)
+        base_R = rotation_to(axis)
+        noise = 0.01 * float(np.sqrt(np.mean(np.sum((Y - Y.mean(0)) ** 2, axis=1)))) + 1e-9
+        pi, pc, ps = act.prior(layout, length, prior)
+        n = U.shape[0]
+        ys = Y.reshape(-1)
+
+        def residuals(theta: np.ndarray) -> np.ndarray:
+            r = (act.predict(layout, theta, U, base_R).reshape(-1) - ys) / noise
+            return np.concatenate([r, (theta[pi] - pc) / ps])
+
+        def jac(theta: np.ndarray) -> np.ndarray:
+            _, J = act.parameter_jacobian(layout, theta, U, base_R)
+            Jp = np.zeros((len(pi), layout.size))
+            Jp[np.arange(len(pi)), pi] = 1.0 / ps
+            return np.vstack([J.reshape(3 * n, -1) / noise, Jp])
+
+        lb, ub = act.bounds(layout, length)
+        pad = 1e-6 * (np.abs(np.where(np.isfinite(lb), lb, 0.0)) + 1.0)
+        best, best_start = None, None
+        for k, turn in starts:
+            theta0 = act.initial_theta(layout, rest, length * k, base_R, turn)
+            theta0 = np.clip(theta0, lb + pad, ub - pad)
+            with np.errstate(over="ignore", invalid="ignore"):
+                sol = least_squares(residuals, theta0, jac=jac, bounds=(lb, ub),
+                                    x_scale="jac", max_nfev=max_nfev, method="trf")
+            if best is None or sol.cost < best.cost:
+                best, best_start = sol, (k, turn)
+        res = Y - act.predict(layout, best.x, U, base_R)
+        return Fit(st, best.x, base_R, best_start, noise, best.jac, res, int(best.nfev))
+
+
+def covariance(f: Fit) -> np.ndarray:
+    """The linearised parameter covariance at the solution, in parameter units:
+    chi2_red (J'J)^+ with J the normalised residuals' Jacobian (priors included)."""
+    n3 = f.residuals.size
+    dof = max(n3 - f.theta.size, 1)
+    chi2 = float(np.sum((f.residuals / f.noise) ** 2)) / dof
+    J = np.asarray(f.jac)
+    return chi2 * np.linalg.pinv(J.T @ J, rcond=1e-12, hermitian=True)
+
+
+# ---------------------------------------------------------------- the kind
+class PCCKind:
+    name = "pcc"
+    label = "constant-curvature segments"
+    simplicity = 20
+    options = (
+        KindOption("segments", "The arm's segments for --kind pcc, base first, each the "
+                   "names of its inputs: 'p1,p2,p3;p4,p5,p6'. Default: the segments the "
+                   "dataset's rig declares.", None, "'A,B,..;C,..'", None, parse_segments),
+    )
+    uses: tuple[str, ...] = ()
+    required_keys = ("pcc",)
+    doc_keys = ("pcc",)
+
+    def implied_by(self, given: dict[str, Any]) -> bool:
+        return given.get("segments") is not None
+
+    def _segments(self, ctx: Any) -> tuple[tuple[int, ...], ...] | None:
+        names = [c.name for c in ctx.data.inputs]
+        given = ctx.options.get("segments")
+        if given is not None:
+            return segment_indices(given, names, "segments")
+        declared = _declared_segments(ctx.data.meta)
+        if declared is None:
+            return None
+        return segment_indices(parse_segments(declared), names,
+                               f"{ctx.data.path}: metadata field 'rig.segments'")
+
+    def applicable(self, ctx: Any) -> str | None:
+        if len(ctx.data.outputs) != 3 or ctx.pos is None:
+            return ("kind pcc models a tip position: it needs exactly the outputs x, y, z in "
+                    "one length unit")
+        if self._segments(ctx) is None:
+            return ("kind pcc needs the arm's segments: give --segments 'p1,p2,p3;p4,p5,p6' "
+                    "(base first), or a dataset whose rig declares them")
+        if ctx.data.n_configurations < MIN_CONFIGURATIONS:
+            return f"kind pcc needs at least {MIN_CONFIGURATIONS} configurations"
+        P = np.asarray(ctx.data.P)
+        for j, c in enumerate(ctx.data.inputs):
+            levels = len(np.unique(P[:, j]))
+            if levels < MIN_LEVELS:
+                return (f"kind pcc: input {c.name} takes {levels} distinct values; its "
+                        f"actuator curves need at least {MIN_LEVELS} (between the levels of "
+                        f"a coarse grid they are not identified: use a space-filling plan, "
+                        f"e.g. configs/sweeps/lhs.yaml)")
+        return None
+
+    def candidates(self, ctx: Any) -> list[Candidate]:
+        t0 = time.perf_counter()
+        seg = self._segments(ctx)
+        P, Y = ctx.data.P, ctx.data.Y
+        full = fit(P, Y, seg, ctx.lo, ctx.hi)
+        geometry = initial_geometry(full.structure, P, Y)
+        cv = np.empty_like(Y)
+        cv_std_par = np.empty_like(Y)
+        for test in ctx.folds:
+            train = np.ones(len(P), dtype=bool)
+            train[test] = False
+            f = fit(P[train], Y[train], seg, ctx.lo, ctx.hi, starts=(full.start,),
+                    geometry=geometry)
+            cv[test] = f.predict(P[test])
+            cv_std_par[test] = 0.0
+        row = {"segments": [[ctx.data.inputs[j].name for j in s] for s in seg],
+               "parameters": int(full.theta.size)}
+
+        def refit(train: Any):
+            f = fit(P[train], Y[train], seg, ctx.lo, ctx.hi, starts=(full.start,),
+                    geometry=geometry)
+            return lambda rows: f.predict(P[rows])
+
+        c = Candidate(self.name, cv, None, row, full, refit)
+        c.seconds = time.perf_counter() - t0
+        return [c]
+
+    def build(self, ctx: Any, cand: Candidate, mean: bool = False) -> Built:
+        from scp.uncertainty import calibration_factor
+
+        f: Fit = cand.state
+        data = ctx.data
+        cov = covariance(f)
+        s = np.sqrt(np.mean(f.residuals**2, axis=0))
+        model = PCCModel(data.inputs, data.outputs, f.structure, f.theta, f.base_R,
+                         s, np.ones(3), cov)
+        if cand.cv is not None and not mean:
+            model.std_scale = calibration_factor(data.Y - cand.cv,
+                                                 model.predict_std(data.P))
+        predictions = model.predict(data.P)
+        ident = {"method": "constant-curvature segments with spring actuation, bounded "
+                           "nonlinear least squares (scipy least_squares, trf) with weak "
+                           "priors",
+                 "parameters": int(f.theta.size),
+                 "function_evaluations": f.nfev,
+                 "start": {"length_factor": float(f.start[0]), "turn_rad": float(f.start[1])},
+                 "residual_dof": int(f.residuals.size - f.theta.size),
+                 "folds": ctx.n_folds}
+        return Built(model, predictions, cand.cv, ident)
+
+    def from_doc(self, doc: dict[str, Any], inputs: list, outputs: list, path: Any
+                 ) -> PCCModel:
+        return model_from_section(doc.get("pcc"), inputs, outputs, Path(path))
+
+    @staticmethod
+    def describe(doc: dict[str, Any]) -> dict[str, Any]:
+        sec = doc.get("pcc")
+        summary = sec.get("summary") if isinstance(sec, dict) else None
+        return {"pcc": summary} if isinstance(summary, dict) else {}
+
+    @staticmethod
+    def describe_line(contents: dict[str, Any]) -> str:
+        s = contents.get("pcc")
+        if not isinstance(s, dict) or not isinstance(s.get("segments"), list):
+            return ""
+        try:
+            lengths = "/".join(f"{float(g['rest_length']):.0f}" for g in s["segments"])
+        except (KeyError, TypeError, ValueError):
+            return ""
+        return f", {len(s['segments'])} segments, rest lengths {lengths} mm"
+
+    @staticmethod
+    def describe_candidate(row: dict[str, Any]) -> str:
+        seg = row.get("segments") or []
+        return (f"{len(seg)} segments ({'; '.join(','.join(g) for g in seg)}), "
+                f"{row.get('parameters', '?')} parameters")
+
+
+def model_from_section(sec: Any, inputs: list, outputs: list, path: Path) -> PCCModel:
+    """The model of a file's ``pcc:`` section (one-line errors naming the field)."""
+    from scp.artefacts import decode_array
+    from scp.model import matrix
+
+    if not isinstance(sec, dict):
+        raise InputError(f"{path}: field 'pcc' must be a mapping")
+    names = [c.name for c in inputs]
+    if len(outputs) != 3:
+        raise InputError(f"{path}: field 'outputs': kind pcc has three position outputs")
+    raw = sec.get("segments")
+    if not isinstance(raw, list) or not all(isinstance(g, list) and g for g in raw):
+        raise InputError(f"{path}: field 'pcc.segments' must be a list of lists of input "
+                         "names")
+    seg = segment_indices([[str(n) for n in g] for g in raw], names,
+                          f"{path}: field 'pcc.segments'")
+    one = sec.get("one_sided")
+    if not isinstance(one, list) or len(one) != len(names) or \
+            not all(isinstance(v, bool) for v in one):
+        raise InputError(f"{path}: field 'pcc.one_sided' must be {len(names)} true/false")
+    coupling = sec.get("coupling", True)
+    if not isinstance(coupling, bool):
+        raise InputError(f"{path}: field 'pcc.coupling' must be true or false")
+    width = sec.get("slack_width")
+    if isinstance(width, bool) or not isinstance(width, int | float) or \
+            not np.isfinite(width) or width < 0:
+        raise InputError(f"{path}: field 'pcc.slack_width' must be a non-negative number")
+    lo = tuple(c.min for c in inputs)
+    hi = tuple(c.max for c in inputs)
+    if not all(np.isfinite(lo)) or not all(np.isfinite(hi)):
+        raise InputError(f"{path}: field 'inputs': kind pcc needs finite input limits")
+    st = act.SpringStructure(seg, lo, hi, tuple(one), coupling, float(width))
+    layout = act.SpringLayout(st)
+    base_R = matrix(sec.get("base_rotation"), (3, 3), path, "pcc.base_rotation")
+    if not np.allclose(base_R.T @ base_R, np.eye(3), atol=1e-6) or \
+            np.linalg.det(base_R) < 0:
+        raise InputError(f"{path}: field 'pcc.base_rotation' is not a rotation matrix")
+    theta = matrix(sec.get("parameters"), (layout.size,), path, "pcc.parameters")
+    if np.any(np.abs(theta) > 1e12):
+        raise InputError(f"{path}: field 'pcc.parameters' has a value beyond 1e12")
+    sd = scale = cov = None
+    if "covariance" in sec:
+        sd = matrix(sec.get("residual_std"), (3,), path, "pcc.residual_std")
+        scale = matrix(sec.get("std_scale"), (3,), path, "pcc.std_scale")
+        if np.any(sd < 0) or np.any(scale <= 0):
+            raise InputError(f"{path}: field 'pcc.residual_std' / 'pcc.std_scale' must be "
+                             "non-negative / positive")
+        cov = decode_array(sec.get("covariance"), path, "pcc.covariance",
+                           (layout.size, layout.size))
+        if not np.all(np.isfinite(cov)) or np.any(np.diag(cov) < 0):
+            raise InputError(f"{path}: field 'pcc.covariance' is not a covariance matrix")
+    unknown = sorted(set(sec) - {"segments", "one_sided", "coupling", "slack_width",
+                                 "base_rotation", "parameters", "residual_std", "std_scale",
+                                 "covariance", "summary"})
+    if unknown:
+        raise InputError(f"{path}: unknown field 'pcc.{unknown[0]}'")
+    return PCCModel(inputs, outputs, st, theta, base_R, sd, scale, cov)
+
+
+KIND = PCCKind()

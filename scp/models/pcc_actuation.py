@@ -1,0 +1,360 @@
+"""Actuation as springs in configuration space: each segment's configuration is the
+equilibrium of its actuators' springs against its backbone (the ``pcc`` kind's actuation map).
+
+A segment's configuration q = (u_x, u_y, L) is its bend vector and arc length (see
+scp/models/pcc_core.py). Under constant curvature an actuator i routed at a fixed offset from
+the backbone has a length that is linear in q (Webster & Jones 2010, Sec. 3.1.1: the
+actuator-space to configuration-space map l_i = L - d_i (u . n_i)):
+
+    l_i(q) = a_i . q,     a_i = (c_i, 1),  c_i = -d_i n_i  (fitted 2-vector)
+
+A muscle or tendon acts as a spring of stiffness k_i(p_i) > 0 toward a rest length
+ell_i(p_i) set by its input (a muscle's free contraction grows with pressure; a motor winds a
+tendon in or out), in parallel with the backbone (stiffness K = diag(1, 1, k_a), the gauge,
+toward the straight rest configuration q0 = (b_x, b_y, L0)) and a load that the distal segments'
+inputs change (tendons routed through, the distal weight: linear in their drives, C_s g_d).
+The quasi-static configuration minimises the potential energy
+
+    E(q) = 1/2 (q - q0)' K (q - q0) + sum_i 1/2 k_i (a_i . q - ell_i)^2 - q' C_s g_d
+
+so it solves the 3 x 3 linear system
+
+    M q = K q0 + sum_i k_i ell_i a_i + C_s g_d,     M = K + sum_i k_i a_i a_i'.
+
+Stiffness and rest length are small monotone functions of the input's drive g_i (a hinge over
+a fitted threshold for a one-sided input, the signed command for a signed one):
+k_i = exp(s0_i) + exp(s1_i) psi(g_i), psi = g (one-sided) or g^2 (signed);
+ell_i = l0_i + m1_i g_i + m2_i g_i^2. Nothing here is any particular actuator's force map: the
+functions are fitted, per actuator. Derivatives by implicit differentiation,
+dq = M^-1 (db - dM q). NumPy only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from scp.models.pcc_kinematics import chain
+
+#: the hinge's smoothing width as a share of the input's range
+HINGE_WIDTH = 0.02
+
+#: parameters per actuator: c (2), s0, s1, l0, m1, m2
+_PER_ACTUATOR = ("cx", "cy", "s0", "s1", "l0", "m1", "m2", "m3", "s2")
+
+
+@dataclass(frozen=True)
+class SpringStructure:
+    """Segments (input indices, base first), per-input drive ranges and kinds, coupling."""
+
+    segments: tuple[tuple[int, ...], ...]
+    lo: tuple[float, ...]
+    hi: tuple[float, ...]
+    one_sided: tuple[bool, ...]
+    coupling: bool = True
+    slack_width: float = 0.0   # > 0: tension-only actuators, smoothed over this length
+
+    @property
+    def n_inputs(self) -> int:
+        return len(self.lo)
+
+    @property
+    def n_segments(self) -> int:
+        return len(self.segments)
+
+    def distal(self, s: int) -> tuple[int, ...]:
+        return tuple(j for t in self.segments[s + 1:] for j in t) if self.coupling else ()
+
+    def drives(self, U: np.ndarray, tau: np.ndarray):
+        """g (N, n), dg/dU (N, n) and dg/dtau (N, n) (zero for signed inputs)."""
+        lo, hi = np.asarray(self.lo), np.asarray(self.hi)
+        one = np.asarray(self.one_sided)
+        r = np.where(hi > lo, hi - lo, 1.0)
+        w = HINGE_WIDTH * r
+        z = (U - tau) / w
+        hinge = w * np.logaddexp(0.0, z) / r
+        slope = 1.0 / (1.0 + np.exp(-np.clip(z, -700, 700))) / r
+        mid, half = (lo + hi) / 2, r / 2
+        g = np.where(one, hinge, (U - mid) / half)
+        dg = np.where(one, slope, 1.0 / half)
+        dtau = np.where(one, -slope, 0.0)
+        return g, np.broadcast_to(dg, g.shape), np.broadcast_to(dtau, g.shape)
+
+
+@dataclass(frozen=True)
+class SpringLayout:
+    structure: SpringStructure
+
+    @property
+    def sizes(self) -> dict[str, int]:
+        st = self.structure
+        out = {"tau": st.n_inputs}
+        for s, own in enumerate(st.segments):
+            out[f"act{s}"] = len(_PER_ACTUATOR) * len(own)
+            out[f"bb{s}"] = 4                      # log k_a, b_x, b_y, L0
+            out[f"C{s}"] = 3 * len(st.distal(s))
+        out.update({"base_u": 2, "base_t": 3, "tip": 3})
+        return out
+
+    @property
+    def slices(self) -> dict[str, slice]:
+        out, i = {}, 0
+        for key, n in self.sizes.items():
+            out[key] = slice(i, i + n)
+            i += n
+        return out
+
+    @property
+    def size(self) -> int:
+        return sum(self.sizes.values())
+
+    def unpack(self, theta: np.ndarray) -> dict[str, np.ndarray]:
+        st = self.structure
+        sl = self.slices
+        out = {k: theta[sl[k]] for k in ("tau", "base_u", "base_t", "tip")}
+        for s, own in enumerate(st.segments):
+            out[f"act{s}"] = theta[sl[f"act{s}"]].reshape(len(own), len(_PER_ACTUATOR))
+            out[f"bb{s}"] = theta[sl[f"bb{s}"]]
+            out[f"C{s}"] = theta[sl[f"C{s}"]].reshape(3, len(st.distal(s)))
+        return out
+
+
+def _segment(st: SpringStructure, s: int, prm: dict, g: np.ndarray, one: np.ndarray,
+             derivatives: bool):
+    """q (N, 3) of segment s; with derivatives, dq/d(its parameters) (N, 3, P_s) in the
+    order act, bb, C, and dq/dg (N, 3, n)."""
+    own = st.segments[s]
+    A = prm[f"act{s}"]
+    lka, bx, by, L0 = prm[f"bb{s}"]
+    C = prm[f"C{s}"]
+    dist = st.distal(s)
+    N = g.shape[0]
+    gi = g[:, list(own)]                                   # (N, a)
+    signed = ~one[list(own)]
+    psi = np.where(signed, gi * gi, gi)
+    dpsi = np.where(signed, 2 * gi, 1.0)
+    e0, e1 = np.exp(A[:, 2]), np.exp(A[:, 3])
+    e2 = np.exp(A[:, 8])
+    k = e0 + e1 * psi + e2 * psi * psi                     # (N, a)
+    ell = A[:, 4] + A[:, 5] * gi + A[:, 6] * gi**2 + A[:, 7] * gi**3  # (N, a)
+    avec = np.concatenate([A[:, :2], np.ones((len(own), 1))], axis=1)   # (a, 3)
+    ka = np.exp(lka)
+    Kd = np.array([1.0, 1.0, ka])
+    q0 = np.array([bx, by, L0])
+    force = Kd * q0 + (np.einsum("nd,id->ni", g[:, list(dist)], C) if dist else 0.0)
+    q = _equilibrium(Kd, force, k, ell, avec, st.slack_width)
+    if not derivatives:
+        return q
+    # at the minimum: grad E = K (q - q0) + sum k_i T(e_i) a_i - C g = 0, e_i = a_i.q - ell_i,
+    # T the smooth tension-only law; d q = -H^-1 d(grad E), H = K + sum k_i T'(e_i) a_i a_i'
+    e = np.einsum("ni,ai->na", q, avec) - ell
+    T, dT = _tension(e, st.slack_width)
+    H = np.diag(Kd) + np.einsum("na,ai,aj->nij", k * dT, avec, avec)
+    Hinv = np.linalg.inv(H)
+    cols = []                                              # -d(grad E)/d(param) (N, 3)
+    for i in range(len(own)):
+        ai = avec[i]
+        for c in range(2):                                 # c_i: a_i[c] varies
+            ec = np.zeros(3)
+            ec[c] = 1.0
+            cols.append(-k[:, i, None] * (dT[:, i, None] * q[:, c, None] * ai
+                                          + T[:, i, None] * ec))
+        cols.append(-(e0[i] * T[:, i])[:, None] * ai)                   # s0
+        cols.append(-(e1[i] * psi[:, i] * T[:, i])[:, None] * ai)       # s1
+        kd = (k[:, i] * dT[:, i])[:, None] * ai
+        cols.append(kd)                                                 # l0
+        cols.append(kd * gi[:, i, None])                                # m1
+        cols.append(kd * gi[:, i, None] ** 2)                           # m2
+        cols.append(kd * gi[:, i, None] ** 3)                           # m3
+        cols.append(-(e2[i] * psi[:, i] ** 2 * T[:, i])[:, None] * ai)  # s2
+    ez = np.zeros((N, 3))
+    ez[:, 2] = -ka * (q[:, 2] - L0)
+    cols.append(ez)                                                     # log k_a
+    for c, kdiag in enumerate(Kd):                                      # b_x, b_y, L0
+        v = np.zeros((N, 3))
+        v[:, c] = kdiag
+        cols.append(v)
+    for row in range(3):                                                # C
+        for j in dist:
+            v = np.zeros((N, 3))
+            v[:, row] = g[:, j]
+            cols.append(v)
+    V = np.stack(cols, axis=-1)                                         # (N, 3, P_s)
+    dq = np.einsum("nij,njp->nip", Hinv, V)
+    # d q / d g_j: through k_i, ell_i of its own actuator, and the coupling column
+    Vg = np.zeros((N, 3, g.shape[1]))
+    dk = (e1 + 2 * e2 * psi) * dpsi
+    dell = A[:, 5] + 2 * A[:, 6] * gi + 3 * A[:, 7] * gi**2
+    for i, j in enumerate(own):
+        Vg[:, :, j] = (-dk[:, i] * T[:, i] + k[:, i] * dT[:, i] * dell[:, i])[:, None] * avec[i]
+    for jj, j in enumerate(dist):
+        Vg[:, :, j] += C[:, jj]
+    dqdg = np.einsum("nij,njp->nip", Hinv, Vg)
+    return q, dq, dqdg
+
+
+def _tension(e: np.ndarray, width: float) -> tuple[np.ndarray, np.ndarray]:
+    """Actuator tension per unit stiffness for elongation e and its slope: e itself for a
+    linear spring (width 0), else width softplus(e / width), a spring that cannot push
+    (slack when shorter than its rest length), smooth over ``width``."""
+    if width <= 0:
+        return e, np.ones_like(e)
+    z = e / width
+    return width * np.logaddexp(0.0, z), 1.0 / (1.0 + np.exp(-np.clip(z, -700, 700)))
+
+
+def _equilibrium(Kd, force, k, ell, avec, width, iterations: int = 12) -> np.ndarray:
+    """argmin_q 1/2 q'Kq - force'q + sum_i k_i P(a_i.q - ell_i) (P' = tension): the linear
+    springs' solution, then a fixed number of Newton steps (the energy is convex and smooth;
+    a fixed count keeps every point's value independent of the batch it is in)."""
+    if k.shape[0] == 0:
+        return np.zeros((0, 3))
+    M = np.diag(Kd) + np.einsum("na,ai,aj->nij", k, avec, avec)
+    q = np.linalg.solve(M, (force + np.einsum("na,ai->ni", k * ell, avec))[..., None])[..., 0]
+    if width <= 0:
+        return q
+    for _ in range(iterations):
+        e = np.einsum("ni,ai->na", q, avec) - ell
+        T, dT = _tension(e, width)
+        grad = Kd * q - force + np.einsum("na,ai->ni", k * T, avec)
+        H = np.diag(Kd) + np.einsum("na,ai,aj->nij", k * dT, avec, avec)
+        q = q - np.linalg.solve(H, grad[..., None])[..., 0]
+    return q
+
+
+def configurations(layout: SpringLayout, theta: np.ndarray, U: np.ndarray,
+                   derivatives: bool = False):
+    """q (N, S, 3); with derivatives also dq/dtheta (N, S, 3, P) and dq/dU (N, S, 3, n)."""
+    st = layout.structure
+    prm = layout.unpack(theta)
+    g, dg, dtau = st.drives(U, prm["tau"])
+    one = np.asarray(st.one_sided)
+    N, S = U.shape[0], st.n_segments
+    q = np.empty((N, S, 3))
+    if not derivatives:
+        for s in range(S):
+            q[:, s] = _segment(st, s, prm, g, one, False)
+        return q
+    sl = layout.slices
+    dq = np.zeros((N, S, 3, layout.size))
+    dqdU = np.zeros((N, S, 3, st.n_inputs))
+    for s in range(S):
+        q[:, s], dps, dqdg = _segment(st, s, prm, g, one, True)
+        start = sl[f"act{s}"].start
+        dq[:, s, :, start:start + dps.shape[2]] = dps
+        dq[:, s, :, sl["tau"]] = dqdg * dtau[:, None, :]
+        dqdU[:, s] = dqdg * dg[:, None, :]
+    return q, dq, dqdU
+
+
+def predict(layout: SpringLayout, theta: np.ndarray, U: np.ndarray, base_R: np.ndarray
+            ) -> np.ndarray:
+    prm = layout.unpack(theta)
+    q = configurations(layout, theta, U)
+    return chain(q[:, :, :2], q[:, :, 2], prm["base_u"], base_R, prm["base_t"], prm["tip"])
+
+
+def _dxdq(layout, theta, U, base_R):
+    prm = layout.unpack(theta)
+    q, dq, dqdU = configurations(layout, theta, U, derivatives=True)
+    x, dxdu, dxdL, dbase, Qtip = chain(q[:, :, :2], q[:, :, 2], prm["base_u"], base_R,
+                                       prm["base_t"], prm["tip"], True)
+    dxdq = np.concatenate([dxdu, dxdL[..., None]], axis=-1)            # (N, S, 3, 3)
+    return x, dxdq, dq, dqdU, dbase, Qtip
+
+
+def input_jacobian(layout: SpringLayout, theta: np.ndarray, U: np.ndarray,
+                   base_R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    x, dxdq, _, dqdU, _, _ = _dxdq(layout, theta, U, base_R)
+    return x, np.einsum("nsiq,nsqj->nij", dxdq, dqdU)
+
+
+def parameter_jacobian(layout: SpringLayout, theta: np.ndarray, U: np.ndarray,
+                       base_R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    sl = layout.slices
+    x, dxdq, dq, _, dbase, Qtip = _dxdq(layout, theta, U, base_R)
+    J = np.einsum("nsiq,nsqp->nip", dxdq, dq)
+    J[:, :, sl["base_u"]] = dbase
+    J[:, :, sl["base_t"]] = np.eye(3)
+    J[:, :, sl["tip"]] = Qtip
+    return x, J
+
+
+def initial_theta(layout: SpringLayout, rest: np.ndarray, length: float, base_R: np.ndarray,
+                  turn: float = 0.0) -> np.ndarray:
+    """Actuators spread evenly round each segment at a radius of length/30, a little
+    stiffness vented and more driven, shortening by up to a tenth of the segment; the straight
+    arm's tip at the rest point."""
+    st = layout.structure
+    sl = layout.slices
+    theta = np.zeros(layout.size)
+    lo, hi = np.asarray(st.lo), np.asarray(st.hi)
+    one = np.asarray(st.one_sided)
+    theta[sl["tau"]] = np.where(one, lo + 0.05 * (hi - lo), 0.0)
+    Ls = length / st.n_segments
+    d = length / 30.0
+    for s, own in enumerate(st.segments):
+        A = np.zeros((len(own), len(_PER_ACTUATOR)))
+        ang = turn + 2 * np.pi * np.arange(len(own)) / len(own) + 0.7 * s
+        A[:, 0], A[:, 1] = -d * np.cos(ang), -d * np.sin(ang)
+        A[:, 2] = np.log(0.05 / d**2)
+        A[:, 3] = np.log(2.0 / d**2)
+        A[:, 8] = np.log(0.5 / d**2)
+        A[:, 4] = Ls
+        A[:, 5] = np.where(one[list(own)], -0.1 * Ls, -0.05 * Ls)
+        theta[sl[f"act{s}"]] = A.reshape(-1)
+        theta[sl[f"bb{s}"]] = [np.log(1.0 / d**2), 0.0, 0.0, Ls]
+    theta[sl["base_t"]] = rest - base_R @ np.array([0.0, 0.0, length])
+    return theta
+
+
+def bounds(layout: SpringLayout, length: float) -> tuple[np.ndarray, np.ndarray]:
+    st = layout.structure
+    sl = layout.slices
+    lb = np.full(layout.size, -np.inf)
+    ub = np.full(layout.size, np.inf)
+    lo, hi = np.asarray(st.lo), np.asarray(st.hi)
+    r = hi - lo
+    one = np.asarray(st.one_sided)
+    lb[sl["tau"]] = np.where(one, lo - 0.1 * r, -1.0)
+    ub[sl["tau"]] = np.where(one, lo + 0.6 * r, 1.0)
+    for s, own in enumerate(st.segments):
+        a = len(_PER_ACTUATOR)
+        i0 = sl[f"act{s}"].start
+        for i in range(len(own)):
+            for col in (2, 3, 8):
+                lb[i0 + a * i + col] = np.log(1e-9)
+                ub[i0 + a * i + col] = np.log(1e6)
+        b0 = sl[f"bb{s}"].start
+        lb[b0], ub[b0] = np.log(1e-9), np.log(1e6)
+        lb[b0 + 3], ub[b0 + 3] = 0.02 * length, 5.0 * length
+    lb[sl["base_u"]] = -np.pi / 2
+    ub[sl["base_u"]] = np.pi / 2
+    return lb, ub
+
+
+def prior(layout: SpringLayout, length: float, weight: float):
+    """(index, centre, scale / weight) of the weak prior residuals."""
+    st = layout.structure
+    sl = layout.slices
+    idx, centre, scale = [], [], []
+    a = len(_PER_ACTUATOR)
+    for s, own in enumerate(st.segments):
+        i0 = sl[f"act{s}"].start
+        for i in range(len(own)):
+            for col, sc in ((0, length / 10), (1, length / 10), (5, length / 4), (6, length / 4),
+                            (7, length / 4)):
+                idx.append(i0 + a * i + col)
+                centre.append(0.0)
+                scale.append(sc)
+        for j in range(sl[f"C{s}"].start, sl[f"C{s}"].stop):
+            idx.append(j)
+            centre.append(0.0)
+            scale.append(1.0)
+    for key, sc in (("tip", 0.3 * length), ("base_u", 0.5)):
+        for j in range(sl[key].start, sl[key].stop):
+            idx.append(j)
+            centre.append(0.0)
+            scale.append(sc)
+    return np.array(idx, dtype=int), np.array(centre), np.array(scale) / weight

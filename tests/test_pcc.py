@@ -1,0 +1,244 @@
+"""The pcc model kind: constant-curvature kinematics, spring actuation, fit, file, CLI.
+
+The data the fits are tested on is not the simulator's: a synthetic tendon-driven arm of
+three segments with its own actuation law (tendon lengths set by signed motor commands, a
+gravity sag), and the real ASL trunk through the benchmark (benchmarks/identify_asl.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import scp
+import scp.models
+from scp.errors import InputError
+from scp.models import pcc
+from scp.models import pcc_actuation as act
+from scp.models.pcc_kinematics import arc_functions, arc_transform, chain
+from tests.conftest import run_cli
+
+
+def _rz(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+
+def _ry(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+# ---------------------------------------------------------------- kinematics
+@given(theta=st.floats(0, 2.5), phi=st.floats(-np.pi, np.pi), L=st.floats(1, 500))
+@settings(max_examples=60, deadline=None)
+def test_arc_transform_is_webster_and_jones_rz_ry_rz(theta, phi, L):
+    """R = Rz(phi) Ry(theta) Rz(-phi), p = L/theta ((1-cos)cos phi, (1-cos) sin phi, sin)."""
+    u = np.array([[theta * np.cos(phi), theta * np.sin(phi)]])
+    R, p = arc_transform(u, np.array([L]))
+    R_ref = _rz(phi) @ _ry(theta) @ _rz(-phi)
+    if theta > 1e-6:
+        k = theta / L
+        p_ref = np.array([(1 - np.cos(theta)) / k * np.cos(phi),
+                          (1 - np.cos(theta)) / k * np.sin(phi), np.sin(theta) / k])
+    else:
+        p_ref = np.array([0, 0, L])
+    np.testing.assert_allclose(R[0], R_ref, atol=1e-12)
+    np.testing.assert_allclose(p[0], p_ref, atol=1e-9 * L)
+
+
+def test_arc_series_join_the_exact_forms():
+    t = np.array([0.1 - 1e-9, 0.1 + 1e-9])
+    f1, f2, d1, d2 = arc_functions(t**2)
+    for f in (f1, f2, d1, d2):
+        assert abs(f[0] - f[1]) < 1e-8
+
+
+def _synthetic_tendon_arm(n: int, seed: int, gravity: np.ndarray) -> tuple:
+    """A 3-segment tendon arm, 2 signed motors a segment (each an antagonistic pair): the
+    segment's bend follows the tendon lengths (Webster & Jones's tendon map), the motors'
+    winding is nonlinear (a saturating spool), distal motors pull through proximal segments,
+    and the tip sags along ``gravity`` with the arm's reach. Not the pcc model's law."""
+    rng = np.random.default_rng(seed)
+    U = rng.uniform(-100, 100, (n, 6))
+    L = np.array([120.0, 100.0, 80.0])
+    u = np.zeros((n, 3, 2))
+    for s in range(3):
+        a, b = U[:, 2 * s] / 100, U[:, 2 * s + 1] / 100
+        wind = np.stack([np.tanh(1.4 * a), np.tanh(1.4 * b)], -1) * 0.9
+        rot = np.array([[np.cos(0.5 * s), -np.sin(0.5 * s)], [np.sin(0.5 * s), np.cos(0.5 * s)]])
+        u[:, s] = wind @ rot.T
+        for t in range(s + 1, 3):              # tendons of distal segments routed through
+            u[:, s] += 0.08 * U[:, 2 * t: 2 * t + 2] / 100
+    Ls = np.broadcast_to(L, (n, 3)) * (1 - 0.03 * np.sum(u**2, -1))
+    x = chain(u, Ls, np.zeros(2), np.diag([1.0, -1, -1]), np.array([5.0, -3, 400]),
+              np.array([0.0, 0, 10]))
+    reach = np.linalg.norm((x - x.mean(0))[:, :2], axis=1)
+    x = x + gravity[None] * (reach / 100.0) ** 2
+    return U, x + rng.normal(0, 0.1, x.shape)
+
+
+def test_fit_recovers_a_synthetic_tendon_arm_better_than_the_cubic_basis():
+    """3 segments, signed inputs, gravity along x: 300 configurations, held-out 500."""
+    U, Y = _synthetic_tendon_arm(800, 4, np.array([3.0, 0, 0]))
+    seg = ((0, 1), (2, 3), (4, 5))
+    lo, hi = np.full(6, -100.0), np.full(6, 100.0)
+    f = pcc.fit(U[:300], Y[:300], seg, lo, hi)
+    err = np.linalg.norm(f.predict(U[300:]) - Y[300:], axis=1)
+    from scp.basis import Basis
+
+    b = Basis(tuple(f"u{i}" for i in range(6)), degree=3)
+    F = np.hstack([b.features(U), np.ones((len(U), 1))])
+    coef, *_ = np.linalg.lstsq(F[:300], Y[:300], rcond=None)
+    err_b = np.linalg.norm(F[300:] @ coef - Y[300:], axis=1)
+    rms, rms_b = np.sqrt(np.mean(err**2)), np.sqrt(np.mean(err_b**2))
+    assert rms < 0.5 * rms_b, (rms, rms_b)
+
+
+def _layout_theta(seed: int):
+    structure = act.SpringStructure(((0, 1, 2), (3, 4)), (0.0,) * 3 + (-50.0,) * 2,
+                                    (500.0,) * 3 + (50.0,) * 2,
+                                    (True, True, True, False, False), True, 2.0)
+    layout = act.SpringLayout(structure)
+    rng = np.random.default_rng(seed)
+    theta = act.initial_theta(layout, np.zeros(3), 600.0, np.eye(3)) \
+        + rng.normal(0, 0.05, layout.size)
+    U = np.column_stack([rng.uniform(0, 500, (6, 3)), rng.uniform(-50, 50, (6, 2))])
+    return layout, theta, U
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_parameter_and_input_jacobians_match_finite_differences(seed):
+    layout, theta, U = _layout_theta(seed)
+    R = np.diag([1.0, -1, -1])
+    _, J = act.parameter_jacobian(layout, theta, U, R)
+    for k in range(layout.size):
+        h = 1e-6 * max(1.0, abs(theta[k]))
+        e = np.zeros(layout.size)
+        e[k] = h
+        fd = (act.predict(layout, theta + e, U, R) - act.predict(layout, theta - e, U, R)) / (2 * h)
+        np.testing.assert_allclose(J[:, :, k], fd, rtol=1e-5, atol=1e-6 * np.abs(J).max())
+    _, Ju = act.input_jacobian(layout, theta, U, R)
+    for j in range(U.shape[1]):
+        e = np.zeros(U.shape[1])
+        e[j] = 1e-3
+        fd = (act.predict(layout, theta, U + e, R) - act.predict(layout, theta, U - e, R)) / 2e-3
+        np.testing.assert_allclose(Ju[:, :, j], fd, rtol=1e-5, atol=1e-7)
+
+
+def test_prediction_of_a_point_does_not_depend_on_its_batch():
+    layout, theta, U = _layout_theta(3)
+    R = np.eye(3)
+    whole = act.predict(layout, theta, U, R)
+    for i in range(len(U)):
+        np.testing.assert_array_equal(act.predict(layout, theta, U[i:i + 1], R)[0], whole[i])
+
+
+# ---------------------------------------------------------------- the kind, through the CLI
+def _tendon_files(d, segments: bool):
+    import pandas as pd
+
+    U, Y = _synthetic_tendon_arm(160, 9, np.array([0.0, 0.0, -2.0]))
+    frame = pd.DataFrame(np.hstack([U, Y]), columns=[*(f"m{i}" for i in range(1, 7)),
+                                                      "x", "y", "z"])
+    frame.to_csv(d / "arm.csv", index=False)
+    inputs = "\n".join(f"  - {{column: m{i}, name: m{i}, unit: pct, min: -100, max: 100}}"
+                       for i in range(1, 7))
+    rig = ("rig: {name: tendon-3, segments: [[m1, m2], [m3, m4], [m5, m6]]}\n" if segments
+           else "rig: {name: tendon-3}\n")
+    (d / "map.yaml").write_text(
+        "schema: scp.import-map/1\ninputs:\n" + inputs + "\noutputs:\n"
+        "  - {column: x, name: x, unit: mm}\n  - {column: y, name: y, unit: mm}\n"
+        "  - {column: z, name: z, unit: mm}\n" + rig)
+    run_cli("import-csv", d / "arm.csv", "--map", d / "map.yaml", "-o", d / "ds.parquet",
+            check=0)
+    return d / "ds.parquet"
+
+
+@pytest.fixture(scope="module")
+def tendon_pcc(tmp_path_factory):
+    """A dataset of the synthetic tendon arm whose rig declares its segments, and the pcc
+    model identified from it through the CLI."""
+    d = tmp_path_factory.mktemp("tendon")
+    ds = _tendon_files(d, segments=True)
+    out = run_cli("identify", ds, "--kind", "pcc", "-o", d / "pcc.yaml", check=0)
+    return d, ds, d / "pcc.yaml", out
+
+
+def test_identify_pcc_reads_the_rigs_segments_and_solve_inverts_it(tendon_pcc):
+    d, ds, model_path, out = tendon_pcc
+    assert "segment 3 (m5, m6)" in out.stderr
+    model = scp.load_model(model_path)
+    assert model.kind == "pcc" and model.affine_part() is None
+    med = model.extra["position_error"]["cross_validated"]["median"]
+    assert med < 3.0, med                # the cubic basis: about 6 mm on this arm
+    # a reachable target: the model's own image of a configuration inside the box
+    p = np.array([30.0, -20, 10, 40, -60, 5])
+    target = model.predict(p)
+    sol = scp.solve(model, [target])
+    assert sol.residual[0] < 1e-3
+    np.testing.assert_allclose(model.predict(sol.pressures[0]), target, atol=1e-3)
+    assert np.all(np.isfinite(model.predict_std(sol.pressures)))
+    text = run_cli("describe", model_path, check=0)
+    assert "pcc" in text.stdout + text.stderr and "rest length" in text.stdout + text.stderr
+
+
+def test_pcc_model_file_round_trips(tendon_pcc, tmp_path):
+    _, _, model_path, _ = tendon_pcc
+    model = scp.load_model(model_path)
+    model.save(tmp_path / "again.yaml")
+    again = scp.load_model(tmp_path / "again.yaml")
+    P = np.random.default_rng(0).uniform(-100, 100, (50, 6))
+    np.testing.assert_array_equal(again.predict(P), model.predict(P))
+    np.testing.assert_array_equal(again.jacobian(P), model.jacobian(P))
+    np.testing.assert_allclose(again.predict_std(P), model.predict_std(P))
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda s: s.update(segments=[["m1", "m2"], ["m3"]]), "'m4'"),
+    (lambda s: s.update(parameters=s["parameters"][:-1]), "pcc.parameters"),
+    (lambda s: s.update(base_rotation=[[2, 0, 0], [0, 1, 0], [0, 0, 1]]), "rotation"),
+    (lambda s: s.update(slack_width=-1), "pcc.slack_width"),
+    (lambda s: s.update(one_sided=[True]), "pcc.one_sided"),
+    (lambda s: s.update(extra_field=1), "pcc.extra_field"),
+])
+def test_a_malformed_pcc_section_is_one_line_exit_2(tendon_pcc, tmp_path, edit, message):
+    import yaml
+
+    _, _, model_path, _ = tendon_pcc
+    doc = yaml.safe_load(model_path.read_text())
+    edit(doc["pcc"])
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump(doc))
+    with pytest.raises(InputError, match=message):
+        scp.load_model(bad)
+    out = run_cli("solve", "--model", bad, "--target", "0,0,0")
+    assert out.returncode == 2 and message.strip("'") in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
+
+
+def test_pcc_without_segments_is_refused_and_auto_leaves_it_out(tmp_path):
+    ds = _tendon_files(tmp_path, segments=False)
+    out = run_cli("identify", ds, "--kind", "pcc", "-o", tmp_path / "m.yaml")
+    assert out.returncode == 2 and "--segments" in out.stderr
+    assert not (tmp_path / "m.yaml").exists()
+    bad = run_cli("identify", ds, "--kind", "pcc", "--segments", "m1,m2;m3,m4;m5,m9",
+                  "-o", tmp_path / "m.yaml")
+    assert bad.returncode == 2 and "'m9'" in bad.stderr
+    auto = run_cli("identify", ds, "--kind", "auto", "--json", "-o", tmp_path / "a.yaml",
+                   check=0)
+    model = scp.load_model(tmp_path / "a.yaml")
+    assert model.kind != "pcc"
+    left = model.extra["identification"]["selection"].get("left_out", {})
+    assert "pcc" in str(left), auto.stdout[:300]
+
+
+def test_pcc_is_left_out_of_a_coarse_grid(sim_small):
+    """sim_small's plan has two or three levels per input: pcc is not applicable."""
+    out = run_cli("identify", sim_small.dataset, "--kind", "pcc", "-o", "/nonexistent/m.yaml")
+    assert out.returncode == 2 and "distinct values" in out.stderr
+
+
+def test_pcc_kind_is_registered():
+    assert "pcc" in scp.models.kinds()
