@@ -50,9 +50,11 @@ if TYPE_CHECKING:
     from scp.uncertainty import DataRegion
 
 #: starts of the fit: (total length as a multiple of the data's estimate, turn of the
-#: actuators' initial directions, rad)
-STARTS = ((1.0, 0.0), (1.0, np.pi / 3), (0.7, 0.0))
-#: function evaluations per start
+#: actuators' initial directions, rad: segment s turned by (s + 1) times it)
+STARTS = tuple((k, t) for k in (0.5, 1.0) for t in (0.0, 2.1, 4.2))
+#: function evaluations per start when screening several, and for the few kept
+SCREEN_NFEV = 30
+KEEP = 2
 MAX_NFEV = 200
 #: the actuators' slack smoothing width as a share of the arm's estimated length
 SLACK_SHARE = 0.002
@@ -263,16 +265,23 @@ def initial_geometry(st: act.SpringStructure, U: np.ndarray, Y: np.ndarray
                      ) -> tuple[np.ndarray, np.ndarray, float]:
     """(rest tip, arm axis, total length) estimated from the data.
 
-    The rest tip is an affine fit at the neutral inputs (one-sided at their minimum, signed
-    at mid-range); bending moves the tip toward the base, so the axis (base to tip) points
-    from the data's mean to the rest tip; for a small bend theta of an arc of length L the tip
-    moves L theta / 2 sideways and L theta^2 / 6 toward the base, so axial ~ (2 / 3L)
-    lateral^2 gives L."""
-    X = np.hstack([U, np.ones((U.shape[0], 1))])
-    coef, *_ = np.linalg.lstsq(X, Y, rcond=None)
+    The rest tip is a full quadratic fit in the inputs evaluated at the neutral inputs
+    (one-sided at their minimum, signed at mid-range: a signed input bends the arm either
+    way, so an affine fit there gives the data's mean, not the rest); bending moves the tip
+    toward the base, so the axis (base to tip) points from the data's mean to the rest tip;
+    for a small bend theta of an arc of length L the tip moves L theta / 2 sideways and
+    L theta^2 / 6 toward the base, so axial ~ (2 / 3L) lateral^2 gives L."""
     lo, hi = np.asarray(st.lo), np.asarray(st.hi)
     neutral = np.where(np.asarray(st.one_sided), lo, (lo + hi) / 2)
-    rest = np.append(neutral, 1.0) @ coef
+    half = np.where(hi > lo, (hi - lo) / 2, 1.0)
+
+    def quadratic(V: np.ndarray) -> np.ndarray:
+        Z = (V - neutral) / half
+        i, j = np.triu_indices(Z.shape[1])
+        return np.hstack([np.ones((len(Z), 1)), Z, Z[:, i] * Z[:, j]])
+
+    coef, *_ = np.linalg.lstsq(quadratic(U), Y, rcond=None)
+    rest = quadratic(neutral[None])[0] @ coef
     d = Y - rest
     axis = _unit(-d.mean(axis=0))
     axial = -(d @ axis)
@@ -313,10 +322,12 @@ def structure_for(segments: tuple[tuple[int, ...], ...], lo: np.ndarray, hi: np.
 
 def fit(U: np.ndarray, Y: np.ndarray, segments: tuple[tuple[int, ...], ...],
         lo: np.ndarray, hi: np.ndarray, *, starts: tuple[tuple[float, float], ...] = STARTS,
-        max_nfev: int = MAX_NFEV, prior: float = 1.0, geometry: Any = None) -> Fit:
+        max_nfev: int = MAX_NFEV, prior: float = 1.0, geometry: Any = None,
+        keep: int = KEEP) -> Fit:
     """Fit the arm to inputs U (N, n) and tip positions Y (N, 3): the best of ``starts``
-    by the penalised cost. ``geometry`` (rest, axis, length) fixes the data's estimates
-    (a cross-validation fold uses the full data's, so every fold starts alike)."""
+    by the penalised cost: each screened for a few evaluations, the ``keep`` best run to
+    convergence. ``geometry`` (rest, axis, length) fixes the data's estimates (a
+    cross-validation fold uses the full data's, so every fold starts alike)."""
     from scipy.optimize import least_squares
 
     from scp.models.lsq import single_threaded_blas
@@ -346,15 +357,26 @@ def fit(U: np.ndarray, Y: np.ndarray, segments: tuple[tuple[int, ...], ...],
 
         lb, ub = act.bounds(layout, length)
         pad = 1e-6 * (np.abs(np.where(np.isfinite(lb), lb, 0.0)) + 1.0)
-        best, best_start = None, None
-        for k, turn in starts:
-            theta0 = act.initial_theta(layout, rest, length * k, base_R, turn)
-            theta0 = np.clip(theta0, lb + pad, ub - pad)
+
+        def solve(theta0: np.ndarray, nfev: int) -> Any:
             with np.errstate(over="ignore", invalid="ignore"):
-                sol = least_squares(residuals, theta0, jac=jac, bounds=(lb, ub),
-                                    x_scale="jac", max_nfev=max_nfev, method="trf")
+                return least_squares(residuals, theta0, jac=jac, bounds=(lb, ub),
+                                     x_scale="jac", max_nfev=nfev, method="trf")
+
+        # every start a few evaluations, then the most promising ones to convergence
+        tried = []
+        for start in starts:
+            theta0 = np.clip(act.initial_theta(layout, rest, length * start[0], base_R,
+                                               start[1]), lb + pad, ub - pad)
+            sol = solve(theta0, SCREEN_NFEV if len(starts) > keep else max_nfev)
+            tried.append((sol.cost, start, sol))
+        tried.sort(key=lambda t: t[0])
+        best, best_start = None, None
+        for _, start, sol in tried[:keep]:
+            if len(starts) > keep:
+                sol = solve(sol.x, max_nfev)
             if best is None or sol.cost < best.cost:
-                best, best_start = sol, (k, turn)
+                best, best_start = sol, start
         res = Y - act.predict(layout, best.x, U, base_R)
         return Fit(st, best.x, base_R, best_start, noise, best.jac, res, int(best.nfev))
 
@@ -418,6 +440,9 @@ class PCCKind:
 
     def candidates(self, ctx: Any) -> list[Candidate]:
         t0 = time.perf_counter()
+        reason = self.applicable(ctx)
+        if reason is not None:
+            raise InputError(reason, argument="segments")
         seg = self._segments(ctx)
         P, Y = ctx.data.P, ctx.data.Y
         full = fit(P, Y, seg, ctx.lo, ctx.hi)
@@ -427,16 +452,14 @@ class PCCKind:
         for test in ctx.folds:
             train = np.ones(len(P), dtype=bool)
             train[test] = False
-            f = fit(P[train], Y[train], seg, ctx.lo, ctx.hi, starts=(full.start,),
-                    geometry=geometry)
+            f = fit(P[train], Y[train], seg, ctx.lo, ctx.hi, keep=1, geometry=geometry)
             cv[test] = f.predict(P[test])
             cv_std_par[test] = 0.0
         row = {"segments": [[ctx.data.inputs[j].name for j in s] for s in seg],
                "parameters": int(full.theta.size)}
 
         def refit(train: Any):
-            f = fit(P[train], Y[train], seg, ctx.lo, ctx.hi, starts=(full.start,),
-                    geometry=geometry)
+            f = fit(P[train], Y[train], seg, ctx.lo, ctx.hi, keep=1, geometry=geometry)
             return lambda rows: f.predict(P[rows])
 
         c = Candidate(self.name, cv, None, row, full, refit)
