@@ -9,7 +9,7 @@ closing the loop is its stated future work. For each target:
    wrong; docs/reach.md has the measurements), reached hysteresis-safely (vent, wait
    until still, one monotone step up from zero: :func:`scp.acquire.measure.approach`),
    settled with the sweep's detector and averaged.
-2. **Correct** from the measured error e = x* - x_measured, by one of two methods:
+2. **Correct** from the measured error e = x* - x_measured, by one of three methods:
 
    - ``broyden`` (default): a Gauss-Newton step in pressure space,
      min ||J dp - e||^2 + lambda^2 ||dp||^2 subject to the pressure bounds and the trust
@@ -20,6 +20,10 @@ closing the loop is its stated future work. For each target:
      predicted f(p + dp) - f(p), D <- D + (dx - (f(p + dp) - f(p)) - D dp) dp^T / dp^T dp,
      so that J at the new point reproduces the measured step. The model keeps its curvature;
      D absorbs its bias.
+   - ``local``: the same step with D refitted, before every step, from every equilibrium
+     measured so far (this target's, earlier targets', ``points``) by the locally weighted
+     least-squares fit of :func:`local_fit` (docs/reach.md, Eq. R1), around the measured
+     point nearest the target, which the loop goes on (and restarts) from.
    - ``shift``: the model solved for a shifted target, x_cmd <- x_cmd + (x* - x_measured),
      the step to its solution clipped to the trust region.
 
@@ -48,6 +52,10 @@ closing the loop is its stated future work. For each target:
    reduction with a pressure at a bound (the best point is the closest reachable one),
    else ``stalled`` or ``max-iter``; ``unmeasurable`` when no clean window could be had.
 
+On Ctrl-C, SIGTERM or a rig fault the rig is vented and the exception carries the
+finished targets as ``exc.reach_partial`` (a :class:`ReachResult`, ``interrupted`` in its
+summary), which ``scp reach`` writes before it exits.
+
 Safety: every command passes the GuardedRig (limits), every set-point is inside the
 model's and the rig's bounds (the solver's bounds, the step's box), every step is inside the
 trust region of at most ``step_kpa``; the rig is vented at the end (unless ``hold``) and on
@@ -59,6 +67,7 @@ no rich: progress goes through the ``on_progress`` callback.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -67,12 +76,12 @@ from typing import Any
 import numpy as np
 
 from scp._stage import make_stage_module
-from scp.errors import InputError
+from scp.errors import InputError, RigFault
 
 __all__ = ["METHODS", "APPROACHES", "STATUSES", "ReachOptions", "ReachIteration", "TargetReach",
            "ReachResult", "ReachProgress", "reach", "hold"]
 
-METHODS = ("broyden", "shift")
+METHODS = ("broyden", "local", "shift")
 APPROACHES = ("monotone", "vent")
 STATUSES = ("converged", "unreachable", "stalled", "max-iter", "unmeasurable")
 
@@ -98,6 +107,11 @@ class ReachIteration:
     step_kpa: float                  # max |p - p_best_before| (0 for the open-loop start)
     trust_kpa: float                 # the trust region this step was limited to
     predicted_mm: float | None       # the error the step's linear model predicted
+    # the settled window as a dataset row needs it (scp.rig.base.POSE_FIELDS order):
+    pose: np.ndarray | None = None   # the tip's full zeroed pose, window mean
+    pose_std: np.ndarray | None = None   # ... the window's standard deviation
+    n_window: int = 0                # samples averaged
+    t_s: float = math.nan            # rig time at the end of the window
 
 
 @dataclass
@@ -238,6 +252,16 @@ class ReachResult:
             for j, c in enumerate(self.output_names):
                 cols[f"truth_{c}"] = tr[:, j]
             cols["truth_error_3d_mm"] = np.array([r.truth_error_mm for r in rows], dtype=float)
+        from scp.rig.base import POSE_FIELDS
+
+        nan6 = np.full(len(POSE_FIELDS), np.nan)
+        for key, label in (("pose", "tip_{}"), ("pose_std", "tip_{}_std")):
+            V = np.array([getattr(r, key) if getattr(r, key) is not None else nan6
+                          for r in rows]).reshape(len(rows), len(POSE_FIELDS))
+            for j, f in enumerate(POSE_FIELDS):
+                cols[label.format(f)] = V[:, j]
+        cols["n_window"] = np.array([r.n_window for r in rows], dtype=np.int64)
+        cols["t_s"] = np.array([r.t_s for r in rows], dtype=float)
         cols["rig_s"] = np.array([r.rig_s for r in rows], dtype=float)
         cols["vented"] = np.array([r.vented for r in rows], dtype=bool)
         cols["remeasured"] = np.array([r.remeasured for r in rows], dtype=np.int64)
@@ -311,25 +335,31 @@ def secant_jacobian(model: Any, p: np.ndarray, lo: np.ndarray, hi: np.ndarray,
 
 def _model_step(model: Any, st: _Loop, x_star: np.ndarray, box_lo: np.ndarray,
                 box_hi: np.ndarray, lo: np.ndarray, hi: np.ndarray, h: float, damping: float,
-                inner: int) -> tuple[np.ndarray, float]:
+                inner: int, linear: bool = False) -> tuple[np.ndarray, float]:
     """The Gauss-Newton step on the corrected model g(p) = f(p) + b + D (p - p_best), with
     b = x_measured - f(p_best): the model's prediction shifted to pass through the measured
     point and tilted by the learnt Jacobian correction D. ``inner`` Gauss-Newton iterations
     on g (model evaluations only, no rig time) follow the model's curvature inside the box
-    ``box_lo <= dp <= box_hi``. Returns the step and the error g predicts after it."""
+    ``box_lo <= dp <= box_hi``. Returns the step and the error g predicts after it (with
+    ``linear``, the error its linearisation at p_best predicts: the local fit's own model,
+    which a wiggle of the model between the points cannot call blocked)."""
     bias = st.x_best - np.asarray(model.predict(st.p_best), dtype=float)
 
     def g(dp: np.ndarray) -> np.ndarray:
         return np.asarray(model.predict(st.p_best + dp), dtype=float) + bias + st.D @ dp
 
     dp = np.zeros_like(st.p_best)
+    J0 = None
     for _ in range(max(int(inner), 1)):
         r = x_star - g(dp)
         Jk = secant_jacobian(model, st.p_best + dp, lo, hi, h) + st.D
+        J0 = Jk if J0 is None else J0
         ddp = _box_step(Jk, r, box_lo - dp, box_hi - dp, damping)
         dp = np.clip(dp + ddp, box_lo, box_hi)
         if float(np.max(np.abs(ddp))) < 1e-2:
             break
+    if linear:
+        return dp, float(np.linalg.norm(x_star - st.x_best - J0 @ dp))
     return dp, float(np.linalg.norm(x_star - g(dp)))
 
 
@@ -344,26 +374,37 @@ class _Loop:
     D: np.ndarray                    # Broyden correction of the model's Jacobian
     x_cmd: np.ndarray                # the shifted target (method "shift")
     trust: float
-    points: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)  # (p, x - f(p))
 
 
-def multi_secant(points: list[tuple[np.ndarray, np.ndarray]], p_ref: np.ndarray,
-                 r_ref: np.ndarray, mu: float) -> np.ndarray:
-    """The Jacobian correction D fitted to every measured step: the least-change solution of
-    the secant conditions D (p_k - p_ref) = r_k - r_ref (r = x_measured - f(p), the model's
-    residual), min sum_k ||D dp_k - dr_k||^2 + mu ||D||_F^2, i.e.
-    D = (sum dr dp^T) (mu I + sum dp dp^T)^-1. With one step this is Broyden's update from
-    D = 0; with more it honours all of them at once (a multi-secant Broyden update)."""
-    n = len(p_ref)
-    A = mu * np.eye(n)
-    B = np.zeros((len(r_ref), n))
-    for p, r in points:
-        dp = p - p_ref
-        if float(dp @ dp) < 1.0:          # the reference itself, or a step inside the noise
-            continue
-        A += np.outer(dp, dp)
-        B += np.outer(r - r_ref, dp)
-    return B @ np.linalg.inv(A)
+def local_fit(P: np.ndarray, R: np.ndarray, p_c: np.ndarray, r_c: np.ndarray,
+              bandwidth_kpa: float, mu: float) -> np.ndarray:
+    """The Jacobian correction D refitted from the measured equilibria near ``p_c``: the
+    locally weighted, ridge-regularised least-squares fit (docs/reach.md, Eq. R1)
+
+        D = argmin_D  sum_k w_k ||dr_k - D dp_k||^2 + mu ||D||_F^2
+          = (sum_k w_k dr_k dp_k^T) (mu I + sum_k w_k dp_k dp_k^T)^-1,
+
+    dp_k = p_k - p_c, dr_k = r_k - r_c, r = x_measured - f(p) (the model's residual at a
+    measured point), w_k = exp(-||dp_k||^2 / (2 h^2)) with h = ``bandwidth_kpa``. The
+    corrected Jacobian at p_c is J = J_f(p_c) + D: a local linear regression of the
+    measured map (Cleveland & Devlin 1988, locally weighted regression) on the model's
+    residual, shrunk towards the model's own Jacobian in the directions the points do not
+    span (mu, in kPa^2, is the prior's weight: one point ``sqrt(mu)`` kPa away counts as
+    much). With one point this is Broyden's rank-one secant update from D = 0 (damped by
+    mu); with many it honours all of them at once, weighted by how near they are.
+
+    P: (N, n) measured set-points; R: (N, m) their residuals. Points within 1 kPa of p_c
+    (the centre itself, a repeat) carry no slope and are left out."""
+    n = len(p_c)
+    dP = np.asarray(P, dtype=float).reshape(-1, n) - p_c
+    dR = np.asarray(R, dtype=float).reshape(len(dP), len(r_c)) - r_c
+    d2 = np.einsum("ij,ij->i", dP, dP)
+    keep = d2 >= 1.0
+    w = np.exp(-0.5 * d2[keep] / float(bandwidth_kpa) ** 2)
+    dP, dR = dP[keep], dR[keep]
+    A = mu * np.eye(n) + (dP * w[:, None]).T @ dP
+    B = (dR * w[:, None]).T @ dP
+    return np.linalg.solve(A, B.T).T
 
 
 # ---------------------------------------------------------------- the options
@@ -385,8 +426,8 @@ class ReachOptions:
     restart_floor: float = 0.2       # the floored start: this fraction of each range
     inner: int = 1                   # Gauss-Newton iterations on the corrected model per step
     start_floor: bool = True         # start from the floored solution (else the plain one)
-    update: str = "broyden"          # Jacobian correction: "broyden", "multi" (multi-secant)
-    secant_mu: float = 25.0          # regularisation of the multi-secant fit
+    fit_kpa: float = 60.0            # method "local": the fit's bandwidth h (kPa, Eq. R1)
+    fit_mu: float = 2500.0           # ... and its prior weight mu (kPa^2)
     hold: bool = False               # leave the rig at the last target's best pressures
 
     def check(self) -> None:
@@ -397,7 +438,7 @@ class ReachOptions:
         if self.approach not in APPROACHES:
             raise InputError(f"approach {self.approach!r}: one of {', '.join(APPROACHES)}",
                              argument="approach")
-        for label in ("tol_mm", "step_kpa", "min_step_kpa"):
+        for label in ("tol_mm", "step_kpa", "min_step_kpa", "fit_kpa", "fit_mu"):
             v = getattr(self, label)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise InputError(f"{label} {v!r}: must be a positive number", argument=label)
@@ -448,6 +489,7 @@ class _Run:
         self.zero = calibration.zero
         self.m, self.n = len(model.outputs), len(model.inputs)
         self.rows: list[ReachIteration] = []
+        self.prior = (np.zeros((0, self.n)), np.zeros((0, self.m)))   # reach(points=...)
         self.floor_solver = None
         if opts.restarts or opts.start_floor:
             self.floor_solver = self._solver(self.lo + opts.restart_floor
@@ -502,9 +544,20 @@ class _Run:
         tr = self.truth_ref.at(p)
         terr = None if tr is None else float(np.linalg.norm(tr - self.T[i]))
         row = ReachIteration(i, self.names[i], it, p.copy(), x, err, tr, terr, rig_s, vent,
-                             dropped, mm.clean, False, step, trust, predicted)
+                             dropped, mm.clean, False, step, trust, predicted,
+                             mm.mean[self.tip].copy() if mm.clean else None,
+                             mm.wstd[self.tip].copy() if mm.clean else None,
+                             int(mm.n_window) if mm.clean else 0, float(rig.now()))
         self.rows.append(row)
         return row
+
+    def measured(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every clean equilibrium measured in this run so far, for any target: the
+        set-points (N, n) and the tip positions (N, m) in the model's outputs."""
+        rows = [r for r in self.rows if r.clean]
+        P = np.array([r.pressures for r in rows], dtype=float).reshape(-1, self.n)
+        X = np.array([r.measured for r in rows], dtype=float).reshape(-1, self.m)
+        return np.vstack([self.prior[0], P]), np.vstack([self.prior[1], X])
 
     def progress(self, i: int, it: int, err: float, done: bool,
                  status: str | None = None) -> None:
@@ -512,12 +565,20 @@ class _Run:
             self.on_progress(ReachProgress(i, len(self.T), self.names[i], it, err, done,
                                            status))
 
-    def result(self, outcomes: list[TargetReach]) -> ReachResult:
+    def result(self, outcomes: list[TargetReach], requested: int | None = None
+               ) -> ReachResult:
+        """The result of the finished targets ``outcomes``; ``requested``: the run was
+        stopped with that many targets asked for (the rows of an unfinished target are
+        left out, the summary says ``interrupted``)."""
         o = self.opts
-        return ReachResult(outcomes, self.rows, o.method, o.approach, float(o.tol_mm),
-                           int(o.max_iter), float(o.step_kpa),
+        done = {t.index for t in outcomes}
+        extra = {} if requested is None else {"interrupted": True,
+                                              "targets_requested": int(requested)}
+        return ReachResult(outcomes, [r for r in self.rows if r.target in done], o.method,
+                           o.approach, float(o.tol_mm), int(o.max_iter), float(o.step_kpa),
                            [c.column for c in self.model.outputs],
-                           [c.column for c in self.model.inputs], self.truth_ref.available)
+                           [c.column for c in self.model.inputs], self.truth_ref.available,
+                           extra)
 
 
 @dataclass
@@ -579,6 +640,7 @@ class _Target:
         first.accepted = True
         self.first = self.best = first
         self.st = self._fresh(p0, first)
+        self._rebase()
         while self.corrections < self.opts.max_iter and self.best.error_mm > self.opts.tol_mm:
             if not self._iteration():
                 break
@@ -586,10 +648,22 @@ class _Target:
 
     def _fresh(self, p: np.ndarray, row: ReachIteration) -> _Loop:
         """A loop state starting at the measured point ``row`` (no learnt correction)."""
-        model, x = self.run.model, row.measured
+        x = row.measured
         return _Loop(p.copy(), x.copy(), row.error_mm, p.copy(),
                      np.zeros((self.run.m, self.run.n)), self.x_star.copy(),
-                     float(self.opts.step_kpa), [(p.copy(), x - model.predict(p))])
+                     float(self.opts.step_kpa))
+
+    def _rebase(self) -> None:
+        """Method ``local``: go on from the measured point nearest the target, whichever
+        target's loop measured it (every clean window of the run is kept)."""
+        if self.opts.method != "local":
+            return
+        P, X = self.run.measured()
+        err = np.linalg.norm(X - self.x_star, axis=1)
+        k = int(np.argmin(err))
+        st = self.st
+        if err[k] < st.e_best:
+            st.p_best, st.x_best, st.e_best = P[k].copy(), X[k].copy(), float(err[k])
 
     def _unmeasurable(self, first: ReachIteration, p0: np.ndarray) -> TargetReach:
         run, i = self.run, self.i
@@ -598,13 +672,18 @@ class _Target:
             f"no clean window in {self.opts.remeasure + 1} tries at the open-loop pressures",
             p0, None, math.nan, first.truth, first.truth_error_mm, math.nan, 0, self.rig_s,
             bool(run.sol.reachable[i]))
-        run.progress(i, 0, math.nan, True, "unmeasurable")
         return out
 
     # ---------------------------------------------------------------- one iteration
     def _iteration(self) -> bool:
         """One correction: propose a step, measure it, learn from it. False: stop."""
-        step = self._propose()
+        step = self._propose() if not self._base_within_tol() else self._to_base()
+        if step.blocked and not self.restart_next and self.opts.method != "shift" \
+                and self.st.trust < self.opts.step_kpa:
+            # blocked inside a shrunken trust region: the box-constrained step with the
+            # refitted Jacobian over the whole region (an active set the small box hid)
+            self.st.trust = float(self.opts.step_kpa)
+            step = self._propose()
         if step.blocked and not self.restart_next:
             # the bounds (or the trust region at its floor) leave no step that the model
             # expects to help: measuring it would spend rig time on no progress
@@ -631,6 +710,8 @@ class _Target:
         """The next set-point: a restart's start, or a correction from the best point."""
         run, st = self.run, self.st
         e = self.x_star - st.x_best
+        if self.opts.method == "local":
+            st.D = self._refit()
         J = run.jacobian(st.p_best, st.D)
         if self.restart_next:
             # a fresh start from a vent: the other of the model's two solutions (with and
@@ -643,6 +724,30 @@ class _Target:
         step = float(np.max(np.abs(p_new - st.p_best))) if run.n else 0.0
         return _Step(p_new, step, pred, vent, x_cmd, J, e, st.e_best)
 
+    def _base_within_tol(self) -> bool:
+        """Method ``local``: the measured point the loop goes on from (an earlier target's,
+        ``points``) is already within the tolerance, though none of this target's is."""
+        return (self.opts.method == "local" and not self.restart_next
+                and self.st.e_best <= self.opts.tol_mm < self.best.error_mm)
+
+    def _to_base(self) -> _Step:
+        """The step to that point itself: measured again, it is this target's."""
+        st = self.st
+        J = self.run.jacobian(st.p_best, st.D)
+        vent = bool(np.any(st.p_best < st.p_cur - 1e-9)) or self.opts.approach == "vent"
+        step = float(np.max(np.abs(st.p_best - st.p_cur))) if self.run.n else 0.0
+        return _Step(st.p_best.copy(), step, st.e_best, vent, st.x_cmd, J,
+                     self.x_star - st.x_best, math.inf)
+
+    def _refit(self) -> np.ndarray:
+        """The Jacobian correction at the best point from every measured equilibrium of the
+        run (:func:`local_fit`, Eq. R1)."""
+        run, st, o = self.run, self.st, self.opts
+        P, X = run.measured()
+        R = X - np.asarray(run.model.predict(P), dtype=float).reshape(X.shape)
+        r_c = st.x_best - np.asarray(run.model.predict(st.p_best), dtype=float)
+        return local_fit(P, R, st.p_best, r_c, o.fit_kpa, o.fit_mu)
+
     def _correction(self, e: np.ndarray, J: np.ndarray
                     ) -> tuple[np.ndarray, float, bool, np.ndarray]:
         """The step dp inside the bounds and the trust region, its predicted error, whether
@@ -651,7 +756,7 @@ class _Target:
         box_lo = np.maximum(run.lo - st.p_best, -st.trust)
         box_hi = np.minimum(run.hi - st.p_best, st.trust)
         x_cmd = st.x_cmd
-        if o.method == "broyden":
+        if o.method in ("local", "broyden"):
             dp, pred, vent = self._broyden_step(box_lo, box_hi)
         else:
             x_cmd = st.x_cmd + e
@@ -682,7 +787,7 @@ class _Target:
                     ) -> tuple[np.ndarray, float]:
         run, o = self.run, self.opts
         return _model_step(run.model, self.st, self.x_star, box_lo, box_hi, run.lo, run.hi,
-                           o.jacobian_kpa, o.damping, o.inner)
+                           o.jacobian_kpa, o.damping, o.inner, linear=o.method == "local")
 
     def _measure(self, step: _Step) -> ReachIteration:
         """Command the step's set-point and measure it (one correction)."""
@@ -708,8 +813,7 @@ class _Target:
             return
         p_new = step.p_new
         dpa = p_new - st.p_best
-        st.points.append((p_new.copy(), row.measured - model.predict(p_new)))
-        if o.update == "broyden" and float(dpa @ dpa) > 1.0:
+        if o.method != "local" and float(dpa @ dpa) > 1.0:
             # (1 kPa)^2: a step the noise cannot swamp
             dx = row.measured - st.x_best
             dfm = model.predict(p_new) - model.predict(st.p_best)
@@ -719,9 +823,7 @@ class _Target:
         else:
             st.trust = max(0.5 * step.step, o.min_step_kpa)
             self.rejected += 1
-        if o.update == "multi":
-            st.D = multi_secant(st.points, st.p_best, st.x_best - model.predict(st.p_best),
-                                o.secant_mu)
+            self._offer_best(row)      # still this target's best, when its own are worse
 
     def _accept(self, row: ReachIteration, step: _Step) -> None:
         """The measured point is the loop's new best."""
@@ -746,11 +848,18 @@ class _Target:
 
     # ---------------------------------------------------------------- restarts, the end
     def _restart(self) -> bool:
-        """Restart from the other start next, if a restart is left."""
+        """Restart, if a restart is left: method ``local`` from the measured point nearest
+        the target with the whole trust region again (the refitted Jacobian now knows the
+        steps that failed); the others from the model's other start (a vent) next."""
         if not self.restarts_left:
             return False
         self.restarts_left -= 1
-        self.restart_next = True
+        if self.opts.method == "local":
+            self.rejected = 0
+            self.st.trust = float(self.opts.step_kpa)
+            self._rebase()
+        else:
+            self.restart_next = True
         return True
 
     def _restarted(self, row: ReachIteration, p_new: np.ndarray) -> None:
@@ -760,6 +869,7 @@ class _Target:
         if row.clean:
             self.st = self._fresh(p_new, row)
             self._offer_best(row)
+            self._rebase()
 
     def _classify(self, J: np.ndarray, e: np.ndarray, why: str,
                   keep: str = "stalled") -> tuple[str, str]:
@@ -786,7 +896,6 @@ class _Target:
             best.pressures.copy(), best.measured.copy(), best.error_mm, best.truth,
             best.truth_error_mm, self.first.error_mm, self.corrections, self.rig_s,
             bool(run.sol.reachable[self.i]))
-        run.progress(self.i, self.corrections, best.error_mm, True, self.status)
         return out
 
 
@@ -796,9 +905,9 @@ def reach(rig: Any, calibration: Any, model: Any, targets: Any, *,
           settle: Any = None, step_kpa: float = 100.0, min_step_kpa: float = 1.0,
           damping: float = 1e-3, jacobian_kpa: float = 10.0, remeasure: int = 10,
           restarts: int = 1, restart_floor: float = 0.2, inner: int = 1,
-          start_floor: bool = True, update: str = "broyden", secant_mu: float = 25.0,
+          start_floor: bool = True, fit_kpa: float = 60.0, fit_mu: float = 2500.0,
           hold: bool = False,
-          solutions: Any = None,
+          solutions: Any = None, points: Any = None,
           on_progress: Callable[[ReachProgress], None] | None = None,
           options: ReachOptions | None = None) -> ReachResult:
     """Reach each target in turn by closed-loop correction (module docstring).
@@ -807,6 +916,10 @@ def reach(rig: Any, calibration: Any, model: Any, targets: Any, *,
     ``scp.calibration.Calibration``; model: any ``scp.model.Model``; targets: (N, m) in the
     model's outputs. settle: a SettleSpec (default: the sweep's, its derivative window from
     the calibration's noise). solutions: the open-loop ``Solutions`` when already solved.
+    points: equilibria measured before on this rig with this calibration, ``(P, X)`` with
+    P (K, n) set-points and X (K, m) tip positions in the model's outputs (a dataset's
+    configurations, an earlier reach's clean rows): method ``local`` fits and restarts
+    from them as from its own.
     hold: leave the rig at the best pressures of the (last) target instead of venting.
     The tuning keywords are the fields of :class:`ReachOptions`; ``options``, when given,
     replaces them all. Returns a :class:`ReachResult`; raises InputError for bad arguments
@@ -816,15 +929,44 @@ def reach(rig: Any, calibration: Any, model: Any, targets: Any, *,
         tol_mm=tol_mm, max_iter=max_iter, mode=mode, method=method, approach=approach,
         step_kpa=step_kpa, min_step_kpa=min_step_kpa, damping=damping,
         jacobian_kpa=jacobian_kpa, remeasure=remeasure, restarts=restarts,
-        restart_floor=restart_floor, inner=inner, start_floor=start_floor, update=update,
-        secant_mu=secant_mu, hold=hold)
+        restart_floor=restart_floor, inner=inner, start_floor=start_floor, fit_kpa=fit_kpa,
+        fit_mu=fit_mu, hold=hold)
     opts.check()
     T, names = _check_targets(model, targets, names)
     run = _Run(rig, calibration, model, T, names, opts, settle, solutions, on_progress)
-    outcomes = [_Target(run, i).reach() for i in range(len(T))]
+    run.prior = _check_points(points, run.n, run.m)
+    outcomes: list[TargetReach] = []
+    try:
+        for i in range(len(T)):
+            outcomes.append(t := _Target(run, i).reach())
+            # said once the outcome is kept: an interrupt after this keeps the target
+            run.progress(i, t.iterations, t.error_mm, True, t.status)
+    except (KeyboardInterrupt, RigFault) as exc:
+        # Ctrl-C, SIGTERM (the guard's Terminated) or a rig fault: vent now, and hand the
+        # caller what is finished, so the command can keep it (docs/reach.md)
+        with contextlib.suppress(Exception):
+            rig.vent()
+        exc.reach_partial = run.result(outcomes, requested=len(T))  # type: ignore[union-attr]
+        raise
     if not opts.hold:
         rig.vent()
     return run.result(outcomes)
+
+
+def _check_points(points: Any, n: int, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """``reach(points=(P, X))`` as finite (K, n) and (K, m) arrays (K may be 0)."""
+    if points is None:
+        return np.zeros((0, n)), np.zeros((0, m))
+    try:
+        P, X = (np.asarray(a, dtype=float) for a in points)
+    except (TypeError, ValueError):
+        raise InputError("points: need (P, X), two arrays of numbers",
+                         argument="points") from None
+    if P.ndim != 2 or X.ndim != 2 or P.shape[1] != n or X.shape[1] != m or len(P) != len(X):
+        raise InputError(f"points: need P (K, {n}) and X (K, {m}); got {P.shape} and "
+                         f"{X.shape}", argument="points")
+    keep = np.all(np.isfinite(P), axis=1) & np.all(np.isfinite(X), axis=1)
+    return P[keep], X[keep]
 
 
 def _classify(J: np.ndarray, e: np.ndarray, st: _Loop, lo: np.ndarray, hi: np.ndarray,

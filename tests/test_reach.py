@@ -9,6 +9,8 @@ tests do not depend on a sweep; the loop runs on the real simulated rig through 
 from __future__ import annotations
 
 import json
+import re
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -20,7 +22,7 @@ import yaml
 from scp.basis import Basis
 from scp.calibration import Calibration
 from scp.model import load_model, save_model
-from scp.reach import hold, reach
+from scp.reach import STATUSES, hold, reach
 from scp.rig.base import Samples, ground_truth
 from scp.rig.config import load_rig_config, open_rig
 from scp.rig.guard import GuardedRig
@@ -368,3 +370,74 @@ def test_command_refuses_a_non_parquet_output(setup, tmp_path):
     r = cli("reach", "--rig", SIM, "--calibration", d / "cal.yaml", "--model", d / "quad.yaml",
             "--random", "1", "-o", tmp_path / "x.csv", check=False)
     assert r.returncode == 2 and ".parquet" in r.stderr
+
+
+# ---------------------------------------------------------------- interrupts
+def _start_reach(d, out, *args):
+    """``scp reach`` in a child process with stderr piped (its lines are read as they come)."""
+    cmd = ["reach", "--rig", SIM, "--calibration", d / "cal.yaml", "--model", d / "quad.yaml",
+           "--seed", SEED, "-o", out, "--no-plot", *args]
+    return subprocess.Popen([sys.executable, "-m", "scp.cli", *map(str, cmd)],
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True)
+
+
+def _wait_for_line(proc, needle):
+    """Read the child's stderr until a line containing ``needle`` (its ready signal);
+    returns the lines read. No clock: the child either says it or exits."""
+    lines = []
+    for line in proc.stderr:
+        lines.append(line)
+        if needle in line:
+            return lines
+    raise AssertionError(f"the child exited ({proc.wait()}) without saying {needle!r}: "
+                         f"{''.join(lines)}")
+
+
+@pytest.mark.parametrize("sig, status, says", [
+    (signal.SIGINT, 130, "scp: interrupted"),
+    (signal.SIGTERM, 1, "terminated by SIGTERM; the rig was vented"),
+])
+def test_a_signal_during_reach_vents_and_keeps_every_finished_target(setup, tmp_path, sig,
+                                                                      status, says):
+    """Ctrl-C or SIGTERM after the first target is finished: the rig is vented, the finished
+    targets' table, summary (``interrupted``) are written together, and the message says so."""
+    import pandas as pd
+
+    d, *_ = setup
+    out = tmp_path / "reach.parquet"
+    proc = _start_reach(d, out, "--random", 20)
+    _wait_for_line(proc, "(1 of 20)")
+    proc.send_signal(sig)
+    err = proc.stderr.read()
+    assert proc.wait() == status, err
+    assert says in err
+    m = re.search(r"stopped after (\d+) of 20 targets; the rig was vented; the finished "
+                  r"targets are in (\S+),", err)
+    assert m, err
+    n = int(m.group(1))
+    assert 1 <= n < 20 and m.group(2) == str(out)
+    df = pd.read_parquet(out)
+    assert df["name"].nunique() == n == df["target_index"].max() + 1
+    assert set(df["status"]) <= set(STATUSES)        # finished targets only
+    summ = yaml.safe_load(out.with_suffix(".yaml").read_text())["summary"]
+    assert summ["interrupted"] is True and summ["targets_requested"] == 20
+    assert summ["targets"] == n
+
+
+@pytest.mark.parametrize("sig, why", [(signal.SIGINT, "Ctrl-C"), (signal.SIGTERM, "SIGTERM")])
+def test_hold_ends_on_its_documented_signal_with_exit_0(setup, tmp_path, sig, why):
+    """``--hold`` is ended by Ctrl-C (or SIGTERM from a process manager): that is the
+    documented end, not an error: exit 0, the rig vented, the outputs already written."""
+    d, *_, sim = setup
+    T = reachable(sim, 1, seed=9)[0]
+    out = tmp_path / "hold.parquet"
+    proc = _start_reach(d, out, "--target", ",".join(f"{v:.3f}" for v in T), "--hold",
+                        "--max-iter", 2)
+    _wait_for_line(proc, "Ctrl-C vents and exits")
+    proc.send_signal(sig)
+    err = proc.stderr.read()
+    assert proc.wait() == 0, err
+    assert f"on {why}: the rig was vented" in err
+    assert "interrupted" not in err and "scp: error" not in err
+    assert out.exists() and out.with_suffix(".yaml").exists()

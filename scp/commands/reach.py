@@ -2,7 +2,7 @@
 
     scp reach --rig R --calibration C --model M (--target x,y,z | --targets FILE | --random N)
               [--seed S] [--tol 0.2] [--max-iter 8] [--mode least-norm|sparse]
-              [--method broyden|shift] [--approach monotone|vent] [--step-kpa 100]
+              [--method broyden|local|shift] [--approach monotone|vent] [--step-kpa 100]
               [--hold] [--strict] -o reach.parquet [--json]
 
 Writes the per-iteration Parquet (``scp.reach/1``, one row per target per measured
@@ -23,7 +23,7 @@ import click
 import numpy as np
 
 from scp.commands import epilog, output_path, rig_option
-from scp.errors import InputError, Unreachable
+from scp.errors import InputError, RigFault, Unreachable
 
 #: the outputs this command writes, by parameter (scp.cli checks them against its inputs)
 OUTPUTS = {"output": "reach"}
@@ -71,7 +71,8 @@ def run_reach(rig: str, calibration: str, model_path: str, output: str,
               max_iter: int = 8, mode: str = "least-norm", method: str = "broyden",
               approach: str = "monotone", step_kpa: float = 100.0, plan: str | None = None,
               hold: bool = False, plot: bool = True,
-              show_progress: bool | None = None) -> tuple[dict[str, Any], Any]:
+              show_progress: bool | None = None, data: tuple[str, ...] = ()
+              ) -> tuple[dict[str, Any], Any]:
     """The whole ``scp reach``: load, check, run the loop, write; returns (summary, result)."""
     from scp import console
     from scp.acquire.plan import SettleSpec, load_plan
@@ -88,6 +89,7 @@ def run_reach(rig: str, calibration: str, model_path: str, output: str,
     if hold and len(T) != 1:
         raise InputError(f"--hold keeps one target; got {len(T)}")
     settle = load_plan(plan).settle if plan else SettleSpec()
+    points = _load_points(data, model, calibration)
     overrides = _sim_overrides(cfg, rig, seed)
 
     con = console.console()
@@ -97,24 +99,69 @@ def run_reach(rig: str, calibration: str, model_path: str, output: str,
         with open_rig(cfg, **overrides) as grig, \
                 flags(tol_mm="--tol", max_iter="--max-iter", step_kpa="--step-kpa",
                       method="--method", approach="--approach"):
-            res = reach(grig, cal, model, T, names=names, tol_mm=tol, max_iter=max_iter,
-                        mode=mode, method=method, approach=approach, settle=settle,
-                        step_kpa=step_kpa, hold=hold, on_progress=_on_progress(prog, task))
-            summary = res.summary()
-            summary.update({"rig": cfg.name, "mode": mode,
-                            "wall_s": round(time.perf_counter() - wall0, 2),
-                            "targets_source": _targets_source(target, targets, random_n,
-                                                              seed0)})
-            _write(res, summary, out, yaml_path, png_path, rig, calibration, model_path,
-                   targets, plot, f"reach with {Path(model_path).name} on {cfg.name}")
+            def keep(res: Any) -> dict[str, Any]:
+                """Write the artefacts of ``res`` together; its summary."""
+                summary = res.summary()
+                summary.update({"rig": cfg.name, "mode": mode,
+                                "wall_s": round(time.perf_counter() - wall0, 2),
+                                "targets_source": _targets_source(target, targets, random_n,
+                                                                  seed0)})
+                _write(res, summary, out, yaml_path, png_path, rig, calibration, model_path,
+                       targets, plot, f"reach with {Path(model_path).name} on {cfg.name}",
+                       data)
+                return summary
+
+            try:
+                res = reach(grig, cal, model, T, names=names, tol_mm=tol, max_iter=max_iter,
+                            mode=mode, method=method, approach=approach, settle=settle,
+                            step_kpa=step_kpa, hold=hold, points=points,
+                            on_progress=_on_progress(prog, task, show_progress is not False))
+            except (KeyboardInterrupt, RigFault) as exc:
+                _keep_finished(exc, keep, out, yaml_path, png_path if plot else None)
+                raise
+            summary = keep(res)
             if show_progress is not False:
                 con.print(f"wrote {out}, {yaml_path}" + (f", {png_path}" if plot else ""))
             if hold:
-                t = res.targets[0]
-                con.print(f"holding {t.name} at {t.error_mm:.3f} mm ({t.status}); "
-                          "Ctrl-C vents and exits")
-                hold_pressures(grig, t.pressures)
+                _hold(grig, res.targets[0], hold_pressures)
     return summary, res
+
+
+def _keep_finished(exc: BaseException, keep: Any, out: Path, yaml_path: Path,
+                   png_path: Path | None) -> None:
+    """Ctrl-C, SIGTERM or a rig fault stopped the loop (the core vented the rig): write the
+    finished targets' artefacts together and say so (the CLI then exits 130, or 1)."""
+    from rich.markup import escape
+
+    from scp import console
+
+    part = getattr(exc, "reach_partial", None)
+    if part is None:
+        return
+    n, total = len(part.targets), part.extra.get("targets_requested", len(part.targets))
+    if not n:
+        console.warn(f"stopped before the first of {total} targets was finished; the rig was "
+                     "vented; nothing was written")
+        return
+    keep(part)
+    files = ", ".join(str(p) for p in (out, yaml_path, png_path) if p is not None)
+    console.warn(escape(f"stopped after {n} of {total} targets; the rig was vented; the "
+                        f"finished targets are in {files}"))
+
+
+def _hold(grig: Any, t: Any, hold_pressures: Any) -> None:
+    """``--hold``: keep the target's best pressures until Ctrl-C or SIGTERM, the documented
+    way to end a hold (exit 0, the rig vented)."""
+    from scp import console
+    from scp.rig.guard import Terminated
+
+    console.info(f"holding {t.name} at {t.error_mm:.3f} mm ({t.status}); Ctrl-C vents and "
+                 "exits")
+    try:
+        hold_pressures(grig, t.pressures)
+    except (KeyboardInterrupt, Terminated) as exc:
+        why = "Ctrl-C" if isinstance(exc, KeyboardInterrupt) else "SIGTERM"
+        console.info(f"released {t.name} on {why}: the rig was vented")
 
 
 def _check_options(target: str | None, targets: str | None, random_n: int | None,
@@ -146,6 +193,42 @@ def _load(rig: str, calibration: str, model_path: str) -> tuple[Any, Any, Any, A
     return cfg, cal, model, lo, hi
 
 
+def _load_points(paths: tuple[str, ...], model: Any, calibration: str) -> Any:
+    """The equilibria of ``--data`` files (datasets from ``scp sweep``, tables from an
+    earlier ``scp reach``) as ``(P, X)`` in the model's inputs and outputs; each must have
+    been measured with this calibration (its recorded SHA-256)."""
+    if not paths:
+        return None
+    from scp.artefacts import read_parquet, read_parquet_meta, require_columns, sha256_file
+
+    cal_sha = sha256_file(calibration)
+    P, X = [], []
+    for path in paths:
+        kind = str(read_parquet_meta(path).get("schema", ""))
+        if kind.startswith("scp.dataset/"):
+            frame, meta = read_parquet(path, "dataset")
+            if "n_kept" in frame.columns:
+                frame = frame.loc[frame["n_kept"].to_numpy() > 0]
+            out_cols = [c.column for c in model.outputs]
+        elif kind.startswith("scp.reach/"):
+            frame, meta = read_parquet(path, "reach")
+            frame = frame.loc[frame["clean"].to_numpy(dtype=bool)]
+            out_cols = [f"measured_{c.column}" for c in model.outputs]
+        else:
+            raise InputError(f"--data {path}: a dataset (scp sweep) or a reach table "
+                             f"(scp reach) is needed, not {kind or 'an unknown file'}")
+        used = (meta.get("made_from") or {}).get("calibration")
+        if not isinstance(used, dict) or used.get("sha256") != cal_sha:
+            raise InputError(f"--data {path}: not measured with --calibration {calibration} "
+                             "(its made_from calibration differs): its positions would be "
+                             "relative to another zero")
+        in_cols = [c.column for c in model.inputs]
+        require_columns(frame, in_cols + out_cols, path)
+        P.append(frame[in_cols].to_numpy(dtype=float))
+        X.append(frame[out_cols].to_numpy(dtype=float))
+    return np.vstack(P), np.vstack(X)
+
+
 def _targets(model: Any, lo: Any, hi: Any, target: str | None, targets: str | None,
              random_n: int | None, seed0: int) -> tuple[Any, list[str]]:
     from scp.targets import load_targets, parse_target
@@ -171,32 +254,41 @@ def _sim_overrides(cfg: Any, rig: str, seed: int | None) -> dict[str, Any]:
     return {"seed": int(seed)}
 
 
-def _on_progress(prog: Any, task: Any) -> Any:
-    """The loop's progress callback: one bar step per finished target."""
+def _on_progress(prog: Any, task: Any, lines: bool) -> Any:
+    """The loop's progress callback: one bar step per finished target and, with ``lines``,
+    one line on stderr for each ("r1 converged: 0.093 mm after 2 corrections (1 of 5)")."""
+    from scp import console
+
     def on_progress(ev: Any) -> None:
         err = "no clean window" if not np.isfinite(ev.error_mm) else f"{ev.error_mm:.3f} mm"
         what = ev.status if ev.done else f"iteration {ev.iteration}"
         prog.update(task, advance=1 if ev.done else 0, status=f"{ev.name} {what}: {err}")
+        if ev.done and lines:
+            console.info(f"{ev.name} {ev.status}: {err} after {ev.iteration} corrections "
+                         f"({ev.target + 1} of {ev.n_targets})")
 
     return on_progress
 
 
 def _write(res: Any, summary: dict[str, Any], out: Path, yaml_path: Path, png_path: Path,
            rig: str, calibration: str, model_path: str, targets: str | None, plot: bool,
-           title: str) -> None:
-    from scp.artefacts import write_parquet, write_yaml
+           title: str, data: tuple[str, ...] = ()) -> None:
+    from scp.artefacts import write_parquet, write_yaml, written_together
 
     inputs = {"rig": rig, "calibration": calibration, "model": model_path}
     if targets is not None:
         inputs["targets"] = targets
-    write_parquet(out, "reach", res.frame(), inputs=inputs)
-    if plot:
-        from scp.report import reach_figure
+    for k, path in enumerate(data):
+        inputs[f"data{k + 1}" if len(data) > 1 else "data"] = path
+    with written_together():          # the table, summary and figure appear together
+        write_parquet(out, "reach", res.frame(), inputs=inputs)
+        if plot:
+            from scp.report import reach_figure
 
-        reach_figure(png_path, res, title)
-        summary["report_png"] = str(png_path)
-    summary["table"] = str(out)
-    write_yaml(yaml_path, "reach-summary", {"summary": summary}, inputs=inputs)
+            reach_figure(png_path, res, title)
+            summary["report_png"] = str(png_path)
+        summary["table"] = str(out)
+        write_yaml(yaml_path, "reach-summary", {"summary": summary}, inputs=inputs)
 
 
 @click.command("reach", epilog=epilog(
@@ -218,10 +310,12 @@ def _write(res: Any, summary: dict[str, Any], out: Path, yaml_path: Path, png_pa
               help="At most this many corrections per target.")
 @click.option("--mode", type=click.Choice(["least-norm", "sparse"]), default="least-norm",
               show_default=True, help="Which open-loop solution to start from.")
-@click.option("--method", type=click.Choice(["broyden", "shift"]), default="broyden",
+@click.option("--method", type=click.Choice(["broyden", "local", "shift"]), default="broyden",
               show_default=True,
-              help="Correction: Broyden-corrected Gauss-Newton in pressure space, or the "
-                   "model solved for a shifted target.")
+              help="Correction: Gauss-Newton in pressure space on the model with its "
+                   "Jacobian corrected by Broyden's update (broyden) or refitted from every "
+                   "point measured near the target (local), or the model solved for a "
+                   "shifted target.")
 @click.option("--approach", type=click.Choice(["monotone", "vent"]), default="monotone",
               show_default=True,
               help="monotone: move straight up when no pressure falls, else vent first; "
@@ -230,6 +324,9 @@ def _write(res: Any, summary: dict[str, Any], out: Path, yaml_path: Path, png_pa
               help="Trust region: no correction moves a pressure by more than this (kPa).")
 @click.option("--plan", type=click.Path(dir_okay=False),
               help="Take the settling thresholds from this sweep plan.")
+@click.option("--data", multiple=True, type=click.Path(dir_okay=False),
+              help="Equilibria measured before with this calibration (a dataset, an "
+                   "earlier reach table; repeatable): --method local fits from them too.")
 @click.option("--hold", is_flag=True, help="One target: keep its pressures until Ctrl-C.")
 @click.option("--strict", is_flag=True, help="Exit with status 3 if a target is unreachable.")
 @click.option("-o", "--output", required=True,
@@ -238,11 +335,12 @@ def _write(res: Any, summary: dict[str, Any], out: Path, yaml_path: Path, png_pa
 @click.option("--no-plot", is_flag=True, help="Skip the PNG.")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON on stdout.")
 def command(rig, calibration, model_path, target, targets, random_n, seed, tol, max_iter, mode,
-            method, approach, step_kpa, plan, hold, strict, output, no_plot, as_json):
+            method, approach, step_kpa, plan, data, hold, strict, output, no_plot, as_json):
     """Reach targets by closed-loop correction from the tracker."""
     summary, res = run_reach(rig, calibration, model_path, output, target, targets, random_n,
                              seed, tol, max_iter, mode, method, approach, step_kpa, plan,
-                             hold, not no_plot, show_progress=False if as_json else None)
+                             hold, not no_plot, show_progress=False if as_json else None,
+                             data=tuple(data))
     if as_json:
         from scp.console import emit_json
 
