@@ -437,12 +437,15 @@ def _rig_frame(model: Model, sol: Any, T: np.ndarray, names: list[str],
 def validate_dataset(model: Model | str | os.PathLike, dataset: str | os.PathLike
                      ) -> Validation:
     """Model-only validation on a (held-out) dataset: the model's prediction at each measured
-    configuration against the measured pose; no rig."""
+    configuration against the measured pose; no rig. Warns (ScpWarning) when the model file
+    records the dataset among the data it was fitted to: such figures are in-sample."""
     from scp.artefacts import read_parquet
     from scp.identify.affine import point_errors, predict_dataset
     from scp.model import load_model
 
     model_path = _path(model) if not isinstance(model, Model) else None
+    if model_path is not None:
+        _warn_if_fitted_to(model_path, dataset)
     model = model if isinstance(model, Model) else load_model(model)
     frame, _ = read_parquet(dataset, "dataset")
     if "n_kept" in frame.columns:
@@ -479,6 +482,28 @@ def validate_dataset(model: Model | str | os.PathLike, dataset: str | os.PathLik
                   reachable=np.ones(len(table), dtype=bool), summary=summary,
                   title=f"model {name} on {Path(dataset).name}", achieved_label="predicted")
     return Validation(table, summary, made_from, report)
+
+
+def _warn_if_fitted_to(model_path: str, dataset: str | os.PathLike) -> None:
+    """One-line ScpWarning when the model's ``made_from`` records ``dataset``'s SHA-256."""
+    import warnings
+
+    from scp.artefacts import load_yaml_file, sha256_file
+    from scp.errors import ScpWarning
+
+    def shas(node: Any) -> set[str]:
+        if isinstance(node, dict):
+            own = {str(node["sha256"])} if "sha256" in node else set()
+            return own.union(*(shas(v) for v in node.values()))
+        if isinstance(node, list):
+            return set().union(*(shas(v) for v in node))
+        return set()
+
+    doc = load_yaml_file(model_path)
+    made = doc.get("made_from") if isinstance(doc, dict) else None
+    if sha256_file(dataset) in shas(made):
+        warnings.warn(f"{dataset} is data {model_path} was fitted to (its made_from): these "
+                      "figures are in-sample, not held-out", ScpWarning, stacklevel=3)
 
 
 make_stage_module(__name__, "scp.validate:validate")

@@ -139,7 +139,8 @@ def _run(rig: str, calibration: str, model_path: str, output: str, targets: str 
               help="Grid points per side.")
 @click.option("--at", type=float, help="The grid plane's third coordinate (default: mean).")
 @click.option("--dataset", type=click.Path(dir_okay=False),
-              help="Model-only validation on a held-out dataset (no rig).")
+              help="Model-only validation on a dataset (no rig); held out only if the "
+                   "model was not fitted to it (a warning says when it was).")
 @click.option("--plan", type=click.Path(dir_okay=False),
               help="Take the settling thresholds from this sweep plan.")
 @click.option("--mode", type=click.Choice(["least-norm", "sparse"]), default="least-norm",
