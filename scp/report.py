@@ -204,9 +204,14 @@ def identify_figure(model: Any, P: np.ndarray, Y: np.ndarray, predictions: np.nd
     pe = (model.extra.get("position_error") or {}) if hasattr(model, "extra") else {}
     sub = f"model {kind}, {len(Y)} configurations"
     if pe.get("fit"):
-        sub += f"; 3-D RMS {pe['fit']['rms']:.2f} {pe.get('unit', '')}"
+        # the cross-validated figure first: the in-sample one of a flexible model (a gp
+        # interpolates its data) says nothing about a new configuration
+        unit = pe.get("unit", "")
         if pe.get("cross_validated"):
-            sub += f" (cross-validated {pe['cross_validated']['rms']:.2f})"
+            sub += (f"; cross-validated 3-D RMS {pe['cross_validated']['rms']:.2f} {unit} "
+                    f"(in-sample {pe['fit']['rms']:.2f})")
+        else:
+            sub += f"; in-sample 3-D RMS {pe['fit']['rms']:.2f} {unit}"
     fig, axes = new_figure(len(outs), ncols, title, sub,
                            size=(3.3 * ncols + 1.5, 3.2 * len(outs) + 0.8))
     for i, ch in enumerate(outs):
@@ -219,11 +224,17 @@ def identify_figure(model: Any, P: np.ndarray, Y: np.ndarray, predictions: np.nd
         if cv_predictions is not None:
             ax.scatter(Y[:, i], np.asarray(cv_predictions)[:, i], s=8, color=COLORS["cv"],
                        alpha=0.6, label="cross-validated", zorder=2)
-        ax.scatter(Y[:, i], pred[:, i], s=8, color=COLORS["achieved"], label="fit", zorder=3)
+        ax.scatter(Y[:, i], pred[:, i], s=8, color=COLORS["achieved"], label="in-sample",
+                   zorder=3)
         ax.set_aspect("equal", adjustable="datalim")
-        head = f"{ch.name}: fit {m.get('fit_percent', float('nan')):.1f} %"
+        fit = f"{m.get('fit_percent', float('nan')):.1f} %"
         if m.get("cv_rmse") is not None:
-            head += f", CV RMSE {m['cv_rmse']:.2f}{unit.strip(' []') and ' ' + ch.unit}"
+            cv = m.get("cv_fit_percent")
+            head = f"{ch.name}: CV fit {cv:.1f} %, " if cv is not None else f"{ch.name}: "
+            head += (f"CV RMSE {m['cv_rmse']:.2f}{unit.strip(' []') and ' ' + ch.unit} "
+                     f"(in-sample fit {fit})")
+        else:
+            head = f"{ch.name}: in-sample fit {fit}"
         style_axes(ax, head, f"measured {ch.name}{unit}", f"predicted {ch.name}{unit}",
                    legend_loc="upper left")
         res = Y[:, i] - pred[:, i]
