@@ -72,6 +72,7 @@ demo: setup
 	$(MAKE) --no-print-directory solve validate OUT=$(OUT)
 	@$(SCP) describe $(OUT)/validation.parquet
 	$(MAKE) --no-print-directory reach OUT=$(OUT)
+	@echo "open loop, expect the validation table's RMS (random targets on the rig), not identify's cross-validated figure (the plan's own configurations)"
 	@echo "artefacts in $(OUT)/ (fit: $(OUT)/fit.png, validation: $(OUT)/validation.png, closed loop: $(OUT)/reach.png)"
 
 # the suite on one pytest-xdist worker per core (WORKERS=0: in this process, serially); tests

@@ -21,7 +21,13 @@ Sections (``--only``):
 * ``methods``: broyden against shift, and monotone against vent, on ``--compare`` targets
   (rig seconds per target, converged);
 * ``udp``: ``--udp`` targets through ``scp reach`` over the UDP loopback rig (``scp serve``
-  in a subprocess) against the same command on the direct simulator.
+  in a subprocess) against the same command on the direct simulator;
+* ``learning``: the figures of issue 23 part 3 for ``--method broyden`` and ``--method
+  local`` (the Jacobian refitted from the measured points, docs/reach.md Eq. R1), for the
+  affine and the basis model (``--affine``, ``--basis-model``) and the ``make demo`` model
+  (``--model``): the exact command ``scp reach --random N --seed 1 --tol 0.2`` (targets the
+  *model* reaches; for each target that does not converge, how close the simulated arm can
+  come to it at all), and ``--n`` targets the *arm* reaches, through the library.
 """
 
 from __future__ import annotations
@@ -177,6 +183,90 @@ def udp(model_path: Path, T: np.ndarray, cal: Path, work: Path) -> None:
               f"{s['rig_seconds_per_target']:.1f}; truth RMS {s['truth_rms_mm']}; wall {w:.0f} s")
 
 
+def arm_closest(T: np.ndarray) -> np.ndarray:
+    """How close the simulated arm's noise-free tip can come to each target (mm): the best
+    of a bounded Gauss-Newton (batched forward differences, ``lsq_linear`` steps of at most
+    50 kPa) from the 4 nearest of 20,000 random equilibria."""
+    from scipy.optimize import lsq_linear
+
+    cfg = load_rig_config(SIM)
+    sim = SimRig.from_config(cfg)
+    lo, hi = np.asarray(cfg.p_min, dtype=float), np.asarray(cfg.p_max, dtype=float)
+    z0 = sim.equilibrium(np.zeros(len(lo)))[-1, :3]
+
+    def f(P: np.ndarray) -> np.ndarray:
+        return sim.equilibrium(P)[..., -1, :3] - z0
+
+    P0 = np.random.default_rng(0).uniform(lo, hi, size=(20000, len(lo)))
+    X0 = f(P0)
+    out = []
+    for x in T:
+        best = np.inf
+        for p in P0[np.argsort(np.linalg.norm(X0 - x, axis=1))[:4]]:
+            for _ in range(40):
+                h = np.where(p + 0.5 <= hi, 0.5, -0.5)
+                X = f(np.vstack([p, p + np.diag(h)]))
+                J = ((X[1:] - X[0]) / h[:, None]).T
+                dp = lsq_linear(J, x - X[0], bounds=(np.maximum(lo - p, -50),
+                                                     np.minimum(hi - p, 50))).x
+                p = np.clip(p + dp, lo, hi)
+                if np.max(np.abs(dp)) < 1e-3:
+                    break
+            best = min(best, float(np.linalg.norm(f(p) - x)))
+        out.append(best)
+    return np.array(out)
+
+
+def learning(a: argparse.Namespace, cal: Calibration, T: np.ndarray) -> None:
+    """Issue 23 part 3: broyden against local on the exact command and on arm targets."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    with tempfile.TemporaryDirectory() as d:
+        for label, path, n in (("affine Eq. 5", a.affine, a.random),
+                               ("basis", a.basis_model, a.random),
+                               ("make demo", a.model, a.demo_random)):
+            if not path.exists():
+                print(f"learning: {path} missing, skipped")
+                continue
+            for method in ("broyden", "local"):
+                cmd = ["reach", "--rig", str(SIM), "--calibration", str(a.calibration),
+                       "--model", str(path), "--random", str(n), "--seed", "1", "--tol", "0.2",
+                       "--method", method, "-o", str(Path(d) / "r.parquet"), "--no-plot",
+                       "--json"]
+                r = subprocess.run([sys.executable, "-m", "scp.cli", *cmd], cwd=ROOT, env=env,
+                                   capture_output=True, text=True, timeout=7200)
+                if r.returncode not in (0, 3):
+                    raise SystemExit(f"scp {' '.join(cmd)} -> {r.returncode}: {r.stderr}")
+                s = json.loads(r.stdout)
+                print(f"learning, {label}, scp {' '.join(cmd[:1] + cmd[7:-4])}: "
+                      f"{s['converged']}/{s['targets']} converged, RMS {s['rms_mm']:.3f} mm, "
+                      f"median {s['median_mm']:.3f} mm, median corrections "
+                      f"{s['median_iterations']:g}, rig s per target "
+                      f"{s['rig_seconds_per_target']:.1f}")
+                bad = s["not_converged"]
+                if bad:
+                    import pandas as pd
+
+                    df = pd.read_parquet(Path(d) / "r.parquet")
+                    tg = df.groupby("name").first()
+                    names = [t["name"] for t in bad]
+                    Tb = tg.loc[names, ["target_x_mm", "target_y_mm", "target_z_mm"]].to_numpy()
+                    arm = arm_closest(Tb)
+                    for t, dist in zip(bad, arm, strict=True):
+                        e = "-" if t["error_mm"] is None else f"{t['error_mm']:.2f} mm"
+                        print(f"  {t['name']}: {t['status']} at {e}; the arm's closest "
+                              f"point is {dist:.2f} mm away")
+                    print(f"  not converged: {len(bad)}, of which the arm cannot come within "
+                          f"the tolerance of {int(np.sum(arm > 0.2))}")
+        Tn = T[: a.n]
+        for label, path in (("affine Eq. 5", a.affine), ("basis", a.basis_model)):
+            if not path.exists():
+                continue
+            for method in ("broyden", "local"):
+                s, res, w = run(path, cal, Tn, method=method)
+                show(f"learning, {label}, {len(Tn)} targets the arm reaches, {method}",
+                     s, w, res)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=100)
@@ -187,6 +277,10 @@ def main() -> None:
     ap.add_argument("--affine", type=Path, default=ROOT / "out" / "demo" / "model-affine.yaml")
     ap.add_argument("--calibration", type=Path,
                     default=ROOT / "out" / "demo" / "calibration.yaml")
+    ap.add_argument("--basis-model", type=Path,
+                    default=ROOT / "out" / "demo" / "model-basis.yaml")
+    ap.add_argument("--random", type=int, default=30, help="learning: scp reach --random N")
+    ap.add_argument("--demo-random", type=int, default=5, help="learning: make demo's N_REACH")
     ap.add_argument("--only", default="hysteresis,demo,affine,distortion,methods,udp")
     a = ap.parse_args()
     for p in (a.model, a.calibration):
@@ -215,6 +309,8 @@ def main() -> None:
                                  ("broyden", "vent")):
             s, res, w = run(a.model, cal, Tc, method=method, approach=approach)
             show(f"compare: demo model, {method}, {approach}", s, w, res)
+    if "learning" in only:
+        learning(a, cal, T)
     if "udp" in only and a.udp:
         with tempfile.TemporaryDirectory() as d:
             udp(a.model, T[: a.udp], a.calibration, Path(d))

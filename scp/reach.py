@@ -593,12 +593,18 @@ class _Step:
     J: np.ndarray                    # the corrected Jacobian at the best point
     e: np.ndarray                    # the error at the best point, x* - x_best
     e_best: float                    # its norm as measured
+    linear: float | None = None      # the error J's linear model predicts after the step
 
     @property
     def blocked(self) -> bool:
-        """No step, or none the model expects to help."""
-        return self.step < 1e-3 or (self.predicted is not None
-                                    and self.predicted > 0.95 * self.e_best)
+        """No step, or none that the model (through its curvature) nor the linear model of
+        the corrected Jacobian at the best point expects to help: a step the bounds do not
+        block for the linear model is measured (the rig's answer decides, and teaches)."""
+        def hopeless(v: float | None) -> bool:
+            return v is not None and v > 0.95 * self.e_best
+
+        return self.step < 1e-3 or (hopeless(self.predicted)
+                                    and (self.linear is None or hopeless(self.linear)))
 
 
 _BLOCKED = "the step is blocked: no step within the bounds is predicted to reduce the error"
@@ -722,7 +728,8 @@ class _Target:
             dp, pred, vent, x_cmd = self._correction(e, J)
             p_new = np.clip(st.p_best + dp, run.lo, run.hi)
         step = float(np.max(np.abs(p_new - st.p_best))) if run.n else 0.0
-        return _Step(p_new, step, pred, vent, x_cmd, J, e, st.e_best)
+        lin = None if pred is None else float(np.linalg.norm(e - J @ (p_new - st.p_best)))
+        return _Step(p_new, step, pred, vent, x_cmd, J, e, st.e_best, lin)
 
     def _base_within_tol(self) -> bool:
         """Method ``local``: the measured point the loop goes on from (an earlier target's,

@@ -155,11 +155,13 @@ def _hold(grig: Any, t: Any, hold_pressures: Any) -> None:
     from scp import console
     from scp.rig.guard import Terminated
 
-    console.info(f"holding {t.name} at {t.error_mm:.3f} mm ({t.status}); Ctrl-C vents and "
-                 "exits")
     try:
+        # said inside: a signal that lands while the line is printed ends the hold too
+        console.info(f"holding {t.name} at {t.error_mm:.3f} mm ({t.status}); Ctrl-C vents "
+                     "and exits")
         hold_pressures(grig, t.pressures)
     except (KeyboardInterrupt, Terminated) as exc:
+        grig.vent()                   # hold vents on its way out; before it, this does
         why = "Ctrl-C" if isinstance(exc, KeyboardInterrupt) else "SIGTERM"
         console.info(f"released {t.name} on {why}: the rig was vented")
 
