@@ -444,9 +444,9 @@ def validate_dataset(model: Model | str | os.PathLike, dataset: str | os.PathLik
     from scp.model import load_model
 
     model_path = _path(model) if not isinstance(model, Model) else None
+    model = model if isinstance(model, Model) else load_model(model)
     if model_path is not None:
         _warn_if_fitted_to(model_path, dataset)
-    model = model if isinstance(model, Model) else load_model(model)
     frame, _ = read_parquet(dataset, "dataset")
     if "n_kept" in frame.columns:
         frame = frame.loc[frame["n_kept"].to_numpy() > 0]

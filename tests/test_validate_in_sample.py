@@ -37,3 +37,13 @@ def test_help_does_not_promise_held_out():
     text = " ".join(r.stdout.split())
     assert "held out only if the model was not fitted to it" in text
     assert "on a held-out dataset (no rig)" not in text
+
+
+def test_with_json_the_note_is_in_the_json_and_stderr_stays_quiet(sim_small, tmp_path):
+    import json
+
+    r = run_cli("validate", "--model", sim_small.model, "--dataset", sim_small.dataset,
+                "-o", tmp_path / "v.parquet", "--no-plot", "--json", check=0)
+    assert r.stderr == ""
+    notes = json.loads(r.stdout)["warnings"]
+    assert len(notes) == 1 and "in-sample, not held-out" in notes[0]

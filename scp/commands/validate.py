@@ -79,16 +79,26 @@ def _print_summary(summary: dict[str, Any], title: str,
 
 
 def _model_only(model_path: str, dataset: str, output: str, as_json: bool, plot: bool) -> None:
+    from scp.commands import collect_warnings
     from scp.validate import validate_dataset
 
     out, yaml_path, png_path = _siblings(output)
-    result = validate_dataset(model_path, dataset)
+    with collect_warnings() as notes:    # e.g. in-sample: the model was fitted to it
+        result = validate_dataset(model_path, dataset)
+    if notes:
+        result.summary["warnings"] = list(notes)
     result.save(out, yaml_path, png_path if plot else None)
-    if as_json:
+    if as_json:                          # the notes are in the JSON, stderr stays quiet
         from scp.console import emit_json
 
         emit_json(result.summary)
     else:
+        from rich.markup import escape
+
+        from scp import console
+
+        for note in notes:
+            console.warn(escape(note))
         _print_summary(result.summary, f"model-only validation on {dataset}",
                        first="predicted - measured")
 
