@@ -71,6 +71,8 @@ CHUNK = 2048                         # targets per block
 N_PARTS = 2                          # table parts, a nearest start from each
 N_EXTRA = 8                          # finer parts, for targets not reached from the others
 STAGE2_STARTS = 3                    # stage-1 minimisers (least norm first) stage 2 starts from
+RTOL = 1e-14                         # stage 1 converged: a step gains under this share
+SCREEN_RTOL = 1e-8                   # ... the looser test every start is first run to
 NN_CHUNK = 64                        # targets per nearest-neighbour block (in cache)
 
 
@@ -92,25 +94,45 @@ def halton(count: int, dim: int, skip: int = 1) -> np.ndarray:
     return out
 
 
+def _sum0(X: np.ndarray) -> np.ndarray:
+    """X[0] + X[1] + ... in that order (a fixed order of additions whatever the layout:
+    NumPy's own reductions and einsum sum short contiguous axes in SIMD blocks, and an axis
+    is contiguous exactly when a batch has one row)."""
+    acc = X[0].copy()
+    for k in range(1, X.shape[0]):
+        acc += X[k]
+    return acc
+
+
+def _matvec(J: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """J x for component-major J (m, n, R), x (n, R): (m, R)."""
+    return _sum0(np.moveaxis(J * x[None, :, :], 1, 0))
+
+
+def _rmatvec(J: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """J' y for component-major J (m, n, R), y (m, R): (n, R)."""
+    return _sum0(J * y[:, None, :])
+
+
 def _spd_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Solve A x = b for a batch of small symmetric positive definite A (R, m, m), b (R, m)
-    by an unrolled Cholesky factorisation (elementwise over the rows, no LAPACK call per
-    matrix, and a row's result does not depend on the batch)."""
-    m = b.shape[1]
+    """Solve A x = b for a batch of small symmetric positive definite A, component-major
+    (m, m, R), b (m, R), by an unrolled Cholesky factorisation (elementwise over the rows,
+    no LAPACK call per matrix, and a row's result does not depend on the batch)."""
+    m = b.shape[0]
     L: list[list] = [[None] * m for _ in range(m)]
     for j in range(m):
-        d = A[:, j, j].copy()
+        d = A[j, j].copy()
         for k in range(j):
             d -= L[j][k] * L[j][k]
         L[j][j] = np.sqrt(np.maximum(d, 1e-300))
         for i in range(j + 1, m):
-            v = A[:, i, j].copy()
+            v = A[i, j].copy()
             for k in range(j):
                 v -= L[i][k] * L[j][k]
             L[i][j] = v / L[j][j]
     z: list = [None] * m
     for i in range(m):
-        v = b[:, i].copy()
+        v = b[i].copy()
         for k in range(i):
             v -= L[i][k] * z[k]
         z[i] = v / L[i][i]
@@ -120,15 +142,15 @@ def _spd_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
         for k in range(i + 1, m):
             v -= L[k][i] * x[k]
         x[i] = v / L[i][i]
-    return np.stack(x, axis=1)
+    return np.stack(x)
 
 
-def _gram(J: np.ndarray, reg: float) -> np.ndarray:
-    """J J' + reg * (mean diagonal + tiny) I for J (R, m, n)."""
-    A = np.einsum("rmn,rkn->rmk", J, J)
-    m = A.shape[1]
-    tr = np.einsum("rii->r", A) / m
-    A[:, np.arange(m), np.arange(m)] += (reg * tr + 1e-300)[:, None]
+def _gram(J: np.ndarray, reg: np.ndarray | float) -> np.ndarray:
+    """J J' + reg * (mean diagonal + tiny) I for component-major J (m, n, R): (m, m, R)."""
+    m = J.shape[0]
+    A = _sum0(np.moveaxis(J[:, None, :, :] * J[None, :, :, :], 2, 0))
+    tr = _sum0(A[np.arange(m), np.arange(m)]) / m
+    A[np.arange(m), np.arange(m)] += reg * tr + 1e-300
     return A
 
 
@@ -175,7 +197,10 @@ class GaussNewtonLSQ:
         # goes to p_min (:meth:`_off`)
         self.floor = np.where(self.live > self.lo, self.live, self.lo)
         live = np.minimum(self.dead + 1e-3 * (self.hi - self.lo), self.hi)
-        u = halton(size, self.n)
+        # part-major: the entries of part k (Halton indices k, k + N_EXTRA, ...) contiguous
+        order = np.concatenate([np.arange(k, size, N_EXTRA) for k in range(N_EXTRA)])
+        self._parts = np.cumsum([0] + [len(range(k, size, N_EXTRA)) for k in range(N_EXTRA)])
+        u = halton(size, self.n)[order]
         v = np.clip((u - LOWER_SHARE) / (1.0 - LOWER_SHARE - UPPER_SHARE), 0.0, 1.0)
         P = live + v * (self.hi - live)
         Y = self._h(P)
@@ -228,10 +253,13 @@ class GaussNewtonLSQ:
                                                                        self.n)
 
     def starts(self, tw: np.ndarray) -> np.ndarray:
-        """Table indices of the starts of weighted targets tw (N, m): (N, 3) (see the
-        module docstring). Exact brute force in blocks of targets, in float32 (a start
-        needs no more digits), elementwise so that a target's starts never depend on the
-        others."""
+        """Table indices of the starts of weighted targets tw (N, m): (N, 3 + N_PARTS +
+        N_EXTRA) (see the module docstring). Exact brute force in blocks of targets, in
+        float32 (a start needs no more digits), elementwise so that a target's starts never
+        depend on the others. The table is stored part by part (N_EXTRA interleaved parts
+        of the Halton sequence, each covering the whole box; part k lies in half k mod
+        N_PARTS), so one pass finds the nearest entry of every part, and from those the
+        nearest of each half and of the whole table."""
         N = tw.shape[0]
         out = np.empty((N, 3 + N_PARTS + N_EXTRA), dtype=np.intp)
         Y = self._table_y32
@@ -240,27 +268,33 @@ class GaussNewtonLSQ:
         y2 = np.einsum("mk,mk->m", self.table_y, self.table_y).astype(np.float32)
         t32 = tw.astype(np.float32)
         t2 = np.einsum("nk,nk->n", tw, tw)
+        live = [k for k in range(N_EXTRA) if self._parts[k + 1] > self._parts[k]]
+        half = np.array([k % N_PARTS for k in live])
         for a in range(0, N, NN_CHUNK):
             t = t32[a:a + NN_CHUNK]
+            rows = np.arange(len(t))
             # |y|^2 - 2 t.y; |t|^2 is added only to the minimum
             d2 = y2 - 2.0 * t[:, 0, None] * Y[0]
             for k in range(1, self.m):
                 d2 -= 2.0 * t[:, k, None] * Y[k]
-            near = d2.argmin(axis=1)
-            dmin = d2[np.arange(len(t)), near]
+            at = np.stack([self._parts[k] + d2[:, self._parts[k]:self._parts[k + 1]].argmin(axis=1)
+                           for k in live], axis=1)
+            val = d2[rows[:, None], at]
+            near = at[rows, val.argmin(axis=1)]
+            dmin = d2[rows, near]
             out[a:a + NN_CHUNK, 0] = near
             scale = np.maximum(t2[a:a + NN_CHUNK] + dmin, 0.0)  # the nearest distance^2
             for c, r in ((1, r1), (2, r2)):
                 thr = (dmin + r + 1e-6 * scale).astype(np.float32)
                 out[a:a + NN_CHUNK, c] = np.where(d2 <= thr[:, None], nrm, np.inf).argmin(axis=1)
-            # other points of the solution set: the nearest image in each of the table's
-            # parts (interleaved subsets: each covers the whole box)
-            for c in range(3, 3 + N_PARTS):
-                out[a:a + NN_CHUNK, c] = (c - 3) + N_PARTS * d2[:, c - 3::N_PARTS].argmin(axis=1)
-            # for targets that stage 1 does not reach: more of them, from finer parts
-            for k in range(N_EXTRA):
-                out[a:a + NN_CHUNK, 3 + N_PARTS + k] = k + N_EXTRA * d2[:, k::N_EXTRA].argmin(
-                    axis=1)
+            # other points of the solution set: the nearest image in each half
+            for h in range(N_PARTS):
+                ins = np.flatnonzero(half == h)
+                out[a:a + NN_CHUNK, 3 + h] = (near if ins.size == 0 else
+                                              at[rows, ins[val[:, ins].argmin(axis=1)]])
+            # for targets that stage 1 does not reach: the nearest of every part
+            out[a:a + NN_CHUNK, 3 + N_PARTS:] = near[:, None]
+            out[a:a + NN_CHUNK, [3 + N_PARTS + k for k in live]] = at
         return out
 
     # ---------------------------------------------------------------- public
@@ -319,16 +353,34 @@ class GaussNewtonLSQ:
             np.minimum.at(f_best, rt2, f12)
         order = np.argsort(row_t, kind="stable")  # rows in target order (ties: first start)
         row_t, P1, f1, it1 = row_t[order], P1[order], f1[order], it1[order]
+        # every start ran to the looser test; those near their target's best go on to the
+        # tight one (a start far above it is no minimiser: not worth the iterations)
+        near = np.flatnonzero((f1 > self.reach_tol ** 2)
+                              & (f1 <= f_best[row_t] * (1.0 + 1e-6) + 1e-24))
+        if near.size:
+            fx = np.broadcast_to(self.fixed, (near.size, self.n))
+            Pr, f1[near], itr = self._lm(tw[row_t[near]], P1[near], fx)
+            P1[near] = self._off(Pr, fx)
+            it1[near] += itr
+            np.minimum.at(f_best, row_t[near], f1[near])
         fixed = np.broadcast_to(self.fixed, P1.shape)
         allowed = self._allowed(f_best, t)
         iters = np.zeros(N, dtype=np.int64)
         np.add.at(iters, row_t, it1)
         # stage 2 from the STAGE2_STARTS minimisers of least norm of each target
+        # (a minimiser that several starts led to counts once)
         nrm1 = np.where(f1 <= allowed[row_t], np.einsum("rn,rn->r", P1, P1), np.inf)
         order = np.lexsort((nrm1, row_t))
+        ro, po = row_t[order], P1[order]
+        same = np.zeros(order.size, dtype=bool)
+        same[1:] = (ro[1:] == ro[:-1]) & (
+            np.abs(po[1:] - po[:-1]) <= 1e-9 * self.span).all(axis=1)
+        nrm1[order[same]] = np.inf
+        ok = np.isfinite(nrm1[order])
+        count = np.cumsum(ok)
+        first_of = np.searchsorted(ro, ro, side="left")
         rank = np.empty(row_t.size, dtype=np.intp)
-        first_of = np.searchsorted(row_t[order], row_t[order], side="left")
-        rank[order] = np.arange(row_t.size) - first_of
+        rank[order] = count - 1 - np.where(first_of > 0, count[first_of - 1], 0)
         rows = np.flatnonzero(np.isfinite(nrm1) & (rank < STAGE2_STARTS))
         P, nrm = self._stage2(tw, row_t[rows], P1[rows], fixed[rows], f_best, allowed, iters)
         # least norm across dead zones: an input just above its dead zone costs about its
@@ -365,7 +417,7 @@ class GaussNewtonLSQ:
         row_t = np.repeat(targets, idx.shape[1])[keep]
         P0 = self.table_p[idx.reshape(-1)[keep]]
         fixed = np.broadcast_to(self.fixed, P0.shape)
-        P1, f1, it1 = self._lm(tw[row_t], P0, fixed)
+        P1, f1, it1 = self._lm(tw[row_t], P0, fixed, rtol=SCREEN_RTOL)
         return row_t, self._off(P1, fixed), f1, it1
 
     def _stage2(self, tw: np.ndarray, row_t: np.ndarray, P1: np.ndarray, fixed: np.ndarray,
@@ -383,7 +435,7 @@ class GaussNewtonLSQ:
         P2, it2 = self._least_norm(tw[row_t], y, P1, fixed, allowed[row_t])
         # polish (Gauss-Newton steps, nearly undamped: the minimal move that brings the
         # residual to rounding level)
-        P2, f2, it3 = self._lm(tw[row_t], P2, fixed, max_iter=6, lam0=1e-12)
+        P2, f2, it3 = self._lm(tw[row_t], P2, fixed, max_iter=6, lam0=1e-9)
         np.add.at(iters, row_t, it2 + it3)
         cand_t = np.concatenate([row_t, row_t])
         cand_p = np.concatenate([P2, P1])
@@ -407,86 +459,112 @@ class GaussNewtonLSQ:
         return np.where(reach, np.minimum(allowed, np.maximum(self.reach_tol ** 2, fsq)),
                         allowed)
 
+    def _hw(self, p: np.ndarray) -> np.ndarray:
+        """Weighted images W^(1/2) h(p), component-major: (m, R) for p (n, R)."""
+        y = self._h(np.ascontiguousarray(p.T)) * self.sqrt_w
+        return np.ascontiguousarray(y.T)
+
+    def _jw(self, p: np.ndarray) -> np.ndarray:
+        """Weighted Jacobians W^(1/2) J(p), component-major: (m, n, R) for p (n, R)."""
+        J = self._jac(np.ascontiguousarray(p.T)) * self.sqrt_w[:, None]
+        return np.ascontiguousarray(J.transpose(1, 2, 0))
+
     # ---------------------------------------------------------------- stage 1
     def _lm(self, tw: np.ndarray, P: np.ndarray, fixed: np.ndarray, max_iter: int = 60,
-            lam0: float = 1e-3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            lam0: float = 1e-3, rtol: float = RTOL
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Projected Levenberg-Marquardt on ||W^(1/2)(h(p) - x*)||^2 for rows (R, .):
-        points, squared residuals, model evaluations used."""
+        points, squared residuals, model evaluations used; a row stops when a step lowers
+        the squared residual by no more than ``rtol`` of it. Inside, every array is
+        component-major (components first, the rows last and contiguous) and holds only
+        the rows still iterating."""
         R = P.shape[0]
-        P = P.copy()
-        sw, lo, hi = self.sqrt_w, self.lo, self.hi
-        r = self._h(P) * sw - tw
-        f = np.einsum("rm,rm->r", r, r)
-        J = self._jac(P) * sw[:, None]
-        lam = np.full(R, lam0)
+        out_p, out_f = P.copy(), np.empty(R)
         evals = np.ones(R, dtype=np.int64)
-        act = np.flatnonzero(f > 0)
+        lo, hi = self.lo[:, None], self.hi[:, None]
+        floor, span = self.floor[:, None], self.span[:, None]
+        ids = np.arange(R)
+        p = P.T.copy()  # C order: rows last
+        t = np.ascontiguousarray(tw.T)
+        fx = np.ascontiguousarray(np.broadcast_to(fixed, P.shape).T)
+        r = self._hw(p) - t
+        f = _sum0(r * r)
+        J = self._jw(p)
+        lam = np.full(R, lam0)
         tiny = (1e-3 * self.reach_tol) ** 2 * 1e-6
-        for _ in range(max_iter):
-            if act.size == 0:
+        gap = 1e-12 * span  # a hair inside a bound counts as on it (a step off it)
+        keep = f > 0
+        for it in range(max_iter + 1):
+            if not keep.all():  # rows done: out, the others compacted
+                gone = ~keep
+                out_p[ids[gone]], out_f[ids[gone]] = p[:, gone].T, f[gone]
+                ids, p, t, fx, r, f, J, lam = (ids[keep], p[:, keep], t[:, keep],
+                                              fx[:, keep], r[:, keep], f[keep],
+                                              J[:, :, keep], lam[keep])
+            if ids.size == 0 or it == max_iter:
                 break
-            p, Ja, ra = P[act], J[act], r[act]
-            lo_a = np.where(p > lo, self.floor, lo)
-            g = np.einsum("rmn,rm->rn", Ja, ra)
-            held = fixed[act] | ((p <= lo_a) & (g > 0)) | ((p >= hi) & (g < 0))
-            Jf = Ja * ~held[:, None, :]
-            step = -np.einsum("rmn,rm->rn", Jf, _spd_solve(_gram(Jf, lam[act]), ra))
-            q = np.clip(p + step, lo_a, hi)
-            q[held | ~np.isfinite(q)] = p[held | ~np.isfinite(q)]
-            rq = self._h(q) * sw - tw[act]
-            fq = np.einsum("rm,rm->r", rq, rq)
-            evals[act] += 1
-            acc = fq < f[act]
-            fa = f[act]
-            a_idx = act[acc]
-            P[a_idx], r[a_idx], f[a_idx] = q[acc], rq[acc], fq[acc]
-            if a_idx.size:
-                J[a_idx] = self._jac(q[acc]) * sw[:, None]
-            lam[a_idx] = np.maximum(lam[a_idx] * 0.2, 1e-12)
-            lam[act[~acc]] *= 10.0
-            moved = np.abs(q - p) / self.span
-            done = (fq <= tiny) | (lam[act] > 1e8) | (
-                acc & ((fa - fq <= 1e-12 * fa) | (moved.max(axis=1) <= 1e-13)))
-            act = act[~done]
-        return P, f, evals
+            lo_a = np.where(p > lo, floor, lo)
+            g = _rmatvec(J, r)
+            held = fx | ((p <= lo_a + gap) & (g > 0)) | ((p >= hi - gap) & (g < 0))
+            Jf = J * ~held[None]
+            step = _rmatvec(Jf, _spd_solve(_gram(Jf, lam), r))
+            q = np.clip(p - step, lo_a, hi)
+            stay = held | ~np.isfinite(q)
+            q[stay] = p[stay]
+            rq = self._hw(q) - t
+            fq = _sum0(rq * rq)
+            evals[ids] += 1
+            acc = fq < f
+            moved = (np.abs(q - p) / span).max(axis=0)
+            done = (fq <= tiny) | (acc & ((f - fq <= rtol * f) | (moved <= 1e-13)))
+            if acc.any():
+                p[:, acc], r[:, acc], f[acc] = q[:, acc], rq[:, acc], fq[acc]
+                J[:, :, acc] = self._jw(q[:, acc])
+            lam = np.where(acc, np.maximum(lam * 0.2, 1e-12), lam * 10.0)
+            keep = ~(done | (lam > 1e8))
+        out_p[ids], out_f[ids] = p.T, f
+        return out_p, out_f, evals
 
     # ---------------------------------------------------------------- stage 2
     def _ln_step(self, J: np.ndarray, e: np.ndarray, p: np.ndarray, fixed: np.ndarray,
                  lo: np.ndarray) -> np.ndarray:
-        """The least-norm q with J q = J p + e over the box [lo (per row), p_max]: an
-        active set of at most 2n + 1 passes per row (clamp every violator; else free the
-        bound whose multiplier has the wrong sign most), each pass over the rows not yet
-        settled."""
-        hi = self.hi
-        R = p.shape[0]
+        """The least-norm q with J q = J p + e over the box [lo (per row), p_max], all
+        component-major (J (m, n, R), e (m, R), p, fixed, lo and q (n, R)): an active set of
+        at most 2n + 1 passes per row (clamp every violator; else free the bound whose
+        multiplier has the wrong sign most), each pass over the rows not yet settled."""
+        hi = self.hi[:, None]
+        R = p.shape[1]
         at_lo = fixed | (p <= lo)
         at_hi = ~at_lo & (p >= hi)
-        base = np.einsum("rmn,rn->rm", J, p) + e
+        base = _matvec(J, p) + e
         q = np.empty_like(p)
         act = np.arange(R)
         for _ in range(2 * self.n + 1):
             if act.size == 0:
                 break
-            Ja, la, ha, fa, lo_a = J[act], at_lo[act], at_hi[act], fixed[act], lo[act]
+            whole = act.size == R
+            Ja = J if whole else J[:, :, act]
+            la, ha = (at_lo, at_hi) if whole else (at_lo[:, act], at_hi[:, act])
+            fa, lo_a = (fixed, lo) if whole else (fixed[:, act], lo[:, act])
             clamped = la | ha
-            z = np.where(la, np.where(fa, p[act], lo_a), hi)
-            b = base[act] - np.einsum("rmn,rn->rm", Ja, np.where(clamped, z, 0.0))
-            Jf = Ja * ~clamped[:, None, :]
-            nu = _spd_solve(_gram(Jf, 1e-14), b)
-            v = np.einsum("rmn,rm->rn", Ja, nu)
+            z = np.where(la, np.where(fa, p if whole else p[:, act], lo_a), hi)
+            b = (base if whole else base[:, act]) - _matvec(Ja, np.where(clamped, z, 0.0))
+            nu = _spd_solve(_gram(Ja * ~clamped[None], 1e-14), b)
+            v = _rmatvec(Ja, nu)
             qa = np.where(clamped, z, v)
-            q[act] = qa
+            q[:, act] = qa
             below, above = ~clamped & (qa < lo_a), ~clamped & (qa > hi)
-            has_viol = (below | above).any(axis=1)
+            has_viol = (below | above).any(axis=0)
             wrong = (np.where(la & ~fa & (v > lo_a), v - lo_a, 0.0)
                      + np.where(ha & (v < hi), hi - v, 0.0))
-            wrong[has_viol] = 0.0
-            j = wrong.argmax(axis=1)
-            free_one = wrong[np.arange(act.size), j] > 0
+            wrong[:, has_viol] = 0.0
+            j = wrong.argmax(axis=0)
+            cols = np.arange(act.size)
+            free_one = wrong[j, cols] > 0
             la, ha = la | below, ha | above
-            la[free_one, j[free_one]] = False
-            ha[free_one, j[free_one]] = False
-            at_lo[act], at_hi[act] = la, ha
+            la[j[free_one], cols[free_one]] = False
+            ha[j[free_one], cols[free_one]] = False
+            at_lo[:, act], at_hi[:, act] = la, ha
             act = act[has_viol | free_one]
         return np.clip(q, lo, hi)
 
@@ -502,45 +580,52 @@ class GaussNewtonLSQ:
         make the problem combinatorial: an energised input is bounded below by the top of
         its dead zone, and one that reaches it goes to p_min (the same image, a smaller
         norm); an input at p_min stays there (its Jacobian column is zero). Which inputs
-        are energised is chosen by the starts."""
-        sw, hi = self.sqrt_w, self.hi
+        are energised is chosen by the starts. Component-major inside, as :meth:`_lm`."""
+        R = P.shape[0]
+        lo0, hi = self.lo[:, None], self.hi[:, None]
+        floor, span = self.floor[:, None], self.span[:, None]
         loose = allowed * (1.0 + 1e-6) + (0.1 * self.reach_tol) ** 2  # polished after
-        live_floor = self.floor
-        has_dead = bool(np.any(live_floor > self.lo))
-        P = P.copy()
+        has_dead = bool(np.any(self.floor > self.lo))
         best = P.copy()
-        best_n = np.einsum("rn,rn->r", P, P)
-        c = y - self._h(P) * sw  # constraint residual (weighted)
-        evals = np.zeros(P.shape[0], dtype=np.int64)
-        act = np.arange(P.shape[0])
+        evals = np.zeros(R, dtype=np.int64)
+        ids = np.arange(R)
+        p = P.T.copy()  # C order: rows last
+        yt = np.ascontiguousarray(y.T)
+        tt = np.ascontiguousarray(tw.T)
+        fx = np.ascontiguousarray(np.broadcast_to(fixed, P.shape).T)
+        best_n = _sum0(p * p)
+        c = yt - self._hw(p)  # constraint residual (weighted)
+        lim = loose.copy()
         for _ in range(max_iter):
-            if act.size == 0:
+            if ids.size == 0:
                 break
-            p = P[act]
             if has_dead:  # inputs in their dead zone: to p_min (h does not change)
-                off = (p > self.lo) & (p <= live_floor) & ~fixed[act]
+                off = (p > lo0) & (p <= floor) & ~fx
                 if off.any():
-                    p = np.where(off, self.lo, p)
-                    rows = np.flatnonzero(off.any(axis=1))
-                    c[act[rows]] = y[act[rows]] - self._h(p[rows]) * sw
-            lo = np.where(p > self.lo, live_floor, self.lo)
-            J = self._jac(p) * sw[:, None]
-            q = self._ln_step(J, c[act], p, fixed[act], lo)
+                    p = np.where(off, lo0, p)
+                    cols = np.flatnonzero(off.any(axis=0))
+                    c[:, cols] = yt[:, cols] - self._hw(p[:, cols])
+            lo = np.where(p > lo0, floor, lo0)
+            q = self._ln_step(self._jw(p), c, p, fx, lo)
             step = q - p
-            size = (np.abs(step) / self.span).max(axis=1)
+            size = (np.abs(step) / span).max(axis=0)
             scale = np.minimum(1.0, 0.5 / np.maximum(size, 1e-300))
-            q = np.clip(p + step * scale[:, None], lo, hi)
+            q = np.clip(p + step * scale, lo, hi)
             q = np.where(np.isfinite(q), q, p)
-            cq = y[act] - self._h(q) * sw
-            evals[act] += 1
-            P[act], c[act] = q, cq
-            rt = y[act] - cq - tw[act]  # W^(1/2)(h(q) - x*)
-            ft = np.einsum("rm,rm->r", rt, rt)
-            nq = np.einsum("rn,rn->r", q, q)
-            good = (ft <= loose[act]) & (nq < best_n[act])
-            g_idx = act[good]
-            best[g_idx], best_n[g_idx] = q[good], nq[good]
-            act = act[size * scale > 1e-10]
+            cq = yt - self._hw(q)
+            evals[ids] += 1
+            p, c = q, cq
+            rt = yt - cq - tt  # W^(1/2)(h(q) - x*)
+            ft = _sum0(rt * rt)
+            nq = _sum0(q * q)
+            good = (ft <= lim) & (nq < best_n)
+            if good.any():
+                best[ids[good]], best_n[good] = q[:, good].T, nq[good]
+            keep = size * scale > 1e-10
+            if not keep.all():
+                ids, p, c, yt, tt, fx, best_n, lim = (ids[keep], p[:, keep], c[:, keep],
+                                                      yt[:, keep], tt[:, keep], fx[:, keep],
+                                                      best_n[keep], lim[keep])
         return self._off(best, fixed), evals
 
     def _off(self, P: np.ndarray, fixed: np.ndarray) -> np.ndarray:
