@@ -28,7 +28,8 @@ reachable figure; the subsample for the unreachable one, where the peers ran); t
 of targets whose ||p|| is within 1.001 of BasisLSQ's least-norm answer (among the targets
 where both reach the same residual); the warm-start table's build time beside loading it
 from a cache file; and, once, `scp solve --target` start-up against
-`python -c "import numpy"` (``--startup-runs`` each, interleaved, medians).
+`python -c "import numpy"` (``--startup-runs`` each, interleaved, medians; scp
+byte-compiled first, as an installed package is).
 
     .venv/bin/python benchmarks/solve_basis.py [--targets 10000] [--sample 200] [--seed 0]
 """
@@ -177,8 +178,14 @@ def bench_model(name: str, path: Path, args) -> None:
 
 
 def startup(args) -> None:
-    """`scp solve --target` with the LHS cubic model against `python -c "import numpy"`."""
+    """`scp solve --target` with the LHS cubic model against `python -c "import numpy"`.
+
+    scp's modules are byte-compiled first (``compileall``), as pip does for an installed
+    package and as numpy's are: with ``PYTHONDONTWRITEBYTECODE`` set (or an unwritable
+    tree) every run would otherwise compile scp from source, which numpy never pays."""
     py = sys.executable
+    subprocess.run([py, "-m", "compileall", "-q", str(ROOT / "scp")], check=True,
+                   capture_output=True)
     scp_cmd = [py, "-m", "scp.cli", "solve", "--model", str(MODELS["LHS cubic"]),
                "--target", "120,-30,55"]
     np_cmd = [py, "-c", "import numpy"]
@@ -193,7 +200,8 @@ def startup(args) -> None:
             cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
             times[key].append((wall, cpu))
     med = {k: np.median(np.array(v), axis=0) for k, v in times.items()}
-    print(f"== start-up ({args.startup_runs} runs each, interleaved, medians): "
+    print(f"== start-up ({args.startup_runs} runs each, interleaved, medians, scp "
+          "byte-compiled): "
           f"`scp solve --model lhs-cubic.yaml --target 120,-30,55` {1e3 * med['scp'][0]:.0f} ms"
           f" wall / {1e3 * med['scp'][1]:.0f} ms CPU; `python -c \"import numpy\"` "
           f"{1e3 * med['numpy'][0]:.0f} ms / {1e3 * med['numpy'][1]:.0f} ms; ratio "

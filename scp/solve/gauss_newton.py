@@ -73,6 +73,7 @@ N_EXTRA = 8                          # finer parts, for targets not reached from
 STAGE2_STARTS = 3                    # stage-1 minimisers (least norm first) stage 2 starts from
 RTOL = 1e-14                         # stage 1 converged: a step gains under this share
 SCREEN_RTOL = 1e-8                   # ... the looser test every start is first run to
+LN_STEP = 1e-8                       # stage 2 settled: a step under this share of the box
 NN_CHUNK = 64                        # targets per nearest-neighbour block (in cache)
 
 
@@ -203,11 +204,18 @@ class GaussNewtonLSQ:
         u = halton(size, self.n)[order]
         v = np.clip((u - LOWER_SHARE) / (1.0 - LOWER_SHARE - UPPER_SHARE), 0.0, 1.0)
         P = live + v * (self.hi - live)
+        # each part in order of norm: the least-norm entry of a part within a radius is
+        # its first one there
+        nrm = np.einsum("mn,mn->m", P, P)
+        P = P[np.concatenate([a + np.argsort(nrm[a:b], kind="stable")
+                              for a, b in zip(self._parts[:-1], self._parts[1:],
+                                              strict=True)])]
         Y = self._h(P)
         self.table_p = P
         self.table_y = Y * self.sqrt_w  # weighted images: distances in the solver's metric
         self.table_norm = np.einsum("mn,mn->m", P, P)
         self._table_y32 = np.ascontiguousarray(self.table_y.T, dtype=np.float32)
+        self._table_m2y32 = -2.0 * self._table_y32
         self._table_norm32 = self.table_norm.astype(np.float32)
         self.h0 = self._h(self.centre[None, :])[0]
         # the spread of the images (for far targets) and their spacing (for the radii)
@@ -261,8 +269,9 @@ class GaussNewtonLSQ:
         N_PARTS), so one pass finds the nearest entry of every part, and from those the
         nearest of each half and of the whole table."""
         N = tw.shape[0]
-        out = np.empty((N, 3 + N_PARTS + N_EXTRA), dtype=np.intp)
-        Y = self._table_y32
+        first = 3 + N_PARTS
+        out = np.empty((N, first + N_EXTRA), dtype=np.intp)
+        M2Y = self._table_m2y32
         nrm = self._table_norm32
         r1, r2 = (2.0 * self.spacing) ** 2, (6.0 * self.spacing) ** 2
         y2 = np.einsum("mk,mk->m", self.table_y, self.table_y).astype(np.float32)
@@ -274,9 +283,12 @@ class GaussNewtonLSQ:
             t = t32[a:a + NN_CHUNK]
             rows = np.arange(len(t))
             # |y|^2 - 2 t.y; |t|^2 is added only to the minimum
-            d2 = y2 - 2.0 * t[:, 0, None] * Y[0]
+            d2 = t[:, 0, None] * M2Y[0]
+            d2 += y2
+            tmp = np.empty_like(d2)
             for k in range(1, self.m):
-                d2 -= 2.0 * t[:, k, None] * Y[k]
+                np.multiply(t[:, k, None], M2Y[k], out=tmp)
+                d2 += tmp
             at = np.stack([self._parts[k] + d2[:, self._parts[k]:self._parts[k + 1]].argmin(axis=1)
                            for k in live], axis=1)
             val = d2[rows[:, None], at]
@@ -286,15 +298,20 @@ class GaussNewtonLSQ:
             scale = np.maximum(t2[a:a + NN_CHUNK] + dmin, 0.0)  # the nearest distance^2
             for c, r in ((1, r1), (2, r2)):
                 thr = (dmin + r + 1e-6 * scale).astype(np.float32)
-                out[a:a + NN_CHUNK, c] = np.where(d2 <= thr[:, None], nrm, np.inf).argmin(axis=1)
+                within = d2 <= thr[:, None]
+                # per part its first entry within (its least norm), then the least of those
+                first_in = np.stack([self._parts[k] + within[:, self._parts[k]:self._parts[k + 1]]
+                                     .argmax(axis=1) for k in live], axis=1)
+                cand = np.where(within[rows[:, None], first_in], nrm[first_in], np.inf)
+                out[a:a + NN_CHUNK, c] = first_in[rows, cand.argmin(axis=1)]
             # other points of the solution set: the nearest image in each half
             for h in range(N_PARTS):
                 ins = np.flatnonzero(half == h)
                 out[a:a + NN_CHUNK, 3 + h] = (near if ins.size == 0 else
                                               at[rows, ins[val[:, ins].argmin(axis=1)]])
             # for targets that stage 1 does not reach: the nearest of every part
-            out[a:a + NN_CHUNK, 3 + N_PARTS:] = near[:, None]
-            out[a:a + NN_CHUNK, [3 + N_PARTS + k for k in live]] = at
+            out[a:a + NN_CHUNK, first:] = near[:, None]
+            out[a:a + NN_CHUNK, [first + k for k in live]] = at
         return out
 
     # ---------------------------------------------------------------- public
@@ -517,11 +534,13 @@ class GaussNewtonLSQ:
             acc = fq < f
             moved = (np.abs(q - p) / span).max(axis=0)
             done = (fq <= tiny) | (acc & ((f - fq <= rtol * f) | (moved <= 1e-13)))
-            if acc.any():
-                p[:, acc], r[:, acc], f[acc] = q[:, acc], rq[:, acc], fq[acc]
-                J[:, :, acc] = self._jw(q[:, acc])
             lam = np.where(acc, np.maximum(lam * 0.2, 1e-12), lam * 10.0)
             keep = ~(done | (lam > 1e8))
+            if acc.any():
+                p[:, acc], r[:, acc], f[acc] = q[:, acc], rq[:, acc], fq[acc]
+                go = acc & keep  # a row that stops needs no new Jacobian
+                if go.any():
+                    J[:, :, go] = self._jw(q[:, go])
         out_p[ids], out_f[ids] = p.T, f
         return out_p, out_f, evals
 
@@ -621,7 +640,7 @@ class GaussNewtonLSQ:
             good = (ft <= lim) & (nq < best_n)
             if good.any():
                 best[ids[good]], best_n[good] = q[:, good].T, nq[good]
-            keep = size * scale > 1e-10
+            keep = size * scale > LN_STEP
             if not keep.all():
                 ids, p, c, yt, tt, fx, best_n, lim = (ids[keep], p[:, keep], c[:, keep],
                                                       yt[:, keep], tt[:, keep], fx[:, keep],
