@@ -178,6 +178,51 @@ def test_the_same_answer_alone_or_in_any_batch():
 SOLVER = GaussNewtonLSQ(basis_model(2, 18), LO, HI)
 
 
+@settings(max_examples=12, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), count=st.integers(1, 9),
+       far=st.lists(st.booleans(), min_size=9, max_size=9),
+       mode=st.sampled_from(["least-norm", "sparse"]))
+def test_property_a_target_gets_the_same_pressures_in_any_batch(seed, count, far, mode):
+    """Bit-identical answers for a target alone, in its batch, in the batch reversed and
+    among other targets: every iteration of the solver is row by row (component-major
+    arrays with sums in a fixed order, rows compacted as they finish)."""
+    rng = np.random.default_rng(seed)
+    model = SOLVER.model
+    T = reachable(model, rng, count)
+    T[np.array(far[:count])] += rng.normal(0.0, 150.0, (int(np.sum(far[:count])), 3))
+    batch = SOLVER.solve(T, mode)
+    rev = SOLVER.solve(T[::-1], mode)
+    mixed = SOLVER.solve(np.vstack([reachable(model, rng, 5), T]), mode)
+    assert np.array_equal(rev.pressures[::-1], batch.pressures)
+    assert np.array_equal(mixed.pressures[5:], batch.pressures)
+    i = int(rng.integers(count))
+    one = SOLVER.solve(T[i], mode)
+    assert np.array_equal(one.pressures[0], batch.pressures[i])
+    assert np.array_equal(one.residual[0], batch.residual[i])
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), m=st.integers(1, 5), n=st.integers(1, 8),
+       rows=st.integers(1, 6))
+def test_property_component_major_kernels_match_numpy(seed, m, n, rows):
+    """The fixed-order kernels of the iterations against NumPy's: J J' + reg, its
+    Cholesky solve, J x and J' y, for component-major arrays (rows last)."""
+    from scp.solve.gauss_newton import _gram, _matvec, _rmatvec, _spd_solve
+
+    rng = np.random.default_rng(seed)
+    J = rng.normal(size=(m, n, rows))
+    x, y = rng.normal(size=(n, rows)), rng.normal(size=(m, rows))
+    A = _gram(J, 1e-3)
+    Jr = J.transpose(2, 0, 1)
+    ref = Jr @ Jr.transpose(0, 2, 1)
+    ref += (1e-3 * np.trace(ref, axis1=1, axis2=2) / m + 1e-300)[:, None, None] * np.eye(m)
+    np.testing.assert_allclose(A.transpose(2, 0, 1), ref, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(_spd_solve(A, y).T, np.linalg.solve(ref, y.T[:, :, None])[..., 0],
+                               rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(_matvec(J, x).T, (Jr @ x.T[:, :, None])[..., 0], atol=1e-12)
+    np.testing.assert_allclose(_rmatvec(J, y).T, (y.T[:, None, :] @ Jr)[:, 0], atol=1e-12)
+
+
 @settings(max_examples=25, deadline=None)
 @given(t=st.lists(st.floats(-1e300, 1e300, allow_nan=False), min_size=3, max_size=3),
        cut=st.lists(st.floats(0, 500), min_size=6, max_size=6),

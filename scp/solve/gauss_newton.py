@@ -19,7 +19,8 @@ How starts are chosen (the warm-start table)
     the target, and the entries of least ||p|| among those whose image is within a small
     and a larger radius of the nearest distance (the radii are multiples of the table's
     own spacing in output space), and the nearest image in each of two interleaved halves
-    of the table. Building the table takes tens of milliseconds of CPU, about the cost of
+    of the table (stored part by part, each part sorted by norm, so one pass over the
+    table finds them all). Building the table takes tens of milliseconds of CPU, about the cost of
     the one-target solve itself (benchmarks/solve_basis.py measures it beside loading it
     from a cache file), so it is built on load and never cached: no stale cache files
     beside models.
@@ -31,13 +32,16 @@ Where it is local
     {p in box : h(p) = h(p_1)} by Newton steps on the linearised constraint, each the
     exact least-norm solution of J q = J p + (y - h(p)) over the box (a small active set
     with multiplier tests), safeguarded by an exact-penalty merit and a trust region.
-    Both are local: the answer is the best of the starts, so "least norm" and "closest"
-    hold among the basins the table's starts lead into; benchmarks/solve_basis.py
-    measures, on the project's demo quadratic and LHS cubic models, how often BasisLSQ or
-    scipy multistart find a smaller residual or norm. Extra starts (the nearest image in
-    each of 8 parts of the table) are added for targets the first starts do not reach, and
-    one round of "drops" (an input just above its dead zone tried at p_min) for least norm
-    across dead zones.
+    Every start runs stage 1 to a loose stopping test first; only the rows near their
+    target's best residual go on to the tight one. Inside both stages the arrays are
+    component-major (components first, rows last and contiguous) and hold only the rows
+    still iterating. Both are local: the answer is the best of the starts, so "least
+    norm" and "closest" hold among the basins the table's starts lead into;
+    benchmarks/solve_basis.py measures, on the project's demo quadratic and LHS cubic
+    models, how often BasisLSQ or scipy multistart find a smaller residual or norm.
+    Extra starts (the nearest image in each of 8 parts of the table) are added for
+    targets the first starts do not reach, and one round of "drops" (an input just above
+    its dead zone tried at p_min) for least norm across dead zones.
 
 The answer of a target: the smallest stage-1 squared residual r_1^2 over its starts
 defines the minimisers (squared residual within r_1^2 (1 + 1e-9) plus (1e-3 reach_tol)^2,
@@ -48,8 +52,9 @@ others at p_min) while none reaches the minimal residual; ties by norm.
 
 Deterministic: each row's iterations depend only on its own target and start (stopping
 tests are per row, never batch-wide), the starts are fixed, and every operation is row by
-row (einsum and elementwise NumPy, no BLAS kernel whose rounding depends on the batch
-size), so a target gets bit-identical pressures alone or in any batch when the model's
+row (elementwise NumPy, the small sums over components added in a fixed order by
+:func:`_sum0`, no BLAS kernel or SIMD reduction whose rounding depends on the batch size
+or layout), so a target gets bit-identical pressures alone or in any batch when the model's
 predict and jacobian are row by row too (scp's are). Pressures never leave the bounds
 (every step is clipped). Every answer carries the certificate of
 :class:`~scp.solve.boxlsq.Solutions`, with the gradient 2 J(p)' W (h(p) - x*).
