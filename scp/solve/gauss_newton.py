@@ -78,7 +78,9 @@ N_EXTRA = 8                          # finer parts, for targets not reached from
 STAGE2_STARTS = 3                    # stage-1 minimisers (least norm first) stage 2 starts from
 RTOL = 1e-14                         # stage 1 converged: a step gains under this share
 SCREEN_RTOL = 1e-8                   # ... the looser test every start is first run to
+SCREEN_MARGIN = 1e-6                 # ... and how near its best a row goes on to the tight one
 LN_STEP = 1e-8                       # stage 2 settled: a step under this share of the box
+REJECT_STEP = 1e-9                   # a rejected step under this share of the box: converged
 NN_CHUNK = 64                        # targets per nearest-neighbour block (in cache)
 
 
@@ -378,7 +380,7 @@ class GaussNewtonLSQ:
         # every start ran to the looser test; those near their target's best go on to the
         # tight one (a start far above it is no minimiser: not worth the iterations)
         near = np.flatnonzero((f1 > self.reach_tol ** 2)
-                              & (f1 <= f_best[row_t] * (1.0 + 1e-6) + 1e-24))
+                              & (f1 <= f_best[row_t] * (1.0 + SCREEN_MARGIN) + 1e-24))
         if near.size:
             fx = np.broadcast_to(self.fixed, (near.size, self.n))
             Pr, f1[near], itr = self._lm(tw[row_t[near]], P1[near], fx)
@@ -538,7 +540,8 @@ class GaussNewtonLSQ:
             evals[ids] += 1
             acc = fq < f
             moved = (np.abs(q - p) / span).max(axis=0)
-            done = (fq <= tiny) | (acc & ((f - fq <= rtol * f) | (moved <= 1e-13)))
+            done = (fq <= tiny) | (acc & ((f - fq <= rtol * f) | (moved <= 1e-13))) | (
+                ~acc & (moved <= REJECT_STEP))  # more damping: a still smaller step
             lam = np.where(acc, np.maximum(lam * 0.2, 1e-12), lam * 10.0)
             keep = ~(done | (lam > 1e8))
             if acc.any():
