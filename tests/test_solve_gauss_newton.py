@@ -216,7 +216,9 @@ def test_property_component_major_kernels_match_numpy(seed, m, n, rows):
     Jr = J.transpose(2, 0, 1)
     ref = Jr @ Jr.transpose(0, 2, 1)
     ref += (1e-3 * np.trace(ref, axis1=1, axis2=2) / m + 1e-300)[:, None, None] * np.eye(m)
-    np.testing.assert_allclose(A.transpose(2, 0, 1), ref, rtol=1e-12, atol=1e-12)
+    low = np.tril(np.ones((m, m), dtype=bool))  # what the solve reads
+    np.testing.assert_allclose(A.transpose(2, 0, 1)[:, low], ref[:, low], rtol=1e-12,
+                               atol=1e-12)
     np.testing.assert_allclose(_spd_solve(A, y).T, np.linalg.solve(ref, y.T[:, :, None])[..., 0],
                                rtol=1e-7, atol=1e-9)
     np.testing.assert_allclose(_matvec(J, x).T, (Jr @ x.T[:, :, None])[..., 0], atol=1e-12)

@@ -154,9 +154,13 @@ def _spd_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _gram(J: np.ndarray, reg: np.ndarray | float) -> np.ndarray:
-    """J J' + reg * (mean diagonal + tiny) I for component-major J (m, n, R): (m, m, R)."""
+    """The lower triangle (what :func:`_spd_solve` reads) of J J' + reg * (mean diagonal +
+    tiny) I for component-major J (m, n, R): (m, m, R), the upper triangle unset."""
     m = J.shape[0]
-    A = _sum0(np.moveaxis(J[:, None, :, :] * J[None, :, :, :], 2, 0))
+    A = np.empty((m, m) + J.shape[2:])
+    for i in range(m):
+        for j in range(i + 1):
+            A[i, j] = _sum0(J[i] * J[j])
     tr = _sum0(A[np.arange(m), np.arange(m)]) / m
     A[np.arange(m), np.arange(m)] += reg * tr + 1e-300
     return A
