@@ -445,7 +445,7 @@ class GaussNewtonLSQ:
         row_t = np.repeat(targets, idx.shape[1])[keep]
         P0 = self.table_p[idx.reshape(-1)[keep]]
         fixed = np.broadcast_to(self.fixed, P0.shape)
-        P1, f1, it1 = self._lm(tw[row_t], P0, fixed, rtol=SCREEN_RTOL)
+        P1, f1, it1 = self._lm(tw[row_t], P0, fixed, rtol=SCREEN_RTOL, reached=1e-2)
         return row_t, self._off(P1, fixed), f1, it1
 
     def _stage2(self, tw: np.ndarray, row_t: np.ndarray, P1: np.ndarray, fixed: np.ndarray,
@@ -499,11 +499,13 @@ class GaussNewtonLSQ:
 
     # ---------------------------------------------------------------- stage 1
     def _lm(self, tw: np.ndarray, P: np.ndarray, fixed: np.ndarray, max_iter: int = 60,
-            lam0: float = 1e-3, rtol: float = RTOL
+            lam0: float = 1e-3, rtol: float = RTOL, reached: float = 1e-6
             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Projected Levenberg-Marquardt on ||W^(1/2)(h(p) - x*)||^2 for rows (R, .):
         points, squared residuals, model evaluations used; a row stops when a step lowers
-        the squared residual by no more than ``rtol`` of it. Inside, every array is
+        the squared residual by no more than ``rtol`` of it, or under ``reached`` times
+        (1e-3 reach_tol)^2 (stage 1 stops a reached row at a residual of 1e-4 reach_tol:
+        stage 2 and its polish take it to rounding level). Inside, every array is
         component-major (components first, the rows last and contiguous) and holds only
         the rows still iterating."""
         R = P.shape[0]
@@ -519,7 +521,7 @@ class GaussNewtonLSQ:
         f = _sum0(r * r)
         J = self._jw(p)
         lam = np.full(R, lam0)
-        tiny = (1e-3 * self.reach_tol) ** 2 * 1e-6
+        tiny = (1e-3 * self.reach_tol) ** 2 * reached  # reached: stop
         gap = 1e-12 * span  # a hair inside a bound counts as on it (a step off it)
         keep = f > 0
         for it in range(max_iter + 1):
