@@ -111,7 +111,7 @@ def test_model_kind_and_basis_errors(tmp_path):
         model_from_doc(dict(base, kind="affine"), "m.yaml")
     with pytest.raises(InputError, match=r"field 'gain' has shape \[3, 3\], expected \[3, 9\]"):
         model_from_doc(dict(base, gain=[[0.0] * 3] * 3), "m.yaml")
-    with pytest.raises(InputError, match="reads 'affine', 'basis' and 'gp' models"):
+    with pytest.raises(InputError, match="reads 'affine', 'basis', 'pcc' and 'gp' models"):
         model_from_doc(dict(base, kind="neural"), "m.yaml")
 
 

@@ -68,7 +68,7 @@ def _smooth(P: np.ndarray) -> np.ndarray:
 
 
 def test_the_kinds_are_registered_and_built_ins_load_no_plugin(plugins):
-    assert models.kinds() == ["affine", "basis", "gp", "poly2"]
+    assert models.kinds() == ["affine", "basis", "pcc", "gp", "poly2"]
     from scp.rig.config import rig_kinds
 
     assert rig_kinds() == ["sim", "udp", "bench"]

@@ -95,9 +95,7 @@ def command(rig: str, listen: str, send_to: str | None, session: str | None, spe
         try:
             # plain echo (not rich): scripts wait for this exact line to learn the port
             click.echo(_banner(cfg.name, server.address, dest, session, speed_v), err=True)
-            try:
-                server.serve_forever()
-            except (KeyboardInterrupt, Terminated):
+            if _serve_until_signalled(server):
                 console.info("scp serve: stopped; the rig was vented")
         finally:
             server.close()
@@ -109,6 +107,31 @@ def command(rig: str, listen: str, send_to: str | None, session: str | None, spe
         console.emit_json(summary)
     if server.error is not None:  # pragma: no cover - serve_forever raises directly
         raise RigFault(f"scp serve: {server.error}")
+
+
+def _serve_until_signalled(server: Any) -> bool:
+    """Serve until the rig time runs out or SIGINT/SIGTERM; True when stopped by a signal.
+
+    The signal only asks the loop to stop (it is not raised inside it, where it could fall
+    between reading a datagram and handling it): the loop then handles every command that
+    arrived before the stop, as a gateway must, and vents."""
+    import signal
+
+    stopped: list[int] = []
+
+    def request_stop(signum: int, frame: Any) -> None:
+        stopped.append(signum)
+        server.request_stop()
+
+    previous = {s: signal.signal(s, request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        server.serve_forever()
+    except (KeyboardInterrupt, Terminated):
+        stopped.append(0)
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    return bool(stopped)
 
 
 def _endpoints(listen: str, send_to: str | None

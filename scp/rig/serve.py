@@ -208,6 +208,10 @@ class RigServer:
         except BaseException as exc:  # surfaced to the test / CLI through .error
             self.error = exc
 
+    def request_stop(self) -> None:
+        """Ask the loop to stop (from a signal handler: no join)."""
+        self._stop.set()
+
     def stop(self) -> None:
         self._stop.set()
         if self._thread is not None and self._thread is not threading.current_thread():
