@@ -38,12 +38,13 @@ def test_arc_transform_is_webster_and_jones_rz_ry_rz(theta, phi, L):
     u = np.array([[theta * np.cos(phi), theta * np.sin(phi)]])
     R, p = arc_transform(u, np.array([L]))
     R_ref = _rz(phi) @ _ry(theta) @ _rz(-phi)
-    if theta > 1e-6:
+    if theta > 1e-3:
         k = theta / L
         p_ref = np.array([(1 - np.cos(theta)) / k * np.cos(phi),
                           (1 - np.cos(theta)) / k * np.sin(phi), np.sin(theta) / k])
-    else:
-        p_ref = np.array([0, 0, L])
+    else:   # (1 - cos t) / t = t/2 - t^3/24 ..., sin t / t = 1 - t^2/6 ...: no cancellation
+        side = L * (theta / 2 - theta**3 / 24)
+        p_ref = np.array([side * np.cos(phi), side * np.sin(phi), L * (1 - theta**2 / 6)])
     np.testing.assert_allclose(R[0], R_ref, atol=1e-12)
     np.testing.assert_allclose(p[0], p_ref, atol=1e-9 * L)
 

@@ -50,10 +50,10 @@ if TYPE_CHECKING:
     from scp.uncertainty import DataRegion
 
 #: starts of the fit: (total length as a multiple of the data's estimate, turn of the
-#: actuators' initial directions, rad: segment s turned by (s + 1) times it)
-STARTS = tuple((k, t) for k in (0.5, 1.0) for t in (0.0, 2.1, 4.2))
-#: function evaluations per start when screening several, and for the few kept
-SCREEN_NFEV = 30
+#: actuators' initial directions, rad)
+STARTS = ((1.0, 0.0), (1.0, np.pi / 3), (0.7, 0.0), (0.5, 0.0))
+#: function evaluations per start when screening several, and how many are then run on
+SCREEN_NFEV = 60
 KEEP = 2
 MAX_NFEV = 200
 #: the actuators' slack smoothing width as a share of the arm's estimated length
@@ -323,7 +323,7 @@ def structure_for(segments: tuple[tuple[int, ...], ...], lo: np.ndarray, hi: np.
 def fit(U: np.ndarray, Y: np.ndarray, segments: tuple[tuple[int, ...], ...],
         lo: np.ndarray, hi: np.ndarray, *, starts: tuple[tuple[float, float], ...] = STARTS,
         max_nfev: int = MAX_NFEV, prior: float = 1.0, geometry: Any = None,
-        keep: int = KEEP) -> Fit:
+        keep: int = KEEP, screen_nfev: int = SCREEN_NFEV) -> Fit:
     """Fit the arm to inputs U (N, n) and tip positions Y (N, 3): the best of ``starts``
     by the penalised cost: each screened for a few evaluations, the ``keep`` best run to
     convergence. ``geometry`` (rest, axis, length) fixes the data's estimates (a
@@ -368,7 +368,7 @@ def fit(U: np.ndarray, Y: np.ndarray, segments: tuple[tuple[int, ...], ...],
         for start in starts:
             theta0 = np.clip(act.initial_theta(layout, rest, length * start[0], base_R,
                                                start[1]), lb + pad, ub - pad)
-            sol = solve(theta0, SCREEN_NFEV if len(starts) > keep else max_nfev)
+            sol = solve(theta0, screen_nfev if len(starts) > keep else max_nfev)
             tried.append((sol.cost, start, sol))
         tried.sort(key=lambda t: t[0])
         best, best_start = None, None
@@ -452,14 +452,16 @@ class PCCKind:
         for test in ctx.folds:
             train = np.ones(len(P), dtype=bool)
             train[test] = False
-            f = fit(P[train], Y[train], seg, ctx.lo, ctx.hi, keep=1, geometry=geometry)
+            f = fit(P[train], Y[train], seg, ctx.lo, ctx.hi, keep=1, screen_nfev=30,
+                    geometry=geometry)
             cv[test] = f.predict(P[test])
             cv_std_par[test] = 0.0
         row = {"segments": [[ctx.data.inputs[j].name for j in s] for s in seg],
                "parameters": int(full.theta.size)}
 
         def refit(train: Any):
-            f = fit(P[train], Y[train], seg, ctx.lo, ctx.hi, keep=1, geometry=geometry)
+            f = fit(P[train], Y[train], seg, ctx.lo, ctx.hi, keep=1, screen_nfev=30,
+                    geometry=geometry)
             return lambda rows: f.predict(P[rows])
 
         c = Candidate(self.name, cv, None, row, full, refit)

@@ -296,7 +296,7 @@ def initial_theta(layout: SpringLayout, rest: np.ndarray, length: float, base_R:
     d = length / 30.0
     for s, own in enumerate(st.segments):
         A = np.zeros((len(own), len(_PER_ACTUATOR)))
-        ang = turn * (s + 1) + 2 * np.pi * np.arange(len(own)) / len(own) + 0.7 * s
+        ang = turn + 2 * np.pi * np.arange(len(own)) / len(own) + 0.7 * s
         A[:, 0], A[:, 1] = -d * np.cos(ang), -d * np.sin(ang)
         A[:, 2] = np.log(0.05 / d**2)
         A[:, 3] = np.log(2.0 / d**2)
