@@ -1,10 +1,11 @@
 """The pcc kind against the other kinds, by configurations: a learning curve on the simulator.
 
-    python benchmarks/pcc.py DATASET CALIBRATION [--sizes 50,100,200,1024]
+    python benchmarks/pcc.py [DATASET CALIBRATION] [--sizes 50,100,200,1024]
                              [--kinds pcc,gp,basis] [--segments 'p1,p2,p3;p4,p5,p6']
 
 DATASET is a sweep of the simulated rig (e.g. ``make sweep PLAN=configs/sweeps/lhs.yaml``),
-CALIBRATION its calibration. For each size N the first N configurations are identified with
+CALIBRATION its calibration (default: out/lhs/, which `make sweep OUT=out/lhs
+PLAN=configs/sweeps/lhs.yaml` makes). For each size N the first N configurations are identified with
 each kind through ``scp.identify`` (the same code ``scp identify --kind K`` runs), and the
 model is compared with the simulator's noise-free equilibrium (zeroed by the calibration, as
 ``scp validate``'s "truth" is) at 2,000 uniform random pressure vectors over the input box:
@@ -38,13 +39,17 @@ def truth_error(model, rig, zero: np.ndarray, lo, hi, n: int = 2000) -> np.ndarr
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("dataset")
-    ap.add_argument("calibration")
+    ap.add_argument("dataset", nargs="?", default=str(ROOT / "out/lhs/dataset.parquet"))
+    ap.add_argument("calibration", nargs="?", default=str(ROOT / "out/lhs/calibration.yaml"))
     ap.add_argument("--rig", default=str(ROOT / "configs/rigs/sim.yaml"))
     ap.add_argument("--sizes", default="50,100,200,1024")
     ap.add_argument("--kinds", default="pcc,gp,basis")
     ap.add_argument("--segments", default="p1,p2,p3;p4,p5,p6")
     args = ap.parse_args()
+    if not Path(args.dataset).exists() or not Path(args.calibration).exists():
+        print(f"benchmarks/pcc.py: no sweep at {args.dataset}; make one with "
+              "`make sweep OUT=out/lhs PLAN=configs/sweeps/lhs.yaml` (about 3 min of CPU)")
+        return
     from scp.calibration import load_calibration
     from scp.rig.config import load_rig_config
     from scp.rig.sim import SimRig
