@@ -192,7 +192,10 @@ def identify_figure(model: Any, P: np.ndarray, Y: np.ndarray, predictions: np.nd
     ins = model.inputs
     steps = step_examples or {}
     has_tf = any(ch.name in steps for ch in outs)
-    ncols = 1 + len(ins) + (1 if has_tf else 0)
+    # a model that knows its arm's shape (the pcc kind) draws it: one projection a row
+    shape = getattr(model, "backbone", None)
+    has_shape = callable(shape) and len(outs) == 3
+    ncols = 1 + len(ins) + (1 if has_tf else 0) + (1 if has_shape else 0)
     metrics = model.extra.get("metrics", {}) if hasattr(model, "extra") else {}
     kind = model_label(model)
     pe = (model.extra.get("position_error") or {}) if hasattr(model, "extra") else {}
@@ -242,8 +245,10 @@ def identify_figure(model: Any, P: np.ndarray, Y: np.ndarray, predictions: np.nd
             iu = f" [{inp.unit}]" if inp.unit else ""
             style_axes(ax, f"{ch.name} residual vs {inp.name}", f"{inp.name}{iu}",
                        f"measured - predicted{unit}" if j == 0 else "", legend=False)
+        if has_shape:
+            _backbone_panel(axes[i, ncols - 1], shape, P, Y, outs, i)
         if has_tf:
-            ax = axes[i, -1]
+            ax = axes[i, 1 + len(ins)]
             if ch.name in steps:
                 t, meas, sim, label = steps[ch.name]
                 ax.plot(t, meas, color=COLORS["measured"], lw=1, label="measured")
@@ -253,6 +258,26 @@ def identify_figure(model: Any, P: np.ndarray, Y: np.ndarray, predictions: np.nd
             else:
                 ax.set_visible(False)
     return fig
+
+
+def _backbone_panel(ax: Any, shape: Any, P: np.ndarray, Y: np.ndarray, outs: Any,
+                    row: int, n: int = 6) -> None:
+    """The fitted arm's backbone at ``n`` of the measured configurations (the most and least
+    bent first), projected on plane ``row`` (x-z, y-z, x-y), with those measured tips."""
+    a, b = ((0, 2), (1, 2), (0, 1))[row]
+    spread = np.linalg.norm(Y - np.median(Y, axis=0), axis=1)
+    order = np.argsort(spread)
+    pick = np.unique(order[np.linspace(0, len(order) - 1, n).astype(int)])
+    lines = shape(P[pick])
+    for k, idx in enumerate(pick):
+        ax.plot(lines[k, :, a], lines[k, :, b], color=COLORS["model"], lw=1.2,
+                label="fitted backbone" if k == 0 else None)
+        ax.scatter(Y[idx, a], Y[idx, b], s=14, color=COLORS["measured"], zorder=3,
+                   label="measured tip" if k == 0 else None)
+    ax.set_aspect("equal", adjustable="datalim")
+    unit = f" [{outs[a].unit}]" if outs[a].unit else ""
+    style_axes(ax, f"fitted arm, {outs[a].name}-{outs[b].name}", f"{outs[a].name}{unit}",
+               f"{outs[b].name}{unit}", legend=row == 0, legend_loc="best")
 
 
 # ---------------------------------------------------------------- reach report

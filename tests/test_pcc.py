@@ -163,7 +163,8 @@ def tendon_pcc(tmp_path_factory):
     model identified from it through the CLI."""
     d = tmp_path_factory.mktemp("tendon")
     ds = _tendon_files(d, segments=True)
-    out = run_cli("identify", ds, "--kind", "pcc", "-o", d / "pcc.yaml", check=0)
+    out = run_cli("identify", ds, "--kind", "pcc", "-o", d / "pcc.yaml", "--report",
+                  d / "fit.png", check=0)
     return d, ds, d / "pcc.yaml", out
 
 
@@ -185,6 +186,21 @@ def test_identify_pcc_reads_the_rigs_segments_and_solve_inverts_it(tendon_pcc):
     assert np.all(np.isfinite(model.predict_std(sol.pressures)))
     text = run_cli("describe", model_path, check=0)
     assert "pcc" in text.stdout + text.stderr and "rest length" in text.stdout + text.stderr
+
+
+def test_the_backbone_ends_at_the_predicted_tip_and_the_report_draws_it(tendon_pcc):
+    d, _, model_path, _ = tendon_pcc
+    model = scp.load_model(model_path)
+    P = np.random.default_rng(2).uniform(-100, 100, (7, 6))
+    pts = model.backbone(P, per_segment=5)
+    assert pts.shape == (7, 3 * 5 + 2, 3)
+    np.testing.assert_allclose(pts[:, -1], model.predict(P), atol=1e-9)
+    # consecutive points of one arc are never farther apart than its length / 5
+    rest = [g["rest_length"] for g in model.parameters()["segments"]]
+    steps = np.linalg.norm(np.diff(pts[:, 1:-1], axis=1), axis=2)
+    assert np.all(steps < 2 * max(rest) / 5)
+    png = (d / "fit.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
 
 
 def test_pcc_model_file_round_trips(tendon_pcc, tmp_path):

@@ -165,6 +165,31 @@ class PCCModel(ModelBase):
         out = np.hypot(self.residual_std * self.std_scale, par)
         return out[0] if p.ndim == 1 else out
 
+    def backbone(self, pressures: np.ndarray, per_segment: int = 12) -> np.ndarray:
+        """Points along the fitted arm at each configuration, (N, S * per_segment + 2, 3):
+        the base, then per segment the ends of ``per_segment`` equal sub-arcs (a fraction f
+        of an arc is the arc of bend f u and length f L), then the tip (the chain's end plus
+        the tip offset, which is :meth:`predict`). For the identify report's picture."""
+        from scp.models.pcc_kinematics import arc_transform
+
+        P = np.atleast_2d(np.asarray(pressures, dtype=float))
+        prm = self.arm.unpack(self.theta)
+        q = act.configurations(self.arm, self.theta, P)
+        N, S = q.shape[0], q.shape[1]
+        Rb0, _ = arc_transform(np.asarray(prm["base_u"], dtype=float)[None], np.zeros(1))
+        R = np.broadcast_to(self.base_R @ Rb0[0], (N, 3, 3)).copy()
+        o = np.broadcast_to(prm["base_t"], (N, 3)).copy()
+        pts = [o.copy()]
+        for s in range(S):
+            for f in np.linspace(1.0 / per_segment, 1.0, per_segment):
+                _, p = arc_transform(f * q[:, s, :2], f * q[:, s, 2])
+                pts.append(o + np.einsum("nij,nj->ni", R, p))
+            Rs, p = arc_transform(q[:, s, :2], q[:, s, 2])
+            o = o + np.einsum("nij,nj->ni", R, p)
+            R = np.einsum("nij,njk->nik", R, Rs)
+        pts.append(o + np.einsum("nij,j->ni", R, prm["tip"]))
+        return np.stack(pts, axis=1)
+
     # ------------------------------------------------------------ describe
     def parameters(self) -> dict[str, Any]:
         """The fitted arm in words: per segment its inputs, rest length and thresholds;
