@@ -28,7 +28,7 @@ from scp.rig.config import load_rig_config, open_rig
 from scp.rig.guard import GuardedRig
 from scp.rig.sim import SimRig
 from scp.rig.udp import UdpRig
-from tests.conftest import run_cli
+from tests.conftest import interruptible, run_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = ROOT / "configs" / "rigs" / "sim.yaml"
@@ -379,7 +379,17 @@ def _start_reach(d, out, *args):
            "--seed", SEED, "-o", out, "--no-plot", *args]
     return subprocess.Popen([sys.executable, "-m", "scp.cli", *map(str, cmd)],
                             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            text=True)
+                            text=True, preexec_fn=interruptible)
+
+
+def _rest_of_stderr(proc) -> str:
+    """The child's remaining stderr once it has exited; a child that never exits (a signal
+    it does not act on) is killed and the test fails, instead of hanging the suite."""
+    try:
+        return proc.communicate(timeout=600)[1]
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise AssertionError("the child did not exit after the signal") from None
 
 
 def _wait_for_line(proc, needle):
@@ -409,8 +419,8 @@ def test_a_signal_during_reach_vents_and_keeps_every_finished_target(setup, tmp_
     proc = _start_reach(d, out, "--random", 20)
     _wait_for_line(proc, "(1 of 20)")
     proc.send_signal(sig)
-    err = proc.stderr.read()
-    assert proc.wait() == status, err
+    err = _rest_of_stderr(proc)
+    assert proc.returncode == status, err
     assert says in err
     m = re.search(r"stopped after (\d+) of 20 targets; the rig was vented; the finished "
                   r"targets are in (\S+),", err)
@@ -436,8 +446,8 @@ def test_hold_ends_on_its_documented_signal_with_exit_0(setup, tmp_path, sig, wh
                         "--max-iter", 2)
     _wait_for_line(proc, "Ctrl-C vents and exits")
     proc.send_signal(sig)
-    err = proc.stderr.read()
-    assert proc.wait() == 0, err
+    err = _rest_of_stderr(proc)
+    assert proc.returncode == 0, err
     assert f"on {why}: the rig was vented" in err
     assert "interrupted" not in err and "scp: error" not in err
     assert out.exists() and out.with_suffix(".yaml").exists()
