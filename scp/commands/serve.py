@@ -123,7 +123,8 @@ def _serve_until_signalled(server: Any) -> bool:
         stopped.append(signum)
         server.request_stop()
 
-    previous = {s: signal.signal(s, request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    previous = {s: signal.signal(s, request_stop) for s in (signal.SIGINT, signal.SIGTERM)
+                if signal.getsignal(s) is not signal.SIG_IGN}   # `scp serve &` keeps ignoring
     try:
         server.serve_forever()
     except (KeyboardInterrupt, Terminated):
