@@ -23,6 +23,7 @@ from scp.errors import ScpError, ScpWarning
 #: command name -> (module, one-line help shown by ``scp --help``)
 COMMANDS: dict[str, tuple[str, str]] = {
     "calibrate": ("scp.commands.calibrate", "Record the zero reference of a vented rig."),
+    "plan": ("scp.commands.plan", "Write a sweep plan: space-filling, uncertain, or for targets."),
     "sweep": ("scp.commands.sweep", "Acquire quasi-static equilibria over a pressure plan."),
     "identify": ("scp.commands.identify", "Fit the pressure-to-position model to a dataset."),
     "solve": ("scp.commands.solve", "Solve for the pressures that put the tip at targets."),
@@ -72,8 +73,14 @@ def _guard_outputs(cmd: click.Command, outputs: dict[str, str | None]) -> click.
 
     def guarded(**kwargs: object) -> object:
         force = artefacts._POLICY["force"]
-        inputs = {n.removesuffix("_path").replace("_", " "): kwargs[n] for n in files
-                  if n not in outputs and isinstance(kwargs.get(n), (str, os.PathLike))}
+        inputs = {}
+        for n in files:   # a repeatable or variadic file parameter: every one of its files
+            values = kwargs.get(n)
+            values = values if isinstance(values, tuple) else (values,)
+            for k, v in enumerate(values):
+                if n not in outputs and isinstance(v, (str, os.PathLike)):
+                    role = n.removesuffix("_path").replace("_", " ")
+                    inputs[role if k == 0 else f"{role} {k + 1}"] = v
         artefacts.reset_write_policy(inputs, force)
         outs = {n: kwargs[n] for n in outputs if isinstance(kwargs.get(n), (str, os.PathLike))}
         params = {p.name: p for p in cmd.params}

@@ -16,6 +16,9 @@ A plan is user-written YAML (configs/sweeps/*.yaml)::
         fraction: false          # true: the regular 1/L fraction of an L-level grid (below)
       - kind: list               # explicit pressure vectors, one value per actuator
         configs: [[0, 0, 0, 100, 100, 100]]
+        inputs: [p1, p2, p3, p4, p5, p6]   # optional: the actuators in order (checked)
+        reasons: ["why it is there"]       # optional: one line per configuration (scp plan
+                                           # writes them; the sweep only checks them)
       - kind: lhs                # Latin hypercube within the limits (scipy.stats.qmc, seeded)
         n: 300
         seed: 1                  # optional: defaults to the plan seed
@@ -197,6 +200,7 @@ def _design_configs(d: dict[str, Any], actuators: list[str], p_min: np.ndarray,
         rows = d.get("configs")
         if not isinstance(rows, list) or not rows:
             raise InputError(f"{path}: field '{where}.configs' must be a non-empty list")
+        _check_list_extras(d, len(rows), actuators, path, where)
         out = np.empty((len(rows), n))
         for r, row in enumerate(rows):
             if not isinstance(row, list) or len(row) != n:
@@ -231,6 +235,25 @@ def _design_configs(d: dict[str, Any], actuators: list[str], p_min: np.ndarray,
             out = np.clip(np.round(out / step) * step, lo, hi)
         return out
     raise InputError(f"{path}: field '{where}.kind' is {kind!r}; expected factorial, list or lhs")
+
+
+def _check_list_extras(d: dict[str, Any], n_rows: int, actuators: list[str], path: Path,
+                       where: str) -> None:
+    """A list design's optional ``inputs`` (the actuators its columns are, in the rig's
+    order) and ``reasons`` (one line of text per configuration, as ``scp plan`` writes)."""
+    names = d.get("inputs")
+    if names is not None and names != list(actuators):
+        raise InputError(f"{path}: field '{where}.inputs' is {names!r}; the rig's actuators "
+                         f"are {list(actuators)} (in this order)")
+    reasons = d.get("reasons")
+    if reasons is None:
+        return
+    if not isinstance(reasons, list) or len(reasons) != n_rows:
+        raise InputError(f"{path}: field '{where}.reasons' must be a list of {n_rows} lines, "
+                         f"one per configuration")
+    for r, text in enumerate(reasons):
+        if not isinstance(text, str):
+            raise InputError(f"{path}: field '{where}.reasons[{r}]' must be text")
 
 
 def _factorial_levels(d: dict[str, Any], actuators: list[str], p_min: np.ndarray, path: Path,
