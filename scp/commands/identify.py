@@ -193,8 +193,10 @@ def _kind_options(f: Any) -> Any:
     "scp identify out/dataset.parquet -o out/model.yaml --report out/fit.png",
     "scp identify out/dataset.parquet --basis auto --transients out/transients.parquet \\",
     "    -o out/model.yaml",
-    "scp identify datasets/asl-trunk/dataset.parquet -o asl.yaml --json | jq .metrics"))
-@click.argument("dataset", type=click.Path(dir_okay=False, path_type=str))
+    "scp identify datasets/asl-trunk/dataset.parquet -o asl.yaml --json | jq .metrics",
+    "scp identify out/d0.parquet out/d1.parquet out/validation.parquet -o out/model.yaml"))
+@click.argument("datasets", nargs=-1, required=True,
+                type=click.Path(dir_okay=False, path_type=str))
 @click.option("-o", "--output", required=True, type=output_path(".yaml", ".yml", what="a model"),
               help="Model to write (scp.model/1 YAML).")
 @click.option("--outputs", "outputs", default=None, metavar="x,y,z",
@@ -222,11 +224,15 @@ def _kind_options(f: Any) -> Any:
               help="Draw the fit: predicted vs measured per output (with CV error), "
                    "residuals against each input, held-out step responses (--transients).")
 @click.option("--json", "as_json", is_flag=True, help="Print the fit as JSON on stdout.")
-def command(dataset: str, output: str, outputs: str | None, folds: int, seed: int,
+def command(datasets: tuple[str, ...], output: str, outputs: str | None, folds: int, seed: int,
             kind: str | None, transients: str | None, max_transients: int | None,
             report: str | None, as_json: bool, **kind_options: Any) -> None:
-    """Fit the quasi-static model (Eq. 5, or a kind of --kind) to DATASET and write it to
-    --output."""
+    """Fit the quasi-static model (Eq. 5, or a kind of --kind) to DATASETS and write it to
+    --output.
+
+    Several files make one dataset: the first a dataset (scp sweep, import-csv), then more
+    datasets, validation tables (scp validate) or reach tables (scp reach) of the same rig
+    and calibration; their settled equilibria are fitted together."""
     from rich.markup import escape
 
     from scp import console
@@ -240,11 +246,14 @@ def command(dataset: str, output: str, outputs: str | None, folds: int, seed: in
             collect_warnings() as notes, \
             console.progress_callback("transfer functions",
                                       False if as_json else None) as progress:
-        fitted = identify(dataset, outputs=_parse_outputs(outputs), folds=folds, seed=seed,
+        fitted = identify(datasets[0] if len(datasets) == 1 else list(datasets),
+                          outputs=_parse_outputs(outputs), folds=folds, seed=seed,
                           transients=transients, max_transients=max_transients,
                           progress=progress, kind=kind, options=given)
     data, fit, model = fitted.data, fitted.fit, fitted.model
-    made_from: dict[str, Any] = {"dataset": dataset}
+    made_from: dict[str, Any] = {("dataset" if k == 0 else f"dataset_{k + 1}"): path
+                                 for k, path in enumerate(datasets)}
+    dataset = datasets[0]
     if transients is not None:
         made_from["transients"] = transients
     doc = save_model(output, model, inputs=made_from)

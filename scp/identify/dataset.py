@@ -40,6 +40,9 @@ class IdentificationData:
     Y: np.ndarray                 # (N, m)
     available_outputs: list[Channel] = field(default_factory=list)
     excluded: int = 0             # configurations left out (no kept trial)
+    #: the files it was read from when several (scp/identify/sources.py): per file its
+    #: path, sha256, kind, rows used and rows left out; empty for one dataset
+    sources: list[dict[str, Any]] = field(default_factory=list)
 
     @property
     def n_configurations(self) -> int:
@@ -51,7 +54,8 @@ class IdentificationData:
                                                          outputs, self.excluded)
         return IdentificationData(path=self.path, sha256=self.sha256, frame=self.frame,
                                   meta=self.meta, inputs=inputs, outputs=selected, P=P, Y=Y,
-                                  available_outputs=available, excluded=self.excluded)
+                                  available_outputs=available, excluded=self.excluded,
+                                  sources=self.sources)
 
     def input_ranges(self) -> list[dict[str, Any]]:
         """Per input: the limits declared in the metadata and the range the data covers."""
@@ -150,6 +154,18 @@ def load_dataset(path: str | os.PathLike, outputs: list[str] | None = None
     return dataset_from_frame(frame, meta, path, outputs, sha256_file(path))
 
 
+def unsettled_rows(frame: Any) -> np.ndarray:
+    """Rows of a dataset frame with no kept trial (bool (N,)): scp sweep writes a row for
+    every planned configuration, and one whose trials were all dropped (n_kept = 0,
+    settled = false) has NaN poses; it is left out rather than fitted."""
+    empty = np.zeros(len(frame), dtype=bool)
+    if "n_kept" in frame.columns:
+        empty |= np.asarray(frame["n_kept"].to_numpy() == 0, dtype=bool)
+    if "settled" in frame.columns:
+        empty |= ~frame["settled"].astype("boolean").fillna(False).to_numpy(dtype=bool)
+    return empty
+
+
 def dataset_from_frame(frame: Any, meta: dict[str, Any], path: str | os.PathLike,
                        outputs: list[str] | None = None, sha256: str = ""
                        ) -> IdentificationData:
@@ -157,14 +173,7 @@ def dataset_from_frame(frame: Any, meta: dict[str, Any], path: str | os.PathLike
     :func:`scp.sweep`), checked for identification; ``path`` names it in messages."""
     path = Path(path)
     excluded = 0
-    empty = np.zeros(len(frame), dtype=bool)
-    # scp sweep writes a row for every planned configuration; one whose trials were all
-    # dropped (n_kept = 0, settled = false) has NaN poses, and is left out rather than fitted.
-    if "n_kept" in frame.columns:
-        empty |= np.asarray(frame["n_kept"].to_numpy() == 0, dtype=bool)
-    if "settled" in frame.columns:
-        settled = frame["settled"].astype("boolean").fillna(False)
-        empty |= ~settled.to_numpy(dtype=bool)
+    empty = unsettled_rows(frame)
     if empty.any():
         excluded = int(empty.sum())
         warnings.warn(f"{excluded} of {len(frame)} configurations have no kept trial "

@@ -24,7 +24,8 @@ Sections the model gets besides its core (kept verbatim by :mod:`scp.model`)::
       {unit, fit: {median, mean, rms, p95, max}, cross_validated: {...}}
     data: {dataset: {path, sha256}, n_configurations, excluded_configurations,
            distinct_configurations, inputs: [{name, unit, min, max, data_min, data_max,
-           distinct_values}], rig, tip_sensor}
+           distinct_values}], rig, tip_sensor,
+           sources: [{path, sha256, kind, rows, left_out}]}   # several files (sources.py)
     warnings: [...]
     transfer_functions:           # given transients
       {method, split, transients: {path, sha256},
@@ -101,8 +102,10 @@ def identify(data: IdentificationData | Any | str | os.PathLike, basis: str | No
     """Fit a model of a registered kind (scp/models/) to a dataset; with ``transients``
     also the transfer functions of Eq. 4/6.
 
-    ``data`` is a dataset from :func:`scp.load_dataset`, its path, or a sweep from
-    :func:`scp.sweep` (``outputs`` picks the outputs to model, default x, y, z).
+    ``data`` is a dataset from :func:`scp.load_dataset`, its path, a sweep from
+    :func:`scp.sweep`, or a list of paths: a dataset first, then more datasets, validation
+    or reach tables of the same rig and calibration (scp/identify/sources.py; ``outputs``
+    picks the outputs to model, default x, y, z).
     ``folds``/``seed``: the k-fold cross-validation every kind is scored on.
 
     ``kind``: one of :func:`scp.models.kinds` (``affine`` is Eq. 5, ``basis`` Eq. 5 on a
@@ -146,6 +149,10 @@ def _identify_any(data: Any, given: dict[str, Any], outputs: list[str] | None, f
             data = data.with_outputs(outputs)
     elif hasattr(data, "dataset"):  # a Sweep (scp.sweep's result)
         data = data.dataset(outputs)
+    elif isinstance(data, (list, tuple)):  # several files of one rig (sources.py)
+        from scp.identify.sources import load_sources
+
+        data = load_sources(list(data), outputs)
     else:
         data = load_dataset(data, outputs)
     if transients is not None:   # the pair of one sweep, checked before any fit
@@ -267,6 +274,8 @@ def _data_section(data: Any) -> dict[str, Any]:
     for key in ("rig", "tip_sensor"):
         if data.meta.get(key) is not None:
             out[key] = data.meta[key]
+    if data.sources:   # several files: each with its rows (scp/identify/sources.py)
+        out["sources"] = data.sources
     return out
 
 
