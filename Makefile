@@ -3,6 +3,8 @@
 #   make test   the test suite
 # Variables: OUT (artefact folder), RIG, PLAN, KIND, BASIS, SEED, TARGET, N_TARGETS, N_REACH,
 #   WORKERS (test processes: auto = one per core, 0 = serial).
+#   make adapt  space-filling start, then rounds of plan --from / sweep / identify (scripts/adapt.sh):
+#   ADAPT_OUT, N0, N_ROUND, ROUNDS, CV_MM (stop at this CV median), BUDGET_H (rig hours), REPEATS.
 
 PYTHON ?= python3
 VENV   ?= .venv
@@ -18,8 +20,15 @@ TARGET ?= 120,-30,55
 N_TARGETS ?= 40
 N_REACH ?= 5
 WORKERS ?= auto
+ADAPT_OUT ?= out/adapt
+N0     ?= 100
+N_ROUND ?= 50
+ROUNDS ?= 4
+CV_MM  ?= 2
+BUDGET_H ?= 3
+REPEATS ?= 3
 
-.PHONY: setup demo test test-fast bench lint calibrate sweep identify solve validate reach clean
+.PHONY: setup demo test test-fast bench lint calibrate sweep identify solve validate reach adapt clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -74,6 +83,13 @@ demo: setup
 	$(MAKE) --no-print-directory reach OUT=$(OUT)
 	@echo "open loop, expect the validation table's RMS (random targets on the rig), not identify's cross-validated figure (the plan's own configurations)"
 	@echo "artefacts in $(OUT)/ (fit: $(OUT)/fit.png, validation: $(OUT)/validation.png, closed loop: $(OUT)/reach.png)"
+
+# learn with the fewest rig hours: scp plan --space-filling, then rounds of scp plan --from /
+# scp sweep / scp identify (all datasets) until CV_MM, BUDGET_H or ROUNDS (README)
+adapt: setup
+	SCP=$(SCP) PY=$(BIN)/python OUT=$(ADAPT_OUT) RIG=$(RIG) KIND=$(KIND) SEED=$(SEED) \
+		N0=$(N0) N=$(N_ROUND) ROUNDS=$(ROUNDS) CV_MM=$(CV_MM) BUDGET_H=$(BUDGET_H) \
+		REPEATS=$(REPEATS) bash scripts/adapt.sh
 
 # the suite on one pytest-xdist worker per core (WORKERS=0: in this process, serially); tests
 # sharing a module-scoped fixture stay on one worker (tests/conftest.py)

@@ -44,21 +44,25 @@ def _mode(space_filling: int | None, model: str | None, n: int | None,
 
 
 def _known(datasets: tuple[str, ...], model: Any) -> Any:
-    """The configurations of the datasets (already measured), checked against the model."""
+    """The configurations of the datasets (already measured; settled or not, a tried one is
+    not worth planning again), checked against the model's inputs."""
     import numpy as np
 
+    from scp.artefacts import read_parquet, require_columns
     from scp.errors import InputError
-    from scp.identify.dataset import load_dataset
+    from scp.model import parse_channels
 
     if not datasets:
         return None
     rows = []
     for path in datasets:
-        data = load_dataset(path)
-        names = [c.name for c in data.inputs]
+        frame, meta = read_parquet(path, "dataset")
+        inputs = parse_channels(meta, path, "inputs", True, "metadata field")
+        names = [c.name for c in inputs]
         if names != model.input_names:
             raise InputError(f"{path}: inputs {names} are not the model's {model.input_names}")
-        rows.append(data.P)
+        require_columns(frame, [c.column for c in inputs], path)
+        rows.append(frame[[c.column for c in inputs]].to_numpy(dtype=float))
     return np.vstack(rows)
 
 

@@ -1,0 +1,197 @@
+"""Validated accuracy against rig time for four ways to choose a sweep, on the simulated arm.
+
+    python benchmarks/acquisition.py [--kind auto] [--n0 100] [--n1 100] [--lhs 200]
+                                     [--targets 100] [--repeats 3] [--reference 0] [--seed 1]
+
+One run, in-process, on configs/rigs/sim.yaml (every stage through the scp API, the code the
+commands run): one calibration, then per strategy its sweeps (``scp.sweep``, ``--repeats``
+trials per configuration), ``scp.identify`` (``--kind``) of everything it measured, and
+``scp.validate`` of the model on the same ``--targets`` targets (the simulator's noise-free
+tip at uniform random pressures, zeroed by the calibration: reachable by construction):
+
+- ``lhs``: one Latin hypercube of ``--lhs`` configurations (as configs/sweeps/lhs.yaml);
+- ``grid``: the demo plan's grid (configs/sweeps/demo.yaml: 0/250/500 kPa, the regular 1/3
+  fraction of 3^6, 243 configurations);
+- ``adaptive``: ``--n0`` space-filling (scrambled Sobol, ``scp plan --space-filling``), a
+  model, then ``--n1`` where that model is least sure (``scp plan --from M --dataset D --n``),
+  a model of both datasets (``scp identify d0 d1``);
+- ``task-aware``: ``--n0`` space-filling, then ``--n1`` around the pressures the first model
+  needs for the validation targets themselves (``scp plan --from M --targets T``);
+- ``lhs-<N>`` with ``--reference N``: a larger LHS for the accuracy it buys (the issue's
+  1,024).
+
+Printed per strategy: configurations, rig time (the sweeps' simulated seconds), the 3-D RMS
+and median of the validated error over the targets the model reaches (and how many it does
+not), the model's CV median, and the CPU seconds of the strategy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import scp  # noqa: E402
+from scp.acquire import design as dz  # noqa: E402
+from scp.artefacts import write_yaml  # noqa: E402
+
+RIG = ROOT / "configs" / "rigs" / "sim.yaml"
+GRID = ROOT / "configs" / "sweeps" / "demo.yaml"
+
+
+class Bench:
+    def __init__(self, folder: Path, args: argparse.Namespace) -> None:
+        from scp.rig.config import load_rig_config
+
+        self.dir, self.args = folder, args
+        self.cfg = load_rig_config(RIG)
+        self.lo, self.hi = self.cfg.p_min, self.cfg.p_max
+        self.cal_path = folder / "calibration.yaml"
+        with scp.open_rig(RIG, seed=args.seed) as rig:
+            scp.calibrate(rig).save(self.cal_path)
+        self.cal = scp.load_calibration(self.cal_path)
+        self.targets = self._targets(args.targets)
+        self.count = 0
+
+    def _targets(self, n: int) -> np.ndarray:
+        from scp.rig.sim import SimRig
+
+        rig = SimRig.from_config(self.cfg)
+        P = np.random.default_rng(12345).uniform(self.lo, self.hi, (n, len(self.lo)))
+        zero = self.cal.mean[-1, :3]
+        return rig.equilibrium(P)[:, -1, :3] - zero
+
+    # ------------------------------------------------------------ stages
+    def plan(self, des: dz.Design, name: str) -> Path:
+        ordered, _ = dz.in_pass_order(des)
+        body = dz.plan_document(ordered, self.cfg.actuators, name=name,
+                                repeats=self.args.repeats, seed=self.args.seed)
+        path = self.dir / f"{name}.yaml"
+        write_yaml(path, "plan", body)
+        return path
+
+    def sweep(self, plan: Path, name: str) -> tuple[Path, float]:
+        self.count += 1
+        out = self.dir / f"{name}.parquet"
+        res = scp.sweep(RIG, self.cal_path, scp.load_plan(plan), out,
+                        seed=self.args.seed + self.count)
+        return out, float(res.summary["rig_time_s"])
+
+    def identify(self, datasets: list[Path]) -> tuple[object, float, int]:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            fit = scp.identify(datasets[0] if len(datasets) == 1 else datasets,
+                               kind=self.args.kind)
+        cv = fit.model.extra.get("position_error", {}).get("cross_validated", {})
+        return fit.model, float(cv.get("median", float("nan"))), fit.data.n_configurations
+
+    def validate(self, model: object) -> dict:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            res = scp.validate(RIG, self.cal, model, self.targets, seed=self.args.seed)
+        s = res.summary
+        return {"rms": s["error"]["3d"]["rms"], "median": s["error"]["3d"]["median"],
+                "unreachable": s["unreachable"]}
+
+    # ------------------------------------------------------------ strategies
+    def fixed(self, name: str, plan: Path) -> dict:
+        d, rig_s = self.sweep(plan, name)
+        model, cv, n = self.identify([d])
+        return {"configurations": n, "rig_s": rig_s, "cv_median": cv,
+                "kind": model.kind, **self.validate(model)}
+
+    def two_stage(self, name: str, second: str) -> dict:
+        a = self.args
+        d0, r0 = self.sweep(self.plan(dz.space_filling(self.lo, self.hi, a.n0, a.seed),
+                                      f"{name}-0"), f"{name}-0")
+        m0, _, _ = self.identify([d0])
+        box = self._model_box(m0)
+        if second == "uncertain":
+            known = scp.load_dataset(d0).P
+            des = dz.most_uncertain(m0, *box, a.n1, a.seed, known=known)
+        else:
+            des = dz.task_aware(m0, self.targets, *box, a.n1, a.seed,
+                                known=scp.load_dataset(d0).P)
+        d1, r1 = self.sweep(self.plan(des, f"{name}-1"), f"{name}-1")
+        model, cv, n = self.identify([d0, d1])
+        return {"configurations": n, "rig_s": r0 + r1, "cv_median": cv,
+                "kind": model.kind, **self.validate(model)}
+
+    def _model_box(self, model: object) -> tuple[np.ndarray, np.ndarray]:
+        from scp.validate import check_model_fits_rig
+
+        return check_model_fits_rig(model, self.cfg.actuators, self.lo, self.hi)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--kind", default="auto")
+    ap.add_argument("--n0", type=int, default=100)
+    ap.add_argument("--n1", type=int, default=100)
+    ap.add_argument("--lhs", type=int, default=200)
+    ap.add_argument("--targets", type=int, default=100)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--reference", type=int, default=0,
+                    help="also an LHS of this many configurations (0: none)")
+    ap.add_argument("--strategies", default="lhs,grid,adaptive,task-aware")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--keep", default=None, help="keep the artefacts in this folder")
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory(prefix="scp-acquisition-") as tmp:
+        folder = Path(args.keep) if args.keep else Path(tmp)
+        folder.mkdir(parents=True, exist_ok=True)
+        bench = Bench(folder, args)
+        print(f"simulated arm ({RIG.name}), kind {args.kind}, {args.repeats} repeats per "
+              f"configuration, validated on {args.targets} targets (the same for every "
+              f"strategy)")
+        print(f"{'strategy':>16} {'configs':>7} {'rig time':>9} {'RMS mm':>7} {'median':>7} "
+              f"{'unreach':>7} {'CV med':>7} {'kind':>6} {'CPU s':>6}")
+        for name in args.strategies.split(","):
+            t0 = time.process_time()
+            if name == "lhs":
+                des = dz.space_filling(bench.lo, bench.hi, args.lhs, args.seed, "lhs", 5.0)
+                row = bench.fixed(f"lhs-{args.lhs}", bench.plan(des, f"lhs-{args.lhs}"))
+            elif name == "grid":
+                row = bench.fixed("grid", _grid_plan(folder, args.repeats))
+            elif name == "adaptive":
+                row = bench.two_stage("adaptive", "uncertain")
+            elif name == "task-aware":
+                row = bench.two_stage("task", "targets")
+            else:
+                raise SystemExit(f"unknown strategy {name!r}")
+            _print(name if name != "lhs" else f"lhs {args.lhs}", row,
+                   time.process_time() - t0)
+        if args.reference:
+            t0 = time.process_time()
+            des = dz.space_filling(bench.lo, bench.hi, args.reference, args.seed, "lhs", 5.0)
+            name = f"lhs-{args.reference}"
+            row = bench.fixed(name, bench.plan(des, name))
+            _print(f"lhs {args.reference}", row, time.process_time() - t0)
+
+
+def _grid_plan(folder: Path, repeats: int) -> Path:
+    text = GRID.read_text()
+    assert "\nrepeats: 3\n" in text
+    path = folder / "grid.yaml"
+    path.write_text(text.replace("\nrepeats: 3\n", f"\nrepeats: {repeats}\n"))
+    return path
+
+
+def _print(name: str, r: dict, cpu: float) -> None:
+    from scp.acquire.plan import format_duration
+
+    print(f"{name:>16} {r['configurations']:>7} {format_duration(r['rig_s']):>9} "
+          f"{r['rms']:7.2f} {r['median']:7.2f} {r['unreachable']:>7} {r['cv_median']:7.2f} "
+          f"{r['kind']:>6} {cpu:6.0f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
