@@ -263,3 +263,12 @@ def _model(run):
     if run.model not in _MODELS:
         _MODELS[run.model] = load_model(run.model)
     return _MODELS[run.model]
+
+
+def test_fewer_distinct_configurations_than_asked_is_said(tmp_path):
+    out = tmp_path / "p.yaml"
+    res = run_cli("plan", "--rig", SIM_YAML, "--space-filling", 100, "--round-kpa", 250,
+                  "-o", out, check=0)
+    n = len(load_yaml_file(out)["design"]["configs"])
+    assert n < 100 and n == len(np.unique(_configs(out), axis=0))   # 3 levels: at most 729
+    assert f"gives {n} distinct configurations, fewer than the 100 asked for" in res.stderr

@@ -148,6 +148,7 @@ def space_filling(lo: Any, hi: Any, n: int, seed: int = 0, method: str = "sobol"
     U = unit_points(n, lo.size, seed, method)
     P = snap(lo + U * (hi - lo), lo, hi, round_kpa)
     P, _ = _distinct(P)
+    _warn_short(len(P), n, f"a {method} design")
     label = "scrambled Sobol" if method == "sobol" else "maximin Latin hypercube"
     reasons = [f"space-filling: {label} point {k + 1} of {n} (seed {seed})"
                for k in range(len(P))]
@@ -211,6 +212,15 @@ def greedy_variance_reduction(candidates: np.ndarray, score: np.ndarray, n: int,
     return picked, s[picked], at_pick
 
 
+def _warn_short(got: int, n: int, what: str) -> None:
+    if got < n:
+        from scp.errors import DataWarning
+
+        warnings.warn(f"{what} gives {got} distinct configurations, fewer than the {n} asked "
+                      "for (rounding or a narrow box merged the others)", DataWarning,
+                      stacklevel=3)
+
+
 def position_std(model: Any, P: np.ndarray) -> tuple[np.ndarray, str]:
     """The model's predictive std at P combined over its outputs in the first output's unit
     (the tip's 3-D std for x, y, z in mm): (N,), and that unit. Refused for a model with no
@@ -253,6 +263,7 @@ def most_uncertain(model: Any, lo: Any, hi: Any, n: int, seed: int = 0, *,
     score, unit = position_std(model, C)
     width = _width(lo, hi, spread)
     idx, s, s_pick = greedy_variance_reduction(C, score, n, width, _known(known, lo.size))
+    _warn_short(len(idx), n, f"the pool of {pool} candidates")
     reasons = [f"uncertain: predicted std {a:.3g} {unit}, {b:.3g} {unit} given the data and "
                f"the {k} picked before it" for k, (a, b) in enumerate(zip(s, s_pick,
                                                                          strict=True))]
@@ -320,6 +331,7 @@ def task_aware(model: Any, targets: Any, lo: Any, hi: Any, n: int | None = None,
     i2, s2, b2 = greedy_variance_reduction(C[rest], score[rest], n - len(i1), 0.5 * width,
                                            seen)
     idx = np.concatenate([i1, rest[i2]])
+    _warn_short(len(idx), n, f"{per_target} candidates per target")
     s, s_pick = np.concatenate([s1, s2]), np.concatenate([b1, b2])
     reasons = []
     for j, a, b in zip(idx, s, s_pick, strict=True):
