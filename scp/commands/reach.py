@@ -28,14 +28,9 @@ from scp.errors import InputError, RigFault, Unreachable
 #: the outputs this command writes, by parameter (scp.cli checks them against its inputs)
 OUTPUTS = {"output": "reach"}
 
-
-def _siblings(output: str) -> tuple[Path, Path, Path]:
-    out = Path(output)
-    if out.suffix.lower() != ".parquet":
-        raise InputError(f"-o {output}: the reach table is a .parquet file")
-    if not out.parent.exists():
-        raise InputError(f"-o {output}: folder {out.parent} does not exist")
-    return out, out.with_suffix(".yaml"), out.with_suffix(".png")
+#: the core's argument names (scp.reach.ReachOptions) as this command spells them
+_FLAGS = {"tol_mm": "--tol", "max_iter": "--max-iter", "step_kpa": "--step-kpa",
+          "method": "--method", "approach": "--approach"}
 
 
 def _print_summary(s: dict[str, Any]) -> None:
@@ -77,12 +72,16 @@ def run_reach(rig: str, calibration: str, model_path: str, output: str,
     from scp import console
     from scp.acquire.plan import SettleSpec, load_plan
     from scp.commands import flags
+    from scp.reach import ReachOptions, artefact_paths, reach
     from scp.reach import hold as hold_pressures
-    from scp.reach import reach
     from scp.rig.config import open_rig
 
-    out, yaml_path, png_path = _siblings(output)
-    _check_options(target, targets, random_n, tol, max_iter, step_kpa)
+    out, yaml_path, png_path = artefact_paths(output)
+    _check_targets_source(target, targets, random_n)
+    options = ReachOptions(tol_mm=tol, max_iter=max_iter, mode=mode, method=method,
+                           approach=approach, step_kpa=step_kpa, hold=hold)
+    with flags(**_FLAGS):
+        options.check()               # the core's checks, before anything is loaded
     cfg, cal, model, lo, hi = _load(rig, calibration, model_path)
     seed0 = 0 if seed is None else int(seed)
     T, names = _targets(model, lo, hi, target, targets, random_n, seed0)
@@ -96,26 +95,21 @@ def run_reach(rig: str, calibration: str, model_path: str, output: str,
     wall0 = time.perf_counter()
     with console.progress(show_progress) as prog:
         task = prog.add_task("reaching", total=len(T), status="")
-        with flags(tol_mm="--tol", max_iter="--max-iter", step_kpa="--step-kpa",
-                   method="--method", approach="--approach", seed="--seed"), \
-                open_rig(cfg, **overrides) as grig:
+        with flags(**_FLAGS, seed="--seed"), open_rig(cfg, **overrides) as grig:
             def keep(res: Any) -> dict[str, Any]:
                 """Write the artefacts of ``res`` together; its summary."""
-                summary = res.summary()
-                summary.update({"rig": cfg.name, "mode": mode,
-                                "wall_s": round(time.perf_counter() - wall0, 2),
-                                "targets_source": _targets_source(target, targets, random_n,
-                                                                  seed0)})
-                _write(res, summary, out, yaml_path, png_path, rig, calibration, model_path,
-                       targets, plot, f"reach with {Path(model_path).name} on {cfg.name}",
-                       data)
-                return summary
+                return res.save(out, _made_from(rig, calibration, model_path, targets, data),
+                                {"rig": cfg.name, "mode": mode,
+                                 "wall_s": round(time.perf_counter() - wall0, 2),
+                                 "targets_source": _targets_source(target, targets, random_n,
+                                                                   seed0)},
+                                plot=plot,
+                                title=f"reach with {Path(model_path).name} on {cfg.name}")
 
             try:
-                res = reach(grig, cal, model, T, names=names, tol_mm=tol, max_iter=max_iter,
-                            mode=mode, method=method, approach=approach, settle=settle,
-                            step_kpa=step_kpa, hold=hold, points=points,
-                            on_progress=_on_progress(prog, task, show_progress is not False))
+                res = reach(grig, cal, model, T, names=names, settle=settle, points=points,
+                            on_progress=_on_progress(prog, task, show_progress is not False),
+                            options=options)
             except (KeyboardInterrupt, RigFault) as exc:
                 _keep_finished(exc, keep, out, yaml_path, png_path if plot else None)
                 raise
@@ -166,20 +160,15 @@ def _hold(grig: Any, t: Any, hold_pressures: Any) -> None:
         console.info(f"released {t.name} on {why}: the rig was vented")
 
 
-def _check_options(target: str | None, targets: str | None, random_n: int | None,
-                   tol: float, max_iter: int, step_kpa: float) -> None:
+def _check_targets_source(target: str | None, targets: str | None,
+                          random_n: int | None) -> None:
+    """Exactly one source of targets (the tuning is checked by the core's ReachOptions)."""
     if sum(x is not None for x in (target, targets, random_n)) != 1:
         raise InputError("give exactly one of --target x,y,z, --targets FILE or --random N")
     if random_n is not None:
         from scp.targets import check_target_count
 
         check_target_count(random_n, f"--random {random_n}")
-    if not tol > 0:
-        raise InputError(f"--tol {tol:g}: must be positive")
-    if max_iter < 0:
-        raise InputError(f"--max-iter {max_iter}: must not be negative")
-    if not step_kpa > 0:
-        raise InputError(f"--step-kpa {step_kpa:g}: must be positive")
 
 
 def _load(rig: str, calibration: str, model_path: str) -> tuple[Any, Any, Any, Any, Any]:
@@ -273,25 +262,15 @@ def _on_progress(prog: Any, task: Any, lines: bool) -> Any:
     return on_progress
 
 
-def _write(res: Any, summary: dict[str, Any], out: Path, yaml_path: Path, png_path: Path,
-           rig: str, calibration: str, model_path: str, targets: str | None, plot: bool,
-           title: str, data: tuple[str, ...] = ()) -> None:
-    from scp.artefacts import write_parquet, write_yaml, written_together
-
+def _made_from(rig: str, calibration: str, model_path: str, targets: str | None,
+               data: tuple[str, ...]) -> dict[str, str]:
+    """The files a reach is made from (its artefacts' ``made_from``)."""
     inputs = {"rig": rig, "calibration": calibration, "model": model_path}
     if targets is not None:
         inputs["targets"] = targets
     for k, path in enumerate(data):
         inputs[f"data{k + 1}" if len(data) > 1 else "data"] = path
-    with written_together():          # the table, summary and figure appear together
-        write_parquet(out, "reach", res.frame(), inputs=inputs)
-        if plot:
-            from scp.report import reach_figure
-
-            reach_figure(png_path, res, title)
-            summary["report_png"] = str(png_path)
-        summary["table"] = str(out)
-        write_yaml(yaml_path, "reach-summary", {"summary": summary}, inputs=inputs)
+    return inputs
 
 
 @click.command("reach", epilog=epilog(

@@ -1,366 +1,24 @@
-"""Closed-loop reach: put the tip at a target by correcting from the tracker.
+"""The closed loop itself (the package docstring, scp/reach/__init__.py, describes it):
+:func:`reach` runs every target's loop (:class:`_Target`: start, correct, restart,
+classify) on what the run shares (:class:`_Run`: bounds, solvers, settle spec, the log of
+measured set-points), with the steps of scp/reach/steps.py; :func:`hold` keeps a set-point.
 
-The paper's method is open loop (Eq. 7-16: solve the model for the pressures, command them);
-closing the loop is its stated future work. For each target:
-
-1. **Start** from the model's open-loop solution (``scp.solve.solver_for(model)``, any model
-   kind), by default with every pressure at least ``restart_floor`` of its range
-   (``start_floor``: no muscle in its dead zone, where the model's Jacobian is zero or
-   wrong; docs/reach.md has the measurements), reached hysteresis-safely (vent, wait
-   until still, one monotone step up from zero: :func:`scp.acquire.measure.approach`),
-   settled with the sweep's detector and averaged.
-2. **Correct** from the measured error e = x* - x_measured, by one of three methods:
-
-   - ``broyden`` (default): a Gauss-Newton step in pressure space,
-     min ||J dp - e||^2 + lambda^2 ||dp||^2 subject to the pressure bounds and the trust
-     region |dp_i| <= r (scipy ``lsq_linear``), with J = dx/dp of the model at the current
-     pressures (central differences over +-``jacobian_kpa``: :func:`secant_jacobian`)
-     plus a correction D learnt from the measured steps by a secant (Broyden) update:
-     after a step dp that moved the tip by dx while the model
-     predicted f(p + dp) - f(p), D <- D + (dx - (f(p + dp) - f(p)) - D dp) dp^T / dp^T dp,
-     so that J at the new point reproduces the measured step. The model keeps its curvature;
-     D absorbs its bias.
-   - ``local``: the same step with D refitted, before every step, from every equilibrium
-     measured so far (this target's, earlier targets', ``points``) by the locally weighted
-     least-squares fit of :func:`local_fit` (docs/reach.md, Eq. R1), around the measured
-     point nearest the target, which the loop goes on (and restarts) from.
-   - ``shift``: the model solved for a shifted target, x_cmd <- x_cmd + (x* - x_measured),
-     the step to its solution clipped to the trust region.
-
-   A step that does not reduce the measured error is rejected: the loop continues from the
-   best point so far with the trust region half that step. After an accepted step the
-   trust region is three times the step the achieved gain (mm of error removed per kPa)
-   needs for the remaining error, so a Jacobian gone near-singular cannot ask for a wild
-   move. Both methods learn from a rejected step.
-3. **Approach** each corrected set-point hysteresis-safely. ``approach="monotone"`` (default)
-   moves straight to it when no pressure decreases from the current set-point (the arm then
-   stays on the loading branch: the play operator's output equals the pressure while it
-   rises) and vents and re-approaches from zero otherwise; ``approach="vent"`` vents before
-   every iteration. With ``monotone``, the Gauss-Newton step is first sought among the
-   monotone ones (dp >= current set-point - p); it is taken when it predicts an error within
-   half the tolerance of the unrestricted step, which saves the vent. docs/reach.md has the
-   simulator measurements behind these choices.
-4. **Measure** with :func:`scp.acquire.measure.settle_and_measure`; a window that is
-   unsettled or has a tracker jump in its still phase is measured again (up to
-   ``remeasure`` times) and never used to update.
-5. **Stop** when the measured error is within ``tol_mm``, when the loop makes no progress
-   (two steps in a row that reduce the error by less than 5 % or 0.02 mm, or no step in
-   the bounds predicted to help), or after ``max_iter`` corrections. Before giving up the
-   loop restarts once (``restarts``) from the other start (the plain solution after a
-   floored one). A target that is not converged is classified ``unreachable``
-   when the bound-constrained step (no trust region) from the best point predicts no useful
-   reduction with a pressure at a bound (the best point is the closest reachable one),
-   else ``stalled`` or ``max-iter``; ``unmeasurable`` when no clean window could be had.
-
-On Ctrl-C, SIGTERM or a rig fault the rig is vented and the exception carries the
-finished targets as ``exc.reach_partial`` (a :class:`ReachResult`, ``interrupted`` in its
-summary), which ``scp reach`` writes before it exits.
-
-Safety: every command passes the GuardedRig (limits), every set-point is inside the
-model's and the rig's bounds (the solver's bounds, the step's box), every step is inside the
-trust region of at most ``step_kpa``; the rig is vented at the end (unless ``hold``) and on
-any exception (the guard's context manager, Ctrl-C and SIGTERM included).
-
-This module imports numpy only at module level (scipy inside the step solver); no click,
-no rich: progress goes through the ``on_progress`` callback.
-"""
+numpy only at module level; no click, no rich: progress goes through ``on_progress``."""
 
 from __future__ import annotations
 
 import contextlib
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from scp._stage import make_stage_module
-from scp.errors import InputError, RigFault
-
-__all__ = ["METHODS", "APPROACHES", "STATUSES", "ReachOptions", "ReachIteration", "TargetReach",
-           "ReachResult", "ReachProgress", "reach", "hold"]
-
-METHODS = ("broyden", "local", "shift")
-APPROACHES = ("monotone", "vent")
-STATUSES = ("converged", "unreachable", "stalled", "max-iter", "unmeasurable")
-
-
-# ---------------------------------------------------------------- results
-@dataclass
-class ReachIteration:
-    """One measured set-point: iteration 0 is the open-loop solution, k >= 1 the corrections."""
-
-    target: int
-    name: str
-    iteration: int
-    pressures: np.ndarray            # the commanded set-point (kPa)
-    measured: np.ndarray | None      # the clean window mean (model outputs); None if none
-    error_mm: float                  # |measured - target| (NaN without a clean window)
-    truth: np.ndarray | None         # noise-free loading-branch position (simulator only)
-    truth_error_mm: float | None
-    rig_s: float                     # rig seconds of this iteration (vent, move, settle)
-    vented: bool                     # approached from a vent
-    remeasured: int                  # windows set aside (unsettled or a tracker jump)
-    clean: bool                      # a clean window was had (used to update)
-    accepted: bool                   # the new best point
-    step_kpa: float                  # max |p - p_best_before| (0 for the open-loop start)
-    trust_kpa: float                 # the trust region this step was limited to
-    predicted_mm: float | None       # the error the step's linear model predicted
-    # the settled window as a dataset row needs it (scp.rig.base.POSE_FIELDS order):
-    pose: np.ndarray | None = None   # the tip's full zeroed pose, window mean
-    pose_std: np.ndarray | None = None   # ... the window's standard deviation
-    n_window: int = 0                # samples averaged
-    t_s: float = math.nan            # rig time at the end of the window
-
-
-@dataclass
-class TargetReach:
-    """The outcome of one target: the best measured point and how the loop ended."""
-
-    index: int
-    name: str
-    target: np.ndarray
-    status: str                      # one of STATUSES
-    reason: str                      # one line: why the loop stopped
-    pressures: np.ndarray            # the best set-point
-    measured: np.ndarray | None
-    error_mm: float
-    truth: np.ndarray | None
-    truth_error_mm: float | None
-    open_loop_error_mm: float
-    iterations: int                  # corrections made (0: the open loop was within tol)
-    rig_s: float
-    model_reachable: bool            # the model's own verdict on the target
-
-    @property
-    def converged(self) -> bool:
-        return self.status == "converged"
-
-
-@dataclass
-class ReachProgress:
-    """What the progress callback receives after every measured set-point."""
-
-    target: int
-    n_targets: int
-    name: str
-    iteration: int
-    error_mm: float
-    done: bool                       # the target is finished (status set)
-    status: str | None = None
-
-
-@dataclass
-class ReachResult:
-    targets: list[TargetReach]
-    iterations: list[ReachIteration]
-    method: str
-    approach: str
-    tol_mm: float
-    max_iter: int
-    step_kpa: float
-    output_names: list[str]
-    input_names: list[str]
-    has_truth: bool
-    extra: dict[str, Any] = field(default_factory=dict)
-
-    def summary(self) -> dict[str, Any]:
-        """The summary (also the ``--json`` output): counts, final error statistics over the
-        targets that had a clean measurement, iterations, rig seconds, and the RMS error
-        after each iteration (a finished target counts with its final error)."""
-        fin = [t for t in self.targets if np.isfinite(t.error_mm)]
-        err = np.array([t.error_mm for t in fin])
-        its = np.array([t.iterations for t in self.targets])
-        per_it = []
-        n_it = max([r.iteration for r in self.iterations], default=0)
-        by_target: dict[int, list[ReachIteration]] = {}
-        for r in self.iterations:
-            by_target.setdefault(r.target, []).append(r)
-        for k in range(n_it + 1):
-            vals = []
-            for t in self.targets:
-                best = math.inf
-                for r in by_target.get(t.index, []):
-                    if r.iteration <= k and r.clean:
-                        best = min(best, r.error_mm)
-                if np.isfinite(best):
-                    vals.append(best)
-            per_it.append(_rms(vals))
-        truth = [t.truth_error_mm for t in fin if t.truth_error_mm is not None]
-        status = {s: sum(t.status == s for t in self.targets) for s in STATUSES}
-        out: dict[str, Any] = {
-            "targets": len(self.targets),
-            "converged": status["converged"],
-            "unreachable": status["unreachable"],
-            "status": status,
-            "method": self.method,
-            "approach": self.approach,
-            "tol_mm": self.tol_mm,
-            "max_iter": self.max_iter,
-            "step_kpa": self.step_kpa,
-            "rms_mm": _rms(err),
-            "median_mm": _stat(np.median, err),
-            "p95_mm": _stat(lambda a: np.percentile(a, 95), err),
-            "max_mm": _stat(np.max, err),
-            "open_loop_rms_mm": _rms([t.open_loop_error_mm for t in self.targets
-                                      if np.isfinite(t.open_loop_error_mm)]),
-            "median_iterations": float(np.median(its)) if len(its) else None,
-            "max_iterations": int(its.max()) if len(its) else None,
-            "truth_rms_mm": _rms(truth) if self.has_truth else None,
-            "truth_max_mm": _stat(np.max, np.array(truth)) if self.has_truth else None,
-            "rig_seconds_per_target": (float(np.mean([t.rig_s for t in self.targets]))
-                                       if self.targets else None),
-            "rig_seconds_total": float(sum(t.rig_s for t in self.targets)),
-            "vents": int(sum(r.vented for r in self.iterations)),
-            "windows_remeasured": int(sum(r.remeasured for r in self.iterations)),
-            "per_iteration_rms_mm": per_it,
-            "not_converged": [{"name": t.name, "status": t.status, "reason": t.reason,
-                               "error_mm": _num(t.error_mm)}
-                              for t in self.targets if not t.converged],
-        }
-        out.update(self.extra)
-        return out
-
-    def frame(self) -> Any:
-        """The ``scp.reach/1`` table: one row per target per iteration (pandas)."""
-        import pandas as pd
-
-        m, n = len(self.output_names), len(self.input_names)
-        fin = {t.index: t for t in self.targets}
-        rows = self.iterations
-        cols: dict[str, Any] = {
-            "name": [r.name for r in rows],
-            "target_index": np.array([r.target for r in rows], dtype=np.int64),
-            "iteration": np.array([r.iteration for r in rows], dtype=np.int64),
-        }
-        tgt = np.array([fin[r.target].target for r in rows]).reshape(len(rows), m)
-        P = np.array([r.pressures for r in rows]).reshape(len(rows), n)
-        meas = np.array([r.measured if r.measured is not None else np.full(m, np.nan)
-                         for r in rows]).reshape(len(rows), m)
-        for j, c in enumerate(self.output_names):
-            cols[f"target_{c}"] = tgt[:, j]
-        for j, c in enumerate(self.input_names):
-            cols[c] = P[:, j]
-        for j, c in enumerate(self.output_names):
-            cols[f"measured_{c}"] = meas[:, j]
-        for j, c in enumerate(self.output_names):
-            cols[f"error_{c}"] = meas[:, j] - tgt[:, j]
-        cols["error_3d_mm"] = np.array([r.error_mm for r in rows], dtype=float)
-        if self.has_truth:
-            tr = np.array([r.truth for r in rows]).reshape(len(rows), m)
-            for j, c in enumerate(self.output_names):
-                cols[f"truth_{c}"] = tr[:, j]
-            cols["truth_error_3d_mm"] = np.array([r.truth_error_mm for r in rows], dtype=float)
-        from scp.rig.base import POSE_FIELDS
-
-        nan6 = np.full(len(POSE_FIELDS), np.nan)
-        for key, label in (("pose", "tip_{}"), ("pose_std", "tip_{}_std")):
-            V = np.array([getattr(r, key) if getattr(r, key) is not None else nan6
-                          for r in rows]).reshape(len(rows), len(POSE_FIELDS))
-            for j, f in enumerate(POSE_FIELDS):
-                cols[label.format(f)] = V[:, j]
-        cols["n_window"] = np.array([r.n_window for r in rows], dtype=np.int64)
-        cols["t_s"] = np.array([r.t_s for r in rows], dtype=float)
-        cols["rig_s"] = np.array([r.rig_s for r in rows], dtype=float)
-        cols["vented"] = np.array([r.vented for r in rows], dtype=bool)
-        cols["remeasured"] = np.array([r.remeasured for r in rows], dtype=np.int64)
-        cols["clean"] = np.array([r.clean for r in rows], dtype=bool)
-        cols["accepted"] = np.array([r.accepted for r in rows], dtype=bool)
-        cols["step_kpa"] = np.array([r.step_kpa for r in rows], dtype=float)
-        cols["trust_kpa"] = np.array([r.trust_kpa for r in rows], dtype=float)
-        cols["predicted_error_mm"] = np.array([np.nan if r.predicted_mm is None
-                                               else r.predicted_mm for r in rows], dtype=float)
-        cols["status"] = [fin[r.target].status for r in rows]
-        return pd.DataFrame(cols)
-
-
-def _rms(v: Any) -> float | None:
-    a = np.asarray(v, dtype=float)
-    return float(np.sqrt(np.mean(a * a))) if a.size else None
-
-
-def _stat(f: Callable[[np.ndarray], Any], a: np.ndarray) -> float | None:
-    return float(f(a)) if len(a) else None
-
-
-def _num(v: float | None) -> float | None:
-    return None if v is None or not np.isfinite(v) else float(v)
-
-
-# ---------------------------------------------------------------- the step
-def _box_step(J: np.ndarray, e: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-              damping: float) -> np.ndarray:
-    """argmin ||J dp - e||^2 + (damping ||J||)^2 ||dp||^2 over lo <= dp <= hi."""
-    from scipy.optimize import lsq_linear
-
-    n = J.shape[1]
-    if np.all(hi - lo <= 1e-9):
-        return np.clip(np.zeros(n), lo, hi)
-    free = hi - lo > 1e-9
-    lam = damping * max(float(np.linalg.norm(J)), 1e-12)
-    A = np.vstack([J[:, free], lam * np.eye(int(free.sum()))])
-    base = np.where(free, 0.0, lo)               # frozen coordinates sit at their bound
-    b = np.concatenate([e - J @ base, np.zeros(int(free.sum()))])
-    res = lsq_linear(A, b, bounds=(lo[free], hi[free]), method="bvls")
-    dp = base.copy()
-    dp[free] = np.clip(res.x, lo[free], hi[free])
-    return dp
-
-
-def secant_jacobian(model: Any, p: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-                    h: float) -> np.ndarray:
-    """dx/dp of the model as central differences of ``model.predict`` over +-h (kPa), kept
-    inside the bounds (one-sided at a bound).
-
-    A basis model's Jacobian is exactly zero below its identified threshold and jumps at
-    it; the plant's threshold differs by tens of kPa, so the point Jacobian can call a muscle
-    dead that is not. Differences over the width of that uncertainty bridge the kink; an
-    affine model's Jacobian is returned exactly. Uses only ``predict`` (any model kind)."""
-    if model.is_affine:
-        return np.array(model.gain, dtype=float)
-    n = len(p)
-    up = np.minimum(p + h, hi)
-    dn = np.maximum(p - h, lo)
-    width = up - dn
-    P = np.repeat(p[None], 2 * n, axis=0)
-    idx = np.arange(n)
-    P[idx, idx] = up
-    P[n + idx, idx] = dn
-    X = np.asarray(model.predict(P), dtype=float)
-    J = (X[:n] - X[n:]).T / np.where(width > 0, width, 1.0)
-    J[:, width <= 0] = 0.0
-    return J
-
-
-def _model_step(model: Any, st: _Loop, x_star: np.ndarray, box_lo: np.ndarray,
-                box_hi: np.ndarray, lo: np.ndarray, hi: np.ndarray, h: float, damping: float,
-                inner: int, linear: bool = False) -> tuple[np.ndarray, float]:
-    """The Gauss-Newton step on the corrected model g(p) = f(p) + b + D (p - p_best), with
-    b = x_measured - f(p_best): the model's prediction shifted to pass through the measured
-    point and tilted by the learnt Jacobian correction D. ``inner`` Gauss-Newton iterations
-    on g (model evaluations only, no rig time) follow the model's curvature inside the box
-    ``box_lo <= dp <= box_hi``. Returns the step and the error g predicts after it (with
-    ``linear``, the error its linearisation at p_best predicts: the local fit's own model,
-    which a wiggle of the model between the points cannot call blocked)."""
-    bias = st.x_best - np.asarray(model.predict(st.p_best), dtype=float)
-
-    def g(dp: np.ndarray) -> np.ndarray:
-        return np.asarray(model.predict(st.p_best + dp), dtype=float) + bias + st.D @ dp
-
-    dp = np.zeros_like(st.p_best)
-    J0 = None
-    for _ in range(max(int(inner), 1)):
-        r = x_star - g(dp)
-        Jk = secant_jacobian(model, st.p_best + dp, lo, hi, h) + st.D
-        J0 = Jk if J0 is None else J0
-        ddp = _box_step(Jk, r, box_lo - dp, box_hi - dp, damping)
-        dp = np.clip(dp + ddp, box_lo, box_hi)
-        if float(np.max(np.abs(ddp))) < 1e-2:
-            break
-    if linear:
-        return dp, float(np.linalg.norm(x_star - st.x_best - J0 @ dp))
-    return dp, float(np.linalg.norm(x_star - g(dp)))
+from scp.errors import RigFault
+from scp.reach.options import ReachOptions, check_points, check_targets
+from scp.reach.result import ReachIteration, ReachProgress, ReachResult, TargetReach
+from scp.reach.steps import box_step, broyden_update, local_fit, model_step, secant_jacobian
 
 
 @dataclass
@@ -371,98 +29,9 @@ class _Loop:
     x_best: np.ndarray
     e_best: float
     p_cur: np.ndarray                # the set-point the rig holds now
-    D: np.ndarray                    # Broyden correction of the model's Jacobian
+    D: np.ndarray                    # Broyden correction of the model's Jacobian (Eq. R2)
     x_cmd: np.ndarray                # the shifted target (method "shift")
     trust: float
-
-
-def local_fit(P: np.ndarray, R: np.ndarray, p_c: np.ndarray, r_c: np.ndarray,
-              bandwidth_kpa: float, mu: float) -> np.ndarray:
-    """The Jacobian correction D refitted from the measured equilibria near ``p_c``: the
-    locally weighted, ridge-regularised least-squares fit (docs/reach.md, Eq. R1)
-
-        D = argmin_D  sum_k w_k ||dr_k - D dp_k||^2 + mu ||D||_F^2
-          = (sum_k w_k dr_k dp_k^T) (mu I + sum_k w_k dp_k dp_k^T)^-1,
-
-    dp_k = p_k - p_c, dr_k = r_k - r_c, r = x_measured - f(p) (the model's residual at a
-    measured point), w_k = exp(-||dp_k||^2 / (2 h^2)) with h = ``bandwidth_kpa``. The
-    corrected Jacobian at p_c is J = J_f(p_c) + D: a local linear regression of the
-    measured map (Cleveland & Devlin 1988, locally weighted regression) on the model's
-    residual, shrunk towards the model's own Jacobian in the directions the points do not
-    span (mu, in kPa^2, is the prior's weight: one point ``sqrt(mu)`` kPa away counts as
-    much). With one point this is Broyden's rank-one secant update from D = 0 (damped by
-    mu); with many it honours all of them at once, weighted by how near they are.
-
-    P: (N, n) measured set-points; R: (N, m) their residuals. Points within 1 kPa of p_c
-    (the centre itself, a repeat) carry no slope and are left out."""
-    n = len(p_c)
-    dP = np.asarray(P, dtype=float).reshape(-1, n) - p_c
-    dR = np.asarray(R, dtype=float).reshape(len(dP), len(r_c)) - r_c
-    d2 = np.einsum("ij,ij->i", dP, dP)
-    keep = d2 >= 1.0
-    w = np.exp(-0.5 * d2[keep] / float(bandwidth_kpa) ** 2)
-    dP, dR = dP[keep], dR[keep]
-    A = mu * np.eye(n) + (dP * w[:, None]).T @ dP
-    B = (dR * w[:, None]).T @ dP
-    return np.linalg.solve(A, B.T).T
-
-
-# ---------------------------------------------------------------- the options
-@dataclass(frozen=True)
-class ReachOptions:
-    """The loop's tuning (the keyword arguments of :func:`reach`, module docstring)."""
-
-    tol_mm: float = 0.2              # converged when the measured 3-D error is within this
-    max_iter: int = 8                # at most this many corrections per target
-    mode: str = "least-norm"         # which open-loop solution (scp.solve) to start from
-    method: str = "broyden"          # one of METHODS
-    approach: str = "monotone"       # one of APPROACHES
-    step_kpa: float = 100.0          # the trust region's largest radius (kPa)
-    min_step_kpa: float = 1.0        # ... and its smallest
-    damping: float = 1e-3            # Levenberg-Marquardt damping of the step (relative to J)
-    jacobian_kpa: float = 10.0       # half-width of the model's central differences
-    remeasure: int = 10              # windows measured again when unsettled or jumpy
-    restarts: int = 1                # restarts from the other start before giving up
-    restart_floor: float = 0.2       # the floored start: this fraction of each range
-    inner: int = 1                   # Gauss-Newton iterations on the corrected model per step
-    start_floor: bool = True         # start from the floored solution (else the plain one)
-    fit_kpa: float = 60.0            # method "local": the fit's bandwidth h (kPa, Eq. R1)
-    fit_mu: float = 2500.0           # ... and its prior weight mu (kPa^2)
-    hold: bool = False               # leave the rig at the last target's best pressures
-
-    def check(self) -> None:
-        """Raise InputError, naming the argument, for a value the loop cannot use."""
-        if self.method not in METHODS:
-            raise InputError(f"method {self.method!r}: one of {', '.join(METHODS)}",
-                             argument="method")
-        if self.approach not in APPROACHES:
-            raise InputError(f"approach {self.approach!r}: one of {', '.join(APPROACHES)}",
-                             argument="approach")
-        for label in ("tol_mm", "step_kpa", "min_step_kpa", "fit_kpa", "fit_mu"):
-            v = getattr(self, label)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
-                raise InputError(f"{label} {v!r}: must be a positive number", argument=label)
-        for label in ("max_iter", "remeasure"):
-            v = getattr(self, label)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise InputError(f"{label} {v!r}: must be a non-negative integer",
-                                 argument=label)
-
-
-def _check_targets(model: Any, targets: Any, names: list[str] | None
-                   ) -> tuple[np.ndarray, list[str]]:
-    """The targets as an (N, m) array in the model's outputs, and their names."""
-    T = np.atleast_2d(np.asarray(targets, dtype=float))
-    m = len(model.outputs)
-    if T.ndim != 2 or T.shape[1] != m:
-        raise InputError(f"targets: need {m} values each ({', '.join(model.output_names)}), "
-                         f"got shape {T.shape}", argument="targets")
-    if not np.all(np.isfinite(T)):
-        raise InputError("targets: values must be finite", argument="targets")
-    names = list(names) if names is not None else [f"t{i + 1}" for i in range(len(T))]
-    if len(names) != len(T):
-        raise InputError(f"names: {len(names)} names for {len(T)} targets")
-    return T, names
 
 
 # ---------------------------------------------------------------- the run
@@ -793,8 +362,10 @@ class _Target:
     def _model_step(self, box_lo: np.ndarray, box_hi: np.ndarray
                     ) -> tuple[np.ndarray, float]:
         run, o = self.run, self.opts
-        return _model_step(run.model, self.st, self.x_star, box_lo, box_hi, run.lo, run.hi,
-                           o.jacobian_kpa, o.damping, o.inner, linear=o.method == "local")
+        st = self.st
+        return model_step(run.model, st.p_best, st.x_best, st.D, self.x_star, box_lo, box_hi,
+                          run.lo, run.hi, o.jacobian_kpa, o.damping, o.inner,
+                          linear=o.method == "local")
 
     def _measure(self, step: _Step) -> ReachIteration:
         """Command the step's set-point and measure it (one correction)."""
@@ -824,7 +395,7 @@ class _Target:
             # (1 kPa)^2: a step the noise cannot swamp
             dx = row.measured - st.x_best
             dfm = model.predict(p_new) - model.predict(st.p_best)
-            st.D = st.D + np.outer(dx - dfm - st.D @ dpa, dpa) / float(dpa @ dpa)
+            st.D = broyden_update(st.D, dpa, dx, dfm)           # Eq. R2
         if row.error_mm < st.e_best:
             self._accept(row, step)
         else:
@@ -939,9 +510,9 @@ def reach(rig: Any, calibration: Any, model: Any, targets: Any, *,
         restart_floor=restart_floor, inner=inner, start_floor=start_floor, fit_kpa=fit_kpa,
         fit_mu=fit_mu, hold=hold)
     opts.check()
-    T, names = _check_targets(model, targets, names)
+    T, names = check_targets(model, targets, names)
     run = _Run(rig, calibration, model, T, names, opts, settle, solutions, on_progress)
-    run.prior = _check_points(points, run.n, run.m)
+    run.prior = check_points(points, run.n, run.m)
     outcomes: list[TargetReach] = []
     try:
         for i in range(len(T)):
@@ -960,28 +531,12 @@ def reach(rig: Any, calibration: Any, model: Any, targets: Any, *,
     return run.result(outcomes)
 
 
-def _check_points(points: Any, n: int, m: int) -> tuple[np.ndarray, np.ndarray]:
-    """``reach(points=(P, X))`` as finite (K, n) and (K, m) arrays (K may be 0)."""
-    if points is None:
-        return np.zeros((0, n)), np.zeros((0, m))
-    try:
-        P, X = (np.asarray(a, dtype=float) for a in points)
-    except (TypeError, ValueError):
-        raise InputError("points: need (P, X), two arrays of numbers",
-                         argument="points") from None
-    if P.ndim != 2 or X.ndim != 2 or P.shape[1] != n or X.shape[1] != m or len(P) != len(X):
-        raise InputError(f"points: need P (K, {n}) and X (K, {m}); got {P.shape} and "
-                         f"{X.shape}", argument="points")
-    keep = np.all(np.isfinite(P), axis=1) & np.all(np.isfinite(X), axis=1)
-    return P[keep], X[keep]
-
-
 def _classify(J: np.ndarray, e: np.ndarray, st: _Loop, lo: np.ndarray, hi: np.ndarray,
               damping: float, tol_mm: float, why: str, keep: str = "stalled"
               ) -> tuple[str, str]:
     """Unreachable when even an unlimited step (the bounds only) from the best point is
     predicted to leave most of the error, with a pressure at a bound; else ``keep``."""
-    dp = _box_step(J, e, lo - st.p_best, hi - st.p_best, damping)
+    dp = box_step(J, e, lo - st.p_best, hi - st.p_best, damping)
     left = float(np.linalg.norm(e - J @ dp))
     at_bound = np.any((st.p_best + dp <= lo + 1e-6) | (st.p_best + dp >= hi - 1e-6))
     err = float(np.linalg.norm(e))
@@ -1007,7 +562,3 @@ def hold(rig: Any, pressures: np.ndarray, stop: Callable[[], bool] | None = None
             time.sleep(max(0.0, poll_s - (time.perf_counter() - t0)))
     finally:
         rig.vent()
-
-
-# ``scp.reach(rig, calibration, model, targets, ...)`` is this module's reach (scp/_stage.py)
-make_stage_module(__name__, "scp.reach:reach")
