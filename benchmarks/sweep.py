@@ -35,15 +35,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from scp.acquire.aggregate import aggregate_trials, dataset_frame  # noqa: E402
+from scp.acquire.journal import Journal  # noqa: E402
 from scp.acquire.plan import format_duration, load_plan, order_passes, schedule  # noqa: E402
+from scp.acquire.runner import SweepRunner, resolve_settle  # noqa: E402
 from scp.acquire.session import sweep  # noqa: E402
-from scp.acquire.sweep import (  # noqa: E402
-    Journal,
-    SweepRunner,
-    aggregate_trials,
-    dataset_frame,
-    resolve_settle,
-)
 from scp.calibration import Calibration  # noqa: E402
 from scp.rig.config import load_rig_config, open_rig  # noqa: E402
 

@@ -14,14 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from scp.acquire.aggregate import aggregate_trials, dataset_frame, transients_frame
+from scp.acquire.journal import Journal
 from scp.acquire.plan import OutlierSpec, SettleSpec, order_passes, schedule
-from scp.acquire.sweep import (
-    Journal,
-    SweepRunner,
-    aggregate_trials,
-    dataset_frame,
-    transients_frame,
-)
+from scp.acquire.runner import SweepRunner
 from scp.artefacts import read_parquet
 from scp.rig.base import POSE_FIELDS, Samples
 from scp.rig.guard import GuardedRig

@@ -321,7 +321,7 @@ class StarvedRig:
 def test_a_trial_starved_by_the_tracker_is_a_fault_and_is_rerun_on_resume(tmp_path) -> None:
     """Before: the starved trials were journaled as unsettled and counted done, so resume
     never re-ran them and the dataset lost their configurations."""
-    from scp.acquire.sweep import Journal
+    from scp.acquire.journal import Journal
     from tests.test_sweep import CONFIGS, run
 
     with pytest.raises(RigFault, match=r"tracker fault: trial \d+ timed out with poses for "
@@ -365,7 +365,7 @@ class LateReaderRig(StarvedRig):
 def test_a_starved_reader_is_told_from_a_silent_tracker(tmp_path) -> None:
     """Issue 20: the same starved trial, but the rig lost the poses by reading late (a busy
     machine): the fault says so, and the trial is still re-run on resume."""
-    from scp.acquire.sweep import Journal
+    from scp.acquire.journal import Journal
     from tests.test_sweep import run
 
     with pytest.raises(RigFault, match=r"^reader starved: trial \d+ timed out with poses for "
@@ -379,7 +379,7 @@ def test_a_starved_reader_is_told_from_a_silent_tracker(tmp_path) -> None:
 
 
 def test_pose_coverage_of_unbroken_lossy_and_empty_streams() -> None:
-    from scp.acquire.sweep import pose_coverage
+    from scp.acquire.runner import pose_coverage
 
     t = np.arange(0, 6, 0.01)
     assert pose_coverage(t, 6.0) == pytest.approx(1.0, abs=0.01)

@@ -9,7 +9,7 @@ still phase (the regression window and hold that led to the settle point, and th
 window) are counted: a caller that needs a clean window measures again
 (:func:`measure_until_clean`).
 
-:func:`settle_and_measure` is the core of a sweep trial (scp.acquire.sweep), of validation
+:func:`settle_and_measure` is the core of a sweep trial (scp.acquire.runner), of validation
 (scp.validate) and of every iteration of ``scp reach`` (scp.reach). :func:`approach` is the
 hysteresis-safe way to reach a set-point: vent, wait until still, then one monotone step up
 from zero, so the arm is on the loading branch the models are identified on.
@@ -67,7 +67,7 @@ def settle_and_measure(rig: Any, zero: Callable[[np.ndarray], np.ndarray], spec:
     """Read until settled (plus the averaging window) or ``timeout_s`` after ``t_cmd``.
 
     rig: anything with ``read`` and ``now`` (a GuardedRig); zero: ``Calibration.zero``;
-    spec: a resolved SettleSpec (``scp.acquire.sweep.resolve_settle``). ``window_s`` 0 waits
+    spec: a resolved SettleSpec (``scp.acquire.runner.resolve_settle``). ``window_s`` 0 waits
     for stillness only (a vent)."""
     s = spec
     assert s.derivative_window_s is not None, "resolve the derivative window first"

@@ -35,7 +35,7 @@ not taken for motion and a still arm in the jump zone is seen to be still; real 
 fast is never isolated (its neighbouring changes are large too) and is left alone. The
 averaged window itself is not corrected: :func:`jump_flags` lets the runner count jumps
 in the still phase, and such trials are set aside in aggregation
-(scp.acquire.sweep.aggregate_trials).
+(scp.acquire.aggregate.aggregate_trials).
 
 Angles are unwrapped in time before the fit, so a reading crossing +-180 deg is not
 taken for motion. Everything is vectorised over samples with cumulative sums (O(k));

@@ -75,7 +75,7 @@ class _Run:
 
     def _resolve_settle(self, settle: Any, calibration: Any) -> Any:
         from scp.acquire.plan import SettleSpec
-        from scp.acquire.sweep import resolve_settle
+        from scp.acquire.runner import resolve_settle
 
         if settle is None:
             settle = SettleSpec()
