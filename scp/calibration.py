@@ -228,9 +228,13 @@ def summarise_samples(samples: Samples) -> dict[str, np.ndarray]:
 MAX_DURATION_S = 3600.0
 
 
-def check_durations(duration_s: float, settle_s: float) -> None:
-    """InputError naming the argument unless 0 < duration_s <= MAX_DURATION_S and
-    0 <= settle_s <= MAX_DURATION_S."""
+def check_arguments(duration_s: float, settle_s: float, max_std_mm: float = MAX_STD_MM,
+                    max_std_deg: float = MAX_STD_DEG,
+                    max_drift_mm_per_s: float = MAX_DRIFT_MM_PER_S,
+                    max_drift_deg_per_s: float = MAX_DRIFT_DEG_PER_S) -> None:
+    """The calibration's arguments, checked once, here (``scp calibrate`` calls it before the
+    rig opens): InputError naming the argument unless 0 < duration_s <= MAX_DURATION_S,
+    0 <= settle_s <= MAX_DURATION_S and every refusal threshold is positive."""
     if not (duration_s > 0 and math.isfinite(duration_s)):
         raise InputError(f"duration_s must be a positive number of seconds, got {duration_s}",
                          argument="duration_s")
@@ -240,6 +244,11 @@ def check_durations(duration_s: float, settle_s: float) -> None:
         if value > MAX_DURATION_S:
             raise InputError(f"{name} {value:g}: at most {MAX_DURATION_S:g} s (the samples "
                              "are held in memory)", argument=name)
+    for name, value in (("max_std_mm", max_std_mm), ("max_std_deg", max_std_deg),
+                        ("max_drift_mm_per_s", max_drift_mm_per_s),
+                        ("max_drift_deg_per_s", max_drift_deg_per_s)):
+        if not value > 0:
+            raise InputError(f"{name} {value:g}: must be positive", argument=name)
 
 
 def calibrate_rig(
@@ -262,7 +271,8 @@ def calibrate_rig(
     (or exactly zero: a frozen reading), or when its drift is significant and above
     ``max_drift_*``. ``progress(done_s, total_s)`` is called while recording.
     """
-    check_durations(duration_s, settle_s)
+    check_arguments(duration_s, settle_s, max_std_mm, max_std_deg, max_drift_mm_per_s,
+                    max_drift_deg_per_s)
     sensors = list(rig.sensors)
     rig.vent()
     blocks: list[Samples] = []

@@ -178,3 +178,27 @@ def test_cli_bad_input_exits_2(tmp_path):
             cwd=tmp_path)
     assert r.returncode == 2 and "does not exist" in r.stderr
     assert not (tmp_path / "c.yaml").exists()
+
+
+@pytest.mark.parametrize("flag, argument, value", [
+    ("--duration", "duration_s", "0"), ("--settle", "settle_s", "-1"),
+    ("--max-std-mm", "max_std_mm", "0"), ("--max-std-deg", "max_std_deg", "-0.5"),
+    ("--max-drift-mm-per-s", "max_drift_mm_per_s", "nan"),
+    ("--max-drift-deg-per-s", "max_drift_deg_per_s", "0"),
+])
+def test_each_argument_is_checked_once_in_the_core_and_named_as_the_command_spells_it(
+        tmp_path, flag, argument, value):
+    """The checks live in scp.calibration (the Python API refuses the same values, before
+    the rig moves); ``scp calibrate`` names its flag in the same one line, exit 2."""
+    kwargs = {"duration_s": 1.0, "settle_s": 0.0, argument: float(value)}
+    with open_rig(load_rig_config(SIM_YAML)) as rig:
+        before = rig.now()
+        with pytest.raises(InputError, match=argument) as exc:
+            calibrate_rig(rig, **kwargs)
+        assert exc.value.argument == argument and rig.now() == before
+    out = tmp_path / "c.yaml"
+    r = scp("calibrate", "--rig", str(SIM_YAML), "-o", str(out), flag, value, cwd=tmp_path)
+    assert r.returncode == 2, r.stderr
+    line, = r.stderr.strip().splitlines()
+    assert flag in line and argument not in line, line
+    assert not out.exists()

@@ -20,7 +20,7 @@ from scp.calibration import (
     MAX_STD_DEG,
     MAX_STD_MM,
     calibrate,
-    check_durations,
+    check_arguments,
 )
 from scp.commands import epilog, flags, output_path, rig_option
 from scp.errors import InputError
@@ -29,6 +29,11 @@ from scp.rig.config import load_rig_config, open_rig
 
 #: the outputs this command writes, by parameter (scp.cli checks them against its inputs)
 OUTPUTS = {"out_path": "calibration"}
+
+#: the core's argument names (scp.calibration.check_arguments) as this command spells them
+_FLAGS = {"duration_s": "--duration", "settle_s": "--settle", "max_std_mm": "--max-std-mm",
+          "max_std_deg": "--max-std-deg", "max_drift_mm_per_s": "--max-drift-mm-per-s",
+          "max_drift_deg_per_s": "--max-drift-deg-per-s"}
 
 
 @click.command("calibrate", epilog=epilog(
@@ -57,17 +62,9 @@ def command(rig: str, out_path: str, duration: float, settle: float, seed: int |
             max_drift_deg_per_s: float, as_json: bool) -> None:
     """Record the zero reference of a vented rig."""
     rig_path, out_path = Path(rig), Path(out_path)
-    if not duration > 0:
-        raise InputError(f"--duration must be positive, got {duration:g}")
-    if settle < 0:
-        raise InputError(f"--settle must not be negative, got {settle:g}")
-    for name, value in (("--max-std-mm", max_std_mm), ("--max-std-deg", max_std_deg),
-                        ("--max-drift-mm-per-s", max_drift_mm_per_s),
-                        ("--max-drift-deg-per-s", max_drift_deg_per_s)):
-        if not value > 0:
-            raise InputError(f"{name} must be positive, got {value:g}")
-    with flags(duration_s="--duration", settle_s="--settle"):
-        check_durations(duration, settle)   # before the rig is opened
+    with flags(**_FLAGS):             # the core's checks, before the rig is opened
+        check_arguments(duration, settle, max_std_mm, max_std_deg, max_drift_mm_per_s,
+                        max_drift_deg_per_s)
     cfg = load_rig_config(rig_path)
     overrides = {}
     if seed is not None:  # open_rig refuses it for a rig kind without a seed
@@ -85,7 +82,7 @@ def command(rig: str, out_path: str, duration: float, settle: float, seed: int |
             def report(done: float, total: float) -> None:
                 prog.update(task, completed=done, status=f"{done:.1f}/{total:g} s")
 
-            with flags(duration_s="--duration"):
+            with flags(**_FLAGS):
                 cal = calibrate(rig, duration, settle, max_std_mm=max_std_mm,
                                 max_std_deg=max_std_deg,
                                 max_drift_mm_per_s=max_drift_mm_per_s,
