@@ -640,3 +640,27 @@ def test_identify_with_a_bad_transients_file_exits_2(tmp_path, capsys):
                           str(tr)], capsys)
     assert rc == 2 and "missing column" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "m.yaml").exists()
+
+
+@pytest.mark.parametrize("folds", [1, 0, -3])
+def test_folds_are_checked_by_one_rule_at_every_entry_with_one_message(tmp_path, capsys,
+                                                                       folds):
+    """One rule (scp.models.lsq.check_folds): the stage (before it reads the dataset), the
+    fit and the split refuse the same value with the same message; the command names its
+    flag in one line, exit 2, and writes nothing."""
+    import scp
+
+    P, Y, _, _ = synthetic(N=20, n=2, m=3)
+    ds = make_dataset(tmp_path / "d.parquet", P, Y)
+    want = f"folds: must be at least 2, got {folds}"
+    for call in (lambda: scp.identify(str(ds), folds=folds),
+                 lambda: scp.identify(str(tmp_path / "not-read.parquet"), folds=folds),
+                 lambda: fit_affine(P, Y, folds=folds), lambda: kfold_indices(20, folds)):
+        with pytest.raises(InputError) as exc:
+            call()
+        assert str(exc.value) == want and exc.value.argument == "folds"
+    out = tmp_path / "m.yaml"
+    rc, _, err = run_cli(["identify", str(ds), "-o", str(out), "--folds", str(folds)], capsys)
+    assert rc == 2 and err.strip() == f"scp: error: option '--folds': must be at least 2, got " \
+                                      f"{folds}", err
+    assert not out.exists()

@@ -37,7 +37,7 @@ import numpy as np
 from scp.errors import DataWarning, InputError
 from scp.identify.metrics import fit_percent
 from scp.models.lsq import as_arrays as _as_arrays
-from scp.models.lsq import kfold_indices, regression_matrix
+from scp.models.lsq import check_folds, kfold_indices, regression_matrix
 
 #: Relative spread below which an input is taken as never varied.
 _CONSTANT_RTOL = 1e-9
@@ -265,8 +265,7 @@ def fit_affine(P: Any, Y: Any, *, folds: int | None = 5, seed: int = 0,
     cv: np.ndarray | None = None
     used_folds = folds
     if folds is not None:
-        if folds < 2:
-            raise InputError(f"folds: must be at least 2, got {folds}", argument="folds")
+        check_folds(folds)
         smallest_train = N - int(np.ceil(N / folds))
         if folds > N or smallest_train < n + 1:
             warnings.warn(f"cross-validation skipped: {folds} folds of {N} configurations "

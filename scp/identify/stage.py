@@ -48,6 +48,7 @@ import numpy as np
 
 from scp.errors import FitWarning, InputError, ScpWarning
 from scp.identify.dataset import IdentificationData, load_dataset
+from scp.models.lsq import check_folds
 from scp.models.protocol import Built, ModelBase
 
 __all__ = ["Identification", "identify", "transfer_functions"]
@@ -139,8 +140,7 @@ def _identify_any(data: Any, given: dict[str, Any], outputs: list[str] | None, f
     from scp.identify.selection import resolve
 
     kind, options = resolve(kind, given)
-    if folds < 2:
-        raise InputError(f"folds: must be at least 2, got {folds}", argument="folds")
+    check_folds(folds)                # before the dataset is read
     if isinstance(data, IdentificationData):
         if outputs is not None:
             data = data.with_outputs(outputs)

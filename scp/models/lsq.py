@@ -47,11 +47,17 @@ def regression_matrix(P: np.ndarray) -> np.ndarray:
     return np.hstack([P, np.ones((P.shape[0], 1))])
 
 
+def check_folds(folds: int) -> None:
+    """The one rule for a k-fold cross-validation's ``folds`` (the stage ``scp.identify``,
+    :func:`kfold_indices` and ``fit_affine`` all ask it): at least 2."""
+    if folds < 2:
+        raise InputError(f"folds: must be at least 2, got {folds}", argument="folds")
+
+
 def kfold_indices(n_rows: int, folds: int, seed: int = 0) -> list[np.ndarray]:
     """Deterministic shuffled k-fold split: a list of ``folds`` disjoint index arrays that
     together cover ``range(n_rows)`` exactly once; sizes differ by at most one."""
-    if folds < 2:
-        raise InputError(f"folds: must be at least 2, got {folds}", argument="folds")
+    check_folds(folds)
     if folds > n_rows:
         raise InputError(f"folds: {folds} folds need at least {folds} "
                          f"configurations, the data has {n_rows}", argument="folds")
