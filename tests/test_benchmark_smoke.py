@@ -44,3 +44,22 @@ def test_basis_solver_benchmark_prints_its_ratios():
     assert re.search(r"scipy multistart .* ratio to GaussNewtonLSQ: \d+x wall", out)
     assert re.search(r"reachable within best \+ 1e-6 mm: GaussNewtonLSQ 100.00 %", out)
     assert re.search(r"start-up .* ratio [\d.]+x wall", out)
+
+
+@pytest.mark.slow
+def test_model_files_benchmark_runs_without_arguments_on_its_defaults(tmp_path, capsys):
+    """``make bench`` runs benchmarks/model_files.py with no arguments: its old tree (git
+    archive of main) and its dataset (a simulator sweep) are made, and a case compares the
+    two trees' files (here one case, to keep it short)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("model_files",
+                                                  ROOT / "benchmarks" / "model_files.py")
+    mf = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mf)
+    old = mf.old_tree(tmp_path)
+    assert (old / "scp" / "__init__.py").is_file()
+    dataset = mf.sim_dataset(tmp_path)
+    assert mf.main([str(old), str(dataset), "--kind affine"]) == 0
+    assert re.search(r"--kind affine +file identical; old file solved by both",
+                     capsys.readouterr().out)
