@@ -81,6 +81,7 @@ class TargetResult:
     settled: bool
     settle_time_s: float | None
     truth: np.ndarray | None        # noise-free, relative to the noise-free zero pose
+    sent: np.ndarray | None = None  # the pressures the rig was given (after a wire's rounding)
 
 
 def measure_targets(rig: Any, zero: Callable[[np.ndarray], np.ndarray], settle: Any,
@@ -99,7 +100,8 @@ def measure_targets(rig: Any, zero: Callable[[np.ndarray], np.ndarray], settle: 
     for i, p in enumerate(pressures):
         out, _ = approach(rig, zero, settle, p)
         measured = None if out.mean is None else out.mean[tip][out_idx]
-        res = TargetResult(measured, bool(out.settled), out.settle_time_s, truth_ref.at(p))
+        res = TargetResult(measured, bool(out.settled), out.settle_time_s,
+                           truth_ref.at(out.sent), out.sent)
         results.append(res)
         if on_target is not None:
             on_target(i, res)
@@ -356,6 +358,12 @@ def _rig_frame(model: ModelBase, sol: Any, T: np.ndarray, names: list[str],
     truth = (np.array([r.truth if r.truth is not None else np.full(m, np.nan)
                        for r in results]) if has_truth else None)
     cols = solution_columns(model, sol, T, names)
+    applied = np.array(sol.pressures, dtype=float)   # a commanded target: what the rig
+    for i, r in enumerate(results):                  # was given (a wire rounds them)
+        if r.sent is not None:
+            applied[i] = r.sent
+    for j, ch in enumerate(model.inputs):
+        cols[ch.column] = applied[:, j]
     for j, ch in enumerate(model.outputs):
         cols[f"measured_{ch.column}"] = measured[:, j]
         cols[f"error_{ch.column}"] = measured[:, j] - T[:, j]

@@ -304,3 +304,41 @@ def test_the_dataset_and_journal_record_the_pressure_actually_sent(tmp_path) -> 
         j.close()
     assert sent == {((149.0, 0, 0, 0, 0, 0), (150.0, 0, 0, 0, 0, 0)),
                     ((351.0, 49.0, 0, 0, 0, 0), (350.0, 50.0, 0, 0, 0, 0))}
+
+
+def test_validate_and_reach_record_the_pressure_actually_sent(tmp_path) -> None:
+    """The same coarse wire (MPa, 2 decimals: 10 kPa steps, accepted by tolerance_kpa: 10).
+    Before, ``scp.validate`` and ``scp.reach`` recorded the solver's pressures (e.g. 143.7
+    kPa) while the rig was given the wire's (140); their tables now hold what was sent, as
+    a sweep's dataset does."""
+    import scp
+    from scp.model import Channel, Model
+    from tests.udp_helpers import open_udp, served
+
+    names = [f"p{i}" for i in range(1, 7)]
+    K = np.array([[0.10, -0.05, -0.05, 0.08, -0.04, -0.04],
+                  [0.00, 0.09, -0.09, 0.00, 0.07, -0.07],
+                  [-0.03, -0.03, -0.03, -0.02, -0.02, -0.02]])
+    model = Model([Channel(n, "kPa", 0.0, 500.0) for n in names],
+                  [Channel(c, "mm") for c in "xyz"], K, np.zeros(3))
+    targets = model.predict(np.array([[143.7, 61.3, 0, 212.9, 0, 37.1],
+                                      [0, 188.8, 96.4, 0, 251.3, 13.3]]))
+    cfg = udp_config({"command": {"pressure_unit": "mpa", "decimals": 2,
+                                  "tolerance_kpa": 10}})
+    fmt = CommandFormat(n=6, pressure_unit="mpa", decimals=2, tolerance_kpa=10)
+    columns = [f"{n}_kpa" for n in names]
+    with served(speed=20.0, command_format=fmt) as (server, rec):
+        with open_udp(server, cfg=cfg) as rig:
+            cal = scp.calibrate(rig, duration_s=1.0, settle_s=1.0)
+            before = len(rec.commands)
+            val = scp.validate(rig, cal, model, targets)
+            validated = {tuple(p) for _, p in rec.commands[before:] if np.any(p)}
+            before = len(rec.commands)
+            res = scp.reach(rig, cal, model, targets[:1], max_iter=0, restarts=0,
+                            start_floor=False)
+            reached = [tuple(p) for _, p in rec.commands[before:] if np.any(p)]
+    recorded = {tuple(r) for r in val.frame[columns].to_numpy()}
+    assert recorded == validated and len(validated) == 2
+    assert all(v % 10 == 0 for p in recorded for v in p)        # the wire's 10 kPa steps
+    frame = res.frame()
+    assert {tuple(r) for r in frame[columns].to_numpy()} == set(reached) and reached

@@ -50,6 +50,7 @@ class Measurement:
     transient: np.ndarray            # (k, 7): t since command, tip pose zeroed
     window_jumps: int = 0            # samples with a tracker jump in the still phase
     n_samples: int = 0               # tracker samples read
+    sent: np.ndarray | None = None   # the pressures the command applied (command_and_measure)
 
     @property
     def clean(self) -> bool:
@@ -138,12 +139,24 @@ def vent_and_settle(rig: Any, zero: Callable[[np.ndarray], np.ndarray],
     return settle_and_measure(rig, zero, spec, t0, max(spec.vent_timeout_s, spec.chunk_s), 0.0)
 
 
+def sent_pressures(rig: Any, commanded: np.ndarray) -> np.ndarray:
+    """The pressures (kPa) the last command actually applied: a rig that quantises them on
+    a wire says so in ``last_sent`` (scp/rig/udp.py); any other applies them as given. What
+    a sweep, a validation and a reach record (docs/ARCHITECTURE.md)."""
+    sent = getattr(getattr(rig, "inner", rig), "last_sent", None)   # a GuardedRig's rig
+    return np.asarray(commanded if sent is None else sent, dtype=float)
+
+
 def command_and_measure(rig: Any, zero: Callable[[np.ndarray], np.ndarray], spec: SettleSpec,
                         pressures: np.ndarray) -> Measurement:
-    """Command ``pressures`` (through the guard), settle and average one window."""
+    """Command ``pressures`` (through the guard), settle and average one window; the
+    measurement's ``sent`` is what the rig was given (:func:`sent_pressures`)."""
     rig.command(pressures)
+    sent = sent_pressures(rig, pressures)
     t_cmd = rig.now()
-    return settle_and_measure(rig, zero, spec, t_cmd, spec.timeout_s, spec.window_s)
+    m = settle_and_measure(rig, zero, spec, t_cmd, spec.timeout_s, spec.window_s)
+    m.sent = sent
+    return m
 
 
 def approach(rig: Any, zero: Callable[[np.ndarray], np.ndarray], spec: SettleSpec,

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from scp.acquire.journal import Journal
-from scp.acquire.measure import Measurement, settle_and_measure
+from scp.acquire.measure import Measurement, sent_pressures, settle_and_measure
 from scp.acquire.plan import ScheduledTrial, SettleSpec
 from scp.acquire.settle import auto_derivative_window
 from scp.errors import RigFault
@@ -44,13 +44,6 @@ def pose_coverage(t: np.ndarray, duration_s: float) -> float:
         return 0.0
     dt = float(np.median(np.diff(t)))
     return min(1.0, len(t) * dt / duration_s) if dt > 0 else 0.0
-
-
-def sent_pressures(rig: Any, commanded: np.ndarray) -> np.ndarray:
-    """The pressures (kPa) the last command actually applied: a rig that quantises them on
-    a wire says so in ``last_sent`` (scp/rig/udp.py); any other applies them as given."""
-    sent = getattr(getattr(rig, "inner", rig), "last_sent", None)   # a GuardedRig's rig
-    return np.asarray(commanded if sent is None else sent, dtype=float)
 
 
 def reader_losses(rig: Any) -> int:

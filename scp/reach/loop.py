@@ -110,13 +110,15 @@ class _Run:
         rig_s += float(rig.now() - t0)
         x = mm.mean[self.tip][self.out_idx] if mm.clean else None
         err = float(np.linalg.norm(x - self.T[i])) if x is not None else math.nan
-        tr = self.truth_ref.at(p)
+        sent = m0.sent if m0.sent is not None else p
+        tr = self.truth_ref.at(sent)
         terr = None if tr is None else float(np.linalg.norm(tr - self.T[i]))
         row = ReachIteration(i, self.names[i], it, p.copy(), x, err, tr, terr, rig_s, vent,
                              dropped, mm.clean, False, step, trust, predicted,
                              mm.mean[self.tip].copy() if mm.clean else None,
                              mm.wstd[self.tip].copy() if mm.clean else None,
-                             int(mm.n_window) if mm.clean else 0, float(rig.now()))
+                             int(mm.n_window) if mm.clean else 0, float(rig.now()),
+                             sent.copy())
         self.rows.append(row)
         return row
 
@@ -124,7 +126,7 @@ class _Run:
         """Every clean equilibrium measured in this run so far, for any target: the
         set-points (N, n) and the tip positions (N, m) in the model's outputs."""
         rows = [r for r in self.rows if r.clean]
-        P = np.array([r.pressures for r in rows], dtype=float).reshape(-1, self.n)
+        P = np.array([r.applied for r in rows], dtype=float).reshape(-1, self.n)
         X = np.array([r.measured for r in rows], dtype=float).reshape(-1, self.m)
         return np.vstack([self.prior[0], P]), np.vstack([self.prior[1], X])
 

@@ -45,6 +45,12 @@ class ReachIteration:
     pose_std: np.ndarray | None = None   # ... the window's standard deviation
     n_window: int = 0                # samples averaged
     t_s: float = math.nan            # rig time at the end of the window
+    sent: np.ndarray | None = None   # the pressures the rig was given (a wire rounds them)
+
+    @property
+    def applied(self) -> np.ndarray:
+        """What the rig was given: ``sent``, else the set-point (a rig that rounds nothing)."""
+        return self.pressures if self.sent is None else self.sent
 
 
 @dataclass
@@ -171,7 +177,7 @@ class ReachResult:
             "iteration": np.array([r.iteration for r in rows], dtype=np.int64),
         }
         tgt = np.array([fin[r.target].target for r in rows]).reshape(len(rows), m)
-        P = np.array([r.pressures for r in rows]).reshape(len(rows), n)
+        P = np.array([r.applied for r in rows]).reshape(len(rows), n)
         meas = np.array([r.measured if r.measured is not None else np.full(m, np.nan)
                          for r in rows]).reshape(len(rows), m)
         for j, c in enumerate(self.output_names):

@@ -292,7 +292,7 @@ class UdpRig:
         self.session = settings.session or secrets.token_hex(6)
         self._said_hello = False
         #: the last command as the gateway reads it (kPa, after the wire's quantisation):
-        #: what a sweep records as applied (scp.acquire.runner)
+        #: what a sweep, validate and reach record as applied (scp.acquire.measure)
         self.last_sent: list[float] = [0.0] * len(self.actuators)
 
     # ------------------------------------------------------------ opening
