@@ -251,6 +251,58 @@ def check_arguments(duration_s: float, settle_s: float, max_std_mm: float = MAX_
             raise InputError(f"{name} {value:g}: must be positive", argument=name)
 
 
+def _record(rig: Any, duration_s: float, settle_s: float, chunk_s: float,
+            progress: Callable[[float, float], None] | None) -> tuple[Samples, float]:
+    """Vent, wait ``settle_s`` (those samples discarded), record ``duration_s`` in chunks;
+    the samples and the rig seconds the recording took (at least ``duration_s``)."""
+    rig.vent()
+    blocks: list[Samples] = []
+    try:
+        if settle_s > 0:
+            rig.read(settle_s)  # the vented arm comes to rest; these samples are discarded
+        t_start = rig.now()
+        done = 0.0
+        if progress:
+            progress(0.0, duration_s)
+        while done < duration_s - 1e-9:
+            step = min(chunk_s, duration_s - done)
+            blocks.append(rig.read(step))
+            done += step
+            if progress:
+                progress(done, duration_s)
+    except RigFault as exc:
+        raise RigFault(f"calibration refused: {exc}") from None
+    return Samples.concat(blocks, len(rig.sensors)), max(rig.now() - t_start, duration_s)
+
+
+def _check_sensor(name: str, stats: dict[str, np.ndarray], s: int, n_samples: int,
+                  duration_s: float, max_std: tuple[float, float],
+                  max_drift: tuple[float, float]) -> None:
+    """RigFault unless sensor ``s`` gave enough samples, is not frozen, and its noise and
+    significant drift are within ``max_std``/``max_drift`` (position, angle)."""
+    n = int(stats["samples"][s])
+    if n < 3 or n < 0.5 * n_samples:
+        raise RigFault(f"calibration refused: sensor {name} gave {n} valid samples of "
+                       f"{n_samples} in {duration_s:g} s")
+    std = stats["std"][s]
+    if np.all(std < FROZEN_STD):
+        raise RigFault(f"calibration refused: sensor {name} reads a constant value "
+                       "(zero noise): the tracker looks frozen")
+    for i, fld in enumerate(POSE_FIELDS):
+        limit, unit = (max_std[0], "mm") if i < 3 else (max_std[1], "deg")
+        if std[i] > limit:
+            raise RigFault(f"calibration refused: sensor {name} {fld} noise std "
+                           f"{std[i]:.3g} {unit} exceeds {limit:g} {unit} (is the arm "
+                           "at rest, the tracker undisturbed?)")
+    for i, fld in enumerate(POSE_FIELDS):
+        limit, unit = (max_drift[0], "mm/s") if i < 3 else (max_drift[1], "deg/s")
+        rate = abs(stats["drift_per_s"][s, i])
+        if rate > limit and rate > 4.0 * stats["drift_se"][s, i]:
+            raise RigFault(f"calibration refused: sensor {name} {fld} drifts "
+                           f"{stats['drift_per_s'][s, i]:+.3g} {unit}, above {limit:g} "
+                           f"{unit}")
+
+
 def calibrate_rig(
     rig: Any,
     duration_s: float = 5.0,
@@ -274,51 +326,13 @@ def calibrate_rig(
     check_arguments(duration_s, settle_s, max_std_mm, max_std_deg, max_drift_mm_per_s,
                     max_drift_deg_per_s)
     sensors = list(rig.sensors)
-    rig.vent()
-    blocks: list[Samples] = []
-    try:
-        if settle_s > 0:
-            rig.read(settle_s)  # the vented arm comes to rest; these samples are discarded
-        t_start = rig.now()
-        done = 0.0
-        if progress:
-            progress(0.0, duration_s)
-        while done < duration_s - 1e-9:
-            step = min(chunk_s, duration_s - done)
-            blocks.append(rig.read(step))
-            done += step
-            if progress:
-                progress(done, duration_s)
-    except RigFault as exc:
-        raise RigFault(f"calibration refused: {exc}") from None
-    samples = Samples.concat(blocks, len(sensors))
+    samples, elapsed = _record(rig, duration_s, settle_s, chunk_s, progress)
     if len(samples) == 0:
         raise RigFault(f"calibration refused: the tracker gave no samples in {duration_s:g} s")
     stats = summarise_samples(samples)
-    elapsed = max(rig.now() - t_start, duration_s)
     for s, name in enumerate(sensors):
-        n = int(stats["samples"][s])
-        if n < 3 or n < 0.5 * len(samples):
-            raise RigFault(f"calibration refused: sensor {name} gave {n} valid samples of "
-                           f"{len(samples)} in {duration_s:g} s")
-        std = stats["std"][s]
-        if np.all(std < FROZEN_STD):
-            raise RigFault(f"calibration refused: sensor {name} reads a constant value "
-                           "(zero noise): the tracker looks frozen")
-        for i, fld in enumerate(POSE_FIELDS):
-            limit, unit = (max_std_mm, "mm") if i < 3 else (max_std_deg, "deg")
-            if std[i] > limit:
-                raise RigFault(f"calibration refused: sensor {name} {fld} noise std "
-                               f"{std[i]:.3g} {unit} exceeds {limit:g} {unit} (is the arm "
-                               "at rest, the tracker undisturbed?)")
-        for i, fld in enumerate(POSE_FIELDS):
-            limit, unit = ((max_drift_mm_per_s, "mm/s") if i < 3
-                           else (max_drift_deg_per_s, "deg/s"))
-            rate = abs(stats["drift_per_s"][s, i])
-            if rate > limit and rate > 4.0 * stats["drift_se"][s, i]:
-                raise RigFault(f"calibration refused: sensor {name} {fld} drifts "
-                               f"{stats['drift_per_s'][s, i]:+.3g} {unit}, above {limit:g} "
-                               f"{unit}")
+        _check_sensor(name, stats, s, len(samples), duration_s,
+                      (max_std_mm, max_std_deg), (max_drift_mm_per_s, max_drift_deg_per_s))
     rate_hz = (len(samples) - 1) / float(samples.t[-1] - samples.t[0]) \
         if len(samples) > 1 and samples.t[-1] > samples.t[0] else len(samples) / elapsed
     body: dict[str, Any] = {
