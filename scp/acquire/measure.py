@@ -9,7 +9,7 @@ still phase (the regression window and hold that led to the settle point, and th
 window) are counted: a caller that needs a clean window measures again
 (:func:`measure_until_clean`).
 
-:func:`settle_and_measure` is the core of a sweep trial (scp.acquire.sweep), of validation
+:func:`settle_and_measure` is the core of a sweep trial (scp.acquire.runner), of validation
 (scp.validate) and of every iteration of ``scp reach`` (scp.reach). :func:`approach` is the
 hysteresis-safe way to reach a set-point: vent, wait until still, then one monotone step up
 from zero, so the arm is on the loading branch the models are identified on.
@@ -50,6 +50,7 @@ class Measurement:
     transient: np.ndarray            # (k, 7): t since command, tip pose zeroed
     window_jumps: int = 0            # samples with a tracker jump in the still phase
     n_samples: int = 0               # tracker samples read
+    sent: np.ndarray | None = None   # the pressures the command applied (command_and_measure)
 
     @property
     def clean(self) -> bool:
@@ -67,7 +68,7 @@ def settle_and_measure(rig: Any, zero: Callable[[np.ndarray], np.ndarray], spec:
     """Read until settled (plus the averaging window) or ``timeout_s`` after ``t_cmd``.
 
     rig: anything with ``read`` and ``now`` (a GuardedRig); zero: ``Calibration.zero``;
-    spec: a resolved SettleSpec (``scp.acquire.sweep.resolve_settle``). ``window_s`` 0 waits
+    spec: a resolved SettleSpec (``scp.acquire.runner.resolve_settle``). ``window_s`` 0 waits
     for stillness only (a vent)."""
     s = spec
     assert s.derivative_window_s is not None, "resolve the derivative window first"
@@ -138,12 +139,24 @@ def vent_and_settle(rig: Any, zero: Callable[[np.ndarray], np.ndarray],
     return settle_and_measure(rig, zero, spec, t0, max(spec.vent_timeout_s, spec.chunk_s), 0.0)
 
 
+def sent_pressures(rig: Any, commanded: np.ndarray) -> np.ndarray:
+    """The pressures (kPa) the last command actually applied: a rig that quantises them on
+    a wire says so in ``last_sent`` (scp/rig/udp.py); any other applies them as given. What
+    a sweep, a validation and a reach record (docs/ARCHITECTURE.md)."""
+    sent = getattr(getattr(rig, "inner", rig), "last_sent", None)   # a GuardedRig's rig
+    return np.asarray(commanded if sent is None else sent, dtype=float)
+
+
 def command_and_measure(rig: Any, zero: Callable[[np.ndarray], np.ndarray], spec: SettleSpec,
                         pressures: np.ndarray) -> Measurement:
-    """Command ``pressures`` (through the guard), settle and average one window."""
+    """Command ``pressures`` (through the guard), settle and average one window; the
+    measurement's ``sent`` is what the rig was given (:func:`sent_pressures`)."""
     rig.command(pressures)
+    sent = sent_pressures(rig, pressures)
     t_cmd = rig.now()
-    return settle_and_measure(rig, zero, spec, t_cmd, spec.timeout_s, spec.window_s)
+    m = settle_and_measure(rig, zero, spec, t_cmd, spec.timeout_s, spec.window_s)
+    m.sent = sent
+    return m
 
 
 def approach(rig: Any, zero: Callable[[np.ndarray], np.ndarray], spec: SettleSpec,
