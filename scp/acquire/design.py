@@ -12,8 +12,9 @@ Three ways to choose the configurations of the next sweep, all inside an actuato
     kind has one), chosen by greedy variance reduction (:func:`greedy_variance_reduction`);
 :func:`task_aware`
     the configurations the user's targets need: the model's solution of each target
-    (``scp.solve``), jittered by the pressure change the predicted std stands for, chosen
-    by the same greedy variance reduction.
+    (``scp.solve``) and copies jittered by the pressure change the predicted std stands
+    for, chosen by the same greedy variance reduction: every target's solution first, then
+    the copies.
 
 Greedy variance reduction treats the score as the prior std of a Gaussian process with a
 squared-exponential correlation of length ``spread`` (a fraction of the box per input):
