@@ -119,18 +119,34 @@ def test_the_batch_spreads_instead_of_piling_up_at_the_peak():
                             round_kpa=None)
     pool = dz.unit_points(2048, 2, 1)
     top = pool[np.argsort(-model.predict_std(pool)[:, 0])[:8]]   # the 8 largest std alone
-    assert dz._min_distance(des.configs) > 5 * dz._min_distance(top)
+    assert dz._min_distance(des.configs) > 3 * dz._min_distance(top)
     assert np.max(np.abs(des.configs - 0.5)) < 0.5      # still about the peak, not the edges
-    # the pool's largest std is picked (the first pick)
-    assert np.min(np.sum((des.configs - 0.5) ** 2, axis=1)) == pytest.approx(
-        np.min(np.sum((pool - 0.5) ** 2, axis=1)))
+    # the first pick is where one measurement teaches most: at the peak
+    assert np.sum((des.configs[0] - 0.5) ** 2) < 0.01
+
+
+def test_the_batch_stays_inside_where_the_box_corners_are_most_uncertain():
+    # a least-squares-like std, growing to the corners (leverage); what the box needs is
+    # inside: the integrated reduction keeps the batch off the corners the largest std
+    # would pick
+    class Leverage(_Peaked):
+        def predict_std(self, P):
+            return 1 + np.sum((np.asarray(P) - 0.5) ** 2, axis=1, keepdims=True)
+
+    model = Leverage()
+    des = dz.most_uncertain(model, np.zeros(6), np.ones(6), 20, seed=2, pool=2048,
+                            round_kpa=None)
+    pool = dz.unit_points(2048, 6, 2)
+    top = pool[np.argsort(-model.predict_std(pool)[:, 0])[:20]]
+    dist = np.sqrt(np.sum((des.configs - 0.5) ** 2, axis=1))
+    assert np.median(dist) < np.median(np.sqrt(np.sum((top - 0.5) ** 2, axis=1)))
 
 
 def test_known_configurations_push_the_batch_away():
     # a flat score: only the known points and the picks themselves decide
     C = np.linspace(0, 1, 101)[:, None]
     known = np.array([[0.0], [0.5], [1.0]])
-    idx, _, _ = dz.greedy_variance_reduction(C, np.ones(101), 2, np.array([0.1]), known)
+    idx, *_ = dz.greedy_variance_reduction(C, np.ones(101), 2, np.array([0.1]), known)
     assert sorted(np.round(C[idx, 0], 2)) == [0.25, 0.75]
 
 

@@ -18,11 +18,13 @@ Three ways to choose the configurations of the next sweep, all inside an actuato
 
 Greedy variance reduction treats the score as the prior std of a Gaussian process with a
 squared-exponential correlation of length ``spread`` (a fraction of the box per input):
-each pick is the candidate of the largest conditional variance, and conditioning on it
-shrinks its neighbours' variance, so a batch spreads over the uncertain region instead of
-piling up at its peak. Configurations already measured (``known``) count as picked before
-the batch starts (by their nearest one: ``v0 = s^2 (1 - max_k rho(c, d_k)^2)``), so a
-model whose std does not fall near its data (a least-squares kind) still looks elsewhere.
+each pick is the candidate whose measurement most reduces the variance summed over
+reference points (a uniform subset of the pool; for targets, their solutions) given the
+picks before it, so a batch spreads over where the uncertainty is, inside the box, instead
+of piling up at its peak or in its corners (where the largest std of a 6-input box sits).
+Configurations already measured (``known``) count as picked before the batch starts (by
+their nearest one: the prior std shrunk to ``s sqrt(1 - max_k rho(c, d_k)^2)``), so a model
+whose std does not fall near its data (a least-squares kind) still looks elsewhere.
 
 Every configuration carries the reason it was chosen (a line of text). :func:`in_pass_order`
 puts a design in the order the sweep runs it (scp/acquire/plan.py ``order_passes``: the
@@ -175,42 +177,58 @@ def _correlation(A: np.ndarray, B: np.ndarray, width: np.ndarray) -> np.ndarray:
     return np.exp(-0.5 * np.maximum(d2, 0.0))
 
 
+#: reference points of the integrated variance (the first of the candidates) at most
+MAX_REFERENCE = 1024
+
+
 def greedy_variance_reduction(candidates: np.ndarray, score: np.ndarray, n: int,
                               width: np.ndarray, known: np.ndarray | None = None,
-                              nugget: float = 1e-6) -> tuple[np.ndarray, np.ndarray,
-                                                             np.ndarray]:
-    """Pick ``n`` of ``candidates`` (M, d): each the largest conditional variance of a GP
-    with prior std ``score`` (M,) and correlation length ``width`` (d,), conditioned on the
-    picks before it (a pivoted Cholesky factorisation, O(M n^2)) and, approximately, on the
-    ``known`` configurations (by the nearest one). Returns (indices, the score of each pick,
-    its std at the time it was picked)."""
+                              reference: np.ndarray | None = None, nugget: float = 1e-6
+                              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Pick ``n`` of ``candidates`` (M, d) by greedy integrated variance reduction: a GP with
+    prior std ``score`` (M,) and squared-exponential correlation of length ``width`` (d,);
+    each pick is the candidate whose measurement most reduces the variance summed over the
+    ``reference`` candidates (indices; default the first :data:`MAX_REFERENCE`, a uniform
+    subset of a Sobol pool), given the picks before it (exact conditioning, a pivoted
+    Cholesky factor) and the ``known`` configurations (approximately: the prior std shrunk
+    by the nearest one, s sqrt(1 - rho^2)). Not the largest variance itself, which in a box
+    of 6 inputs sits at its corners: the points the targets need are inside it.
+
+    Returns (indices, each pick's prior std, its std when picked, the share of the summed
+    reference variance left at that time that the pick removed)."""
     M = len(candidates)
     n = min(int(n), M)
     if n <= 0:
-        return np.zeros(0, dtype=int), np.zeros(0), np.zeros(0)
+        return (np.zeros(0, dtype=int), np.zeros(0), np.zeros(0), np.zeros(0))
     s = np.asarray(score, dtype=float)
-    v = s * s
     if known is not None and len(known):
         near = np.zeros(M)
         for a in range(0, len(known), 512):
             near = np.maximum(near, _correlation(candidates, known[a:a + 512], width).max(1))
-        v = v * (1.0 - near ** 2)
-    noise = nugget * max(float((s * s).max()), 1e-300)   # the prior's scale, not what is left
+        s = s * np.sqrt(np.maximum(1.0 - near ** 2, 0.0))
+    ref = np.arange(min(M, MAX_REFERENCE)) if reference is None else np.asarray(reference)
+    noise = nugget * max(float((s * s).max()), 1e-300)   # the prior's scale
+    K = s[ref, None] * s[None, :] * _correlation(candidates[ref], candidates, width)  # (R, M)
+    v = s * s
     L = np.zeros((n, M))
     picked = np.zeros(n, dtype=int)
-    at_pick = np.zeros(n)
+    at_pick, removed = np.zeros(n), np.zeros(n)
     free = np.ones(M, dtype=bool)
     for k in range(n):
-        j = int(np.argmax(np.where(free, v, -np.inf)))
+        gain = np.einsum("rm,rm->m", K, K) / (v + noise)
+        j = int(np.argmax(np.where(free, gain, -np.inf)))
+        left = float(v[ref].sum())
         picked[k], at_pick[k] = j, math.sqrt(max(v[j], 0.0))
+        removed[k] = gain[j] / left if left > 0 else 0.0
         free[j] = False
-        if v[j] <= noise:   # nothing left to learn anywhere (a box of near-copies): the
-            continue        # pick conditions nothing, which keeps the factor stable
+        if v[j] <= noise:   # nothing left to learn here (near-copies): the pick conditions
+            continue        # nothing, which keeps the factor stable
         col = s * s[j] * _correlation(candidates, candidates[j:j + 1], width)[:, 0]
         col -= L[:k].T @ L[:k, j]
         L[k] = col / math.sqrt(max(v[j], 0.0) + noise)
+        K -= np.outer(L[k, ref], L[k])
         v = np.maximum(v - L[k] ** 2, 0.0)
-    return picked, s[picked], at_pick
+    return picked, np.asarray(score, dtype=float)[picked], at_pick, removed
 
 
 def _warn_short(got: int, n: int, what: str) -> None:
@@ -263,11 +281,12 @@ def most_uncertain(model: Any, lo: Any, hi: Any, n: int, seed: int = 0, *,
     C, _ = _distinct(C)
     score, unit = position_std(model, C)
     width = _width(lo, hi, spread)
-    idx, s, s_pick = greedy_variance_reduction(C, score, n, width, _known(known, lo.size))
+    idx, s, s_pick, removed = greedy_variance_reduction(C, score, n, width,
+                                                        _known(known, lo.size))
     _warn_short(len(idx), n, f"the pool of {pool} candidates")
     reasons = [f"uncertain: predicted std {a:.3g} {unit}, {b:.3g} {unit} given the data and "
-               f"the {k} picked before it" for k, (a, b) in enumerate(zip(s, s_pick,
-                                                                         strict=True))]
+               f"the {k} picked before it; removes {100 * r:.2g} % of the variance left over "
+               "the box" for k, (a, b, r) in enumerate(zip(s, s_pick, removed, strict=True))]
     info = {"pool": int(len(C)), "spread": spread, "seed": seed,
             "predicted_std": {"unit": unit, "pool_median": float(np.median(score)),
                               "pool_max": float(score.max()),
@@ -324,13 +343,14 @@ def task_aware(model: Any, targets: Any, lo: Any, hi: Any, n: int | None = None,
     solution = keep < len(T)
     first = np.flatnonzero(solution)
     base = _known(known, lo.size)
-    i1, s1, b1 = greedy_variance_reduction(C[first], score[first], min(n, len(first)),
-                                           0.5 * width, base)
+    # the variance that matters is at the solutions: they are the reference of both stages
+    i1, s1, b1, _ = greedy_variance_reduction(C[first], score[first], min(n, len(first)),
+                                              0.5 * width, base)
     i1 = first[i1]
     rest = np.setdiff1d(np.arange(len(C)), i1)
     seen = C[i1] if base is None else np.vstack([base, C[i1]])
-    i2, s2, b2 = greedy_variance_reduction(C[rest], score[rest], n - len(i1), 0.5 * width,
-                                           seen)
+    i2, s2, b2, _ = greedy_variance_reduction(C[rest], score[rest], n - len(i1), 0.5 * width,
+                                              seen, reference=np.flatnonzero(solution[rest]))
     idx = np.concatenate([i1, rest[i2]])
     _warn_short(len(idx), n, f"{per_target} candidates per target")
     s, s_pick = np.concatenate([s1, s2]), np.concatenate([b1, b2])
