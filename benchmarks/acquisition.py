@@ -59,7 +59,6 @@ class Bench:
             scp.calibrate(rig).save(self.cal_path)
         self.cal = scp.load_calibration(self.cal_path)
         self.targets = self._targets(args.targets)
-        self.count = 0
 
     def _targets(self, n: int) -> np.ndarray:
         from scp.rig.sim import SimRig
@@ -79,10 +78,13 @@ class Bench:
         return path
 
     def sweep(self, plan: Path, name: str) -> tuple[Path, float]:
-        self.count += 1
+        import zlib
+
         out = self.dir / f"{name}.parquet"
+        # the simulator's noise per sweep name: a strategy measures the same whichever
+        # others run beside it
         res = scp.sweep(RIG, self.cal_path, scp.load_plan(plan), out,
-                        seed=self.args.seed + self.count)
+                        seed=self.args.seed + zlib.crc32(name.encode()) % 100_000)
         return out, float(res.summary["rig_time_s"])
 
     def identify(self, datasets: list[Path]) -> tuple[object, float, int]:
