@@ -347,6 +347,11 @@ def test_orphans_of_a_killed_run_are_cleaned_but_a_live_writers_file_is_not(base
     half_journal = d / ".ds.parquet.journal.x9y8.tmp"
     half_journal.mkdir()
     (half_journal / "header.json").write_text("{")
+    from scp.acquire.journal import UNLOCKED_ORPHAN_AGE_S
+    old = time.time() - 2 * UNLOCKED_ORPHAN_AGE_S   # killed before it made its lock
+    os.utime(half_journal, (old, old))
+    in_progress = d / ".ds.parquet.journal.n0w1.tmp"    # another sweep's, being created
+    in_progress.mkdir()
     live = d / ".ds.parquet.live01.tmp"
     live.write_bytes(b"")
     holder = subprocess.Popen(
@@ -368,3 +373,5 @@ def test_orphans_of_a_killed_run_are_cleaned_but_a_live_writers_file_is_not(base
     code, err = run_cli(sweep_args(d), capsys)
     assert code == 0, err
     assert not half_journal.exists()
+    assert in_progress.exists(), "another sweep's journal being created was removed"
+

@@ -120,6 +120,23 @@ def lock_holder(folder: Path) -> int | None:
         return None
 
 
+#: a half-built journal folder with no lock file yet is another sweep's creation in
+#: progress (it makes the folder, then its lock, within milliseconds); only one older than
+#: this was left by a kill in that gap
+UNLOCKED_ORPHAN_AGE_S = 600.0
+
+
+def _orphaned(tmp: Path) -> bool:
+    """Whether ``tmp`` can be an orphan: it has its lock file (free or not is checked
+    after), or it has none and is older than :data:`UNLOCKED_ORPHAN_AGE_S`."""
+    if (tmp / LOCK_NAME).exists():
+        return True
+    try:
+        return time.time() - tmp.stat().st_mtime > UNLOCKED_ORPHAN_AGE_S
+    except OSError:
+        return False
+
+
 def clean_orphans(folder: Path) -> list[Path]:
     """Remove what a killed sweep left beside ``folder`` (its journal): half-built journal
     folders ``.<name>.*.tmp`` whose creator is gone (their lock is free)."""
@@ -128,7 +145,9 @@ def clean_orphans(folder: Path) -> list[Path]:
     removed = []
     parent = folder.parent if str(folder.parent) else Path(".")
     for tmp in parent.glob(f".{folder.name}.*.tmp"):
-        if tmp.is_dir() and lock_holder(tmp) is None:
+        if not tmp.is_dir() or not _orphaned(tmp):
+            continue
+        if lock_holder(tmp) is None:
             shutil.rmtree(tmp, ignore_errors=True)
             removed.append(tmp)
     return removed
