@@ -8,7 +8,6 @@ A hand-driven relay on 127.0.0.1 plays the tracker and the gateway (no acks).
 
 from __future__ import annotations
 
-import select
 import socket
 import threading
 import time
@@ -16,11 +15,10 @@ import time
 import numpy as np
 import pytest
 
-import scp.rig.udp as udp_module
 from scp.errors import RigFault
 from scp.rig.config import open_rig
 from scp.rig.wire import PoseFormat
-from tests.udp_helpers import udp_config, wait_for
+from tests.udp_helpers import HeldReceiver, SteppedClock, udp_config, wait_for
 
 POSE = np.array([[1.0, 1, 200, 0, 0, 0], [2, 3, 150, 0, 1, 0]])
 
@@ -77,12 +75,13 @@ class Relay:
         return th
 
     def __enter__(self) -> Relay:
-        threading.Thread(target=self._listen, daemon=True).start()
+        self._listener = threading.Thread(target=self._listen, daemon=True)
+        self._listener.start()
         return self
 
     def __exit__(self, *exc) -> None:
         self._stop.set()
-        time.sleep(0.06)
+        self._listener.join()      # it sees the stop within its 0.05 s socket timeout
         self.sock.close()
 
 
@@ -186,31 +185,34 @@ def test_poses_waiting_in_a_descheduled_readers_socket_are_no_silence(monkeypatc
     """Issue 20: the receiver thread gets no CPU for longer than the watchdog (a busy
     machine) while the tracker streams on; then the read runs. Before, it saw the silence
     since the last frame it had parsed and vented at once, with the poses queued in its own
-    socket: a starved reader taken for a silent tracker."""
+    socket: a starved reader taken for a silent tracker. The rig's clock is stepped by hand
+    (twice the watchdog passes while the receiver is held), and the receiver is let go once
+    the read has judged that silence: nothing here depends on how fast anything ran."""
+    clock = SteppedClock()
     with Relay() as relay:
-        rig = open_relay_rig(relay, pace=False)
+        rig = open_relay_rig(relay, pace=False, clock=clock)
         with rig:
             _healthy_start(relay, rig)
             inner = rig.inner
-            gate = threading.Event()
+            receiver = HeldReceiver(inner, monkeypatch)
+            judged, verdicts = inner._silence_is_the_trackers, []
 
-            class Descheduled:   # the receiver thread stops before its next recvfrom
-                @staticmethod
-                def select(*args):
-                    if threading.current_thread() is inner._thread:
-                        gate.wait()
-                    return select.select(*args)
+            def judge(*args):
+                verdicts.append(judged(*args))
+                receiver.let_go.set()           # the receiver gets the CPU back
+                return verdicts[-1]
 
-            monkeypatch.setattr(udp_module, "select", Descheduled)
-            feeder = relay.stream([k / 100 for k in range(40, 6000)], period=0.005)
-            assert wait_for(lambda: inner._silence() > 2 * inner.settings.watchdog_s)
-            threading.Timer(0.5, gate.set).start()    # the receiver gets the CPU back
+            monkeypatch.setattr(inner, "_silence_is_the_trackers", judge)
+            receiver.hold()
+            # the tracker streams on into the socket: 1.6 s of frames, unread
+            relay.stream([k / 100 for k in range(40, 200)], period=0.001).join()
+            clock.step(2.5 * inner.settings.watchdog_s)
+            assert inner._silence() > 2 * inner.settings.watchdog_s
             try:
                 s = rig.read(1.0)
             finally:
-                gate.set()
-                relay._stop.set()
-                feeder.join()
+                receiver.let_go.set()
+            assert verdicts and not verdicts[0]    # a silence judged: not the tracker's
             assert len(s) > 50 and inner.stats().get("watchdog_faults", 0) == 0
 
 

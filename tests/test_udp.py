@@ -26,11 +26,14 @@ from scp.rig.serve import PACE_LEAD_S, Faults, RigServer, parse_speed
 from scp.rig.sim import SimRig
 from scp.rig.udp import UdpRig, UdpSettings, parse_address
 from scp.rig.wire import CommandFormat, PoseFormat
+from tests.conftest import interruptible
 from tests.udp_helpers import (
     LOOPBACK_YAML,
     ROOT,
     SIM_YAML,
+    HeldReceiver,
     Recorder,
+    SteppedClock,
     check_against_truth,
     open_udp,
     served,
@@ -89,7 +92,7 @@ def test_now_is_where_the_next_read_starts_even_when_the_caller_lags() -> None:
         with open_udp(server) as rig:
             for k in range(4):
                 rig.read(0.3)
-                time.sleep(0.1)                # 0.4 rig s of frames pile up unread
+                at_lead(server, rec, rig)              # frames pile up unread, as far as they may
                 rig.command(P * (k % 2))
                 t_cmd = rig.now()
                 t_applied = rec.commands[-1][0]
@@ -98,6 +101,15 @@ def test_now_is_where_the_next_read_starts_even_when_the_caller_lags() -> None:
                 assert s.t[0] > t_cmd and s.t[0] - t_cmd < 0.02
                 check_against_truth(s, rec)
         ends_vented(server, rec)
+
+
+def at_lead(server: RigServer, rec, rig) -> None:
+    """Wait (no clock) until the paced server stands at its lead, PACE_LEAD_S rig seconds
+    beyond the last read it was told of; then check that it is no further than that ahead
+    of the reader."""
+    assert wait_for(lambda: float(rec.now()) >= server._paced_to + PACE_LEAD_S - 1e-6), \
+        (float(rec.now()), server._paced_to)
+    assert float(rec.now()) <= rig.now() + PACE_LEAD_S + 1e-6
 
 
 def test_a_reader_slower_than_a_fast_stream_loses_no_pose() -> None:
@@ -109,14 +121,12 @@ def test_a_reader_slower_than_a_fast_stream_loses_no_pose() -> None:
     most PACE_LEAD_S ahead of the reader: every frame of every read, back to back."""
     with served(speed=40.0) as (server, rec):
         with open_udp(server) as rig:
-            time.sleep(0.6)            # slow to start: paced from the opening on
-            assert float(rec.now()) <= rig.now() + PACE_LEAD_S + 1e-6
+            at_lead(server, rec, rig)          # slow to start: paced from the opening on
             rig.command(P)
             parts = []
             for _ in range(6):
                 parts.append(rig.read(0.25))
-                time.sleep(0.6)        # the reader is away (the stream would run 24 rig s)
-                assert float(rec.now()) <= rig.now() + PACE_LEAD_S + 1e-6
+                at_lead(server, rec, rig)      # the reader is away until the stream waits for it
             t = np.concatenate([p.t for p in parts])
             np.testing.assert_allclose(np.diff(t), 0.01, atol=1e-6)   # no gap, no skip
             check_against_truth(parts[-1], rec)
@@ -129,12 +139,16 @@ def test_a_reader_slower_than_a_fast_stream_loses_no_pose() -> None:
 def test_a_reader_that_comes_late_to_a_free_running_stream_counts_what_it_lost() -> None:
     """Unpaced (a real tracker does not wait), the frames that waited past max_age_s are
     skipped, and counted as this process's losses, not the tracker's silence."""
+    clock = SteppedClock()
     with served(speed=40.0) as (server, rec):
-        with open_udp(server, pace=False, max_age_s=0.2) as rig:
+        with open_udp(server, pace=False, max_age_s=0.2, clock=clock) as rig:
+            inner: UdpRig = rig.inner
             rig.read(0.25)
-            time.sleep(0.6)            # the reader is away; the stream runs on
+            # the stream runs on: frames beyond this read arrive and wait unread ...
+            assert wait_for(lambda: any(f[0] > rig.now() + 0.1 for f in list(inner._frames)))
+            clock.step(1.0)            # ... while the reader is away 1 s (its clock says so)
             rig.read(0.25)
-            assert rig.inner.reader_losses() >= rig.inner.stats()["late"] > 0
+            assert inner.reader_losses() >= inner.stats()["late"] > 0
 
 
 def test_a_client_that_does_not_pace_gets_the_free_running_stream() -> None:
@@ -385,28 +399,49 @@ def test_a_slow_simulator_at_high_speed_still_answers_every_command_promptly() -
     assert [p for _, p in rec.commands][-1].sum() == 0     # vented on exit
 
 
-def test_an_ack_behind_this_processs_own_backlog_is_still_read() -> None:
-    """The receiver slows to 1 ms a datagram for 1.6 s (a process starved on a busy
-    machine), and a command goes out 0.6 s into it: the ack arrives in time but waits behind
-    a backlog of dense pose datagrams. The 0.4 s timeout is the gateway's, so the try lasts
-    until the socket is drained (before: 'did not acknowledge ... after 1 tries of 0.4 s')."""
+def test_an_ack_behind_this_processs_own_backlog_is_still_read(monkeypatch) -> None:
+    """The receiver is held (a process starved on a busy machine) while the stream runs on
+    and a command goes out: the ack arrives in time but waits in the socket behind a backlog
+    of pose datagrams. The 0.4 s timeout is the gateway's, so the try lasts until the socket
+    is drained (before: 'did not acknowledge ... after 1 tries of 0.4 s'). The rig's clock is
+    stepped by hand past the timeout with the ack in the socket unread, and the receiver is
+    let go only once the waiting command has looked at that clock: no outcome depends on how
+    fast anything ran. Paced, the backlog is bounded (PACE_LEAD_S), so no receive buffer,
+    however small, drops the ack."""
+    import threading
+
+    clock = SteppedClock()
     with served(speed=40.0) as (server, rec):
-        # not paced: the stream runs on while this process is slow (a real tracker's does)
-        with open_udp(server, retries=0, ack_timeout_s=0.4, pace=False) as rig:
+        with open_udp(server, retries=0, ack_timeout_s=0.4, clock=clock) as rig:
             inner: UdpRig = rig.inner
             rig.read(0.5)
-            on_datagram = inner._on_datagram
-            slow_until = [0.0]
+            reply = server._reply
+            receiver, acked = HeldReceiver(inner, monkeypatch), threading.Event()
 
-            def starved(*args):
-                if time.monotonic() < slow_until[0]:
-                    time.sleep(0.001)
-                return on_datagram(*args)
+            def replied(data, addr):
+                reply(data, addr)
+                if data.startswith(b"ack"):
+                    acked.set()
 
-            inner._on_datagram = starved
-            slow_until[0] = time.monotonic() + 1.6
-            time.sleep(0.6)                # a backlog builds up, then the command goes out
-            rig.command(P)
+            monkeypatch.setattr(server, "_reply", replied)
+            receiver.hold()                        # the receiver gets no CPU from here
+            failed: list[BaseException] = []
+
+            def send() -> None:
+                try:
+                    rig.command(P)
+                except BaseException as exc:   # reported below, on the test's thread
+                    failed.append(exc)
+
+            sender = threading.Thread(target=send, daemon=True)
+            sender.start()
+            assert wait_for(acked.is_set)          # the ack is in the socket, unread
+            reads = clock.reads
+            clock.step(1.0)                        # the 0.4 s try is over, 8 x 0.4 s is not
+            assert wait_for(lambda: clock.reads > reads)   # the command saw it was late
+            receiver.let_go.set()                  # it works through the backlog
+            sender.join(timeout=SteppedClock.HANG_S)
+            assert not sender.is_alive() and not failed, failed
             st = inner.stats()
             assert st["acks"] == 2 and st.get("retries", 0) == 0 and not st.get("ack_timeouts")
             np.testing.assert_allclose(rec.commands[-1][1], P)
@@ -505,35 +540,72 @@ def test_speed_parsing() -> None:
 
 
 # ---------------------------------------------------------------- the command line
+#: a bound on a child's exit after it was told to stop: only a hang reaches it
+EXIT_HANG_S = 300
+
+
 def _serve(*args: str) -> tuple[subprocess.Popen, tuple[str, int]]:
+    """``scp serve`` in a child, once it says it listens (its ready line: SIGINT and SIGTERM
+    stop it cleanly from then on). SIGINT at its default in the child (a suite started in
+    the background passes it on ignored, and serve keeps an ignored signal ignored)."""
     proc = subprocess.Popen([*SCP, "serve", "--rig", str(SIM_YAML), "--listen", "127.0.0.1:0",
                              *args], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+                            text=True, env={**os.environ, "PYTHONPATH": str(ROOT)},
+                            preexec_fn=interruptible)
     line = proc.stderr.readline()
     assert "listening on" in line, line + proc.stderr.read()
     addr = line.split("listening on ")[1].split(",")[0]
     return proc, parse_address(addr, "serve")
 
 
-def test_cli_serve_streams_acks_and_vents_on_sigterm() -> None:
-    proc, addr = _serve("--speed", "5", "--json", "--seed", "4")
+def _serve_then_signal(use, sig: signal.Signals, *args: str) -> tuple[str, str]:
+    """``scp serve --speed 5 --json ARGS``; ``use(address)``, then ``sig``: its stdout and
+    stderr once it exited 0 (a child that hangs is killed and fails the test)."""
+    proc, addr = _serve("--speed", "5", "--json", *args)
     try:
-        with open_udp_addr(addr) as rig:
-            s0 = rig.read(0.5)
-            rig.command(P)
-            s1 = rig.read(2.5)
-            assert np.linalg.norm(s1.pose[-1, 1, :3] - s0.pose[-1, 1, :3]) > 5.0
-        proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=10)
+        use(addr)
+        proc.send_signal(sig)
+        out, err = proc.communicate(timeout=EXIT_HANG_S)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
     assert proc.returncode == 0, err
+    return out, err
+
+
+def _serve_session_then(sig: signal.Signals) -> None:
+    """A client session against ``scp serve``, then ``sig``: exit 0, vented."""
+    def session(addr) -> None:
+        with open_udp_addr(addr) as rig:
+            s0 = rig.read(0.5)
+            rig.command(P)
+            s1 = rig.read(2.5)
+            assert np.linalg.norm(s1.pose[-1, 1, :3] - s0.pose[-1, 1, :3]) > 5.0
+
+    out, err = _serve_then_signal(session, sig, "--seed", "4")
     summary = json.loads(out)
     assert summary["applied"] == 3 and summary["vents"] == 2 and summary["refused"] == 0
     assert summary["last_applied_kpa"] == [0.0] * 6
-    assert "the rig was vented" in err
+    assert "scp serve: stopped; the rig was vented" in err
+
+
+def test_cli_serve_streams_acks_and_vents_on_sigterm() -> None:
+    _serve_session_then(signal.SIGTERM)
+
+
+def test_cli_serve_streams_acks_and_vents_on_ctrl_c() -> None:
+    _serve_session_then(signal.SIGINT)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_cli_serve_stops_cleanly_on_a_signal_sent_the_moment_it_listens(sig) -> None:
+    """The ready line comes once the handlers are in place: a signal sent on reading it
+    stops the server (exit 0, vented), never by the default action (before, the banner came
+    first: SIGTERM could kill it with -15, SIGINT end it as 'interrupted', 130)."""
+    out, err = _serve_then_signal(lambda addr: None, sig)
+    assert "scp serve: stopped; the rig was vented" in err
+    assert json.loads(out)["last_applied_kpa"] == [0.0] * 6
 
 
 def test_cli_serve_speaks_the_polhemus_template_format_without_acks() -> None:
@@ -561,7 +633,7 @@ def test_cli_serve_speaks_the_polhemus_template_format_without_acks() -> None:
         # nothing confirms blind commands, but they are in the server's socket: a stopping
         # server handles what arrived before it stopped
         proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=10)
+        out, err = proc.communicate(timeout=EXIT_HANG_S)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -590,7 +662,7 @@ def test_cli_calibrate_exits_1_when_the_served_stream_stalls(tmp_path: Path) -> 
         cfg.write_text(yaml.safe_dump(doc))
         res = subprocess.run([*SCP, "calibrate", "--rig", str(cfg), "-o",
                               str(tmp_path / "cal.yaml"), "--settle", "0.2"], cwd=ROOT,
-                             capture_output=True, text=True, timeout=60,
+                             capture_output=True, text=True, timeout=EXIT_HANG_S,
                              env={**os.environ, "PYTHONPATH": str(ROOT)})
         assert res.returncode == 1, res.stderr
         assert "tracker watchdog" in res.stderr and "vented" in res.stderr

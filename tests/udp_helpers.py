@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import contextlib
+import select
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -116,6 +118,57 @@ def wait_for(cond: Callable[[], bool], timeout: float = 120.0) -> bool:
             return True
         time.sleep(0.01)
     return cond()
+
+
+class SteppedClock:
+    """A wall clock for :class:`scp.rig.udp.UdpRig` (``open_udp(..., clock=c)``) that stands
+    still until the test calls :meth:`step`: the rig's watchdog, ack and age limits then
+    expire when the test says, never because the machine was busy. Its one tie to real time
+    is a hang guard: :data:`HANG_S` real seconds after it was made it jumps far ahead, so
+    every wait on it ends and the test fails instead of hanging the suite."""
+
+    HANG_S = 600.0
+
+    def __init__(self) -> None:
+        self.t = 0.0
+        self.reads = 0          # how often the rig has looked at it (a sign it decided)
+        self._made = time.monotonic()
+
+    def __call__(self) -> float:
+        self.reads += 1
+        if time.monotonic() - self._made > self.HANG_S:
+            return self.t + 1e9
+        return self.t
+
+    def step(self, seconds: float) -> None:
+        self.t += seconds
+
+
+class HeldReceiver:
+    """Holds a UdpRig's receiver thread before its next ``recvfrom`` (a process that gets
+    no CPU on a busy machine) from :meth:`hold` until ``let_go`` is set; datagrams queue in
+    its socket meanwhile. Undone by ``monkeypatch`` at the end of the test."""
+
+    def __init__(self, inner: Any, monkeypatch: Any) -> None:
+        import scp.rig.udp as udp_module
+
+        self.held, self.let_go, self._hold = (threading.Event() for _ in range(3))
+        receiver, held, let_go, on = inner._thread, self.held, self.let_go, self._hold
+
+        class Descheduled:
+            @staticmethod
+            def select(*args: Any) -> Any:
+                if on.is_set() and threading.current_thread() is receiver:
+                    held.set()
+                    let_go.wait()
+                return select.select(*args)
+
+        monkeypatch.setattr(udp_module, "select", Descheduled)
+
+    def hold(self) -> None:
+        """Hold the receiver; returns once it is held."""
+        self._hold.set()
+        assert wait_for(self.held.is_set), "the receiver never came round to its socket"
 
 
 def check_against_truth(samples: Samples, rec: Recorder, atol: float = 6e-4) -> None:

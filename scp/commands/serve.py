@@ -17,6 +17,7 @@ Fault-injection options exist for tests.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -93,9 +94,11 @@ def command(rig: str, listen: str, send_to: str | None, session: str | None, spe
                            pose_format=pose_fmt, command_format=command_fmt, faults=faults,
                            seed=seed, duration_s=duration, session=session)
         try:
-            # plain echo (not rich): scripts wait for this exact line to learn the port
-            click.echo(_banner(cfg.name, server.address, dest, session, speed_v), err=True)
-            if _serve_until_signalled(server):
+            # plain echo (not rich): scripts wait for this exact line to learn the port, and
+            # it comes once SIGINT/SIGTERM stop the server cleanly (a signal sent on reading
+            # it is never the default action's)
+            banner = _banner(cfg.name, server.address, dest, session, speed_v)
+            if _serve_until_signalled(server, lambda: click.echo(banner, err=True)):
                 console.info("scp serve: stopped; the rig was vented")
         finally:
             server.close()
@@ -109,8 +112,9 @@ def command(rig: str, listen: str, send_to: str | None, session: str | None, spe
         raise RigFault(f"scp serve: {server.error}")
 
 
-def _serve_until_signalled(server: Any) -> bool:
+def _serve_until_signalled(server: Any, ready: Callable[[], None]) -> bool:
     """Serve until the rig time runs out or SIGINT/SIGTERM; True when stopped by a signal.
+    ``ready()`` is called (the banner printed) once the handlers are installed.
 
     The signal only asks the loop to stop (it is not raised inside it, where it could fall
     between reading a datagram and handling it): the loop then handles every command that
@@ -126,6 +130,7 @@ def _serve_until_signalled(server: Any) -> bool:
     previous = {s: signal.signal(s, request_stop) for s in (signal.SIGINT, signal.SIGTERM)
                 if signal.getsignal(s) is not signal.SIG_IGN}   # `scp serve &` keeps ignoring
     try:
+        ready()
         server.serve_forever()
     except (KeyboardInterrupt, Terminated):
         stopped.append(0)

@@ -40,8 +40,9 @@ Timing. ``read(d)`` returns the tracker frames (one pose per sensor at one time)
 next ``d`` seconds of rig time, waiting in real time for them. With ``clock: source`` the
 rig clock is the time carried in the pose lines, so a served simulator running faster than
 real time (``scp serve --speed``) is read on its own virtual clock; the watchdog and ack
-timeouts are always wall-clock. Only a fresh, complete frame (every sensor at one time,
-later than every complete frame before it) feeds the watchdog, and a silence is the
+timeouts are always wall-clock (the monotonic clock, or the ``clock`` a test injects).
+Only a fresh, complete frame (every sensor at one time, later than every complete frame
+before it) feeds the watchdog, and a silence is the
 tracker's only once the receiver has found the socket empty past the limit (poses queued
 unread in a descheduled process's own socket are not); a pose time that steps back or
 ahead of its sensor's stream by more than ``max_time_jump_s`` (a relay that restarted its
@@ -72,6 +73,7 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -245,7 +247,12 @@ class UdpRig:
     #: hardware knows no noise-free truth (the Rig protocol's optional capability)
     ground_truth = None
 
-    def __init__(self, cfg: Any, settings: UdpSettings):
+    def __init__(self, cfg: Any, settings: UdpSettings,
+                 clock: Callable[[], float] = time.monotonic):
+        #: the wall clock (seconds) of the watchdog, ack, connect and age limits: the
+        #: monotonic clock; a test injects one it steps by hand, so an outcome that hangs on
+        #: how long something took does not hang on how busy the machine is
+        self._clock = clock
         self.actuators = list(cfg.actuators)
         self.sensors = list(cfg.sensors)
         self.identity = dict(cfg.identity)
@@ -276,7 +283,7 @@ class UdpRig:
         self._drained_at = 0.0   # when the receiver last found the socket empty
         self._count_overflows = False
         self._overflowed = 0      # datagrams the kernel dropped on a full receive buffer
-        self._wall0 = time.monotonic()
+        self._wall0 = self._clock()
         self._frames: collections.deque[tuple[float, float, np.ndarray]] = collections.deque()
         self._partial: dict[float, tuple[float, dict[str, tuple[float, ...]]]] = {}
         self._replies: dict[int, Reply] = {}
@@ -297,14 +304,16 @@ class UdpRig:
 
     # ------------------------------------------------------------ opening
     @classmethod
-    def from_config(cls, cfg: Any, **overrides: Any) -> UdpRig:
+    def from_config(cls, cfg: Any, *, clock: Callable[[], float] = time.monotonic,
+                    **overrides: Any) -> UdpRig:
         """Open the rig described by ``cfg`` (a RigConfig). ``overrides`` replace settings
-        of the ``udp`` section, e.g. ``listen=("127.0.0.1", 0)``, ``gateway="127.0.0.1:9"``."""
+        of the ``udp`` section, e.g. ``listen=("127.0.0.1", 0)``, ``gateway="127.0.0.1:9"``;
+        ``clock``: the wall clock of its time limits (see :class:`UdpRig`)."""
         sec = dict(cfg.section or {})
         sec.update(overrides)  # checked exactly as if they were in the file
         settings = UdpSettings.from_section(sec, list(cfg.sensors), len(cfg.actuators),
                                             getattr(cfg, "path", "rig"))
-        rig = cls(cfg, settings)
+        rig = cls(cfg, settings, clock)
         rig.open()
         return rig
 
@@ -330,17 +339,17 @@ class UdpRig:
             sock.close()
             raise
         self._sock = sock
-        self._wall0 = time.monotonic()
+        self._wall0 = self._clock()
         self._thread = threading.Thread(target=self._receive_loop, name="scp-udp-rx",
                                         daemon=True)
         self._thread.start()
         try:
             self._hello()  # say who we are: a gateway serving someone else refuses us here
             self.vent()  # start from a known, safe state
-            deadline = time.monotonic() + s.connect_timeout_s
+            deadline = self._clock() + s.connect_timeout_s
             with self._cv:
                 while self._complete_t == -math.inf and self._fault is None:
-                    left = deadline - time.monotonic()
+                    left = deadline - self._clock()
                     if left <= 0:
                         break
                     self._cv.wait(min(left, 0.05))
@@ -376,7 +385,7 @@ class UdpRig:
             try:
                 if not select.select([sock], [], [], 0)[0]:   # all caught up (_wait_reply)
                     with self._cv:
-                        self._drained_at = time.monotonic()
+                        self._drained_at = self._clock()
                         self._cv.notify_all()
                 if self._count_overflows:
                     data, anc, _, addr = sock.recvmsg(65535, socket.CMSG_SPACE(4))
@@ -387,14 +396,14 @@ class UdpRig:
                     data, addr = sock.recvfrom(65535)
             except TimeoutError:
                 with self._cv:
-                    self._drained_at = time.monotonic()
+                    self._drained_at = self._clock()
                     self._cv.notify_all()
                 continue
             except OSError:  # ICMP port unreachable from an earlier send, or closed
                 if self._closed.is_set():
                     return
                 continue
-            wall = time.monotonic()
+            wall = self._clock()
             with self._cv:
                 self._on_datagram(data, addr, wall)
                 self._cv.notify_all()
@@ -507,7 +516,7 @@ class UdpRig:
             return max(self._cursor, self._fresh_after)
 
     def _local_now(self) -> float:
-        return (time.monotonic() - self._wall0) * self.settings.time_scale
+        return (self._clock() - self._wall0) * self.settings.time_scale
 
     def _latest(self) -> float:
         """The latest rig time heard from the tracker (a command sent now acts after it)."""
@@ -517,7 +526,7 @@ class UdpRig:
             return max(self._heard_t, self._cursor, self._fresh_after)
 
     def _silence(self, since: float = -math.inf) -> float:
-        return time.monotonic() - max(self._last_frame_wall, since)
+        return self._clock() - max(self._last_frame_wall, since)
 
     def _silence_is_the_trackers(self, silent: float, call_wall: float, pace: bool) -> bool:
         """A silence past the watchdog's limit is the tracker's only once the receiver has
@@ -559,7 +568,7 @@ class UdpRig:
                              f"got {duration_s}")
         s = self.settings
         n = len(self.sensors)
-        call_wall = time.monotonic()
+        call_wall = self._clock()
         fault = None
         pace = s.pace
         with self._cv:
@@ -576,6 +585,8 @@ class UdpRig:
             end = start + duration_s
             asked = -math.inf
             while True:
+                # the re-send cadence is real time whatever the clock (a line lost on the
+                # way is asked again while a hand-stepped clock stands still)
                 if pace and time.monotonic() - asked > PACE_RESEND_S \
                         and self._complete_t < end - _EPS_T:
                     self._ask(end)
@@ -704,11 +715,11 @@ class UdpRig:
         descheduled on a loaded machine) is still read. So past the deadline, the wait goes
         on until the receiver has drained the socket once (every datagram that arrived by
         the deadline has then been seen), up to :data:`BACKLOG_WAIT` timeouts in all."""
-        start = time.monotonic()
+        start = self._clock()
         deadline, last = start + timeout, start + timeout * BACKLOG_WAIT
         with self._cv:
             while seq not in self._replies:
-                now = time.monotonic()
+                now = self._clock()
                 if now >= last or (now >= deadline and self._drained_at >= deadline):
                     return None
                 self._cv.wait(deadline - now if now < deadline else min(0.05, last - now))
