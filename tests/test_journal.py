@@ -12,7 +12,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -20,6 +19,7 @@ import pytest
 from scp.artefacts import read_parquet
 from scp.cli import main as cli_main
 from tests.conftest import run_cli as conftest_run_cli
+from tests.conftest import wait_until_ready
 
 ROOT = Path(__file__).resolve().parents[1]
 SCP = str(ROOT / ".venv" / "bin" / "scp")
@@ -88,20 +88,18 @@ def test_a_second_sweep_on_a_running_journal_exits_2_naming_the_pid(base, tmp_pa
     jdir = d / "ds.parquet.journal"
     first = subprocess.Popen([SCP, *sweep_args(d)], stdout=subprocess.DEVNULL,
                              stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120
-    while len(trial_ids(jdir)) < 2 and time.monotonic() < deadline and first.poll() is None:
-        time.sleep(0.01)
-    assert first.poll() is None, "the first sweep ended before the second could start"
-    refused = []
-    for extra in (["--resume"], ["--resume", "--dry-run"], ["--resume"]):
-        # only a second sweep that started and ended while the first ran counts; it runs in
-        # this process (another process than the first's: the lock is between the two)
-        if first.poll() is not None:
-            break
-        second = conftest_run_cli(*sweep_args(d, *extra))
-        if first.poll() is None or "in use" in second.stderr:
-            refused.append((extra, second))
-    assert refused, "the first sweep ended before a second one could be tried"
+    wait_until_ready(first, lambda: len(trial_ids(jdir)) >= 2)
+    # the first sweep is stopped (SIGSTOP) with its journal locked while the second ones
+    # run: which of two processes is faster on a busy machine decides nothing
+    first.send_signal(signal.SIGSTOP)
+    try:
+        refused = []
+        for extra in (["--resume"], ["--resume", "--dry-run"], ["--resume"]):
+            # it runs in this process (another process than the first's: the lock is
+            # between the two)
+            refused.append((extra, conftest_run_cli(*sweep_args(d, *extra))))
+    finally:
+        first.send_signal(signal.SIGCONT)
     _, err = first.communicate(timeout=300)
     assert first.returncode == 0, err
     for extra, second in refused:
@@ -137,12 +135,11 @@ def test_the_lock_dies_with_a_killed_sweep(base, tmp_path):
     d = copy_world(base, tmp_path, journal=False)
     jdir = d / "ds.parquet.journal"
     first = subprocess.Popen([SCP, *sweep_args(d)], stdout=subprocess.DEVNULL,
-                             stderr=subprocess.DEVNULL)
-    deadline = time.monotonic() + 120
-    while len(trial_ids(jdir)) < 3 and time.monotonic() < deadline:
-        time.sleep(0.01)
+                             stderr=subprocess.PIPE, text=True)
+    wait_until_ready(first, lambda: len(trial_ids(jdir)) >= 3)   # running, lock held
     first.send_signal(signal.SIGKILL)
-    first.wait(timeout=60)
+    first.wait(timeout=300)
+    assert first.returncode == -signal.SIGKILL     # killed while it held the lock
     # the resume only has to take the dead process's lock: in-process is enough
     p = conftest_run_cli(*sweep_args(d, "--resume"))
     assert p.returncode == 0, p.stderr
@@ -351,8 +348,8 @@ def test_orphans_of_a_killed_run_are_cleaned_but_a_live_writers_file_is_not(base
     live.write_bytes(b"")
     holder = subprocess.Popen(
         [sys.executable, "-c", "import fcntl, sys, time; f = open(sys.argv[1], 'rb'); "
-         "fcntl.flock(f, fcntl.LOCK_EX); print('locked', flush=True); time.sleep(60)",
-         str(live)], stdout=subprocess.PIPE, text=True)
+         "fcntl.flock(f, fcntl.LOCK_EX); print('locked', flush=True); sys.stdin.read()",
+         str(live)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
         assert holder.stdout.readline().strip() == "locked"
         code, err = run_cli(sweep_args(d, "--resume"), capsys)

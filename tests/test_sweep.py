@@ -347,7 +347,7 @@ def read_journal_ids(jdir):
 
 @pytest.mark.slow
 def test_cli_sigkill_at_random_points_then_resume_gives_every_trial_once(tmp_path, cal):
-    rng = np.random.default_rng(int(time.time()) % 10_000)
+    rng = np.random.default_rng(11)   # the kill points vary with the machine, the draw not
     args = sweep_args(cal, extra=["--transients", "tr.parquet"])
     jdir = tmp_path / "ds.parquet.journal"
     kills = 0
@@ -356,17 +356,18 @@ def test_cli_sigkill_at_random_points_then_resume_gives_every_trial_once(tmp_pat
         proc = subprocess.Popen([SCP, *args, *extra], cwd=tmp_path,
                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         before = len(read_journal_ids(jdir))
-        deadline = time.monotonic() + 60
         target = before + int(rng.integers(2, 10))
-        # kill once some new trials have been journaled (a random number of them)
-        while proc.poll() is None and time.monotonic() < deadline:
-            if len(read_journal_ids(jdir)) >= target:
-                time.sleep(float(rng.uniform(0, 0.05)))
-                proc.send_signal(signal.SIGKILL)
-                kills += 1
-                break
-            time.sleep(0.005)
-        proc.wait(timeout=60)
+        # kill once some new trials have been journaled (a random number of them), a random
+        # moment later: wherever that lands, the resume must give every trial once
+        hung = time.monotonic() + 300          # a hang bound, not a margin
+        while proc.poll() is None and len(read_journal_ids(jdir)) < target:
+            assert time.monotonic() < hung, "the sweep hung"
+            time.sleep(0.005)                  # polls the journal
+        if proc.poll() is None:
+            time.sleep(float(rng.uniform(0, 0.05)))
+            proc.send_signal(signal.SIGKILL)
+            kills += 1
+        proc.wait(timeout=300)                 # a hang bound
         if proc.returncode == 0:
             break
         assert proc.returncode == -signal.SIGKILL
@@ -384,16 +385,29 @@ def test_cli_sigkill_at_random_points_then_resume_gives_every_trial_once(tmp_pat
     assert sorted(set(tr["trial_id"])) == list(range(33))
 
 
-def test_cli_ctrl_c_vents_and_says_how_to_resume(tmp_path, cal):
-    args = sweep_args(cal)
+def _signal_mid_sweep(tmp_path, args, sig: signal.Signals) -> tuple[int, str]:
+    """``scp sweep ARGS`` in a child, ``sig`` once it is ready: it has journaled trials (its
+    rig is open, the guard's SIGTERM handler and Python's SIGINT one are installed). SIGINT
+    at its default in the child: a suite started in the background passes it on ignored.
+    Its exit status and stderr."""
     proc = subprocess.Popen([SCP, *args], cwd=tmp_path, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True, preexec_fn=interruptible)
     jdir = tmp_path / "ds.parquet.journal"
-    # ready: the sweep has journaled trials (its rig is open, its handlers installed)
     wait_until_ready(proc, lambda: len(read_journal_ids(jdir)) >= 3)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=300)
-    assert proc.returncode == 130, err
+    proc.send_signal(sig)
+    try:
+        _, err = proc.communicate(timeout=300)     # a hang bound, not a margin
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise AssertionError("the sweep did not exit after the signal") from None
+    return proc.returncode, err
+
+
+def test_cli_ctrl_c_vents_and_says_how_to_resume(tmp_path, cal):
+    args = sweep_args(cal)
+    jdir = tmp_path / "ds.parquet.journal"
+    code, err = _signal_mid_sweep(tmp_path, args, signal.SIGINT)
+    assert code == 130, err
     assert "the rig was vented" in err and "--resume" in err
     # running again without --resume is refused; with it, the sweep completes
     p = scp(*args, cwd=tmp_path)
@@ -405,6 +419,22 @@ def test_cli_ctrl_c_vents_and_says_how_to_resume(tmp_path, cal):
     # a resume with another seed is a different schedule: refused
     p = scp(*args, "--resume", "--seed", "5", cwd=tmp_path)
     assert p.returncode == 2 and "different" in p.stderr
+
+
+def test_cli_sigterm_vents_and_says_how_to_resume(tmp_path, cal):
+    """SIGTERM (a process manager, a batch system's kill) mid-sweep: as Ctrl-C, the rig
+    vented, every finished trial kept, the resume command printed; exit 1 with the reason."""
+    args = sweep_args(cal)
+    jdir = tmp_path / "ds.parquet.journal"
+    code, err = _signal_mid_sweep(tmp_path, args, signal.SIGTERM)
+    assert code == 1, err
+    assert "scp: error: terminated by SIGTERM; the rig was vented" in err
+    assert "--resume" in err and "Traceback" not in err
+    done = read_journal_ids(jdir)
+    assert 3 <= len(done) < 33 and len(set(done)) == len(done)
+    p = scp(*args, "--resume", "--json", cwd=tmp_path, check=0)
+    assert json.loads(p.stdout)["trials_done"] == 33
+    assert sorted(read_journal_ids(jdir)) == list(range(33))
 
 
 def test_cli_full_small_sweep_writes_dataset_with_provenance(tmp_path, cal):
