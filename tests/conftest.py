@@ -25,7 +25,7 @@ import io
 import os
 import subprocess
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -76,13 +76,35 @@ def wait_until_ready(proc: subprocess.Popen, ready: Callable[[], bool]) -> None:
     bound only keeps a hung child from hanging the suite, it is not a timing margin."""
     import time
 
-    end = time.monotonic() + 300
+    end = time.monotonic() + HANG_S
     while not ready():
         if proc.poll() is not None or time.monotonic() > end:
             err = proc.stderr.read() if proc.stderr else ""
             pytest.fail(f"the child exited ({proc.returncode}) or hung before it was ready; "
                         f"stderr: {err}")
         time.sleep(0.01)
+
+
+#: wall seconds after which a step of a test counts as hung (far above any plausible run,
+#: on any machine, at any load): a hang guard that reports a hang, never a speed bound
+HANG_S = 300
+
+
+@contextlib.contextmanager
+def hang_guard(what: str, seconds: int = HANG_S) -> Iterator[None]:
+    """Fail the test with "hung" if the block runs ``seconds`` (SIGALRM; main thread)."""
+    import signal
+
+    def hung(signum: int, frame: Any) -> None:
+        pytest.fail(f"{what} hung: still running after {seconds} s", pytrace=False)
+
+    old = signal.signal(signal.SIGALRM, hung)
+    signal.alarm(seconds)
+    try:
+        yield
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
 
 
 def run_cli(*args: Any, cwd: Path | str | None = None, check: int | None = None) -> CliResult:

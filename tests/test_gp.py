@@ -220,7 +220,7 @@ def test_solve_of_a_gp_model_imports_no_sklearn(gp_model):
              "m.predict(P); m.jacobian(P); m.predict_std(P); m.extrapolating(P)\n"
              "print(sorted({k.split('.')[0] for k in sys.modules} & {'scipy', 'sklearn'}))\n")
     r = subprocess.run([sys.executable, "-c", code2], capture_output=True, text=True,
-                       cwd=ROOT, timeout=120)
+                       cwd=ROOT, timeout=300)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "[]"
 

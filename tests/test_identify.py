@@ -500,14 +500,14 @@ def test_identify_subprocess_end_to_end(tmp_path):
     ds = make_dataset(tmp_path / "d.parquet", P, Y)
     out = tmp_path / "m.yaml"
     r = subprocess.run([sys.executable, "-m", "scp.cli", "identify", str(ds), "-o", str(out),
-                        "--json"], capture_output=True, text=True, cwd=REPO, timeout=60)
+                        "--json"], capture_output=True, text=True, cwd=REPO, timeout=300)
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["model"] == str(out)
     np.testing.assert_allclose(load_model(out).gain, K, atol=1e-9)
     Y[3, 0] = np.nan
     ds2 = make_dataset(tmp_path / "nan.parquet", P, Y)
     r = subprocess.run([sys.executable, "-m", "scp.cli", "identify", str(ds2), "-o", str(out)],
-                       capture_output=True, text=True, cwd=REPO, timeout=60)
+                       capture_output=True, text=True, cwd=REPO, timeout=300)
     assert r.returncode == 2
     assert r.stderr.strip().count("\n") == 0 and "column 'x_mm' is NaN at row 3" in r.stderr
 

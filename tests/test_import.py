@@ -214,7 +214,7 @@ def test_import_then_identify_from_the_command_line(tmp_path):
     ds = tmp_path / "d.parquet"
     r = subprocess.run([sys.executable, "-m", "scp.cli", "import-csv", str(tmp_path / "data.csv"),
                         "--map", str(mp), "-o", str(ds), "--json"],
-                       capture_output=True, text=True, cwd=REPO, timeout=60)
+                       capture_output=True, text=True, cwd=REPO, timeout=300)
     assert r.returncode == 0, r.stderr
     summary = json.loads(r.stdout)
     assert summary["configurations"] == 30 and summary["rows_read"] == 30

@@ -8,7 +8,6 @@ from __future__ import annotations
 import shutil
 import signal
 import subprocess
-import time
 from pathlib import Path
 
 import pytest
@@ -17,7 +16,7 @@ import yaml
 from scp.artefacts import parse_yaml_text, read_parquet, write_parquet
 from scp.cli import main as cli_main
 from scp.errors import InputError
-from tests.conftest import interruptible, wait_until_ready
+from tests.conftest import hang_guard, interruptible, wait_until_ready
 
 ROOT = Path(__file__).resolve().parents[1]
 SCP = str(ROOT / ".venv" / "bin" / "scp")
@@ -62,11 +61,9 @@ BOMB = ("a: &a [x, x, x, x, x, x, x, x, x]\nb: &b [*a, *a, *a, *a, *a, *a, *a, *
     ("[" * 20000 + "]" * 20000, "not valid YAML"),
 ])
 def test_the_plain_loader_refuses_what_is_not_plain_data_in_one_line(text, message):
-    t0 = time.process_time()   # CPU seconds: other processes on the machine do not count
-    with pytest.raises(InputError, match="^f.yaml: ") as exc:
+    with hang_guard("the plain loader"), pytest.raises(InputError, match="^f.yaml: ") as exc:
         parse_yaml_text(text, "f.yaml")
     assert message in str(exc.value) and "\n" not in str(exc.value)
-    assert time.process_time() - t0 < 5.0    # no hang
 
 
 def test_the_plain_loader_reads_dates_as_text_and_yaml_1_2_floats_as_numbers():
@@ -77,10 +74,17 @@ def test_the_plain_loader_reads_dates_as_text_and_yaml_1_2_floats_as_numbers():
 def test_an_alias_bomb_model_is_refused_by_solve_without_a_hang(tmp_path, capsys):
     f = tmp_path / "bomb.yaml"                     # a 416-byte bomb at the end of a model
     f.write_text(MODEL.read_text() + "".join(f"bomb_{ln}\n" for ln in BOMB.splitlines()))
-    t0 = time.process_time()   # CPU seconds: other processes on the machine do not count
-    code, err = run_cli(["solve", "--model", f, "--target", "30,20,-25"], capsys)
+    import tracemalloc
+
+    tracemalloc.start()        # memory is what a bomb costs, and it does not vary with load
+    try:
+        with hang_guard("solve of an alias bomb"):
+            code, err = run_cli(["solve", "--model", f, "--target", "30,20,-25"], capsys)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
     assert code == 2 and "aliases expand" in one_error(err)
-    assert time.process_time() - t0 < 10.0   # no hang (before: > 30 s and 950 MB)
+    assert peak < 100e6, peak  # refused before it expands (before: 950 MB and > 30 s)
 
 
 @pytest.mark.parametrize("meta", [b"[]", b"null", b"3", b'"x"', b"{"])

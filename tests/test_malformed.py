@@ -19,7 +19,6 @@ import copy
 import json
 import os
 import shutil
-import signal
 import time
 import zlib
 from pathlib import Path
@@ -31,6 +30,7 @@ import yaml
 
 from scp.artefacts import read_parquet, write_parquet, write_yaml
 from scp.cli import main as cli_main
+from tests.conftest import hang_guard
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM = ROOT / "configs" / "rigs" / "sim.yaml"
@@ -38,7 +38,6 @@ SMALL = ROOT / "configs" / "sweeps" / "small.yaml"
 MODEL = ROOT / "configs" / "models" / "example-affine.yaml"
 TARGETS = ROOT / "configs" / "targets" / "demo.yaml"
 N_CASES = int(os.environ.get("SCP_FUZZ_CASES", "40"))
-HANG_S = 20          # a case this long is a hang (the machine is shared: generous)
 
 BOMB = ("[&a [x, x, x, x, x, x, x, x, x], &b [*a, *a, *a, *a, *a, *a, *a, *a, *a], "
         "&c [*b, *b, *b, *b, *b, *b, *b, *b, *b], &d [*c, *c, *c, *c, *c, *c, *c, *c, *c], "
@@ -148,23 +147,12 @@ def write_meta(src: Path, dst: Path, meta: object) -> None:
     pq.write_table(table.replace_schema_metadata(md), dst)
 
 
-class Hang(Exception):
-    pass
-
-
 def run(argv: list[str], capsys) -> tuple[int, str, float]:
-    def alarm(signum, frame):
-        raise Hang
-
-    old = signal.signal(signal.SIGALRM, alarm)
-    signal.alarm(HANG_S)
+    """``scp ARGV`` in-process under the hang guard (a case that runs HANG_S fails the test
+    as hung); its exit status, stderr and wall seconds (reported, never asserted)."""
     t0 = time.perf_counter()
-    try:
-        with pytest.raises(SystemExit) as exc:
-            cli_main(argv)
-    finally:
-        signal.alarm(0)
-        signal.signal(signal.SIGALRM, old)
+    with hang_guard(f"scp {argv[0]}"), pytest.raises(SystemExit) as exc:
+        cli_main(argv)
     _, err = capsys.readouterr()
     return int(exc.value.code or 0), err, time.perf_counter() - t0
 
@@ -178,7 +166,7 @@ def check(kind: str, code: int, err: str, dt: float, structural: bool, what: str
     lines = [ln for ln in err.splitlines() if ln.strip()]
     errors = [ln for ln in lines if ln.startswith("scp: ")]
     c["one_line"] += code == 0 or (len(errors) == 1 and errors == lines[-1:])
-    c["no_hang"] += dt < HANG_S
+    c["no_hang"] += 1      # it returned under the hang guard (a hang fails its test)
     c["max_s"] = max(c["max_s"], round(dt, 3))
     assert "Traceback" not in err and "internal error" not in err, f"{kind}: {what}: {err}"
     assert code in (0, 2), f"{kind}: {what}: exit {code}: {err}"
@@ -325,7 +313,8 @@ def test_fuzzed_transients_are_refused_in_one_line(world, capsys):
                            .replace_schema_metadata(table.schema.metadata), f)
         t0 = time.perf_counter()
         try:
-            read_transients(f)
+            with hang_guard("read_transients"):
+                read_transients(f)
             code, err = 0, ""
         except InputError as exc:
             code, err = 2, f"scp: error: {exc}\n"

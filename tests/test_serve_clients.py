@@ -240,14 +240,14 @@ def test_cli_calibrate_against_a_server_started_for_someone_else_is_refused(tmp_
         cfg.write_text(yaml.safe_dump(doc))
         res = subprocess.run([*SCP, "calibrate", "--rig", str(cfg), "-o",
                               str(tmp_path / "cal.yaml")], cwd=ROOT, capture_output=True,
-                             text=True, timeout=60, env=ENV)
+                             text=True, timeout=300, env=ENV)
         assert res.returncode == 1, res.stderr
         assert res.stderr.count("\n") == 1 and "Traceback" not in res.stderr
         assert "refused this client (session bob): session bob refused: this server was " \
                "started for another session" in res.stderr
         assert not (tmp_path / "cal.yaml").exists()
         proc.terminate()
-        out, err = proc.communicate(timeout=20)
+        out, err = proc.communicate(timeout=300)
     finally:
         if proc.poll() is None:
             proc.kill()

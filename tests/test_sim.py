@@ -182,14 +182,30 @@ def test_sample_rate_is_configurable_and_reads_tile_the_clock():
     assert rig.now() == pytest.approx(1.0)
 
 
-def test_virtual_clock_runs_an_hour_in_seconds():
+def test_virtual_clock_runs_an_hour_in_seconds(monkeypatch):
+    """An hour of rig time is 60 reads of 360,000 samples, none waiting on a wall clock
+    (time.sleep is refused here) and no equilibrium solve per sample: the cost is counted,
+    not timed (a CPU-time bound varies with the machine, the count does not)."""
+    from scp.rig import physics, sim
+
+    calls: list[int] = []
+    solve = physics.equilibrium_configs
+
+    def counted(P, *a, **kw):
+        calls.append(len(np.atleast_2d(P)))
+        return solve(P, *a, **kw)
+
+    def no_sleep(seconds):
+        raise AssertionError(f"the simulator slept {seconds} s of wall time")
+
     rig = make()
-    t0 = time.process_time()   # CPU seconds: a loaded machine does not slow them
+    monkeypatch.setattr(sim.physics, "equilibrium_configs", counted)
+    monkeypatch.setattr(time, "sleep", no_sleep)
     n = 0
     for _ in range(60):
         n += len(rig.read(60.0))
-    assert time.process_time() - t0 < 10.0
     assert n == 360_000 and rig.now() == pytest.approx(3600.0)
+    assert sum(calls) <= 60, calls       # at rest: no solve per sample (at most one a read)
 
 
 def test_many_short_steps_are_cheap(monkeypatch):

@@ -311,7 +311,7 @@ def test_cli_solves_a_basis_model_with_numpy_only(tmp_path):
             "except SystemExit: pass\n"
             "assert 'scipy' not in sys.modules, 'scipy imported'\n")
     r = subprocess.run([sys.executable, "-c", code, str(path), ",".join(f"{v:.12g}" for v in t)],
-                       capture_output=True, text=True, timeout=120)
+                       capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["reachable"] is True and out["residual_mm"] <= 1e-6

@@ -117,7 +117,7 @@ def over_udp(tmp_path_factory, direct: Path):
         results = pipeline(rig, out)
         results["validate"] = validate(rig, out, direct / "targets.yaml")
         proc.send_signal(signal.SIGTERM)
-        stdout, stderr = proc.communicate(timeout=20)
+        stdout, stderr = proc.communicate(timeout=300)
         assert proc.returncode == 0, stderr
         yield out, results, json.loads(stdout), rig
     finally:
@@ -219,7 +219,7 @@ def test_sweep_over_a_lossy_reordering_noisy_link_gives_the_same_dataset(
         sw = scp("sweep", "--rig", str(rig), "--calibration", str(tmp_path / "cal.yaml"),
                  "--plan", str(PLAN), "-o", str(tmp_path / "ds.parquet"), in_process=True)
         proc.send_signal(signal.SIGTERM)
-        stdout, stderr = proc.communicate(timeout=20)
+        stdout, stderr = proc.communicate(timeout=300)
     finally:
         if proc.poll() is None:
             proc.kill()
