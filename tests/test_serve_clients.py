@@ -24,6 +24,8 @@ from scp.rig.wire import CommandFormat
 from tests.udp_helpers import (
     LOOPBACK_YAML,
     ROOT,
+    Lockstep,
+    SteppedClock,
     check_against_truth,
     open_udp,
     served,
@@ -37,7 +39,7 @@ P = np.array([250.0, 0.0, 0.0, 150.0, 0.0, 0.0])
 def foreign_socket() -> socket.socket:
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(("127.0.0.1", 0))
-    sock.settimeout(2.0)
+    sock.settimeout(300)                     # a hang bound
     return sock
 
 
@@ -162,6 +164,7 @@ def test_a_required_session_needs_a_gateway_that_answers_hellos() -> None:
     gw.bind(("127.0.0.1", 0))
     gw.settimeout(0.05)
     stop = threading.Event()
+    steps = Lockstep()
     fmt = CommandFormat(n=6)
     seen = []
 
@@ -178,6 +181,9 @@ def test_a_required_session_needs_a_gateway_that_answers_hellos() -> None:
             for line in data.splitlines():
                 got = fmt.parse(line)
                 seen.append(line)
+                head = line.split()[0] if line.split() else b""
+                if head.isdigit():     # a line the client waits on; ignored: no reply
+                    steps.handled(int(head), got is not None)
                 if got is not None:
                     gw.sendto(fmt.format_ack(got[0]), addr)
                     k += 1
@@ -189,14 +195,15 @@ def test_a_required_session_needs_a_gateway_that_answers_hellos() -> None:
     th.start()
     addr = gw.getsockname()
     try:
+        # the client's waits in lockstep with this gateway: a reply it waits for times out
+        # when the gateway has ignored the line, never because a thread was slow
         kw = {"listen": ("127.0.0.1", 0), "gateway": addr, "tracker_source": addr,
-              "retries": 1, "ack_timeout_s": 0.1}
-        from scp.rig.config import open_rig
+              "retries": 1, "ack_timeout_s": 0.1, "clock": SteppedClock()}
 
         with pytest.raises(RigFault, match=r"did not answer the hello of session lab-a "
                                            r"\(udp\.session\)"):
-            open_rig(udp_config({"session": "lab-a"}), **kw)
-        with open_rig(udp_config(), **kw) as rig:
+            steps.open(udp_config({"session": "lab-a"}), **kw)
+        with steps.open(udp_config(), **kw) as rig:
             rig.command(P)
         assert any(b" hello " in ln for ln in seen)
     finally:

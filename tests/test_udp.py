@@ -227,7 +227,7 @@ def test_stalled_stream_trips_the_watchdog_and_vents(pace: bool) -> None:
     (paced, the silence counts from the start of the read at the latest: the stall here
     begins while the reader is away)."""
     with served(Faults(stall_after_s=1.5)) as (server, rec):
-        rig = open_udp(server, watchdog_s=0.3, pace=pace)
+        rig = open_udp(server, watchdog_s=0.3, pace=pace, clock=time.monotonic)  # expiry
         with pytest.raises(RigFault, match=r"tracker watchdog: no fresh pose frame from "
                                            r"127\.0\.0\.1:\d+ for 0\.\d+ s \(limit 0\.3 s\); "
                                            r"the rig was vented"):
@@ -258,7 +258,7 @@ def test_poses_only_from_another_port_fail_to_open_and_vent() -> None:
         with pytest.raises(RigFault, match=r"no pose from tracker 127\.0\.0\.1:\d+ .* "
                                            r"within 0\.5 s .*[1-9]\d* datagrams from other "
                                            r"senders ignored"):
-            open_udp(server, connect_timeout_s=0.5)
+            open_udp(server, connect_timeout_s=0.5, clock=time.monotonic)   # expiry
         ends_vented(server, rec)   # the vent sent on opening reached the gateway
 
 
@@ -295,7 +295,7 @@ def test_over_limit_command_sent_raw_is_refused_by_the_gateway() -> None:
     with served() as (server, rec):
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sock.bind(("127.0.0.1", 0))
-        sock.settimeout(2.0)
+        sock.settimeout(300)                # a hang bound
         try:
             sock.sendto(b"41 100 0 0 0 0 0\n", server.address)
             assert sock.recvfrom(4096)[0].startswith(b"ack 41 ")
@@ -342,7 +342,7 @@ def test_a_datagram_held_back_for_reordering_never_reaches_the_next_client() -> 
 
 def test_lost_acks_are_retried_without_reapplying() -> None:
     with served(Faults(ack_loss=0.5), seed=3) as (server, rec):
-        with open_udp(server, retries=10, ack_timeout_s=0.05) as rig:
+        with open_udp(server, lockstep=True, retries=10, ack_timeout_s=0.05) as rig:
             inner: UdpRig = rig.inner
             for k in range(8):
                 rig.command(P * (k + 1) / 8)
@@ -450,7 +450,7 @@ def test_an_ack_behind_this_processs_own_backlog_is_still_read(monkeypatch) -> N
 
 def test_gateway_that_never_acks_is_a_fault() -> None:
     with served(Faults(ack_loss=1.0)) as (server, rec):
-        rig = open_udp(server, retries=2, ack_timeout_s=0.05, vent_repeats=3)
+        rig = open_udp(server, lockstep=True, retries=2, ack_timeout_s=0.05, vent_repeats=3)
         with pytest.raises(RigFault, match=r"did not acknowledge command \d+ after 3 tries"):
             with rig:
                 rig.command(P)
@@ -465,7 +465,7 @@ def test_local_clock_without_times_on_the_wire() -> None:
     cfg = udp_config(section)
     settings = UdpSettings.from_section(cfg.section, cfg.sensors, 6, cfg.path)
     with served(pose_format=settings.pose, speed=4.0) as (server, rec):
-        with open_udp(server, cfg=cfg) as rig:
+        with open_udp(server, cfg=cfg, clock=time.monotonic) as rig:  # its rig clock
             t0 = rig.now()
             s = rig.read(2.0)                  # 2 rig s = 0.5 wall s at time_scale 4
             assert rig.now() == pytest.approx(t0 + 2.0)
@@ -618,7 +618,7 @@ def test_cli_serve_speaks_the_polhemus_template_format_without_acks() -> None:
     try:
         cfg = load_rig_config(tmpl)
         with open_rig(cfg, listen=("127.0.0.1", 0), gateway=addr, tracker_source=addr[0],
-                      watchdog_s=2.0) as rig:
+                      watchdog_s=2.0, clock=SteppedClock()) as rig:
             s0 = rig.read(0.5)
             assert len(s0) >= 45
             # the served sim hangs from z = 950 mm: its tip sits near z = 150 mm
@@ -649,7 +649,10 @@ def test_cli_serve_speaks_the_polhemus_template_format_without_acks() -> None:
 def open_udp_addr(addr):
     from scp.rig.config import open_rig
 
-    return open_rig(udp_config(), listen=("127.0.0.1", 0), gateway=addr, tracker_source=addr)
+    """A udp rig on ``scp serve`` at ``addr``; its limits on a clock that stands still (no
+    ack or watchdog limit expires because this busy machine was slow)."""
+    return open_rig(udp_config(), listen=("127.0.0.1", 0), gateway=addr, tracker_source=addr,
+                    clock=SteppedClock())
 
 
 def test_cli_calibrate_exits_1_when_the_served_stream_stalls(tmp_path: Path) -> None:
@@ -726,7 +729,7 @@ class RawRelay:
     def __init__(self) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
-        self.sock.settimeout(2.0)
+        self.sock.settimeout(300)           # a hang bound
         self.address = self.sock.getsockname()
         self.fmt = PoseFormat(sensors=("tip1", "tip2"))
         self.k = 0

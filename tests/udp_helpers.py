@@ -99,13 +99,79 @@ def udp_config(section: dict | None = None, **changes: Any) -> RigConfig:
 
 
 def open_udp(server: RigServer, section: dict | None = None, cfg: RigConfig | None = None,
-             **overrides: Any) -> GuardedRig:
-    """A guarded UdpRig on an ephemeral port, talking to ``server``."""
+             lockstep: bool = False, **overrides: Any) -> GuardedRig:
+    """A guarded UdpRig on an ephemeral port, talking to ``server``.
+
+    Its wall clock (``clock``) is, unless given, a :class:`SteppedClock` that stands still:
+    no watchdog, ack or age limit expires because a thread of this busy process was slow (a
+    test of such an expiry passes ``clock=time.monotonic``). ``lockstep``: for a server
+    that drops replies (``Faults.ack_loss``), a try for an ack ends as a timeout exactly
+    when the server dropped that reply (:class:`Lockstep`)."""
     cfg = cfg or udp_config(section)
     overrides.setdefault("listen", ("127.0.0.1", 0))
     overrides.setdefault("gateway", server.address)
     overrides.setdefault("tracker_source", server.address)
-    return open_rig(cfg, **overrides)
+    overrides.setdefault("clock", SteppedClock())
+    if not lockstep:
+        return open_rig(cfg, **overrides)
+    steps = Lockstep()
+    reply = server._reply
+
+    def replied(data: bytes, addr: tuple[str, int]) -> None:
+        dropped = server.counters["replies_dropped"]
+        reply(data, addr)
+        steps.handled(int(data.split()[1]), server.counters["replies_dropped"] == dropped)
+
+    server._reply = replied
+    return steps.open(cfg, **overrides)
+
+
+class Lockstep:
+    """A udp rig's waits for replies in lockstep with its gateway: the gateway reports each
+    line it handled (:meth:`handled`: the sequence number, and whether it replied); a try
+    whose reply was not sent ends at once as a timeout, one whose reply was sent waits for
+    it (on a clock that stands still). So retries happen for lost replies, and only then,
+    however busy the machine. The product's retry and vent logic runs unchanged; only the
+    wait of one try (``UdpRig._wait_reply``) is replaced."""
+
+    def __init__(self) -> None:
+        self._cv = threading.Condition()
+        self._events: dict[int, list[bool]] = {}
+        self._consumed: dict[int, int] = {}
+
+    def handled(self, seq: int, replied: bool) -> None:
+        with self._cv:
+            self._events.setdefault(seq, []).append(replied)
+            self._cv.notify_all()
+
+    def open(self, cfg: RigConfig, clock: Any, **overrides: Any) -> GuardedRig:
+        """Open the udp rig ``cfg`` describes, as :func:`scp.rig.config.open_rig` does, with
+        its reply waits in lockstep."""
+        from scp.rig.udp import UdpRig, UdpSettings
+
+        with self._cv:   # a new rig numbers its lines from 1 again
+            self._events.clear()
+            self._consumed.clear()
+        sec = {**(cfg.section or {}), **overrides}
+        settings = UdpSettings.from_section(sec, list(cfg.sensors), len(cfg.actuators),
+                                            cfg.path)
+        rig = UdpRig(cfg, settings, clock)
+        wait_reply = rig._wait_reply
+
+        def in_lockstep(seq: int, timeout: float) -> Any:
+            with self._cv:
+                k = self._consumed.get(seq, 0)
+                self._consumed[seq] = k + 1
+                self._cv.wait_for(lambda: len(self._events.get(seq, ())) > k,
+                                  timeout=SteppedClock.HANG_S)
+                events = self._events.get(seq, [])
+            if len(events) <= k or not events[k]:    # dropped (or a hang): a timeout
+                return None
+            return wait_reply(seq, timeout)
+
+        rig._wait_reply = in_lockstep
+        rig.open()
+        return GuardedRig(rig, cfg.p_min, cfg.p_max, cfg.hardware_max, cfg)
 
 
 def wait_for(cond: Callable[[], bool], timeout: float = 120.0) -> bool:
