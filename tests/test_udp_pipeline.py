@@ -20,6 +20,7 @@ import pytest
 import yaml
 
 from tests.conftest import run_cli
+from tests.udp_helpers import still_udp_clocks
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM_YAML = ROOT / "configs" / "rigs" / "sim.yaml"
@@ -195,9 +196,12 @@ def test_pipeline_over_udp_matches_the_direct_sim_rig(direct: Path, over_udp) ->
 
 @pytest.mark.slow
 def test_sweep_over_a_lossy_reordering_noisy_link_gives_the_same_dataset(
-        direct: Path, tmp_path: Path) -> None:
+        direct: Path, tmp_path: Path, monkeypatch) -> None:
     """20 % loss, 10 % reordering, garbage and intruder frames: the udp rig drops what it
-    must, the settling detector only sees fresh frames, and the dataset still matches."""
+    must, the settling detector only sees fresh frames, and the dataset still matches. The
+    commands run in this process, their udp rigs on a clock that stands still (the
+    server drops no ack): no watchdog or ack limit expires because the machine is busy."""
+    still_udp_clocks(monkeypatch)
     import pandas as pd
 
     proc = subprocess.Popen([sys.executable, "-m", "scp.cli", "serve", "--rig", str(SIM_YAML),

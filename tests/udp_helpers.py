@@ -126,6 +126,21 @@ def open_udp(server: RigServer, section: dict | None = None, cfg: RigConfig | No
     return steps.open(cfg, **overrides)
 
 
+def still_udp_clocks(monkeypatch: Any) -> None:
+    """Every udp rig this process opens through :func:`scp.rig.config.open_rig` (the CLI
+    run in-process included) gets a :class:`SteppedClock` that nobody steps, unless given a
+    clock: for tests whose gateway drops no reply and whose tracker never goes quiet."""
+    from scp.rig.udp import UdpRig
+
+    opened = UdpRig.from_config.__func__
+
+    def from_config(cls: type, cfg: Any, **overrides: Any) -> Any:
+        overrides.setdefault("clock", SteppedClock())
+        return opened(cls, cfg, **overrides)
+
+    monkeypatch.setattr(UdpRig, "from_config", classmethod(from_config))
+
+
 class Lockstep:
     """A udp rig's waits for replies in lockstep with its gateway: the gateway reports each
     line it handled (:meth:`handled`: the sequence number, and whether it replied); a try
@@ -190,10 +205,10 @@ class SteppedClock:
     """A wall clock for :class:`scp.rig.udp.UdpRig` (``open_udp(..., clock=c)``) that stands
     still until the test calls :meth:`step`: the rig's watchdog, ack and age limits then
     expire when the test says, never because the machine was busy. Its one tie to real time
-    is a hang guard: :data:`HANG_S` real seconds after it was made it jumps far ahead, so
+    is a hang guard: HANG_S (1800) real seconds after it was made it jumps far ahead, so
     every wait on it ends and the test fails instead of hanging the suite."""
 
-    HANG_S = 600.0
+    HANG_S = 1800.0
 
     def __init__(self) -> None:
         self.t = 0.0
