@@ -17,7 +17,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from scp.cli import COMMANDS
-from tests.conftest import run_cli
+from tests.conftest import HANG_S, run_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 ASL = ROOT / "datasets" / "asl-trunk" / "dataset.parquet"
@@ -221,7 +221,7 @@ def test_plain_progress_heartbeat_prints_during_one_long_step():
         bar.add_task("transfer functions", total=3, status="x")
         # no update at all: the heartbeat still says it is alive (waited for, not timed:
         # a loaded machine may run the heartbeat thread late)
-        end = time.monotonic() + 60
+        end = time.monotonic() + HANG_S   # a hang bound, not a margin
         while buf.getvalue().count("transfer functions: 0/3") < 2 and time.monotonic() < end:
             time.sleep(0.01)
     assert buf.getvalue().count("transfer functions: 0/3") >= 2
