@@ -97,10 +97,10 @@ def test_fit_recovers_a_synthetic_tendon_arm_better_than_the_cubic_basis():
     assert rms < 0.75 * rms_b, (rms, rms_b)   # measured 12.4 against 20.6 mm
 
 
-def _layout_theta(seed: int):
+def _layout_theta(seed: int, stiffness: str = "exp"):
     structure = act.SpringStructure(((0, 1, 2), (3, 4)), (0.0,) * 3 + (-50.0,) * 2,
                                     (500.0,) * 3 + (50.0,) * 2,
-                                    (True, True, True, False, False), True, 2.0)
+                                    (True, True, True, False, False), True, 2.0, stiffness)
     layout = act.SpringLayout(structure)
     rng = np.random.default_rng(seed)
     theta = act.initial_theta(layout, np.zeros(3), 600.0, np.eye(3)) \
@@ -109,9 +109,9 @@ def _layout_theta(seed: int):
     return layout, theta, U
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_parameter_and_input_jacobians_match_finite_differences(seed):
-    layout, theta, U = _layout_theta(seed)
+@pytest.mark.parametrize("seed, stiffness", [(0, "exp"), (1, "exp"), (2, "sum")])
+def test_parameter_and_input_jacobians_match_finite_differences(seed, stiffness):
+    layout, theta, U = _layout_theta(seed, stiffness)
     R = np.diag([1.0, -1, -1])
     _, J = act.parameter_jacobian(layout, theta, U, R)
     for k in range(layout.size):
@@ -214,11 +214,33 @@ def test_pcc_model_file_round_trips(tendon_pcc, tmp_path):
     np.testing.assert_allclose(again.predict_std(P), model.predict_std(P))
 
 
+def test_a_model_file_without_a_stiffness_law_is_read_with_the_law_it_was_written_with(
+        tendon_pcc, tmp_path):
+    import yaml
+
+    _, _, model_path, _ = tendon_pcc
+    doc = yaml.safe_load(model_path.read_text())
+    assert doc["pcc"]["stiffness"] == "exp"
+    del doc["pcc"]["stiffness"]            # as main wrote pcc files before the "exp" law
+    old = tmp_path / "old.yaml"
+    old.write_text(yaml.safe_dump(doc))
+    model = scp.load_model(old)
+    assert model.structure.stiffness == "sum"
+    layout = act.SpringLayout(model.structure)
+    P = np.random.default_rng(1).uniform(-100, 100, (20, 6))
+    np.testing.assert_array_equal(
+        model.predict(P), act.predict(layout, model.theta, P, model.base_R))
+    model.save(tmp_path / "again.yaml")
+    again = yaml.safe_load((tmp_path / "again.yaml").read_text())
+    assert again["pcc"]["stiffness"] == "sum"
+
+
 @pytest.mark.parametrize("edit, message", [
     (lambda s: s.update(segments=[["m1", "m2"], ["m3"]]), "'m4'"),
     (lambda s: s.update(parameters=s["parameters"][:-1]), "pcc.parameters"),
     (lambda s: s.update(base_rotation=[[2, 0, 0], [0, 1, 0], [0, 0, 1]]), "rotation"),
     (lambda s: s.update(slack_width=-1), "pcc.slack_width"),
+    (lambda s: s.update(stiffness="cubic"), "pcc.stiffness"),
     (lambda s: s.update(one_sided=[True]), "pcc.one_sided"),
     (lambda s: s.update(extra_field=1), "pcc.extra_field"),
 ])

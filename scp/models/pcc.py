@@ -25,6 +25,7 @@ The file's fields::
       one_sided: [true, ...]     # per input: a hinge over a fitted threshold (else signed)
       coupling: true             # distal drives load each segment
       slack_width: 1.6           # tension-only actuators, smoothed over this length
+      stiffness: exp             # actuator stiffness law (absent: "sum", files before it)
       base_rotation: [[...], [...], [...]]   # the fixed part of the base rotation
       parameters: [...]          # the flat parameter vector (layout in pcc_actuation.py)
       residual_std: [...]        # per output
@@ -221,6 +222,7 @@ class PCCModel(ModelBase):
             "one_sided": [bool(v) for v in st.one_sided],
             "coupling": bool(st.coupling),
             "slack_width": float(st.slack_width),
+            "stiffness": st.stiffness,
             "base_rotation": self.base_R.tolist(),
             "parameters": [float(v) for v in self.theta],
         }
@@ -571,11 +573,15 @@ def model_from_section(sec: Any, inputs: list, outputs: list, path: Path) -> PCC
     if isinstance(width, bool) or not isinstance(width, int | float) or \
             not np.isfinite(width) or width < 0:
         raise InputError(f"{path}: field 'pcc.slack_width' must be a non-negative number")
+    law = sec.get("stiffness", "sum")          # files written before the "exp" law
+    if law not in act.STIFFNESS_LAWS:
+        raise InputError(f"{path}: field 'pcc.stiffness' must be one of "
+                         f"{', '.join(act.STIFFNESS_LAWS)}, got {law!r}")
     lo = tuple(c.min for c in inputs)
     hi = tuple(c.max for c in inputs)
     if not all(np.isfinite(lo)) or not all(np.isfinite(hi)):
         raise InputError(f"{path}: field 'inputs': kind pcc needs finite input limits")
-    st = act.SpringStructure(seg, lo, hi, tuple(one), coupling, float(width))
+    st = act.SpringStructure(seg, lo, hi, tuple(one), coupling, float(width), law)
     layout = act.SpringLayout(st)
     base_R = matrix(sec.get("base_rotation"), (3, 3), path, "pcc.base_rotation")
     if not np.allclose(base_R.T @ base_R, np.eye(3), atol=1e-6) or \
@@ -596,8 +602,8 @@ def model_from_section(sec: Any, inputs: list, outputs: list, path: Path) -> PCC
         if not np.all(np.isfinite(cov)) or np.any(np.diag(cov) < 0):
             raise InputError(f"{path}: field 'pcc.covariance' is not a covariance matrix")
     unknown = sorted(set(sec) - {"segments", "one_sided", "coupling", "slack_width",
-                                 "base_rotation", "parameters", "residual_std", "std_scale",
-                                 "covariance", "summary"})
+                                 "stiffness", "base_rotation", "parameters", "residual_std",
+                                 "std_scale", "covariance", "summary"})
     if unknown:
         raise InputError(f"{path}: unknown field 'pcc.{unknown[0]}'")
     return PCCModel(inputs, outputs, st, theta, base_R, sd, scale, cov)

@@ -23,10 +23,11 @@ so it solves the 3 x 3 linear system
 
 Stiffness and rest length are small monotone functions of the input's drive g_i (a hinge over
 a fitted threshold for a one-sided input, the signed command for a signed one):
-k_i = exp(s0_i) + exp(s1_i) psi(g_i), psi = g (one-sided) or g^2 (signed);
-ell_i = l0_i + m1_i g_i + m2_i g_i^2. Nothing here is any particular actuator's force map: the
-functions are fitted, per actuator. Derivatives by implicit differentiation,
-dq = M^-1 (db - dM q). NumPy only.
+k_i = exp(s0_i + s1_i psi + s2_i psi^2), psi = g (one-sided) or g^2 (signed): positive, and
+free to fall as well as rise with the drive (a muscle stiffens at first, then softens as it
+contracts); ell_i = l0_i + m1_i g_i + m2_i g_i^2 + m3_i g_i^3. Nothing here is any
+particular actuator's force map: the functions are fitted, per actuator. Derivatives by
+implicit differentiation, dq = M^-1 (db - dM q). NumPy only.
 """
 
 from __future__ import annotations
@@ -36,6 +37,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from scp.models.pcc_kinematics import chain
+
+#: the stiffness laws a model file may name (SpringStructure.stiffness)
+STIFFNESS_LAWS = ("exp", "sum")
+#: the largest log-stiffness (the "sum" law's bound on each of its terms)
+LOG_STIFFNESS_MAX = float(np.log(1e6))
 
 #: the hinge's smoothing width as a share of the input's range
 HINGE_WIDTH = 0.02
@@ -54,6 +60,10 @@ class SpringStructure:
     one_sided: tuple[bool, ...]
     coupling: bool = True
     slack_width: float = 0.0   # > 0: tension-only actuators, smoothed over this length
+    #: how an actuator's stiffness depends on its drive: "exp", exp(s0 + s1 psi + s2 psi^2)
+    #: (positive, any shape: a muscle's stiffness can fall as it contracts further); "sum",
+    #: exp(s0) + exp(s1) psi + exp(s2) psi^2 (rising only; model files before the "exp" law)
+    stiffness: str = "exp"
 
     @property
     def n_inputs(self) -> int:
@@ -134,9 +144,19 @@ def _segment(st: SpringStructure, s: int, prm: dict, g: np.ndarray, one: np.ndar
     signed = ~one[list(own)]
     psi = np.where(signed, gi * gi, gi)
     dpsi = np.where(signed, 2 * gi, 1.0)
-    e0, e1 = np.exp(A[:, 2]), np.exp(A[:, 3])
-    e2 = np.exp(A[:, 8])
-    k = e0 + e1 * psi + e2 * psi * psi                     # (N, a)
+    if st.stiffness == "exp":
+        z = A[:, 2] + A[:, 3] * psi + A[:, 8] * psi * psi          # (N, a)
+        # capped smoothly at LOG_STIFFNESS_MAX (as the "sum" law's bounds cap it), so no
+        # trial step of the fit makes the system singular
+        k = np.exp(LOG_STIFFNESS_MAX - np.logaddexp(0.0, LOG_STIFFNESS_MAX - z))
+        kz = k / (1.0 + np.exp(np.minimum(z - LOG_STIFFNESS_MAX, 700.0)))   # dk/dz
+        dk_ds = (kz, kz * psi, kz * psi * psi)             # dk/d(s0, s1, s2)
+        dk_dpsi = kz * (A[:, 3] + 2 * A[:, 8] * psi)
+    else:
+        e0, e1, e2 = np.exp(A[:, 2]), np.exp(A[:, 3]), np.exp(A[:, 8])
+        k = e0 + e1 * psi + e2 * psi * psi
+        dk_ds = (e0 + 0 * psi, e1 * psi, e2 * psi * psi)
+        dk_dpsi = e1 + 2 * e2 * psi
     ell = A[:, 4] + A[:, 5] * gi + A[:, 6] * gi**2 + A[:, 7] * gi**3  # (N, a)
     avec = np.concatenate([A[:, :2], np.ones((len(own), 1))], axis=1)   # (a, 3)
     ka = np.exp(lka)
@@ -160,14 +180,14 @@ def _segment(st: SpringStructure, s: int, prm: dict, g: np.ndarray, one: np.ndar
             ec[c] = 1.0
             cols.append(-k[:, i, None] * (dT[:, i, None] * q[:, c, None] * ai
                                           + T[:, i, None] * ec))
-        cols.append(-(e0[i] * T[:, i])[:, None] * ai)                   # s0
-        cols.append(-(e1[i] * psi[:, i] * T[:, i])[:, None] * ai)       # s1
+        cols.append(-(dk_ds[0][:, i] * T[:, i])[:, None] * ai)          # s0
+        cols.append(-(dk_ds[1][:, i] * T[:, i])[:, None] * ai)          # s1
         kd = (k[:, i] * dT[:, i])[:, None] * ai
         cols.append(kd)                                                 # l0
         cols.append(kd * gi[:, i, None])                                # m1
         cols.append(kd * gi[:, i, None] ** 2)                           # m2
         cols.append(kd * gi[:, i, None] ** 3)                           # m3
-        cols.append(-(e2[i] * psi[:, i] ** 2 * T[:, i])[:, None] * ai)  # s2
+        cols.append(-(dk_ds[2][:, i] * T[:, i])[:, None] * ai)          # s2
     ez = np.zeros((N, 3))
     ez[:, 2] = -ka * (q[:, 2] - L0)
     cols.append(ez)                                                     # log k_a
@@ -184,7 +204,7 @@ def _segment(st: SpringStructure, s: int, prm: dict, g: np.ndarray, one: np.ndar
     dq = np.einsum("nij,njp->nip", Hinv, V)
     # d q / d g_j: through k_i, ell_i of its own actuator, and the coupling column
     Vg = np.zeros((N, 3, g.shape[1]))
-    dk = (e1 + 2 * e2 * psi) * dpsi
+    dk = dk_dpsi * dpsi
     dell = A[:, 5] + 2 * A[:, 6] * gi + 3 * A[:, 7] * gi**2
     for i, j in enumerate(own):
         Vg[:, :, j] = (-dk[:, i] * T[:, i] + k[:, i] * dT[:, i] * dell[:, i])[:, None] * avec[i]
@@ -298,9 +318,12 @@ def initial_theta(layout: SpringLayout, rest: np.ndarray, length: float, base_R:
         A = np.zeros((len(own), len(_PER_ACTUATOR)))
         ang = turn + 2 * np.pi * np.arange(len(own)) / len(own) + 0.7 * s
         A[:, 0], A[:, 1] = -d * np.cos(ang), -d * np.sin(ang)
-        A[:, 2] = np.log(0.05 / d**2)
-        A[:, 3] = np.log(2.0 / d**2)
-        A[:, 8] = np.log(0.5 / d**2)
+        if st.stiffness == "exp":     # the same stiffness at every drive, to start
+            A[:, 2] = np.log(2.05 / d**2)
+        else:
+            A[:, 2] = np.log(0.05 / d**2)
+            A[:, 3] = np.log(2.0 / d**2)
+            A[:, 8] = np.log(0.5 / d**2)
         A[:, 4] = Ls
         A[:, 5] = np.where(one[list(own)], -0.1 * Ls, -0.05 * Ls)
         theta[sl[f"act{s}"]] = A.reshape(-1)
@@ -326,6 +349,9 @@ def bounds(layout: SpringLayout, length: float) -> tuple[np.ndarray, np.ndarray]
             for col in (2, 3, 8):
                 lb[i0 + a * i + col] = np.log(1e-9)
                 ub[i0 + a * i + col] = np.log(1e6)
+            if st.stiffness == "exp":      # s1, s2: log-stiffness slopes over the drive
+                for col in (3, 8):
+                    lb[i0 + a * i + col], ub[i0 + a * i + col] = -30.0, 30.0
         b0 = sl[f"bb{s}"].start
         lb[b0], ub[b0] = np.log(1e-9), np.log(1e6)
         lb[b0 + 3], ub[b0 + 3] = 0.02 * length, 5.0 * length
