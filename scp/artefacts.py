@@ -600,6 +600,45 @@ def write_parquet(
     return doc
 
 
+@contextlib.contextmanager
+def parquet_stream(path: str | os.PathLike, kind: str,
+                   inputs: Mapping[str, str | os.PathLike] | None = None,
+                   meta: Mapping[str, Any] | None = None) -> Iterator[Any]:
+    """Write a Parquet artefact batch by batch: yields ``write(columns)`` (a mapping of
+    column name to array or list, or a pyarrow Table), each call one or more row groups of
+    a ``pyarrow.parquet.ParquetWriter`` on the temporary file of :func:`atomic_path`,
+    renamed over ``path`` when the block ends without an exception (any exception, Ctrl-C
+    included, removes it: no half-written artefact). The header is in the Arrow metadata
+    as :func:`write_parquet` puts it; memory is one batch, whatever the number of rows."""
+    import json
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    check_output(path, kind, inputs)
+    doc = header(kind, inputs)
+    if meta:
+        doc.update(_plain(dict(meta)))
+    metadata = {b"scp": json.dumps(_plain(doc)).encode()}
+    with atomic_path(path) as tmp:
+        writer = None
+
+        def write(columns: Any) -> None:
+            nonlocal writer
+            table = columns if isinstance(columns, pa.Table) else pa.table(dict(columns))
+            if writer is None:
+                writer = pq.ParquetWriter(tmp, table.schema.with_metadata(metadata))
+            writer.write_table(table.replace_schema_metadata(metadata))
+
+        try:
+            yield write
+        finally:
+            if writer is not None:
+                writer.close()
+        if writer is None:
+            raise InputError(f"{path}: no rows to write", argument="output")
+
+
 def read_parquet_meta(path: str | os.PathLike, expected: str | None = None) -> dict[str, Any]:
     import json
 

@@ -1,11 +1,11 @@
 """Exceptions that map to the command line's exit statuses, and scp's warning categories.
 
 0 success, 1 a run-time fault (rig, tracker), 2 bad usage or bad input,
-3 an unreachable target under ``--strict``. Every message is one line that names
-the file, field or value at fault. The core names its own arguments and fields, never a
-command-line flag: ``InputError(..., argument="duration")`` marks a message about a
-function argument, and the command layer, which knows which flag sets it, says so
-(:func:`scp.commands.flags`).
+3 an unreachable target under ``--strict``, 130 interrupted (Ctrl-C, SIGTERM). Every
+message is one line that names the file, field or value at fault. The core names its own
+arguments and fields, never a command-line flag: ``InputError(..., argument="duration")``
+marks a message about a function argument, and the command layer, which knows which flag
+sets it, says so (:func:`scp.commands.flags`).
 
 Warnings (something the user should know, not a failure) are issued with
 :func:`warnings.warn` in a subclass of :class:`ScpWarning`; the CLI collects them and
@@ -49,6 +49,13 @@ class Unreachable(ScpError):
     """A target the model cannot reach (reported as a fault only under --strict)."""
 
     exit_code = 3
+
+
+class Interrupted(ScpError):
+    """Ctrl-C or SIGTERM stopped a run that leaves no partial artefact; the message says
+    what was done and how to rerun (exit 130, the shell's code for SIGINT)."""
+
+    exit_code = 130
 
 
 class ScpWarning(UserWarning):

@@ -21,6 +21,7 @@ from __future__ import annotations
 import csv
 import math
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -161,7 +162,9 @@ def _delimiter(header_line: str) -> str:
     return best if counts[best] and counts[","] == 0 else ","
 
 
-def _from_csv(path: Path, outputs: list[Channel]) -> tuple[np.ndarray, list[str]]:
+def _csv_header(path: Path, outputs: list[Channel]) -> tuple[str, list[str]]:
+    """(separator, stripped header) of a CSV of targets; refuses a Parquet file, an
+    unreadable or empty file."""
     from scp.artefacts import sniff
 
     if sniff(path) == "parquet":
@@ -170,34 +173,115 @@ def _from_csv(path: Path, outputs: list[Channel]) -> tuple[np.ndarray, list[str]
         with open(path, newline="", encoding="utf-8") as fh:
             first = fh.readline()
             fh.seek(0)
-            reader = csv.reader(fh, delimiter=_delimiter(first))
-            header = next(reader, None)
-            body = []  # (the file's line number, fields): the header is line 1
-            for r in reader:
-                if any(s.strip() for s in r):
-                    body.append((reader.line_num, r))
+            header = next(csv.reader(fh, delimiter=_delimiter(first)), None)
     except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise InputError(f"{path}: cannot read CSV: {exc}") from None
     if not header:
         raise InputError(f"{path}: empty CSV (a header row with {outputs[0].column}, ... is "
                          "needed)")
-    header = [h.strip() for h in header]
+    return _delimiter(first), [h.strip() for h in header]
+
+
+def _check_csv_rows(path: Path, outputs: list[Channel]) -> None:
+    """Read the CSV's targets row by row with Python's csv module and raise for the first
+    bad one, naming its line (the header is line 1; blank rows are skipped) and field:
+    the reference reading, run when the batched reader met a problem."""
+    sep, header = _csv_header(path, outputs)
+    cols = [header.index(_column_for(header, ch, path)) for ch in outputs]
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            reader = csv.reader(fh, delimiter=sep)
+            next(reader)
+            for r in reader:
+                if not any(s.strip() for s in r):
+                    continue
+                if len(r) != len(header):
+                    raise InputError(f"{path}: line {reader.line_num} has {len(r)} fields, "
+                                     f"header has {len(header)}")
+                _finite_matrix([[r[c].strip() for c in cols]], path, outputs, "line",
+                               text=True, line_numbers=[reader.line_num])
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise InputError(f"{path}: cannot read CSV: {exc}") from None
+
+
+def _checked_block(values: list[Any]) -> np.ndarray | None:
+    """A batch's output columns (numeric Arrow arrays) as an (N, m) float array, or None
+    when a value is missing, not finite or out of range (the caller then names it)."""
+    from scp.artefacts import MAX_MAGNITUDE
+
+    try:
+        out = np.column_stack([np.asarray(v.to_numpy(zero_copy_only=False), dtype=float)
+                               for v in values])
+    except (TypeError, ValueError):
+        return None
+    if not (np.all(np.isfinite(out)) and np.all(np.abs(out) <= MAX_MAGNITUDE)):
+        return None
+    return out
+
+
+def _csv_batches(path: Path, outputs: list[Channel], batch_rows: int
+                 ) -> Iterator[tuple[np.ndarray, list[str]]]:
+    """The CSV read in record batches by ``pyarrow.csv.open_csv`` (the cells as text,
+    converted per batch); on any problem the reference reader (:func:`_csv_rows`) finds
+    and names the first bad line."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+    import pyarrow.csv as pacsv
+
+    sep, header = _csv_header(path, outputs)
     cols = [header.index(_column_for(header, ch, path)) for ch in outputs]
     name_col = header.index("name") if "name" in header else None
-    rows, names, lines = [], [], []
-    for line, r in body:
-        if len(r) != len(header):
-            raise InputError(f"{path}: line {line} has {len(r)} fields, header has "
-                             f"{len(header)}")
-        rows.append([r[c].strip() for c in cols])
-        names.append(r[name_col].strip() if name_col is not None else f"t{len(rows)}")
-        lines.append(line)
-    if not rows:
+    keys = [f"c{i}" for i in range(len(header))]
+    # ~64 bytes a row: blocks of about batch_rows rows
+    read = pacsv.ReadOptions(column_names=keys, skip_rows=1,
+                             block_size=max(1 << 16, min(64 * batch_rows, 1 << 28)))
+    parse = pacsv.ParseOptions(delimiter=sep, newlines_in_values=True)
+    convert = pacsv.ConvertOptions(column_types={k: pa.string() for k in keys},
+                                   strings_can_be_null=False, quoted_strings_can_be_null=False)
+
+    def reference_error(detail: str) -> InputError:
+        _check_csv_rows(path, outputs)
+        return InputError(f"{path}: cannot read CSV: {detail}")
+
+    n = 0
+    try:
+        reader = pacsv.open_csv(path, read_options=read, parse_options=parse,
+                                convert_options=convert)
+        for batch in reader:
+            text = [pc.utf8_trim_whitespace(batch.column(i)) for i in range(len(keys))]
+            blank = None
+            for t in text:
+                b = pc.equal(t, "")
+                blank = b if blank is None else pc.and_(blank, b)
+            if blank is not None and pc.any(blank).as_py():
+                keep = pc.invert(blank)
+                text = [pc.filter(t, keep) for t in text]
+            rows = len(text[0]) if text else 0
+            if rows == 0:
+                continue
+            try:
+                values = [pc.cast(text[c], pa.float64()) for c in cols]
+            except (pa.ArrowInvalid, pa.ArrowNotImplementedError) as exc:
+                raise reference_error(str(exc).splitlines()[0]) from None
+            T = _checked_block(values)
+            if T is None:
+                raise reference_error("a value is not finite or out of range")
+            names = (text[name_col].to_pylist() if name_col is not None
+                     else [f"t{n + i + 1}" for i in range(rows)])
+            n += rows
+            for s in range(0, rows, batch_rows):
+                yield T[s:s + batch_rows], names[s:s + batch_rows]
+    except pa.ArrowInvalid as exc:   # a parse error (fields per line, quoting)
+        raise reference_error(str(exc).splitlines()[0]) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: cannot read CSV: {exc}") from None
+    if n == 0:
         raise InputError(f"{path}: no targets (only a header)")
-    return _finite_matrix(rows, path, outputs, "line", text=True, line_numbers=lines), names
 
 
-def _from_parquet(path: Path, outputs: list[Channel]) -> tuple[np.ndarray, list[str]]:
+def _parquet_file(path: Path, outputs: list[Channel]) -> tuple[Any, list[str]]:
+    """(the open ``pyarrow.parquet.ParquetFile``, the output columns) of targets in
+    Parquet: a plain table or ``scp.targets/1``, never another scp artefact."""
     import pyarrow.parquet as pq
 
     from scp.artefacts import read_parquet_meta
@@ -212,16 +296,87 @@ def _from_parquet(path: Path, outputs: list[Channel]) -> tuple[np.ndarray, list[
         raise InputError(f"{path}: is a '{found}' artefact, not targets (give a table with "
                          f"columns {', '.join(c.column for c in outputs)}, or scp.targets/1)")
     try:
-        frame = pq.read_table(path).to_pandas()
+        pf = pq.ParquetFile(path)
     except Exception as exc:
         raise InputError(f"{path}: not a readable Parquet file ({type(exc).__name__})") from None
-    cols = [_column_for(list(frame.columns), ch, path) for ch in outputs]
-    if len(frame) == 0:
+    cols = [_column_for(list(pf.schema_arrow.names), ch, path) for ch in outputs]
+    if pf.metadata.num_rows == 0:
         raise InputError(f"{path}: no targets (empty table)")
-    names = ([str(v) for v in frame["name"]] if "name" in frame.columns
-             else [f"t{i + 1}" for i in range(len(frame))])
-    return _finite_matrix(frame[cols].to_numpy(dtype=object).tolist(), path, outputs,
-                          "row"), names
+    return pf, cols
+
+
+def _parquet_batches(path: Path, outputs: list[Channel], batch_rows: int
+                     ) -> Iterator[tuple[np.ndarray, list[str]]]:
+    """Targets in Parquet read by ``ParquetFile.iter_batches``; a value that is not a
+    finite number is named by its row (1-based) and field."""
+    pf, cols = _parquet_file(path, outputs)
+    has_name = "name" in pf.schema_arrow.names
+    n = 0
+    try:
+        for batch in pf.iter_batches(batch_size=batch_rows,
+                                     columns=cols + (["name"] if has_name else [])):
+            values = [batch.column(j) for j in range(len(cols))]
+            T = _checked_block(values)
+            if T is None:   # name the first bad cell
+                rows = list(zip(*[v.to_pylist() for v in values], strict=True))
+                _finite_matrix([list(r) for r in rows], path, outputs, "row",
+                               line_numbers=list(range(n + 1, n + len(rows) + 1)))
+                raise InputError(f"{path}: rows {n + 1}-{n + len(rows)}: not numbers")
+            rows = len(T)
+            names = ([str(v) for v in batch.column(len(cols)).to_pylist()] if has_name
+                     else [f"t{n + i + 1}" for i in range(rows)])
+            n += rows
+            yield T, names
+    except InputError:
+        raise
+    except Exception as exc:
+        raise InputError(f"{path}: not a readable Parquet file ({type(exc).__name__})") from None
+
+
+def count_targets(path: str | os.PathLike) -> int | None:
+    """How many targets a file holds, cheaply (a Parquet file's metadata; a CSV's line
+    count less its header, blank lines included: an upper bound), for a progress bar; None
+    when unknown (YAML, an unreadable file)."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".parquet":
+            import pyarrow.parquet as pq
+
+            return int(pq.ParquetFile(path).metadata.num_rows)
+        if suffix == ".csv":
+            lines, last = 0, b"\n"
+            with open(path, "rb") as fh:
+                while chunk := fh.read(1 << 24):
+                    lines += chunk.count(b"\n")
+                    last = chunk[-1:]
+            return max(lines + (last != b"\n") - 1, 0)
+    except Exception:
+        return None
+    return None
+
+
+#: rows per batch of a streamed targets file (scp solve --targets)
+BATCH_ROWS = 16384
+
+
+def iter_target_batches(path: str | os.PathLike, outputs: list[Channel],
+                        batch_rows: int = BATCH_ROWS) -> Iterator[tuple[np.ndarray, list[str]]]:
+    """Read targets in batches of at most ``batch_rows``: (T (k, m), k names) each, the
+    same values and names :func:`load_targets` returns, in memory of one batch (CSV and
+    Parquet are streamed; YAML, a small hand-written format, is read whole)."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: no such file")
+    suffix = path.suffix.lower()
+    if suffix == ".csv":
+        yield from _csv_batches(path, outputs, batch_rows)
+    elif suffix == ".parquet":
+        yield from _parquet_batches(path, outputs, batch_rows)
+    else:
+        T, names = load_targets(path, outputs)
+        for s in range(0, len(T), batch_rows):
+            yield T[s:s + batch_rows], names[s:s + batch_rows]
 
 
 def load_targets(path: str | os.PathLike, outputs: list[Channel]) -> tuple[np.ndarray, list[str]]:
@@ -232,10 +387,10 @@ def load_targets(path: str | os.PathLike, outputs: list[Channel]) -> tuple[np.nd
     suffix = path.suffix.lower()
     if suffix in (".yaml", ".yml"):
         return _from_yaml(path, outputs)
-    if suffix == ".csv":
-        return _from_csv(path, outputs)
-    if suffix == ".parquet":
-        return _from_parquet(path, outputs)
+    if suffix in (".csv", ".parquet"):
+        parts = list(iter_target_batches(path, outputs))
+        return (np.concatenate([t for t, _ in parts]),
+                [nm for _, names in parts for nm in names])
     raise InputError(f"{path}: unknown targets format {suffix!r} (use .yaml, .csv or .parquet)")
 
 
@@ -251,6 +406,21 @@ def random_reachable_targets(model: Any, lo: np.ndarray, hi: np.ndarray, n: int,
     rng = np.random.default_rng(seed)
     P = rng.uniform(lo, hi, size=(n, len(lo)))
     return model.predict(P), [f"r{i + 1}" for i in range(n)]
+
+
+def random_targets(model: Any, n: int, workspace: str | os.PathLike | None = None,
+                   seed: int = 0) -> tuple[np.ndarray, list[str], dict[str, Any]]:
+    """N random targets the model can reach, drawn from a ``scp workspace`` table when
+    given (its rows at random: scp/workspace.py), else the model's image of uniform random
+    pressures in its box; (targets, names, made_from)."""
+    if workspace is None:
+        T, names = random_reachable_targets(model, model.p_min, model.p_max, n, seed)
+        return T, names, {}
+    from scp.workspace import workspace_targets
+
+    check_target_count(n, f"random {n}", argument="random")
+    return workspace_targets(workspace, model, n, seed), [f"r{i + 1}" for i in range(n)], \
+        {"workspace": workspace}
 
 
 def plane_grid_targets(model: Any, lo: np.ndarray, hi: np.ndarray, plane: str,

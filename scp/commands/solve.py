@@ -7,6 +7,7 @@ is imported only for Parquet files.
 
 from __future__ import annotations
 
+import contextlib
 import sys
 from pathlib import Path
 
@@ -87,31 +88,35 @@ def spreadsheet_safe(text: str) -> str:
     return "'" + text if text.startswith(FORMULA_START) else text
 
 
-def _write_rows(model, sol, names: list[str], sep: str) -> None:
-    """One row per target on stdout: name, the pressures, residual, reachable.
+class _Rows:
+    """Rows on stdout, one per target: name, the pressures, residual, reachable; the
+    header first, then each batch as it is solved (:meth:`write`).
 
     Quoted per RFC 4180 by the csv module (a name with the separator, a quote, a CR or a LF
     is one quoted field), rows ending in ``\n`` for a shell pipeline; a name that starts
     like a formula gets a leading ``'`` (:func:`spreadsheet_safe`)."""
-    import csv
-    import io
 
-    buf = io.StringIO()
-    # the dialect's line terminator is what makes the writer quote a CR or LF in a field:
-    # CRLF quotes both; each row's own CRLF is then written as LF
-    writer = csv.writer(buf, delimiter=sep, lineterminator="\r\n")
+    def __init__(self, model, sep: str) -> None:
+        import csv
+        import io
 
-    def row(cells: list[str]) -> None:
-        writer.writerow(cells)
-        sys.stdout.write(buf.getvalue()[:-2] + "\n")
-        buf.seek(0)
-        buf.truncate()
+        self.buf = io.StringIO()
+        # the dialect's line terminator is what makes the writer quote a CR or LF in a
+        # field: CRLF quotes both; each row's own CRLF is then written as LF
+        self.writer = csv.writer(self.buf, delimiter=sep, lineterminator="\r\n")
+        self._row(["name", *[ch.column for ch in model.inputs], "residual_mm", "reachable"])
 
-    row(["name", *[ch.column for ch in model.inputs], "residual_mm", "reachable"])
-    for i, name in enumerate(names):
-        row([spreadsheet_safe(name), *[f"{v:.6g}" for v in sol.pressures[i]],
-             f"{sol.residual[i]:.6g}", "true" if sol.reachable[i] else "false"])
-    sys.stdout.flush()
+    def _row(self, cells: list[str]) -> None:
+        self.writer.writerow(cells)
+        sys.stdout.write(self.buf.getvalue()[:-2] + "\n")
+        self.buf.seek(0)
+        self.buf.truncate()
+
+    def write(self, res) -> None:
+        for i, name in enumerate(res.names):
+            self._row([spreadsheet_safe(name), *[f"{v:.6g}" for v in res.pressures[i]],
+                       f"{res.residual[i]:.6g}", "true" if res.reachable[i] else "false"])
+        sys.stdout.flush()
 
 
 @click.command("solve", epilog=EPILOG)
@@ -119,9 +124,17 @@ def _write_rows(model, sol, names: list[str], sep: str) -> None:
               help="Model artefact (scp.model/1 YAML).")
 @click.option("--target", help="One target, one value per model output: x,y,z.")
 @click.option("--targets", "targets_path", type=click.Path(dir_okay=False),
-              help="Many targets: YAML, CSV or Parquet.")
+              help="Many targets: YAML, CSV or Parquet (CSV and Parquet are read in record "
+                   "batches: any number of targets in constant memory).")
+@click.option("--random", "random_n", type=int,
+              help="N random targets the model can reach: drawn from --workspace if given, "
+                   "else the model's image of uniform random pressures.")
+@click.option("--workspace", "workspace_path", type=click.Path(dir_okay=False),
+              help="With --random: draw the targets from this `scp workspace` table.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of --random.")
 @click.option("-o", "--output", type=click.Path(dir_okay=False),
-              help="Write solutions: .yaml for one target, .parquet for many.")
+              help="Write solutions: .yaml for one target, .parquet for many (written batch "
+                   "by batch to a temporary file renamed at the end).")
 @click.option("--mode", type=click.Choice(["least-norm", "sparse"]), default="least-norm",
               show_default=True,
               help="Which minimiser when several exist: least pressure norm, or fewest "
@@ -132,6 +145,9 @@ def _write_rows(model, sol, names: list[str], sep: str) -> None:
 @click.option("--tol", type=float, default=1e-6, show_default=True,
               help="Residual (output units) under which a target counts as reachable.")
 @click.option("--strict", is_flag=True, help="Exit with status 3 if any target is unreachable.")
+@click.option("--scheduler",
+              help="Solve many targets on Dask: local:N (N worker processes here) or a "
+                   "scheduler address tcp://host:8786 (needs pip install 'scp[dask]').")
 @click.option("--format", "fmt", type=click.Choice(["table", "csv", "tsv"]), default="table",
               show_default=True,
               help="csv/tsv: one row per target on stdout (name, pressures, residual, "
@@ -140,132 +156,164 @@ def _write_rows(model, sol, names: list[str], sep: str) -> None:
                    "a spreadsheet does not run it as a formula (OWASP CSV injection).")
 @click.option("--json", "as_json", is_flag=True,
               help="Print JSON on stdout (nothing on stderr but errors).")
-def command(model_path, target, targets_path, output, mode, min_spec, max_spec, weights, tol,
-            strict, fmt, as_json):
+def command(model_path, target, targets_path, random_n, workspace_path, seed, output, mode,
+            min_spec, max_spec, weights, tol, strict, scheduler, fmt, as_json):
     """Solve min ||h(p) - x*||^2 subject to the input bounds (Eq. 7-16): h(p) = K p + c for
     an affine model (exact active-set solver), any other model (a basis model K phi(p) + c)
     by batched projected Gauss-Newton from a table of warm starts (local, several starts)."""
     from scp.commands import flags
     from scp.model import load_model
-    from scp.solve import parse_channel_values, solver_for
+    from scp.solve import parse_channel_values
 
-    if (target is None) == (targets_path is None):
-        raise InputError("give exactly one of --target x,y,z or --targets FILE")
+    if sum(x is not None for x in (target, targets_path, random_n)) != 1:
+        raise InputError("give exactly one of --target x,y,z, --targets FILE or --random N")
+    if workspace_path is not None and random_n is None:
+        raise InputError("--workspace draws --random N targets: give --random N with it")
     if not tol >= 0:
         raise InputError(f"--tol {tol}: must be a non-negative number")
     if as_json and fmt != "table":
         raise InputError(f"give --json or --format {fmt}, not both")
+    if scheduler is not None and target is not None:
+        raise InputError("--scheduler solves many targets (--targets or --random), not one "
+                         "--target")
     sep = {"csv": ",", "tsv": "\t"}.get(fmt)
-    model = load_model(model_path)
-    names_in = model.input_names
-    with flags(p_min="--min", p_max="--max", weights="--weights"):
-        solver = solver_for(
-            model,
-            parse_channel_values(min_spec, names_in, "--min"),
-            parse_channel_values(max_spec, names_in, "--max"),
-            parse_channel_values(weights, model.output_names, "--weights"),
-            reach_tol=tol,
-        )
     if output is not None:
         suffix = Path(output).suffix.lower()
         want = (".yaml", ".yml") if target is not None else (".parquet",)
         if suffix not in want:
             raise InputError(f"-o {output}: use a {' or '.join(want)} file for "
                              f"{'one target' if target is not None else 'many targets'}")
+    model = load_model(model_path)
+    with flags(p_min="--min", p_max="--max", weights="--weights"):
+        options = {"p_min": parse_channel_values(min_spec, model.input_names, "--min"),
+                   "p_max": parse_channel_values(max_spec, model.input_names, "--max"),
+                   "weights": parse_channel_values(weights, model.output_names, "--weights"),
+                   "reach_tol": tol}
     inputs = {"model": model_path}
-    if target is not None:
-        _solve_one(model, solver, target, mode, output, inputs, strict, as_json, sep)
-    else:
-        _solve_many(model, solver, targets_path, mode, tol, output, inputs, strict, as_json,
-                    sep)
+    with flags(p_min="--min", p_max="--max", weights="--weights", scheduler="--scheduler",
+               random="--random", workspace="--workspace", target="--target"):
+        if target is not None:
+            _solve_one(model, target, mode, output, inputs, options, strict, as_json, sep)
+        else:
+            _solve_many(model, targets_path, (random_n, workspace_path, seed), mode, output,
+                        inputs, options, scheduler, strict, as_json, sep)
 
 
-def _solve_one(model, solver, target: str, mode: str, output: str | None, inputs: dict,
-               strict: bool, as_json: bool, sep: str | None = None) -> None:
-    """One target from the command line: solve, print (plain text or JSON), write YAML."""
-    from scp.commands import flags
-    from scp.solve import solution_record
+def _solve_one(model, target: str, mode: str, output: str | None, inputs: dict,
+               options: dict, strict: bool, as_json: bool, sep: str | None = None) -> None:
+    """One target from the command line: the solve stage, printed (plain text or JSON),
+    saved as YAML."""
+    import scp.solve
     from scp.targets import parse_target
 
-    with flags(target="--target"):
-        t = parse_target(target, model.outputs)
-    sol = solver.solve(t[None, :], mode)
-    rec = solution_record(model, sol, 0, t)
+    t = parse_target(target, model.outputs)
+    res = scp.solve(model, t[None, :], mode, names=["t1"], made_from=inputs, **options)
+    rec = res.record(0)
     if output is not None:
-        from scp.artefacts import write_yaml
-
-        write_yaml(output, "solution", rec, inputs=inputs)
+        res.save(output)
     if as_json:
         from scp.console import emit_json
 
         emit_json(rec)
+    elif sep is not None:
+        _Rows(model, sep).write(res)
     else:
-        if sep is not None:
-            _write_rows(model, sol, ["t1"], sep)
-        else:
-            _print_one(model, rec, t)
+        _print_one(model, rec, t)
     if strict and not rec["reachable"]:
         raise Unreachable(f"target {target} is unreachable: closest reachable point is "
                           f"{rec['residual_mm']:.3f} mm away")
 
 
-def _solve_many(model, solver, targets_path: str, mode: str, tol: float, output: str | None,
-                inputs: dict, strict: bool, as_json: bool, sep: str | None = None) -> None:
-    """Targets from a file: solve (a progress bar for a slow solver), write Parquet, print."""
+#: the most solutions --json prints without -o (the summary counts them all)
+JSON_SOLUTIONS = 1000
+#: the most solutions the table prints without -o (more: the summary line only)
+TABLE_SOLUTIONS = 50
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    """SIGTERM raises KeyboardInterrupt while the block runs (so a killed run unwinds and
+    removes its temporary output as Ctrl-C does); the previous handler after."""
+    import signal
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _solve_many(model, targets_path: str | None, random: tuple, mode: str, output: str | None,
+                inputs: dict, options: dict, scheduler: str | None, strict: bool,
+                as_json: bool, sep: str | None = None) -> None:
+    """Targets from a file (streamed in record batches) or drawn at random: the streamed
+    solve stage, a progress bar (stderr), the Parquet table batch by batch, the summary."""
     from scp.console import progress_callback
-    from scp.solve import solve_targets
-    from scp.targets import load_targets
+    from scp.errors import Interrupted
+    from scp.solve import stream
 
-    T, names = load_targets(targets_path, model.outputs)
-    inputs["targets"] = targets_path
-    with progress_callback("solving", False if (as_json or sep) else None) as progress:
-        sol = solve_targets(solver, T, mode, None if model.is_affine else progress)
-    n_unreach = int(np.sum(~sol.reachable))
-    from scp.solve import diagnostics
+    shown: list = []       # the first solutions, for --json or the table without -o
+    rows = _Rows(model, sep) if sep is not None else None
+    done = 0
 
-    n_extrap = int(np.sum(diagnostics(model, sol.pressures)[1]))
-    if output is not None:
-        import pandas as pd
+    def on_batch(res) -> None:
+        nonlocal done
+        if rows is not None:
+            rows.write(res)
+        elif output is None:
+            keep = JSON_SOLUTIONS if as_json else TABLE_SOLUTIONS + 1
+            for i in range(min(len(res), keep - len(shown))):
+                shown.append((res.names[i], res.record(i) if as_json else
+                              (res.pressures[i], res.residual[i])))
+        done += len(res)
 
-        from scp.artefacts import write_parquet
-        from scp.solve import solution_columns
+    total = None
+    try:
+        with _sigterm_as_interrupt(), \
+                progress_callback("solving", False if (as_json or sep) else None) as progress:
+            if targets_path is not None:
+                from scp.targets import count_targets
 
-        frame = pd.DataFrame(solution_columns(model, sol, T, names))
-        write_parquet(output, "solutions", frame, inputs=inputs,
-                      meta={"mode": mode, "reach_tol": tol,
-                            "inputs": [ch.to_doc(True) for ch in model.inputs],
-                            "outputs": [ch.to_doc(False) for ch in model.outputs]})
-    summary = {
-        "targets": len(T),
-        "reachable": len(T) - n_unreach,
-        "unreachable": n_unreach,
-        "extrapolating": n_extrap,
-        "max_residual_mm": float(sol.residual.max()),
-        "max_kkt_stationarity": float(sol.stationarity.max()),
-        "mode": mode,
-        "output": output,
-    }
+                total = count_targets(targets_path)
+                run = stream.solve_file(model, targets_path, output, mode, made_from=inputs,
+                                        scheduler=scheduler, progress=progress,
+                                        on_batch=on_batch, **options)
+            else:
+                from scp.targets import random_targets
+
+                T, names, made_from = random_targets(model, *random)
+                total = len(T)
+                run = stream.solve_batches(model, stream.array_batches(T, names), output,
+                                           mode, made_from={**inputs, **made_from},
+                                           scheduler=scheduler, total=total,
+                                           progress=progress, on_batch=on_batch, **options)
+    except KeyboardInterrupt:
+        of = f" of {total}" if total else ""
+        what = (f"{output} was not written (its temporary file was removed)" if output
+                else "the output is incomplete")
+        raise Interrupted(f"interrupted after {done}{of} targets: {what}; run the same "
+                          "command again to solve them all") from None
+    summary = run.summary
+    n, n_unreach, n_extrap = summary["targets"], summary["unreachable"], summary["extrapolating"]
     if as_json:
         from scp.console import emit_json
-        from scp.solve import solution_record
 
-        emit_json(summary | {"solutions": [{"name": names[i],
-                                            **solution_record(model, sol, i, T[i])}
-                                           for i in range(min(len(T), 1000))]}
+        emit_json(summary | {"solutions": [{"name": name, **rec} for name, rec in shown]}
                   if output is None else summary)
-    elif sep is not None:
-        _write_rows(model, sol, names, sep)
-    else:
+    elif sep is None:
         from scp.console import report_console
 
         con = report_console()  # the solutions are the result: stdout (progress: stderr)
-        con.print(f"solved {len(T)} targets ({mode}): {len(T) - n_unreach} reachable, "
+        con.print(f"solved {n} targets ({mode}): {n - n_unreach} reachable, "
                   f"{n_unreach} unreachable (max residual {summary['max_residual_mm']:.3g} mm)"
                   + (f", {n_extrap} extrapolating" if n_extrap else "")
                   + (f"; wrote {output}" if output else ""))
-        if output is None and len(T) <= 50:
-            for i in range(len(T)):
-                ps = " ".join(f"{v:8.2f}" for v in sol.pressures[i])
-                con.print(f"{names[i]:>8}: {ps}  residual {sol.residual[i]:.3g}")
+        if output is None and n <= TABLE_SOLUTIONS:
+            for name, (p, r) in shown:
+                ps = " ".join(f"{v:8.2f}" for v in p)
+                con.print(f"{name:>8}: {ps}  residual {r:.3g}")
     if strict and n_unreach:
-        raise Unreachable(f"{n_unreach} of {len(T)} targets are unreachable")
+        raise Unreachable(f"{n_unreach} of {n} targets are unreachable")

@@ -22,12 +22,14 @@ from scp._stage import make_stage_module
 from scp.errors import InputError
 from scp.models.protocol import ModelBase as Model
 from scp.solve.boxlsq import BoxLSQ
+from scp.solve.result import SolveResult
 from scp.solve.solutions import ACTIVE_NAMES, MODES, Solutions
 
 if TYPE_CHECKING:
     from scp.solve.gauss_newton import GaussNewtonLSQ
 
-__all__ = ["BoxLSQ", "Solutions", "MODES", "solve", "solve_targets", "solver_for",
+__all__ = ["BoxLSQ", "Solutions", "SolveResult", "MODES", "solve", "solve_file",
+           "solve_batches", "solve_targets", "solver_for",
            "parse_channel_values", "diagnostics", "solution_record", "solution_columns",
            "tightened_bounds"]
 
@@ -199,15 +201,21 @@ def solve_targets(solver: BoxLSQ | GaussNewtonLSQ, targets: np.ndarray,
 def solve(model: Model, targets: Any, mode: str = "least-norm", *,
           p_min: dict[str, float] | None = None, p_max: dict[str, float] | None = None,
           weights: dict[str, float] | None = None, reach_tol: float = 1e-6,
-          progress: Callable[[int, int, str], None] | None = None) -> Solutions:
+          progress: Callable[[int, int, str], None] | None = None,
+          names: list[str] | None = None,
+          made_from: dict[str, Any] | None = None) -> SolveResult:
     """The pressures that put the model's outputs at ``targets`` (Eq. 7-16): min
     ||W (h(p) - x*)||^2 subject to p_min <= p <= p_max, per target.
 
     ``targets``: (N, m) or (m,) values of the model's outputs in their units. ``mode``:
     ``least-norm`` or ``sparse`` (which minimiser when several exist). ``p_min``/``p_max``
     tighten the model's bounds per input name; ``weights`` weigh the outputs by name.
-    Returns :class:`Solutions` (``.pressures`` (N, n), ``.predicted``, ``.residual``,
-    ``.reachable``, ``.active``, KKT residuals)."""
+    Returns a :class:`SolveResult`: the :class:`Solutions` (``.pressures`` (N, n),
+    ``.predicted``, ``.residual``, ``.reachable``, ``.active``, KKT residuals) with the
+    targets, their ``names`` (default t1, t2, ...) and ``made_from`` (role -> path, the
+    artefact header's provenance), which ``.save(path)`` writes (YAML for one target,
+    Parquet for many) and ``.summary()`` counts. For a file of any size, streamed in
+    constant memory (and on Dask): :func:`scp.solve.stream.solve_file`."""
     solver = solver_for(model, p_min, p_max, weights, reach_tol=reach_tol)
     from scp.solve.solutions import checked_targets
 
@@ -216,7 +224,16 @@ def solve(model: Model, targets: Any, mode: str = "least-norm", *,
     except (TypeError, ValueError) as exc:
         msg = str(exc) if str(exc).startswith("targets") else f"targets: {exc}"
         raise InputError(msg, argument="targets") from None
-    return solve_targets(solver, t, mode, progress)
+    return SolveResult.of(solve_targets(solver, t, mode, progress), model, t, names, made_from)
+
+
+def __getattr__(name: str) -> Any:
+    """The streamed run's functions, imported on first use (PEP 562)."""
+    if name in ("solve_file", "solve_batches"):
+        from scp.solve import stream
+
+        return getattr(stream, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 make_stage_module(__name__, "scp.solve:solve")
