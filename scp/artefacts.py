@@ -51,6 +51,8 @@ SCHEMA_VERSIONS: dict[str, int] = {
     "plan": 1,
     "targets": 1,
     "import-map": 1,
+    "workspace": 1,
+    "workspace-summary": 1,
 }
 
 try:  # the C loader is several times faster; fall back to pure Python

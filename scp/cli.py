@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sweep": ("scp.commands.sweep", "Acquire quasi-static equilibria over a pressure plan."),
     "identify": ("scp.commands.identify", "Fit the pressure-to-position model to a dataset."),
     "solve": ("scp.commands.solve", "Solve for the pressures that put the tip at targets."),
+    "workspace": ("scp.commands.workspace", "Sample what the arm can reach, from a model."),
     "validate": ("scp.commands.validate", "Command solved pressures and measure the error."),
     "reach": ("scp.commands.reach", "Reach targets by closed-loop correction from the tracker."),
     "import-csv": ("scp.commands.import_csv", "Convert a CSV of equilibria to an scp dataset."),

@@ -335,3 +335,33 @@ def reach_figure(path: str | os.PathLike, result: Any, title: str) -> None:
         top.set_aspect("equal", adjustable="datalim")
     style_axes(top, "final errors, top view", "target x [mm]", "target y [mm]")
     save(fig, path)
+
+
+def workspace_png(path: str | os.PathLike, ws: Any) -> None:
+    """The workspace's three orthogonal projections (scp/workspace.py): samples per voxel
+    column (log shading), the model's prediction at its measured configurations over it."""
+    from matplotlib.colors import LogNorm
+
+    s = ws.summary
+    vol = (f"{s['volume_cm3']:.4g} cm^3" if s.get("volume_cm3") is not None
+           else f"{s['volume']:.4g} {ws.unit}^3")
+    inside = s.get("inside_data_region")
+    fig, axes = new_figure(
+        1, 3, f"workspace: {s['samples']:,} Sobol samples through "
+              f"{ws.model_label or 'the model'}",
+        f"reachable volume {vol} at voxel {s['voxel']:g} {ws.unit}"
+        + (f"; {100 * inside:.1f} % of it inside the data region" if inside is not None
+           else "; the model has no data region"), size=(16, 5.2))
+    u = f" [{ws.unit}]" if ws.unit else ""
+    for ax, (a, b) in zip(axes[0], ((0, 1), (0, 2), (1, 2)), strict=True):
+        img, ea, eb = ws.occupancy.projection(a, b)
+        img = np.where(img > 0, img, np.nan)
+        mesh = ax.pcolormesh(ea, eb, img.T, cmap="Blues", norm=LogNorm(), shading="flat")
+        if ws.measured is not None:
+            ax.scatter(ws.measured[:, a], ws.measured[:, b], s=6, c=COLORS["achieved"],
+                       edgecolors="none", label="model at measured configurations")
+        ax.set_aspect("equal", adjustable="datalim")
+        na, nb = ws.output_names[a], ws.output_names[b]
+        style_axes(ax, f"{na}-{nb} projection", f"{na}{u}", f"{nb}{u}")
+    fig.colorbar(mesh, ax=axes[0].tolist(), label="samples per voxel column", shrink=0.85)
+    save(fig, path)

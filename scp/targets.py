@@ -465,10 +465,12 @@ def plane_grid_targets(model: Any, lo: np.ndarray, hi: np.ndarray, plane: str,
 
 @dataclass
 class RandomTargets:
-    """``n`` random targets the model can reach (its image of uniform random pressures)."""
+    """``n`` random targets the model can reach: its image of uniform random pressures, or
+    rows drawn from a ``scp workspace`` table (``workspace``, scp/workspace.py)."""
 
     n: int
     seed: int = 0
+    workspace: str | os.PathLike | None = None
 
 
 @dataclass

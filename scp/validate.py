@@ -223,6 +223,11 @@ def _path(obj: Any) -> Any:
 def _resolve_targets(targets: Any, model: ModelBase, lo: np.ndarray, hi: np.ndarray,
                      solver: Any) -> tuple[np.ndarray, list[str], int, str]:
     """(targets, names, grid points dropped, description) of any accepted ``targets``."""
+    if isinstance(targets, RandomTargets) and targets.workspace is not None:
+        from scp.targets import random_targets
+
+        T, names, _ = random_targets(model, int(targets.n), targets.workspace, targets.seed)
+        return T, names, 0, f"random {targets.n} from {targets.workspace} (seed {targets.seed})"
     if isinstance(targets, RandomTargets):
         T, names = random_reachable_targets(model, lo, hi, int(targets.n), targets.seed)
         return T, names, 0, f"random {targets.n} (seed {targets.seed})"

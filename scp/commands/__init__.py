@@ -103,3 +103,19 @@ def rig_option(required: bool = True) -> Any:
 def epilog(*examples: str) -> str:
     """A ``--help`` epilog listing examples (kept verbatim by click: ``\\b``)."""
     return "\b\nExamples:\n" + "\n".join(f"  {e}" for e in examples)
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt():
+    """SIGTERM raises KeyboardInterrupt while the block runs (so a killed run unwinds and
+    removes its temporary output as Ctrl-C does); the previous handler after."""
+    import signal
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)

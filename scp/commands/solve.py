@@ -7,7 +7,6 @@ is imported only for Parquet files.
 
 from __future__ import annotations
 
-import contextlib
 import sys
 from pathlib import Path
 
@@ -230,27 +229,12 @@ JSON_SOLUTIONS = 1000
 TABLE_SOLUTIONS = 50
 
 
-@contextlib.contextmanager
-def _sigterm_as_interrupt():
-    """SIGTERM raises KeyboardInterrupt while the block runs (so a killed run unwinds and
-    removes its temporary output as Ctrl-C does); the previous handler after."""
-    import signal
-
-    def interrupt(signum, frame):
-        raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGTERM, interrupt)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
 def _solve_many(model, targets_path: str | None, random: tuple, mode: str, output: str | None,
                 inputs: dict, options: dict, scheduler: str | None, strict: bool,
                 as_json: bool, sep: str | None = None) -> None:
     """Targets from a file (streamed in record batches) or drawn at random: the streamed
     solve stage, a progress bar (stderr), the Parquet table batch by batch, the summary."""
+    from scp.commands import sigterm_as_interrupt
     from scp.console import progress_callback
     from scp.errors import Interrupted
     from scp.solve import stream
@@ -272,7 +256,7 @@ def _solve_many(model, targets_path: str | None, random: tuple, mode: str, outpu
 
     total = None
     try:
-        with _sigterm_as_interrupt(), \
+        with sigterm_as_interrupt(), \
                 progress_callback("solving", False if (as_json or sep) else None) as progress:
             if targets_path is not None:
                 from scp.targets import count_targets

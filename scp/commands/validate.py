@@ -106,7 +106,8 @@ def _model_only(model_path: str, dataset: str, output: str, as_json: bool, plot:
 def _run(rig: str, calibration: str, model_path: str, output: str, targets: str | None,
          random_n: int | None, grid: str | None, grid_size: int, at: float | None,
          seed: int | None, mode: str, plan: str | None, plot: bool,
-         closest: bool = False, quiet: bool = False) -> dict[str, Any]:
+         closest: bool = False, quiet: bool = False,
+         workspace: str | None = None) -> dict[str, Any]:
     from scp import console
     from scp.targets import GridTargets, RandomTargets
     from scp.validate import validate
@@ -117,7 +118,7 @@ def _run(rig: str, calibration: str, model_path: str, output: str, targets: str 
         raise InputError("give exactly one of --targets FILE, --random N or --grid PLANE")
     seed0 = 0 if seed is None else int(seed)
     spec: Any = targets if targets is not None else (
-        RandomTargets(random_n, seed0) if random_n is not None
+        RandomTargets(random_n, seed0, workspace) if random_n is not None
         else GridTargets(grid, grid_size, at, seed0))
     with flags(random="--random", grid="--grid", grid_size="--grid-size", at="--at",
                seed="--seed", closest="--closest"), \
@@ -144,6 +145,8 @@ def _run(rig: str, calibration: str, model_path: str, output: str, targets: str 
               help="Model artefact from `scp identify`.")
 @click.option("--targets", type=click.Path(dir_okay=False), help="Targets: YAML, CSV, Parquet.")
 @click.option("--random", "random_n", type=int, help="N random targets the model can reach.")
+@click.option("--workspace", "workspace_path", type=click.Path(dir_okay=False),
+              help="With --random: draw the targets from this `scp workspace` table.")
 @click.option("--grid", type=click.Choice(["xy", "xz", "yz"]),
               help="A grid over a plane of the workspace.")
 @click.option("--grid-size", type=int, default=7, show_default=True,
@@ -166,8 +169,8 @@ def _run(rig: str, calibration: str, model_path: str, output: str, targets: str 
               help="Also measure unreachable targets, at their closest reachable point.")
 @click.option("--no-plot", is_flag=True, help="Skip the PNG report.")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON on stdout.")
-def command(rig, calibration, model_path, targets, random_n, grid, grid_size, at, dataset, plan,
-            mode, seed, output, closest, no_plot, as_json):
+def command(rig, calibration, model_path, targets, random_n, workspace_path, grid, grid_size,
+            at, dataset, plan, mode, seed, output, closest, no_plot, as_json):
     """Validate a model: solve, command, measure, and report the error per target."""
     if dataset is not None:
         if rig or calibration or targets or random_n or grid:
@@ -178,8 +181,11 @@ def command(rig, calibration, model_path, targets, random_n, grid, grid_size, at
     if rig is None or calibration is None:
         raise InputError("--rig and --calibration are required (or --dataset for a model-only "
                          "check)")
+    if workspace_path is not None and random_n is None:
+        raise InputError("--workspace draws --random N targets: give --random N with it")
     summary = _run(rig, calibration, model_path, output, targets, random_n, grid, grid_size, at,
-                   seed, mode, plan, not no_plot, closest, quiet=as_json)
+                   seed, mode, plan, not no_plot, closest, quiet=as_json,
+                   workspace=workspace_path)
     if as_json:
         from scp.console import emit_json
 
