@@ -1,5 +1,6 @@
-"""`scp solve --targets` at scale (issue 24 parts 2-3): wall time and peak memory of the
-streamed run at two sizes, and `--scheduler local:N` against the serial run, in one run.
+"""`scp solve --targets` and `scp workspace` at scale (issue 24 parts 2-4): wall time and
+peak memory of the streamed solve at two sizes, `--scheduler local:N` against the serial
+run, and the workspace of ``--samples`` samples serial and on local:N, in one run.
 
 Targets: the demo basis model's images of uniform random pressures (benchmarks/models/
 demo-quadratic.yaml), every fifth moved 60 mm (mostly unreachable: the slower case), as a
@@ -9,8 +10,8 @@ largest single process: GNU time reports the maximum over the waited-for process
 the ratios (memory of the large run over the small one; serial wall over Dask wall), and
 whether the Dask table equals the serial one row for row.
 
-    .venv/bin/python benchmarks/solve_scale.py [--small 20000] [--large 200000] \\
-        [--workers 2] [--far 5]
+    .venv/bin/python benchmarks/solve_scale.py [--small 10000] [--large 100000] \\
+        [--workers 2] [--far 5] [--samples 1000000] [--skip-dask]
 
 The closing figures of issue 24 used --small 1000000 --large 10000000 (see README.md,
 "At scale").
@@ -63,10 +64,11 @@ def timed(args: list[str]) -> tuple[float, float]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--small", type=int, default=20_000)
-    ap.add_argument("--large", type=int, default=200_000)
+    ap.add_argument("--small", type=int, default=10_000)
+    ap.add_argument("--large", type=int, default=100_000)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--far", type=int, default=5, help="every FAR-th target moved 60 mm")
+    ap.add_argument("--samples", type=int, default=1_000_000, help="workspace samples")
     ap.add_argument("--skip-dask", action="store_true")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
@@ -82,16 +84,27 @@ def main() -> None:
                   flush=True)
         print(f"max RSS {a.large} / {a.small} targets: {rows[a.large][1] / rows[a.small][1]:.2f}x"
               f" for {a.large / a.small:.0f}x the targets")
+        ws = [str(SCP), "workspace", "--model", str(MODEL), "--samples", str(a.samples),
+              "--seed", "1", "--no-plot", "-o"]
+        w_serial = timed([*ws, str(d / "ws.parquet")])
+        print(f"workspace {a.samples} samples serial: wall {w_serial[0]:.1f} s, "
+              f"max RSS {w_serial[1]:.1f} MiB", flush=True)
         if a.skip_dask:
             return
+        w_dask = timed([*ws, str(d / "ws-dask.parquet"), "--scheduler", f"local:{a.workers}"])
+        from scp.artefacts import read_parquet
+
+        same = read_parquet(d / "ws.parquet", "workspace")[0].equals(
+            read_parquet(d / "ws-dask.parquet", "workspace")[0])
+        print(f"workspace local:{a.workers}: wall {w_dask[0]:.1f} s; serial / local:"
+              f"{a.workers} {w_serial[0] / w_dask[0]:.2f}x; tables identical: {same}",
+              flush=True)
         src = d / f"t{a.small}.parquet"
         out = d / "dask.parquet"
         wall, rss = timed([str(SCP), "solve", "--model", str(MODEL), "--targets", str(src),
                            "-o", str(out), "--scheduler", f"local:{a.workers}"])
         print(f"local:{a.workers} {a.small:>9} targets: wall {wall:8.1f} s, "
               f"max RSS {rss:7.1f} MiB (largest process)")
-        from scp.artefacts import read_parquet
-
         same = read_parquet(out, "solutions")[0].equals(
             read_parquet(d / f"s{a.small}.parquet", "solutions")[0])
         print(f"serial / local:{a.workers} wall: {rows[a.small][0] / wall:.2f}x; "

@@ -44,3 +44,16 @@ def test_basis_solver_benchmark_prints_its_ratios():
     assert re.search(r"scipy multistart .* ratio to GaussNewtonLSQ: \d+x wall", out)
     assert re.search(r"reachable within best \+ 1e-6 mm: GaussNewtonLSQ 100.00 %", out)
     assert re.search(r"start-up .* ratio [\d.]+x wall", out)
+
+
+@pytest.mark.slow
+def test_scale_benchmark_prints_its_ratios():
+    pytest.importorskip("dask.distributed")
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "solve_scale.py"),
+                        "--small", "300", "--large", "3000", "--samples", "5000"],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    out = r.stdout
+    assert re.search(r"max RSS 3000 / 300 targets: [\d.]+x for 10x the targets", out)
+    assert re.search(r"workspace local:2: .* [\d.]+x; tables identical: True", out)
+    assert re.search(r"serial / local:2 wall: [\d.]+x; tables identical row for row: True", out)

@@ -220,3 +220,24 @@ def test_dask_local_cluster_output_is_the_serial_runs_row_for_row(tmp_path):
                                       check_exact=True)
     sa, sb = json.loads(a.stdout), json.loads(b.stdout)
     assert sa | {"output": None} == sb | {"output": None} == res.summary | {"output": None}
+
+
+@pytest.mark.slow
+def test_a_scheduler_address_is_used_as_given(tmp_path):
+    """--scheduler tcp://...: a cluster started elsewhere (here, in the test) does the work."""
+    distributed = pytest.importorskip("dask.distributed")
+    src = write_csv(tmp_path / "t.csv", targets_of(AFFINE, 2000))
+    serial, remote = tmp_path / "serial.parquet", tmp_path / "remote.parquet"
+    cli("solve", "--model", AFFINE, "--targets", src, "-o", serial, check=0)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                                  protocol="tcp://", host="127.0.0.1",
+                                  dashboard_address=None) as cluster:
+        assert cluster.scheduler_address.startswith("tcp://")
+        r = cli("solve", "--model", AFFINE, "--targets", src, "-o", remote,
+                "--scheduler", cluster.scheduler_address)
+    assert r.returncode == 0, r.stderr
+    pd.testing.assert_frame_equal(read_parquet(serial, "solutions")[0],
+                                  read_parquet(remote, "solutions")[0], check_exact=True)
+    r = cli("solve", "--model", AFFINE, "--targets", src, "--scheduler", "tcp://127.0.0.1:9")
+    assert r.returncode == 2 and "cannot connect" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
