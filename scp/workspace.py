@@ -152,19 +152,12 @@ def _serial(model: Any, seed: int, n: int, voxel: float) -> Iterator[Block]:
 
 
 def _distributed(client: Any, model: Any, seed: int, n: int, voxel: float) -> Iterator[Block]:
-    """The blocks on the cluster, in order, two per worker in flight."""
-    from collections import deque
+    """The blocks on the cluster, in order (scp.solve.stream.in_order)."""
+    from scp.solve.stream import in_order, limited_blas
 
-    workers = max(len(client.scheduler_info().get("workers", {})), 1)
     [model_f] = client.scatter([model], broadcast=True)
-    pending: deque[Any] = deque()
-    for start, count in _blocks(n):
-        pending.append(client.submit(sample_block, model_f, seed, start, count, voxel,
-                                     pure=False))
-        if len(pending) >= 2 * workers:
-            yield pending.popleft().result()
-    while pending:
-        yield pending.popleft().result()
+    return in_order(client, limited_blas(sample_block),
+                    ((model_f, seed, start, count, voxel) for start, count in _blocks(n)))
 
 
 @dataclass

@@ -80,7 +80,7 @@ def open_scheduler(spec: str) -> Iterator[Any]:
         yield client
 
 
-def _limited_blas(fn: Callable[..., Any]) -> Callable[..., Any]:
+def limited_blas(fn: Callable[..., Any]) -> Callable[..., Any]:
     """``fn`` with BLAS held to one thread (a worker process per core, not threads)."""
     def run(*args: Any) -> Any:
         from threadpoolctl import threadpool_limits
@@ -90,20 +90,17 @@ def _limited_blas(fn: Callable[..., Any]) -> Callable[..., Any]:
     return run
 
 
-def _distributed(client: Any, solver: Any, model: Any, batches: Iterable[Any], mode: str
-                 ) -> Iterator[SolveResult]:
-    """The batches solved on the cluster, yielded in their order, with at most two batches
-    per worker in flight (memory stays a few batches)."""
+def in_order(client: Any, fn: Callable[..., Any], calls: Iterable[tuple]) -> Iterator[Any]:
+    """``fn(*args)`` for each ``args`` of ``calls`` on the cluster, yielded in the calls'
+    order, with at most two calls per worker in flight (so a stream of batches stays a few
+    batches in memory); pending calls are cancelled if the consumer stops."""
     from collections import deque
 
     workers = max(len(client.scheduler_info().get("workers", {})), 1)
-    [solver_f] = client.scatter([solver], broadcast=True)
-    [model_f] = client.scatter([model], broadcast=True)
-    task = _limited_blas(solve_batch)
     pending: deque[Any] = deque()
     try:
-        for T, names in batches:
-            pending.append(client.submit(task, solver_f, model_f, T, names, mode, pure=False))
+        for args in calls:
+            pending.append(client.submit(fn, *args, pure=False))
             if len(pending) >= 2 * workers:
                 yield pending.popleft().result()
         while pending:
@@ -111,6 +108,15 @@ def _distributed(client: Any, solver: Any, model: Any, batches: Iterable[Any], m
     finally:
         for f in pending:
             f.cancel()
+
+
+def _distributed(client: Any, solver: Any, model: Any, batches: Iterable[Any], mode: str
+                 ) -> Iterator[SolveResult]:
+    """The batches solved on the cluster, in their order (:func:`in_order`)."""
+    [solver_f] = client.scatter([solver], broadcast=True)
+    [model_f] = client.scatter([model], broadcast=True)
+    return in_order(client, limited_blas(solve_batch),
+                    ((solver_f, model_f, T, names, mode) for T, names in batches))
 
 
 def array_batches(targets: np.ndarray, names: list[str], batch_rows: int | None = None
