@@ -183,14 +183,13 @@ def command(model_path, target, targets_path, random_n, workspace_path, seed, ou
             raise InputError(f"-o {output}: use a {' or '.join(want)} file for "
                              f"{'one target' if target is not None else 'many targets'}")
     model = load_model(model_path)
-    with flags(p_min="--min", p_max="--max", weights="--weights"):
+    inputs = {"model": model_path}
+    with flags(p_min="--min", p_max="--max", weights="--weights", scheduler="--scheduler",
+               random="--random", workspace="--workspace", target="--target"):
         options = {"p_min": parse_channel_values(min_spec, model.input_names, "--min"),
                    "p_max": parse_channel_values(max_spec, model.input_names, "--max"),
                    "weights": parse_channel_values(weights, model.output_names, "--weights"),
                    "reach_tol": tol}
-    inputs = {"model": model_path}
-    with flags(p_min="--min", p_max="--max", weights="--weights", scheduler="--scheduler",
-               random="--random", workspace="--workspace", target="--target"):
         if target is not None:
             _solve_one(model, target, mode, output, inputs, options, strict, as_json, sep)
         else:
