@@ -104,6 +104,11 @@ def _clock(seconds: float) -> str:
     return f"{s // 60}:{s % 60:02d}"
 
 
+def _count(v: float) -> str:
+    """A count as written: 3276800, not 3.2768e+06 (a fraction as %g)."""
+    return str(int(v)) if float(v).is_integer() else f"{v:g}"
+
+
 class PlainProgress:
     """The rich Progress interface as plain lines on stderr, at most one every
     ``interval`` seconds per task: ``sweep demo: 120/729 (16 %), 0:31 elapsed, ETA 2:38;
@@ -183,7 +188,7 @@ class PlainProgress:
         t["last"], t["printed"], t["last_line"] = now, True, t["done"]
         elapsed = now - t["start"]
         done, total = t["done"], t["total"]
-        parts = [f"{t['description']}: {done:g}" + (f"/{total:g}" if total else "")]
+        parts = [f"{t['description']}: {_count(done)}" + (f"/{_count(total)}" if total else "")]
         if total:
             parts[0] += f" ({100.0 * done / total:.0f} %)"
         parts.append(f"{_clock(elapsed)} elapsed")

@@ -241,3 +241,21 @@ def test_a_scheduler_address_is_used_as_given(tmp_path):
     r = cli("solve", "--model", AFFINE, "--targets", src, "--scheduler", "tcp://127.0.0.1:9")
     assert r.returncode == 2 and "cannot connect" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_plain_progress_writes_large_counts_as_counts():
+    """A streamed run's plain progress line: 3276800/10000000, not 3.2768e+06/1e+07."""
+    import io
+
+    from rich.console import Console
+
+    from scp.console import PlainProgress
+
+    buf = io.StringIO()
+    now = [0.0]
+    bar = PlainProgress(Console(file=buf, width=200), interval=10.0, clock=lambda: now[0])
+    bar._stop = type("Never", (), {"set": lambda self: None})()  # no heartbeat thread here
+    task = bar.add_task("solving", total=10_000_000, status="")
+    now[0] = 20.0
+    bar.update(task, completed=3_276_800)
+    assert buf.getvalue().startswith("solving: 3276800/10000000 (33 %), 0:20 elapsed, ETA")
