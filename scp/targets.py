@@ -296,7 +296,7 @@ def _parquet_file(path: Path, outputs: list[Channel]) -> tuple[Any, list[str]]:
         raise InputError(f"{path}: is a '{found}' artefact, not targets (give a table with "
                          f"columns {', '.join(c.column for c in outputs)}, or scp.targets/1)")
     try:
-        pf = pq.ParquetFile(path)
+        pf = pq.ParquetFile(path, pre_buffer=False, buffer_size=1 << 20)
     except Exception as exc:
         raise InputError(f"{path}: not a readable Parquet file ({type(exc).__name__})") from None
     cols = [_column_for(list(pf.schema_arrow.names), ch, path) for ch in outputs]

@@ -278,7 +278,7 @@ def workspace_targets(path: str | os.PathLike, model: Any, n: int, seed: int = 0
     path = Path(path)
     meta = read_parquet_meta(path, "scp.workspace/1")
     check_schema(path, meta.get("schema"), "workspace")
-    pf = pq.ParquetFile(path)
+    pf = pq.ParquetFile(path, pre_buffer=False, buffer_size=1 << 20)
     cols = [ch.column for ch in model.outputs]
     missing = [c for c in cols if c not in pf.schema_arrow.names]
     if missing:

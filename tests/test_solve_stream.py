@@ -259,3 +259,22 @@ def test_plain_progress_writes_large_counts_as_counts():
     now[0] = 20.0
     bar.update(task, completed=3_276_800)
     assert buf.getvalue().startswith("solving: 3276800/10000000 (33 %), 0:20 elapsed, ETA")
+
+
+def test_reading_a_parquet_file_in_batches_holds_arrow_memory_flat(tmp_path):
+    """Arrow's allocations while a Parquet file of several large row groups is read in
+    batches stay what the first row group needed (pyarrow's default pre-buffering kept the
+    row groups read: +32 MiB per million targets, 463 MiB RSS at 10^7 targets)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    T = np.tile(targets_of(AFFINE, 500_000), (6, 1))
+    src = tmp_path / "t.parquet"
+    pq.write_table(pa.table({"x_mm": T[:, 0], "y_mm": T[:, 1], "z_mm": T[:, 2]}), src,
+                   row_group_size=500_000)
+    del T
+    pool = [pa.total_allocated_bytes()
+            for _ in iter_target_batches(src, load_model(AFFINE).outputs)]
+    assert len(pool) > 180
+    first = max(pool[:len(pool) // 6])        # the first row group
+    assert max(pool) <= first + (4 << 20), (first >> 20, max(pool) >> 20)
