@@ -63,8 +63,17 @@ def open_scheduler(spec: str) -> Iterator[Any]:
             raise InputError(f"scheduler {spec!r}: expected local:N with N workers (1 to "
                              "1024) or a scheduler address such as tcp://host:8786",
                              argument="scheduler")
-        with LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                          dashboard_address=None) as cluster, Client(cluster) as client:
+        import dask
+
+        # one BLAS thread a worker, and glibc's own malloc trimming: dask's default
+        # MALLOC_TRIM_THRESHOLD_=65536 returns every large temporary array to the kernel,
+        # and the solver's page faults then cost as much system time as it computes
+        environ = {k: v for k, v in
+                   dask.config.get("distributed.nanny.pre-spawn-environ", {}).items()
+                   if k != "MALLOC_TRIM_THRESHOLD_"}
+        with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}), \
+                LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                             dashboard_address=None) as cluster, Client(cluster) as client:
             yield client
         return
     if "://" not in spec and ":" not in spec:
