@@ -47,6 +47,25 @@ def test_basis_solver_benchmark_prints_its_ratios():
 
 
 @pytest.mark.slow
+def test_model_files_benchmark_runs_without_arguments_on_its_defaults(tmp_path, capsys):
+    """``make bench`` runs benchmarks/model_files.py with no arguments: its old tree (git
+    archive of main) and its dataset (a simulator sweep) are made, and a case compares the
+    two trees' files (here one case, to keep it short)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("model_files",
+                                                  ROOT / "benchmarks" / "model_files.py")
+    mf = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mf)
+    old = mf.old_tree(tmp_path)
+    assert (old / "scp" / "__init__.py").is_file()
+    dataset = mf.sim_dataset(tmp_path)
+    assert mf.main([str(old), str(dataset), "--kind affine"]) == 0
+    assert re.search(r"--kind affine +file identical; old file solved by both",
+                     capsys.readouterr().out)
+
+
+@pytest.mark.slow
 def test_scale_benchmark_prints_its_ratios():
     pytest.importorskip("dask.distributed")
     r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "solve_scale.py"),
