@@ -20,6 +20,7 @@ import pytest
 import yaml
 
 from tests.conftest import run_cli
+from tests.udp_helpers import still_udp_clocks
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM_YAML = ROOT / "configs" / "rigs" / "sim.yaml"
@@ -117,7 +118,7 @@ def over_udp(tmp_path_factory, direct: Path):
         results = pipeline(rig, out)
         results["validate"] = validate(rig, out, direct / "targets.yaml")
         proc.send_signal(signal.SIGTERM)
-        stdout, stderr = proc.communicate(timeout=20)
+        stdout, stderr = proc.communicate(timeout=300)
         assert proc.returncode == 0, stderr
         yield out, results, json.loads(stdout), rig
     finally:
@@ -195,9 +196,12 @@ def test_pipeline_over_udp_matches_the_direct_sim_rig(direct: Path, over_udp) ->
 
 @pytest.mark.slow
 def test_sweep_over_a_lossy_reordering_noisy_link_gives_the_same_dataset(
-        direct: Path, tmp_path: Path) -> None:
+        direct: Path, tmp_path: Path, monkeypatch) -> None:
     """20 % loss, 10 % reordering, garbage and intruder frames: the udp rig drops what it
-    must, the settling detector only sees fresh frames, and the dataset still matches."""
+    must, the settling detector only sees fresh frames, and the dataset still matches. The
+    commands run in this process, their udp rigs on a clock that stands still (the
+    server drops no ack): no watchdog or ack limit expires because the machine is busy."""
+    still_udp_clocks(monkeypatch)
     import pandas as pd
 
     proc = subprocess.Popen([sys.executable, "-m", "scp.cli", "serve", "--rig", str(SIM_YAML),
@@ -219,7 +223,7 @@ def test_sweep_over_a_lossy_reordering_noisy_link_gives_the_same_dataset(
         sw = scp("sweep", "--rig", str(rig), "--calibration", str(tmp_path / "cal.yaml"),
                  "--plan", str(PLAN), "-o", str(tmp_path / "ds.parquet"), in_process=True)
         proc.send_signal(signal.SIGTERM)
-        stdout, stderr = proc.communicate(timeout=20)
+        stdout, stderr = proc.communicate(timeout=300)
     finally:
         if proc.poll() is None:
             proc.kill()

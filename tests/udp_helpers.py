@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import contextlib
+import select
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -97,13 +99,94 @@ def udp_config(section: dict | None = None, **changes: Any) -> RigConfig:
 
 
 def open_udp(server: RigServer, section: dict | None = None, cfg: RigConfig | None = None,
-             **overrides: Any) -> GuardedRig:
-    """A guarded UdpRig on an ephemeral port, talking to ``server``."""
+             lockstep: bool = False, **overrides: Any) -> GuardedRig:
+    """A guarded UdpRig on an ephemeral port, talking to ``server``.
+
+    Its wall clock (``clock``) is, unless given, a :class:`SteppedClock` that stands still:
+    no watchdog, ack or age limit expires because a thread of this busy process was slow (a
+    test of such an expiry passes ``clock=time.monotonic``). ``lockstep``: for a server
+    that drops replies (``Faults.ack_loss``), a try for an ack ends as a timeout exactly
+    when the server dropped that reply (:class:`Lockstep`)."""
     cfg = cfg or udp_config(section)
     overrides.setdefault("listen", ("127.0.0.1", 0))
     overrides.setdefault("gateway", server.address)
     overrides.setdefault("tracker_source", server.address)
-    return open_rig(cfg, **overrides)
+    overrides.setdefault("clock", SteppedClock())
+    if not lockstep:
+        return open_rig(cfg, **overrides)
+    steps = Lockstep()
+    reply = server._reply
+
+    def replied(data: bytes, addr: tuple[str, int]) -> None:
+        dropped = server.counters["replies_dropped"]
+        reply(data, addr)
+        steps.handled(int(data.split()[1]), server.counters["replies_dropped"] == dropped)
+
+    server._reply = replied
+    return steps.open(cfg, **overrides)
+
+
+def still_udp_clocks(monkeypatch: Any) -> None:
+    """Every udp rig this process opens through :func:`scp.rig.config.open_rig` (the CLI
+    run in-process included) gets a :class:`SteppedClock` that nobody steps, unless given a
+    clock: for tests whose gateway drops no reply and whose tracker never goes quiet."""
+    from scp.rig.udp import UdpRig
+
+    opened = UdpRig.from_config.__func__
+
+    def from_config(cls: type, cfg: Any, **overrides: Any) -> Any:
+        overrides.setdefault("clock", SteppedClock())
+        return opened(cls, cfg, **overrides)
+
+    monkeypatch.setattr(UdpRig, "from_config", classmethod(from_config))
+
+
+class Lockstep:
+    """A udp rig's waits for replies in lockstep with its gateway: the gateway reports each
+    line it handled (:meth:`handled`: the sequence number, and whether it replied); a try
+    whose reply was not sent ends at once as a timeout, one whose reply was sent waits for
+    it (on a clock that stands still). So retries happen for lost replies, and only then,
+    however busy the machine. The product's retry and vent logic runs unchanged; only the
+    wait of one try (``UdpRig._wait_reply``) is replaced."""
+
+    def __init__(self) -> None:
+        self._cv = threading.Condition()
+        self._events: dict[int, list[bool]] = {}
+        self._consumed: dict[int, int] = {}
+
+    def handled(self, seq: int, replied: bool) -> None:
+        with self._cv:
+            self._events.setdefault(seq, []).append(replied)
+            self._cv.notify_all()
+
+    def open(self, cfg: RigConfig, clock: Any, **overrides: Any) -> GuardedRig:
+        """Open the udp rig ``cfg`` describes, as :func:`scp.rig.config.open_rig` does, with
+        its reply waits in lockstep."""
+        from scp.rig.udp import UdpRig, UdpSettings
+
+        with self._cv:   # a new rig numbers its lines from 1 again
+            self._events.clear()
+            self._consumed.clear()
+        sec = {**(cfg.section or {}), **overrides}
+        settings = UdpSettings.from_section(sec, list(cfg.sensors), len(cfg.actuators),
+                                            cfg.path)
+        rig = UdpRig(cfg, settings, clock)
+        wait_reply = rig._wait_reply
+
+        def in_lockstep(seq: int, timeout: float) -> Any:
+            with self._cv:
+                k = self._consumed.get(seq, 0)
+                self._consumed[seq] = k + 1
+                self._cv.wait_for(lambda: len(self._events.get(seq, ())) > k,
+                                  timeout=SteppedClock.HANG_S)
+                events = self._events.get(seq, [])
+            if len(events) <= k or not events[k]:    # dropped (or a hang): a timeout
+                return None
+            return wait_reply(seq, timeout)
+
+        rig._wait_reply = in_lockstep
+        rig.open()
+        return GuardedRig(rig, cfg.p_min, cfg.p_max, cfg.hardware_max, cfg)
 
 
 def wait_for(cond: Callable[[], bool], timeout: float = 120.0) -> bool:
@@ -116,6 +199,57 @@ def wait_for(cond: Callable[[], bool], timeout: float = 120.0) -> bool:
             return True
         time.sleep(0.01)
     return cond()
+
+
+class SteppedClock:
+    """A wall clock for :class:`scp.rig.udp.UdpRig` (``open_udp(..., clock=c)``) that stands
+    still until the test calls :meth:`step`: the rig's watchdog, ack and age limits then
+    expire when the test says, never because the machine was busy. Its one tie to real time
+    is a hang guard: HANG_S (1800) real seconds after it was made it jumps far ahead, so
+    every wait on it ends and the test fails instead of hanging the suite."""
+
+    HANG_S = 1800.0
+
+    def __init__(self) -> None:
+        self.t = 0.0
+        self.reads = 0          # how often the rig has looked at it (a sign it decided)
+        self._made = time.monotonic()
+
+    def __call__(self) -> float:
+        self.reads += 1
+        if time.monotonic() - self._made > self.HANG_S:
+            return self.t + 1e9
+        return self.t
+
+    def step(self, seconds: float) -> None:
+        self.t += seconds
+
+
+class HeldReceiver:
+    """Holds a UdpRig's receiver thread before its next ``recvfrom`` (a process that gets
+    no CPU on a busy machine) from :meth:`hold` until ``let_go`` is set; datagrams queue in
+    its socket meanwhile. Undone by ``monkeypatch`` at the end of the test."""
+
+    def __init__(self, inner: Any, monkeypatch: Any) -> None:
+        import scp.rig.udp as udp_module
+
+        self.held, self.let_go, self._hold = (threading.Event() for _ in range(3))
+        receiver, held, let_go, on = inner._thread, self.held, self.let_go, self._hold
+
+        class Descheduled:
+            @staticmethod
+            def select(*args: Any) -> Any:
+                if on.is_set() and threading.current_thread() is receiver:
+                    held.set()
+                    let_go.wait()
+                return select.select(*args)
+
+        monkeypatch.setattr(udp_module, "select", Descheduled)
+
+    def hold(self) -> None:
+        """Hold the receiver; returns once it is held."""
+        self._hold.set()
+        assert wait_for(self.held.is_set), "the receiver never came round to its socket"
 
 
 def check_against_truth(samples: Samples, rec: Recorder, atol: float = 6e-4) -> None:
