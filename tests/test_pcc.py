@@ -214,25 +214,29 @@ def test_pcc_model_file_round_trips(tendon_pcc, tmp_path):
     np.testing.assert_allclose(again.predict_std(P), model.predict_std(P))
 
 
-def test_a_model_file_without_a_stiffness_law_is_read_with_the_law_it_was_written_with(
-        tendon_pcc, tmp_path):
+def test_the_stiffness_law_is_a_kind_option_recorded_in_the_file(tendon_pcc, tmp_path):
     import yaml
 
-    _, _, model_path, _ = tendon_pcc
-    doc = yaml.safe_load(model_path.read_text())
+    d, ds, model_path, _ = tendon_pcc
+    assert yaml.safe_load(model_path.read_text())["pcc"]["stiffness"] == "sum"   # default
+    run_cli("identify", ds, "--kind", "pcc", "--stiffness", "exp", "-o", tmp_path / "e.yaml",
+            check=0)
+    doc = yaml.safe_load((tmp_path / "e.yaml").read_text())
     assert doc["pcc"]["stiffness"] == "exp"
-    del doc["pcc"]["stiffness"]            # as main wrote pcc files before the "exp" law
-    old = tmp_path / "old.yaml"
-    old.write_text(yaml.safe_dump(doc))
-    model = scp.load_model(old)
-    assert model.structure.stiffness == "sum"
-    layout = act.SpringLayout(model.structure)
+    model = scp.load_model(tmp_path / "e.yaml")
     P = np.random.default_rng(1).uniform(-100, 100, (20, 6))
+    # the file's parameters mean the law it names: read under the other law they differ
+    del doc["pcc"]["stiffness"]            # a file from before the option: the "sum" law
+    (tmp_path / "old.yaml").write_text(yaml.safe_dump(doc))
+    old = scp.load_model(tmp_path / "old.yaml")
+    assert old.structure.stiffness == "sum"
+    assert np.abs(old.predict(P) - model.predict(P)).max() > 1e-3
     np.testing.assert_array_equal(
-        model.predict(P), act.predict(layout, model.theta, P, model.base_R))
-    model.save(tmp_path / "again.yaml")
-    again = yaml.safe_load((tmp_path / "again.yaml").read_text())
-    assert again["pcc"]["stiffness"] == "sum"
+        model.predict(P), act.predict(act.SpringLayout(model.structure), model.theta, P,
+                                      model.base_R))
+    bad = run_cli("identify", ds, "--kind", "pcc", "--stiffness", "cubic", "-o",
+                  tmp_path / "x.yaml")
+    assert bad.returncode == 2 and "cubic" in bad.stderr and not (tmp_path / "x.yaml").exists()
 
 
 @pytest.mark.parametrize("edit, message", [

@@ -338,19 +338,20 @@ class Fit:
 
 
 def structure_for(segments: tuple[tuple[int, ...], ...], lo: np.ndarray, hi: np.ndarray,
-                  length: float, coupling: bool = True) -> act.SpringStructure:
+                  length: float, coupling: bool = True, stiffness: str = "sum"
+                  ) -> act.SpringStructure:
     """One-sided inputs are those that never go below zero (a pressure, a tendon's pull);
     the others are signed (a motor winding an antagonistic pair)."""
     return act.SpringStructure(segments, tuple(float(v) for v in lo),
                                tuple(float(v) for v in hi),
                                tuple(bool(v) for v in (np.asarray(lo) >= 0)), coupling,
-                               SLACK_SHARE * length)
+                               SLACK_SHARE * length, stiffness)
 
 
 def fit(U: np.ndarray, Y: np.ndarray, segments: tuple[tuple[int, ...], ...],
         lo: np.ndarray, hi: np.ndarray, *, starts: tuple[tuple[float, float], ...] = STARTS,
         max_nfev: int = MAX_NFEV, prior: float = 1.0, geometry: Any = None,
-        keep: int = KEEP, screen_nfev: int = SCREEN_NFEV) -> Fit:
+        keep: int = KEEP, screen_nfev: int = SCREEN_NFEV, stiffness: str = "sum") -> Fit:
     """Fit the arm to inputs U (N, n) and tip positions Y (N, 3): the best of ``starts``
     by the penalised cost: each screened for a few evaluations, the ``keep`` best run to
     convergence. ``geometry`` (rest, axis, length) fixes the data's estimates (a
@@ -364,7 +365,7 @@ def fit(U: np.ndarray, Y: np.ndarray, segments: tuple[tuple[int, ...], ...],
     with single_threaded_blas():   # small dense problems: threads only contend
         rest, axis, length = geometry or initial_geometry(
             structure_for(segments, lo, hi, 1.0), U, Y)
-        st = structure_for(segments, lo, hi, length)
+        st = structure_for(segments, lo, hi, length, stiffness=stiffness)
         layout = act.SpringLayout(st)
         base_R = rotation_to(axis)
         noise = 0.01 * float(np.sqrt(np.mean(np.sum((Y - Y.mean(0)) ** 2, axis=1)))) + 1e-9
@@ -427,6 +428,10 @@ class PCCKind:
         KindOption("segments", "The arm's segments for --kind pcc, base first, each the "
                    "names of its inputs: 'p1,p2,p3;p4,p5,p6'. Default: the segments the "
                    "dataset's rig declares.", None, "'A,B,..;C,..'", None, parse_segments),
+        KindOption("stiffness", "How an actuator's stiffness follows its drive for --kind "
+                   "pcc: 'sum' (rising only; steadier from few configurations) or 'exp' (any "
+                   "shape; measured better from 1,024, worse from 100: docs/pcc.md).",
+                   "sum", "LAW", act.STIFFNESS_LAWS),
     )
     uses: tuple[str, ...] = ()
     required_keys = ("pcc",)
@@ -471,8 +476,9 @@ class PCCKind:
         if reason is not None:
             raise InputError(reason, argument="segments")
         seg = self._segments(ctx)
+        law = ctx.options.get("stiffness") or "sum"
         P, Y = ctx.data.P, ctx.data.Y
-        full = fit(P, Y, seg, ctx.lo, ctx.hi)
+        full = fit(P, Y, seg, ctx.lo, ctx.hi, stiffness=law)
         geometry = initial_geometry(full.structure, P, Y)
         cv = np.empty_like(Y)
         cv_std_par = np.empty_like(Y)
@@ -480,15 +486,15 @@ class PCCKind:
             train = np.ones(len(P), dtype=bool)
             train[test] = False
             f = fit(P[train], Y[train], seg, ctx.lo, ctx.hi, keep=1, screen_nfev=30,
-                    geometry=geometry)
+                    geometry=geometry, stiffness=law)
             cv[test] = f.predict(P[test])
             cv_std_par[test] = 0.0
         row = {"segments": [[ctx.data.inputs[j].name for j in s] for s in seg],
-               "parameters": int(full.theta.size)}
+               "parameters": int(full.theta.size), "stiffness": law}
 
         def refit(train: Any):
             f = fit(P[train], Y[train], seg, ctx.lo, ctx.hi, keep=1, screen_nfev=30,
-                    geometry=geometry)
+                    geometry=geometry, stiffness=law)
             return lambda rows: f.predict(P[rows])
 
         c = Candidate(self.name, cv, None, row, full, refit)

@@ -63,7 +63,7 @@ class SpringStructure:
     #: how an actuator's stiffness depends on its drive: "exp", exp(s0 + s1 psi + s2 psi^2)
     #: (positive, any shape: a muscle's stiffness can fall as it contracts further); "sum",
     #: exp(s0) + exp(s1) psi + exp(s2) psi^2 (rising only; model files before the "exp" law)
-    stiffness: str = "exp"
+    stiffness: str = "sum"
 
     @property
     def n_inputs(self) -> int:
