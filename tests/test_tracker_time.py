@@ -149,34 +149,42 @@ def test_stale_times_within_the_bound_do_not_feed_the_watchdog() -> None:
         assert wait_for(lambda: relay.vents() >= 2)
 
 
+def _read_while(rig, feed, seconds: float, seen: dict) -> None:
+    """``rig.read(seconds)`` while ``feed(stop)`` runs in a thread; ``seen["feeding"]``: whether
+    the feeder was still running when the read ended or faulted (it faulted because of the
+    feed, not because the feed ended)."""
+    stop = threading.Event()
+    th = threading.Thread(target=feed, args=(stop,), daemon=True)
+    th.start()
+    try:
+        rig.read(seconds)
+    finally:
+        seen["feeding"] = th.is_alive()
+        stop.set()
+        th.join()
+
+
 def _replaying_relay_vents_the_rig(times) -> None:
     """A relay sends ``times`` (cycled) as fast as a real one would, for up to 60 s: the read
     must fault as a watchdog silence and the rig be vented while the relay is still at it."""
     with Relay() as relay:
         rig = open_relay_rig(relay)
-        stop = threading.Event()
+        seen: dict = {}
 
-        def replay() -> None:
+        def replay(stop: threading.Event) -> None:
             end = time.monotonic() + 60.0
             while not stop.is_set() and time.monotonic() < end:
                 for t in times:
                     relay.send(t)
                     time.sleep(0.002)
-        th = threading.Thread(target=replay, daemon=True)
         with pytest.raises(RigFault, match=r"tracker watchdog: no fresh pose frame from "
                                            r"127\.0\.0\.1:\d+ for \d+\.\d+ s \(limit 0\.4 s\); "
                                            r"the rig was vented \(.* [1-9]\d* frames with no "
                                            r"new time"):
             with rig:
                 _healthy_start(relay, rig)
-                th.start()
-                try:
-                    rig.read(5.0)
-                finally:
-                    replaying = th.is_alive()
-                    stop.set()
-                    th.join()
-        assert replaying       # vented because of the replay, not because the relay stopped
+                _read_while(rig, replay, 5.0, seen)
+        assert seen["feeding"]       # vented because of the replay, not because the relay stopped
         assert rig.inner.stats()["watchdog_faults"] == 1
         assert wait_for(lambda: relay.vents() >= 2)      # the read vented, and the guard
 
@@ -230,28 +238,21 @@ def test_a_relay_replaying_its_last_times_vents_the_rig() -> None:
 
 def test_one_sensor_alone_does_not_feed_the_watchdog() -> None:
     """Lines of one sensor never make a frame: the watchdog fires (before, they fed it)."""
+    seen: dict = {}
     with Relay() as relay:
         rig = open_relay_rig(relay)
         with pytest.raises(RigFault, match="tracker watchdog: no fresh pose frame"):
             with rig:
                 _healthy_start(relay, rig)
-                stop = threading.Event()
 
-                def tip1_only() -> None:
+                def tip1_only(stop: threading.Event) -> None:
                     for k in range(40, 15000):
                         if stop.is_set():
                             return
                         relay.send(k / 100, sensors=("tip1",))
                         time.sleep(0.004)
-                th = threading.Thread(target=tip1_only, daemon=True)
-                th.start()
-                try:
-                    rig.read(1.0)
-                finally:
-                    talking = th.is_alive()
-                    stop.set()
-                    th.join()
-        assert talking        # it fired while tip1 still talked
+                _read_while(rig, tip1_only, 1.0, seen)
+        assert seen["feeding"]        # it fired while tip1 still talked
 
 
 def test_one_far_future_line_is_a_fault_and_commands_are_refused() -> None:
