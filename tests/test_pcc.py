@@ -128,6 +128,26 @@ def test_parameter_and_input_jacobians_match_finite_differences(seed, stiffness)
         np.testing.assert_allclose(Ju[:, :, j], fd, rtol=1e-5, atol=1e-7)
 
 
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.floats(1e-3, 1e4))
+def test_the_3x3_solves_match_lapack(seed, stiff):
+    """The equilibrium's vectorised adjugate inverse and solve (symmetric positive definite
+    3 x 3 systems: the backbone's diagonal plus springs) against numpy.linalg."""
+    rng = np.random.default_rng(seed)
+    avec = np.hstack([rng.normal(0, 0.3, (3, 2)), np.ones((3, 1))])
+    w = stiff * rng.random((50, 3))
+    M = act._spd(np.array([1.0, 1.0, 5.0]), w, act._outer_rows(avec))
+    np.testing.assert_allclose(M, np.diag([1.0, 1.0, 5.0]) + np.einsum(
+        "na,ai,aj->nij", w, avec, avec), rtol=1e-12)
+    r = rng.normal(size=(50, 3))
+    cond = np.linalg.cond(M).max()
+    np.testing.assert_allclose(act._solve3(M, r), np.linalg.solve(M, r[..., None])[..., 0],
+                               rtol=0, atol=1e-13 * cond * np.abs(np.linalg.solve(
+                                   M, r[..., None])).max())
+    np.testing.assert_allclose(act._inv3(M) @ M, np.broadcast_to(np.eye(3), M.shape),
+                               atol=1e-13 * cond)
+
+
 def test_prediction_of_a_point_does_not_depend_on_its_batch():
     layout, theta, U = _layout_theta(3)
     R = np.eye(3)

@@ -168,10 +168,9 @@ def _segment(st: SpringStructure, s: int, prm: dict, g: np.ndarray, one: np.ndar
         return q
     # at the minimum: grad E = K (q - q0) + sum k_i T(e_i) a_i - C g = 0, e_i = a_i.q - ell_i,
     # T the smooth tension-only law; d q = -H^-1 d(grad E), H = K + sum k_i T'(e_i) a_i a_i'
-    e = np.einsum("ni,ai->na", q, avec) - ell
+    e = _lengths(q, avec) - ell
     T, dT = _tension(e, st.slack_width)
-    H = np.diag(Kd) + np.einsum("na,ai,aj->nij", k * dT, avec, avec)
-    Hinv = np.linalg.inv(H)
+    Hinv = _inv3(_spd(Kd, k * dT, _outer_rows(avec)))
     cols = []                                              # -d(grad E)/d(param) (N, 3)
     for i in range(len(own)):
         ai = avec[i]
@@ -201,7 +200,7 @@ def _segment(st: SpringStructure, s: int, prm: dict, g: np.ndarray, one: np.ndar
             v[:, row] = g[:, j]
             cols.append(v)
     V = np.stack(cols, axis=-1)                                         # (N, 3, P_s)
-    dq = np.einsum("nij,njp->nip", Hinv, V)
+    dq = Hinv @ V
     # d q / d g_j: through k_i, ell_i of its own actuator, and the coupling column
     Vg = np.zeros((N, 3, g.shape[1]))
     dk = dk_dpsi * dpsi
@@ -210,7 +209,7 @@ def _segment(st: SpringStructure, s: int, prm: dict, g: np.ndarray, one: np.ndar
         Vg[:, :, j] = (-dk[:, i] * T[:, i] + k[:, i] * dT[:, i] * dell[:, i])[:, None] * avec[i]
     for jj, j in enumerate(dist):
         Vg[:, :, j] += C[:, jj]
-    dqdg = np.einsum("nij,njp->nip", Hinv, Vg)
+    dqdg = Hinv @ Vg
     return q, dq, dqdg
 
 
@@ -224,22 +223,61 @@ def _tension(e: np.ndarray, width: float) -> tuple[np.ndarray, np.ndarray]:
     return width * np.logaddexp(0.0, z), 1.0 / (1.0 + np.exp(-np.clip(z, -700, 700)))
 
 
+# The small contractions below are einsum, not BLAS: a BLAS product may round a row
+# differently with the batch's size, and a point's prediction must not depend on its batch.
+def _lengths(q: np.ndarray, avec: np.ndarray) -> np.ndarray:
+    """a_i . q for every point and actuator: (N, a)."""
+    return np.einsum("ni,ai->na", q, avec)
+
+
+def _along(w: np.ndarray, avec: np.ndarray) -> np.ndarray:
+    """sum_i w_i a_i for every point: (N, 3)."""
+    return np.einsum("na,ai->ni", w, avec)
+
+
+def _outer_rows(avec: np.ndarray) -> np.ndarray:
+    """(a, 9): row i is a_i a_i' flattened, so sum_i w_i a_i a_i' is one matrix product."""
+    return (avec[:, :, None] * avec[:, None, :]).reshape(len(avec), 9)
+
+
+def _spd(Kd: np.ndarray, w: np.ndarray, outer: np.ndarray) -> np.ndarray:
+    """diag(Kd) + sum_i w_i a_i a_i' for every row of w (N, a): (N, 3, 3)."""
+    M = np.einsum("na,ak->nk", w, outer).reshape(-1, 3, 3)
+    M[:, [0, 1, 2], [0, 1, 2]] += Kd
+    return M
+
+
+def _inv3(M: np.ndarray) -> np.ndarray:
+    """The inverses of symmetric 3 x 3 matrices (N, 3, 3) by their adjugates: one vectorised
+    pass instead of a LAPACK call per matrix (the fit solves millions of them)."""
+    a, b, c = M[:, 0, 0], M[:, 0, 1], M[:, 0, 2]
+    d, e, f = M[:, 1, 1], M[:, 1, 2], M[:, 2, 2]
+    A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
+    D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * A + b * B + c * C
+    adj = np.stack([A, B, C, B, D, E, C, E, F], axis=-1).reshape(-1, 3, 3)
+    return adj / det[:, None, None]
+
+
+def _solve3(M: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """M^-1 r for symmetric 3 x 3 matrices M (N, 3, 3) and right-hand sides r (N, 3)."""
+    return np.einsum("nij,nj->ni", _inv3(M), r)
+
+
 def _equilibrium(Kd, force, k, ell, avec, width, iterations: int = 12) -> np.ndarray:
     """argmin_q 1/2 q'Kq - force'q + sum_i k_i P(a_i.q - ell_i) (P' = tension): the linear
     springs' solution, then a fixed number of Newton steps (the energy is convex and smooth;
     a fixed count keeps every point's value independent of the batch it is in)."""
     if k.shape[0] == 0:
         return np.zeros((0, 3))
-    M = np.diag(Kd) + np.einsum("na,ai,aj->nij", k, avec, avec)
-    q = np.linalg.solve(M, (force + np.einsum("na,ai->ni", k * ell, avec))[..., None])[..., 0]
+    outer = _outer_rows(avec)
+    q = _solve3(_spd(Kd, k, outer), force + _along(k * ell, avec))
     if width <= 0:
         return q
     for _ in range(iterations):
-        e = np.einsum("ni,ai->na", q, avec) - ell
-        T, dT = _tension(e, width)
-        grad = Kd * q - force + np.einsum("na,ai->ni", k * T, avec)
-        H = np.diag(Kd) + np.einsum("na,ai,aj->nij", k * dT, avec, avec)
-        q = q - np.linalg.solve(H, grad[..., None])[..., 0]
+        T, dT = _tension(_lengths(q, avec) - ell, width)
+        grad = Kd * q - force + _along(k * T, avec)
+        q = q - _solve3(_spd(Kd, k * dT, outer), grad)
     return q
 
 
@@ -284,17 +322,25 @@ def _dxdq(layout, theta, U, base_R):
     return x, dxdq, dq, dqdU, dbase, Qtip
 
 
+def _sum_segments(dxdq: np.ndarray, dq: np.ndarray) -> np.ndarray:
+    """sum_s dx/dq_s dq_s/d(.) (N, 3, P) by the chain rule, a batched product per segment."""
+    out = dxdq[:, 0] @ dq[:, 0]
+    for s in range(1, dxdq.shape[1]):
+        out += dxdq[:, s] @ dq[:, s]
+    return out
+
+
 def input_jacobian(layout: SpringLayout, theta: np.ndarray, U: np.ndarray,
                    base_R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     x, dxdq, _, dqdU, _, _ = _dxdq(layout, theta, U, base_R)
-    return x, np.einsum("nsiq,nsqj->nij", dxdq, dqdU)
+    return x, _sum_segments(dxdq, dqdU)
 
 
 def parameter_jacobian(layout: SpringLayout, theta: np.ndarray, U: np.ndarray,
                        base_R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     sl = layout.slices
     x, dxdq, dq, _, dbase, Qtip = _dxdq(layout, theta, U, base_R)
-    J = np.einsum("nsiq,nsqp->nip", dxdq, dq)
+    J = _sum_segments(dxdq, dq)
     J[:, :, sl["base_u"]] = dbase
     J[:, :, sl["base_t"]] = np.eye(3)
     J[:, :, sl["tip"]] = Qtip
