@@ -208,6 +208,23 @@ def test_identify_pcc_reads_the_rigs_segments_and_solve_inverts_it(tendon_pcc):
     assert "pcc" in text.stdout + text.stderr and "rest length" in text.stdout + text.stderr
 
 
+def test_each_fold_is_fitted_once_from_the_full_fit_and_the_gp_on_pcc_reuses_them(
+        tendon_pcc, monkeypatch):
+    """Cross-validation refits every fold from the full fit's parameters, and a GP on the
+    pcc mean (both its kernels) uses those same fold fits: one full fit and one per fold."""
+    d, ds, _, _ = tendon_pcc
+    real, calls = pcc.fit, []
+
+    def counted(*args, **kwargs):
+        calls.append(kwargs.get("warm") is not None)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(pcc, "fit", counted)
+    res = scp.identify(str(ds), kind="gp", options={"gp_mean": "pcc"})
+    assert res.model.kind == "gp"
+    assert calls.count(False) == 1 and calls.count(True) == 5, calls
+
+
 def test_the_backbone_ends_at_the_predicted_tip_and_the_report_draws_it(tendon_pcc):
     d, _, model_path, _ = tendon_pcc
     model = scp.load_model(model_path)

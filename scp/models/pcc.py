@@ -10,7 +10,7 @@ applicable (``auto`` leaves it out and says why).
 
 Fitted by bounded nonlinear least squares (scipy ``least_squares``, trust-region reflective,
 the analytic Jacobian) with weak priors that keep a fit from few configurations a sane arm,
-from a few starts; cross-validated on the given folds by refitting from the chosen start.
+from a few starts; cross-validated on the given folds, each refitted from the full fit.
 The predictive std is the linearised one, s_m sqrt(1 + j' Cov j) per output (j the
 prediction's gradient in the parameters), scaled by a factor calibrated on the held-out
 residuals (scp/uncertainty.py). Prediction and Jacobian are NumPy only, so the
@@ -57,6 +57,8 @@ STARTS = ((1.0, 0.0), (1.0, np.pi / 3), (0.7, 0.0), (0.5, 0.0))
 SCREEN_NFEV = 60
 KEEP = 2
 MAX_NFEV = 200
+#: function evaluations of a cross-validation fold's fit (from the full fit's parameters)
+FOLD_NFEV = 100
 #: the actuators' slack smoothing width as a share of the arm's estimated length
 SLACK_SHARE = 0.002
 #: the fewest configurations, and distinct values per input, the kind is fitted to: an
@@ -351,11 +353,14 @@ def structure_for(segments: tuple[tuple[int, ...], ...], lo: np.ndarray, hi: np.
 def fit(U: np.ndarray, Y: np.ndarray, segments: tuple[tuple[int, ...], ...],
         lo: np.ndarray, hi: np.ndarray, *, starts: tuple[tuple[float, float], ...] = STARTS,
         max_nfev: int = MAX_NFEV, prior: float = 1.0, geometry: Any = None,
-        keep: int = KEEP, screen_nfev: int = SCREEN_NFEV, stiffness: str = "sum") -> Fit:
+        keep: int = KEEP, screen_nfev: int = SCREEN_NFEV, stiffness: str = "sum",
+        warm: np.ndarray | None = None) -> Fit:
     """Fit the arm to inputs U (N, n) and tip positions Y (N, 3): the best of ``starts``
-    by the penalised cost: each screened for a few evaluations, the ``keep`` best run to
-    convergence. ``geometry`` (rest, axis, length) fixes the data's estimates (a
-    cross-validation fold uses the full data's, so every fold starts alike)."""
+    by the penalised cost: each screened for ``screen_nfev`` evaluations, the ``keep`` best
+    run to convergence, as are the parameters ``warm`` (a cross-validation fold starts from
+    the full data's fit).
+    ``geometry`` (rest, axis, length) fixes the data's estimates (a fold uses the full
+    data's, so every fold starts alike)."""
     from scipy.optimize import least_squares
 
     from scp.models.lsq import single_threaded_blas
@@ -370,41 +375,38 @@ def fit(U: np.ndarray, Y: np.ndarray, segments: tuple[tuple[int, ...], ...],
         base_R = rotation_to(axis)
         noise = 0.01 * float(np.sqrt(np.mean(np.sum((Y - Y.mean(0)) ** 2, axis=1)))) + 1e-9
         pi, pc, ps = act.prior(layout, length, prior)
-        n = U.shape[0]
-        ys = Y.reshape(-1)
-
-        def residuals(theta: np.ndarray) -> np.ndarray:
-            r = (act.predict(layout, theta, U, base_R).reshape(-1) - ys) / noise
-            return np.concatenate([r, (theta[pi] - pc) / ps])
-
-        def jac(theta: np.ndarray) -> np.ndarray:
-            _, J = act.parameter_jacobian(layout, theta, U, base_R)
-            Jp = np.zeros((len(pi), layout.size))
-            Jp[np.arange(len(pi)), pi] = 1.0 / ps
-            return np.vstack([J.reshape(3 * n, -1) / noise, Jp])
-
         lb, ub = act.bounds(layout, length)
         pad = 1e-6 * (np.abs(np.where(np.isfinite(lb), lb, 0.0)) + 1.0)
+        Jp = np.zeros((len(pi), layout.size))
+        Jp[np.arange(len(pi)), pi] = 1.0 / ps
+
+        yr = Y.reshape(-1)
 
         def solve(theta0: np.ndarray, nfev: int) -> Any:
+            def residuals(theta: np.ndarray) -> np.ndarray:
+                r = (act.predict(layout, theta, U, base_R).reshape(-1) - yr) / noise
+                return np.concatenate([r, (theta[pi] - pc) / ps])
+
+            def jac(theta: np.ndarray) -> np.ndarray:
+                _, J = act.parameter_jacobian(layout, theta, U, base_R)
+                return np.vstack([J.reshape(yr.size, -1) / noise, Jp])
+
             with np.errstate(over="ignore", invalid="ignore"):
-                return least_squares(residuals, theta0, jac=jac, bounds=(lb, ub),
-                                     x_scale="jac", max_nfev=nfev, method="trf")
+                return least_squares(residuals, np.clip(theta0, lb + pad, ub - pad), jac=jac,
+                                     bounds=(lb, ub), x_scale="jac", max_nfev=nfev,
+                                     method="trf")
 
         # every start a few evaluations, then the most promising ones to convergence
-        tried = []
-        for start in starts:
-            theta0 = np.clip(act.initial_theta(layout, rest, length * start[0], base_R,
-                                               start[1]), lb + pad, ub - pad)
-            sol = solve(theta0, screen_nfev if len(starts) > keep else max_nfev)
-            tried.append((sol.cost, start, sol))
-        tried.sort(key=lambda t: t[0])
-        best, best_start = None, None
-        for _, start, sol in tried[:keep]:
-            if len(starts) > keep:
-                sol = solve(sol.x, max_nfev)
-            if best is None or sol.cost < best.cost:
-                best, best_start = sol, start
+        initial = [(act.initial_theta(layout, rest, length * s[0], base_R, s[1]), s)
+                   for s in starts]
+        if len(initial) > keep:
+            screened = sorted(((solve(t, screen_nfev), s) for t, s in initial),
+                              key=lambda t: t[0].cost)
+            initial = [(sol.x, s) for sol, s in screened[:keep]]
+        if warm is not None:
+            initial.append((warm, "warm"))
+        best, best_start = min(((solve(t, max_nfev), s) for t, s in initial),
+                               key=lambda t: t[0].cost)
         res = Y - act.predict(layout, best.x, U, base_R)
         return Fit(st, best.x, base_R, best_start, noise, best.jac, res, int(best.nfev))
 
@@ -480,21 +482,33 @@ class PCCKind:
         P, Y = ctx.data.P, ctx.data.Y
         full = fit(P, Y, seg, ctx.lo, ctx.hi, stiffness=law)
         geometry = initial_geometry(full.structure, P, Y)
+        fitted: dict[bytes, Fit] = {}
+
+        def fit_on(train: Any) -> Fit:
+            """The fit to the configurations ``train`` (a mask, indices or a slice): each
+            fold's refitted from the full fit's parameters (the basin chosen on all data,
+            as the GP's hyperparameters are: docs/pcc.md measures the optimism), once."""
+            mask = np.zeros(len(P), dtype=bool)
+            mask[train] = True
+            if mask.all():
+                return full
+            key = mask.tobytes()
+            if key not in fitted:
+                fitted[key] = fit(P[mask], Y[mask], seg, ctx.lo, ctx.hi, starts=(),
+                                  warm=full.theta, max_nfev=FOLD_NFEV, geometry=geometry,
+                                  stiffness=law)
+            return fitted[key]
+
         cv = np.empty_like(Y)
-        cv_std_par = np.empty_like(Y)
         for test in ctx.folds:
             train = np.ones(len(P), dtype=bool)
             train[test] = False
-            f = fit(P[train], Y[train], seg, ctx.lo, ctx.hi, keep=1, screen_nfev=30,
-                    geometry=geometry, stiffness=law)
-            cv[test] = f.predict(P[test])
-            cv_std_par[test] = 0.0
+            cv[test] = fit_on(train).predict(P[test])
         row = {"segments": [[ctx.data.inputs[j].name for j in s] for s in seg],
                "parameters": int(full.theta.size), "stiffness": law}
 
         def refit(train: Any):
-            f = fit(P[train], Y[train], seg, ctx.lo, ctx.hi, keep=1, screen_nfev=30,
-                    geometry=geometry, stiffness=law)
+            f = fit_on(train)
             return lambda rows: f.predict(P[rows])
 
         c = Candidate(self.name, cv, None, row, full, refit)

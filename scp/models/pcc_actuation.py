@@ -266,18 +266,26 @@ def _solve3(M: np.ndarray, r: np.ndarray) -> np.ndarray:
 
 def _equilibrium(Kd, force, k, ell, avec, width, iterations: int = 12) -> np.ndarray:
     """argmin_q 1/2 q'Kq - force'q + sum_i k_i P(a_i.q - ell_i) (P' = tension): the linear
-    springs' solution, then a fixed number of Newton steps (the energy is convex and smooth;
-    a fixed count keeps every point's value independent of the batch it is in)."""
+    springs' solution, then Newton steps (the energy is convex and smooth), at most
+    ``iterations``. A point stops moving once its step is below 1e-13 of its configuration
+    and the loop ends when every point has: each point's iterates are its own, so its value
+    does not depend on the batch it is in."""
     if k.shape[0] == 0:
         return np.zeros((0, 3))
     outer = _outer_rows(avec)
     q = _solve3(_spd(Kd, k, outer), force + _along(k * ell, avec))
     if width <= 0:
         return q
+    moving = np.ones((k.shape[0], 1))
     for _ in range(iterations):
         T, dT = _tension(_lengths(q, avec) - ell, width)
         grad = Kd * q - force + _along(k * T, avec)
-        q = q - _solve3(_spd(Kd, k * dT, outer), grad)
+        step = _solve3(_spd(Kd, k * dT, outer), grad)
+        q = q - moving * step
+        moving *= np.max(np.abs(step), 1, keepdims=True) > 1e-13 * np.max(np.abs(q), 1,
+                                                                         keepdims=True)
+        if not moving.any():
+            break
     return q
 
 
