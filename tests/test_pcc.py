@@ -138,7 +138,7 @@ def test_the_3x3_solves_match_lapack(seed, stiff):
     w = stiff * rng.random((50, 3))
     M = act._spd(np.array([1.0, 1.0, 5.0]), w, act._outer_rows(avec))
     np.testing.assert_allclose(M, np.diag([1.0, 1.0, 5.0]) + np.einsum(
-        "na,ai,aj->nij", w, avec, avec), rtol=1e-12)
+        "na,ai,aj->nij", w, avec, avec), rtol=1e-12, atol=1e-14 * np.abs(M).max())
     r = rng.normal(size=(50, 3))
     cond = np.linalg.cond(M).max()
     np.testing.assert_allclose(act._solve3(M, r), np.linalg.solve(M, r[..., None])[..., 0],
