@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from scp.reach import local_fit, reach
+from scp.reach import gain_fit, gain_update, local_fit, reach
 from scp.rig.base import POSE_FIELDS
 from scp.rig.config import open_rig
 from tests import test_reach as _base
@@ -61,22 +61,57 @@ def test_a_far_point_counts_less_than_a_near_one():
     assert D[0, 0] > 0.5
 
 
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**32 - 1))
+def test_gain_fit_recovers_an_output_space_map(seed):
+    """Measured displacements that are a fixed 3x3 map G of the model's predicted ones:
+    three or more steps, in any six-input directions, fix G (Eq. R5), whatever the prior;
+    the rank-one update (Eq. R4) reproduces the step it learnt from."""
+    rng = np.random.default_rng(seed)
+    G = np.eye(3) + 0.5 * rng.normal(size=(3, 3))
+    A = rng.normal(size=(3, 6))
+    p_c = rng.uniform(100, 400, 6)
+    P = p_c + rng.uniform(-40, 40, size=(int(rng.integers(3, 9)), 6))
+    F = P @ A.T
+    X = 7.0 + (P - p_c) @ A.T @ G.T
+    fit = gain_fit(P, X, F, p_c, np.full(3, 7.0), A @ p_c, np.eye(3), 120.0, 1e-9)
+    np.testing.assert_allclose(fit, G, atol=1e-5)
+    df, dx = F[0] - A @ p_c, X[0] - 7.0
+    np.testing.assert_allclose(gain_update(np.eye(3), df, dx) @ df, dx, atol=1e-9)
+
+
 # ---------------------------------------------------------------- the loop
-def test_local_method_goes_on_from_an_earlier_targets_measured_point(setup):
-    """The same target twice: the second loop starts from the first's converged point (the
-    measured point nearest the target), so one correction is enough."""
-    d, cal, quad, _, sim = setup
-    T = reachable(sim, 1, seed=11)
+def test_affine_model_converges_within_eight_corrections(setup):
+    """Issue 23: the affine (Eq. 5) model's Jacobian is wrong by tens of per cent; the
+    output-space gain learnt from the measured steps (Eq. R4, R5), chosen because it
+    predicts them better, converges on targets the arm reaches in a few corrections."""
+    d, cal, _, affine, sim = setup
+    T = reachable(sim, 5, seed=22, lo=100, hi=450)
     with open_rig(SIM, seed=SEED) as rig:
-        res = reach(rig, cal, quad, np.vstack([T, T]), method="local", max_iter=8)
-    first, second = res.targets
-    assert first.converged and first.iterations >= 2
-    assert second.converged and second.iterations == 1
-    start = next(r for r in res.iterations if r.target == 1 and r.iteration == 0)
-    step = next(r for r in res.iterations if r.target == 1 and r.iteration == 1)
-    # the correction went from the first target's best point, not from its own start
-    assert np.max(np.abs(step.pressures - first.pressures)) < 10.0
-    assert np.max(np.abs(step.pressures - start.pressures)) > 10.0
+        res = reach(rig, cal, affine, T, tol_mm=0.2, max_iter=8)
+    s = res.summary()
+    assert s["converged"] >= 4, s["not_converged"]
+    assert s["median_iterations"] <= 7
+
+
+def test_corrections_keep_the_floor_until_the_loop_would_stop(setup):
+    """Every correction keeps each pressure at or above the start's floor (20 % of the
+    range: no muscle in its dead zone or slack) while that can help: targets the arm
+    reaches with some muscles near zero are reached above the floor (six muscles, three
+    coordinates); a target that needs pressures below it makes the loop release it."""
+    d, cal, quad, _, sim = setup
+    P = np.array([[400.0, 30.0, 30.0, 250.0, 30.0, 30.0],
+                  [300.0, 0.0, 60.0, 300.0, 60.0, 0.0],
+                  [450.0, 50.0, 50.0, 100.0, 50.0, 50.0]])
+    T = sim.equilibrium(P)[:, -1, :3] - sim.equilibrium(np.zeros(6))[-1, :3]
+    with open_rig(SIM, seed=SEED) as rig:
+        res = reach(rig, cal, quad, T, tol_mm=0.2, max_iter=8)
+    assert res.targets[0].converged and res.targets[1].converged
+    for i in (0, 1):
+        assert all(np.all(r.pressures >= 100.0 - 1e-6) for r in res.iterations
+                   if r.target == i)
+    assert min(float(np.min(r.pressures)) for r in res.iterations if r.target == 2) < 100.0
+
 
 
 def test_data_from_an_earlier_reach_is_used_and_a_foreign_calibration_refused(setup,

@@ -26,6 +26,8 @@ def test_options_are_reach_keywords_with_the_same_defaults():
     ({"tol_mm": 0.0}, "tol_mm"), ({"step_kpa": float("nan")}, "step_kpa"),
     ({"min_step_kpa": -1.0}, "min_step_kpa"), ({"max_iter": -1}, "max_iter"),
     ({"max_iter": True}, "max_iter"), ({"remeasure": 1.5}, "remeasure"),
+    ({"patience": 0}, "patience"), ({"gain_mu": 0.0}, "gain_mu"),
+    ({"gain_kpa": float("inf")}, "gain_kpa"),
 ])
 def test_check_names_the_argument(kw, argument):
     """A value the loop cannot use is refused naming the argument (the CLI adds the flag)."""

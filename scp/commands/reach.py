@@ -2,7 +2,7 @@
 
     scp reach --rig R --calibration C --model M (--target x,y,z | --targets FILE | --random N)
               [--seed S] [--tol 0.2] [--max-iter 8] [--mode least-norm|sparse]
-              [--method broyden|local|shift] [--approach monotone|vent] [--step-kpa 100]
+              [--method broyden|local|shift] [--approach monotone|vent] [--step-kpa 250]
               [--hold] [--strict] -o reach.parquet [--json]
 
 Writes the per-iteration Parquet (``scp.reach/1``, one row per target per measured
@@ -64,7 +64,7 @@ def run_reach(rig: str, calibration: str, model_path: str, output: str,
               target: str | None = None, targets: str | None = None,
               random_n: int | None = None, seed: int | None = None, tol: float = 0.2,
               max_iter: int = 8, mode: str = "least-norm", method: str = "broyden",
-              approach: str = "monotone", step_kpa: float = 100.0, plan: str | None = None,
+              approach: str = "monotone", step_kpa: float = 250.0, plan: str | None = None,
               hold: bool = False, plot: bool = True,
               show_progress: bool | None = None, data: tuple[str, ...] = ()
               ) -> tuple[dict[str, Any], Any]:
@@ -302,7 +302,7 @@ def _made_from(rig: str, calibration: str, model_path: str, targets: str | None,
               show_default=True,
               help="monotone: move straight up when no pressure falls, else vent first; "
                    "vent: vent before every iteration.")
-@click.option("--step-kpa", type=float, default=100.0, show_default=True,
+@click.option("--step-kpa", type=float, default=250.0, show_default=True,
               help="Trust region: no correction moves a pressure by more than this (kPa).")
 @click.option("--plan", type=click.Path(dir_okay=False),
               help="Take the settling thresholds from this sweep plan.")

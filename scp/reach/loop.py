@@ -18,7 +18,15 @@ import numpy as np
 from scp.errors import RigFault
 from scp.reach.options import ReachOptions, check_points, check_targets
 from scp.reach.result import ReachIteration, ReachProgress, ReachResult, TargetReach
-from scp.reach.steps import box_step, broyden_update, local_fit, model_step, secant_jacobian
+from scp.reach.steps import (
+    box_step,
+    broyden_update,
+    gain_fit,
+    gain_update,
+    local_fit,
+    model_step,
+    secant_jacobian,
+)
 
 
 @dataclass
@@ -32,6 +40,11 @@ class _Loop:
     D: np.ndarray                    # Broyden correction of the model's Jacobian (Eq. R2)
     x_cmd: np.ndarray                # the shifted target (method "shift")
     trust: float
+    G: np.ndarray                    # output-space gain learnt from the steps (Eq. R4)
+    floor: bool                      # corrections keep every pressure at the start's floor
+    # squared errors with which the input-space correction (D) and the output-space gain
+    # (G) predicted the measured steps before they were updated from them
+    sse: np.ndarray
 
 
 # ---------------------------------------------------------------- the run
@@ -60,9 +73,9 @@ class _Run:
         self.rows: list[ReachIteration] = []
         self.prior = (np.zeros((0, self.n)), np.zeros((0, self.m)))   # reach(points=...)
         self.floor_solver = None
+        self.floor = self.lo + opts.restart_floor * (self.hi - self.lo)
         if opts.restarts or opts.start_floor:
-            self.floor_solver = self._solver(self.lo + opts.restart_floor
-                                             * (self.hi - self.lo))
+            self.floor_solver = self._solver(self.floor)
 
     def _solver(self, lo: np.ndarray) -> Any:
         """The model's open-loop solver with lower bounds ``lo`` (upper: the rig's)."""
@@ -94,9 +107,12 @@ class _Run:
         p = solver.solve(x[None], self.opts.mode).pressures[0]
         return np.clip(np.asarray(p, dtype=float), self.lo, self.hi)
 
-    def jacobian(self, p: np.ndarray, D: np.ndarray) -> np.ndarray:
-        """The model's Jacobian at ``p`` plus the learnt correction ``D``."""
-        return secant_jacobian(self.model, p, self.lo, self.hi, self.opts.jacobian_kpa) + D
+    def jacobian(self, p: np.ndarray, D: np.ndarray, G: np.ndarray | None = None
+                 ) -> np.ndarray:
+        """The model's Jacobian at ``p``, mapped by the output-space gain ``G`` (none: the
+        identity), plus the learnt correction ``D``."""
+        J = secant_jacobian(self.model, p, self.lo, self.hi, self.opts.jacobian_kpa)
+        return (J if G is None else G @ J) + D
 
     def measure(self, i: int, it: int, p: np.ndarray, vent: bool, step: float, trust: float,
                 predicted: float | None) -> ReachIteration:
@@ -122,12 +138,15 @@ class _Run:
         self.rows.append(row)
         return row
 
-    def measured(self) -> tuple[np.ndarray, np.ndarray]:
-        """Every clean equilibrium measured in this run so far, for any target: the
-        set-points (N, n) and the tip positions (N, m) in the model's outputs."""
-        rows = [r for r in self.rows if r.clean]
+    def measured(self, target: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Every clean equilibrium measured in this run so far, for any target and with
+        the prior ``points`` (``target``: that target's only): the set-points (N, n) and
+        the tip positions (N, m) in the model's outputs."""
+        rows = [r for r in self.rows if r.clean and target in (None, r.target)]
         P = np.array([r.applied for r in rows], dtype=float).reshape(-1, self.n)
         X = np.array([r.measured for r in rows], dtype=float).reshape(-1, self.m)
+        if target is not None:
+            return P, X
         return np.vstack([self.prior[0], P]), np.vstack([self.prior[1], X])
 
     def progress(self, i: int, it: int, err: float, done: bool,
@@ -172,12 +191,13 @@ class _Step:
         the corrected Jacobian at the best point expects to help: a step the bounds do not
         block for the linear model is measured (the rig's answer decides, and teaches)."""
         def hopeless(v: float | None) -> bool:
-            return v is not None and v > 0.95 * self.e_best
+            return v is not None and v > _HOPELESS * self.e_best
 
         return self.step < 1e-3 or (hopeless(self.predicted)
                                     and (self.linear is None or hopeless(self.linear)))
 
 
+_HOPELESS = 0.95     # a step predicted to leave more than this of the error does not help
 _BLOCKED = "the step is blocked: no step within the bounds is predicted to reduce the error"
 _NO_PROGRESS = ("no progress: two steps in a row did not reduce the measured error "
                 "(by 5 % or 0.02 mm)")
@@ -216,19 +236,20 @@ class _Target:
             return self._unmeasurable(first, p0)
         first.accepted = True
         self.first = self.best = first
-        self.st = self._fresh(p0, first)
+        self.st = self._fresh(p0, first, floored=self.opts.start_floor)
         self._rebase()
         while self.corrections < self.opts.max_iter and self.best.error_mm > self.opts.tol_mm:
             if not self._iteration():
                 break
         return self._finish()
 
-    def _fresh(self, p: np.ndarray, row: ReachIteration) -> _Loop:
-        """A loop state starting at the measured point ``row`` (no learnt correction)."""
-        x = row.measured
+    def _fresh(self, p: np.ndarray, row: ReachIteration, floored: bool = True) -> _Loop:
+        """A loop state starting at the measured point ``row`` (no learnt correction);
+        ``floored``: it is the floored start, whose floor the corrections keep."""
+        x, m, o = row.measured, self.run.m, self.opts
         return _Loop(p.copy(), x.copy(), row.error_mm, p.copy(),
-                     np.zeros((self.run.m, self.run.n)), self.x_star.copy(),
-                     float(self.opts.step_kpa))
+                     np.zeros((m, self.run.n)), self.x_star.copy(), float(o.step_kpa),
+                     np.eye(m), bool(o.keep_floor and floored), np.zeros(2))
 
     def _rebase(self) -> None:
         """Method ``local``: go on from the measured point nearest the target, whichever
@@ -261,6 +282,8 @@ class _Target:
             # refitted Jacobian over the whole region (an active set the small box hid)
             self.st.trust = float(self.opts.step_kpa)
             step = self._propose()
+        if step.blocked and not self.restart_next and self._release_floor():
+            step = self._propose()
         if step.blocked and not self.restart_next:
             # the bounds (or the trust region at its floor) leave no step that the model
             # expects to help: measuring it would spend rig time on no progress
@@ -273,8 +296,10 @@ class _Target:
         self._learn(row, step)
         if self.best.error_mm <= self.opts.tol_mm:
             return False
-        if self.rejected >= 2:
-            J = self.run.jacobian(self.st.p_best, self.st.D)
+        if self.rejected >= self.opts.patience and self._release_floor():
+            self.rejected = 0
+        if self.rejected >= self.opts.patience:
+            J = self._jacobian()
             self.status, self.reason = self._classify(J, self.x_star - self.st.x_best,
                                                       _NO_PROGRESS)
             if self._restart():
@@ -283,13 +308,47 @@ class _Target:
             return False
         return True
 
+    def _release_floor(self) -> bool:
+        """Let the corrections go below the start's floor (the loop would stop at it);
+        False if they already may."""
+        if not self.st.floor:
+            return False
+        self.st.floor = False
+        self.st.trust = float(self.opts.step_kpa)
+        return True
+
+    def _secant(self) -> tuple[np.ndarray | None, np.ndarray]:
+        """The learnt correction the step uses, as (G, D) of :func:`model_step`: method
+        ``broyden`` keeps two secant models of the arm, the model corrected in the inputs
+        (D, Eq. R2) and in the outputs (G, Eq. R4), and steps on the one that predicted the
+        measured steps better; the others use D (``local``: refitted, Eq. R1)."""
+        st = self.st
+        if self.opts.method == "broyden" and st.sse[1] <= st.sse[0]:
+            return self._gain(), np.zeros_like(st.D)
+        return None, st.D
+
+    def _gain(self) -> np.ndarray:
+        """The output-space gain at the best point, refitted from this target's measured
+        equilibria (:func:`gain_fit`, Eq. R5) around the secant-updated one (measured on
+        the simulated arm: other targets' points, further off, make it worse)."""
+        run, st, o = self.run, self.st, self.opts
+        P, X = run.measured(target=self.i)
+        F = np.asarray(run.model.predict(P), dtype=float).reshape(X.shape)
+        f_c = np.asarray(run.model.predict(st.p_best), dtype=float)
+        return gain_fit(P, X, F, st.p_best, st.x_best, f_c, st.G, o.gain_kpa, o.gain_mu)
+
+    def _jacobian(self) -> np.ndarray:
+        """The corrected Jacobian at the best point."""
+        G, D = self._secant()
+        return self.run.jacobian(self.st.p_best, D, G)
+
     def _propose(self) -> _Step:
         """The next set-point: a restart's start, or a correction from the best point."""
         run, st = self.run, self.st
         e = self.x_star - st.x_best
         if self.opts.method == "local":
             st.D = self._refit()
-        J = run.jacobian(st.p_best, st.D)
+        J = self._jacobian()
         if self.restart_next:
             # a fresh start from a vent: the other of the model's two solutions (with and
             # without the pressure floor), the learnt correction dropped
@@ -311,7 +370,7 @@ class _Target:
     def _to_base(self) -> _Step:
         """The step to that point itself: measured again, it is this target's."""
         st = self.st
-        J = self.run.jacobian(st.p_best, st.D)
+        J = self._jacobian()
         vent = bool(np.any(st.p_best < st.p_cur - 1e-9)) or self.opts.approach == "vent"
         step = float(np.max(np.abs(st.p_best - st.p_cur))) if self.run.n else 0.0
         return _Step(st.p_best.copy(), step, st.e_best, vent, st.x_cmd, J,
@@ -331,7 +390,10 @@ class _Target:
         """The step dp inside the bounds and the trust region, its predicted error, whether
         it vents, and the target it was solved for."""
         run, st, o = self.run, self.st, self.opts
-        box_lo = np.maximum(run.lo - st.p_best, -st.trust)
+        # a pressure may go below the start's floor only once the floor is released (or
+        # where the best point already is below it)
+        lo = np.minimum(run.floor, st.p_best) if st.floor else run.lo
+        box_lo = np.maximum(lo - st.p_best, -st.trust)
         box_hi = np.minimum(run.hi - st.p_best, st.trust)
         x_cmd = st.x_cmd
         if o.method in ("local", "broyden"):
@@ -357,17 +419,25 @@ class _Target:
             mono_lo = np.maximum(box_lo, st.p_cur - st.p_best)
             if np.all(mono_lo <= box_hi + 1e-12):
                 dpm, pm = self._model_step(mono_lo, np.maximum(box_hi, mono_lo))
-                if pm <= pred + 0.5 * o.tol_mm:
+                if pm <= pred + 0.5 * o.tol_mm and not self._hopeless(dpm, pm):
                     dp, pred, vent = dpm, pm, False
         return dp, pred, vent
+
+    def _hopeless(self, dp: np.ndarray, pred: float) -> bool:
+        """Neither the model nor the linear model of the corrected Jacobian at the best
+        point expects the step ``dp`` to reduce the error (:attr:`_Step.blocked`): a
+        monotone step like that saves a vent but is not worth measuring."""
+        lin = float(np.linalg.norm(self.x_star - self.st.x_best - self._jacobian() @ dp))
+        return min(pred, lin) > _HOPELESS * self.st.e_best
 
     def _model_step(self, box_lo: np.ndarray, box_hi: np.ndarray
                     ) -> tuple[np.ndarray, float]:
         run, o = self.run, self.opts
         st = self.st
-        return model_step(run.model, st.p_best, st.x_best, st.D, self.x_star, box_lo, box_hi,
+        G, D = self._secant()
+        return model_step(run.model, st.p_best, st.x_best, D, self.x_star, box_lo, box_hi,
                           run.lo, run.hi, o.jacobian_kpa, o.damping, o.inner,
-                          linear=o.method == "local")
+                          linear=o.method == "local", gain=G)
 
     def _measure(self, step: _Step) -> ReachIteration:
         """Command the step's set-point and measure it (one correction)."""
@@ -396,8 +466,12 @@ class _Target:
         if o.method != "local" and float(dpa @ dpa) > 1.0:
             # (1 kPa)^2: a step the noise cannot swamp
             dx = row.measured - st.x_best
-            dfm = model.predict(p_new) - model.predict(st.p_best)
+            dfm = np.asarray(model.predict(p_new) - model.predict(st.p_best), dtype=float)
+            # how well each secant model predicted this step, before it learns from it
+            st.sse += [float(np.sum((dx - dfm - st.D @ dpa) ** 2)),
+                       float(np.sum((dx - st.G @ dfm) ** 2))]
             st.D = broyden_update(st.D, dpa, dx, dfm)           # Eq. R2
+            st.G = gain_update(st.G, dfm, dx)                   # Eq. R4
         if row.error_mm < st.e_best:
             self._accept(row, step)
         else:
@@ -414,8 +488,15 @@ class _Target:
         # remaining error: a Jacobian gone near-singular cannot ask for a wild move (an
         # adaptive Levenberg-Marquardt-like damping)
         gain = (st.e_best - row.error_mm) / max(step.step, 1e-9)
-        st.trust = float(np.clip(3.0 * row.error_mm / max(gain, 1e-9), o.min_step_kpa,
-                                 o.step_kpa))
+        trust = 3.0 * row.error_mm / max(gain, 1e-9)
+        if step.linear is not None:
+            # Levenberg-Marquardt's ratio of the measured to the predicted reduction: a
+            # step that achieved less than half of what its linear model promised says the
+            # Jacobian is poor at this scale; the next may be at most twice as long
+            rho = (st.e_best - row.error_mm) / max(st.e_best - step.linear, 1e-9)
+            if rho < 0.5:
+                trust = min(trust, 2.0 * step.step)
+        st.trust = float(np.clip(trust, o.min_step_kpa, o.step_kpa))
         # an improvement within the measurement noise is no progress
         small = st.e_best - row.error_mm < max(0.05 * st.e_best, 0.02)
         st.p_best, st.x_best, st.e_best = step.p_new.copy(), row.measured.copy(), row.error_mm
@@ -447,7 +528,7 @@ class _Target:
         self.restart_next = False
         self.rejected = 0
         if row.clean:
-            self.st = self._fresh(p_new, row)
+            self.st = self._fresh(p_new, row, floored=not self.opts.start_floor)
             self._offer_best(row)
             self._rebase()
 
@@ -462,7 +543,7 @@ class _Target:
         if best.error_mm <= o.tol_mm:
             self.status, self.reason = "converged", f"within {o.tol_mm:g} mm"
         elif self.status == "max-iter":
-            J = run.jacobian(st.p_best, st.D)
+            J = self._jacobian()
             self.status, self.reason = self._classify(J, self.x_star - st.x_best,
                                                       self._max_iter()[1], keep="max-iter")
         last = self.i == len(run.T) - 1
@@ -482,11 +563,12 @@ class _Target:
 def reach(rig: Any, calibration: Any, model: Any, targets: Any, *,
           names: list[str] | None = None, tol_mm: float = 0.2, max_iter: int = 8,
           mode: str = "least-norm", method: str = "broyden", approach: str = "monotone",
-          settle: Any = None, step_kpa: float = 100.0, min_step_kpa: float = 1.0,
+          settle: Any = None, step_kpa: float = 250.0, min_step_kpa: float = 1.0,
           damping: float = 1e-3, jacobian_kpa: float = 10.0, remeasure: int = 10,
           restarts: int = 1, restart_floor: float = 0.2, inner: int = 1,
-          start_floor: bool = True, fit_kpa: float = 60.0, fit_mu: float = 2500.0,
-          hold: bool = False,
+          start_floor: bool = True, keep_floor: bool = True, patience: int = 3,
+          fit_kpa: float = 60.0, fit_mu: float = 2500.0, gain_kpa: float = 120.0,
+          gain_mu: float = 25.0, hold: bool = False,
           solutions: Any = None, points: Any = None,
           on_progress: Callable[[ReachProgress], None] | None = None,
           options: ReachOptions | None = None) -> ReachResult:
@@ -509,8 +591,9 @@ def reach(rig: Any, calibration: Any, model: Any, targets: Any, *,
         tol_mm=tol_mm, max_iter=max_iter, mode=mode, method=method, approach=approach,
         step_kpa=step_kpa, min_step_kpa=min_step_kpa, damping=damping,
         jacobian_kpa=jacobian_kpa, remeasure=remeasure, restarts=restarts,
-        restart_floor=restart_floor, inner=inner, start_floor=start_floor, fit_kpa=fit_kpa,
-        fit_mu=fit_mu, hold=hold)
+        restart_floor=restart_floor, inner=inner, start_floor=start_floor,
+        keep_floor=keep_floor, patience=patience, fit_kpa=fit_kpa, fit_mu=fit_mu,
+        gain_kpa=gain_kpa, gain_mu=gain_mu, hold=hold)
     opts.check()
     T, names = check_targets(model, targets, names)
     run = _Run(rig, calibration, model, T, names, opts, settle, solutions, on_progress)

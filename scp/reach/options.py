@@ -25,7 +25,7 @@ class ReachOptions:
     mode: str = "least-norm"         # which open-loop solution (scp.solve) to start from
     method: str = "broyden"          # one of METHODS
     approach: str = "monotone"       # one of APPROACHES
-    step_kpa: float = 100.0          # the trust region's largest radius (kPa)
+    step_kpa: float = 250.0          # the trust region's largest radius (kPa)
     min_step_kpa: float = 1.0        # ... and its smallest
     damping: float = 1e-3            # Levenberg-Marquardt damping of the step (relative to J)
     jacobian_kpa: float = 10.0       # half-width of the model's central differences
@@ -34,8 +34,13 @@ class ReachOptions:
     restart_floor: float = 0.2       # the floored start: this fraction of each range
     inner: int = 1                   # Gauss-Newton iterations on the corrected model per step
     start_floor: bool = True         # start from the floored solution (else the plain one)
+    keep_floor: bool = True          # ... and keep the corrections above that floor until
+                                     #     the loop would stop at it (then release it)
+    patience: int = 3                # steps in a row without progress before a restart
     fit_kpa: float = 60.0            # method "local": the fit's bandwidth h (kPa, Eq. R1)
     fit_mu: float = 2500.0           # ... and its prior weight mu (kPa^2)
+    gain_kpa: float = 120.0          # method "broyden": the gain fit's bandwidth (Eq. R5)
+    gain_mu: float = 25.0            # ... and its prior weight mu (mm^2)
     hold: bool = False               # leave the rig at the last target's best pressures
 
     def check(self) -> None:
@@ -46,15 +51,17 @@ class ReachOptions:
         if self.approach not in APPROACHES:
             raise InputError(f"approach {self.approach!r}: one of {', '.join(APPROACHES)}",
                              argument="approach")
-        for label in ("tol_mm", "step_kpa", "min_step_kpa", "fit_kpa", "fit_mu"):
+        for label in ("tol_mm", "step_kpa", "min_step_kpa", "fit_kpa", "fit_mu", "gain_kpa",
+                      "gain_mu"):
             v = getattr(self, label)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise InputError(f"{label} {_shown(v)}: must be a positive number",
                                  argument=label)
-        for label in ("max_iter", "remeasure"):
+        for label, least in (("max_iter", 0), ("remeasure", 0), ("patience", 1)):
             v = getattr(self, label)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise InputError(f"{label} {_shown(v)}: must be a non-negative integer",
+            if isinstance(v, bool) or not isinstance(v, int) or v < least:
+                kind = "a non-negative" if least == 0 else "a positive"
+                raise InputError(f"{label} {_shown(v)}: must be {kind} integer",
                                  argument=label)
 
 

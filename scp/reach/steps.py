@@ -1,8 +1,9 @@
 """The closed loop's numerical steps, as named functions of arrays (no rig, no state):
 the box-constrained Gauss-Newton step (docs/reach.md, Eq. R3), Broyden's secant update of
 the Jacobian correction (Eq. R2), the locally weighted refit of that correction (Eq. R1),
-the model's Jacobian by central differences, and the step on the corrected model that
-combines them. scp/reach/loop.py runs them against the rig.
+the output-space gain's secant update and refit (Eq. R4, R5), the model's Jacobian by
+central differences, and the step on the corrected model that combines them.
+scp/reach/loop.py runs them against the rig.
 
 numpy at module level; scipy inside :func:`box_step` only."""
 
@@ -49,6 +50,51 @@ def broyden_update(D: np.ndarray, dp: np.ndarray, dx: np.ndarray,
     return D + np.outer(dx - df_model - D @ dp, dp) / float(dp @ dp)
 
 
+def gain_update(G: np.ndarray, df_model: np.ndarray, dx: np.ndarray) -> np.ndarray:
+    """The secant update of the output-space gain G (docs/reach.md, Eq. R4): after a step
+    that moved the tip by ``dx`` while the model predicted ``df_model``,
+
+        G <- G + (dx - G df) df^T / (df^T df),
+
+    Broyden's least change of G for which G df reproduces the measured step. The corrected
+    model maps the model's own predicted displacement through G: a model whose Jacobian
+    has the arm's row space but the wrong gain and direction in the outputs (the affine
+    model's, measured: within about 10 % of G J once G is fitted) is corrected in every
+    input direction by the three-by-three G, where the input-space update (Eq. R2) learns
+    only along the steps taken."""
+    den = float(df_model @ df_model)
+    if den <= 1e-12:
+        return G
+    return G + np.outer(dx - G @ df_model, df_model) / den
+
+
+def gain_fit(P: np.ndarray, X: np.ndarray, F: np.ndarray, p_c: np.ndarray,
+             x_c: np.ndarray, f_c: np.ndarray, G0: np.ndarray, bandwidth_kpa: float,
+             mu: float) -> np.ndarray:
+    """The output-space gain refitted from the measured equilibria near ``p_c`` (docs/
+    reach.md, Eq. R5): the weighted least-squares fit of every measured displacement to the
+    model's predicted one, shrunk towards the secant-updated gain ``G0`` (Eq. R4),
+
+        G = argmin_G  sum_k w_k ||dx_k - G df_k||^2 + mu ||G - G0||_F^2
+          = (mu G0 + sum_k w_k dx_k df_k^T) (mu I + sum_k w_k df_k df_k^T)^-1,
+
+    dx_k = x_k - x_c (measured), df_k = f(p_k) - f(p_c) (the model's prediction, ``F`` and
+    ``f_c``), w_k = exp(-||p_k - p_c||^2 / (2 h^2)), h = ``bandwidth_kpa``; ``mu`` (mm^2):
+    a predicted displacement of ``sqrt(mu)`` mm counts as much as the prior. Three
+    independent steps fix the nine numbers of G, whatever the number of inputs. Points
+    within 1 kPa of ``p_c`` carry no slope and are left out."""
+    P = np.asarray(P, dtype=float).reshape(-1, len(p_c))
+    dX = np.asarray(X, dtype=float).reshape(len(P), -1) - x_c
+    dF = np.asarray(F, dtype=float).reshape(len(P), -1) - f_c
+    d2 = np.einsum("ij,ij->i", P - p_c, P - p_c)
+    keep = d2 >= 1.0
+    w = np.exp(-0.5 * d2[keep] / float(bandwidth_kpa) ** 2)[:, None]
+    dX, dF = dX[keep], dF[keep]
+    A = mu * np.eye(len(x_c)) + (dF * w).T @ dF
+    B = mu * G0 + (dX * w).T @ dF
+    return np.linalg.solve(A.T, B.T).T
+
+
 def secant_jacobian(model: Any, p: np.ndarray, lo: np.ndarray, hi: np.ndarray,
                     h: float) -> np.ndarray:
     """dx/dp of the model as central differences of ``model.predict`` over +-h (kPa), kept
@@ -76,27 +122,32 @@ def secant_jacobian(model: Any, p: np.ndarray, lo: np.ndarray, hi: np.ndarray,
 
 def model_step(model: Any, p_best: np.ndarray, x_best: np.ndarray, D: np.ndarray,
                x_star: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray, lo: np.ndarray,
-               hi: np.ndarray, h: float, damping: float, inner: int, linear: bool = False
-               ) -> tuple[np.ndarray, float]:
-    """The Gauss-Newton step on the corrected model g(p) = f(p) + b + D (p - p_best), with
-    b = x_best - f(p_best) (``x_best`` measured at ``p_best``): the model's prediction
-    shifted to pass through the measured point and tilted by the learnt Jacobian correction
-    D. ``inner`` Gauss-Newton iterations on g (model evaluations only, no rig time), each a
-    :func:`box_step` (Eq. R3) with the Jacobian :func:`secant_jacobian` + D, follow the
+               hi: np.ndarray, h: float, damping: float, inner: int, linear: bool = False,
+               gain: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    """The Gauss-Newton step on the corrected model
+
+        g(p) = x_best + G (f(p) - f(p_best)) + D (p - p_best)
+
+    (``x_best`` measured at ``p_best``): the model's predicted displacement from the
+    measured point, mapped by the learnt output-space gain G (``gain``, Eq. R4, R5; the
+    identity when None) and tilted by the learnt Jacobian correction D. ``inner``
+    Gauss-Newton iterations on g (model evaluations only, no rig time), each a
+    :func:`box_step` (Eq. R3) with the Jacobian G :func:`secant_jacobian` + D, follow the
     model's curvature inside the box ``box_lo <= dp <= box_hi``. Returns the step and the
     error g predicts after it (with ``linear``, the error its linearisation at p_best
     predicts: the local fit's own model, which a wiggle of the model between the points
     cannot call blocked)."""
-    bias = x_best - np.asarray(model.predict(p_best), dtype=float)
+    G = np.eye(len(x_best)) if gain is None else gain
+    f0 = np.asarray(model.predict(p_best), dtype=float)
 
     def g(dp: np.ndarray) -> np.ndarray:
-        return np.asarray(model.predict(p_best + dp), dtype=float) + bias + D @ dp
+        return x_best + G @ (np.asarray(model.predict(p_best + dp), dtype=float) - f0) + D @ dp
 
     dp = np.zeros_like(p_best)
     J0 = None
     for _ in range(max(int(inner), 1)):
         r = x_star - g(dp)
-        Jk = secant_jacobian(model, p_best + dp, lo, hi, h) + D
+        Jk = G @ secant_jacobian(model, p_best + dp, lo, hi, h) + D
         J0 = Jk if J0 is None else J0
         ddp = box_step(Jk, r, box_lo - dp, box_hi - dp, damping)
         dp = np.clip(dp + ddp, box_lo, box_hi)
