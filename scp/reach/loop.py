@@ -199,7 +199,7 @@ class _Step:
 
 _HOPELESS = 0.95     # a step predicted to leave more than this of the error does not help
 _BLOCKED = "the step is blocked: no step within the bounds is predicted to reduce the error"
-_NO_PROGRESS = ("no progress: two steps in a row did not reduce the measured error "
+_NO_PROGRESS = ("no progress: {n} steps in a row did not reduce the measured error "
                 "(by 5 % or 0.02 mm)")
 
 
@@ -301,7 +301,7 @@ class _Target:
         if self.rejected >= self.opts.patience:
             J = self._jacobian()
             self.status, self.reason = self._classify(J, self.x_star - self.st.x_best,
-                                                      _NO_PROGRESS)
+                                                      _NO_PROGRESS.format(n=self.opts.patience))
             if self._restart():
                 self.status, self.reason = self._max_iter()
                 return True
