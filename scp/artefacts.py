@@ -629,7 +629,12 @@ def parquet_stream(path: str | os.PathLike, kind: str,
             nonlocal writer
             table = columns if isinstance(columns, pa.Table) else pa.table(dict(columns))
             if writer is None:
-                writer = pq.ParquetWriter(tmp, table.schema.with_metadata(metadata))
+                # no dictionary for floating-point columns: measured values rarely repeat,
+                # and trying a dictionary first tripled the time of a float table's write
+                writer = pq.ParquetWriter(
+                    tmp, table.schema.with_metadata(metadata),
+                    use_dictionary=[f.name for f in table.schema
+                                    if not pa.types.is_floating(f.type)])
             writer.write_table(table.replace_schema_metadata(metadata))
 
         try:

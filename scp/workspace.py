@@ -29,7 +29,7 @@ from __future__ import annotations
 import os
 import warnings
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -45,19 +45,29 @@ MAX_SAMPLES = 1 << 31
 _OFF, _BITS = 1 << 20, 21
 
 
-def sobol_pressures(lo: np.ndarray, hi: np.ndarray, seed: int, start: int, count: int
-                    ) -> np.ndarray:
-    """Samples ``start`` .. ``start + count - 1`` of the scrambled Sobol sequence of
-    ``seed`` over the box [lo, hi] (the same points however the range is cut)."""
+def _sobol(d: int, seed: int, start: int) -> Any:
+    """The scrambled Sobol engine of ``seed`` in ``d`` dimensions, at sample ``start``."""
     from scipy.stats import qmc
 
-    eng = qmc.Sobol(d=len(lo), scramble=True, seed=np.random.default_rng(seed))
+    eng = qmc.Sobol(d=d, scramble=True, seed=np.random.default_rng(seed))
     if start:
         eng.fast_forward(start)
+    return eng
+
+
+def _draw(eng: Any, lo: np.ndarray, hi: np.ndarray, count: int) -> np.ndarray:
+    """The engine's next ``count`` samples over the box [lo, hi]."""
     with warnings.catch_warnings():   # balance: only a whole 2^k run is balanced
         warnings.simplefilter("ignore", UserWarning)
         u = eng.random(count)
     return lo + u * (hi - lo)
+
+
+def sobol_pressures(lo: np.ndarray, hi: np.ndarray, seed: int, start: int, count: int
+                    ) -> np.ndarray:
+    """Samples ``start`` .. ``start + count - 1`` of the scrambled Sobol sequence of
+    ``seed`` over the box [lo, hi] (the same points however the range is cut)."""
+    return _draw(_sobol(len(lo), seed, start), lo, hi, count)
 
 
 def voxel_keys(tips: np.ndarray, voxel: float) -> np.ndarray:
@@ -77,66 +87,152 @@ def unpack_keys(keys: np.ndarray) -> np.ndarray:
                             keys & mask]) - _OFF
 
 
+#: rows per evaluation inside a block: the forward model's temporaries stay a few MB (in
+#: cache, and reused by malloc instead of faulted in afresh for every block)
+CHUNK = 1 << 14
+
+
 @dataclass
 class Block:
-    """One block of samples: the table's columns, its occupied voxels (keys, counts), the
-    voxels holding a sample inside the data region, and the tips' box."""
+    """One block of samples: the table's columns, its occupied voxels (sorted packed keys),
+    the samples in each and how many of them lie inside the data region, and the tips' box."""
 
     columns: dict[str, np.ndarray]
     keys: np.ndarray
     counts: np.ndarray
-    inside_keys: np.ndarray
+    inside_counts: np.ndarray
     lo: np.ndarray
     hi: np.ndarray
+
+
+def _forward(model: Any, P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(tips, predicted std, extrapolating) of the pressures P, :data:`CHUNK` rows at a
+    time (row by row the same values: the models evaluate every row alone). The tips and
+    std are column-major: each column is the table's, contiguous."""
+    n, m = len(P), len(model.outputs)
+    tips, std = np.empty((n, m), order="F"), np.empty((n, m), order="F")
+    extrap = np.empty(n, dtype=bool)
+    for s in range(0, n, CHUNK):
+        p = P[s:s + CHUNK]
+        tips[s:s + CHUNK] = model.predict(p)
+        std[s:s + CHUNK] = model.predict_std(p)
+        extrap[s:s + CHUNK] = model.extrapolating(p)[0]
+    return tips, std, extrap
+
+
+def count_voxels(tips: np.ndarray, voxel: float, inside: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(keys, counts, inside counts) of the voxels the tips occupy: the sorted packed keys
+    (:func:`voxel_keys`), the tips in each, and those of them flagged in ``inside``. One
+    ``bincount`` over the tips' bounding box of voxels when it is small (the usual case:
+    a block's tips fill most of it), else a sort (``np.unique``)."""
+    idx = np.floor(tips[:, :3] / voxel).astype(np.int64)
+    lo, hi = idx.min(axis=0), idx.max(axis=0)
+    if lo.min() < -_OFF or hi.max() >= _OFF:
+        raise InputError(f"voxel {voxel:g}: too small for a workspace this large (more than "
+                         f"{_OFF} voxels from the origin)", argument="voxel")
+    shape = hi - lo + 1
+    cells = int(np.prod(shape))
+    if cells <= max(8 * len(idx), 1 << 20):
+        idx -= lo
+        lin = (idx[:, 0] * shape[1] + idx[:, 1]) * shape[2] + idx[:, 2]
+        counts = np.bincount(lin, minlength=cells)
+        occupied = np.flatnonzero(counts)
+        inside_counts = np.bincount(lin[inside], minlength=cells)[occupied]
+        cell = np.column_stack(np.unravel_index(occupied, tuple(shape))) + lo + _OFF
+        keys = (cell[:, 0] << (2 * _BITS)) | (cell[:, 1] << _BITS) | cell[:, 2]
+        return keys, counts[occupied], inside_counts
+    keys, inverse, counts = np.unique(voxel_keys(tips, voxel), return_inverse=True,
+                                      return_counts=True)
+    return keys, counts, np.bincount(inverse[inside], minlength=len(keys))
+
+
+def evaluate_block(model: Any, P: np.ndarray, voxel: float) -> Block:
+    """The block of the pressures P (k, n): the table's columns and the occupied voxels."""
+    tips, std, extrap = _forward(model, P)
+    cols: dict[str, np.ndarray] = {ch.column: np.ascontiguousarray(P[:, j])
+                                   for j, ch in enumerate(model.inputs)}
+    cols |= {ch.column: tips[:, j] for j, ch in enumerate(model.outputs)}
+    cols |= {f"predicted_std_{ch.column}": std[:, j] for j, ch in enumerate(model.outputs)}
+    cols["extrapolating"] = extrap
+    keys, counts, inside_counts = count_voxels(tips, voxel, ~extrap)
+    return Block(cols, keys, counts, inside_counts,
+                 tips[:, :3].min(axis=0), tips[:, :3].max(axis=0))
 
 
 def sample_block(model: Any, seed: int, start: int, count: int, voxel: float) -> Block:
     """Samples ``start`` .. ``start + count - 1`` through the model: a pure function (the
     unit of work of a Dask worker)."""
-    P = sobol_pressures(model.p_min, model.p_max, seed, start, count)
-    tips = model.predict(P)
-    std = model.predict_std(P)
-    extrap, _ = model.extrapolating(P)
-    cols: dict[str, np.ndarray] = {ch.column: P[:, j] for j, ch in enumerate(model.inputs)}
-    cols |= {ch.column: tips[:, j] for j, ch in enumerate(model.outputs)}
-    cols |= {f"predicted_std_{ch.column}": std[:, j] for j, ch in enumerate(model.outputs)}
-    cols["extrapolating"] = extrap
-    keys = voxel_keys(tips, voxel)
-    uniq, counts = np.unique(keys, return_counts=True)
-    return Block(cols, uniq, counts, np.unique(keys[~extrap]),
-                 tips[:, :3].min(axis=0), tips[:, :3].max(axis=0))
+    return evaluate_block(model, sobol_pressures(model.p_min, model.p_max, seed, start, count),
+                          voxel)
 
 
-@dataclass
+def merge_voxels(keys: list[np.ndarray], *counts: list[np.ndarray]
+                 ) -> tuple[np.ndarray, ...]:
+    """Sorted keys and summed counts of several (keys, counts, ...) voxel lists."""
+    k = np.concatenate(keys)
+    order = np.argsort(k, kind="stable")
+    k = k[order]
+    first = np.flatnonzero(np.r_[True, k[1:] != k[:-1]]) if len(k) else np.empty(0, np.intp)
+    return (k[first], *(np.add.reduceat(np.concatenate(c)[order], first) if len(k)
+                        else np.empty(0, np.int64) for c in counts))
+
+
 class Occupancy:
     """The occupied voxels merged over blocks: keys (sorted), sample counts, and the keys
-    of voxels with a sample inside the data region."""
+    of voxels with a sample inside the data region. Blocks are merged lazily, when the
+    pending ones outgrow the merged set (each merge one sort), so adding is cheap."""
 
-    voxel: float
-    keys: np.ndarray = field(default_factory=lambda: np.empty(0, np.int64))
-    counts: np.ndarray = field(default_factory=lambda: np.empty(0, np.int64))
-    inside: np.ndarray = field(default_factory=lambda: np.empty(0, np.int64))
-    lo: np.ndarray | None = None
-    hi: np.ndarray | None = None
+    def __init__(self, voxel: float) -> None:
+        self.voxel = voxel
+        self._keys = np.empty(0, np.int64)
+        self._counts = np.empty(0, np.int64)
+        self._inside = np.empty(0, np.int64)
+        self._pending: list[Block] = []
+        self._pending_rows = 0
+        self.lo: np.ndarray | None = None
+        self.hi: np.ndarray | None = None
 
     def add(self, b: Block) -> None:
-        keys = np.concatenate([self.keys, b.keys])
-        counts = np.concatenate([self.counts, b.counts])
-        order = np.argsort(keys, kind="stable")
-        keys, counts = keys[order], counts[order]
-        first = np.r_[True, keys[1:] != keys[:-1]]
-        self.keys = keys[first]
-        self.counts = np.add.reduceat(counts, np.flatnonzero(first)) if len(keys) else counts
-        self.inside = np.union1d(self.inside, b.inside_keys)
+        self._pending.append(Block({}, b.keys, b.counts, b.inside_counts, b.lo, b.hi))
+        self._pending_rows += len(b.keys)
         self.lo = b.lo if self.lo is None else np.minimum(self.lo, b.lo)
         self.hi = b.hi if self.hi is None else np.maximum(self.hi, b.hi)
+        if self._pending_rows > max(4 * len(self._keys), 1 << 21):
+            self._merge()
+
+    def _merge(self) -> None:
+        if self._pending:
+            parts = self._pending
+            self._keys, self._counts, self._inside = merge_voxels(
+                [self._keys, *(b.keys for b in parts)],
+                [self._counts, *(b.counts for b in parts)],
+                [self._inside, *(b.inside_counts for b in parts)])
+            self._pending, self._pending_rows = [], 0
+
+    @property
+    def keys(self) -> np.ndarray:
+        self._merge()
+        return self._keys
+
+    @property
+    def counts(self) -> np.ndarray:
+        self._merge()
+        return self._counts
+
+    @property
+    def inside(self) -> np.ndarray:
+        """The keys of the voxels holding a sample inside the data region."""
+        self._merge()
+        return self._keys[self._inside > 0]
 
     def projection(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The samples per (a, b) voxel column: (image (na, nb), edges a, edges b)."""
         idx = unpack_keys(self.keys)
         ia, ib = idx[:, a] - idx[:, a].min(), idx[:, b] - idx[:, b].min()
-        img = np.zeros((ia.max() + 1, ib.max() + 1))
-        np.add.at(img, (ia, ib), self.counts)
+        shape = (int(ia.max()) + 1, int(ib.max()) + 1)
+        img = np.bincount(ia * shape[1] + ib, weights=self.counts,
+                          minlength=shape[0] * shape[1]).reshape(shape)
         ea = (np.arange(img.shape[0] + 1) + idx[:, a].min()) * self.voxel
         eb = (np.arange(img.shape[1] + 1) + idx[:, b].min()) * self.voxel
         return img, ea, eb
@@ -147,8 +243,12 @@ def _blocks(n: int) -> list[tuple[int, int]]:
 
 
 def _serial(model: Any, seed: int, n: int, voxel: float) -> Iterator[Block]:
-    for start, count in _blocks(n):
-        yield sample_block(model, seed, start, count, voxel)
+    """The blocks of :func:`sample_block`, drawn from one engine in turn (fast-forwarding
+    a fresh one to each block's start costs as much as the block's samples)."""
+    eng = _sobol(len(model.inputs), seed, 0)
+    lo, hi = model.p_min, model.p_max
+    for _, count in _blocks(n):
+        yield evaluate_block(model, _draw(eng, lo, hi, count), voxel)
 
 
 def _distributed(client: Any, model: Any, seed: int, n: int, voxel: float) -> Iterator[Block]:

@@ -150,3 +150,33 @@ def test_workspace_on_a_local_dask_cluster_is_the_serial_table(tmp_path, monkeyp
     fa, fb = (read_parquet(tmp_path / f"{k}.parquet", "workspace")[0] for k in "ab")
     pd.testing.assert_frame_equal(fa, fb, check_exact=True)
     assert a.summary | {"table": None} == b.summary | {"table": None}
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 3000), st.floats(0.01, 50.0), st.integers(0, 2**32 - 1),
+       st.integers(1, 5))
+def test_voxel_counts_are_those_of_a_sort_whichever_way_and_however_merged(n, voxel, seed,
+                                                                          parts):
+    """count_voxels (a bincount over the tips' box, or a sort when the box is large for
+    the tips) and Occupancy's lazy merging of blocks give np.unique's voxels and counts."""
+    import scp.workspace as w
+
+    rng = np.random.default_rng(seed)
+    tips = rng.normal(0, 100, (n, 3)) * rng.uniform(0.01, 1, 3)
+    inside = rng.random(n) < 0.7
+    want, inverse, want_counts = np.unique(w.voxel_keys(tips, voxel), return_inverse=True,
+                                           return_counts=True)
+    keys, counts, inside_counts = w.count_voxels(tips, voxel, inside)
+    np.testing.assert_array_equal(keys, want)
+    np.testing.assert_array_equal(counts, want_counts)
+    np.testing.assert_array_equal(inside_counts, np.bincount(inverse[inside],
+                                                             minlength=len(want)))
+    occ = w.Occupancy(voxel)
+    for idx in np.array_split(np.arange(n), parts):
+        if len(idx):
+            k, c, i = w.count_voxels(tips[idx], voxel, inside[idx])
+            occ.add(w.Block({}, k, c, i, tips[idx].min(axis=0), tips[idx].max(axis=0)))
+    np.testing.assert_array_equal(occ.keys, want)
+    np.testing.assert_array_equal(occ.counts, want_counts)
+    np.testing.assert_array_equal(occ.inside, np.unique(w.voxel_keys(tips[inside], voxel)))
+    np.testing.assert_array_equal(occ.lo, tips.min(axis=0))
