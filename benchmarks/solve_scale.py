@@ -5,10 +5,12 @@ run, and the workspace of ``--samples`` samples serial and on local:N, in one ru
 Targets: the demo basis model's images of uniform random pressures (benchmarks/models/
 demo-quadratic.yaml), every fifth moved 60 mm (mostly unreachable: the slower case), as a
 Parquet file made here. Each run is `/usr/bin/time -v scp solve --model M --targets T -o
-S.parquet` in a fresh process; printed: wall (s), max RSS (MiB; for the Dask run, the
-largest single process: GNU time reports the maximum over the waited-for process tree),
-the ratios (memory of the large run over the small one; serial wall over Dask wall), and
-whether the Dask table equals the serial one row for row.
+S.parquet` in a fresh process; printed: wall (s), CPU (user + system s of the process
+tree, Dask's workers included), max RSS (MiB; for the Dask run, the largest single
+process: GNU time reports the maximum over the waited-for process tree) and the load
+average at its start and end (the machine is shared), the ratios (serial wall over Dask
+wall and Dask CPU over serial CPU, measured back to back; memory of the large run over the
+small one), and whether the Dask table equals the serial one row for row.
 
     .venv/bin/python benchmarks/solve_scale.py [--small 10000] [--large 100000] \\
         [--workers 2] [--far 5] [--samples 1000000] [--skip-dask]
@@ -51,15 +53,37 @@ def make_targets(path: Path, n: int, far: int, seed: int = 24) -> None:
                                    schema=schema))
 
 
-def timed(args: list[str]) -> tuple[float, float]:
-    """(wall s, max RSS MiB) of one command under /usr/bin/time -v."""
+def loadavg() -> str:
+    """The 1-minute load average now (the machine is shared: every timing shows it)."""
+    return Path("/proc/loadavg").read_text().split()[0]
+
+
+def timed(args: list[str]) -> tuple[float, float, float, str]:
+    """(wall s, max RSS MiB, CPU s (user + system, the process tree), load average at the
+    start -> at the end) of one command under /usr/bin/time -v."""
+    load = loadavg()
     r = subprocess.run(["/usr/bin/time", "-v", *args], capture_output=True, text=True)
     if r.returncode != 0:
         sys.exit(f"failed: {' '.join(args)}\n{r.stderr[-2000:]}")
     wall = re.search(r"Elapsed \(wall clock\) time.*: (?:(\d+):)?(\d+):([\d.]+)", r.stderr)
     h, m, s = (float(x) if x else 0.0 for x in wall.groups())
     rss = float(re.search(r"Maximum resident set size \(kbytes\): (\d+)", r.stderr).group(1))
-    return 3600 * h + 60 * m + s, rss / 1024
+    cpu = sum(float(re.search(rf"{k} time \(seconds\): ([\d.]+)", r.stderr).group(1))
+              for k in ("User", "System"))
+    return 3600 * h + 60 * m + s, rss / 1024, cpu, f"{load} -> {loadavg()}"
+
+
+def line(what: str, run: tuple[float, float, float, str], n: int | None = None) -> None:
+    wall, rss, cpu, load = run
+    per = f" ({1e6 * cpu / n:.0f} us CPU a target)" if n else ""
+    print(f"{what}: wall {wall:7.1f} s, CPU {cpu:7.1f} s{per}, max RSS {rss:6.1f} MiB "
+          f"[load {load}]", flush=True)
+
+
+def same_table(a: Path, b: Path, kind: str) -> bool:
+    from scp.artefacts import read_parquet
+
+    return read_parquet(a, kind)[0].equals(read_parquet(b, kind)[0])
 
 
 def main() -> None:
@@ -71,44 +95,36 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=1_000_000, help="workspace samples")
     ap.add_argument("--skip-dask", action="store_true")
     a = ap.parse_args()
+    solve = [str(SCP), "solve", "--model", str(MODEL), "--targets"]
+    dask = ["--scheduler", f"local:{a.workers}"]
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp)
-        rows = {}
         for n in (a.small, a.large):
-            src = d / f"t{n}.parquet"
-            make_targets(src, n, a.far)
-            rows[n] = timed([str(SCP), "solve", "--model", str(MODEL), "--targets", str(src),
-                             "-o", str(d / f"s{n}.parquet")])
-            print(f"serial {n:>10} targets: wall {rows[n][0]:8.1f} s "
-                  f"({1e6 * rows[n][0] / n:.0f} us a target), max RSS {rows[n][1]:7.1f} MiB",
-                  flush=True)
-        print(f"max RSS {a.large} / {a.small} targets: {rows[a.large][1] / rows[a.small][1]:.2f}x"
-              f" for {a.large / a.small:.0f}x the targets")
+            make_targets(d / f"t{n}.parquet", n, a.far)
+        # the pairs to compare run back to back: the load of the shared machine drifts
+        small = timed([*solve, str(d / f"t{a.small}.parquet"), "-o", str(d / "s.parquet")])
+        line(f"solve serial  {a.small:>9} targets", small, a.small)
+        if not a.skip_dask:
+            dist = timed([*solve, str(d / f"t{a.small}.parquet"), "-o", str(d / "dask.parquet"),
+                          *dask])
+            line(f"solve local:{a.workers} {a.small:>9} targets", dist, a.small)
+            print(f"  serial / local:{a.workers}: wall {small[0] / dist[0]:.2f}x, CPU "
+                  f"{dist[2] / small[2]:.2f}x the serial run's; tables identical row for row: "
+                  f"{same_table(d / 's.parquet', d / 'dask.parquet', 'solutions')}", flush=True)
         ws = [str(SCP), "workspace", "--model", str(MODEL), "--samples", str(a.samples),
-              "--seed", "1", "--no-plot", "-o"]
+              "--seed", "1", "-o"]
         w_serial = timed([*ws, str(d / "ws.parquet")])
-        print(f"workspace {a.samples} samples serial: wall {w_serial[0]:.1f} s, "
-              f"max RSS {w_serial[1]:.1f} MiB", flush=True)
-        if a.skip_dask:
-            return
-        w_dask = timed([*ws, str(d / "ws-dask.parquet"), "--scheduler", f"local:{a.workers}"])
-        from scp.artefacts import read_parquet
-
-        same = read_parquet(d / "ws.parquet", "workspace")[0].equals(
-            read_parquet(d / "ws-dask.parquet", "workspace")[0])
-        print(f"workspace local:{a.workers}: wall {w_dask[0]:.1f} s; serial / local:"
-              f"{a.workers} {w_serial[0] / w_dask[0]:.2f}x; tables identical: {same}",
-              flush=True)
-        src = d / f"t{a.small}.parquet"
-        out = d / "dask.parquet"
-        wall, rss = timed([str(SCP), "solve", "--model", str(MODEL), "--targets", str(src),
-                           "-o", str(out), "--scheduler", f"local:{a.workers}"])
-        print(f"local:{a.workers} {a.small:>9} targets: wall {wall:8.1f} s, "
-              f"max RSS {rss:7.1f} MiB (largest process)")
-        same = read_parquet(out, "solutions")[0].equals(
-            read_parquet(d / f"s{a.small}.parquet", "solutions")[0])
-        print(f"serial / local:{a.workers} wall: {rows[a.small][0] / wall:.2f}x; "
-              f"tables identical row for row: {same}")
+        line(f"workspace serial  {a.samples} samples", w_serial)
+        if not a.skip_dask:
+            w_dask = timed([*ws, str(d / "ws-dask.parquet"), *dask])
+            line(f"workspace local:{a.workers} {a.samples} samples", w_dask)
+            print(f"  serial / local:{a.workers}: wall {w_serial[0] / w_dask[0]:.2f}x; tables "
+                  f"identical: {same_table(d / 'ws.parquet', d / 'ws-dask.parquet', 'workspace')}",
+                  flush=True)
+        large = timed([*solve, str(d / f"t{a.large}.parquet"), "-o", str(d / "l.parquet")])
+        line(f"solve serial  {a.large:>9} targets", large, a.large)
+        print(f"  max RSS {a.large} / {a.small} targets: {large[1] / small[1]:.2f}x for "
+              f"{a.large / a.small:.0f}x the targets")
 
 
 if __name__ == "__main__":

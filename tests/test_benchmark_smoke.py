@@ -74,5 +74,8 @@ def test_scale_benchmark_prints_its_ratios():
     assert r.returncode == 0, r.stderr
     out = r.stdout
     assert re.search(r"max RSS 3000 / 300 targets: [\d.]+x for 10x the targets", out)
-    assert re.search(r"workspace local:2: .* [\d.]+x; tables identical: True", out)
-    assert re.search(r"serial / local:2 wall: [\d.]+x; tables identical row for row: True", out)
+    assert re.search(r"workspace local:2 +5000 samples: wall .*\n  serial / local:2: wall "
+                     r"[\d.]+x; tables identical: True", out)
+    assert re.search(r"solve local:2 +300 targets: wall .*\[load [\d.]+ -> [\d.]+\]\n"
+                     r"  serial / local:2: wall [\d.]+x, CPU [\d.]+x the serial run's; "
+                     r"tables identical row for row: True", out)

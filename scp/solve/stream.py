@@ -32,6 +32,17 @@ from scp.solve.result import SolveResult
 #: how to get the optional Dask engine (one line, the --scheduler error)
 DASK_HINT = "install the Dask extra: pip install 'scp[dask]'"
 
+#: a local cluster's housekeeping, slowed or off: the worker's statistical profiler (a
+#: stack sample every 10 ms), the event-loop tick (every 20 ms in every process), the
+#: system and memory monitors, work stealing (batches are handed out two per worker in
+#: order, there is nothing to steal). Measured on two busy workers: Dask's own CPU beside
+#: the tasks fell from 70 to 13 ms a second of wall (benchmarks/solve_scale.py, README.md)
+QUIET = {"distributed.worker.profile.enabled": False,
+         "distributed.admin.tick.interval": "1s",
+         "distributed.admin.system-monitor.interval": "5s",
+         "distributed.worker.memory.monitor-interval": "1s",
+         "distributed.scheduler.work-stealing": False}
+
 
 def solve_batch(solver: Any, model: Any, targets: np.ndarray, names: list[str],
                 mode: str) -> SolveResult:
@@ -71,7 +82,7 @@ def open_scheduler(spec: str) -> Iterator[Any]:
         environ = {k: v for k, v in
                    dask.config.get("distributed.nanny.pre-spawn-environ", {}).items()
                    if k != "MALLOC_TRIM_THRESHOLD_"}
-        with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}), \
+        with dask.config.set({"distributed.nanny.pre-spawn-environ": environ, **QUIET}), \
                 LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                              dashboard_address=None) as cluster, Client(cluster) as client:
             yield client
