@@ -14,6 +14,7 @@ small one), and whether the Dask table equals the serial one row for row.
 
     .venv/bin/python benchmarks/solve_scale.py [--small 10000] [--large 100000] \\
         [--workers 2] [--far 5] [--samples 1000000] [--skip-dask]
+    .venv/bin/python benchmarks/solve_scale.py --housekeeping   # Dask's own CPU, session share
 
 The closing figures of issue 24 used --small 1000000 --large 10000000 (see README.md,
 "At scale").
@@ -26,7 +27,9 @@ import re
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -86,6 +89,58 @@ def same_table(a: Path, b: Path, kind: str) -> bool:
     return read_parquet(a, kind)[0].equals(read_parquet(b, kind)[0])
 
 
+def _busy(seconds: float) -> float:
+    t = time.process_time()
+    while time.process_time() - t < seconds:
+        pass
+    return seconds
+
+
+def _spin(seconds: float, out: Any) -> None:
+    t = time.perf_counter()
+    while time.perf_counter() - t < seconds:
+        pass
+    out.put(time.process_time())
+
+
+def cores_obtained(k: int, seconds: float = 8.0) -> float:
+    """The cores ``k`` busy processes of this session obtain together: the kernel's
+    autogroup scheduling shares the CPU between sessions, so on a busy machine two get what
+    one gets (why --scheduler local:2 cannot beat serial there)."""
+    import multiprocessing as mp
+
+    out = mp.Queue()
+    procs = [mp.Process(target=_spin, args=(seconds, out)) for _ in range(k)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join()
+    return sum(out.get() for _ in procs) / seconds
+
+
+def housekeeping(workers: int, quiet: bool, tasks: int = 10) -> tuple[float, float]:
+    """(Dask's own CPU s, wall s) beside ``tasks`` one-second busy tasks and 10 s idle on
+    a LocalCluster of ``workers``: every process's CPU less the tasks', with Dask's default
+    settings or scp's (scp.solve.stream.QUIET)."""
+    import dask
+    import psutil
+    from dask.distributed import Client, LocalCluster
+
+    from scp.solve.stream import QUIET
+
+    with dask.config.set(QUIET if quiet else {}), \
+            LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                         dashboard_address=None) as cluster, Client(cluster) as client:
+        time.sleep(3)
+        procs = [psutil.Process(), *psutil.Process().children(recursive=True)]
+        before = sum(sum(p.cpu_times()[:2]) for p in procs)
+        w0 = time.perf_counter()
+        client.gather([client.submit(_busy, 1.0, pure=False) for _ in range(tasks)])
+        time.sleep(10)
+        wall = time.perf_counter() - w0
+        return sum(sum(p.cpu_times()[:2]) for p in procs) - before - tasks, wall
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--small", type=int, default=10_000)
@@ -94,7 +149,22 @@ def main() -> None:
     ap.add_argument("--far", type=int, default=5, help="every FAR-th target moved 60 mm")
     ap.add_argument("--samples", type=int, default=1_000_000, help="workspace samples")
     ap.add_argument("--skip-dask", action="store_true")
+    ap.add_argument("--housekeeping", action="store_true",
+                    help="only Dask's own CPU beside busy workers (default settings and scp's) "
+                         "and the cores 1 and 2 busy processes of this session obtain")
     a = ap.parse_args()
+    if a.housekeeping:
+        for quiet in (False, True, False, True):
+            load = loadavg()
+            cpu, wall = housekeeping(a.workers, quiet)
+            print(f"Dask's own CPU, {'scp' if quiet else 'default'} settings: {cpu:.2f} s in "
+                  f"{wall:.1f} s wall ({1000 * cpu / wall:.0f} ms a second) [load {load}]",
+                  flush=True)
+        for k in (1, 2, 1, 2):
+            load = loadavg()
+            print(f"{k} busy process(es) of this session: {cores_obtained(k):.2f} cores "
+                  f"obtained [load {load}]", flush=True)
+        return
     solve = [str(SCP), "solve", "--model", str(MODEL), "--targets"]
     dask = ["--scheduler", f"local:{a.workers}"]
     with tempfile.TemporaryDirectory() as tmp:

@@ -35,8 +35,8 @@ DASK_HINT = "install the Dask extra: pip install 'scp[dask]'"
 #: a local cluster's housekeeping, slowed or off: the worker's statistical profiler (a
 #: stack sample every 10 ms), the event-loop tick (every 20 ms in every process), the
 #: system and memory monitors, work stealing (batches are handed out two per worker in
-#: order, there is nothing to steal). Measured on two busy workers: Dask's own CPU beside
-#: the tasks fell from 70 to 13 ms a second of wall (benchmarks/solve_scale.py, README.md)
+#: order, there is nothing to steal). Beside two busy workers Dask's own CPU fell from 70
+#: to 13 ms a second of wall (benchmarks/solve_scale.py --housekeeping; README.md)
 QUIET = {"distributed.worker.profile.enabled": False,
          "distributed.admin.tick.interval": "1s",
          "distributed.admin.system-monitor.interval": "5s",
