@@ -117,14 +117,22 @@ class Basis:
         e, _ = self.effective(P)
         return self._monomials(e)
 
-    def _monomials(self, e: np.ndarray) -> np.ndarray:
-        """Every feature from e (N, n): each product of degree d is one of degree d - 1 times
-        one e_j (elementwise, so a row's values do not depend on the batch around it)."""
+    def _monomials(self, e: np.ndarray, below: int | None = None) -> np.ndarray:
+        """Every feature from e (N, n) (with ``below``, only those of degree under it): each
+        product of degree d is one of degree d - 1 times one e_j (elementwise, so a row's
+        values do not depend on the batch around it). Computed feature-major, a run of
+        features that share the lower term and take consecutive e_j in one multiply (a
+        gather along the features of a row-major array costs several times more)."""
         plan = self._plan  # type: ignore[attr-defined]
-        cols = [e]
-        for lower, factor in plan["steps"]:
-            cols.append(cols[-1][:, lower] * e[:, factor])
-        return np.concatenate(cols, axis=1) if len(cols) > 1 else e.copy()
+        width = plan["width"][min(below or self.degree + 1, self.degree + 1) - 1]
+        n = e.shape[1]
+        out = np.empty((width, e.shape[0]))
+        out[:n] = e.T
+        for a, z, low, j0, j1 in plan["runs"]:
+            if z > width:
+                break
+            np.multiply(out[low], out[j0:j1], out=out[a:z])
+        return np.ascontiguousarray(out.T)
 
     def derivative_terms(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The sparse structure of d phi / d e: entries (f, j, l, k) meaning
@@ -142,7 +150,7 @@ class Basis:
         """d phi / d p: (N, n_features, n) for P (N, n) or (n,)."""
         e, de = self.effective(P)
         N, n = e.shape
-        low = self.lower_features(self._monomials(e))
+        low = self.lower_features(self._monomials(e, below=self.degree))
         df, dj, dl, dk = self.derivative_terms()
         J = np.zeros((N, self.n_features, n))
         J[:, df, dj] = low[:, dl] * (dk * de[:, dj])  # each (f, j) occurs once
@@ -224,5 +232,23 @@ def _plan(terms: tuple[tuple[int, ...], ...], n: int) -> dict[str, Any]:
             dl.append(0 if not rest else 1 + index[tuple(rest)])
             dk.append(float(t.count(j)))
     n_lower = sum(1 for t in terms if len(t) < degree)
-    return {"steps": steps, "df": np.array(df, dtype=np.intp), "dj": np.array(dj, dtype=np.intp),
+    # the steps as runs (first, end, lower term, first e_j, end e_j): features first..end
+    # are the lower term times e_j0 .. e_(j1 - 1)
+    runs, at, prev = [], n, 0
+    for lower, factor in steps:
+        i = 0
+        while i < lower.size:
+            k = i
+            while (k + 1 < lower.size and lower[k + 1] == lower[i]
+                   and factor[k + 1] == factor[k] + 1):
+                k += 1
+            runs.append((at + i, at + k + 1, prev + int(lower[i]), int(factor[i]),
+                         int(factor[k]) + 1))
+            i = k + 1
+        prev, at = at, at + lower.size
+    # width[d - 1]: how many features have degree under d (d = 1 .. degree + 1)
+    width = [sum(1 for t in terms if len(t) < d) for d in range(1, degree + 2)]
+    width[0] = n  # e itself is always computed
+    return {"steps": steps, "runs": runs, "width": width,
+            "df": np.array(df, dtype=np.intp), "dj": np.array(dj, dtype=np.intp),
             "dl": np.array(dl, dtype=np.intp), "dk": np.array(dk), "n_lower": n_lower}

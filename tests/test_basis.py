@@ -54,6 +54,29 @@ def test_identity_basis_is_the_pressures_and_names_say_the_products():
     e = np.array([0.5, 0.0, 1.0])  # below the threshold an input contributes nothing
     assert np.allclose(F[0], [*e, e[0] ** 2, 0, e[0] * e[2], 0, 0, e[2] ** 2])
 
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(1, 7), degree=st.sampled_from([1, 2, 3]), rows=st.integers(1, 9),
+       seed=st.integers(0, 2**31 - 1))
+def test_property_features_are_the_products_of_their_terms_in_any_batch(n, degree, rows,
+                                                                         seed):
+    """Each feature is the product of the effective pressures of its term (computed feature-
+    major, in runs of one lower term times consecutive e_j); ``below`` gives the features of
+    lower degree alone; a row's features are bit-identical alone or in its batch."""
+    rng = np.random.default_rng(seed)
+    b = Basis(tuple(f"p{j}" for j in range(n)), degree, (50.0,) * n, (450.0,) * n)
+    P = rng.uniform(0, 500, (rows, n))
+    e, _ = b.effective(P)
+    ref = np.stack([np.prod(e[:, list(t)], axis=1) for t in b.terms], axis=1)
+    F = b.features(P)
+    assert F.shape == (rows, b.n_features) and F.flags.c_contiguous
+    np.testing.assert_allclose(F, ref, rtol=1e-14, atol=0)
+    low = b._monomials(e, below=degree)
+    L = sum(1 for t in b.terms if len(t) < degree)
+    assert np.array_equal(low[:, :L], F[:, :L])
+    i = int(rng.integers(rows))
+    assert np.array_equal(b.features(P[i]), F[i:i + 1])
+
+
 
 @settings(max_examples=60, deadline=None)
 @given(degree=st.sampled_from([1, 2, 3]), theta=st.floats(0, 200),

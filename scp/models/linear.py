@@ -128,7 +128,7 @@ class Model(ModelBase):
             J = np.broadcast_to(self.gain, (P.shape[0], m, n)).copy()
         else:
             e, de = self.basis.effective(P)
-            low = self.basis.lower_features(self.basis._monomials(e))
+            low = self.basis.lower_features(self.basis._monomials(e, below=self.basis.degree))
             df, dj, dl, dk = self.basis.derivative_terms()
             D = np.zeros((low.shape[1], m, n))
             np.add.at(D, (dl, slice(None), dj), (self.gain[:, df] * dk).T)
