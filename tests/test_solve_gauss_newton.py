@@ -174,6 +174,55 @@ def test_the_same_answer_alone_or_in_any_batch():
         assert np.array_equal(again.pressures[50:50 + len(T)], batch.pressures)
 
 
+def test_a_padded_batch_gets_the_pressures_of_an_unpadded_one(monkeypatch):
+    """Batches of HEAP_PAD_MIN targets or more are solved with the C heap padded
+    (gauss_newton._heap_padding): where memory comes from changes, not one bit of the
+    answers (the same targets solved below the threshold, and one alone)."""
+    import scp.solve.gauss_newton as gn
+
+    model = basis_model(3, 23)
+    rng = np.random.default_rng(23)
+    T = np.vstack([reachable(model, rng, 70),
+                   reachable(model, rng, 30) + rng.normal(0, 150, (30, 3))])
+    assert len(T) >= gn.HEAP_PAD_MIN
+    solver = GaussNewtonLSQ(model, LO, HI)
+    padded = solver.solve(T)
+    monkeypatch.setattr(gn, "HEAP_PAD_MIN", 10 ** 9)
+    plain = solver.solve(T)
+    assert np.array_equal(padded.pressures, plain.pressures)
+    assert np.array_equal(padded.residual, plain.residual)
+    assert np.array_equal(solver.solve(T[77]).pressures[0], padded.pressures[77])
+
+
+# ------------------------------------------------------------------ the project's models
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["demo-quadratic", "lhs-cubic"])
+def test_benchmark_models_exact_and_least_norm_against_basislsq(name):
+    """The two models of benchmarks/solve_basis.py on 40 reachable and 10 unreachable
+    targets drawn as the benchmark draws them: every reachable target at a residual under
+    1e-6 mm, no unreachable one farther than BasisLSQ's + 0.01 mm, and the norm within
+    1.001x BasisLSQ's on at least 90 % of the targets where both reach the same residual
+    (the benchmark measures 94-96 %; the misses are other local minima of the least-norm
+    stage, docs/ARCHITECTURE.md)."""
+    from pathlib import Path
+
+    model = load_model(Path(__file__).resolve().parents[1] / "benchmarks" / "models"
+                       / f"{name}.yaml")
+    lo, hi = model.p_min, model.p_max
+    rng = np.random.default_rng(5)
+    T = model.predict(rng.uniform(lo, hi, (50, 6)))
+    T[40:] += rng.normal(0.0, 60.0, (10, 3))
+    ours = GaussNewtonLSQ(model, lo, hi).solve(T)
+    ref = BasisLSQ(model, lo, hi).solve(T)
+    assert np.all(ours.residual[:40] <= 1e-6), ours.residual[:40].max()
+    assert np.all(ours.residual[40:] <= ref.residual[40:] + 0.01)
+    tol = np.where(np.arange(50) < 40, 1e-6, 0.01)
+    same = np.abs(ours.residual - ref.residual) <= tol
+    ratio = np.linalg.norm(ours.pressures, axis=1) / np.linalg.norm(ref.pressures, axis=1)
+    assert same.sum() >= 45
+    assert np.mean(ratio[same] <= 1.001) >= 0.9, np.sort(ratio[same])[-6:]
+
+
 # ------------------------------------------------------------------ bounds, modes, edges
 SOLVER = GaussNewtonLSQ(basis_model(2, 18), LO, HI)
 

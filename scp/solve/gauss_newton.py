@@ -31,7 +31,9 @@ Where it is local
     bound held while the gradient pushes outward), and stage 2 the least-norm point of
     {p in box : h(p) = h(p_1)} by Newton steps on the linearised constraint, each the
     exact least-norm solution of J q = J p + (y - h(p)) over the box (a small active set
-    with multiplier tests), safeguarded by an exact-penalty merit and a trust region.
+    with multiplier tests), safeguarded by an exact-penalty merit and a trust region,
+    then a nearly undamped Gauss-Newton polish of the points it did not leave within the
+    residual tolerance (Newton steps on the constraint mostly do).
     Every start runs stage 1 to a loose stopping test first; only the rows near their
     target's best residual go on to the tight one. Inside both stages the arrays are
     component-major (components first, rows last and contiguous) and hold only the rows
@@ -50,6 +52,12 @@ least-norm one (``mode="least-norm"``), or (``mode="sparse"``) the one with the 
 energised inputs, found by stage 1 on every support of m inputs, then m + 1, ... (the
 others at p_min) while none reaches the minimal residual; ties by norm.
 
+Memory: the iterations allocate and free arrays of megabytes thousands of times a batch;
+while a batch of ``HEAP_PAD_MIN`` targets or more is solved the C heap keeps ``HEAP_PAD``
+bytes spare (:func:`_heap_padding`), so that memory is not handed back to the kernel and
+faulted in afresh each time (which cost about a quarter of the CPU on this project's
+machine); the answers do not change.
+
 Deterministic: each row's iterations depend only on its own target and start (stopping
 tests are per row, never batch-wide), the starts are fixed, and every operation is row by
 row (elementwise NumPy, the small sums over components added in a fixed order by
@@ -62,7 +70,10 @@ predict and jacobian are row by row too (scp's are). Pressures never leave the b
 
 from __future__ import annotations
 
+import contextlib
 import itertools
+import os
+import sys
 
 import numpy as np
 
@@ -82,6 +93,39 @@ SCREEN_MARGIN = 1e-6                 # ... and how near its best a row goes on t
 LN_STEP = 1e-8                       # stage 2 settled: a step under this share of the box
 REJECT_STEP = 1e-9                   # a rejected step under this share of the box: converged
 NN_CHUNK = 64                        # targets per nearest-neighbour block (in cache)
+HEAP_PAD = 32 << 20                  # bytes the C heap keeps spare while a batch is solved
+HEAP_PAD_MIN = 64                    # ... for batches of at least this many targets
+
+
+@contextlib.contextmanager
+def _heap_padding(pad: int = HEAP_PAD):
+    """Keep ``pad`` bytes spare at the top of the C heap while inside (glibc's
+    ``mallopt(M_TOP_PAD)``), then the default again (``MALLOC_TOP_PAD_`` or 128 KiB).
+
+    The iterations allocate arrays of megabytes and free them again, thousands of times
+    a batch; by default glibc gives such memory back to the kernel each time and faults it
+    in afresh (zeroed page by page) on the next allocation. With the pad it stays mapped:
+    benchmarks/solve_basis.py measured a quarter less CPU per target on this project's
+    2-core machine, the results bit-identical (only where memory comes from changes).
+    Elsewhere than glibc on Linux, nothing is done."""
+    libc = None
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        try:
+            libc = ctypes.CDLL("libc.so.6")
+            libc.mallopt  # noqa: B018 - glibc only
+        except (OSError, AttributeError):
+            libc = None
+    m_top_pad = -2
+    if libc is None or not libc.mallopt(m_top_pad, int(pad)):
+        yield
+        return
+    try:
+        yield
+    finally:
+        env = os.environ.get("MALLOC_TOP_PAD_", "")
+        libc.mallopt(m_top_pad, int(env) if env.isdigit() else 128 * 1024)
 
 
 def halton(count: int, dim: int, skip: int = 1) -> np.ndarray:
@@ -337,7 +381,8 @@ class GaussNewtonLSQ:
         P = np.empty((N, self.n))
         iters = np.zeros(N, dtype=np.int64)
         notes: dict = {}
-        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):  # far targets
+        pad = _heap_padding() if N >= HEAP_PAD_MIN else contextlib.nullcontext()
+        with pad, np.errstate(over="ignore", invalid="ignore", divide="ignore"):  # far targets
             for a in range(0, N, CHUNK):
                 P[a:a + CHUNK], iters[a:a + CHUNK] = self._solve_block(t[a:a + CHUNK], mode,
                                                                        notes)
@@ -460,10 +505,15 @@ class GaussNewtonLSQ:
         y = tw[row_t].copy()
         unreached = f_best[row_t] > self.reach_tol ** 2
         y[unreached] = self._h(P1[unreached]) * self.sqrt_w
-        P2, it2 = self._least_norm(tw[row_t], y, P1, fixed, allowed[row_t])
+        P2, it2, f2 = self._least_norm(tw[row_t], y, P1, fixed, allowed[row_t])
         # polish (Gauss-Newton steps, nearly undamped: the minimal move that brings the
-        # residual to rounding level)
-        P2, f2, it3 = self._lm(tw[row_t], P2, fixed, max_iter=6, lam0=1e-9)
+        # residual to rounding level) the rows stage 2 did not leave within ``allowed``
+        # (Newton steps on the constraint mostly do: there a polish only re-evaluates)
+        pol = np.flatnonzero(~(f2 <= allowed[row_t]))
+        it3 = np.zeros(row_t.size, dtype=np.int64)
+        if pol.size:
+            P2[pol], f2[pol], it3[pol] = self._lm(tw[row_t[pol]], P2[pol], fixed[pol],
+                                                  max_iter=6, lam0=1e-9)
         np.add.at(iters, row_t, it2 + it3)
         cand_t = np.concatenate([row_t, row_t])
         cand_p = np.concatenate([P2, P1])
@@ -602,12 +652,15 @@ class GaussNewtonLSQ:
         return np.clip(q, lo, hi)
 
     def _least_norm(self, tw: np.ndarray, y: np.ndarray, P: np.ndarray, fixed: np.ndarray,
-                    allowed: np.ndarray, max_iter: int = 20) -> tuple[np.ndarray, np.ndarray]:
+                    allowed: np.ndarray, max_iter: int = 20
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The least-norm point of {p in box : h(p) = y} near each row's P (a minimiser):
         Newton steps on the linearised constraint, each the exact least-norm solution of
         J q = J p + (y - h(p)) over the box, at most half the box wide; the smallest
         iterate that is a minimiser of the original target (within ``allowed``) is
-        returned, so stage 2 never makes the residual worse than stage 1 allows.
+        returned, so stage 2 never makes the residual worse than stage 1 allows. Returns
+        the points, the model evaluations, and each point's squared residual (inf where
+        it is not known: the start returned, or an input put on p_min after).
 
         Dead zones (an input that moves nothing up to some pressure, :meth:`_dead_zones`)
         make the problem combinatorial: an energised input is bounded below by the top of
@@ -627,6 +680,7 @@ class GaussNewtonLSQ:
         tt = np.ascontiguousarray(tw.T)
         fx = np.ascontiguousarray(np.broadcast_to(fixed, P.shape).T)
         best_n = _sum0(p * p)
+        best_f = np.full(R, np.inf)
         c = yt - self._hw(p)  # constraint residual (weighted)
         lim = loose.copy()
         for _ in range(max_iter):
@@ -654,12 +708,15 @@ class GaussNewtonLSQ:
             good = (ft <= lim) & (nq < best_n)
             if good.any():
                 best[ids[good]], best_n[good] = q[:, good].T, nq[good]
+                best_f[ids[good]] = ft[good]
             keep = size * scale > LN_STEP
             if not keep.all():
                 ids, p, c, yt, tt, fx, best_n, lim = (ids[keep], p[:, keep], c[:, keep],
                                                       yt[:, keep], tt[:, keep], fx[:, keep],
                                                       best_n[keep], lim[keep])
-        return self._off(best, fixed), evals
+        out = self._off(best, fixed)
+        best_f[(out != best).any(axis=1)] = np.inf
+        return out, evals, best_f
 
     def _off(self, P: np.ndarray, fixed: np.ndarray) -> np.ndarray:
         """Inputs inside their dead zone or on its live floor put on p_min: the same image
@@ -705,7 +762,7 @@ class GaussNewtonLSQ:
                 r_ok = np.flatnonzero(ok)
                 # the least-norm point on the support for supports of more than m inputs
                 if size > self.m:
-                    Pl, il = self._least_norm(tw[rows_t[r_ok]], tw[rows_t[r_ok]], Ps[r_ok],
+                    Pl, il, _ = self._least_norm(tw[rows_t[r_ok]], tw[rows_t[r_ok]], Ps[r_ok],
                                               fixed[r_ok], allowed[rows_t[r_ok]])
                     np.add.at(iters, rows_t[r_ok], il)
                     Ps[r_ok] = Pl
