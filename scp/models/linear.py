@@ -131,7 +131,7 @@ class Model(ModelBase):
             low = self.basis.lower_features(self.basis._monomials(e, below=self.basis.degree))
             df, dj, dl, dk = self.basis.derivative_terms()
             D = np.zeros((low.shape[1], m, n))
-            np.add.at(D, (dl, slice(None), dj), (self.gain[:, df] * dk).T)
+            D[dl, :, dj] = (self.gain[:, df] * dk).T  # each (lower term, input) occurs once
             J = np.einsum("Nl,lk->Nk", low, D.reshape(low.shape[1], m * n)).reshape(-1, m, n)
             J *= de[:, None, :]
         return J[0] if p.ndim == 1 else J

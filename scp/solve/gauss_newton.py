@@ -83,7 +83,7 @@ _PRIMES = (2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37, 41, 43, 47, 53, 59, 61, 6
            83, 89, 97, 101, 103, 107, 109, 113, 127, 131)
 TABLE_SIZE = 4096
 LOWER_SHARE, UPPER_SHARE = 0.2, 0.1  # of every table coordinate, exactly on the bound
-CHUNK = 2048                         # targets per block
+CHUNK = 8192                         # targets per block
 N_PARTS = 2                          # table parts, a nearest start from each
 N_EXTRA = 8                          # finer parts, for targets not reached from the others
 STAGE2_STARTS = 3                    # stage-1 minimisers (least norm first) stage 2 starts from
@@ -93,7 +93,7 @@ SCREEN_MARGIN = 1e-6                 # ... and how near its best a row goes on t
 LN_STEP = 1e-8                       # stage 2 settled: a step under this share of the box
 REJECT_STEP = 1e-9                   # a rejected step under this share of the box: converged
 NN_CHUNK = 64                        # targets per nearest-neighbour block (in cache)
-HEAP_PAD = 32 << 20                  # bytes the C heap keeps spare while a batch is solved
+HEAP_PAD = 64 << 20                  # bytes the C heap keeps spare while a batch is solved
 HEAP_PAD_MIN = 64                    # ... for batches of at least this many targets
 
 
@@ -538,14 +538,20 @@ class GaussNewtonLSQ:
                         allowed)
 
     def _hw(self, p: np.ndarray) -> np.ndarray:
-        """Weighted images W^(1/2) h(p), component-major: (m, R) for p (n, R)."""
-        y = self._h(np.ascontiguousarray(p.T)) * self.sqrt_w
-        return np.ascontiguousarray(y.T)
+        """Weighted images W^(1/2) h(p), component-major: (m, R) for p (n, R), weighted
+        and transposed in one pass."""
+        y = self._h(np.ascontiguousarray(p.T))
+        out = np.empty((self.m, y.shape[0]))
+        np.multiply(y.T, self.sqrt_w[:, None], out=out)
+        return out
 
     def _jw(self, p: np.ndarray) -> np.ndarray:
-        """Weighted Jacobians W^(1/2) J(p), component-major: (m, n, R) for p (n, R)."""
-        J = self._jac(np.ascontiguousarray(p.T)) * self.sqrt_w[:, None]
-        return np.ascontiguousarray(J.transpose(1, 2, 0))
+        """Weighted Jacobians W^(1/2) J(p), component-major: (m, n, R) for p (n, R),
+        weighted and transposed in one pass."""
+        J = self._jac(np.ascontiguousarray(p.T))
+        out = np.empty((self.m, self.n, J.shape[0]))
+        np.multiply(J.transpose(1, 2, 0), self.sqrt_w[:, None, None], out=out)
+        return out
 
     # ---------------------------------------------------------------- stage 1
     def _lm(self, tw: np.ndarray, P: np.ndarray, fixed: np.ndarray, max_iter: int = 60,
