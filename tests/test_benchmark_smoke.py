@@ -47,6 +47,23 @@ def test_basis_solver_benchmark_prints_its_ratios():
 
 
 @pytest.mark.slow
+def test_norm_misses_benchmark_traces_a_miss():
+    """benchmarks/norm_misses.py on 80 demo targets (seed 1: 8 misses, the first two traced
+    through 100 table entries each): its counts, and stage 2 from BasisLSQ's answer ending
+    at (or under) BasisLSQ's norm."""
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "norm_misses.py"),
+                        "--targets", "80", "--basins", "2", "--near", "100", "--models",
+                        "demo"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    out = r.stdout
+    assert re.search(r"norm within 1.001x BasisLSQ's on [\d.]+ % of the \d+ .* misses \d+", out)
+    assert re.search(r"another set of energised inputs than BasisLSQ's: \d+", out)
+    top = float(re.search(r"norm / BasisLSQ's [\d.]+ \.\. ([\d.]+)", out).group(1))
+    assert top <= 1.0001
+    assert len(re.findall(r"target \d+: ours [\d.]+x; \d+ of the 100 nearest", out)) == 2
+
+
+@pytest.mark.slow
 def test_model_files_benchmark_runs_without_arguments_on_its_defaults(tmp_path, capsys):
     """``make bench`` runs benchmarks/model_files.py with no arguments: its old tree (git
     archive of main) and its dataset (a simulator sweep) are made, and a case compares the
