@@ -117,22 +117,44 @@ class Basis:
         e, _ = self.effective(P)
         return self._monomials(e)
 
+    def features_t(self, P: Any) -> np.ndarray:
+        """phi(P) feature-major: (n_features, N) for P (N, n) or (n,) (see
+        :meth:`_monomials_t`)."""
+        e, _ = self.effective(P)
+        return self._monomials_t(e)
+
     def _monomials(self, e: np.ndarray, below: int | None = None) -> np.ndarray:
-        """Every feature from e (N, n) (with ``below``, only those of degree under it): each
-        product of degree d is one of degree d - 1 times one e_j (elementwise, so a row's
-        values do not depend on the batch around it). Computed feature-major, a run of
-        features that share the lower term and take consecutive e_j in one multiply (a
-        gather along the features of a row-major array costs several times more)."""
+        """Every feature from e (N, n) (with ``below``, only those of degree under it),
+        row-major (N, width): :meth:`_monomials_t` transposed."""
+        return np.ascontiguousarray(self._monomials_t(e, below).T)
+
+    def _monomials_t(self, e: np.ndarray, below: int | None = None,
+                     ones: bool = False) -> np.ndarray:
+        """Every feature from e (N, n) (with ``below``, only those of degree under it; with
+        ``ones``, a row of ones first), feature-major: (width, N). Each product of degree
+        d is one of degree d - 1 times one e_j (elementwise, so a row's values do not
+        depend on the batch around it), a run of features that share the lower term and
+        take consecutive e_j in one multiply (a gather along the features of a row-major
+        array costs several times more).
+
+        The result is a view of a buffer one column wider than N: a feature's stride is
+        never one element, even for N = 1, so a contraction over the features (NumPy's
+        einsum) never takes its contiguous SIMD path, whose order of additions would differ
+        between one row and a batch."""
         plan = self._plan  # type: ignore[attr-defined]
         width = plan["width"][min(below or self.degree + 1, self.degree + 1) - 1]
-        n = e.shape[1]
-        out = np.empty((width, e.shape[0]))
-        out[:n] = e.T
+        N, n = e.shape
+        lead = 1 if ones else 0
+        out = np.empty((lead + width, N + 1))[:, :N]
+        if ones:
+            out[0] = 1.0
+        phi = out[lead:]
+        phi[:n] = e.T
         for a, z, low, j0, j1 in plan["runs"]:
             if z > width:
                 break
-            np.multiply(out[low], out[j0:j1], out=out[a:z])
-        return np.ascontiguousarray(out.T)
+            np.multiply(phi[low], phi[j0:j1], out=phi[a:z])
+        return out
 
     def derivative_terms(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The sparse structure of d phi / d e: entries (f, j, l, k) meaning

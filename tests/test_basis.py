@@ -78,6 +78,30 @@ def test_property_features_are_the_products_of_their_terms_in_any_batch(n, degre
 
 
 
+@settings(max_examples=40, deadline=None)
+@given(degree=st.sampled_from([1, 2, 3]), n=st.integers(1, 6), rows=st.integers(2, 40),
+       seed=st.integers(0, 2**31 - 1))
+def test_property_model_predict_and_jacobian_are_row_by_row(degree, n, rows, seed):
+    """A basis model's predict and jacobian give a row bit-identical values alone, in its
+    batch and in any slice of it (the contraction over features runs in a fixed order:
+    Basis._monomials_t), and agree with the features and their derivatives to rounding."""
+    rng = np.random.default_rng(seed)
+    model = _true_model(degree, 60.0, seed % 1000, n)
+    P = rng.uniform(0, 500, (rows, n))
+    X, J = model.predict(P), model.jacobian(P)
+    assert X.flags.c_contiguous and J.flags.c_contiguous
+    a = int(rng.integers(rows))
+    z = int(rng.integers(a + 1, rows + 1))
+    assert np.array_equal(model.predict(P[a]), X[a])
+    assert np.array_equal(model.jacobian(P[a]), J[a])
+    assert np.array_equal(model.predict(P[a:z]), X[a:z])
+    assert np.array_equal(model.jacobian(P[a:z]), J[a:z])
+    np.testing.assert_allclose(X, model.basis.features(P) @ model.gain.T + model.offset,
+                               rtol=1e-12, atol=1e-9)
+    ref = np.einsum("mf,Nfn->Nmn", model.gain, model.basis.jacobian(P))
+    np.testing.assert_allclose(J, ref, rtol=1e-12, atol=1e-9)
+
+
 @settings(max_examples=60, deadline=None)
 @given(degree=st.sampled_from([1, 2, 3]), theta=st.floats(0, 200),
        seed=st.integers(0, 2**31 - 1))

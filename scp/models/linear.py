@@ -111,8 +111,9 @@ class Model(ModelBase):
         p = np.asarray(pressures, dtype=float)
         if self.basis.is_identity:
             out = np.einsum("Nn,mn->Nm", np.atleast_2d(p), self.gain) + self.offset
-        else:
-            out = np.einsum("Nf,mf->Nm", self.basis.features(p), self.gain) + self.offset
+        else:  # features-major, the sum over features in order (Basis._monomials_t)
+            out = np.einsum("fN,mf->mN", self.basis.features_t(p), self.gain)
+            out = np.ascontiguousarray(out.T) + self.offset
         return out[0] if p.ndim == 1 else out
 
     def jacobian(self, pressures: np.ndarray) -> np.ndarray:
@@ -128,11 +129,13 @@ class Model(ModelBase):
             J = np.broadcast_to(self.gain, (P.shape[0], m, n)).copy()
         else:
             e, de = self.basis.effective(P)
-            low = self.basis.lower_features(self.basis._monomials(e, below=self.basis.degree))
             df, dj, dl, dk = self.basis.derivative_terms()
-            D = np.zeros((low.shape[1], m, n))
+            L = 1 + self.basis._plan["n_lower"]  # [1, features of lower degree]
+            low = self.basis._monomials_t(e, below=self.basis.degree, ones=True)[:L]
+            D = np.zeros((L, m, n))
             D[dl, :, dj] = (self.gain[:, df] * dk).T  # each (lower term, input) occurs once
-            J = np.einsum("Nl,lk->Nk", low, D.reshape(low.shape[1], m * n)).reshape(-1, m, n)
+            J = np.einsum("lN,lk->kN", low, D.reshape(L, m * n))  # in order, as predict
+            J = np.ascontiguousarray(J.T).reshape(-1, m, n)
             J *= de[:, None, :]
         return J[0] if p.ndim == 1 else J
 
