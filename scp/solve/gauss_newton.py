@@ -55,8 +55,7 @@ others at p_min) while none reaches the minimal residual; ties by norm.
 Memory: the iterations allocate and free arrays of megabytes thousands of times a batch;
 while a batch of ``HEAP_PAD_MIN`` targets or more is solved the C heap keeps ``HEAP_PAD``
 bytes spare (:func:`_heap_padding`), so that memory is not handed back to the kernel and
-faulted in afresh each time (which cost about a quarter of the CPU on this project's
-machine); the answers do not change.
+faulted in afresh each time; the answers do not change.
 
 Deterministic: each row's iterations depend only on its own target and start (stopping
 tests are per row, never batch-wide), the starts are fixed, and every operation is row by
@@ -104,10 +103,11 @@ def _heap_padding(pad: int = HEAP_PAD):
 
     The iterations allocate arrays of megabytes and free them again, thousands of times
     a batch; by default glibc gives such memory back to the kernel each time and faults it
-    in afresh (zeroed page by page) on the next allocation. With the pad it stays mapped:
-    benchmarks/solve_basis.py measured a quarter less CPU per target on this project's
-    2-core machine, the results bit-identical (only where memory comes from changes).
-    Elsewhere than glibc on Linux, nothing is done."""
+    in afresh (zeroed page by page) on the next allocation. With the pad it stays mapped.
+    Measured on this project's 2-core machine (16,384 targets, fresh processes): with
+    blocks of 8,192 targets, minor page faults 85k -> 35-46k and 3-10 % less CPU a target;
+    with blocks of 2,048, about a quarter less CPU. The results are bit-identical (only
+    where memory comes from changes). Elsewhere than glibc on Linux, nothing is done."""
     libc = None
     if sys.platform.startswith("linux"):
         import ctypes
