@@ -90,8 +90,9 @@ class Bench:
     def identify(self, datasets: list[Path]) -> tuple[object, float, int]:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
+            opts = {"gp_mean": self.args.gp_mean} if self.args.gp_mean else {}
             fit = scp.identify(datasets[0] if len(datasets) == 1 else datasets,
-                               kind=self.args.kind)
+                               kind=self.args.kind, options=opts)
         cv = fit.model.extra.get("position_error", {}).get("cross_validated", {})
         return fit.model, float(cv.get("median", float("nan"))), fit.data.n_configurations
 
@@ -136,6 +137,9 @@ class Bench:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--kind", default="auto")
+    ap.add_argument("--gp-mean", default=None,
+                    help="the GP's mean kinds (default: every kind that applies; the README's "
+                         "gp column: affine,basis)")
     ap.add_argument("--n0", type=int, default=100)
     ap.add_argument("--n1", type=int, default=100)
     ap.add_argument("--lhs", type=int, default=200)

@@ -225,6 +225,22 @@ def test_each_fold_is_fitted_once_from_the_full_fit_and_the_gp_on_pcc_reuses_the
     assert calls.count(False) == 1 and calls.count(True) == 5, calls
 
 
+def test_the_gp_takes_the_pcc_mean_where_it_applies_and_is_best(tendon_pcc, tmp_path):
+    """Without --gp-mean the GP's mean is the best by CV of every kind that applies: on the
+    tendon arm (segments declared) that is pcc, through the CLI and saved as the nested
+    mean; on data without segments pcc is skipped, not an error."""
+    import yaml
+
+    d, ds, _, _ = tendon_pcc
+    run_cli("identify", ds, "--kind", "gp", "-o", tmp_path / "gp.yaml", check=0)
+    doc = yaml.safe_load((tmp_path / "gp.yaml").read_text())
+    assert doc["kind"] == "gp" and doc["mean"]["kind"] == "pcc"
+    plain = _tendon_files(tmp_path, segments=False)
+    run_cli("identify", plain, "--kind", "gp", "-o", tmp_path / "gp2.yaml", check=0)
+    doc = yaml.safe_load((tmp_path / "gp2.yaml").read_text())
+    assert "mean" not in doc and "gain" in doc   # a linear mean, stored inline
+
+
 def test_the_backbone_ends_at_the_predicted_tip_and_the_report_draws_it(tendon_pcc):
     d, _, model_path, _ = tendon_pcc
     model = scp.load_model(model_path)

@@ -32,8 +32,9 @@ probe vectors), so a corrupted or edited factor is refused, not silently used fo
 **Fitting** (scikit-learn and scipy imported only then; the budget is one minute for 5,000
 configurations on a small machine):
 
-1. The mean: the best by CV RMS of the candidates of the kinds in :data:`GPKind.uses` on the
-   same folds (affine and basis; the ``--gp-mean`` option names others, e.g. a plug-in).
+1. The mean: the best by CV RMS of the candidates of the kinds in :data:`GPKind.uses` that
+   apply to the data, on the same folds (affine, basis, pcc when the data's segments are
+   known, any plug-in kind; the ``--gp-mean`` option names them instead).
 2. The hyperparameters (length scales, signal and noise variance) maximise the log marginal
    likelihood (scikit-learn's ``GaussianProcessRegressor``, L-BFGS, one restart) on a
    space-filling subset of at most :data:`HYPER_MAX` configurations, over the inputs scaled
@@ -502,13 +503,23 @@ def _parse_kinds(value: Any) -> tuple[str, ...]:
     return names
 
 
+def _applies(name: str, ctx: Any) -> bool:
+    """Whether kind ``name`` can be fitted to this data (its ``applicable`` gives no reason):
+    the GP's default means are the kinds that apply, a kind named by --gp-mean must."""
+    from scp import models
+
+    check = getattr(models.get(name), "applicable", None)
+    return check is None or check(ctx.for_kind(name)) is None
+
+
 class GPKind:
     name = "gp"
     label = "GP on the residuals of a mean model"
     simplicity = 30
     options = (
         KindOption("gp_mean", "Kinds whose best candidate (by CV) is the GP's mean, "
-                   "comma-separated.", ("affine", "basis"), "KIND,...", None, _parse_kinds),
+                   "comma-separated. Default: every other kind that applies to the data.",
+                   None, "KIND,...", None, _parse_kinds),
     )
     required_keys: tuple[str, ...] = ()
     doc_keys = ("basis", "gain", "offset", "uncertainty", "mean", "gp")
@@ -530,11 +541,13 @@ class GPKind:
         """CV of mean + GP for each kernel, on the given folds (the module docstring)."""
         from scp.models.lsq import single_threaded_blas
 
-        means = [c for k in ctx.options["gp_mean"] for c in ctx.candidates_of(k)]
+        named = ctx.options.get("gp_mean")
+        kinds = named or [k for k in self.uses if _applies(k, ctx)]
+        means = [c for k in kinds for c in ctx.candidates_of(k)]
         means = [c for c in means if c.refit is not None]
         if not means:
             raise InputError("option '--gp-mean': none of the kinds "
-                             f"{', '.join(ctx.options['gp_mean'])} gives a mean")
+                             f"{', '.join(kinds)} gives a mean")
         mean = min(means, key=lambda c: c.scores["cv_rms"])
         P, Y = ctx.data.P, ctx.data.Y
         span = np.where(ctx.hi > ctx.lo, ctx.hi - ctx.lo, 1.0)
