@@ -291,7 +291,7 @@ def test_the_dataset_and_journal_record_the_pressure_actually_sent(tmp_path) -> 
     fmt = CommandFormat(n=6, pressure_unit="mpa", decimals=2, tolerance_kpa=10)
     with served(speed=20.0, command_format=fmt) as (server, rec):
         with open_udp(server, cfg=cfg) as rig:
-            cal = scp.calibrate(rig, duration_s=1.0, settle_s=1.0)
+            cal = scp.calibrate(rig, duration_s=1.0, settle_s=5.0)   # creep after the vent: 5 s
             data = scp.sweep(rig, cal, scp.load_plan(plan), tmp_path / "ds.parquet")
     applied = {tuple(p) for _, p in rec.commands if np.any(p)}
     assert applied == {(150.0, 0, 0, 0, 0, 0), (350.0, 50.0, 0, 0, 0, 0)}
@@ -329,7 +329,7 @@ def test_validate_and_reach_record_the_pressure_actually_sent(tmp_path) -> None:
     columns = [f"{n}_kpa" for n in names]
     with served(speed=20.0, command_format=fmt) as (server, rec):
         with open_udp(server, cfg=cfg) as rig:
-            cal = scp.calibrate(rig, duration_s=1.0, settle_s=1.0)
+            cal = scp.calibrate(rig, duration_s=1.0, settle_s=5.0)   # creep after the vent: 5 s
             before = len(rec.commands)
             val = scp.validate(rig, cal, model, targets)
             validated = {tuple(p) for _, p in rec.commands[before:] if np.any(p)}
