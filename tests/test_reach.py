@@ -94,12 +94,13 @@ class Recorder:
     tip's samples after the ``spike_after``-th non-zero command."""
 
     def __init__(self, rig, spike_after: int | None = None, spike_mm: float = 8.0,
-                 spike_for_s: float = 4.0):
+                 spike_for_s: float = 4.0, square: bool = False):
         self.inner = rig
         self.actuators, self.sensors, self.identity = rig.actuators, rig.sensors, rig.identity
         self.ground_truth = ground_truth(rig)
         self.commands: list[np.ndarray] = []
         self.spike_after, self.spike_mm, self.spike_for_s = spike_after, spike_mm, spike_for_s
+        self.square = square
         self._t_spike: float | None = None
         self.spiked = 0
 
@@ -122,9 +123,11 @@ class Recorder:
             return s
         pose = s.pose.copy()
         rel = s.t - self._t_spike
-        # a one-sample spike every 0.25 s from 1 s after the command for spike_for_s
-        hit = (rel > 1.0) & (rel < 1.0 + self.spike_for_s) & \
+        # from 1 s after the command for spike_for_s: a one-sample spike every 0.25 s, or
+        # (square) the reading off by spike_mm every other 0.5 s: no level holds a majority
+        pattern = (np.floor(rel * 2).astype(int) % 2 == 0) if self.square else \
             (np.round(rel * 100).astype(int) % 25 == 0)
+        hit = (rel > 1.0) & (rel < 1.0 + self.spike_for_s) & pattern
         pose[hit, -1, 0] += self.spike_mm
         self.spiked += int(hit.sum())
         return Samples(s.t, pose)
@@ -248,7 +251,7 @@ def test_no_command_outside_the_bounds_and_unreachable_reported(setup, tmp_path)
     assert res.summary()["unreachable"] == 2
 
 
-def test_a_window_with_a_tracker_jump_is_remeasured_not_used(setup):
+def test_tracker_spikes_are_left_out_of_the_window_mean(setup):
     d, cal, quad, _, sim = setup
     T = reachable(sim, 1, seed=7)
     # spikes during the measurement of the first correction (the 2nd non-zero command)
@@ -257,12 +260,45 @@ def test_a_window_with_a_tracker_jump_is_remeasured_not_used(setup):
         res = reach(rig, cal, quad, T, max_iter=6)
     assert rec.spiked > 0
     row = next(r for r in res.iterations if r.iteration == 1)
-    assert row.remeasured >= 1
-    assert row.clean
-    # the value used is the clean window's: within the tracker's distortion of the truth,
-    # not 8 mm off
+    assert row.clean and row.remeasured == 0
+    # the value used is the baseline's: within the tracker's distortion of the truth, not
+    # pulled towards the 8 mm spikes
     assert np.linalg.norm(row.measured - row.truth) < 1.5
     assert res.targets[0].converged
+
+
+def test_a_window_without_a_clear_baseline_is_remeasured_not_used(setup):
+    d, cal, quad, _, sim = setup
+    T = reachable(sim, 1, seed=7)
+    rec = Recorder(sim_rig(), spike_after=2, spike_mm=8.0, spike_for_s=3.0, square=True)
+    with guarded(rec) as rig:
+        res = reach(rig, cal, quad, T, max_iter=6)
+    assert rec.spiked > 0
+    row = next(r for r in res.iterations if r.iteration == 1)
+    assert row.remeasured >= 1
+    assert row.clean
+    assert np.linalg.norm(row.measured - row.truth) < 1.5
+    assert res.targets[0].converged
+
+
+def test_a_target_in_the_trackers_jump_zone_is_measured_and_reached(setup):
+    """Near the field's axis the simulated tracker jumps by ~6 mm for ~0.4 s about every 2 s
+    (scp/rig/sim.py), so most windows there hold a jump; the loop averages each window's
+    baseline and reaches the target. (When any jump made a window unclean, a quarter of the
+    windows there were: the demo basis model's target r12 ended unmeasurable, no clean
+    window in 11.)"""
+    d, cal, quad, _, sim = setup
+    p = np.array([162.6, 184.1, 187.5, 100.0, 500.0, 100.0])
+    tip = sim.equilibrium(p)[-1, :3]
+    assert np.hypot(*tip[:2]) < 20.0                     # inside the 40 mm jump zone
+    T = (tip - sim.equilibrium(np.zeros(6))[-1, :3])[None, :]
+    with guarded(Recorder(sim_rig(seed=3))) as rig:
+        res = reach(rig, cal, quad, T, max_iter=8)
+    t = res.targets[0]
+    assert t.status == "converged", t.reason
+    for r in res.iterations:
+        if r.clean:
+            assert np.linalg.norm(r.measured - r.truth) < 1.5
 
 
 def test_hold_keeps_the_pressures_then_vents(setup):

@@ -1,10 +1,15 @@
-"""The settling detector on synthetic signals: settles, never settles, noisy, chunked."""
+"""The settling detector on synthetic signals (settles, never settles, noisy, chunked, tracker
+jumps) and the window mean in the simulated tracker's jump zone."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from scp.acquire.measure import command_and_measure, settle_and_measure
+from scp.acquire.plan import SettleSpec
 from scp.acquire.settle import (
     SettleDetector,
     auto_derivative_window,
@@ -15,6 +20,8 @@ from scp.acquire.settle import (
     still_mask,
     window_mean,
 )
+from scp.rig.config import load_rig_config
+from scp.rig.sim import SimRig
 
 RATE = 100.0
 
@@ -184,3 +191,39 @@ def test_window_mean_averages_the_samples_after_the_settle_point():
     pose[:, 0, 0] = np.where(t > 1.0 + 1e-9, 2.0, 0.0)
     mean, std, n = window_mean(t, pose, 100, 0.5)              # window (1.0, 1.5]
     assert n == 50 and mean[0, 0] == pytest.approx(2.0) and std[0, 0] == pytest.approx(0.0)
+
+
+def test_a_noisy_jump_next_to_a_long_noise_step_is_still_a_jump():
+    """A 6 mm jump whose neighbouring step is 1.2 mm of noise (over half of ``jump_mm``,
+    under half of the jump) is isolated; smooth motion of steps alike never is."""
+    pos = np.zeros((20, 1, 3))
+    pos[9, 0, 0] = 1.2                          # a long noise step into the jump
+    pos[10:, 0, 0] = 7.2
+    flags = jump_flags(pos, 2.0)[:, 0]
+    assert flags[10] and flags.sum() == 1
+    ramp = np.zeros((20, 1, 3))
+    ramp[:, 0, 0] = 2.5 * np.arange(20)        # 250 mm/s at 100 Hz
+    assert not jump_flags(ramp, 2.0).any()
+
+
+def test_windows_in_the_jump_zone_average_their_baseline():
+    """The simulated tracker near the field's axis (scp/rig/sim.py: ~6 mm for ~0.4 s, about
+    every 2 s): most still phases hold a jump. Their windows average the baseline level
+    and are clean (a quarter were, when every jump made the window unclean), and no clean
+    window is off by a jump."""
+    cfg = load_rig_config(Path(__file__).resolve().parents[1] / "configs/rigs/sim.yaml")
+    rig = SimRig.from_config(cfg, seed=4)
+    p = np.array([162.6, 184.1, 187.5, 100.0, 500.0, 100.0])
+    truth = rig.equilibrium(p)[-1, :3]
+    assert np.hypot(*truth[:2]) < 20.0          # inside the 40 mm zone
+    spec = SettleSpec(derivative_window_s=1.95)
+    first = command_and_measure(rig, lambda x: x, spec, p)
+    assert first.settled
+    ms = [settle_and_measure(rig, lambda x: x, spec, rig.now(), spec.timeout_s, spec.window_s)
+          for _ in range(40)]
+    assert sum(m.window_jumps > 0 for m in ms) >= 20
+    clean = [m for m in ms if m.clean]
+    assert len(clean) >= 24
+    assert sum(m.jumps_removed for m in clean) >= 12
+    for m in clean:
+        assert np.linalg.norm(m.mean[-1, :3] - truth) < 1.5

@@ -6,8 +6,9 @@ zeroed against the calibration, and the incremental settling detector
 still for ``hold_s``; then the next ``window_s`` is averaged. A step not settled
 ``timeout_s`` after its command is unsettled (no mean, never averaged). Tracker jumps in the
 still phase (the regression window and hold that led to the settle point, and the averaging
-window) are counted: a caller that needs a clean window measures again
-(:func:`measure_until_clean`).
+window) are counted and their excursions left out of the mean where each sensor has a clear
+baseline level (scp.acquire.settle.baseline_mask); where one has not, the window is not
+clean and a caller that needs a clean window measures again (:func:`measure_until_clean`).
 
 :func:`settle_and_measure` is the core of a sweep trial (scp.acquire.runner), of validation
 (scp.validate) and of every iteration of ``scp reach`` (scp.reach). :func:`approach` is the
@@ -28,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from scp.acquire.plan import SettleSpec
-from scp.acquire.settle import SettleDetector, jump_flags, window_mean
+from scp.acquire.settle import SettleDetector, baseline_mask, jump_flags, window_mean
 from scp.rig.base import ground_truth
 
 __all__ = ["TR_COLS", "Measurement", "settle_and_measure", "vent_and_settle", "approach",
@@ -51,11 +52,14 @@ class Measurement:
     window_jumps: int = 0            # samples with a tracker jump in the still phase
     n_samples: int = 0               # tracker samples read
     sent: np.ndarray | None = None   # the pressures the command applied (command_and_measure)
+    jumps_removed: bool = False      # the mean leaves the jumps' excursions out (a baseline)
 
     @property
     def clean(self) -> bool:
-        """Settled, with no tracker jump in the still phase: fit to be used."""
-        return self.settled and self.mean is not None and self.window_jumps == 0
+        """Settled, with no tracker jump in the still phase or with its jumps left out of
+        the mean: fit to be used."""
+        return self.settled and self.mean is not None and \
+            (self.window_jumps == 0 or self.jumps_removed)
 
 
 def sensor_selection(spec: SettleSpec, n_sensors: int) -> np.ndarray | None:
@@ -119,7 +123,7 @@ def settle_and_measure(rig: Any, zero: Callable[[np.ndarray], np.ndarray], spec:
     if idx is None:
         return Measurement(False, None, duration, None, None, 0, tr, 0, n_read)
     mean, wstd, nwin = window_mean(tt, zz, idx, window_s)
-    jumps = 0
+    jumps, removed = 0, False
     if s.jump_mm:
         # jumps anywhere in the still phase (the derivative window and hold that led to the
         # settle point, and the averaging window): a jump episode that began before the
@@ -127,8 +131,29 @@ def settle_and_measure(rig: Any, zero: Callable[[np.ndarray], np.ndarray], spec:
         lo = int(np.searchsorted(tt, tt[idx] - s.derivative_window_s - s.hold_s))
         flags = jump_flags(zz[lo:end, :, 0:3], s.jump_mm)
         jumps = int(flags[1:].any(axis=1).sum())
+        if jumps:
+            mean, wstd, nwin, removed = _without_jumps(tt, zz, idx, lo, end, flags, s.jump_mm,
+                                                       window_s, (mean, wstd, nwin))
     return Measurement(True, float(tt[idx] - t_cmd), duration, mean, wstd, nwin, tr, jumps,
-                       n_read)
+                       n_read, jumps_removed=removed)
+
+
+def _without_jumps(tt: np.ndarray, zz: np.ndarray, idx: int, lo: int, end: int,
+                   flags: np.ndarray, jump_mm: float, window_s: float,
+                   raw: tuple[np.ndarray, np.ndarray, int]
+                   ) -> tuple[np.ndarray, np.ndarray, int, bool]:
+    """The window's mean over each sensor's baseline samples (the still phase's jump
+    excursions left out, scp.acquire.settle.baseline_mask), and True; or the ``raw`` window
+    and False when a sensor has no clear baseline or keeps under half of the window."""
+    keep = baseline_mask(zz[lo:end, :, 0:3], flags, jump_mm)
+    if keep is None:
+        return (*raw, False)
+    full = np.ones(zz.shape[:2], bool)
+    full[lo:end] = keep
+    mean, wstd, nwin = window_mean(tt, zz, idx, window_s, keep=full)
+    if 2 * nwin < raw[2] or nwin < 2:
+        return (*raw, False)
+    return mean, wstd, nwin, True
 
 
 def vent_and_settle(rig: Any, zero: Callable[[np.ndarray], np.ndarray],

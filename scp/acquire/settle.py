@@ -33,9 +33,12 @@ the jumps and the slope pooled within the pieces, each with its own intercept
 (:func:`regression_slopes` with ``breaks``), so the offsets of a jump, however large, are
 not taken for motion and a still arm in the jump zone is seen to be still; real motion that
 fast is never isolated (its neighbouring changes are large too) and is left alone. The
-averaged window itself is not corrected: :func:`jump_flags` lets the runner count jumps
-in the still phase, and such trials are set aside in aggregation
-(scp.acquire.aggregate.aggregate_trials).
+averaged window leaves the jumps out: the same pieces, each sensor's separately, are
+grouped by level (:func:`baseline_mask`), the level that holds most of the still phase is
+the sensor's reading and the samples of the excursions are not averaged. Where no level
+holds a clear majority (the arm in the zone for a whole episode-filled window) there is no
+baseline and the caller measures again. Trials with jumps are still counted, and not
+trusted as the reference in aggregation (scp.acquire.aggregate.aggregate_trials).
 
 Angles are unwrapped in time before the fit, so a reading crossing +-180 deg is not
 taken for motion. Everything is vectorised over samples with cumulative sums (O(k));
@@ -76,7 +79,10 @@ def jump_flags(pos: np.ndarray, jump_mm: float) -> np.ndarray:
 
     pos: (k, ..., 3) positions (mm). A jump is a step longer than ``jump_mm`` whose
     neighbouring steps are shorter than half of it, or one of a two-sample spike (two long
-    steps that nearly cancel, with short steps around them).
+    steps that nearly cancel, with steps around them shorter than half of theirs). "Half of
+    it" is of the step itself, not of ``jump_mm``: a 6 mm jump next to a 1.2 mm noise step
+    of a 0.2 mm tracker is still isolated, while smooth motion, whose consecutive steps are
+    alike, never is.
     """
     pos = np.asarray(pos, dtype=float)
     k = len(pos)
@@ -86,17 +92,15 @@ def jump_flags(pos: np.ndarray, jump_mm: float) -> np.ndarray:
     d = np.diff(pos, axis=0)
     mag = np.linalg.norm(d, axis=-1)                       # (k-1, ...)
     big = mag > jump_mm
-    small = mag < 0.5 * jump_mm
-    pad = np.ones((1,) + mag.shape[1:], bool)
-    prev_small = np.concatenate([pad, small[:-1]])
-    next_small = np.concatenate([small[1:], pad])
-    step = big & prev_small & next_small
-    # spike: big at i and i+1, cancelling, small at i-1 and i+2
+    zero = np.zeros((1,) + mag.shape[1:])
+    prev = np.concatenate([zero, mag[:-1]])                # the step before each step
+    nxt = np.concatenate([mag[1:], zero])                  # and after it
+    step = big & (prev < 0.5 * mag) & (nxt < 0.5 * mag)
+    # spike: big at i and i+1, cancelling, short steps at i-1 and i+2
     if len(mag) >= 2:
+        half = 0.5 * np.minimum(mag[:-1], mag[1:])
         pair = big[:-1] & big[1:] & (np.linalg.norm(d[:-1] + d[1:], axis=-1) < 0.5 * jump_mm)
-        before = np.concatenate([pad, small[:-2]]) if len(mag) > 2 else pad
-        after = np.concatenate([small[2:], pad]) if len(mag) > 2 else pad
-        pair &= before & after
+        pair &= (prev[:-1] < half) & (nxt[1:] < half)
         spike = np.zeros_like(step)
         spike[:-1] |= pair
         spike[1:] |= pair
@@ -332,11 +336,42 @@ def settle_index(t: np.ndarray, pose: np.ndarray, speed_mm_s: float = 0.1,
     return SettleResult(hit, float(t[hit] - t0))
 
 
-def window_mean(t: np.ndarray, pose: np.ndarray, start: int, window_s: float
-                ) -> tuple[np.ndarray, np.ndarray, int]:
+def baseline_mask(pos: np.ndarray, flags: np.ndarray, jump_mm: float,
+                  min_share: float = 2 / 3) -> np.ndarray | None:
+    """(k, n) bool: the samples at each sensor's baseline level, its tracker jumps' excursions
+    left out (module docstring); None when some sensor has no level holding at least
+    ``min_share`` of the samples.
+
+    pos: (k, n, 3) positions (mm) of a still arm; flags: (k, n) from :func:`jump_flags` on
+    them. Each sensor's record is cut into pieces at its flags; pieces whose means lie
+    within ``jump_mm / 2`` of each other share a level; the baseline is the level of the
+    piece with the most samples at its level."""
+    pos = np.asarray(pos, dtype=float)
+    flags = np.asarray(flags, dtype=bool)
+    k, n = flags.shape
+    keep = np.zeros((k, n), bool)
+    for s in range(n):
+        piece = np.cumsum(flags[:, s])
+        m = int(piece[-1]) + 1 if k else 0
+        counts = np.bincount(piece, minlength=m).astype(float)
+        means = np.stack([np.bincount(piece, weights=pos[:, s, a], minlength=m)
+                          for a in range(3)], axis=1) / np.maximum(counts, 1.0)[:, None]
+        near = np.linalg.norm(means[:, None, :] - means[None, :, :], axis=-1) < 0.5 * jump_mm
+        support = near.astype(float) @ counts
+        b = int(np.argmax(support))
+        if support[b] < min_share * k:
+            return None
+        keep[:, s] = near[b][piece]
+    return keep
+
+
+def window_mean(t: np.ndarray, pose: np.ndarray, start: int, window_s: float,
+                keep: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, int]:
     """Mean and std of the samples in (t[start], t[start] + window_s] (paper: the 500 ms
     averaging window after the hold). Angles are averaged unwrapped, then wrapped to
-    [-180, 180). Returns (mean (..., 6), std (..., 6), number of samples)."""
+    [-180, 180). ``keep``: (k, n) bool aligned with ``t``, the samples each of the n
+    sensors averages (:func:`baseline_mask`); None: all. Returns (mean (..., 6), std
+    (..., 6), number of samples: the fewest any sensor averaged)."""
     t = np.asarray(t, dtype=float)
     lo = start + 1
     hi = int(np.searchsorted(t, t[start] + window_s + 1e-9, side="right"))
@@ -344,7 +379,17 @@ def window_mean(t: np.ndarray, pose: np.ndarray, start: int, window_s: float
     if len(seg) == 0:
         shape = np.asarray(pose).shape[1:]
         return np.full(shape, np.nan), np.full(shape, np.nan), 0
-    mean = seg.mean(axis=0)
-    std = seg.std(axis=0, ddof=1) if len(seg) > 1 else np.zeros_like(mean)
+    if keep is None:
+        mean = seg.mean(axis=0)
+        std = seg.std(axis=0, ddof=1) if len(seg) > 1 else np.zeros_like(mean)
+        count = len(seg)
+    else:
+        w = np.asarray(keep, dtype=bool)[lo:hi].astype(float)       # (m, n)
+        wn = w.sum(axis=0)                                           # (n,)
+        mean = np.einsum("ms,msf->sf", w, seg) / np.maximum(wn, 1.0)[:, None]
+        dev = np.einsum("ms,msf->sf", w, (seg - mean) ** 2)
+        std = np.sqrt(dev / np.maximum(wn - 1.0, 1.0)[:, None])
+        mean[wn == 0] = np.nan
+        count = int(wn.min())
     mean[..., 3:6] = (mean[..., 3:6] + 180.0) % 360.0 - 180.0
-    return mean, std, len(seg)
+    return mean, std, count
