@@ -145,7 +145,7 @@ def test_a_non_polynomial_model_is_solved_through_the_interface_alone():
     rng = np.random.default_rng(3)
     T = np.vstack([reachable(model, rng, 6), reachable(model, rng, 3) + rng.normal(0, 80, (3, 3))])
     solver = solver_for(model)
-    assert type(solver) is GaussNewtonLSQ
+    assert type(solver.base) is GaussNewtonLSQ
     sol = solver.solve(T)
     assert np.all(sol.residual[:6] <= 1e-9)
     for i, t in enumerate(T):

@@ -358,9 +358,9 @@ def test_deterministic_and_batch_equals_one_by_one():
 # ------------------------------------------------------------------ dispatch and CLI
 def test_solver_for_dispatches_on_the_model_kind():
     affine = load_model(ROOT / "configs" / "models" / "example-affine.yaml")
-    assert type(solver_for(affine)) is BoxLSQ
+    assert type(solver_for(affine).base) is BoxLSQ
     s = solver_for(basis_model(2, 20), p_max={"p1": 300.0}, weights={"z": 0.5})
-    assert type(s) is GaussNewtonLSQ  # BasisLSQ is kept as the oracle of its tests
+    assert type(s.base) is GaussNewtonLSQ  # BasisLSQ is kept as the oracle of its tests
     assert s.hi[0] == 300.0 and s.w[2] == 0.5
 
 

@@ -1,7 +1,7 @@
 """``scp reach``: put the tip at targets by closed-loop correction from the tracker.
 
     scp reach --rig R --calibration C --model M (--target x,y,z | --targets FILE | --random N)
-              [--seed S] [--tol 0.2] [--max-iter 8] [--mode least-norm|sparse]
+              [--seed S] [--tol 0.2] [--max-iter 8] [--mode least-norm|sparse|centred]
               [--method broyden|local|shift] [--approach monotone|vent] [--step-kpa 250]
               [--hold] [--strict] -o reach.parquet [--json]
 
@@ -290,8 +290,9 @@ def _made_from(rig: str, calibration: str, model_path: str, targets: str | None,
               help="Stop when the measured 3-D error is within this (mm).")
 @click.option("--max-iter", type=int, default=8, show_default=True,
               help="At most this many corrections per target.")
-@click.option("--mode", type=click.Choice(["least-norm", "sparse"]), default="least-norm",
-              show_default=True, help="Which open-loop solution to start from.")
+@click.option("--mode", type=click.Choice(["least-norm", "sparse", "centred"]),
+              default="least-norm", show_default=True,
+              help="Which open-loop solution to start from.")
 @click.option("--method", type=click.Choice(["broyden", "local", "shift"]), default="broyden",
               show_default=True,
               help="Correction: Gauss-Newton in pressure space on the model with its "

@@ -134,10 +134,10 @@ class _Rows:
 @click.option("-o", "--output", type=click.Path(dir_okay=False),
               help="Write solutions: .yaml for one target, .parquet for many (written batch "
                    "by batch to a temporary file renamed at the end).")
-@click.option("--mode", type=click.Choice(["least-norm", "sparse"]), default="least-norm",
-              show_default=True,
-              help="Which minimiser when several exist: least pressure norm, or fewest "
-                   "energised actuators.")
+@click.option("--mode", type=click.Choice(["least-norm", "sparse", "centred"]),
+              default="least-norm", show_default=True,
+              help="Which minimiser when several exist: least pressure norm, fewest "
+                   "energised actuators, or nearest the middle of the pressure range.")
 @click.option("--min", "min_spec", help="Tighten lower bounds: 50 or p1=50,p2=80.")
 @click.option("--max", "max_spec", help="Tighten upper bounds: 400 or p3=300.")
 @click.option("--weights", help="Per-output weights: x=1,y=1,z=0.5.")

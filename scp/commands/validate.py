@@ -1,7 +1,7 @@
 """``scp validate``: command solved pressures, measure, and report the error.
 
     scp validate --rig R --calibration C --model M (--targets T | --random N | --grid xy)
-                 -o validation.parquet [--seed N] [--mode least-norm|sparse] [--json]
+                 -o validation.parquet [--seed N] [--mode least-norm|sparse|centred] [--json]
     scp validate --model M --dataset D -o validation.parquet        # model only, no rig
 
 Writes the per-target Parquet, a YAML summary beside it (same name, .yaml) and a PNG report
@@ -157,10 +157,10 @@ def _run(rig: str, calibration: str, model_path: str, output: str, targets: str 
                    "model was not fitted to it (a warning says when it was).")
 @click.option("--plan", type=click.Path(dir_okay=False),
               help="Take the settling thresholds from this sweep plan.")
-@click.option("--mode", type=click.Choice(["least-norm", "sparse"]), default="least-norm",
-              show_default=True,
+@click.option("--mode", type=click.Choice(["least-norm", "sparse", "centred"]),
+              default="least-norm", show_default=True,
               help="Which minimiser `scp solve` returns when several exist: least pressure "
-                   "norm, or fewest energised actuators.")
+                   "norm, fewest energised actuators, or nearest the middle of the range.")
 @click.option("--seed", type=int, help="Seed of the simulated rig and of random targets.")
 @click.option("-o", "--output", required=True,
               type=output_path(".parquet", what="the validation table"),

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
@@ -25,10 +25,7 @@ from scp.solve.boxlsq import BoxLSQ
 from scp.solve.result import SolveResult
 from scp.solve.solutions import ACTIVE_NAMES, MODES, Solutions
 
-if TYPE_CHECKING:
-    from scp.solve.gauss_newton import GaussNewtonLSQ
-
-__all__ = ["BoxLSQ", "Solutions", "SolveResult", "MODES", "solve", "solve_file",
+__all__ = ["BoxLSQ", "ModeSolver", "Solutions", "SolveResult", "MODES", "solve", "solve_file",
            "solve_batches", "solve_targets", "solver_for",
            "parse_channel_values", "diagnostics", "solution_record", "solution_columns",
            "tightened_bounds"]
@@ -92,11 +89,11 @@ def tightened_bounds(model: Model, p_min: dict[str, float] | None = None,
 def solver_for(model: Model, p_min: dict[str, float] | None = None,
                p_max: dict[str, float] | None = None,
                weights: dict[str, float] | None = None,
-               reach_tol: float = 1e-6) -> BoxLSQ | GaussNewtonLSQ:
+               reach_tol: float = 1e-6) -> ModeSolver:
     """Build the solver for a model, with optional tightened bounds and output weights:
     :class:`BoxLSQ` for an affine model (Eq. 5), :class:`GaussNewtonLSQ`
     (scp/solve/gauss_newton.py) for any other (a basis model, or any kind exposing
-    ``predict`` and ``jacobian``)."""
+    ``predict`` and ``jacobian``), in a :class:`ModeSolver` (every mode of :data:`MODES`)."""
     lo, hi = tightened_bounds(model, p_min, p_max)
     w = np.ones(len(model.outputs))
     for j, ch in enumerate(model.outputs):
@@ -108,10 +105,64 @@ def solver_for(model: Model, p_min: dict[str, float] | None = None,
     if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
         raise InputError("model inputs need finite min and max bounds to be solved")
     if model.is_affine:   # Eq. 5 itself (the model's affine_part): the exact QP solver
-        return BoxLSQ(*model.affine_part(), lo, hi, w, reach_tol)
-    from scp.solve.gauss_newton import GaussNewtonLSQ
+        K, c = model.affine_part()
 
-    return GaussNewtonLSQ(model, lo, hi, w, reach_tol)
+        def make(ref: np.ndarray) -> Any:
+            return BoxLSQ(K, c + K @ ref, lo - ref, hi - ref, w, reach_tol)
+    else:
+        from scp.solve.gauss_newton import GaussNewtonLSQ
+
+        def make(ref: np.ndarray) -> Any:
+            inner = model if not ref.any() else _Shifted(model, ref)
+            return GaussNewtonLSQ(inner, lo - ref, hi - ref, w, reach_tol)
+    return ModeSolver(make, lo, hi)
+
+
+class _Shifted:
+    """A model of the pressures measured from ``ref``: h(q) = model(q + ref)."""
+
+    def __init__(self, model: Any, ref: np.ndarray) -> None:
+        self.model, self.ref = model, ref
+        self.inputs, self.outputs = model.inputs, model.outputs
+
+    def predict(self, Q: np.ndarray) -> np.ndarray:
+        return self.model.predict(np.asarray(Q, dtype=float) + self.ref)
+
+    def jacobian(self, Q: np.ndarray) -> np.ndarray:
+        return self.model.jacobian(np.asarray(Q, dtype=float) + self.ref)
+
+
+class ModeSolver:
+    """A model's solver in every mode of :data:`MODES`. ``least-norm`` and ``sparse`` are
+    the solver's own (:class:`BoxLSQ` for an affine model, GaussNewtonLSQ for any other);
+    ``centred`` is the least-norm answer of the same problem in the pressures measured from
+    the middle of the box, q = p - (p_min + p_max) / 2: among the minimisers of the residual
+    the one nearest the middle (built on first use). With more inputs than outputs the
+    minimisers form a family; least-norm takes the one with the lowest pressures, where a
+    muscle is near its threshold and slack and the models err most, centred keeps every
+    input mid-range (docs/ARCHITECTURE.md). Everything else is the base solver's."""
+
+    def __init__(self, make: Callable[[np.ndarray], Any], lo: np.ndarray,
+                 hi: np.ndarray) -> None:
+        self._make, self._lo, self._hi = make, lo, hi
+        self._mid = 0.5 * (lo + hi)
+        self.base = make(np.zeros_like(lo))
+        self._centred: Any = None
+
+    def __getattr__(self, name: str) -> Any:
+        if name.startswith("_") or name == "base":   # not set yet (unpickling)
+            raise AttributeError(name)
+        return getattr(self.base, name)
+
+    def solve(self, targets: np.ndarray, mode: str = "least-norm") -> Solutions:
+        if mode != "centred":
+            return self.base.solve(targets, mode)
+        if self._centred is None:
+            self._centred = self._make(self._mid)
+        sol = self._centred.solve(targets, "least-norm")
+        sol.pressures = np.clip(sol.pressures + self._mid, self._lo, self._hi)
+        sol.mode = "centred"
+        return sol
 
 
 def diagnostics(model: Model, pressures: np.ndarray
@@ -180,7 +231,7 @@ def solution_columns(model: Model, sol: Solutions, targets: np.ndarray,
     return cols
 
 
-def solve_targets(solver: BoxLSQ | GaussNewtonLSQ, targets: np.ndarray,
+def solve_targets(solver: ModeSolver, targets: np.ndarray,
                   mode: str = "least-norm",
                   progress: Callable[[int, int, str], None] | None = None,
                   chunk: int = 4096) -> Solutions:
@@ -208,8 +259,9 @@ def solve(model: Model, targets: Any, mode: str = "least-norm", *,
     ||W (h(p) - x*)||^2 subject to p_min <= p <= p_max, per target.
 
     ``targets``: (N, m) or (m,) values of the model's outputs in their units. ``mode``:
-    ``least-norm`` or ``sparse`` (which minimiser when several exist). ``p_min``/``p_max``
-    tighten the model's bounds per input name; ``weights`` weigh the outputs by name.
+    ``least-norm``, ``sparse`` or ``centred`` (which minimiser when several exist).
+    ``p_min``/``p_max`` tighten the model's bounds per input name; ``weights`` weigh the
+    outputs by name.
     Returns a :class:`SolveResult`: the :class:`Solutions` (``.pressures`` (N, n),
     ``.predicted``, ``.residual``, ``.reachable``, ``.active``, KKT residuals) with the
     targets, their ``names`` (default t1, t2, ...) and ``made_from`` (role -> path, the

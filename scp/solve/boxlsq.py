@@ -55,6 +55,7 @@ from scp.solve.solutions import (  # noqa: F401 - also imported from here by gau
     FREE,
     LOWER,
     MODES,
+    SOLVER_MODES,
     UPPER,
     Solutions,
     checked_targets,
@@ -295,8 +296,8 @@ class BoxLSQ:
         if t.ndim == 2 and t.shape[0] > self.chunk:
             return Solutions.concat([self.solve(t[i:i + self.chunk], mode)
                                      for i in range(0, t.shape[0], self.chunk)])
-        if mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        if mode not in SOLVER_MODES:
+            raise ValueError(f"mode must be one of {SOLVER_MODES}, got {mode!r}")
         single = t.ndim == 1
         if mode == "least-norm" and t.size == self.m and t.ndim <= 2:
             hit = self._solve_explicit(t.reshape(self.m))

@@ -76,7 +76,7 @@ import sys
 
 import numpy as np
 
-from scp.solve.boxlsq import FREE, LOWER, MODES, UPPER, Solutions, checked_targets
+from scp.solve.boxlsq import FREE, LOWER, SOLVER_MODES, UPPER, Solutions, checked_targets
 
 _PRIMES = (2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37, 41, 43, 47, 53, 59, 61, 67, 71, 73, 79,
            83, 89, 97, 101, 103, 107, 109, 113, 127, 131)
@@ -372,8 +372,8 @@ class GaussNewtonLSQ:
     # ---------------------------------------------------------------- public
     def solve(self, targets: np.ndarray, mode: str = "least-norm") -> Solutions:
         """Solve for one target (m,) or a batch (N, m); see the module docstring."""
-        if mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        if mode not in SOLVER_MODES:
+            raise ValueError(f"mode must be one of {SOLVER_MODES}, got {mode!r}")
         t = np.asarray(targets, dtype=float)
         single = t.ndim == 1
         t = checked_targets(t, self.m)

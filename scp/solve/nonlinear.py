@@ -72,7 +72,7 @@ import numpy as np
 
 from scp.models.protocol import ModelBase as Model
 from scp.solve.boxlsq import BoxLSQ
-from scp.solve.solutions import FREE, LOWER, MODES, UPPER, Solutions, checked_targets
+from scp.solve.solutions import FREE, LOWER, SOLVER_MODES, UPPER, Solutions, checked_targets
 
 N_QUASI_RANDOM = 4      # quasi-random starts of stage 1, besides the centre and the linearisation
 _PRIMES = (2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37, 41, 43, 47, 53, 59, 61, 67, 71, 73, 79,
@@ -203,8 +203,8 @@ class BasisLSQ:
     def solve(self, targets: np.ndarray, mode: str = "least-norm") -> Solutions:
         """Solve for one target (m,) or a batch (N, m), one target at a time; see the module
         docstring."""
-        if mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        if mode not in SOLVER_MODES:
+            raise ValueError(f"mode must be one of {SOLVER_MODES}, got {mode!r}")
         t = np.asarray(targets, dtype=float)
         single = t.ndim == 1
         t = checked_targets(t, self.m)

@@ -16,7 +16,12 @@ import numpy as np
 
 FREE, LOWER, UPPER = 0, 1, 2
 ACTIVE_NAMES = ("free", "lower", "upper")
-MODES = ("least-norm", "sparse")
+#: Which minimiser a solve returns when several exist: the least-norm one, the one that
+#: energises the fewest inputs, or the one nearest the middle of the input box
+#: (scp.solve.solver_for).
+MODES = ("least-norm", "sparse", "centred")
+#: The modes each solver implements itself (``centred`` is least-norm in shifted pressures).
+SOLVER_MODES = ("least-norm", "sparse")
 
 
 @dataclass
