@@ -97,10 +97,11 @@ def test_fit_recovers_a_synthetic_tendon_arm_better_than_the_cubic_basis():
     assert rms < 0.75 * rms_b, (rms, rms_b)   # measured 12.4 against 20.6 mm
 
 
-def _layout_theta(seed: int, stiffness: str = "exp"):
+def _layout_theta(seed: int, stiffness: str = "exp", correction: tuple[int, int] = (0, 0)):
     structure = act.SpringStructure(((0, 1, 2), (3, 4)), (0.0,) * 3 + (-50.0,) * 2,
                                     (500.0,) * 3 + (50.0,) * 2,
-                                    (True, True, True, False, False), True, 2.0, stiffness)
+                                    (True, True, True, False, False), True, 2.0, stiffness,
+                                    *correction)
     layout = act.SpringLayout(structure)
     rng = np.random.default_rng(seed)
     theta = act.initial_theta(layout, np.zeros(3), 600.0, np.eye(3)) \
@@ -111,7 +112,27 @@ def _layout_theta(seed: int, stiffness: str = "exp"):
 
 @pytest.mark.parametrize("seed, stiffness", [(0, "exp"), (1, "exp"), (2, "sum")])
 def test_parameter_and_input_jacobians_match_finite_differences(seed, stiffness):
-    layout, theta, U = _layout_theta(seed, stiffness)
+    _check_jacobians(*_layout_theta(seed, stiffness))
+
+
+@settings(max_examples=8, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), degree=st.integers(0, 3), knots=st.integers(0, 4),
+       stiffness=st.sampled_from(act.STIFFNESS_LAWS))
+def test_jacobians_with_a_configuration_correction_match_finite_differences(
+        seed, degree, knots, stiffness):
+    """The correction W_s phi_s(g) (monomials of own and distal drives, hinges at knots),
+    one-sided and signed inputs: d/dW, d/dtau through the drives, d/dU."""
+    layout, theta, U = _layout_theta(seed % 1000, stiffness, (degree, knots))
+    st_ = layout.structure
+    n_w = sum(3 * st_.n_correction_features(s) for s in range(st_.n_segments))
+    assert layout.size - layout.spring_size == n_w
+    if degree >= 2:                # a distal drive's square is a feature of segment 1's
+        assert (3, 3) in st_.correction_terms(0) and (0, 3) in st_.correction_terms(0)
+    theta[layout.spring_size:] = np.random.default_rng(seed).normal(0, 0.3, n_w)
+    _check_jacobians(layout, theta, U)
+
+
+def _check_jacobians(layout, theta, U):
     R = np.diag([1.0, -1, -1])
     _, J = act.parameter_jacobian(layout, theta, U, R)
     for k in range(layout.size):
@@ -292,12 +313,97 @@ def test_the_stiffness_law_is_a_kind_option_recorded_in_the_file(tendon_pcc, tmp
     assert bad.returncode == 2 and "cubic" in bad.stderr and not (tmp_path / "x.yaml").exists()
 
 
+@pytest.fixture(scope="module")
+def corrected_pcc(tendon_pcc):
+    """The pcc model with a configuration-space correction, through the CLI, beside the
+    fixture's plain one (the same data)."""
+    d, ds, _, _ = tendon_pcc
+    out = run_cli("identify", ds, "--kind", "pcc", "--correction", "2", "--correction-knots",
+                  "4", "-o", d / "corrected.yaml", check=0)
+    return d / "corrected.yaml", out
+
+
+def test_the_configuration_correction_is_an_option_recorded_in_the_file(tendon_pcc,
+                                                                       corrected_pcc,
+                                                                       tmp_path):
+    import yaml
+
+    _, _, plain_path, _ = tendon_pcc
+    path, out = corrected_pcc
+    plain = yaml.safe_load(plain_path.read_text())["pcc"]
+    assert plain["correction"] == 0 and plain["correction_knots"] == 0     # default: off
+    doc = yaml.safe_load(path.read_text())
+    assert doc["pcc"]["correction"] == 2 and doc["pcc"]["correction_knots"] == 4
+    model = scp.load_model(path)
+    st_ = model.structure
+    assert (st_.correction, st_.correction_knots) == (2, 4)
+    assert model.theta.size > model.arm.spring_size
+    assert np.any(model.theta[model.arm.spring_size:] != 0)
+    model.save(tmp_path / "again.yaml")
+    again = scp.load_model(tmp_path / "again.yaml")
+    P = np.random.default_rng(3).uniform(-100, 100, (30, 6))
+    np.testing.assert_array_equal(again.predict(P), model.predict(P))
+    np.testing.assert_array_equal(again.jacobian(P), model.jacobian(P))
+    # the solver inverts it (the input Jacobian includes the correction's dW phi / dg)
+    target = model.predict(np.array([30.0, -20, 10, 40, -60, 5]))
+    sol = scp.solve(model, [target])
+    assert sol.residual[0] < 1e-3
+    shown = run_cli("describe", path, check=0)
+    text = shown.stdout + shown.stderr
+    assert "configuration correction of degree 2" in text, text
+    assert "configuration correction of degree 2, 4 knots" in out.stderr
+    # read without its correction fields (a file from before them), the parameters do not fit
+    del doc["pcc"]["correction"], doc["pcc"]["correction_knots"]
+    (tmp_path / "old.yaml").write_text(yaml.safe_dump(doc))
+    with pytest.raises(InputError, match="pcc.parameters"):
+        scp.load_model(tmp_path / "old.yaml")
+
+
+def test_the_correction_cuts_the_error_on_an_arm_outside_the_spring_family(tendon_pcc,
+                                                                          corrected_pcc):
+    """The synthetic tendon arm (saturating spools, routed tendons, a sag): the correction
+    lowers the fit's residual, its CV median, and the error at configurations it never saw."""
+    _, _, plain_path, _ = tendon_pcc
+    path, _ = corrected_pcc
+    plain, corrected = scp.load_model(plain_path), scp.load_model(path)
+    U, Y = _synthetic_tendon_arm(400, 21, np.array([0.0, 0.0, -2.0]))
+
+    def held_out(m):
+        return float(np.sqrt(np.mean(np.sum((m.predict(U) - Y) ** 2, axis=1))))
+
+    def error(m, which):
+        return m.extra["position_error"][which]["median"]
+
+    assert error(corrected, "fit") < 0.8 * error(plain, "fit")
+    assert error(corrected, "cross_validated") < error(plain, "cross_validated")
+    assert held_out(corrected) < 0.8 * held_out(plain), (held_out(corrected), held_out(plain))
+
+
+@pytest.mark.parametrize("flag, value", [
+    ("--correction", "5"), ("--correction", "two"), ("--correction", "-1"),
+    ("--correction-knots", "31"), ("--correction-knots", "1.5"),
+])
+def test_a_bad_correction_is_one_line_exit_2(tendon_pcc, tmp_path, flag, value):
+    _, ds, _, _ = tendon_pcc
+    out = run_cli("identify", ds, "--kind", "pcc", flag, value, "-o", tmp_path / "m.yaml")
+    assert out.returncode == 2, out.stderr
+    assert f"'{flag}': '{value}' is not a whole number from 0 to" in out.stderr, out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1, out.stderr
+    assert not (tmp_path / "m.yaml").exists()
+    with pytest.raises(InputError, match=f"'{value}' is not a whole number"):
+        scp.identify(str(ds), kind="pcc", options={flag[2:].replace("-", "_"): value})
+
+
 @pytest.mark.parametrize("edit, message", [
     (lambda s: s.update(segments=[["m1", "m2"], ["m3"]]), "'m4'"),
     (lambda s: s.update(parameters=s["parameters"][:-1]), "pcc.parameters"),
     (lambda s: s.update(base_rotation=[[2, 0, 0], [0, 1, 0], [0, 0, 1]]), "rotation"),
     (lambda s: s.update(slack_width=-1), "pcc.slack_width"),
     (lambda s: s.update(stiffness="cubic"), "pcc.stiffness"),
+    (lambda s: s.update(correction=5), "pcc.correction"),
+    (lambda s: s.update(correction="2"), "pcc.correction"),
+    (lambda s: s.update(correction_knots=True), "pcc.correction_knots"),
+    (lambda s: s.update(correction=1), "pcc.parameters"),     # its W is not in the vector
     (lambda s: s.update(one_sided=[True]), "pcc.one_sided"),
     (lambda s: s.update(extra_field=1), "pcc.extra_field"),
 ])

@@ -26,6 +26,8 @@ The file's fields::
       coupling: true             # distal drives load each segment
       slack_width: 1.6           # tension-only actuators, smoothed over this length
       stiffness: exp             # actuator stiffness law (absent: "sum", files before it)
+      correction: 2              # the configuration-space correction's monomial degree and
+      correction_knots: 9        # hinge knots a drive (absent: 0, files before it)
       base_rotation: [[...], [...], [...]]   # the fixed part of the base rotation
       parameters: [...]          # the flat parameter vector (layout in pcc_actuation.py)
       residual_std: [...]        # per output
@@ -59,6 +61,14 @@ KEEP = 2
 MAX_NFEV = 200
 #: function evaluations of a cross-validation fold's fit (from the full fit's parameters)
 FOLD_NFEV = 100
+#: function evaluations of the joint fit with a configuration-space correction, from the
+#: spring model's fit with the correction zero, and of a fold's fit with it (from the full
+#: fit's; each evaluation costs several times the spring model's: docs/pcc.md)
+CORRECTION_NFEV = 150
+CORRECTION_FOLD_NFEV = 50
+#: evaluations of the correction fitted alone (the spring arm held) before the joint fit: a
+#: joint fit straight from W = 0 can stall where the arm's parameters are ill-conditioned
+CORRECTION_ALONE_NFEV = 30
 #: the actuators' slack smoothing width as a share of the arm's estimated length
 SLACK_SHARE = 0.002
 #: the fewest configurations, and distinct values per input, the kind is fitted to: an
@@ -208,6 +218,14 @@ class PCCModel(ModelBase):
             out.append(f"segment {i + 1} ({', '.join(seg['inputs'])}): rest length "
                        f"{seg['rest_length']:.1f} {s['length_unit']}"
                        + (f", threshold {th} {unit}" if th else ""))
+        cor = s["correction"]
+        if cor.get("terms"):
+            out.append(f"configuration correction of degree {cor['degree']}, "
+                       f"{cor['knots']} knots a drive: "
+                       f"{'/'.join(map(str, cor['terms']))} terms a segment, largest "
+                       f"coefficients {'/'.join(f'{v:g}' for v in cor['largest_bend_rad'])} "
+                       f"rad, {'/'.join(f'{v:g}' for v in cor['largest_length_mm'])} "
+                       f"{s['length_unit']}")
         out.append(f"base at {_fmt(s['base_position'])} {s['length_unit']}, axis "
                    f"{_fmt(s['base_axis'], 3)}; tip offset {_fmt(s['tip_offset'])} "
                    f"{s['length_unit']}")
@@ -225,6 +243,8 @@ class PCCModel(ModelBase):
             "coupling": bool(st.coupling),
             "slack_width": float(st.slack_width),
             "stiffness": st.stiffness,
+            "correction": int(st.correction),
+            "correction_knots": int(st.correction_knots),
             "base_rotation": self.base_R.tolist(),
             "parameters": [float(v) for v in self.theta],
         }
@@ -269,7 +289,14 @@ def summarise(st: act.SpringStructure, theta: np.ndarray, base_R: np.ndarray,
             "threshold": {names[j]: round(float(prm["tau"][j]), 3) for j in own
                           if st.one_sided[j]},
         })
-    return {"length_unit": "mm", "segments": segs,
+    correction = {"degree": int(st.correction), "knots": int(st.correction_knots)}
+    if st.n_correction_features(0):     # its size: features and largest coefficients
+        correction["terms"] = [st.n_correction_features(s) for s in range(st.n_segments)]
+        correction["largest_bend_rad"] = [round(float(np.abs(prm[f"W{s}"][:2]).max()), 4)
+                                          for s in range(st.n_segments)]
+        correction["largest_length_mm"] = [round(float(np.abs(prm[f"W{s}"][2]).max()), 3)
+                                           for s in range(st.n_segments)]
+    return {"length_unit": "mm", "segments": segs, "correction": correction,
             "base_position": [float(v) for v in prm["base_t"]],
             "base_axis": [float(v) for v in Rb[:, 2]],
             "tip_offset": [float(v) for v in prm["tip"]],
@@ -340,25 +367,47 @@ class Fit:
 
 
 def structure_for(segments: tuple[tuple[int, ...], ...], lo: np.ndarray, hi: np.ndarray,
-                  length: float, coupling: bool = True, stiffness: str = "sum"
-                  ) -> act.SpringStructure:
+                  length: float, coupling: bool = True, stiffness: str = "sum",
+                  correction: tuple[int, int] = (0, 0)) -> act.SpringStructure:
     """One-sided inputs are those that never go below zero (a pressure, a tendon's pull);
     the others are signed (a motor winding an antagonistic pair)."""
     return act.SpringStructure(segments, tuple(float(v) for v in lo),
                                tuple(float(v) for v in hi),
                                tuple(bool(v) for v in (np.asarray(lo) >= 0)), coupling,
-                               SLACK_SHARE * length, stiffness)
+                               SLACK_SHARE * length, stiffness, *correction)
+
+
+def _whole(name: str, largest: int, what: str):
+    def parse(value: Any) -> int:
+        text = str(value).strip()
+        if isinstance(value, bool) or not text.isdigit() or int(text) > largest:
+            raise InputError(f"{name}: {value!r} is not a whole number from "
+                             f"0 to {largest} ({what}; 0: none)", argument=name)
+        return int(text)
+    return parse
+
+
+#: the configuration-space correction's degree and knots, as kind options are given
+parse_correction = _whole("correction", act.CORRECTION_MAX,
+                          "the degree of the configuration-space correction's monomials")
+parse_knots = _whole("correction_knots", act.KNOTS_MAX,
+                     "the configuration-space correction's hinge knots a drive")
 
 
 def fit(U: np.ndarray, Y: np.ndarray, segments: tuple[tuple[int, ...], ...],
         lo: np.ndarray, hi: np.ndarray, *, starts: tuple[tuple[float, float], ...] = STARTS,
         max_nfev: int = MAX_NFEV, prior: float = 1.0, geometry: Any = None,
         keep: int = KEEP, screen_nfev: int = SCREEN_NFEV, stiffness: str = "sum",
-        warm: np.ndarray | None = None) -> Fit:
+        warm: np.ndarray | None = None, correction: tuple[int, int] = (0, 0),
+        correction_nfev: int = CORRECTION_NFEV, correction_alone: int = 0) -> Fit:
     """Fit the arm to inputs U (N, n) and tip positions Y (N, 3): the best of ``starts``
     by the penalised cost: each screened for ``screen_nfev`` evaluations, the ``keep`` best
     run to convergence, as are the parameters ``warm`` (a cross-validation fold starts from
-    the full data's fit).
+    the full data's fit). With a ``correction`` (degree, knots; scp/models/pcc_actuation.py)
+    and no ``warm`` start, the spring model is fitted so first, then jointly with the
+    correction for ``correction_nfev`` evaluations, from W fitted alone (the arm held) for
+    ``correction_alone`` evaluations from W = 0; ``warm`` then holds the correction's
+    parameters too.
     ``geometry`` (rest, axis, length) fixes the data's estimates (a fold uses the full
     data's, so every fold starts alike)."""
     from scipy.optimize import least_squares
@@ -370,7 +419,22 @@ def fit(U: np.ndarray, Y: np.ndarray, segments: tuple[tuple[int, ...], ...],
     with single_threaded_blas():   # small dense problems: threads only contend
         rest, axis, length = geometry or initial_geometry(
             structure_for(segments, lo, hi, 1.0), U, Y)
-        st = structure_for(segments, lo, hi, length, stiffness=stiffness)
+        if any(correction) and warm is None:
+            spring = fit(U, Y, segments, lo, hi, starts=starts, max_nfev=max_nfev,
+                         prior=prior, geometry=(rest, axis, length), keep=keep,
+                         screen_nfev=screen_nfev, stiffness=stiffness)
+            layout = act.SpringLayout(structure_for(segments, lo, hi, length,
+                                                    stiffness=stiffness,
+                                                    correction=correction))
+            joint = fit(U, Y, segments, lo, hi, starts=(), max_nfev=correction_nfev,
+                        prior=prior, geometry=(rest, axis, length), stiffness=stiffness,
+                        correction=correction, correction_alone=CORRECTION_ALONE_NFEV,
+                        warm=np.concatenate([spring.theta,
+                                             np.zeros(layout.size - spring.theta.size)]))
+            joint.start = spring.start
+            return joint
+        st = structure_for(segments, lo, hi, length, stiffness=stiffness,
+                           correction=correction)
         layout = act.SpringLayout(st)
         base_R = rotation_to(axis)
         noise = 0.01 * float(np.sqrt(np.mean(np.sum((Y - Y.mean(0)) ** 2, axis=1)))) + 1e-9
@@ -382,19 +446,29 @@ def fit(U: np.ndarray, Y: np.ndarray, segments: tuple[tuple[int, ...], ...],
 
         yr = Y.reshape(-1)
 
-        def solve(theta0: np.ndarray, nfev: int) -> Any:
-            def residuals(theta: np.ndarray) -> np.ndarray:
+        def solve(theta0: np.ndarray, nfev: int, free: slice = slice(None)) -> Any:
+            """least_squares over the parameters ``free`` (the others held at theta0's)."""
+            theta0 = np.clip(theta0, lb + pad, ub - pad)
+
+            def full(z: np.ndarray) -> np.ndarray:
+                theta = theta0.copy()
+                theta[free] = z
+                return theta
+
+            def residuals(z: np.ndarray) -> np.ndarray:
+                theta = full(z)
                 r = (act.predict(layout, theta, U, base_R).reshape(-1) - yr) / noise
                 return np.concatenate([r, (theta[pi] - pc) / ps])
 
-            def jac(theta: np.ndarray) -> np.ndarray:
-                _, J = act.parameter_jacobian(layout, theta, U, base_R)
-                return np.vstack([J.reshape(yr.size, -1) / noise, Jp])
+            def jac(z: np.ndarray) -> np.ndarray:
+                _, J = act.parameter_jacobian(layout, full(z), U, base_R)
+                return np.vstack([J.reshape(yr.size, -1) / noise, Jp])[:, free]
 
             with np.errstate(over="ignore", invalid="ignore"):
-                return least_squares(residuals, np.clip(theta0, lb + pad, ub - pad), jac=jac,
-                                     bounds=(lb, ub), x_scale="jac", max_nfev=nfev,
-                                     method="trf")
+                sol = least_squares(residuals, theta0[free], jac=jac, bounds=(lb[free], ub[free]),
+                                    x_scale="jac", max_nfev=nfev, method="trf")
+            sol.x = full(sol.x)
+            return sol
 
         # every start a few evaluations, then the most promising ones to convergence
         initial = [(act.initial_theta(layout, rest, length * s[0], base_R, s[1]), s)
@@ -404,6 +478,8 @@ def fit(U: np.ndarray, Y: np.ndarray, segments: tuple[tuple[int, ...], ...],
                               key=lambda t: t[0].cost)
             initial = [(sol.x, s) for sol, s in screened[:keep]]
         if warm is not None:
+            if correction_alone:     # the correction's own basin first, the arm held
+                warm = solve(warm, correction_alone, slice(layout.spring_size, None)).x
             initial.append((warm, "warm"))
         best, best_start = min(((solve(t, max_nfev), s) for t, s in initial),
                                key=lambda t: t[0].cost)
@@ -434,6 +510,15 @@ class PCCKind:
                    "pcc: 'sum' (rising only; steadier from few configurations) or 'exp' (any "
                    "shape; measured better from 1,024, worse from 100: docs/pcc.md).",
                    "sum", "LAW", act.STIFFNESS_LAWS),
+        KindOption("correction", "For --kind pcc: the degree (0-4) of an additive "
+                   "correction of each segment's configuration, linear in its parameters, "
+                   "in monomials of the segment's own drives (and its distal drives' to "
+                   "degree 2), fitted jointly under a weak prior; 0: none (docs/pcc.md "
+                   "measures it).", 0, "DEGREE", None, parse_correction),
+        KindOption("correction_knots", "For --kind pcc: the knots a drive (0-30) of the "
+                   "configuration-space correction's hinges (g - k)_+ of each segment's own "
+                   "drives, spread evenly over the drive's range: a piecewise-linear "
+                   "actuator law beside the spring's; 0: none.", 0, "K", None, parse_knots),
     )
     uses: tuple[str, ...] = ()
     required_keys = ("pcc",)
@@ -479,8 +564,10 @@ class PCCKind:
             raise InputError(reason, argument="segments")
         seg = self._segments(ctx)
         law = ctx.options.get("stiffness") or "sum"
+        degree = (parse_correction(ctx.options.get("correction") or 0),
+                  parse_knots(ctx.options.get("correction_knots") or 0))
         P, Y = ctx.data.P, ctx.data.Y
-        full = fit(P, Y, seg, ctx.lo, ctx.hi, stiffness=law)
+        full = fit(P, Y, seg, ctx.lo, ctx.hi, stiffness=law, correction=degree)
         geometry = initial_geometry(full.structure, P, Y)
         fitted: dict[bytes, Fit] = {}
 
@@ -495,8 +582,9 @@ class PCCKind:
             key = mask.tobytes()
             if key not in fitted:
                 fitted[key] = fit(P[mask], Y[mask], seg, ctx.lo, ctx.hi, starts=(),
-                                  warm=full.theta, max_nfev=FOLD_NFEV, geometry=geometry,
-                                  stiffness=law)
+                                  warm=full.theta, geometry=geometry,
+                                  max_nfev=CORRECTION_FOLD_NFEV if any(degree) else FOLD_NFEV,
+                                  stiffness=law, correction=degree)
             return fitted[key]
 
         cv = np.empty_like(Y)
@@ -505,7 +593,8 @@ class PCCKind:
             train[test] = False
             cv[test] = fit_on(train).predict(P[test])
         row = {"segments": [[ctx.data.inputs[j].name for j in s] for s in seg],
-               "parameters": int(full.theta.size), "stiffness": law}
+               "parameters": int(full.theta.size), "stiffness": law,
+               "correction": {"degree": degree[0], "knots": degree[1]}}
 
         def refit(train: Any):
             f = fit_on(train)
@@ -557,13 +646,20 @@ class PCCKind:
             lengths = "/".join(f"{float(g['rest_length']):.0f}" for g in s["segments"])
         except (KeyError, TypeError, ValueError):
             return ""
-        return f", {len(s['segments'])} segments, rest lengths {lengths} mm"
+        cor = s.get("correction")
+        cor = cor if isinstance(cor, dict) and cor.get("terms") else None
+        return (f", {len(s['segments'])} segments, rest lengths {lengths} mm"
+                + (f", configuration correction of degree {cor.get('degree')} and "
+                   f"{cor.get('knots')} knots" if cor else ""))
 
     @staticmethod
     def describe_candidate(row: dict[str, Any]) -> str:
         seg = row.get("segments") or []
+        cor = row.get("correction") or {}
         return (f"{len(seg)} segments ({'; '.join(','.join(g) for g in seg)}), "
-                f"{row.get('parameters', '?')} parameters")
+                f"{row.get('parameters', '?')} parameters"
+                + (f", correction (degree {cor.get('degree')}, {cor.get('knots')} knots)"
+                   if isinstance(cor, dict) and any(cor.values()) else ""))
 
 
 def model_from_section(sec: Any, inputs: list, outputs: list, path: Path) -> PCCModel:
@@ -597,11 +693,19 @@ def model_from_section(sec: Any, inputs: list, outputs: list, path: Path) -> PCC
     if law not in act.STIFFNESS_LAWS:
         raise InputError(f"{path}: field 'pcc.stiffness' must be one of "
                          f"{', '.join(act.STIFFNESS_LAWS)}, got {law!r}")
+    degree = []
+    for key, largest in (("correction", act.CORRECTION_MAX), ("correction_knots",
+                                                               act.KNOTS_MAX)):
+        v = sec.get(key, 0)                    # files written before the correction
+        if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= largest:
+            raise InputError(f"{path}: field 'pcc.{key}' must be a whole number from 0 to "
+                             f"{largest}, got {v!r}")
+        degree.append(v)
     lo = tuple(c.min for c in inputs)
     hi = tuple(c.max for c in inputs)
     if not all(np.isfinite(lo)) or not all(np.isfinite(hi)):
         raise InputError(f"{path}: field 'inputs': kind pcc needs finite input limits")
-    st = act.SpringStructure(seg, lo, hi, tuple(one), coupling, float(width), law)
+    st = act.SpringStructure(seg, lo, hi, tuple(one), coupling, float(width), law, *degree)
     layout = act.SpringLayout(st)
     base_R = matrix(sec.get("base_rotation"), (3, 3), path, "pcc.base_rotation")
     if not np.allclose(base_R.T @ base_R, np.eye(3), atol=1e-6) or \
@@ -622,8 +726,9 @@ def model_from_section(sec: Any, inputs: list, outputs: list, path: Path) -> PCC
         if not np.all(np.isfinite(cov)) or np.any(np.diag(cov) < 0):
             raise InputError(f"{path}: field 'pcc.covariance' is not a covariance matrix")
     unknown = sorted(set(sec) - {"segments", "one_sided", "coupling", "slack_width",
-                                 "stiffness", "base_rotation", "parameters", "residual_std",
-                                 "std_scale", "covariance", "summary"})
+                                 "stiffness", "correction", "correction_knots",
+                                 "base_rotation", "parameters",
+                                 "residual_std", "std_scale", "covariance", "summary"})
     if unknown:
         raise InputError(f"{path}: unknown field 'pcc.{unknown[0]}'")
     return PCCModel(inputs, outputs, st, theta, base_R, sd, scale, cov)

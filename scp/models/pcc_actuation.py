@@ -27,12 +27,26 @@ k_i = exp(s0_i + s1_i psi + s2_i psi^2), psi = g (one-sided) or g^2 (signed): po
 free to fall as well as rise with the drive (a muscle stiffens at first, then softens as it
 contracts); ell_i = l0_i + m1_i g_i + m2_i g_i^2 + m3_i g_i^3. Nothing here is any
 particular actuator's force map: the functions are fitted, per actuator. Derivatives by
-implicit differentiation, dq = M^-1 (db - dM q). NumPy only.
+implicit differentiation, dq = M^-1 (db - dM q).
+
+Optionally each segment's equilibrium gets an additive configuration-space correction that
+is linear in its parameters,
+
+    q_s = q_s^spring(g) + W_s phi_s(g),
+
+phi_s the monomials of degree 1..D (``SpringStructure.correction``) of the segment's own
+drives and those of degree 1..min(D, 2) of its own and distal drives that hold a distal drive
+(the distal load's dependence on the distal drives beyond linear, and on the segment's own
+pose), then K hinges (g_i - k)_+ of each own drive at K knots spread evenly over the drive's
+range (``SpringStructure.correction_knots``: a piecewise-linear law of each actuator beside
+the spring's smooth one), smoothed as the drive's own hinge is; W_s (3 x F_s) is fitted under a
+weak Gaussian prior (:func:`prior`). NumPy only.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from itertools import combinations_with_replacement
 
 import numpy as np
 
@@ -45,6 +59,14 @@ LOG_STIFFNESS_MAX = float(np.log(1e6))
 
 #: the hinge's smoothing width as a share of the input's range
 HINGE_WIDTH = 0.02
+
+#: the largest degree, and knots a drive, of the configuration-space correction
+CORRECTION_MAX = 4
+KNOTS_MAX = 30
+#: the correction's prior scales: its bend rows in rad a unit of feature, its length row as a
+#: share of a segment's length
+CORRECTION_BEND_SCALE = 0.3
+CORRECTION_LENGTH_SHARE = 0.1
 
 #: parameters per actuator: c (2), s0, s1, l0, m1, m2
 _PER_ACTUATOR = ("cx", "cy", "s0", "s1", "l0", "m1", "m2", "m3", "s2")
@@ -64,6 +86,10 @@ class SpringStructure:
     #: (positive, any shape: a muscle's stiffness can fall as it contracts further); "sum",
     #: exp(s0) + exp(s1) psi + exp(s2) psi^2 (rising only; model files before the "exp" law)
     stiffness: str = "sum"
+    #: the configuration-space correction W_s phi_s(g) (module doc): its monomials' degree
+    #: and its hinges' knots a drive (both 0: none)
+    correction: int = 0
+    correction_knots: int = 0
 
     @property
     def n_inputs(self) -> int:
@@ -75,6 +101,34 @@ class SpringStructure:
 
     def distal(self, s: int) -> tuple[int, ...]:
         return tuple(j for t in self.segments[s + 1:] for j in t) if self.coupling else ()
+
+    def correction_terms(self, s: int) -> tuple[tuple[int, ...], ...]:
+        """The monomials of segment s's correction features, each the input indices it
+        multiplies (repeated for a power): its own drives' of degree 1..D, then those of
+        degree 1..min(D, 2) of its own and distal drives that hold a distal drive."""
+        own, dist = self.segments[s], self.distal(s)
+        terms = [t for k in range(1, self.correction + 1)
+                 for t in combinations_with_replacement(own, k)]
+        terms += [t for k in range(1, min(self.correction, 2) + 1)
+                  for t in combinations_with_replacement(own + dist, k)
+                  if any(j in dist for j in t)]
+        return tuple(terms)
+
+    def correction_hinges(self, s: int) -> tuple[tuple[int, float, float], ...]:
+        """(input, knot, smoothing width) of segment s's hinge features, in drive units: K
+        knots spread evenly over each own drive's range ([0, 1] one-sided, [-1, 1] signed)."""
+        K = self.correction_knots
+        out = []
+        for j in self.segments[s]:
+            low = 0.0 if self.one_sided[j] else -1.0
+            out += [(j, low + (1.0 - low) * i / (K + 1), HINGE_WIDTH * (1.0 - low))
+                    for i in range(1, K + 1)]
+        return tuple(out)
+
+    def n_correction_features(self, s: int) -> int:
+        if not (self.correction or self.correction_knots):
+            return 0
+        return len(self.correction_terms(s)) + len(self.correction_hinges(s))
 
     def drives(self, U: np.ndarray, tau: np.ndarray):
         """g (N, n), dg/dU (N, n) and dg/dtau (N, n) (zero for signed inputs)."""
@@ -105,6 +159,8 @@ class SpringLayout:
             out[f"bb{s}"] = 4                      # log k_a, b_x, b_y, L0
             out[f"C{s}"] = 3 * len(st.distal(s))
         out.update({"base_u": 2, "base_t": 3, "tip": 3})
+        for s in range(st.n_segments):            # last: a file without them keeps its layout
+            out[f"W{s}"] = 3 * st.n_correction_features(s)
         return out
 
     @property
@@ -119,6 +175,11 @@ class SpringLayout:
     def size(self) -> int:
         return sum(self.sizes.values())
 
+    @property
+    def spring_size(self) -> int:
+        """The parameters before the correction's (which are last)."""
+        return self.slices["W0"].start
+
     def unpack(self, theta: np.ndarray) -> dict[str, np.ndarray]:
         st = self.structure
         sl = self.slices
@@ -127,6 +188,7 @@ class SpringLayout:
             out[f"act{s}"] = theta[sl[f"act{s}"]].reshape(len(own), len(_PER_ACTUATOR))
             out[f"bb{s}"] = theta[sl[f"bb{s}"]]
             out[f"C{s}"] = theta[sl[f"C{s}"]].reshape(3, len(st.distal(s)))
+            out[f"W{s}"] = theta[sl[f"W{s}"]].reshape(3, -1)
         return out
 
 
@@ -213,6 +275,32 @@ def _segment(st: SpringStructure, s: int, prm: dict, g: np.ndarray, one: np.ndar
     return q, dq, dqdg
 
 
+def _features(st: SpringStructure, s: int, g: np.ndarray, derivatives: bool):
+    """phi (N, F) of segment s's correction features of the drives g (N, n): its monomials,
+    then its hinges; with derivatives also dphi/dg (N, F, n)."""
+    terms, hinges = st.correction_terms(s), st.correction_hinges(s)
+    N, n = g.shape
+    F = len(terms) + len(hinges)
+    phi = np.ones((N, F))
+    for f, t in enumerate(terms):
+        for j in t:
+            phi[:, f] *= g[:, j]
+    for f, (j, knot, w) in enumerate(hinges, len(terms)):
+        phi[:, f] = w * np.logaddexp(0.0, (g[:, j] - knot) / w)
+    if not derivatives:
+        return phi
+    dphi = np.zeros((N, F, n))
+    for f, t in enumerate(terms):
+        for pos, j in enumerate(t):
+            d = np.ones(N)
+            for other in t[:pos] + t[pos + 1:]:
+                d = d * g[:, other]
+            dphi[:, f, j] += d
+    for f, (j, knot, w) in enumerate(hinges, len(terms)):
+        dphi[:, f, j] = 1.0 / (1.0 + np.exp(-np.clip((g[:, j] - knot) / w, -700, 700)))
+    return phi, dphi
+
+
 def _tension(e: np.ndarray, width: float) -> tuple[np.ndarray, np.ndarray]:
     """Actuator tension per unit stiffness for elongation e and its slope: e itself for a
     linear spring (width 0), else width softplus(e / width), a spring that cannot push
@@ -291,7 +379,9 @@ def _equilibrium(Kd, force, k, ell, avec, width, iterations: int = 12) -> np.nda
 
 def configurations(layout: SpringLayout, theta: np.ndarray, U: np.ndarray,
                    derivatives: bool = False):
-    """q (N, S, 3); with derivatives also dq/dtheta (N, S, 3, P) and dq/dU (N, S, 3, n)."""
+    """q (N, S, 3); with derivatives also dq/dtheta (N, S, 3, P0) over the parameters before
+    the correction's (the layout's first P0 = ``layout.spring_size``), dq/dU (N, S, 3, n) and
+    each segment's correction features phi_s (N, F_s) (dq_s/dW_s: phi_s on each row)."""
     st = layout.structure
     prm = layout.unpack(theta)
     g, dg, dtau = st.drives(U, prm["tau"])
@@ -301,17 +391,27 @@ def configurations(layout: SpringLayout, theta: np.ndarray, U: np.ndarray,
     if not derivatives:
         for s in range(S):
             q[:, s] = _segment(st, s, prm, g, one, False)
+            if st.n_correction_features(s):
+                q[:, s] += np.einsum("nf,rf->nr", _features(st, s, g, False), prm[f"W{s}"])
         return q
     sl = layout.slices
-    dq = np.zeros((N, S, 3, layout.size))
+    dq = np.zeros((N, S, 3, layout.spring_size))
     dqdU = np.zeros((N, S, 3, st.n_inputs))
+    phis = []
     for s in range(S):
         q[:, s], dps, dqdg = _segment(st, s, prm, g, one, True)
         start = sl[f"act{s}"].start
         dq[:, s, :, start:start + dps.shape[2]] = dps
+        phi = np.zeros((N, 0))
+        if st.n_correction_features(s):     # q += W phi(g), so dq/dg += W dphi/dg
+            W = prm[f"W{s}"]
+            phi, dphi = _features(st, s, g, True)
+            q[:, s] += np.einsum("nf,rf->nr", phi, W)
+            dqdg = dqdg + np.einsum("rf,nfj->nrj", W, dphi)
+        phis.append(phi)
         dq[:, s, :, sl["tau"]] = dqdg * dtau[:, None, :]
         dqdU[:, s] = dqdg * dg[:, None, :]
-    return q, dq, dqdU
+    return q, dq, dqdU, phis
 
 
 def predict(layout: SpringLayout, theta: np.ndarray, U: np.ndarray, base_R: np.ndarray
@@ -323,11 +423,11 @@ def predict(layout: SpringLayout, theta: np.ndarray, U: np.ndarray, base_R: np.n
 
 def _dxdq(layout, theta, U, base_R):
     prm = layout.unpack(theta)
-    q, dq, dqdU = configurations(layout, theta, U, derivatives=True)
+    q, dq, dqdU, phis = configurations(layout, theta, U, derivatives=True)
     x, dxdu, dxdL, dbase, Qtip = chain(q[:, :, :2], q[:, :, 2], prm["base_u"], base_R,
                                        prm["base_t"], prm["tip"], True)
     dxdq = np.concatenate([dxdu, dxdL[..., None]], axis=-1)            # (N, S, 3, 3)
-    return x, dxdq, dq, dqdU, dbase, Qtip
+    return x, dxdq, dq, dqdU, dbase, Qtip, phis
 
 
 def _sum_segments(dxdq: np.ndarray, dq: np.ndarray) -> np.ndarray:
@@ -340,15 +440,19 @@ def _sum_segments(dxdq: np.ndarray, dq: np.ndarray) -> np.ndarray:
 
 def input_jacobian(layout: SpringLayout, theta: np.ndarray, U: np.ndarray,
                    base_R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    x, dxdq, _, dqdU, _, _ = _dxdq(layout, theta, U, base_R)
+    x, dxdq, _, dqdU, _, _, _ = _dxdq(layout, theta, U, base_R)
     return x, _sum_segments(dxdq, dqdU)
 
 
 def parameter_jacobian(layout: SpringLayout, theta: np.ndarray, U: np.ndarray,
                        base_R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     sl = layout.slices
-    x, dxdq, dq, _, dbase, Qtip = _dxdq(layout, theta, U, base_R)
-    J = _sum_segments(dxdq, dq)
+    x, dxdq, dq, _, dbase, Qtip, phis = _dxdq(layout, theta, U, base_R)
+    J = np.empty((U.shape[0], 3, layout.size))
+    J[:, :, :layout.spring_size] = _sum_segments(dxdq, dq)
+    for s, phi in enumerate(phis):          # dx/dW_s[r, f] = dx/dq_s[:, r] phi_f
+        J[:, :, sl[f"W{s}"]] = np.einsum("nir,nf->nirf", dxdq[:, s], phi).reshape(
+            U.shape[0], 3, -1)
     J[:, :, sl["base_u"]] = dbase
     J[:, :, sl["base_t"]] = np.eye(3)
     J[:, :, sl["tip"]] = Qtip
@@ -432,6 +536,14 @@ def prior(layout: SpringLayout, length: float, weight: float):
             idx.append(j)
             centre.append(0.0)
             scale.append(1.0)
+    for s in range(st.n_segments):          # the correction W_s, rows (u_x, u_y, L)
+        w = sl[f"W{s}"]
+        F = (w.stop - w.start) // 3
+        for j in range(w.start, w.stop):
+            idx.append(j)
+            centre.append(0.0)
+            scale.append(CORRECTION_BEND_SCALE if j < w.start + 2 * F else
+                         CORRECTION_LENGTH_SHARE * length / st.n_segments)
     for key, sc in (("tip", 0.3 * length), ("base_u", 0.5)):
         for j in range(sl[key].start, sl[key].stop):
             idx.append(j)
