@@ -3,6 +3,10 @@
     python benchmarks/pcc.py [DATASET CALIBRATION] [--sizes 50,100,200,1024]
                              [--kinds pcc,gp,basis] [--segments 'p1,p2,p3;p4,p5,p6']
 
+A kind may carry identify options after colons, ``NAME=VALUE`` as ``scp identify --NAME
+VALUE`` takes them (underscores for dashes): ``--kinds
+pcc,pcc:correction=2:correction_knots=9,gp+pcc:correction=2:correction_knots=9``.
+
 DATASET is a sweep of the simulated rig (e.g. ``make sweep PLAN=configs/sweeps/lhs.yaml``),
 CALIBRATION its calibration (default: out/lhs/, which `make sweep OUT=out/lhs
 PLAN=configs/sweeps/lhs.yaml` makes). For each size N the first N configurations are identified with
@@ -61,11 +65,14 @@ def main() -> None:
     lo = np.array([c.min for c in ds.inputs])
     hi = np.array([c.max for c in ds.inputs])
     print(f"{'N':>5} {'kind':>8} {'fwd RMS':>8} {'fwd med':>8} {'CV med':>8} {'CPU s':>7}")
+    kinds = [spec.split(":") for spec in args.kinds.split(",")]
     for n in (int(s) for s in args.sizes.split(",")):
         sub = dataset_from_frame(ds.frame.iloc[:n].reset_index(drop=True), ds.meta,
                                  f"{args.dataset}[:{n}]")
-        for kind in args.kinds.split(","):
+        for kind, *given in kinds:
+            label = ":".join([kind, *given])
             opts = {"segments": args.segments} if kind in ("pcc", "gp+pcc") else {}
+            opts.update(o.split("=", 1) for o in given)
             name = kind
             if kind == "gp+pcc":
                 name, opts = "gp", {**opts, "gp_mean": "pcc"}
@@ -75,12 +82,12 @@ def main() -> None:
                 try:
                     fit = scp.identify(sub, kind=name, options=opts)
                 except scp.InputError as exc:
-                    print(f"{n:>5} {kind:>8}  not fitted: {exc}")
+                    print(f"{n:>5} {label:>8}  not fitted: {exc}")
                     continue
             cpu = time.process_time() - t0
             err = truth_error(fit.model, rig, zero, lo, hi)
             cv = fit.model.extra.get("position_error", {}).get("cross_validated", {})
-            print(f"{n:>5} {kind:>8} {np.sqrt(np.mean(err**2)):8.2f} {np.median(err):8.2f} "
+            print(f"{n:>5} {label:>8} {np.sqrt(np.mean(err**2)):8.2f} {np.median(err):8.2f} "
                   f"{cv.get('median', float('nan')):8.2f} {cpu:7.1f}", flush=True)
 
 
