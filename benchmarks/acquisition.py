@@ -45,6 +45,20 @@ from scp.artefacts import write_yaml  # noqa: E402
 
 RIG = ROOT / "configs" / "rigs" / "sim.yaml"
 GRID = ROOT / "configs" / "sweeps" / "demo.yaml"
+#: the two-stage strategies: their second stage, ``scp plan --from --n`` (``most_uncertain``'s
+#: options) or ``scp plan --targets`` on the validation targets
+SECOND_STAGE = {"adaptive": {"pool_from": "box"},
+                "adaptive-ws": {"pool_from": "workspace"},
+                "adaptive-mix": {"pool_from": "workspace", "box_share": 0.25},
+                "adaptive-ws1": {"pool_from": "workspace", "per_target": 1},
+                "adaptive-ws-s1": {"pool_from": "workspace", "spread": 0.1},
+                "adaptive-ws1-mix": {"pool_from": "workspace", "per_target": 1,
+                                     "box_share": 0.25},
+                "adaptive-ws1-s3": {"pool_from": "workspace", "per_target": 1, "spread": 0.3},
+                "adaptive-ws2": {"pool_from": "workspace", "per_target": 2},
+                "adaptive-ws1-s3-mix": {"pool_from": "workspace", "per_target": 1,
+                                        "spread": 0.3, "box_share": 0.25},
+                "task-aware": "targets"}
 
 
 class Bench:
@@ -59,6 +73,7 @@ class Bench:
             scp.calibrate(rig).save(self.cal_path)
         self.cal = scp.load_calibration(self.cal_path)
         self.targets = self._targets(args.targets)
+        self._first: dict = {}
 
     def _targets(self, n: int) -> np.ndarray:
         from scp.rig.sim import SimRig
@@ -77,14 +92,15 @@ class Bench:
         write_yaml(path, "plan", body)
         return path
 
-    def sweep(self, plan: Path, name: str) -> tuple[Path, float]:
+    def sweep(self, plan: Path, name: str, noise: str | None = None) -> tuple[Path, float]:
         import zlib
 
         out = self.dir / f"{name}.parquet"
-        # the simulator's noise per sweep name: a strategy measures the same whichever
-        # others run beside it
+        # the simulator's noise per sweep name (or ``noise``): a strategy measures the same
+        # whichever others run beside it
+        key = (noise or name).encode()
         res = scp.sweep(RIG, self.cal_path, scp.load_plan(plan), out,
-                        seed=self.args.seed + zlib.crc32(name.encode()) % 100_000)
+                        seed=self.args.seed + zlib.crc32(key) % 100_000)
         return out, float(res.summary["rig_time_s"])
 
     def identify(self, datasets: list[Path]) -> tuple[object, float, int]:
@@ -111,21 +127,32 @@ class Bench:
         return {"configurations": n, "rig_s": rig_s, "cv_median": cv,
                 "kind": model.kind, **self.validate(model)}
 
-    def two_stage(self, name: str, second: str) -> dict:
+    def first_stage(self, name: str) -> tuple[Path, float, object, float]:
+        """``--n0`` Sobol configurations and their model, swept once per name (the adaptive
+        variants share theirs, so they differ only in the second stage)."""
+        if name not in self._first:
+            a, t0 = self.args, time.process_time()
+            plan = self.plan(dz.space_filling(self.lo, self.hi, a.n0, a.seed), f"{name}-0")
+            d0, r0 = self.sweep(plan, f"{name}-0")
+            self._first[name] = (d0, r0, self.identify([d0])[0], time.process_time() - t0)
+            return self._first[name][:3] + (0.0,)
+        return self._first[name]   # its CPU seconds count for every strategy that uses it
+
+    def two_stage(self, name: str, second: str | dict) -> dict:
         a = self.args
-        d0, r0 = self.sweep(self.plan(dz.space_filling(self.lo, self.hi, a.n0, a.seed),
-                                      f"{name}-0"), f"{name}-0")
-        m0, _, _ = self.identify([d0])
+        first = "task" if second == "targets" else "adaptive"
+        d0, r0, m0, cpu0 = self.first_stage(first)
         box = self._model_box(m0)
-        if second == "uncertain":
-            known = scp.load_dataset(d0).P
-            des = dz.most_uncertain(m0, *box, a.n1, a.seed, known=known)
+        known = scp.load_dataset(d0).P
+        if second == "targets":
+            des = dz.task_aware(m0, self.targets, *box, a.n1, a.seed, known=known)
         else:
-            des = dz.task_aware(m0, self.targets, *box, a.n1, a.seed,
-                                known=scp.load_dataset(d0).P)
-        d1, r1 = self.sweep(self.plan(des, f"{name}-1"), f"{name}-1")
+            des = dz.most_uncertain(m0, *box, a.n1, a.seed, known=known, **second)
+        # the simulator's noise of the second sweep is the first stage's (not the
+        # strategy's): the variants compare on the same noise
+        d1, r1 = self.sweep(self.plan(des, f"{name}-1"), f"{name}-1", noise=f"{first}-1")
         model, cv, n = self.identify([d0, d1])
-        return {"configurations": n, "rig_s": r0 + r1, "cv_median": cv,
+        return {"configurations": n, "rig_s": r0 + r1, "cv_median": cv, "cpu_shared": cpu0,
                 "kind": model.kind, **self.validate(model)}
 
     def _model_box(self, model: object) -> tuple[np.ndarray, np.ndarray]:
@@ -167,10 +194,8 @@ def main() -> None:
                 row = bench.fixed(f"lhs-{args.lhs}", bench.plan(des, f"lhs-{args.lhs}"))
             elif name == "grid":
                 row = bench.fixed("grid", _grid_plan(folder, args.repeats))
-            elif name == "adaptive":
-                row = bench.two_stage("adaptive", "uncertain")
-            elif name == "task-aware":
-                row = bench.two_stage("task", "targets")
+            elif name in SECOND_STAGE:
+                row = bench.two_stage(name, SECOND_STAGE[name])
             else:
                 raise SystemExit(f"unknown strategy {name!r}")
             _print(name if name != "lhs" else f"lhs {args.lhs}", row,
@@ -196,7 +221,7 @@ def _print(name: str, r: dict, cpu: float) -> None:
 
     print(f"{name:>16} {r['configurations']:>7} {format_duration(r['rig_s']):>9} "
           f"{r['rms']:7.2f} {r['median']:7.2f} {r['unreachable']:>7} {r['cv_median']:7.2f} "
-          f"{r['kind']:>6} {cpu:6.0f}", flush=True)
+          f"{r['kind']:>6} {cpu + r.get('cpu_shared', 0.0):6.0f}", flush=True)
 
 
 if __name__ == "__main__":

@@ -44,7 +44,7 @@ def test_adapt_runs_rounds_until_the_rounds_or_the_budget(tmp_path):
         str(out / f"d{k}.parquet") for k in range(3)]
     plan = load_yaml_file(out / "plan2.yaml")
     assert set(plan["made_from"]) == {"rig", "model", "dataset", "dataset_2"}
-    assert all(r.startswith("uncertain:") for r in plan["design"]["reasons"])
+    assert all(r.startswith("workspace:") for r in plan["design"]["reasons"])   # the default
     # again with a budget the spent rig time already passes: the datasets are reused (no
     # sweep), and no new round is planned
     spent = float(rounds[2][2])   # rounded down or up by 0.005 h: less than a round

@@ -87,7 +87,7 @@ def test_uncertainty_plan_picks_where_the_model_is_unsure_and_spreads(tmp_path, 
     from scp.model import load_model
 
     model = load_model(sim_small.model)
-    out = _uncertain_plan(tmp_path, sim_small)
+    out = _uncertain_plan(tmp_path, sim_small, 12, "--pool-from", "box")   # the old pool
     doc = load_yaml_file(out)
     assert set(doc["made_from"]) == {"rig", "model", "dataset"}
     P = _configs(out)
@@ -97,6 +97,85 @@ def test_uncertainty_plan_picks_where_the_model_is_unsure_and_spreads(tmp_path, 
     pool_std, _ = dz.position_std(model, pool)
     assert np.median(std) > np.percentile(pool_std, 75)    # where the model is least sure
     assert all(r.startswith("uncertain: predicted std") for r in doc["design"]["reasons"])
+
+
+def _solver_set(model, seed: int = 5, n: int = 400) -> np.ndarray:
+    """Where the model's solver goes (scp.solve, as scp solve does) for n targets of its
+    workspace (its tip at uniform random pressures): another draw than any plan's."""
+    import scp
+
+    T = model.predict(np.random.default_rng(seed).uniform(0, 500, (n, 6)))
+    return scp.solve(model, T).pressures
+
+
+def _distance_to(P: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """Each row of P's distance (kPa) to the nearest row of S."""
+    return np.sqrt(((P[:, None, :] - S[None, :, :]) ** 2).sum(-1)).min(1)
+
+
+def test_the_default_pool_is_where_the_solver_goes_and_says_so(tmp_path, sim_small):
+    # the plan's configurations lie where the solver sends the arm for workspace targets
+    # (antagonists vented, bounds active), not spread over the box; on the old pool (a
+    # Sobol box) their distance to the solver's pressures is that of random box points
+    model = _model(sim_small)
+    out = _uncertain_plan(tmp_path, sim_small, 16)
+    doc = load_yaml_file(out)
+    P = _configs(out)
+    assert len(P) == 16 and P.min() >= 0 and P.max() <= 500
+    S = _solver_set(model)
+    near = np.median(_distance_to(P, S))
+    box = np.median(_distance_to(np.random.default_rng(6).uniform(0, 500, (200, 6)), S))
+    assert near < 0.5 * box, (near, box)
+    reasons = doc["design"]["reasons"]
+    assert len(reasons) == 16
+    assert all(r.startswith("workspace: ") and "where the solver goes for workspace target w"
+               in r and "predicted std" in r for r in reasons), reasons[:2]
+    assert "where the solver goes for the model's workspace targets" in doc["description"]
+    # the box pool stays reachable and says so
+    old = _uncertain_plan(tmp_path, sim_small, 16, "--pool-from", "box")
+    assert all(r.startswith("uncertain: ") for r in load_yaml_file(old)["design"]["reasons"])
+    assert np.median(_distance_to(_configs(old), S)) > near
+
+
+def test_a_workspace_plan_keeps_to_a_narrower_rigs_limits(tmp_path, sim_small):
+    # the rig's limits (tighter than the model's inputs) bound the targets' solutions and
+    # their jittered copies: nothing outside reaches the plan
+    text = SIM_YAML.read_text()
+    assert "  min_kpa: 0\n" in text and "  max_kpa: 500 " in text
+    rig = tmp_path / "narrow.yaml"
+    rig.write_text(text.replace("  min_kpa: 0\n", "  min_kpa: 40\n")
+                   .replace("  max_kpa: 500 ", "  max_kpa: 330 "))
+    out = tmp_path / "w.yaml"
+    run_cli("plan", "--rig", rig, "--from", sim_small.model, "--n", 30, "--pool", 512,
+            "--round-kpa", 5, "--box-share", 0.2, "-o", out, check=0)
+    P = np.array(load_yaml_file(out)["design"]["configs"], dtype=float)
+    assert len(P) == 30 and P.min() >= 40 and P.max() <= 330
+    assert (P == 40).sum() > 0.2 * P.size   # where the solver vents an antagonist: at 40
+
+
+def test_equally_unsure_the_solvers_pressures_win_over_the_box(sim_small):
+    # a model exactly as unsure everywhere: the box pool spreads over the box, the
+    # workspace pool picks the pressures the solver needs (two or more inputs vented)
+    import copy
+
+    model = copy.copy(_model(sim_small))
+    model.predict_std = lambda P: np.ones((len(P), 3))
+    lo, hi = np.zeros(6), np.full(6, 500.0)
+    S = _solver_set(model)
+    assert np.all((S <= 1e-6).sum(1) >= 2)           # what the solver does on this arm
+    got = {}
+    for pool_from in dz.POOLS:
+        des = dz.most_uncertain(model, lo, hi, 20, seed=3, pool=1024, pool_from=pool_from)
+        got[pool_from] = np.median(_distance_to(des.configs, S))
+        assert np.all(des.configs >= lo) and np.all(des.configs <= hi)
+    assert got["workspace"] < 0.3 * got["box"], got
+    # a box share mixes the two: that share of the picks from the box, given the others
+    mixed = dz.most_uncertain(model, lo, hi, 20, seed=3, pool=1024, pool_from="workspace",
+                              box_share=0.25)
+    heads = [r.split(":")[0] for r in mixed.reasons]
+    assert heads == ["workspace"] * 15 + ["uncertain"] * 5
+    assert mixed.info["picked_from_workspace"] == 15
+    assert np.median(_distance_to(mixed.configs[:15], S)) < 0.3 * got["box"]
 
 
 class _Peaked:
@@ -116,7 +195,7 @@ class _Peaked:
 def test_the_batch_spreads_instead_of_piling_up_at_the_peak():
     model = _Peaked()
     des = dz.most_uncertain(model, np.zeros(2), np.ones(2), 8, seed=1, pool=2048,
-                            round_kpa=None)
+                            pool_from="box", round_kpa=None)
     pool = dz.unit_points(2048, 2, 1)
     top = pool[np.argsort(-model.predict_std(pool)[:, 0])[:8]]   # the 8 largest std alone
     assert dz._min_distance(des.configs) > 3 * dz._min_distance(top)
@@ -135,7 +214,7 @@ def test_the_batch_stays_inside_where_the_box_corners_are_most_uncertain():
 
     model = Leverage()
     des = dz.most_uncertain(model, np.zeros(6), np.ones(6), 20, seed=2, pool=2048,
-                            round_kpa=None)
+                            pool_from="box", round_kpa=None)
     pool = dz.unit_points(2048, 6, 2)
     top = pool[np.argsort(-model.predict_std(pool)[:, 0])[:20]]
     dist = np.sqrt(np.sum((des.configs - 0.5) ** 2, axis=1))
@@ -186,18 +265,32 @@ def test_task_aware_plan_sits_at_the_targets_solutions(tmp_path, sim_small):
     (("--from", "MODEL", "--n", 3, "--dataset", "nowhere.parquet"), "nowhere.parquet"),
     (("--from", "ASL", "--n", 3), "do not match the rig's actuators"),
     (("--space-filling", 5, "--template", "MODEL"), "expected 'scp.plan/1'"),
+    (("--space-filling", 5, "--pool-from", "box"), "--pool-from is for --from MODEL"),
+    (("--from", "MODEL", "--targets", "T.csv", "--pool-from", "box"),
+     "--pool-from is for --from MODEL --n N, not --targets"),
+    (("--from", "MODEL", "--targets", "T.csv", "--box-share", 0.5),
+     "--box-share is for --from MODEL --n N, not --targets"),
+    (("--from", "MODEL", "--n", 3, "--pool-from", "box", "--box-share", 0.5),
+     "--box-share is for --pool-from workspace"),
+    (("--from", "MODEL", "--n", 3, "--pool-from", "corners"),
+     "Invalid value for '--pool-from': 'corners' is not one of 'workspace', 'box'"),
+    (("--from", "MODEL", "--n", 3, "--box-share", 1.5), "Invalid value for '--box-share'"),
+    (("--from", "MODEL", "--n", 3, "--box-share", "half"), "Invalid value for '--box-share'"),
 ])
 def test_bad_input_is_one_line_exit_2_and_no_file(tmp_path, sim_small, args, message):
     asl = tmp_path / "asl.yaml"
     if "ASL" in args:
         run_cli("identify", ROOT / "datasets/asl-trunk/dataset.parquet", "-o", asl, check=0)
-    subs = {"MODEL": str(sim_small.model), "ASL": str(asl)}
+    subs = {"MODEL": str(sim_small.model), "ASL": str(asl), "T.csv": str(TARGETS)}
     args = [subs.get(a, a) if isinstance(a, str) else a for a in args]
     out = tmp_path / "plan.yaml"
     res = run_cli("plan", "--rig", SIM_YAML, *args, "-o", out, cwd=tmp_path)
     assert res.returncode == 2, res.stderr
-    line = res.stderr.strip()
-    assert "\n" not in line and "Traceback" not in line and message in line, line
+    # one line says what is wrong (click's own usage errors add its usage lines around it)
+    line = res.stderr.strip().splitlines()[-1]
+    assert "Traceback" not in res.stderr and message in line, res.stderr
+    if not line.startswith("Error: "):
+        assert "\n" not in res.stderr.strip(), res.stderr
     assert not out.exists()
     assert not list(tmp_path.glob(".plan.yaml.*"))        # no temporary left either
 
@@ -250,21 +343,23 @@ def test_property_space_filling_is_inside_the_limits(box, n, seed, method, round
 @given(lo=st.lists(st.floats(0, 250), min_size=6, max_size=6),
        span=st.lists(st.floats(0, 250), min_size=6, max_size=6),
        n=st.integers(1, 12), seed=st.integers(0, 1000), spread=st.floats(0.01, 2),
-       round_kpa=st.one_of(st.none(), st.floats(0.5, 50)), task=st.booleans())
+       round_kpa=st.one_of(st.none(), st.floats(0.5, 50)),
+       how=st.sampled_from(["task", *dz.POOLS]), box_share=st.floats(0, 1))
 def test_property_model_plans_are_inside_the_limits(sim_small, lo, span, n, seed, spread,
-                                                    round_kpa, task):
+                                                    round_kpa, how, box_share):
     from scp.model import load_model
 
     model = _model(sim_small)
     lo = np.array(lo)
     hi = lo + np.array(span)
-    if task:
+    if how == "task":
         T = model.predict(np.random.default_rng(seed).uniform(0, 500, (3, 6)))
         des = dz.task_aware(model, T, lo, hi, n, seed, spread=spread, round_kpa=round_kpa,
                             per_target=8)
-    else:
+    else:   # a workspace pool: the model's tip over this box, solved within it, jittered
         des = dz.most_uncertain(model, lo, hi, n, seed, pool=64, spread=spread,
-                                round_kpa=round_kpa)
+                                round_kpa=round_kpa, pool_from=how,
+                                box_share=box_share if how == "workspace" else 0.0)
     assert len(des) == min(n, len(des)) and len(des.reasons) == len(des)
     assert np.all(des.configs >= lo) and np.all(des.configs <= hi)
     assert load_model  # the model loads through the public loader (cached below)

@@ -7,9 +7,12 @@ Three ways to choose the configurations of the next sweep, all inside an actuato
     a start before anything is known: scrambled Sobol points (``sobol``) or the maximin
     Latin hypercube of 32 seeded draws (``lhs``), scaled to the box;
 :func:`most_uncertain`
-    the configurations where the model is least sure: a large scrambled-Sobol pool of
-    candidates, each scored by the model's predictive std (``Model.predict_std``, every
-    kind has one), chosen by greedy variance reduction (:func:`greedy_variance_reduction`);
+    the configurations where the model is least sure: a large pool of candidates, each
+    scored by the model's predictive std (``Model.predict_std``, every kind has one), chosen
+    by greedy variance reduction (:func:`greedy_variance_reduction`). The pool is where the
+    model's solver goes for targets across its workspace (``workspace``, the default:
+    :func:`workspace_pool`; the variance summed over those solutions), optionally with a
+    share of the picks from the box, or a scrambled-Sobol pool over the box (``box``);
 :func:`task_aware`
     the configurations the user's targets need: the model's solution of each target
     (``scp.solve``) and copies jittered by the pressure change the predicted std stands
@@ -265,33 +268,145 @@ def _known(known: Any, d: int) -> np.ndarray | None:
     return K[np.all(np.isfinite(K), axis=1)]
 
 
+def solution_candidates(model: Any, T: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                        per_target: int, seed: int, width: np.ndarray,
+                        round_kpa: float | None) -> dict[str, Any]:
+    """Candidates about the pressures the model's solver (``scp.solve``, what ``scp solve``
+    runs) gives for targets ``T`` (K, m): per target its solution and ``per_target - 1``
+    copies jittered by the pressures that move the tip by twice the predicted std (the
+    pseudo-inverse of the Jacobian, clipped to ``width``), plus a small isotropic jitter (a
+    tenth of ``width``); snapped to the box and made distinct.
+
+    Returns {"configs" (M, n), "owner" (M,) the target of each, "solution" (M,) whether it is
+    the target's solution itself, "std_at_solution" (K,), "unit", "solved" (the
+    SolveResult)}."""
+    from scp.solve import solve
+
+    bounds = [{ch.name: float(v) for ch, v in zip(model.inputs, b, strict=True)}
+              for b in (lo, hi)]
+    sol = solve(model, T, p_min=bounds[0], p_max=bounds[1])
+    P0 = sol.pressures
+    std0, unit = position_std(model, P0)
+    cands, owner = [P0], [np.arange(len(T))]
+    if per_target > 1:
+        sig = np.asarray(model.predict_std(P0), dtype=float)
+        J = np.asarray(model.jacobian(P0), dtype=float)           # (K, m, n)
+        rng = np.random.default_rng(seed)
+        k = per_target - 1
+        for i in range(len(T)):
+            Jp = np.linalg.pinv(J[i])                              # (n, m)
+            z = rng.standard_normal((k, sig.shape[1]))
+            jit = (z * (2 * np.nan_to_num(sig[i]))) @ Jp.T
+            jit = np.clip(jit, -width, width)  # a poor model's std would jitter to the bounds
+            jit += rng.standard_normal((k, lo.size)) * (0.1 * width)
+            cands.append(P0[i] + jit)
+            owner.append(np.full(k, i))
+    C = snap(np.vstack(cands), lo, hi, round_kpa)
+    C, keep = _distinct(C)
+    return {"configs": C, "owner": np.concatenate(owner)[keep], "solution": keep < len(T),
+            "std_at_solution": std0, "unit": unit, "solved": sol}
+
+
+#: where ``most_uncertain`` draws its candidates: ``workspace`` (where the solver goes for
+#: targets across the model's workspace) or ``box`` (a Sobol pool over the input box)
+POOLS = ("workspace", "box")
+#: candidates per workspace target in a ``workspace`` pool (its solution and jittered copies)
+WORKSPACE_PER_TARGET = 4
+#: the pool of ``scp plan --from --n`` when nothing says otherwise
+DEFAULT_POOL_FROM = "workspace"
+
+
+def workspace_pool(model: Any, lo: np.ndarray, hi: np.ndarray, size: int, seed: int,
+                   width: np.ndarray, round_kpa: float | None,
+                   per_target: int = WORKSPACE_PER_TARGET) -> dict[str, Any]:
+    """About ``size`` candidates where the solver goes for targets the arm can reach: the
+    model's own prediction at ``size // per_target`` scrambled-Sobol inputs over the box (its
+    workspace, as ``scp validate --random`` draws targets), each solved and jittered
+    (:func:`solution_candidates`). What the user asks of the model are tip targets, and
+    their solutions lie on a thin subset of the box (antagonists vented, bounds active):
+    the uncertainty there is the one that costs accuracy."""
+    k = max(1, size // per_target)
+    U = unit_points(k, lo.size, seed + 1)   # not the box pool's own points
+    T = np.asarray(model.predict(lo + U * (hi - lo)), dtype=float)
+    return solution_candidates(model, T, lo, hi, per_target, seed, width, round_kpa)
+
+
 def most_uncertain(model: Any, lo: Any, hi: Any, n: int, seed: int = 0, *,
                    known: Any = None, pool: int = DEFAULT_POOL,
-                   spread: float = DEFAULT_SPREAD, round_kpa: float | None = 1.0) -> Design:
+                   pool_from: str = DEFAULT_POOL_FROM, box_share: float = 0.0,
+                   spread: float = DEFAULT_SPREAD, round_kpa: float | None = 1.0,
+                   per_target: int = WORKSPACE_PER_TARGET) -> Design:
     """The next ``n`` configurations where ``model`` is least sure, spread by greedy
-    variance reduction over a Sobol pool of ``pool`` candidates (module docstring).
+    variance reduction over a pool of about ``pool`` candidates (module docstring).
+    ``pool_from``: ``workspace``, where the solver goes for targets across the model's
+    workspace (:func:`workspace_pool`), the variance summed over those solutions; or
+    ``box``, a scrambled-Sobol pool over the box, the variance summed over the box. With
+    ``workspace``, a ``box_share`` (0 to 1) of the ``n`` is then chosen from a box pool as
+    well, given the workspace picks; ``per_target``: candidates per workspace target.
     ``known``: configurations already measured (K, inputs)."""
     lo, hi = check_box(lo, hi)
     n = check_count(n, "n")
     pool = check_count(pool, "pool")
+    if pool_from not in POOLS:
+        raise InputError(f"pool_from: {pool_from!r}; expected one of {', '.join(POOLS)}",
+                         argument="pool_from")
+    if not (isinstance(box_share, (int, float)) and 0 <= box_share <= 1):
+        raise InputError(f"box_share: must be a number in [0, 1], got {box_share!r}",
+                         argument="box_share")
     if pool < n:
         raise InputError(f"pool: {pool} candidates for {n} configurations; need at least as "
                          "many candidates", argument="pool")
-    C = snap(lo + unit_points(pool, lo.size, seed) * (hi - lo), lo, hi, round_kpa)
-    C, _ = _distinct(C)
-    score, unit = position_std(model, C)
     width = _width(lo, hi, spread)
-    idx, s, s_pick, removed = greedy_variance_reduction(C, score, n, width,
-                                                        _known(known, lo.size))
-    _warn_short(len(idx), n, f"the pool of {pool} candidates")
-    reasons = [f"uncertain: predicted std {a:.3g} {unit}, {b:.3g} {unit} given the data and "
-               f"the {k} picked before it; removes {100 * r:.2g} % of the variance left over "
-               "the box" for k, (a, b, r) in enumerate(zip(s, s_pick, removed, strict=True))]
-    info = {"pool": int(len(C)), "spread": spread, "seed": seed,
-            "predicted_std": {"unit": unit, "pool_median": float(np.median(score)),
-                              "pool_max": float(score.max()),
-                              "picked_median": float(np.median(s))}}
-    return Design(C[idx], reasons, "uncertainty (greedy variance reduction)", info)
+    base = _known(known, lo.size)
+    n_box = n if pool_from == "box" else int(round(box_share * n))
+    configs, reasons, scores, picked_std = [], [], [], []
+    unit = ""
+    if n > n_box:   # where the solver goes: the variance over the workspace's solutions
+        W = workspace_pool(model, lo, hi, pool, seed, width, round_kpa,
+                           check_count(per_target, "per_target"))
+        score, unit = position_std(model, W["configs"])
+        ref = np.flatnonzero(W["solution"])[:MAX_REFERENCE]
+        idx, s, s_pick, removed = greedy_variance_reduction(W["configs"], score, n - n_box,
+                                                            width, base, ref)
+        for j, a, b, r in zip(idx, s, s_pick, removed, strict=True):
+            at = "" if W["solution"][j] else "jittered about "
+            reasons.append(f"workspace: {at}where the solver goes for workspace target "
+                           f"w{W['owner'][j] + 1} (the model's tip at a Sobol input); "
+                           + _uncertain_reason(a, b, r, unit, len(reasons),
+                                               "where the solver goes"))
+        configs.append(W["configs"][idx])
+        scores.append(score)
+        picked_std.append(s)
+        base = W["configs"][idx] if base is None else np.vstack([base, W["configs"][idx]])
+    if n_box:       # the box: the variance over a uniform subset of a Sobol pool
+        C, _ = _distinct(snap(lo + unit_points(pool, lo.size, seed) * (hi - lo), lo, hi,
+                              round_kpa))
+        score, unit = position_std(model, C)
+        idx, s, s_pick, removed = greedy_variance_reduction(C, score, n_box, width, base)
+        reasons += ["uncertain: " + _uncertain_reason(a, b, r, unit, len(reasons) + k,
+                                                      "the box")
+                    for k, (a, b, r) in enumerate(zip(s, s_pick, removed, strict=True))]
+        configs.append(C[idx])
+        scores.append(score)
+        picked_std.append(s)
+    P = np.vstack(configs)
+    _warn_short(len(P), n, f"the pool of {pool} candidates")
+    score, s = np.concatenate(scores), np.concatenate(picked_std)
+    info: dict[str, Any] = {
+        "pool": int(len(score)), "pool_from": pool_from, "spread": spread, "seed": seed,
+        "predicted_std": {"unit": unit, "pool_median": float(np.median(score)),
+                          "pool_max": float(score.max()), "picked_median": float(np.median(s))}}
+    if pool_from == "workspace":
+        info.update(box_share=float(box_share), picked_from_workspace=int(len(P) - n_box))
+    method = ("uncertainty (greedy variance reduction)" if pool_from == "box" else
+              "uncertainty where the solver goes for workspace targets (greedy variance "
+              "reduction)")
+    return Design(P, reasons, method, info)
+
+
+def _uncertain_reason(a: float, b: float, r: float, unit: str, k: int, over: str) -> str:
+    return (f"predicted std {a:.3g} {unit}, {b:.3g} {unit} given the data and the {k} picked "
+            f"before it; removes {100 * r:.2g} % of the variance left over {over}")
 
 
 def task_aware(model: Any, targets: Any, lo: Any, hi: Any, n: int | None = None,
@@ -299,48 +414,24 @@ def task_aware(model: Any, targets: Any, lo: Any, hi: Any, n: int | None = None,
                per_target: int = PER_TARGET, spread: float = DEFAULT_SPREAD,
                round_kpa: float | None = 1.0) -> Design:
     """Configurations around the pressures the model's solver needs for ``targets`` (T, m):
-    per target its solution and ``per_target - 1`` copies jittered by the pressures that move
-    the tip by twice the predicted std (the pseudo-inverse of the Jacobian), plus a small
-    isotropic jitter (a tenth of ``spread``). Of these ``n`` (default one per target) are
-    chosen by greedy variance reduction, the solutions first (so every target is served
-    before any gets a second point, the most uncertain first), then the jittered copies."""
-    from scp.solve import solve
-
+    per target its solution and ``per_target - 1`` jittered copies
+    (:func:`solution_candidates`). Of these ``n`` (default one per target) are chosen by
+    greedy variance reduction, the solutions first (so every target is served before any
+    gets a second point, the most uncertain first), then the jittered copies."""
     lo, hi = check_box(lo, hi)
     T = np.atleast_2d(np.asarray(targets, dtype=float))
     n = check_count(len(T) if n is None else n, "n")
     per_target = check_count(per_target, "per_target")
     names = list(names) if names is not None else [f"t{i + 1}" for i in range(len(T))]
-    bounds = [{ch.name: float(v) for ch, v in zip(model.inputs, b, strict=True)}
-              for b in (lo, hi)]
-    sol = solve(model, T, p_min=bounds[0], p_max=bounds[1])
-    P0 = sol.pressures
-    std0, unit = position_std(model, P0)
-    sig = np.asarray(model.predict_std(P0), dtype=float)
-    J = np.asarray(model.jacobian(P0), dtype=float)           # (T, m, n)
-    rng = np.random.default_rng(seed)
     width = _width(lo, hi, spread)
-    cands, owner = [P0], [np.arange(len(T))]
-    for i in range(len(T)):
-        k = per_target - 1
-        if k == 0:
-            continue
-        Jp = np.linalg.pinv(J[i])                              # (n, m)
-        z = rng.standard_normal((k, sig.shape[1]))
-        jit = (z * (2 * np.nan_to_num(sig[i]))) @ Jp.T
-        jit = np.clip(jit, -width, width)   # a poor model's std would jitter to the bounds
-        jit += rng.standard_normal((k, lo.size)) * (0.1 * width)
-        cands.append(P0[i] + jit)
-        owner.append(np.full(k, i))
-    C = snap(np.vstack(cands), lo, hi, round_kpa)
-    owner_all = np.concatenate(owner)
-    C, keep = _distinct(C)
-    owner_all = owner_all[keep]
+    got = solution_candidates(model, T, lo, hi, per_target, seed, width, round_kpa)
+    C, owner_all, solution = got["configs"], got["owner"], got["solution"]
+    std0, unit, sol = got["std_at_solution"], got["unit"], got["solved"]
+    P0 = sol.pressures
     # every candidate of a target weighs what the target needs: the std at its solution
     # (a jittered copy is not worth more for being further from it). The solutions first
     # (every target served before any gets a second point), then the jittered copies.
     score = std0[owner_all]
-    solution = keep < len(T)
     first = np.flatnonzero(solution)
     base = _known(known, lo.size)
     # the variance that matters is at the solutions: they are the reference of both stages

@@ -1,7 +1,7 @@
 """``scp plan``: write the sweep plan that teaches the model most per rig second.
 
     scp plan --rig R --space-filling N [--method sobol|lhs] -o plan.yaml
-    scp plan --rig R --from MODEL [--dataset D ...] --n N -o plan.yaml
+    scp plan --rig R --from MODEL [--dataset D ...] --n N [--pool-from workspace|box] -o plan.yaml
     scp plan --rig R --from MODEL --targets T.csv [--n N] [--dataset D ...] -o plan.yaml
 
 Parses, loads the rig (its actuator limits), the model, datasets and targets, calls
@@ -23,20 +23,29 @@ OUTPUTS = {"output": "plan"}
 
 
 def _mode(space_filling: int | None, model: str | None, n: int | None,
-          targets: str | None, datasets: tuple[str, ...], method: str | None) -> str:
+          targets: str | None, datasets: tuple[str, ...], method: str | None,
+          pool_from: str | None = None, box_share: float | None = None) -> str:
     from scp.errors import InputError
 
     if (space_filling is None) == (model is None):
         raise InputError("give one of --space-filling N or --from MODEL")
     if space_filling is not None:
-        for flag, given in (("--n", n), ("--targets", targets), ("--dataset", datasets)):
+        for flag, given in (("--n", n), ("--targets", targets), ("--dataset", datasets),
+                            ("--pool-from", pool_from), ("--box-share", box_share)):
             if given:
                 raise InputError(f"{flag} is for --from MODEL, not --space-filling")
         return "space-filling"
     if method is not None:
         raise InputError("--method is for --space-filling")
     if targets is not None:
+        for flag, given in (("--pool-from", pool_from), ("--box-share", box_share)):
+            if given is not None:
+                raise InputError(f"{flag} is for --from MODEL --n N, not --targets (a "
+                                 "task-aware plan's candidates are about the targets' "
+                                 "solutions)")
         return "targets"
+    if box_share is not None and pool_from == "box":
+        raise InputError("--box-share is for --pool-from workspace (a box pool is all box)")
     if n is None:
         raise InputError("--from MODEL needs --n N (the next N configurations where it is "
                          "least sure) or --targets FILE")
@@ -69,7 +78,8 @@ def _known(datasets: tuple[str, ...], model: Any) -> Any:
 def build_plan(rig: str, output: str, space_filling: int | None, method: str | None,
                model_path: str | None, datasets: tuple[str, ...], n: int | None,
                targets: str | None, seed: int, repeats: int, round_kpa: float | None,
-               pool: int, spread: float, template: str | None, name: str | None
+               pool: int, spread: float, template: str | None, name: str | None,
+               pool_from: str | None = None, box_share: float | None = None
                ) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
     """(plan body, made_from, summary): everything checked, nothing written."""
     from pathlib import Path
@@ -79,7 +89,7 @@ def build_plan(rig: str, output: str, space_filling: int | None, method: str | N
     from scp.artefacts import read_yaml
     from scp.rig.config import load_rig_config
 
-    mode = _mode(space_filling, model_path, n, targets, datasets, method)
+    mode = _mode(space_filling, model_path, n, targets, datasets, method, pool_from, box_share)
     cfg = load_rig_config(rig)
     lo, hi = cfg.p_min, cfg.p_max
     made_from: dict[str, Any] = {"rig": rig}
@@ -101,10 +111,15 @@ def build_plan(rig: str, output: str, space_filling: int | None, method: str | N
         des = dz.space_filling(lo, hi, space_filling, seed, method or "sobol", round_kpa)
         what = f"{len(des)} space-filling configurations ({des.method}, seed {seed})"
     elif mode == "uncertain":
+        pool_from = pool_from or dz.DEFAULT_POOL_FROM
         des = dz.most_uncertain(model, lo, hi, n, seed, known=_known(datasets, model),
-                                pool=pool, spread=spread, round_kpa=round_kpa)
+                                pool=pool, pool_from=pool_from, box_share=box_share or 0.0,
+                                spread=spread, round_kpa=round_kpa)
+        among = ("Sobol candidates over the box" if pool_from == "box" else
+                 "candidates where the solver goes for the model's workspace targets"
+                 + (f", {box_share:g} of them from the box" if box_share else ""))
         what = (f"the {len(des)} configurations where {Path(model_path).name} is least sure "
-                f"(greedy variance reduction over {des.info['pool']} Sobol candidates, "
+                f"(greedy variance reduction over {des.info['pool']} {among}, "
                 f"spread {spread:g} of the box, seed {seed})")
     else:
         from scp.targets import load_targets
@@ -198,7 +213,15 @@ def _print(summary: dict[str, Any], body: dict[str, Any]) -> None:
               default=1.0, show_default=True,
               help="Round every pressure to a multiple of this (then clip to the limits).")
 @click.option("--pool", type=click.IntRange(min=1), default=4096, show_default=True,
-              help="Sobol candidates scored by the model (--from --n).")
+              help="Candidates scored by the model (--from --n).")
+@click.option("--pool-from", "pool_from", type=click.Choice(["workspace", "box"]),
+              default=None,
+              help="Where the candidates of --from --n are: workspace (default), where the "
+                   "model's solver goes for targets across its workspace; box, a Sobol pool "
+                   "over the whole input box.")
+@click.option("--box-share", "box_share", type=click.FloatRange(0, 1), default=None,
+              metavar="F",
+              help="With --pool-from workspace: this share of the pool (0-1) from the box.")
 @click.option("--spread", type=click.FloatRange(min=0, max=10, min_open=True), default=0.2,
               show_default=True,
               help="Correlation length of the selection, a fraction of the box per input: "
@@ -211,7 +234,8 @@ def _print(summary: dict[str, Any], body: dict[str, Any]) -> None:
 @click.option("--json", "as_json", is_flag=True, help="Print a JSON summary on stdout.")
 def command(rig: str, space_filling: int | None, method: str | None, model_path: str | None,
             datasets: tuple[str, ...], n: int | None, targets: str | None, seed: int,
-            repeats: int, round_kpa: float, pool: int, spread: float, template: str | None,
+            repeats: int, round_kpa: float, pool: int, pool_from: str | None,
+            box_share: float | None, spread: float, template: str | None,
             name: str | None, output: str, as_json: bool) -> None:
     """Write a sweep plan: space-filling, where a model is least sure, or where targets
     need it."""
@@ -221,12 +245,13 @@ def command(rig: str, space_filling: int | None, method: str | None, model_path:
     from scp.artefacts import write_yaml
     from scp.commands import collect_warnings, flags
 
-    with flags(n="--n", pool="--pool", spread="--spread", round_kpa="--round-kpa",
+    with flags(n="--n", pool="--pool", pool_from="--pool-from", box_share="--box-share",
+               spread="--spread", round_kpa="--round-kpa",
                method="--method", repeats="--repeats", model="--from"), \
             collect_warnings() as notes:
         body, made_from, summary = build_plan(
             rig, output, space_filling, method, model_path, datasets, n, targets, seed,
-            repeats, round_kpa, pool, spread, template, name)
+            repeats, round_kpa, pool, spread, template, name, pool_from, box_share)
     write_yaml(output, "plan", body, inputs=made_from)
     if as_json:
         console.emit_json(summary)
