@@ -1,4 +1,4 @@
-"""Validated accuracy against rig time for four ways to choose a sweep, on the simulated arm.
+"""Validated accuracy against rig time for ways to choose a sweep, on the simulated arm.
 
     python benchmarks/acquisition.py [--kind auto] [--n0 100] [--n1 100] [--lhs 200]
                                      [--targets 100] [--repeats 3] [--reference 0] [--seed 1]
@@ -13,21 +13,28 @@ tip at uniform random pressures, zeroed by the calibration: reachable by constru
 - ``grid``: the demo plan's grid (configs/sweeps/demo.yaml: 0/250/500 kPa, the regular 1/3
   fraction of 3^6, 243 configurations);
 - ``adaptive``: ``--n0`` space-filling (scrambled Sobol, ``scp plan --space-filling``), a
-  model, then ``--n1`` where that model is least sure (``scp plan --from M --dataset D --n``),
-  a model of both datasets (``scp identify d0 d1``);
+  model, then ``--n1`` where that model is least sure where its solver goes for workspace
+  targets (``scp plan --from M --dataset D --n``, its default pool), a model of both
+  datasets (``scp identify d0 d1``); ``adaptive-box`` the same from a Sobol pool over the box
+  (``--pool-from box``), ``adaptive-mix`` with a quarter of the ``--n1`` from the box
+  (``--box-share 0.25``), ``adaptive-ws1`` / ``adaptive-ws2`` with 1 or 2 candidates per
+  workspace target instead of 4 (the API's ``per_target``). They share the first stage (its
+  sweep, model and CPU seconds) and the second sweep's simulator noise;
 - ``task-aware``: ``--n0`` space-filling, then ``--n1`` around the pressures the first model
   needs for the validation targets themselves (``scp plan --from M --targets T``);
 - ``lhs-<N>`` with ``--reference N``: a larger LHS for the accuracy it buys (the issue's
   1,024).
 
 Printed per strategy: configurations, rig time (the sweeps' simulated seconds), the 3-D RMS
-and median of the validated error over the targets the model reaches (and how many it does
-not), the model's CV median, and the CPU seconds of the strategy.
+and median of the validated error over the targets the model reaches, how many it does not
+(measured at their closest point) and the RMS over all the targets, the model's CV median,
+and the CPU seconds of the strategy.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import tempfile
 import time
@@ -46,18 +53,13 @@ from scp.artefacts import write_yaml  # noqa: E402
 RIG = ROOT / "configs" / "rigs" / "sim.yaml"
 GRID = ROOT / "configs" / "sweeps" / "demo.yaml"
 #: the two-stage strategies: their second stage, ``scp plan --from --n`` (``most_uncertain``'s
-#: options) or ``scp plan --targets`` on the validation targets
-SECOND_STAGE = {"adaptive": {"pool_from": "box"},
-                "adaptive-ws": {"pool_from": "workspace"},
+#: options: ``adaptive`` is the command's default, the pool where the solver goes for
+#: workspace targets) or ``scp plan --targets`` on the validation targets
+SECOND_STAGE = {"adaptive": {},
+                "adaptive-box": {"pool_from": "box"},
                 "adaptive-mix": {"pool_from": "workspace", "box_share": 0.25},
                 "adaptive-ws1": {"pool_from": "workspace", "per_target": 1},
-                "adaptive-ws-s1": {"pool_from": "workspace", "spread": 0.1},
-                "adaptive-ws1-mix": {"pool_from": "workspace", "per_target": 1,
-                                     "box_share": 0.25},
-                "adaptive-ws1-s3": {"pool_from": "workspace", "per_target": 1, "spread": 0.3},
                 "adaptive-ws2": {"pool_from": "workspace", "per_target": 2},
-                "adaptive-ws1-s3-mix": {"pool_from": "workspace", "per_target": 1,
-                                        "spread": 0.3, "box_share": 0.25},
                 "task-aware": "targets"}
 
 
@@ -115,10 +117,16 @@ class Bench:
     def validate(self, model: object) -> dict:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            res = scp.validate(RIG, self.cal, model, self.targets, seed=self.args.seed)
+            # a target the model cannot reach is measured at its closest point: the RMS over
+            # all of them does not flatter a model whose workspace shrank
+            res = scp.validate(RIG, self.cal, model, self.targets, seed=self.args.seed,
+                               closest=True)
         s = res.summary
+        parts = [s[k] for k in ("error", "unreachable_error") if s.get(k, {}).get("count")]
+        rms_all = math.sqrt(sum(p["count"] * p["3d"]["rms"] ** 2 for p in parts)
+                            / sum(p["count"] for p in parts))
         return {"rms": s["error"]["3d"]["rms"], "median": s["error"]["3d"]["median"],
-                "unreachable": s["unreachable"]}
+                "unreachable": s["unreachable"], "rms_all": rms_all}
 
     # ------------------------------------------------------------ strategies
     def fixed(self, name: str, plan: Path) -> dict:
@@ -174,7 +182,8 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--reference", type=int, default=0,
                     help="also an LHS of this many configurations (0: none)")
-    ap.add_argument("--strategies", default="lhs,grid,adaptive,task-aware")
+    ap.add_argument("--strategies", default="lhs,grid,adaptive,adaptive-box,task-aware",
+                    help=f"comma-separated: lhs, grid, {', '.join(SECOND_STAGE)}")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--keep", default=None, help="keep the artefacts in this folder")
     args = ap.parse_args()
@@ -186,7 +195,7 @@ def main() -> None:
               f"configuration, validated on {args.targets} targets (the same for every "
               f"strategy)")
         print(f"{'strategy':>16} {'configs':>7} {'rig time':>9} {'RMS mm':>7} {'median':>7} "
-              f"{'unreach':>7} {'CV med':>7} {'kind':>6} {'CPU s':>6}")
+              f"{'unreach':>7} {'RMS all':>7} {'CV med':>7} {'kind':>6} {'CPU s':>6}")
         for name in args.strategies.split(","):
             t0 = time.process_time()
             if name == "lhs":
@@ -220,7 +229,8 @@ def _print(name: str, r: dict, cpu: float) -> None:
     from scp.acquire.plan import format_duration
 
     print(f"{name:>16} {r['configurations']:>7} {format_duration(r['rig_s']):>9} "
-          f"{r['rms']:7.2f} {r['median']:7.2f} {r['unreachable']:>7} {r['cv_median']:7.2f} "
+          f"{r['rms']:7.2f} {r['median']:7.2f} {r['unreachable']:>7} {r['rms_all']:7.2f} "
+          f"{r['cv_median']:7.2f} "
           f"{r['kind']:>6} {cpu + r.get('cpu_shared', 0.0):6.0f}", flush=True)
 
 

@@ -61,8 +61,8 @@ def test_acquisition_benchmark_prints_a_row_per_strategy():
                        capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr
     rows = {m.group(1): m.groups() for m in re.finditer(
-        r"^\s*(lhs 18|grid|adaptive|task-aware)\s+(\d+)\s+([\d:]+)\s+([\d.]+)", r.stdout,
-        re.MULTILINE)}
-    assert set(rows) == {"lhs 18", "grid", "adaptive", "task-aware"}, r.stdout
-    assert rows["adaptive"][1] == rows["task-aware"][1] == "18"
+        r"^\s*(lhs 18|grid|adaptive|adaptive-box|task-aware)\s+(\d+)\s+([\d:]+)\s+([\d.]+)",
+        r.stdout, re.MULTILINE)}
+    assert set(rows) == {"lhs 18", "grid", "adaptive", "adaptive-box", "task-aware"}, r.stdout
+    assert rows["adaptive"][1] == rows["adaptive-box"][1] == rows["task-aware"][1] == "18"
     assert rows["grid"][1] == "243"
