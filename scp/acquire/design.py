@@ -22,9 +22,10 @@ Three ways to choose the configurations of the next sweep, all inside an actuato
 Greedy variance reduction treats the score as the prior std of a Gaussian process with a
 squared-exponential correlation of length ``spread`` (a fraction of the box per input):
 each pick is the candidate whose measurement most reduces the variance summed over
-reference points (a uniform subset of the pool; for targets, their solutions) given the
-picks before it, so a batch spreads over where the uncertainty is, inside the box, instead
-of piling up at its peak or in its corners (where the largest std of a 6-input box sits).
+reference points (a uniform subset of a box pool; for a workspace pool or targets, their
+solutions) given the picks before it, so a batch spreads over where the uncertainty is,
+inside the box, instead of piling up at its peak or in its corners (where the largest std of
+a 6-input box sits).
 Configurations already measured (``known``) count as picked before the batch starts (by
 their nearest one: the prior std shrunk to ``s sqrt(1 - max_k rho(c, d_k)^2)``), so a model
 whose std does not fall near its data (a least-squares kind) still looks elsewhere.
