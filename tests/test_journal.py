@@ -132,6 +132,32 @@ def test_two_sweeps_started_at_once_one_runs_the_other_is_refused(base, tmp_path
     assert not list(d.glob(".ds.parquet.journal.*.tmp"))
 
 
+def test_a_journal_being_created_is_never_taken_for_an_orphan(tmp_path, monkeypatch):
+    """The race behind an exit 1 of the test above on a busy machine: the other sweep's
+    clean_orphans ran between this one's opening its new lock file and locking it, found
+    the lock free, and removed the half-built journal. Replayed here: the other sweep's
+    clean-up runs just before this one takes its lock."""
+    import fcntl
+
+    from scp.acquire import journal as jn
+
+    folder = tmp_path / "ds.parquet.journal"
+    real = fcntl.flock
+    raced = []
+
+    def flock(fd, op):
+        if op & fcntl.LOCK_EX and not raced:
+            raced.append(jn.clean_orphans(folder))        # the other sweep, right now
+        return real(fd, op)
+
+    monkeypatch.setattr(fcntl, "flock", flock)
+    with jn.Journal.create(folder, {"sweep": "x"}) as j:
+        assert j.folder == folder and (folder / jn.LOCK_NAME).exists()
+        assert jn.lock_holder(folder) == os.getpid()
+    assert raced == [[]]
+    assert not list(tmp_path.glob(".ds.parquet.journal.*.tmp"))
+
+
 def test_the_lock_dies_with_a_killed_sweep(base, tmp_path):
     d = copy_world(base, tmp_path, journal=False)
     jdir = d / "ds.parquet.journal"

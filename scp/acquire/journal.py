@@ -82,8 +82,19 @@ def _lock(folder: Path, create: bool) -> Any:
     import fcntl
 
     path = folder / LOCK_NAME
+    if create:
+        # a new journal's lock file appears under its name already locked: another sweep's
+        # clean_orphans, seeing it free between the open and the flock, would take the
+        # half-built journal for a killed sweep's and remove it
+        fresh = folder / (LOCK_NAME + ".new")
+        fh = open(fresh, "a+")  # noqa: SIM115 - held for the run
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        fh.write(f"{os.getpid()}\n")
+        fh.flush()
+        os.rename(fresh, path)
+        return fh
     try:
-        fh = open(path, "a+" if create else "r+")  # noqa: SIM115 - held for the run
+        fh = open(path, "r+")  # noqa: SIM115 - held for the run
     except FileNotFoundError:
         # a journal from before the lock existed: make its lock file (the only write
         # before the lock is held; two such openers then race for the same inode)
