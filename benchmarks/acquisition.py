@@ -109,6 +109,7 @@ class Bench:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             opts = {"gp_mean": self.args.gp_mean} if self.args.gp_mean else {}
+            opts.update(self.args.option)
             fit = scp.identify(datasets[0] if len(datasets) == 1 else datasets,
                                kind=self.args.kind, options=opts)
         cv = fit.model.extra.get("position_error", {}).get("cross_validated", {})
@@ -175,6 +176,10 @@ def main() -> None:
     ap.add_argument("--gp-mean", default=None,
                     help="the GP's mean kinds (default: every kind that applies; the README's "
                          "gp column: affine,basis)")
+    ap.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                    type=lambda kv: tuple(kv.split("=", 1)),
+                    help="an identify option for every model, e.g. correction=2 "
+                         "(repeatable)")
     ap.add_argument("--n0", type=int, default=100)
     ap.add_argument("--n1", type=int, default=100)
     ap.add_argument("--lhs", type=int, default=200)
