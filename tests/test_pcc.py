@@ -232,7 +232,9 @@ def test_identify_pcc_reads_the_rigs_segments_and_solve_inverts_it(tendon_pcc):
 def test_each_fold_is_fitted_once_from_the_full_fit_and_the_gp_on_pcc_reuses_them(
         tendon_pcc, monkeypatch):
     """Cross-validation refits every fold from the full fit's parameters, and a GP on the
-    pcc mean (both its kernels) uses those same fold fits: one full fit and one per fold."""
+    pcc mean (both its kernels) uses those same fold fits: one full fit and one per fold,
+    for each of the pcc kind's two candidates here (the springs alone and the correction:
+    test_the_default_correction_is_chosen_by_cv_beside_the_springs_from_few_data)."""
     d, ds, _, _ = tendon_pcc
     real, calls = pcc.fit, []
 
@@ -243,7 +245,7 @@ def test_each_fold_is_fitted_once_from_the_full_fit_and_the_gp_on_pcc_reuses_the
     monkeypatch.setattr(pcc, "fit", counted)
     res = scp.identify(str(ds), kind="gp", options={"gp_mean": "pcc"})
     assert res.model.kind == "gp"
-    assert calls.count(False) == 1 and calls.count(True) == 5, calls
+    assert calls.count(False) == 2 and calls.count(True) == 2 * 5, calls
 
 
 def test_the_gp_takes_the_pcc_mean_where_it_applies_and_is_best(tendon_pcc, tmp_path):
@@ -315,23 +317,39 @@ def test_the_stiffness_law_is_a_kind_option_recorded_in_the_file(tendon_pcc, tmp
 
 @pytest.fixture(scope="module")
 def corrected_pcc(tendon_pcc):
-    """The pcc model with a configuration-space correction, through the CLI, beside the
-    fixture's plain one (the same data)."""
+    """The pcc model with a configuration-space correction of 4 knots, through the CLI,
+    beside the fixture's default one (the same data)."""
     d, ds, _, _ = tendon_pcc
     out = run_cli("identify", ds, "--kind", "pcc", "--correction", "2", "--correction-knots",
                   "4", "-o", d / "corrected.yaml", check=0)
     return d / "corrected.yaml", out
 
 
+@pytest.fixture(scope="module")
+def plain_pcc(tendon_pcc):
+    """The spring model alone (``--correction 0 --correction-knots 0``) of the same data."""
+    d, ds, _, _ = tendon_pcc
+    run_cli("identify", ds, "--kind", "pcc", "--correction", "0", "--correction-knots", "0",
+            "-o", d / "plain.yaml", check=0)
+    return d / "plain.yaml"
+
+
 def test_the_configuration_correction_is_an_option_recorded_in_the_file(tendon_pcc,
                                                                        corrected_pcc,
-                                                                       tmp_path):
+                                                                       plain_pcc, tmp_path):
     import yaml
 
-    _, _, plain_path, _ = tendon_pcc
+    _, _, default_path, default_out = tendon_pcc
     path, out = corrected_pcc
-    plain = yaml.safe_load(plain_path.read_text())["pcc"]
-    assert plain["correction"] == 0 and plain["correction_knots"] == 0     # default: off
+    plain = yaml.safe_load(plain_pcc.read_text())["pcc"]
+    assert plain["correction"] == 0 and plain["correction_knots"] == 0
+    # the default: the 160 configurations' 480 coordinates are under twice the corrected
+    # arm's 398 parameters, so the springs alone were cross-validated beside it, and the
+    # CV chose the correction of degree 2 with 9 knots
+    rows = [line for line in default_out.stderr.splitlines() if "│ pcc" in line]
+    assert len(rows) == 2 and sum("correction (degree 2, 9 knots)" in r for r in rows) == 1
+    default = yaml.safe_load(default_path.read_text())["pcc"]
+    assert (default["correction"], default["correction_knots"]) == pcc.DEFAULT_CORRECTION
     doc = yaml.safe_load(path.read_text())
     assert doc["pcc"]["correction"] == 2 and doc["pcc"]["correction_knots"] == 4
     model = scp.load_model(path)
@@ -359,13 +377,14 @@ def test_the_configuration_correction_is_an_option_recorded_in_the_file(tendon_p
         scp.load_model(tmp_path / "old.yaml")
 
 
-def test_the_correction_cuts_the_error_on_an_arm_outside_the_spring_family(tendon_pcc,
-                                                                          corrected_pcc):
+@pytest.mark.parametrize("which", ["default", "4 knots"])
+def test_the_correction_cuts_the_error_on_an_arm_outside_the_spring_family(
+        tendon_pcc, corrected_pcc, plain_pcc, which):
     """The synthetic tendon arm (saturating spools, routed tendons, a sag): the correction
-    lowers the fit's residual, its CV median, and the error at configurations it never saw."""
-    _, _, plain_path, _ = tendon_pcc
-    path, _ = corrected_pcc
-    plain, corrected = scp.load_model(plain_path), scp.load_model(path)
+    (the default, and one of 4 knots) lowers the fit's residual, its CV median, and the
+    error at configurations it never saw."""
+    path = tendon_pcc[2] if which == "default" else corrected_pcc[0]
+    plain, corrected = scp.load_model(plain_pcc), scp.load_model(path)
     U, Y = _synthetic_tendon_arm(400, 21, np.array([0.0, 0.0, -2.0]))
 
     def held_out(m):
@@ -448,3 +467,21 @@ def test_pcc_is_left_out_of_a_coarse_grid(sim_demo, tmp_path):
 
 def test_pcc_kind_is_registered():
     assert "pcc" in scp.models.kinds()
+
+
+def test_the_default_correction_is_chosen_by_cv_beside_the_springs_from_few_data():
+    """auto: the correction (398 parameters on the 3-segment tendon arm) alone from 266
+    configurations (798 coordinates) on, and both it and the spring model alone from fewer
+    (the CV chooses); given values are kept whatever the data's size, bad ones refused."""
+    seg, lo, hi = ((0, 1), (2, 3), (4, 5)), np.full(6, -100.0), np.full(6, 100.0)
+    size = act.SpringLayout(pcc.structure_for(seg, lo, hi, 1.0,
+                                              correction=pcc.DEFAULT_CORRECTION)).size
+    n = -(-2 * size // 3)
+    both = [(0, 0), pcc.DEFAULT_CORRECTION]
+    assert pcc.corrections_for(seg, lo, hi, "sum", n) == [pcc.DEFAULT_CORRECTION]
+    assert pcc.corrections_for(seg, lo, hi, "sum", n - 1) == both
+    assert pcc.corrections_for(seg, lo, hi, "sum", n - 1, "auto", None) == both
+    assert pcc.corrections_for(seg, lo, hi, "sum", 20, 2, 4) == [(2, 4)]
+    assert pcc.corrections_for(seg, lo, hi, "sum", 10_000, "0", "0") == [(0, 0)]
+    with pytest.raises(InputError, match="correction_knots"):
+        pcc.corrections_for(seg, lo, hi, "sum", 10_000, 1, "many")

@@ -8,9 +8,11 @@ fitted base pose and tip offset. The user states the segments (``scp identify --
 declares them (``rig.segments``: the simulated rig does); without segments the kind is not
 applicable (``auto`` leaves it out and says why).
 
-Fitted by bounded nonlinear least squares (scipy ``least_squares``, trust-region reflective,
-the analytic Jacobian) with weak priors that keep a fit from few configurations a sane arm,
-from a few starts; cross-validated on the given folds, each refitted from the full fit.
+Fitted by bounded nonlinear least squares with the analytic Jacobian (the spring model by
+scipy ``least_squares``, trust-region reflective; with the configuration-space correction,
+on by default, by Levenberg-Marquardt on the normal equations, scp/models/levmar.py) with
+weak priors that keep a fit from few configurations a sane arm, from a few starts;
+cross-validated on the given folds, each refitted from the full fit.
 The predictive std is the linearised one, s_m sqrt(1 + j' Cov j) per output (j the
 prediction's gradient in the parameters), scaled by a factor calibrated on the held-out
 residuals (scp/uncertainty.py). Prediction and Jacobian are NumPy only, so the
@@ -69,6 +71,11 @@ CORRECTION_FOLD_NFEV = 50
 #: evaluations of the correction fitted alone (the spring arm held) before the joint fit: a
 #: joint fit straight from W = 0 can stall where the arm's parameters are ill-conditioned
 CORRECTION_ALONE_NFEV = 30
+#: the configuration-space correction's default degree and knots a drive (scp identify
+#: --correction, --correction-knots; 0 and 0: the spring model alone); from few
+#: configurations the spring model alone is fitted too and cross-validation chooses
+#: (:func:`corrections_for`, docs/pcc.md)
+DEFAULT_CORRECTION = (2, 9)
 #: the actuators' slack smoothing width as a share of the arm's estimated length
 SLACK_SHARE = 0.002
 #: the fewest configurations, and distinct values per input, the kind is fitted to: an
@@ -387,6 +394,24 @@ def _whole(name: str, largest: int, what: str):
     return parse
 
 
+def corrections_for(segments: tuple[tuple[int, ...], ...], lo: np.ndarray, hi: np.ndarray,
+                    stiffness: str, n_configurations: int, degree: Any = "auto",
+                    knots: Any = "auto") -> list[tuple[int, int]]:
+    """The corrections (degree, knots) to fit: the one given; with either "auto" (or
+    None), ``DEFAULT_CORRECTION``'s where the data's 3 N coordinates are at least twice the
+    corrected arm's parameters, else both it and the spring model alone (0, 0), for the
+    cross-validation to choose between (from few configurations the correction can fit
+    worse than the springs alone: docs/pcc.md)."""
+    auto = [v is None or v == "auto" for v in (degree, knots)]
+    given = (DEFAULT_CORRECTION[0] if auto[0] else parse_correction(degree),
+             DEFAULT_CORRECTION[1] if auto[1] else parse_knots(knots))
+    if not any(auto) or not any(given):
+        return [given]
+    size = act.SpringLayout(structure_for(segments, lo, hi, 1.0, stiffness=stiffness,
+                                          correction=given)).size
+    return [given] if 3 * n_configurations >= 2 * size else [(0, 0), given]
+
+
 #: the configuration-space correction's degree and knots, as kind options are given
 parse_correction = _whole("correction", act.CORRECTION_MAX,
                           "the degree of the configuration-space correction's monomials")
@@ -399,92 +424,116 @@ def fit(U: np.ndarray, Y: np.ndarray, segments: tuple[tuple[int, ...], ...],
         max_nfev: int = MAX_NFEV, prior: float = 1.0, geometry: Any = None,
         keep: int = KEEP, screen_nfev: int = SCREEN_NFEV, stiffness: str = "sum",
         warm: np.ndarray | None = None, correction: tuple[int, int] = (0, 0),
-        correction_nfev: int = CORRECTION_NFEV, correction_alone: int = 0) -> Fit:
+        correction_nfev: int = CORRECTION_NFEV) -> Fit:
     """Fit the arm to inputs U (N, n) and tip positions Y (N, 3): the best of ``starts``
     by the penalised cost: each screened for ``screen_nfev`` evaluations, the ``keep`` best
     run to convergence, as are the parameters ``warm`` (a cross-validation fold starts from
     the full data's fit). With a ``correction`` (degree, knots; scp/models/pcc_actuation.py)
     and no ``warm`` start, the spring model is fitted so first, then jointly with the
     correction for ``correction_nfev`` evaluations, from W fitted alone (the arm held) for
-    ``correction_alone`` evaluations from W = 0; ``warm`` then holds the correction's
-    parameters too.
+    ``CORRECTION_ALONE_NFEV`` evaluations from W = 0; ``warm`` then holds the correction's
+    parameters too. (The kind's default correction is ``DEFAULT_CORRECTION``; this
+    function's is none, the spring model.)
     ``geometry`` (rest, axis, length) fixes the data's estimates (a fold uses the full
     data's, so every fold starts alike)."""
-    from scipy.optimize import least_squares
-
     from scp.models.lsq import single_threaded_blas
 
     U = np.asarray(U, dtype=float)
     Y = np.asarray(Y, dtype=float)
     with single_threaded_blas():   # small dense problems: threads only contend
-        rest, axis, length = geometry or initial_geometry(
-            structure_for(segments, lo, hi, 1.0), U, Y)
-        if any(correction) and warm is None:
-            spring = fit(U, Y, segments, lo, hi, starts=starts, max_nfev=max_nfev,
-                         prior=prior, geometry=(rest, axis, length), keep=keep,
-                         screen_nfev=screen_nfev, stiffness=stiffness)
-            layout = act.SpringLayout(structure_for(segments, lo, hi, length,
-                                                    stiffness=stiffness,
-                                                    correction=correction))
-            joint = fit(U, Y, segments, lo, hi, starts=(), max_nfev=correction_nfev,
-                        prior=prior, geometry=(rest, axis, length), stiffness=stiffness,
-                        correction=correction, correction_alone=CORRECTION_ALONE_NFEV,
-                        warm=np.concatenate([spring.theta,
-                                             np.zeros(layout.size - spring.theta.size)]))
-            joint.start = spring.start
-            return joint
-        st = structure_for(segments, lo, hi, length, stiffness=stiffness,
-                           correction=correction)
-        layout = act.SpringLayout(st)
-        base_R = rotation_to(axis)
-        noise = 0.01 * float(np.sqrt(np.mean(np.sum((Y - Y.mean(0)) ** 2, axis=1)))) + 1e-9
-        pi, pc, ps = act.prior(layout, length, prior)
-        lb, ub = act.bounds(layout, length)
-        pad = 1e-6 * (np.abs(np.where(np.isfinite(lb), lb, 0.0)) + 1.0)
-        Jp = np.zeros((len(pi), layout.size))
-        Jp[np.arange(len(pi)), pi] = 1.0 / ps
+        geometry = geometry or initial_geometry(structure_for(segments, lo, hi, 1.0), U, Y)
+        common = dict(prior=prior, geometry=geometry, stiffness=stiffness)
+        if not (any(correction) and warm is None):
+            return _fit_stage(U, Y, segments, lo, hi, starts=starts, max_nfev=max_nfev,
+                              keep=keep, screen_nfev=screen_nfev, warm=warm,
+                              correction=correction, **common)
+        spring = _fit_stage(U, Y, segments, lo, hi, starts=starts, max_nfev=max_nfev,
+                            keep=keep, screen_nfev=screen_nfev, **common)
+        layout = act.SpringLayout(structure_for(segments, lo, hi, geometry[2],
+                                                stiffness=stiffness, correction=correction))
+        joint = _fit_stage(U, Y, segments, lo, hi, starts=(), max_nfev=correction_nfev,
+                           correction=correction, correction_alone=CORRECTION_ALONE_NFEV,
+                           warm=np.concatenate([spring.theta,
+                                                np.zeros(layout.size - spring.theta.size)]),
+                           **common)
+        joint.start = spring.start
+        return joint
 
-        yr = Y.reshape(-1)
 
-        def solve(theta0: np.ndarray, nfev: int, free: slice = slice(None)) -> Any:
-            """least_squares over the parameters ``free`` (the others held at theta0's)."""
-            theta0 = np.clip(theta0, lb + pad, ub - pad)
+def _fit_stage(U: np.ndarray, Y: np.ndarray, segments: tuple[tuple[int, ...], ...],
+               lo: np.ndarray, hi: np.ndarray, *, starts: tuple[tuple[float, float], ...],
+               max_nfev: int, prior: float, geometry: Any, stiffness: str,
+               keep: int = KEEP, screen_nfev: int = SCREEN_NFEV,
+               warm: np.ndarray | None = None, correction: tuple[int, int] = (0, 0),
+               correction_alone: int = 0) -> Fit:
+    """One stage of :func:`fit`: from ``starts`` (screened, the ``keep`` best run on) and
+    ``warm``, with the correction's parameters fitted alone first for
+    ``correction_alone`` evaluations. The spring model's parameters are fitted by scipy's
+    trust-region reflective method; a fit that holds a correction's (hundreds of
+    parameters) by Levenberg-Marquardt on the normal equations (scp/models/levmar.py),
+    which needs no SVD of the Jacobian an iteration (docs/pcc.md measures both)."""
+    from scipy.optimize import least_squares
 
-            def full(z: np.ndarray) -> np.ndarray:
-                theta = theta0.copy()
-                theta[free] = z
-                return theta
+    from scp.models.levmar import levenberg_marquardt
 
-            def residuals(z: np.ndarray) -> np.ndarray:
-                theta = full(z)
-                r = (act.predict(layout, theta, U, base_R).reshape(-1) - yr) / noise
-                return np.concatenate([r, (theta[pi] - pc) / ps])
+    rest, axis, length = geometry
+    st = structure_for(segments, lo, hi, length, stiffness=stiffness,
+                       correction=correction)
+    layout = act.SpringLayout(st)
+    base_R = rotation_to(axis)
+    noise = 0.01 * float(np.sqrt(np.mean(np.sum((Y - Y.mean(0)) ** 2, axis=1)))) + 1e-9
+    pi, pc, ps = act.prior(layout, length, prior)
+    lb, ub = act.bounds(layout, length)
+    pad = 1e-6 * (np.abs(np.where(np.isfinite(lb), lb, 0.0)) + 1.0)
+    Jp = np.zeros((len(pi), layout.size))
+    Jp[np.arange(len(pi)), pi] = 1.0 / ps
 
-            def jac(z: np.ndarray) -> np.ndarray:
-                _, J = act.parameter_jacobian(layout, full(z), U, base_R)
-                return np.vstack([J.reshape(yr.size, -1) / noise, Jp])[:, free]
+    yr = Y.reshape(-1)
 
-            with np.errstate(over="ignore", invalid="ignore"):
-                sol = least_squares(residuals, theta0[free], jac=jac, bounds=(lb[free], ub[free]),
-                                    x_scale="jac", max_nfev=nfev, method="trf")
-            sol.x = full(sol.x)
-            return sol
+    def solve(theta0: np.ndarray, nfev: int, free: slice = slice(None)) -> Any:
+        """The fit over the parameters ``free`` (the others held at theta0's)."""
+        theta0 = np.clip(theta0, lb + pad, ub - pad)
 
-        # every start a few evaluations, then the most promising ones to convergence
-        initial = [(act.initial_theta(layout, rest, length * s[0], base_R, s[1]), s)
-                   for s in starts]
-        if len(initial) > keep:
-            screened = sorted(((solve(t, screen_nfev), s) for t, s in initial),
-                              key=lambda t: t[0].cost)
-            initial = [(sol.x, s) for sol, s in screened[:keep]]
-        if warm is not None:
-            if correction_alone:     # the correction's own basin first, the arm held
-                warm = solve(warm, correction_alone, slice(layout.spring_size, None)).x
-            initial.append((warm, "warm"))
-        best, best_start = min(((solve(t, max_nfev), s) for t, s in initial),
-                               key=lambda t: t[0].cost)
-        res = Y - act.predict(layout, best.x, U, base_R)
-        return Fit(st, best.x, base_R, best_start, noise, best.jac, res, int(best.nfev))
+        def full(z: np.ndarray) -> np.ndarray:
+            theta = theta0.copy()
+            theta[free] = z
+            return theta
+
+        def residuals(z: np.ndarray) -> np.ndarray:
+            theta = full(z)
+            r = (act.predict(layout, theta, U, base_R).reshape(-1) - yr) / noise
+            return np.concatenate([r, (theta[pi] - pc) / ps])
+
+        def jac(z: np.ndarray) -> np.ndarray:
+            _, J = act.parameter_jacobian(layout, full(z), U, base_R)
+            return np.vstack([J.reshape(yr.size, -1) / noise, Jp])[:, free]
+
+        with np.errstate(over="ignore", invalid="ignore"):
+            if layout.size > layout.spring_size:     # with a correction: docs/pcc.md
+                sol = levenberg_marquardt(residuals, jac, theta0[free], lb[free],
+                                          ub[free], max_nfev=nfev)
+            else:
+                sol = least_squares(residuals, theta0[free], jac=jac,
+                                    bounds=(lb[free], ub[free]), x_scale="jac",
+                                    max_nfev=nfev, method="trf")
+        sol.x = full(sol.x)
+        return sol
+
+    # every start a few evaluations, then the most promising ones to convergence
+    initial = [(act.initial_theta(layout, rest, length * s[0], base_R, s[1]), s)
+               for s in starts]
+    if len(initial) > keep:
+        screened = sorted(((solve(t, screen_nfev), s) for t, s in initial),
+                          key=lambda t: t[0].cost)
+        initial = [(sol.x, s) for sol, s in screened[:keep]]
+    if warm is not None:
+        if correction_alone:     # the correction's own basin first, the arm held
+            warm = solve(warm, correction_alone, slice(layout.spring_size, None)).x
+        initial.append((warm, "warm"))
+    best, best_start = min(((solve(t, max_nfev), s) for t, s in initial),
+                           key=lambda t: t[0].cost)
+    res = Y - act.predict(layout, best.x, U, base_R)
+    return Fit(st, best.x, base_R, best_start, noise, best.jac, res, int(best.nfev))
 
 
 def covariance(f: Fit) -> np.ndarray:
@@ -513,12 +562,17 @@ class PCCKind:
         KindOption("correction", "For --kind pcc: the degree (0-4) of an additive "
                    "correction of each segment's configuration, linear in its parameters, "
                    "in monomials of the segment's own drives (and its distal drives' to "
-                   "degree 2), fitted jointly under a weak prior; 0: none (docs/pcc.md "
-                   "measures it).", 0, "DEGREE", None, parse_correction),
+                   "degree 2), fitted jointly under a weak prior; 0 (with --correction-knots "
+                   "0): the spring model alone; auto: 2 (with 9 knots), and where the data "
+                   "hold fewer than twice as many coordinates as the corrected arm has "
+                   "parameters the spring model alone too, cross-validation choosing "
+                   "(docs/pcc.md measures both).", "auto", "DEGREE", None,
+                   parse_correction),
         KindOption("correction_knots", "For --kind pcc: the knots a drive (0-30) of the "
                    "configuration-space correction's hinges (g - k)_+ of each segment's own "
                    "drives, spread evenly over the drive's range: a piecewise-linear "
-                   "actuator law beside the spring's; 0: none.", 0, "K", None, parse_knots),
+                   "actuator law beside the spring's; 0: none; auto: as --correction.",
+                   "auto", "K", None, parse_knots),
     )
     uses: tuple[str, ...] = ()
     required_keys = ("pcc",)
@@ -558,14 +612,19 @@ class PCCKind:
         return None
 
     def candidates(self, ctx: Any) -> list[Candidate]:
-        t0 = time.perf_counter()
         reason = self.applicable(ctx)
         if reason is not None:
             raise InputError(reason, argument="segments")
         seg = self._segments(ctx)
         law = ctx.options.get("stiffness") or "sum"
-        degree = (parse_correction(ctx.options.get("correction") or 0),
-                  parse_knots(ctx.options.get("correction_knots") or 0))
+        return [self._candidate(ctx, seg, law, degree)
+                for degree in corrections_for(seg, ctx.lo, ctx.hi, law, len(ctx.data.P),
+                                              ctx.options.get("correction"),
+                                              ctx.options.get("correction_knots"))]
+
+    def _candidate(self, ctx: Any, seg: tuple[tuple[int, ...], ...], law: str,
+                   degree: tuple[int, int]) -> Candidate:
+        t0 = time.perf_counter()
         P, Y = ctx.data.P, ctx.data.Y
         full = fit(P, Y, seg, ctx.lo, ctx.hi, stiffness=law, correction=degree)
         geometry = initial_geometry(full.structure, P, Y)
@@ -602,7 +661,7 @@ class PCCKind:
 
         c = Candidate(self.name, cv, None, row, full, refit)
         c.seconds = time.perf_counter() - t0
-        return [c]
+        return c
 
     def build(self, ctx: Any, cand: Candidate, mean: bool = False) -> Built:
         from scp.uncertainty import calibration_factor
@@ -618,8 +677,9 @@ class PCCKind:
                                                  model.predict_std(data.P))
         predictions = model.predict(data.P)
         ident = {"method": "constant-curvature segments with spring actuation, bounded "
-                           "nonlinear least squares (scipy least_squares, trf) with weak "
-                           "priors",
+                           "nonlinear least squares (trust-region reflective, then "
+                           "Levenberg-Marquardt with the correction: scp/models/levmar.py) "
+                           "with weak priors",
                  "parameters": int(f.theta.size),
                  "function_evaluations": f.nfev,
                  "start": {"length_factor": float(f.start[0]), "turn_rad": float(f.start[1])},
