@@ -96,3 +96,15 @@ def test_scale_benchmark_prints_its_ratios():
     assert re.search(r"solve local:2 +300 targets: wall .*\[load [\d.]+ -> [\d.]+\]\n"
                      r"  serial / local:2: wall [\d.]+x, CPU [\d.]+x the serial run's; "
                      r"tables identical row for row: True", out)
+
+
+@pytest.mark.slow
+def test_levmar_benchmark_prints_its_ratios():
+    """benchmarks/levmar.py on the synthetic tendon arm (no dataset), 20 evaluations each."""
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "levmar.py"), "--nfev",
+                        "20"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    out = r.stdout
+    assert "synthetic tendon arm (300): 398 parameters" in out
+    assert re.search(r"trf +[\d.]+ CPU s +\d+ evaluations", out)
+    assert re.search(r"LM / trf: CPU [\d.]+ x, cost [\d.]+ x", out)
