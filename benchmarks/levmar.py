@@ -5,10 +5,11 @@ trust-region reflective, from the same start with the same evaluation budget.
 
 Without DATASET (or if it is missing) the data are the synthetic three-segment tendon arm of
 tests/test_pcc.py (300 configurations). The spring model is fitted once (scipy, as
-``scp identify`` does); from it with the correction's parameters zero (degree 2, 9 knots),
-each solver minimises the same penalised cost of scp/models/pcc.py for at most ``--nfev``
-residual evaluations. Printed: each solver's CPU seconds, evaluations, final cost and fit
-RMS, and the ratios LM / trf (CPU and cost) measured in this run. The machine is shared and
+``scp identify`` does, under the correction's prior weight ``CORRECTION_PRIOR``); from it,
+with the correction's parameters zero (degree 2, 9 knots), each solver minimises the same
+penalised cost of scp/models/pcc.py for at most ``--nfev`` residual evaluations. Printed:
+each solver's CPU seconds, evaluations, final cost and fit RMS, and the ratios LM / trf (CPU
+and cost) measured in this run. The machine is shared and
 noisy: compare the ratios, not the seconds.
 """
 
@@ -59,7 +60,7 @@ def main() -> None:
     from scp.models.lsq import single_threaded_blas
 
     name, P, Y, seg, lo, hi = data(args)
-    spring = pcc.fit(P, Y, seg, lo, hi)
+    spring = pcc.fit(P, Y, seg, lo, hi, prior=pcc.CORRECTION_PRIOR)
     geometry = pcc.initial_geometry(spring.structure, P, Y)
     layout = act.SpringLayout(pcc.structure_for(seg, lo, hi, geometry[2],
                                                 correction=pcc.DEFAULT_CORRECTION))
@@ -67,7 +68,7 @@ def main() -> None:
     lb, ub = act.bounds(layout, geometry[2])
     pad = 1e-6 * (np.abs(np.where(np.isfinite(lb), lb, 0.0)) + 1.0)
     theta0 = np.clip(theta0, lb + pad, ub - pad)
-    pi, pc, ps = act.prior(layout, geometry[2], 1.0)
+    pi, pc, ps = act.prior(layout, geometry[2], pcc.CORRECTION_PRIOR)
     Jp = np.zeros((len(pi), layout.size))
     Jp[np.arange(len(pi)), pi] = 1.0 / ps
     noise, yr = spring.noise, Y.reshape(-1)

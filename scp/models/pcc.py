@@ -76,6 +76,13 @@ CORRECTION_ALONE_NFEV = 30
 #: configurations the spring model alone is fitted too and cross-validation chooses
 #: (:func:`corrections_for`, docs/pcc.md)
 DEFAULT_CORRECTION = (2, 9)
+#: the weight of every weak prior in a fit with the correction (its scales divided by it):
+#: the correction's hundreds of parameters need the spring model's held closer to their
+#: priors. Measured against 1 on three arms (docs/pcc.md): validated 1.63 -> 1.51 mm (LHS
+#: 1,024) and 3.88 -> 3.61 (its first 100) on the simulator, held out 2.97 / 3.73 -> 2.03 /
+#: 2.69 mm on the synthetic tendon arm (160 / 300 fitted), CV median 24.4 -> 24.2 mm on the
+#: ASL trunk; 3 was worse on the tendon arm, 4 and 10 from 100 configurations
+CORRECTION_PRIOR = 2.0
 #: the actuators' slack smoothing width as a share of the arm's estimated length
 SLACK_SHARE = 0.002
 #: the fewest configurations, and distinct values per input, the kind is fitted to: an
@@ -421,7 +428,7 @@ parse_knots = _whole("correction_knots", act.KNOTS_MAX,
 
 def fit(U: np.ndarray, Y: np.ndarray, segments: tuple[tuple[int, ...], ...],
         lo: np.ndarray, hi: np.ndarray, *, starts: tuple[tuple[float, float], ...] = STARTS,
-        max_nfev: int = MAX_NFEV, prior: float = 1.0, geometry: Any = None,
+        max_nfev: int = MAX_NFEV, prior: float | None = None, geometry: Any = None,
         keep: int = KEEP, screen_nfev: int = SCREEN_NFEV, stiffness: str = "sum",
         warm: np.ndarray | None = None, correction: tuple[int, int] = (0, 0),
         correction_nfev: int = CORRECTION_NFEV) -> Fit:
@@ -434,6 +441,8 @@ def fit(U: np.ndarray, Y: np.ndarray, segments: tuple[tuple[int, ...], ...],
     ``CORRECTION_ALONE_NFEV`` evaluations from W = 0; ``warm`` then holds the correction's
     parameters too. (The kind's default correction is ``DEFAULT_CORRECTION``; this
     function's is none, the spring model.)
+    ``prior`` weighs every weak prior (the scales divided by it); by default 1 for the
+    spring model and ``CORRECTION_PRIOR`` with a correction.
     ``geometry`` (rest, axis, length) fixes the data's estimates (a fold uses the full
     data's, so every fold starts alike)."""
     from scp.models.lsq import single_threaded_blas
@@ -442,6 +451,8 @@ def fit(U: np.ndarray, Y: np.ndarray, segments: tuple[tuple[int, ...], ...],
     Y = np.asarray(Y, dtype=float)
     with single_threaded_blas():   # small dense problems: threads only contend
         geometry = geometry or initial_geometry(structure_for(segments, lo, hi, 1.0), U, Y)
+        if prior is None:
+            prior = CORRECTION_PRIOR if any(correction) else 1.0
         common = dict(prior=prior, geometry=geometry, stiffness=stiffness)
         if not (any(correction) and warm is None):
             return _fit_stage(U, Y, segments, lo, hi, starts=starts, max_nfev=max_nfev,
