@@ -64,24 +64,11 @@ def main() -> None:
     geometry = pcc.initial_geometry(spring.structure, P, Y)
     layout = act.SpringLayout(pcc.structure_for(seg, lo, hi, geometry[2],
                                                 correction=pcc.DEFAULT_CORRECTION))
-    theta0 = np.concatenate([spring.theta, np.zeros(layout.size - spring.theta.size)])
-    lb, ub = act.bounds(layout, geometry[2])
-    pad = 1e-6 * (np.abs(np.where(np.isfinite(lb), lb, 0.0)) + 1.0)
-    theta0 = np.clip(theta0, lb + pad, ub - pad)
-    pi, pc, ps = act.prior(layout, geometry[2], pcc.CORRECTION_PRIOR)
-    Jp = np.zeros((len(pi), layout.size))
-    Jp[np.arange(len(pi)), pi] = 1.0 / ps
-    noise, yr = spring.noise, Y.reshape(-1)
-
-    def residuals(theta):
-        r = (act.predict(layout, theta, P, spring.base_R).reshape(-1) - yr) / noise
-        return np.concatenate([r, (theta[pi] - pc) / ps])
-
-    def jac(theta):
-        _, J = act.parameter_jacobian(layout, theta, P, spring.base_R)
-        return np.vstack([J.reshape(yr.size, -1) / noise, Jp])
-
-    print(f"{name}: {layout.size} parameters, {yr.size + len(pi)} residuals, "
+    cost = pcc.PenalisedCost(layout, P, Y, spring.base_R, geometry[2], pcc.CORRECTION_PRIOR)
+    theta0 = cost.inside(np.concatenate([spring.theta,
+                                         np.zeros(layout.size - spring.theta.size)]))
+    lb, ub, residuals, jac = cost.lb, cost.ub, cost.residuals, cost.jacobian
+    print(f"{name}: {layout.size} parameters, {cost.yr.size + len(cost.pi)} residuals, "
           f"at most {args.nfev} evaluations from the spring fit (cost "
           f"{0.5 * float(residuals(theta0) @ residuals(theta0)):.1f})")
     rows = {}

@@ -471,6 +471,37 @@ def fit(U: np.ndarray, Y: np.ndarray, segments: tuple[tuple[int, ...], ...],
         return joint
 
 
+class PenalisedCost:
+    """What a pcc fit minimises: the tip residuals over the noise scale (1 % of the data's
+    spread) and the weak priors' residuals (:func:`act.prior`, weighed by ``prior``), with
+    their Jacobian, and the parameters' bounds (:func:`act.bounds`)."""
+
+    def __init__(self, layout: act.SpringLayout, U: np.ndarray, Y: np.ndarray,
+                 base_R: np.ndarray, length: float, prior: float) -> None:
+        self.layout, self.U, self.base_R = layout, U, base_R
+        self.yr = Y.reshape(-1)
+        self.noise = 0.01 * float(np.sqrt(np.mean(np.sum((Y - Y.mean(0)) ** 2, axis=1)))) \
+            + 1e-9
+        self.pi, self.pc, self.ps = act.prior(layout, length, prior)
+        self.lb, self.ub = act.bounds(layout, length)
+        self.Jp = np.zeros((len(self.pi), layout.size))
+        self.Jp[np.arange(len(self.pi)), self.pi] = 1.0 / self.ps
+
+    def inside(self, theta: np.ndarray) -> np.ndarray:
+        """``theta`` moved strictly inside the bounds."""
+        pad = 1e-6 * (np.abs(np.where(np.isfinite(self.lb), self.lb, 0.0)) + 1.0)
+        return np.clip(theta, self.lb + pad, self.ub - pad)
+
+    def residuals(self, theta: np.ndarray) -> np.ndarray:
+        r = (act.predict(self.layout, theta, self.U, self.base_R).reshape(-1) - self.yr) \
+            / self.noise
+        return np.concatenate([r, (theta[self.pi] - self.pc) / self.ps])
+
+    def jacobian(self, theta: np.ndarray) -> np.ndarray:
+        _, J = act.parameter_jacobian(self.layout, theta, self.U, self.base_R)
+        return np.vstack([J.reshape(self.yr.size, -1) / self.noise, self.Jp])
+
+
 def _fit_stage(U: np.ndarray, Y: np.ndarray, segments: tuple[tuple[int, ...], ...],
                lo: np.ndarray, hi: np.ndarray, *, starts: tuple[tuple[float, float], ...],
                max_nfev: int, prior: float, geometry: Any, stiffness: str,
@@ -492,18 +523,12 @@ def _fit_stage(U: np.ndarray, Y: np.ndarray, segments: tuple[tuple[int, ...], ..
                        correction=correction)
     layout = act.SpringLayout(st)
     base_R = rotation_to(axis)
-    noise = 0.01 * float(np.sqrt(np.mean(np.sum((Y - Y.mean(0)) ** 2, axis=1)))) + 1e-9
-    pi, pc, ps = act.prior(layout, length, prior)
-    lb, ub = act.bounds(layout, length)
-    pad = 1e-6 * (np.abs(np.where(np.isfinite(lb), lb, 0.0)) + 1.0)
-    Jp = np.zeros((len(pi), layout.size))
-    Jp[np.arange(len(pi)), pi] = 1.0 / ps
-
-    yr = Y.reshape(-1)
+    cost = PenalisedCost(layout, U, Y, base_R, length, prior)
+    lb, ub = cost.lb, cost.ub
 
     def solve(theta0: np.ndarray, nfev: int, free: slice = slice(None)) -> Any:
         """The fit over the parameters ``free`` (the others held at theta0's)."""
-        theta0 = np.clip(theta0, lb + pad, ub - pad)
+        theta0 = cost.inside(theta0)
 
         def full(z: np.ndarray) -> np.ndarray:
             theta = theta0.copy()
@@ -511,13 +536,10 @@ def _fit_stage(U: np.ndarray, Y: np.ndarray, segments: tuple[tuple[int, ...], ..
             return theta
 
         def residuals(z: np.ndarray) -> np.ndarray:
-            theta = full(z)
-            r = (act.predict(layout, theta, U, base_R).reshape(-1) - yr) / noise
-            return np.concatenate([r, (theta[pi] - pc) / ps])
+            return cost.residuals(full(z))
 
         def jac(z: np.ndarray) -> np.ndarray:
-            _, J = act.parameter_jacobian(layout, full(z), U, base_R)
-            return np.vstack([J.reshape(yr.size, -1) / noise, Jp])[:, free]
+            return cost.jacobian(full(z))[:, free]
 
         with np.errstate(over="ignore", invalid="ignore"):
             if layout.size > layout.spring_size:     # with a correction: docs/pcc.md
@@ -544,7 +566,7 @@ def _fit_stage(U: np.ndarray, Y: np.ndarray, segments: tuple[tuple[int, ...], ..
     best, best_start = min(((solve(t, max_nfev), s) for t, s in initial),
                            key=lambda t: t[0].cost)
     res = Y - act.predict(layout, best.x, U, base_R)
-    return Fit(st, best.x, base_R, best_start, noise, best.jac, res, int(best.nfev))
+    return Fit(st, best.x, base_R, best_start, cost.noise, best.jac, res, int(best.nfev))
 
 
 def covariance(f: Fit) -> np.ndarray:
